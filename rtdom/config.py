@@ -1,0 +1,55 @@
+"""The rtdom config: one frozen dataclass tree, loaded from TOML and validated up front.
+
+``load(path)`` returns a :class:`Config` or raises :class:`~rtdom.schema.ConfigError` naming
+the file and the field. ``Config()`` is the embedded default: the simulated world with the
+cloth, which is what ``rtdom demo`` (``make demo``) runs when no file is given.
+Sections live beside the code they configure (``rtdom/hal/config.py`` …); this module
+composes them.
+"""
+
+from __future__ import annotations
+
+import tomllib
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from rtdom.hal.config import WorldConfig
+from rtdom.motion.config import IKConfig
+from rtdom.schema import ConfigError, build, param
+
+__all__ = ["Config", "ConfigError", "load", "loads"]
+
+
+@dataclass(frozen=True)
+class Config:
+    """Top-level rtdom configuration."""
+
+    robot: str = param("yumi", "robot name; the {robot} part of every Zenoh key")
+    world: WorldConfig = param(WorldConfig(), "simulated world")
+    ik: IKConfig = param(IKConfig(), "inverse kinematics")
+
+    def validate(self) -> None:
+        if not self.robot or not self.robot.replace("_", "").replace("-", "").isalnum():
+            raise ValueError("robot: must be a non-empty name of letters, digits, '-' or '_'")
+
+
+def loads(text: str, *, source: str = "<string>") -> Config:
+    """Parse and validate TOML text. Raises ConfigError."""
+    try:
+        data: dict[str, Any] = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError(source, "", f"not valid TOML: {exc}") from None
+    return build(Config, data, source=source)
+
+
+def load(path: str | Path | None) -> Config:
+    """Load a TOML config file; ``None`` gives the embedded default. Raises ConfigError."""
+    if path is None:
+        return Config()
+    p = Path(path)
+    try:
+        text = p.read_text(encoding="utf-8")
+    except OSError as exc:
+        raise ConfigError(str(p), "", f"cannot read: {exc.strerror}") from None
+    return loads(text, source=str(p))

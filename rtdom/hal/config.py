@@ -1,0 +1,91 @@
+"""Config sections of the simulated world: physics, object, camera, scripted human."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Literal
+
+from rtdom.schema import param
+
+ObjectName = Literal["cloth", "towel", "sheet", "fabric"]
+
+
+@dataclass(frozen=True)
+class CameraConfig:
+    """The world's RGB-D camera (a RealSense-like 640×480 pinhole, looking at the object)."""
+
+    width_px: int = param(640, "image width [px]", ge=16, le=4096)
+    height_px: int = param(480, "image height [px]", ge=16, le=4096)
+    fovy_deg: float = param(45.0, "vertical field of view [deg]", gt=1.0, lt=170.0)
+    pos_m: tuple[float, float, float] = param(
+        (0.95, 0.0, 0.85), "camera position in the world frame [m]", length=3
+    )
+    lookat_m: tuple[float, float, float] = param(
+        (0.5, 0.0, 0.2), "point the optical axis passes through, world frame [m]", length=3
+    )
+    depth_max_m: float = param(3.0, "depth beyond this is reported invalid (0) [m]", gt=0.1)
+
+    def validate(self) -> None:
+        if self.pos_m == self.lookat_m:
+            raise ValueError("lookat_m: must differ from pos_m")
+
+
+@dataclass(frozen=True)
+class HumanConfig:
+    """The scripted "human" who holds cloth corners v2, v3 (paper, random-forest tasks)."""
+
+    max_speed_m_s: float = param(
+        0.08, "hand speed limit [m/s]; the paper requires < 0.1", gt=0.0, lt=0.1
+    )
+    max_separation_m: float = param(
+        0.3, "upper bound on |v2 - v3| [m] (paper: 0.3)", gt=0.0, le=0.35
+    )
+    min_separation_m: float = param(0.05, "lower bound on |v2 - v3| [m] (paper: > 0)", gt=0.0)
+    target_radius_m: float = param(
+        0.08, "hand targets are sampled within this distance of the rest pose [m]", ge=0.0, le=0.3
+    )
+    dwell_s: float = param(1.0, "time a hand rests at a target before the next one [s]", ge=0.0)
+    enabled: bool = param(True, "move the hands; false keeps them at rest")
+
+    def validate(self) -> None:
+        if self.min_separation_m >= self.max_separation_m:
+            raise ValueError("min_separation_m: must be < max_separation_m")
+
+
+@dataclass(frozen=True)
+class WorldConfig:
+    """The MuJoCo world: the YuMi on a table holding one deformable object."""
+
+    object: ObjectName = param("cloth", "object held by the robot: cloth, towel, sheet, fabric")
+    physics_rate_hz: float = param(
+        480.0, "physics step rate [Hz] (step 1-4 ms)", ge=250.0, le=1000.0
+    )
+    control_rate_hz: float = param(30.0, "control (and camera) rate [Hz]", gt=0.0, le=250.0)
+    seed: int = param(0, "seed of the scripted human and any world randomness", ge=0)
+    cloth_grid: tuple[int, int] = param(
+        (13, 15), "cloth vertices along its 0.30 m and 0.35 m edges", length=2, ge=3, le=60
+    )
+    joint_kp: float = param(400.0, "position actuator gain of every arm joint [N·m/rad]", gt=0.0)
+    camera: CameraConfig = param(CameraConfig(), "RGB-D camera")
+    human: HumanConfig = param(HumanConfig(), "scripted human holding v2, v3")
+
+    @property
+    def physics_dt_s(self) -> float:
+        return 1.0 / self.physics_rate_hz
+
+    @property
+    def control_period_s(self) -> float:
+        return 1.0 / self.control_rate_hz
+
+    @property
+    def substeps(self) -> int:
+        """Physics steps per control period (validated to be an integer)."""
+        return round(self.physics_rate_hz / self.control_rate_hz)
+
+    def validate(self) -> None:
+        ratio = self.physics_rate_hz / self.control_rate_hz
+        if abs(ratio - round(ratio)) > 1e-9 * ratio or round(ratio) < 1:
+            raise ValueError(
+                f"control_rate_hz: the control period (1/{self.control_rate_hz:g} s) must be an integer multiple of "
+                f"the physics step (1/{self.physics_rate_hz:g} s); ratio is {ratio:.4f}"
+            )
