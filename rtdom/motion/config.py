@@ -12,10 +12,20 @@ class IKConfig:
     """TCP-position IK, orientation held at a configured value."""
 
     damping: float = param(
-        1e-3, "damped least-squares damping lambda (on J J^T) [m^2]", gt=0.0, le=1.0
+        1e-4,
+        "damped least-squares damping lambda (on J J^T, orientation rows weighted) [m^2]; "
+        "damps singular values below about sqrt(lambda)",
+        gt=0.0,
+        le=1.0,
     )
     max_iterations: int = param(100, "iteration cap per solve", ge=1, le=10000)
     tolerance_m: float = param(1e-4, "position tolerance for 'converged' [m]", gt=0.0, le=0.01)
+    orientation_tolerance_rad: float = param(
+        1e-3,
+        "orientation tolerance for 'converged' when orientation is held [rad]",
+        gt=0.0,
+        le=0.5,
+    )
     orientation_weight_m: float = param(
         0.1, "weight of the orientation error relative to position [m/rad]", ge=0.0, le=10.0
     )

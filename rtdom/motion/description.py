@@ -22,6 +22,9 @@ Frames
 ``{arm}/flange`` is the link-7 frame (the frame of ABB joint 6's child link).
 ``{arm}/tcp`` is the gripper point that holds the object: the gripper base (7 mm along the
 flange z axis, turned π about z) plus :data:`TCP_OFFSET_M` along z, between the fingertips.
+Links are named after the joint that moves them: ``{arm}/link_7`` is the third link from the
+body (below the arm-angle joint 7), and the flange is on ``{arm}/link_6``.
+
 The robot base frame ``yumi_base_link`` sits :data:`BASE_HEIGHT_M` above the world origin
 in the URDF; the world places the base frame on the table (see :mod:`rtdom.hal.scene`).
 """
@@ -325,6 +328,9 @@ def mjcf_robot_xml(
     ``{arm}/joint_{n}``, and sites ``{arm}/flange`` and ``{arm}/tcp``. The actuator fragment
     has one position actuator per joint (name = joint name, ``ctrlrange`` = joint limits,
     gain ``kp`` [N·m/rad]). Geometry is capsules between joint origins.
+
+    Angles (hinge ``range``, ``ctrlrange``) are written in radians: the enclosing MJCF must
+    declare ``<compiler angle="radian"/>``, or MuJoCo reads them as degrees.
     """
     body: list[str] = [
         f'<body name="yumi_base_link" pos="{_fmt(base_pos_m)}">',
