@@ -15,7 +15,8 @@ from pathlib import Path
 from typing import Any
 
 from rtdom.hal.config import WorldConfig
-from rtdom.motion.config import IKConfig
+from rtdom.motion.config import EnvelopeConfig, IKConfig
+from rtdom.runtime.config import LoopConfig
 from rtdom.schema import ConfigError, build, param
 
 __all__ = ["Config", "ConfigError", "load", "loads"]
@@ -28,6 +29,8 @@ class Config:
     robot: str = param("yumi", "robot name; the {robot} part of every Zenoh key")
     world: WorldConfig = param(WorldConfig(), "simulated world")
     ik: IKConfig = param(IKConfig(), "inverse kinematics")
+    loop: LoopConfig = param(LoopConfig(), "controller loop: rate, clock mode, budgets, watchdogs")
+    envelope: EnvelopeConfig = param(EnvelopeConfig(), "safety envelope applied to every δr")
 
     def validate(self) -> None:
         if not self.robot or not self.robot.replace("_", "").replace("-", "").isalnum():

@@ -1,10 +1,13 @@
-"""Config section of the inverse kinematics (damped least squares with a null-space pull)."""
+"""Config sections of motion: inverse kinematics and the safety envelope before IK."""
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+import math
+from dataclasses import dataclass, fields
 
 from rtdom.schema import param
+
+Vec3 = tuple[float, float, float]
 
 
 @dataclass(frozen=True)
@@ -38,3 +41,59 @@ class IKConfig:
     tcp_rpy_rad: tuple[float, float, float] = param(
         (3.14159265359, 0.0, 0.0), "TCP orientation held by IK, base-frame rpy [rad]", length=3
     )
+
+
+@dataclass(frozen=True)
+class EnvelopeConfig:
+    """Safety envelope on δr before IK, robot base frame [m].
+
+    Defaults around the home pose (TCPs about 0.40 m in front of the base, ±0.15 m to the
+    side, 0.25 m up; the cloth's grasped corners are 0.30 m apart).
+    """
+
+    max_step_m: float = param(
+        0.005, "largest TCP displacement per arm per tick [m] (0.15 m/s at 30 Hz)", gt=0.0, le=0.1
+    )
+    left_box_min_m: Vec3 = param(
+        (0.20, -0.05, 0.05), "left TCP workspace box, lower corner, base frame [m]", length=3
+    )
+    left_box_max_m: Vec3 = param(
+        (0.65, 0.45, 0.55), "left TCP workspace box, upper corner, base frame [m]", length=3
+    )
+    right_box_min_m: Vec3 = param(
+        (0.20, -0.45, 0.05), "right TCP workspace box, lower corner, base frame [m]", length=3
+    )
+    right_box_max_m: Vec3 = param(
+        (0.65, 0.05, 0.55), "right TCP workspace box, upper corner, base frame [m]", length=3
+    )
+    max_separation_m: float = param(
+        0.34,
+        "largest distance between the two TCPs so the object is never torn [m] "
+        "(cloth edge 0.30 m held)",
+        gt=0.0,
+        le=2.0,
+    )
+    min_separation_m: float = param(
+        0.08, "smallest distance between the two TCPs so the grippers never collide [m]", ge=0.0
+    )
+
+    def validate(self) -> None:
+        # build() checks finiteness, but a directly constructed config skips build().
+        for f in fields(self):
+            values = getattr(self, f.name)
+            for v in values if isinstance(values, tuple) else (values,):
+                if not math.isfinite(v):
+                    raise ValueError(f"{f.name}: must be finite (got {v})")
+        for arm in ("left", "right"):
+            lo = getattr(self, f"{arm}_box_min_m")
+            hi = getattr(self, f"{arm}_box_max_m")
+            for axis, a, b in zip("xyz", lo, hi, strict=True):
+                if not a < b:
+                    raise ValueError(
+                        f"{arm}_box_max_m: {axis} upper bound {b:g} must be > lower bound {a:g}"
+                    )
+        if self.min_separation_m >= self.max_separation_m:
+            raise ValueError(
+                f"min_separation_m: {self.min_separation_m:g} m must be < max_separation_m "
+                f"({self.max_separation_m:g} m)"
+            )

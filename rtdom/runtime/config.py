@@ -1,0 +1,131 @@
+"""Config sections of the controller daemon's loop and of the safety envelope.
+
+:class:`LoopConfig` (``[loop]``) sets the tick rate, the clock mode, the per-stage deadline
+budgets, the feature watchdog and the real-time options (the safety envelope's section,
+``EnvelopeConfig``, lives in :mod:`rtdom.motion.config`). These are frozen
+dataclasses built with :func:`rtdom.schema.param`, so ``rtdom.schema.build(LoopConfig, table)``
+rejects unknown keys, wrong types, ranges and broken invariants before anything starts.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, fields
+from typing import Literal
+
+from rtdom.schema import param
+
+#: The loop clock's modes as spelled in TOML (``rtdom.runtime.clock.ClockMode`` values).
+ClockModeName = Literal["wall_periodic", "sim_stepped", "hardware_clocked"]
+
+Vec3 = tuple[float, float, float]
+
+
+@dataclass(frozen=True)
+class BudgetsConfig:
+    """Per-stage compute budgets of one controller tick [ms].
+
+    A stage that runs past its budget is a *miss*: it is counted and its named fallback
+    applies (see :mod:`rtdom.runtime.deadline`). ``learn_ms`` is the slack a tick must have
+    left after the write and publish for learning to start; without it, learning is
+    skipped and counted. The sum of all budgets must leave room in the period.
+    """
+
+    read_ms: float = param(2.0, "read features, goal and robot state [ms]", gt=0.0, le=1000.0)
+    act_ms: float = param(
+        5.0, "controller act(); late result is discarded for hold [ms]", gt=0.0, le=1000.0
+    )
+    envelope_ms: float = param(1.0, "safety envelope [ms]", gt=0.0, le=1000.0)
+    ik_ms: float = param(5.0, "inverse kinematics [ms]", gt=0.0, le=1000.0)
+    write_ms: float = param(2.0, "write joint targets to the servo [ms]", gt=0.0, le=1000.0)
+    publish_ms: float = param(2.0, "publish the state message [ms]", gt=0.0, le=1000.0)
+    learn_ms: float = param(
+        5.0, "slack needed to start learn() after the write (FO-GPR update) [ms]", gt=0.0, le=1000.0
+    )
+
+    def total_ms(self) -> float:
+        """Sum of every stage budget [ms]."""
+        return float(sum(getattr(self, f.name) for f in fields(self)))
+
+
+@dataclass(frozen=True)
+class RealtimeConfig:
+    """Real-time discipline of the loop thread; each refusal by the OS is logged, never fatal."""
+
+    sched_fifo_priority: int = param(
+        0, "SCHED_FIFO priority of the loop thread, 1-99; 0 = off (normal scheduling)", ge=0, le=99
+    )
+    cpu_affinity: tuple[int, ...] = param(
+        (), "CPUs the loop thread may run on; empty = off (inherit)", ge=0, le=4095
+    )
+    mlock: bool = param(False, "lock all current and future memory (mlockall) to avoid paging")
+    gc_freeze: bool = param(
+        True, "after start: freeze the objects allocated so far and disable the automatic GC"
+    )
+    gc_slack_ms: float = param(
+        1.0, "slack a tick must have left to run a young-generation GC pass [ms]", gt=0.0
+    )
+
+    def validate(self) -> None:
+        if len(set(self.cpu_affinity)) != len(self.cpu_affinity):
+            raise ValueError(f"cpu_affinity: lists a CPU twice ({list(self.cpu_affinity)})")
+
+
+@dataclass(frozen=True)
+class LoopConfig:
+    """The controller daemon's tick: rate, clock mode, budgets, watchdogs, real time."""
+
+    rate_hz: float = param(30.0, "controller tick rate [Hz] (paper: 30 FPS)", gt=0.0, le=1000.0)
+    mode: ClockModeName = param(
+        "wall_periodic",
+        "loop clock: wall_periodic (monotonic absolute schedule), sim_stepped (lockstep with "
+        "the world), hardware_clocked (paced by the backend's blocking read)",
+    )
+    spin_us: float = param(
+        200.0,
+        "wall_periodic: busy-wait this long before each slot instead of sleeping [us]; "
+        "0 = sleep only",
+        ge=0.0,
+        le=5000.0,
+    )
+    overrun_warn_interval_s: float = param(
+        1.0, "at most one overrun warning per this interval [s]", gt=0.0
+    )
+    feature_max_age_s: float = param(
+        0.1, "features older than this are stale and the tick holds [s]", gt=0.0, le=10.0
+    )
+    telemetry_window: int = param(
+        256, "ticks kept in the per-stage duration rings for telemetry", ge=8, le=100000
+    )
+    goal_max_targets: int = param(
+        64, "largest number of feature targets a goal may carry", ge=1, le=10000
+    )
+    budgets: BudgetsConfig = param(BudgetsConfig(), "per-stage compute budgets [ms]")
+    realtime: RealtimeConfig = param(RealtimeConfig(), "real-time options of the loop thread")
+
+    @property
+    def period_s(self) -> float:
+        """Tick period [s]."""
+        return 1.0 / self.rate_hz
+
+    @property
+    def period_ns(self) -> int:
+        """Tick period [ns], rounded to the nearest nanosecond."""
+        return round(1e9 / self.rate_hz)
+
+    def validate(self) -> None:
+        period_ms = 1e3 / self.rate_hz
+        total = self.budgets.total_ms()
+        if total >= period_ms:
+            raise ValueError(
+                f"budgets: the stage budgets sum to {total:g} ms, which must be < the period "
+                f"({period_ms:.3f} ms at {self.rate_hz:g} Hz)"
+            )
+        if self.spin_us * 1e-3 >= period_ms:
+            raise ValueError(
+                f"spin_us: {self.spin_us:g} us must be < the period ({period_ms:.3f} ms)"
+            )
+        if self.feature_max_age_s < 1.0 / self.rate_hz:
+            raise ValueError(
+                f"feature_max_age_s: {self.feature_max_age_s:g} s is shorter than one tick "
+                f"({1.0 / self.rate_hz:.4f} s); every feature would be stale"
+            )

@@ -1,0 +1,201 @@
+"""Real-time discipline for the loop thread: GC control, SCHED_FIFO, CPU affinity, mlockall.
+
+:func:`apply_realtime` is called once, on the loop thread, after every long-lived object
+and buffer has been allocated (after ``configure()``), and before the first tick. Each
+option the OS refuses produces one clear log line and the daemon carries on with normal
+scheduling; nothing here raises for a refusal. On Linux ``sched_setscheduler`` and
+``sched_setaffinity`` with pid 0 act on the *calling thread*, which is why this must run
+on the loop thread itself.
+
+Garbage collection: ``gc.freeze()`` moves every object alive at start into a permanent
+generation the collector never scans again, and ``gc.disable()`` stops automatic
+collections, whose pauses (ms for a large heap) would land at random points of a tick.
+Reference counting still frees acyclic garbage at once; cyclic garbage is collected by
+:func:`collect_in_slack`, which the loop calls after its work when the slack allows.
+"""
+
+from __future__ import annotations
+
+import ctypes
+import ctypes.util
+import gc
+import logging
+import os
+import platform
+from collections.abc import Callable
+from dataclasses import dataclass
+
+from rtdom.runtime.config import RealtimeConfig
+
+__all__ = ["RealtimeState", "apply_realtime", "collect_in_slack", "restore_gc"]
+
+_log = logging.getLogger(__name__)
+
+# mlockall(2) flags; the values differ only on alpha, powerpc and sparc.
+if platform.machine().lower().startswith(("ppc", "powerpc", "sparc", "alpha")):
+    MCL_CURRENT, MCL_FUTURE = 0x2000, 0x4000
+else:
+    MCL_CURRENT, MCL_FUTURE = 1, 2
+
+
+@dataclass
+class RealtimeState:
+    """What :func:`apply_realtime` achieved (for the state message and the startup log)."""
+
+    sched_fifo_priority: int = 0  #: 0 when not running under SCHED_FIFO
+    cpu_affinity: tuple[int, ...] = ()  #: () when not pinned
+    memory_locked: bool = False
+    gc_frozen: bool = False
+
+
+def _mlockall(flags: int) -> int:
+    """Call libc ``mlockall(flags)``; returns 0 or the errno (indirection for tests)."""
+    libc = ctypes.CDLL(ctypes.util.find_library("c") or None, use_errno=True)
+    if libc.mlockall(ctypes.c_int(flags)) != 0:
+        return ctypes.get_errno() or -1
+    return 0
+
+
+#: Replaceable in tests: the libc call behind memory locking.
+mlockall: Callable[[int], int] = _mlockall
+
+
+def _strerror(err: int) -> str:
+    return os.strerror(err) if err > 0 else "unknown error"
+
+
+def _apply_affinity(cpus: tuple[int, ...], state: RealtimeState) -> tuple[str, int]:
+    if not cpus:
+        return "CPU affinity off (cpu_affinity = [])", logging.INFO
+    if not hasattr(os, "sched_setaffinity"):
+        return f"CPU affinity {list(cpus)} refused: not supported on this platform", logging.WARNING
+    allowed = sorted(os.sched_getaffinity(0))
+    outside = sorted(set(cpus) - set(allowed))
+    if outside:
+        return (
+            f"CPU affinity {list(cpus)} refused: CPU(s) {outside} are not available to this "
+            f"process (allowed CPUs: {allowed})",
+            logging.WARNING,
+        )
+    try:
+        os.sched_setaffinity(0, cpus)
+    except OSError as exc:
+        return (
+            f"CPU affinity {list(cpus)} refused: {exc.strerror or exc} (allowed CPUs: {allowed})",
+            logging.WARNING,
+        )
+    state.cpu_affinity = tuple(sorted(os.sched_getaffinity(0)))
+    return f"CPU affinity set to {list(state.cpu_affinity)}", logging.INFO
+
+
+def _apply_mlock(enabled: bool, state: RealtimeState) -> tuple[str, int]:
+    if not enabled:
+        return "memory locking off (mlock = false)", logging.INFO
+    if platform.system() != "Linux":
+        return "memory locking (mlockall) refused: only supported on Linux", logging.WARNING
+    try:
+        err = mlockall(MCL_CURRENT | MCL_FUTURE)
+    except (OSError, AttributeError) as exc:  # libc not loadable or without mlockall
+        return f"memory locking (mlockall) refused: {exc}", logging.WARNING
+    if err != 0:
+        return (
+            f"memory locking (mlockall) refused: {_strerror(err)} (raise RLIMIT_MEMLOCK: "
+            "`ulimit -l unlimited`, LimitMEMLOCK=infinity in the systemd unit, or a memlock "
+            "line in /etc/security/limits.conf; or grant CAP_IPC_LOCK)",
+            logging.WARNING,
+        )
+    state.memory_locked = True
+    return "memory locked (mlockall MCL_CURRENT|MCL_FUTURE)", logging.INFO
+
+
+def _apply_fifo(priority: int, state: RealtimeState) -> tuple[str, int]:
+    if priority == 0:
+        return "SCHED_FIFO off (sched_fifo_priority = 0)", logging.INFO
+    if not hasattr(os, "sched_setscheduler") or not hasattr(os, "SCHED_FIFO"):
+        return (
+            f"SCHED_FIFO priority {priority} refused: not supported on this platform",
+            logging.WARNING,
+        )
+    lo = os.sched_get_priority_min(os.SCHED_FIFO)
+    hi = os.sched_get_priority_max(os.SCHED_FIFO)
+    if not lo <= priority <= hi:
+        return (
+            f"SCHED_FIFO priority {priority} refused: outside the system's range {lo}-{hi}",
+            logging.WARNING,
+        )
+    try:
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
+    except OSError as exc:
+        return (
+            f"SCHED_FIFO priority {priority} refused: {exc.strerror or exc} (run as root or "
+            "grant CAP_SYS_NICE / rtprio in limits.conf, or LimitRTPRIO= in the systemd unit)",
+            logging.WARNING,
+        )
+    state.sched_fifo_priority = priority
+    return f"SCHED_FIFO priority {priority} set", logging.INFO
+
+
+def _apply_gc(enabled: bool, state: RealtimeState) -> tuple[str, int]:
+    if not enabled:
+        return "garbage collector left automatic (gc_freeze = false)", logging.INFO
+    # Collect first so the frozen generation holds live objects only, not garbage.
+    gc.collect()
+    gc.freeze()
+    gc.disable()
+    state.gc_frozen = True
+    return (
+        f"garbage collector frozen ({gc.get_freeze_count()} objects) and disabled; "
+        "collections run only in the slack",
+        logging.INFO,
+    )
+
+
+def apply_realtime(
+    cfg: RealtimeConfig,
+    *,
+    logger: logging.Logger | None = None,
+    state: RealtimeState | None = None,
+) -> list[str]:
+    """Apply the real-time options of ``cfg`` to the calling (loop) thread; never raises.
+
+    Order: CPU affinity first (so later allocations are local to the pinned CPU), then
+    memory locking, then SCHED_FIFO, and last the GC freeze (everything allocated by then
+    is frozen). Returns the log lines, each also logged (refusals at WARNING). Pass a
+    :class:`RealtimeState` to learn what was achieved.
+    """
+    log = logger or _log
+    st = state if state is not None else RealtimeState()
+    lines: list[str] = []
+    for line, level in (
+        _apply_affinity(tuple(cfg.cpu_affinity), st),
+        _apply_mlock(cfg.mlock, st),
+        _apply_fifo(cfg.sched_fifo_priority, st),
+        _apply_gc(cfg.gc_freeze, st),
+    ):
+        log.log(level, "%s", line)
+        lines.append(line)
+    return lines
+
+
+def collect_in_slack(slack_ns: int, needed_ns: int = 1_000_000) -> bool:
+    """Run a young-generation GC pass if the tick's slack allows it (loop thread, per tick).
+
+    Collects generation 0, or generation 1 once its count reached its threshold (objects
+    that survive gen 0 are promoted to gen 1, which no automatic pass scans while the GC is
+    disabled). Does nothing when no allocations are pending or ``slack_ns < needed_ns``.
+    Returns True when a collection ran. Args in [ns].
+    """
+    if slack_ns < needed_ns:
+        return False
+    count0, count1, _ = gc.get_count()
+    if count0 == 0 and count1 == 0:
+        return False
+    generation = 1 if count1 >= gc.get_threshold()[1] else 0
+    gc.collect(generation)
+    return True
+
+
+def restore_gc() -> None:
+    """Undo the GC part of :func:`apply_realtime` (shutdown, tests): unfreeze and enable."""
+    gc.unfreeze()
+    gc.enable()

@@ -1,0 +1,152 @@
+"""apply_realtime: clear log lines, refusals never raise, GC freeze and slack collection."""
+
+from __future__ import annotations
+
+import errno
+import gc
+import logging
+import os
+import weakref
+from collections.abc import Iterator
+
+import pytest
+
+from rtdom.runtime import rt
+from rtdom.runtime.config import RealtimeConfig
+
+
+@pytest.fixture(autouse=True)
+def _keep_gc_and_affinity() -> Iterator[None]:
+    cpus = os.sched_getaffinity(0)
+    yield
+    rt.restore_gc()
+    os.sched_setaffinity(0, cpus)
+
+
+def test_everything_off_says_so() -> None:
+    lines = rt.apply_realtime(RealtimeConfig(gc_freeze=False))
+    assert lines == [
+        "CPU affinity off (cpu_affinity = [])",
+        "memory locking off (mlock = false)",
+        "SCHED_FIFO off (sched_fifo_priority = 0)",
+        "garbage collector left automatic (gc_freeze = false)",
+    ]
+    assert gc.isenabled()
+
+
+def test_affinity_to_the_current_cpu_set_works() -> None:
+    cpus = tuple(sorted(os.sched_getaffinity(0)))
+    state = rt.RealtimeState()
+    lines = rt.apply_realtime(RealtimeConfig(cpu_affinity=cpus, gc_freeze=False), state=state)
+    assert lines[0] == f"CPU affinity set to {list(cpus)}"
+    assert state.cpu_affinity == cpus
+
+
+def test_affinity_outside_the_allowed_set_is_refused_with_the_allowed_list(
+    caplog: pytest.LogCaptureFixture,
+) -> None:
+    allowed = sorted(os.sched_getaffinity(0))
+    bad = max(allowed) + 100
+    with caplog.at_level(logging.INFO, logger="rtdom.runtime.rt"):
+        lines = rt.apply_realtime(RealtimeConfig(cpu_affinity=(bad,), gc_freeze=False))
+    assert lines[0] == (
+        f"CPU affinity [{bad}] refused: CPU(s) [{bad}] are not available to this process "
+        f"(allowed CPUs: {allowed})"
+    )
+    refusal = [r for r in caplog.records if r.getMessage() == lines[0]]
+    assert refusal and refusal[0].levelno == logging.WARNING
+    assert sorted(os.sched_getaffinity(0)) == allowed
+
+
+def test_affinity_os_error_is_a_log_line(monkeypatch: pytest.MonkeyPatch) -> None:
+    def refuse(pid: int, cpus: object) -> None:
+        raise OSError(errno.EINVAL, "Invalid argument")
+
+    monkeypatch.setattr(os, "sched_setaffinity", refuse)
+    cpu = min(os.sched_getaffinity(0))
+    lines = rt.apply_realtime(RealtimeConfig(cpu_affinity=(cpu,), gc_freeze=False))
+    assert lines[0].startswith(f"CPU affinity [{cpu}] refused: Invalid argument")
+
+
+def test_sched_fifo_refusal_is_a_clear_line_and_does_not_raise(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    def refuse(pid: int, policy: int, param: object) -> None:
+        raise PermissionError(errno.EPERM, "Operation not permitted")
+
+    monkeypatch.setattr(os, "sched_setscheduler", refuse)
+    state = rt.RealtimeState()
+    lines = rt.apply_realtime(RealtimeConfig(sched_fifo_priority=80, gc_freeze=False), state=state)
+    assert lines[2] == (
+        "SCHED_FIFO priority 80 refused: Operation not permitted (run as root or grant "
+        "CAP_SYS_NICE / rtprio in limits.conf, or LimitRTPRIO= in the systemd unit)"
+    )
+    assert state.sched_fifo_priority == 0
+
+
+def test_sched_fifo_success_asks_for_fifo_on_the_calling_thread(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    calls: list[tuple[int, int, int]] = []
+
+    def accept(pid: int, policy: int, param: os.sched_param) -> None:
+        calls.append((pid, policy, param.sched_priority))
+
+    monkeypatch.setattr(os, "sched_setscheduler", accept)
+    state = rt.RealtimeState()
+    lines = rt.apply_realtime(RealtimeConfig(sched_fifo_priority=80, gc_freeze=False), state=state)
+    assert calls == [(0, os.SCHED_FIFO, 80)]
+    assert lines[2] == "SCHED_FIFO priority 80 set"
+    assert state.sched_fifo_priority == 80
+
+
+def test_mlock_refusal_names_the_limit_to_raise(monkeypatch: pytest.MonkeyPatch) -> None:
+    flags: list[int] = []
+
+    def refuse(f: int) -> int:
+        flags.append(f)
+        return errno.ENOMEM
+
+    monkeypatch.setattr(rt, "mlockall", refuse)
+    lines = rt.apply_realtime(RealtimeConfig(mlock=True, gc_freeze=False))
+    assert flags == [rt.MCL_CURRENT | rt.MCL_FUTURE]
+    assert lines[1].startswith("memory locking (mlockall) refused: Cannot allocate memory")
+    assert "RLIMIT_MEMLOCK" in lines[1]
+
+
+def test_mlock_success_line(monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setattr(rt, "mlockall", lambda f: 0)
+    state = rt.RealtimeState()
+    lines = rt.apply_realtime(RealtimeConfig(mlock=True, gc_freeze=False), state=state)
+    assert lines[1] == "memory locked (mlockall MCL_CURRENT|MCL_FUTURE)"
+    assert state.memory_locked
+
+
+def test_real_libc_binding_reports_errno() -> None:
+    # flags = 0 is invalid for mlockall(2): exercises the ctypes path without locking memory.
+    assert rt._mlockall(0) == errno.EINVAL
+
+
+def test_gc_freeze_then_collect_only_in_the_slack() -> None:
+    state = rt.RealtimeState()
+    lines = rt.apply_realtime(RealtimeConfig(), state=state)
+    assert state.gc_frozen
+    assert not gc.isenabled()
+    assert gc.get_freeze_count() > 0
+    assert lines[3].startswith("garbage collector frozen (")
+
+    class Node:
+        other: object = None
+
+    a, b = Node(), Node()
+    a.other, b.other = b, a  # a reference cycle: only the cyclic GC frees it
+    alive = weakref.ref(a)
+    del a, b
+    assert alive() is not None  # automatic collection is off
+    assert not rt.collect_in_slack(slack_ns=100_000, needed_ns=1_000_000)
+    assert alive() is not None  # not enough slack: nothing ran
+    assert rt.collect_in_slack(slack_ns=5_000_000, needed_ns=1_000_000)
+    assert alive() is None
+
+    rt.restore_gc()
+    assert gc.isenabled() and gc.get_freeze_count() == 0
