@@ -17,7 +17,6 @@ from rtdom.schema import param
 #: The loop clock's modes as spelled in TOML (``rtdom.runtime.clock.ClockMode`` values).
 ClockModeName = Literal["wall_periodic", "sim_stepped", "hardware_clocked"]
 
-Vec3 = tuple[float, float, float]
 
 
 @dataclass(frozen=True)
