@@ -16,6 +16,7 @@ from typing import Any
 
 from rtdom.hal.config import WorldConfig
 from rtdom.motion.config import EnvelopeConfig, IKConfig
+from rtdom.perception.config import PerceptionConfig
 from rtdom.runtime.config import LoopConfig
 from rtdom.schema import ConfigError, build, param
 
@@ -29,6 +30,7 @@ class Config:
     robot: str = param("yumi", "robot name; the {robot} part of every Zenoh key")
     world: WorldConfig = param(WorldConfig(), "simulated world")
     ik: IKConfig = param(IKConfig(), "inverse kinematics")
+    perception: PerceptionConfig = param(PerceptionConfig(), "feature extraction and markers")
     loop: LoopConfig = param(LoopConfig(), "controller loop: rate, clock mode, budgets, watchdogs")
     envelope: EnvelopeConfig = param(EnvelopeConfig(), "safety envelope applied to every δr")
 

@@ -1,1 +1,10 @@
+"""Perception: feature extractors (pure computation on arrays) and marker tracking.
 
+Interface: :mod:`rtdom.perception.base`. Point features (:mod:`~rtdom.perception.points`),
+HOW (:mod:`~rtdom.perception.how`), HOG and colour histogram (:mod:`~rtdom.perception.image`),
+segmentation (:mod:`~rtdom.perception.segmentation`), marker tracking
+(:mod:`~rtdom.perception.markers`), spec composition (:mod:`~rtdom.perception.spec`),
+config (:mod:`~rtdom.perception.config`), synthetic frames for tests
+(:mod:`~rtdom.perception.synthetic`). Nothing here imports ``rtdom.hal`` or
+``rtdom.transport``; submodules are imported explicitly (importing the package is free).
+"""

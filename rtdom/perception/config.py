@@ -1,0 +1,185 @@
+"""Config section of perception: which features, and the parameters of every extractor.
+
+``PerceptionConfig.features`` is a list of feature specs composed into one vector
+(:mod:`rtdom.perception.spec`), e.g. ``["centroid", "distance(0,1)"]`` (the paper's 4-D
+rolled-towel feature), ``["centroid", "surface_variation"]`` (the plastic sheet),
+``["positions"]`` (peg-in-hole), ``["fpfh(bins=135)"]`` (towel folding),
+``["how", "hog"]`` (HOW + HOG). Point features read the markers' 3-D positions; their
+number is the number of marker colours.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Literal
+
+from rtdom.schema import param
+
+__all__ = [
+    "ColorHistConfig",
+    "HogConfig",
+    "HowConfig",
+    "MarkerConfig",
+    "PerceptionConfig",
+    "PointFeaturesConfig",
+    "SegmentationConfig",
+]
+
+
+@dataclass(frozen=True)
+class HowConfig:
+    """HOW: the Gabor bank g(x, y; λ, θ, φ, σ, γ) and the grid cell sizes (camera pixels)."""
+
+    wavelengths_px: tuple[float, ...] = param(
+        (8.0, 16.0, 32.0), "Gabor wavelengths lambda [camera px]", gt=0.0
+    )
+    orientations: int = param(4, "orientations theta = k*pi/n, k = 0..n-1", ge=1, le=32)
+    sigma_per_wavelength: float = param(
+        0.56, "Gaussian sigma as a multiple of lambda (0.56: about one octave)", gt=0.0, le=4.0
+    )
+    gamma: float = param(0.5, "spatial aspect ratio gamma of the envelope", gt=0.0, le=4.0)
+    phase_rad: float = param(
+        math.pi / 2.0, "phase offset phi [rad] (pi/2: even kernel; unused by 'energy')"
+    )
+    response: Literal["energy", "abs"] = param(
+        "energy", "filtered value: quadrature energy, or |real response| of the phi kernel"
+    )
+    grid_cells_px: tuple[int, ...] = param(
+        (80, 160, 320), "grid cell sizes g_j [camera px]; 8x6 + 4x3 + 2x2 cells on 640x480", ge=1
+    )
+    pyramid: bool = param(True, "filter long wavelengths on a coarser pyramid level (faster)")
+
+    def validate(self) -> None:
+        if not self.wavelengths_px:
+            raise ValueError("wavelengths_px: needs at least one wavelength")
+        if not self.grid_cells_px:
+            raise ValueError("grid_cells_px: needs at least one cell size")
+
+
+@dataclass(frozen=True)
+class HogConfig:
+    """HOG comparison feature (cv2.HOGDescriptor over the whole working image)."""
+
+    cell_px: int = param(80, "HOG cell size [camera px]; must divide the image size", ge=2)
+    block_cells: int = param(2, "block size [cells]; blocks move by one cell", ge=1, le=8)
+    bins: int = param(9, "unsigned orientation bins", ge=2, le=36)
+
+
+@dataclass(frozen=True)
+class ColorHistConfig:
+    """Colour histogram comparison feature (joint RGB of the object's pixels)."""
+
+    bins: int = param(8, "bins per channel (bins^3 values)", ge=2, le=64)
+
+
+@dataclass(frozen=True)
+class SegmentationConfig:
+    """Foreground segmentation before the image features (Gaussian mixtures)."""
+
+    method: Literal["none", "colour_gmm", "background_gmm"] = param(
+        "none",
+        "none; colour_gmm (object/background colour mixtures, fitted once); "
+        "background_gmm (MOG2 background model learned from empty-scene frames)",
+    )
+    min_foreground_fraction: float = param(
+        0.005, "fewer object pixels than this fraction: frame is 'all background'", ge=0.0, lt=1.0
+    )
+    gmm_components: int = param(3, "colour_gmm: Gaussians per mixture", ge=1, le=16)
+    colour_levels: int = param(
+        32, "colour_gmm: lookup-table levels per channel (power of 2)", ge=8, le=256
+    )
+    mog2_history: int = param(200, "background_gmm: MOG2 history [frames]", ge=1)
+    mog2_var_threshold: float = param(16.0, "background_gmm: MOG2 variance threshold", gt=0.0)
+    mog2_learning_rate: float = param(
+        0.0, "background_gmm: learning rate while running (0 = frozen, -1 = auto)", ge=-1.0, le=1.0
+    )
+    mog2_min_background_frames: int = param(
+        10, "background_gmm: empty-scene frames needed before masks are produced", ge=1
+    )
+
+    def validate(self) -> None:
+        if self.colour_levels & (self.colour_levels - 1):
+            raise ValueError(f"colour_levels: must be a power of two (got {self.colour_levels})")
+        if self.mog2_learning_rate < 0.0 and self.mog2_learning_rate != -1.0:
+            raise ValueError("mog2_learning_rate: must be -1 or in [0, 1]")
+
+
+@dataclass(frozen=True)
+class PointFeaturesConfig:
+    """Defaults of the point features (surface variation, normals, FPFH)."""
+
+    neighbours_k: int = param(8, "surface variation: neighbourhood size k (point included)", ge=3)
+    normal_k: int = param(10, "normals by local PCA: neighbourhood size k", ge=3)
+    normal_viewpoint_m: tuple[float, float, float] = param(
+        (0.95, 0.0, 0.85),
+        "normals turn toward this point: the camera position in the base frame [m]",
+        length=3,
+    )
+
+
+@dataclass(frozen=True)
+class MarkerConfig:
+    """Coloured markers on the feedback points (one colour per point, in order)."""
+
+    colours_rgb: tuple[tuple[int, int, int], ...] = param(
+        ((255, 0, 0), (0, 255, 0), (0, 0, 255), (255, 255, 0)),
+        "marker colours (r, g, b) 0..255, one per feedback point",
+        ge=0,
+        le=255,
+    )
+    tolerance: int = param(40, "per-channel colour tolerance [0..255]", ge=0, le=255)
+    min_pixels: int = param(20, "fewest marker pixels at full resolution, else occluded", ge=1)
+    search_scale: int = param(4, "subsampling of the coarse colour search", ge=1, le=16)
+    depth_min_m: float = param(0.05, "nearest valid depth [m]", gt=0.0)
+    depth_max_m: float = param(5.0, "farthest valid depth [m]", gt=0.0)
+    min_depth_fraction: float = param(
+        0.3, "fraction of a marker's pixels that need a valid depth", gt=0.0, le=1.0
+    )
+
+    def validate(self) -> None:
+        if not self.colours_rgb:
+            raise ValueError("colours_rgb: needs at least one marker colour")
+        if len(set(self.colours_rgb)) != len(self.colours_rgb):
+            raise ValueError("colours_rgb: two markers share a colour (they would be ambiguous)")
+        if self.depth_min_m >= self.depth_max_m:
+            raise ValueError("depth_min_m: must be < depth_max_m")
+
+
+@dataclass(frozen=True)
+class PerceptionConfig:
+    """Perception: the composed feature vector and the extractors' parameters."""
+
+    features: tuple[str, ...] = param(
+        ("how",), "feature specs composed in order, e.g. ['centroid', 'distance(0,1)']"
+    )
+    width_px: int = param(640, "camera image width [px]", ge=16, le=4096)
+    height_px: int = param(480, "camera image height [px]", ge=16, le=4096)
+    working_scale: int = param(
+        2,
+        "image features run on the frame downsampled by this factor (640x480 -> 320x240)",
+        ge=1,
+        le=16,
+    )
+    how: HowConfig = param(HowConfig(), "HOW feature")
+    hog: HogConfig = param(HogConfig(), "HOG feature")
+    color_hist: ColorHistConfig = param(ColorHistConfig(), "colour histogram feature")
+    segmentation: SegmentationConfig = param(SegmentationConfig(), "foreground segmentation")
+    points: PointFeaturesConfig = param(PointFeaturesConfig(), "point features")
+    markers: MarkerConfig = param(MarkerConfig(), "marker tracking")
+
+    def validate(self) -> None:
+        if not self.features:
+            raise ValueError("features: needs at least one feature spec")
+        if self.width_px % self.working_scale or self.height_px % self.working_scale:
+            raise ValueError(
+                f"working_scale: {self.working_scale} must divide {self.width_px}x{self.height_px}"
+            )
+        # Building the extractors checks every spec and cross-field constraint (cell sizes
+        # dividing the image, wavelengths above Nyquist …) with the same code that runs.
+        from rtdom.perception.spec import build_feature_set
+
+        try:
+            build_feature_set(self)
+        except ValueError as exc:
+            raise ValueError(f"features: {exc}") from None
