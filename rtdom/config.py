@@ -19,6 +19,7 @@ from rtdom.motion.config import EnvelopeConfig, IKConfig
 from rtdom.perception.config import PerceptionConfig
 from rtdom.runtime.config import LoopConfig
 from rtdom.schema import ConfigError, build, param
+from rtdom.transport.config import ZenohConfig
 
 __all__ = ["Config", "ConfigError", "load", "loads"]
 
@@ -31,6 +32,7 @@ class Config:
     world: WorldConfig = param(WorldConfig(), "simulated world")
     ik: IKConfig = param(IKConfig(), "inverse kinematics")
     perception: PerceptionConfig = param(PerceptionConfig(), "feature extraction and markers")
+    zenoh: ZenohConfig = param(ZenohConfig(), "Zenoh session: endpoints, scouting, security file")
     loop: LoopConfig = param(LoopConfig(), "controller loop: rate, clock mode, budgets, watchdogs")
     envelope: EnvelopeConfig = param(EnvelopeConfig(), "safety envelope applied to every δr")
 

@@ -118,7 +118,8 @@ def run_demo(cfg: Config, *, seconds: float, out_dir: Path) -> int:
 
     picture = out_dir / "final_frame.png"
     _save_picture(picture, rgb, depth)
-    summary = {
+    corners_m = {k: [round(float(x), 5) for x in v] for k, v in corners.items()}
+    summary: dict[str, object] = {
         "object": cfg.world.object,
         "ticks": n_ticks,
         "physics_steps": n_ticks * cfg.world.substeps,
@@ -127,7 +128,7 @@ def run_demo(cfg: Config, *, seconds: float, out_dir: Path) -> int:
         "real_time_factor": n_ticks * dt / wall,
         "ik_not_converged": not_converged,
         "max_grasp_error_mm": 1000 * max_grip_err_m,
-        "corners_world_m": {k: [round(float(x), 5) for x in v] for k, v in corners.items()},
+        "corners_world_m": corners_m,
         "picture": str(picture),
     }
     (out_dir / "summary.json").write_text(json.dumps(summary, indent=2) + "\n", encoding="utf-8")
@@ -139,7 +140,7 @@ def run_demo(cfg: Config, *, seconds: float, out_dir: Path) -> int:
     print(f"  IK not converged       {not_converged} of {n_ticks * len(ARMS)} solves")
     print(f"  max grasp error        {summary['max_grasp_error_mm']:.2f} mm")
     print("  corner positions (world frame, m)")
-    for name, pos in summary["corners_world_m"].items():
+    for name, pos in corners_m.items():
         print(f"    {name:<12} {pos[0]:+.4f} {pos[1]:+.4f} {pos[2]:+.4f}")
     print(f"  picture                {picture}")
     print(f"  summary                {out_dir / 'summary.json'}")
