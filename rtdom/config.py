@@ -15,6 +15,7 @@ from pathlib import Path
 from typing import Any
 
 from rtdom.hal.config import WorldConfig
+from rtdom.hal.egm_config import EgmConfig, EgmEmulatorConfig
 from rtdom.motion.config import EnvelopeConfig, IKConfig
 from rtdom.perception.config import PerceptionConfig
 from rtdom.runtime.config import LoopConfig
@@ -32,6 +33,10 @@ class Config:
     world: WorldConfig = param(WorldConfig(), "simulated world")
     ik: IKConfig = param(IKConfig(), "inverse kinematics")
     perception: PerceptionConfig = param(PerceptionConfig(), "feature extraction and markers")
+    egm: EgmConfig = param(EgmConfig(), "EGM sensor side (the servo talking to the YuMi)")
+    egm_emulator: EgmEmulatorConfig = param(
+        EgmEmulatorConfig(), "EGM robot emulator (rtdom sim --egm, hardware-in-the-loop)"
+    )
     zenoh: ZenohConfig = param(ZenohConfig(), "Zenoh session: endpoints, scouting, security file")
     loop: LoopConfig = param(LoopConfig(), "controller loop: rate, clock mode, budgets, watchdogs")
     envelope: EnvelopeConfig = param(EnvelopeConfig(), "safety envelope applied to every δr")

@@ -1,0 +1,322 @@
+"""The arm-backend interface of the servo (HAL), after ros2_control's hardware components.
+
+A backend drives both YuMi arms (or a subset) through a lifecycle::
+
+    UNCONFIGURED --configure()--> INACTIVE --activate()--> ACTIVE
+    ACTIVE --deactivate()--> INACTIVE --cleanup()--> UNCONFIGURED
+
+``configure()`` allocates everything the loop needs (sockets, buffers, Ruckig parameters,
+message objects); ``read()`` and ``write()`` run in the servo loop and return a
+:class:`Status` instead of raising; ``deactivate()`` brings the arms to rest. The backend is
+a context manager: ``with backend:`` configures and activates, and its exit brings the arms to
+rest and releases resources without masking an exception that is already unwinding.
+
+Joint vectors are per arm in ABB order (joint_1 … joint_7) [rad]; arrays that cover several
+arms are shaped ``(n_arms, 7)`` in the order of :attr:`ArmBackend.arms`.
+Implementations: :class:`rtdom.hal.fake.FakeArmBackend` (test double),
+:class:`rtdom.hal.egm.EgmBackend` (ABB EGM, sensor side).
+"""
+
+from __future__ import annotations
+
+import enum
+import logging
+from abc import ABC, abstractmethod
+from collections.abc import Sequence
+from types import TracebackType
+from typing import Self
+
+import numpy as np
+
+from rtdom.motion.description import ARMS, N_ARM_JOINTS
+
+__all__ = [
+    "ArmBackend",
+    "BackendError",
+    "BackendEvent",
+    "EventRing",
+    "JointState",
+    "LatencyRing",
+    "Lifecycle",
+    "Status",
+    "worst",
+]
+
+log = logging.getLogger(__name__)
+
+
+class Status(enum.IntEnum):
+    """Result of a backend call; larger values are worse (see :func:`worst`).
+
+    - ``OK``: done, all arms healthy.
+    - ``TIMEOUT``: a blocking call returned without data (nothing wrong yet).
+    - ``DEACTIVATE``: the hardware ended motion on its own (e.g. the robot stopped its EGM
+      session); the caller should deactivate, as ros2_control's ``DEACTIVATE``.
+    - ``COMM_LOSS``: an arm's robot went silent for longer than the communication timeout.
+    - ``ERROR``: a fault (robot error state, motors off in a session, refused input, I/O error).
+    """
+
+    OK = 0
+    TIMEOUT = 1
+    DEACTIVATE = 2
+    COMM_LOSS = 3
+    ERROR = 4
+
+
+def worst(a: Status, b: Status) -> Status:
+    """The more severe of two statuses."""
+    return a if a >= b else b
+
+
+class Lifecycle(enum.Enum):
+    UNCONFIGURED = "unconfigured"
+    INACTIVE = "inactive"
+    ACTIVE = "active"
+
+
+class BackendError(RuntimeError):
+    """Raised only outside the loop: entering the context manager when configure/activate fail."""
+
+
+class BackendEvent(enum.IntEnum):
+    """Things a backend reports once when they happen (kept in an :class:`EventRing`)."""
+
+    SESSION_START = 1  # the robot started streaming (first message, or a new sequence)
+    SESSION_END = 2  # the robot reports its motion session stopped
+    ROBOT_ERROR = 3  # the robot reports an error state or motors off during a session
+    COMM_LOSS = 4  # no robot message within the communication timeout
+    COMM_RESTORED = 5
+    TARGET_CLAMPED = 6  # a target outside the joint limits was clamped
+    TARGET_REFUSED = 7  # a non-finite or misshaped target was refused
+    TARGET_STALE = 8  # no target within the watchdog time: the arm is stopped
+    GUARD_CLAMP = 9  # the final reference guard clamped a reference before sending
+    SMOOTHER_ERROR = 10  # Ruckig returned an error; the arm fell back to a stop
+    IO_ERROR = 11  # a socket send/receive failed
+    MALFORMED = 12  # a message that could not be parsed or lacked the joints
+
+
+class EventRing:
+    """Fixed-size ring of (stamp [ns], arm index, :class:`BackendEvent`); the oldest are
+    overwritten (and counted in :attr:`overwritten`). ``push`` does not allocate.
+    Thread: written by the servo thread; drained by the same thread (or under its lock)."""
+
+    def __init__(self, capacity: int, arms: Sequence[str] = ARMS) -> None:
+        if capacity < 1:
+            raise ValueError(f"capacity: must be >= 1 (got {capacity})")
+        self.arms = tuple(arms)
+        self._stamp = np.zeros(capacity, dtype=np.int64)
+        self._arm = np.zeros(capacity, dtype=np.int16)
+        self._kind = np.zeros(capacity, dtype=np.int16)
+        self._head = 0
+        self._size = 0
+        self.overwritten = 0
+        self.total = 0
+
+    def push(self, stamp_ns: int, arm_index: int, kind: BackendEvent) -> None:
+        cap = self._stamp.shape[0]
+        self._stamp[self._head] = stamp_ns
+        self._arm[self._head] = arm_index
+        self._kind[self._head] = kind
+        self._head = (self._head + 1) % cap
+        if self._size < cap:
+            self._size += 1
+        else:
+            self.overwritten += 1
+        self.total += 1
+
+    def __len__(self) -> int:
+        return self._size
+
+    def drain(self) -> list[tuple[int, str, BackendEvent]]:
+        """Pop every stored event, oldest first, as (stamp_ns, arm name, kind). Allocates."""
+        cap = self._stamp.shape[0]
+        start = (self._head - self._size) % cap
+        out = []
+        for k in range(self._size):
+            i = (start + k) % cap
+            arm = int(self._arm[i])
+            name = self.arms[arm] if 0 <= arm < len(self.arms) else "?"
+            out.append((int(self._stamp[i]), name, BackendEvent(int(self._kind[i]))))
+        self._size = 0
+        return out
+
+
+class LatencyRing:
+    """Fixed-size ring of latency samples [ns]; ``push`` does not allocate."""
+
+    def __init__(self, capacity: int) -> None:
+        if capacity < 1:
+            raise ValueError(f"capacity: must be >= 1 (got {capacity})")
+        self._buf = np.zeros(capacity, dtype=np.int64)
+        self._head = 0
+        self.count = 0  # total pushed, including overwritten samples
+
+    def push(self, value_ns: int) -> None:
+        self._buf[self._head] = value_ns
+        self._head = (self._head + 1) % self._buf.shape[0]
+        self.count += 1
+
+    def clear(self) -> None:
+        self._head = 0
+        self.count = 0
+
+    def samples_ns(self) -> np.ndarray:
+        """The stored samples, oldest first (a copy)."""
+        cap = self._buf.shape[0]
+        if self.count < cap:
+            return self._buf[: self.count].copy()
+        return np.concatenate((self._buf[self._head :], self._buf[: self._head]))
+
+
+class JointState:
+    """Preallocated joint state of the served arms, filled in place by ``read()``.
+
+    ``q_rad``/``qd_rad_s``: measured position [rad] and velocity [rad/s], ``(n_arms, 7)``.
+    ``q_ref_rad``: the newest reference sent to each arm [rad]. ``valid``: per arm, whether
+    the values come from the hardware (False before the first feedback). ``stamp_ns``: the
+    ``time.perf_counter_ns()`` time of the newest feedback.
+    """
+
+    __slots__ = ("arms", "q_rad", "qd_rad_s", "q_ref_rad", "valid", "stamp_ns")
+
+    def __init__(self, arms: Sequence[str] = ARMS) -> None:
+        self.arms = tuple(arms)
+        n = len(self.arms)
+        self.q_rad = np.zeros((n, N_ARM_JOINTS))
+        self.qd_rad_s = np.zeros((n, N_ARM_JOINTS))
+        self.q_ref_rad = np.zeros((n, N_ARM_JOINTS))
+        self.valid = np.zeros(n, dtype=bool)
+        self.stamp_ns = 0
+
+    def index(self, arm: str) -> int:
+        try:
+            return self.arms.index(arm)
+        except ValueError:
+            raise KeyError(f"unknown arm {arm!r}; valid arms: {', '.join(self.arms)}") from None
+
+
+class ArmBackend(ABC):
+    """Lifecycle-managed arm backend. Subclasses implement the ``_on_*`` hooks, ``read`` and
+    ``write``; the public lifecycle methods enforce the state machine and never raise.
+
+    Thread: one servo thread calls everything (not thread-safe).
+    """
+
+    def __init__(self, arms: Sequence[str] = ARMS, *, event_capacity: int = 256) -> None:
+        arms = tuple(arms)
+        unknown = [a for a in arms if a not in ARMS]
+        if not arms or unknown or len(set(arms)) != len(arms):
+            raise ValueError(f"arms: must be distinct names among {', '.join(ARMS)} (got {arms})")
+        self.arms: tuple[str, ...] = arms
+        self.state = JointState(arms)
+        self.events = EventRing(event_capacity, arms)
+        self._lifecycle = Lifecycle.UNCONFIGURED
+
+    @property
+    def lifecycle(self) -> Lifecycle:
+        return self._lifecycle
+
+    # ------------------------------------------------------------------ lifecycle
+    def configure(self) -> Status:
+        """Allocate resources (sockets, buffers, solvers). UNCONFIGURED → INACTIVE."""
+        if self._lifecycle is not Lifecycle.UNCONFIGURED:
+            return Status.ERROR
+        status = self._on_configure()
+        if status is Status.OK:
+            self._lifecycle = Lifecycle.INACTIVE
+        return status
+
+    def activate(self) -> Status:
+        """Start commanding the arms (holding where they are). INACTIVE → ACTIVE."""
+        if self._lifecycle is not Lifecycle.INACTIVE:
+            return Status.ERROR
+        status = self._on_activate()
+        if status is Status.OK:
+            self._lifecycle = Lifecycle.ACTIVE
+        return status
+
+    def deactivate(self) -> Status:
+        """Bring the arms to rest and stop commanding them. ACTIVE → INACTIVE.
+
+        The transition happens even if the arms could not be confirmed at rest (the status
+        then says so): a deactivation request is never refused.
+        """
+        if self._lifecycle is not Lifecycle.ACTIVE:
+            return Status.ERROR
+        try:
+            status = self._on_deactivate()
+        finally:
+            self._lifecycle = Lifecycle.INACTIVE
+        return status
+
+    def cleanup(self) -> Status:
+        """Release resources. INACTIVE → UNCONFIGURED."""
+        if self._lifecycle is not Lifecycle.INACTIVE:
+            return Status.ERROR
+        try:
+            status = self._on_cleanup()
+        finally:
+            self._lifecycle = Lifecycle.UNCONFIGURED
+        return status
+
+    @abstractmethod
+    def _on_configure(self) -> Status: ...
+
+    @abstractmethod
+    def _on_activate(self) -> Status: ...
+
+    @abstractmethod
+    def _on_deactivate(self) -> Status: ...
+
+    @abstractmethod
+    def _on_cleanup(self) -> Status: ...
+
+    # ------------------------------------------------------------------ loop
+    @abstractmethod
+    def read(self) -> Status:
+        """Fill :attr:`state` in place with the newest feedback (servo rate; no blocking)."""
+
+    @abstractmethod
+    def write(self, q_target_rad: np.ndarray) -> Status:
+        """Hand the newest joint targets, ``(n_arms, 7)`` [rad] in :attr:`arms` order, to the
+        arms' smoothing. Out-of-range joints are clamped, non-finite or misshaped targets
+        refused (``ERROR``); nothing outside the limits is ever sent."""
+
+    # ------------------------------------------------------------------ context manager
+    def __enter__(self) -> Self:
+        if self._lifecycle is Lifecycle.UNCONFIGURED:
+            status = self.configure()
+            if status is not Status.OK:
+                raise BackendError(f"{type(self).__name__}.configure() returned {status.name}")
+        if self._lifecycle is Lifecycle.INACTIVE:
+            status = self.activate()
+            if status is not Status.OK:
+                self.cleanup()
+                raise BackendError(f"{type(self).__name__}.activate() returned {status.name}")
+        return self
+
+    def __exit__(
+        self,
+        exc_type: type[BaseException] | None,
+        exc: BaseException | None,
+        tb: TracebackType | None,
+    ) -> None:
+        unwinding = exc_type is not None
+        for step in (self._exit_deactivate, self._exit_cleanup):
+            try:
+                step()
+            except Exception:
+                if not unwinding:
+                    raise
+                # Never replace the exception already unwinding; record this one.
+                log.exception("%s: error while stopping during an exception", type(self).__name__)
+
+    def _exit_deactivate(self) -> None:
+        if self._lifecycle is Lifecycle.ACTIVE:
+            status = self.deactivate()
+            if status is not Status.OK:
+                log.warning("%s: deactivate returned %s", type(self).__name__, status.name)
+
+    def _exit_cleanup(self) -> None:
+        if self._lifecycle is Lifecycle.INACTIVE:
+            self.cleanup()

@@ -1,0 +1,724 @@
+"""ABB EGM backend, sensor side: rtdom's servo answering the YuMi controller over UDP.
+
+Protocol (EGM joint mode, ``abb_robot_client``'s ``egm.proto``): the robot starts a session
+and sends ``EgmRobot`` every 4 ms per arm; the sensor replies to the sender with an
+``EgmSensor`` (``header.mtype = MSGTYPE_CORRECTION``, increasing ``header.seqno``, ``tm`` in
+ms) carrying joint references in **degrees**. For the YuMi's 7-axis arms ABB joint 7 (the
+arm angle) travels in ``externalJoints[0]`` and joints 1–6 in ``joints``, both for the
+robot's feedback and for the sensor's ``planned`` references; rtdom's vectors are in ABB
+order, so the mapping is ``q[0:6] ↔ joints`` and ``q[6] ↔ externalJoints[0]``.
+
+Hardware-clocked loop: :meth:`EgmBackend.serve_once` blocks on the robot messages; each new
+message steps that arm's Ruckig smoother once (``dt`` = the EGM cycle, 4 ms), passes the
+setpoint through a final :class:`ReferenceGuard` (joint limits and the per-cycle Ruckig
+velocity bound) and replies at once with it. The controller's targets arrive through
+:meth:`EgmBackend.write` between calls, in the same thread.
+
+Session tracking per arm: the first message and any restart (sequence number 0, or a jump
+backwards beyond any plausible reordering) start a session, in which the smoother is
+re-seeded at the robot's feedback and holds there until a target arrives; sequence gaps are
+counted as lost packets, duplicates and late (reordered) datagrams are answered without
+stepping; the robot's motor, RAPID and EGM (MCI) states are tracked; silence longer than
+``comm_timeout_s`` during a session is a communication loss (status ``COMM_LOSS``, event).
+"""
+
+from __future__ import annotations
+
+import enum
+import logging
+import math
+import select
+import socket
+import time
+from dataclasses import asdict, dataclass
+
+import numpy as np
+from abb_robot_client._egm_protobuf import egm_pb2
+from google.protobuf.message import DecodeError
+
+from rtdom.hal.base import ArmBackend, BackendEvent, LatencyRing, Lifecycle, Status, worst
+from rtdom.hal.egm_config import EgmConfig
+from rtdom.motion.description import N_ARM_JOINTS, YUMI
+from rtdom.motion.smoothing import JointSmoother, TargetStatus
+
+__all__ = [
+    "EgmArmChannel",
+    "EgmArmCounters",
+    "EgmBackend",
+    "MciState",
+    "MotorState",
+    "RapidState",
+    "ReferenceGuard",
+    "RxKind",
+]
+
+log = logging.getLogger(__name__)
+
+_MASK32 = 0xFFFFFFFF
+_HALF32 = 0x80000000
+#: A sequence number this far behind the newest is a restarted robot, not a reordering.
+REORDER_WINDOW = 16
+_WINDOW_MASK = (1 << 64) - 1
+_N_MAIN = 6  # joints 1-6 in ``joints``; joint 7 in ``externalJoints[0]``
+_RAD = math.pi / 180.0
+_DEG = 180.0 / math.pi
+
+
+class MciState(enum.IntEnum):
+    """EGM (motion correction interface) state reported by the robot (``EgmMCIState``)."""
+
+    UNDEFINED = egm_pb2.EgmMCIState.MCI_UNDEFINED
+    ERROR = egm_pb2.EgmMCIState.MCI_ERROR
+    STOPPED = egm_pb2.EgmMCIState.MCI_STOPPED
+    RUNNING = egm_pb2.EgmMCIState.MCI_RUNNING
+
+
+class MotorState(enum.IntEnum):
+    UNDEFINED = egm_pb2.EgmMotorState.MOTORS_UNDEFINED
+    ON = egm_pb2.EgmMotorState.MOTORS_ON
+    OFF = egm_pb2.EgmMotorState.MOTORS_OFF
+
+
+class RapidState(enum.IntEnum):
+    UNDEFINED = egm_pb2.EgmRapidCtrlExecState.RAPID_UNDEFINED
+    STOPPED = egm_pb2.EgmRapidCtrlExecState.RAPID_STOPPED
+    RUNNING = egm_pb2.EgmRapidCtrlExecState.RAPID_RUNNING
+
+
+class RxKind(enum.Enum):
+    """What :meth:`EgmArmChannel.receive` found."""
+
+    NONE = "none"  # nothing to read
+    DATA = "data"  # the next message of the running session (maybe after a gap)
+    NEW_SESSION = "new_session"
+    DUPLICATE = "duplicate"  # same sequence number as the newest
+    LATE = "late"  # older than the newest (reordered): answered, not used
+    MALFORMED = "malformed"  # not an EgmRobot, or without the 6 + 1 joints
+    FOREIGN = "foreign"  # from a host other than ``robot_host``
+    IO_ERROR = "io_error"
+
+
+@dataclass
+class EgmArmCounters:
+    """Per-arm event counts since configure (plain ints; :meth:`as_dict` for telemetry)."""
+
+    messages: int = 0  # robot messages accepted (any kind but malformed/foreign)
+    replies: int = 0
+    steps: int = 0  # Ruckig steps (one per new in-session message while active)
+    sessions: int = 0
+    lost_packets: int = 0  # sequence gaps within sessions
+    duplicates: int = 0
+    late: int = 0  # reordered: arrived after a newer one (not counted as lost)
+    malformed: int = 0
+    foreign: int = 0
+    rx_errors: int = 0
+    send_errors: int = 0
+    missed_replies: int = 0  # robot messages (while active) that got no reply
+    comm_losses: int = 0
+    guard_clamps: int = 0
+    targets_clamped: int = 0
+    targets_refused: int = 0
+    smoother_errors: int = 0
+    stale_stops: int = 0
+
+    def as_dict(self) -> dict[str, int]:
+        return asdict(self)
+
+
+class ReferenceGuard:
+    """The last check on every reference before it is sent: finite, inside the joint limits,
+    and no step beyond ``max_step_rad`` (the Ruckig velocity limit times the cycle) from the
+    reference sent before. Position limits take precedence over the step bound.
+    Allocation-free; thread: the servo thread."""
+
+    def __init__(self, lower_rad: np.ndarray, upper_rad: np.ndarray, max_step_rad: np.ndarray):
+        self.lower = np.array(lower_rad, dtype=float)
+        self.upper = np.array(upper_rad, dtype=float)
+        self.max_step = np.array(max_step_rad, dtype=float)
+        if not (self.lower.shape == self.upper.shape == self.max_step.shape):
+            raise ValueError("lower_rad, upper_rad, max_step_rad: must have the same shape")
+        if not np.all(self.max_step > 0.0):
+            raise ValueError("max_step_rad: must be > 0")
+        self._lo = np.empty_like(self.lower)
+        self._hi = np.empty_like(self.lower)
+
+    def apply(self, q_rad: np.ndarray, q_last_rad: np.ndarray) -> bool:
+        """Move ``q_last_rad`` (in place) to the guarded version of ``q_rad``; True if clamped."""
+        if not np.all(np.isfinite(q_rad)):
+            return True  # hold the last reference
+        lo = np.subtract(q_last_rad, self.max_step, out=self._lo)
+        hi = np.add(q_last_rad, self.max_step, out=self._hi)
+        np.maximum(lo, self.lower, out=lo)
+        np.minimum(hi, self.upper, out=hi)
+        np.minimum(np.maximum(q_rad, lo, out=lo), hi, out=q_last_rad)
+        return not np.array_equal(q_last_rad, q_rad)
+
+
+class EgmArmChannel:
+    """One arm's EGM channel: a UDP socket bound to ``bind_host:port`` that learns the robot's
+    address from its datagrams and replies to the sender of each one.
+
+    Preallocates the receive buffer and both protobuf messages. Holds the newest feedback
+    (``q_fb_rad``, ``qd_fb_rad_s``, the robot's own ``q_planned_rad``), the robot's states and
+    the session's sequence tracking. Thread: the servo thread.
+    """
+
+    def __init__(
+        self,
+        arm: str,
+        *,
+        bind_host: str,
+        port: int,
+        cycle_s: float = 0.004,
+        robot_host: str = "",
+        mech_unit: str = "",
+        latency_capacity: int = 8192,
+        send_speed_ref: bool = True,
+    ) -> None:
+        self.arm = arm
+        self.label = f"{arm} ({mech_unit})" if mech_unit else arm
+        self.bind_host = bind_host
+        self.port = port
+        self.cycle_s = cycle_s
+        self.robot_host = robot_host
+        self.counters = EgmArmCounters()
+        self.latency = LatencyRing(latency_capacity)
+        self.robot_addr: tuple[str, int] | None = None
+        self._sock: socket.socket | None = None
+        self._buf = bytearray(65536)
+        self._view = memoryview(self._buf)
+        self._rx = egm_pb2.EgmRobot()
+        self._tx = egm_pb2.EgmSensor()
+        self._tx.header.mtype = egm_pb2.EgmHeader.MSGTYPE_CORRECTION
+        self._tx.planned.joints.joints.extend([0.0] * _N_MAIN)
+        self._tx.planned.externalJoints.joints.append(0.0)
+        self._pj = self._tx.planned.joints.joints
+        self._pe = self._tx.planned.externalJoints.joints
+        self._send_speed = send_speed_ref
+        if send_speed_ref:
+            self._tx.speedRef.joints.joints.extend([0.0] * _N_MAIN)
+            self._tx.speedRef.externalJoints.joints.append(0.0)
+        self._sj = self._tx.speedRef.joints.joints
+        self._se = self._tx.speedRef.externalJoints.joints
+        self._tx_seq = 0
+        self._epoch_ns = time.perf_counter_ns()
+        # Feedback and robot state.
+        self.q_fb_rad = np.zeros(N_ARM_JOINTS)
+        self.qd_fb_rad_s = np.zeros(N_ARM_JOINTS)
+        self.q_planned_rad = np.zeros(N_ARM_JOINTS)
+        self.has_feedback = False
+        self.motors = MotorState.UNDEFINED
+        self.mci = MciState.UNDEFINED
+        self.rapid = RapidState.UNDEFINED
+        self.convergence_met = False
+        self.utilization = 0.0
+        # Session.
+        self.in_session = False
+        self.last_seq = 0
+        self._have_seq = False
+        self._window = 0  # received bitmap of the newest sequence numbers
+        self.last_rx_ns = 0
+        self.session_start_ns = 0
+
+    # ------------------------------------------------------------------ socket
+    def open(self) -> None:
+        """Create and bind the socket (non-blocking). Raises ``OSError`` (configure time)."""
+        if self._sock is not None:
+            return
+        sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        try:
+            sock.bind((self.bind_host, self.port))
+            sock.setblocking(False)
+        except OSError:
+            sock.close()
+            raise
+        self._sock = sock
+
+    def close(self) -> None:
+        if self._sock is not None:
+            self._sock.close()
+            self._sock = None
+
+    def fileno(self) -> int:
+        return -1 if self._sock is None else self._sock.fileno()
+
+    @property
+    def local_address(self) -> tuple[str, int]:
+        """(host, port) actually bound (the port is the ephemeral one if configured as 0)."""
+        if self._sock is None:
+            return (self.bind_host, self.port)
+        host, port = self._sock.getsockname()[:2]
+        return (str(host), int(port))
+
+    @property
+    def local_port(self) -> int:
+        return self.local_address[1]
+
+    # ------------------------------------------------------------------ receive
+    def receive(self, t_ns: int) -> RxKind:
+        """Read at most one datagram (never blocks) and update feedback and session state.
+
+        ``t_ns`` is the ``perf_counter_ns`` time the loop woke for it (the latency origin).
+        """
+        sock = self._sock
+        if sock is None:
+            return RxKind.NONE
+        try:
+            n, addr = sock.recvfrom_into(self._buf)
+        except BlockingIOError:
+            return RxKind.NONE
+        except OSError:
+            # e.g. ECONNREFUSED queued by an ICMP error after a reply to a closed port.
+            self.counters.rx_errors += 1
+            return RxKind.IO_ERROR
+        if self.robot_host and addr[0] != self.robot_host:
+            self.counters.foreign += 1
+            return RxKind.FOREIGN
+        rx = self._rx
+        try:
+            rx.ParseFromString(self._view[:n])
+        except DecodeError:
+            self.counters.malformed += 1
+            return RxKind.MALFORMED
+        fb = rx.feedBack
+        joints = fb.joints.joints
+        ext = fb.externalJoints.joints
+        if len(joints) < _N_MAIN or len(ext) < 1:
+            self.counters.malformed += 1
+            return RxKind.MALFORMED
+        self.robot_addr = addr
+        self.last_rx_ns = t_ns
+        self.counters.messages += 1
+        kind = self._classify(rx.header.seqno)
+        if kind is RxKind.DUPLICATE:
+            self.counters.duplicates += 1
+            return kind
+        if kind is RxKind.LATE:
+            self.counters.late += 1
+            return kind
+        seq = rx.header.seqno
+        seq_step = 1 if kind is RxKind.NEW_SESSION else (seq - self.last_seq) & _MASK32
+        self.last_seq = seq
+        self._have_seq = True
+        ended_before = self.mci is MciState.STOPPED or self.mci is MciState.ERROR
+        self._read_states(rx)
+        ended = self.mci is MciState.STOPPED or self.mci is MciState.ERROR
+        if kind is RxKind.DATA and ended_before and not ended:
+            kind = RxKind.NEW_SESSION  # EGM restarted while the sequence continued
+        if kind is RxKind.NEW_SESSION:
+            self.counters.sessions += 1
+            self.session_start_ns = t_ns
+        # A session lasts until the robot reports that it stopped EGM (or errored).
+        self.in_session = not ended
+        q = self.q_fb_rad
+        qd = self.qd_fb_rad_s
+        dt = self.cycle_s * seq_step
+        fresh = kind is RxKind.NEW_SESSION or not self.has_feedback
+        for i in range(_N_MAIN):
+            value = joints[i] * _RAD
+            qd[i] = 0.0 if fresh else (value - q[i]) / dt
+            q[i] = value
+        value = ext[0] * _RAD
+        qd[_N_MAIN] = 0.0 if fresh else (value - q[_N_MAIN]) / dt
+        q[_N_MAIN] = value
+        self.has_feedback = True
+        if rx.HasField("planned"):
+            pj = rx.planned.joints.joints
+            pe = rx.planned.externalJoints.joints
+            if len(pj) >= _N_MAIN and len(pe) >= 1:
+                for i in range(_N_MAIN):
+                    self.q_planned_rad[i] = pj[i] * _RAD
+                self.q_planned_rad[_N_MAIN] = pe[0] * _RAD
+        return kind
+
+    def _classify(self, seq: int) -> RxKind:
+        """Sequence tracking with a received-window bitmap (bit k: ``last_seq - k`` arrived),
+        so a reordered datagram first counted as lost is un-counted when it shows up."""
+        if not self._have_seq:
+            self._window = 1
+            return RxKind.NEW_SESSION
+        diff = (seq - self.last_seq) & _MASK32
+        if diff == 0:
+            return RxKind.DUPLICATE
+        if seq == 0 and self.last_seq != _MASK32:
+            self._window = 1
+            return RxKind.NEW_SESSION  # the controller numbers every session from 0
+        if diff < _HALF32:
+            self.counters.lost_packets += diff - 1
+            self._window = ((self._window << diff) | 1) & _WINDOW_MASK if diff < 64 else 1
+            return RxKind.DATA
+        back = (self.last_seq - seq) & _MASK32
+        if back > REORDER_WINDOW:
+            self._window = 1
+            return RxKind.NEW_SESSION  # restarted, and its first messages were lost
+        if (self._window >> back) & 1:
+            return RxKind.DUPLICATE  # a late copy of one already received
+        self._window |= 1 << back
+        self.counters.lost_packets -= 1  # it was counted as a gap: not lost, only late
+        return RxKind.LATE
+
+    def _read_states(self, rx: egm_pb2.EgmRobot) -> None:
+        if rx.HasField("motorState"):
+            self.motors = MotorState(rx.motorState.state)
+        if rx.HasField("rapidExecState"):
+            self.rapid = RapidState(rx.rapidExecState.state)
+        if rx.HasField("mciState"):
+            self.mci = MciState(rx.mciState.state)
+        self.convergence_met = rx.mciConvergenceMet
+        self.utilization = rx.utilizationRate
+
+    # ------------------------------------------------------------------ reply
+    def send_reference(
+        self, q_ref_rad: np.ndarray, qd_ref_rad_s: np.ndarray | None, t_ns: int
+    ) -> bool:
+        """Reply to the robot with the references [rad] (and speed [rad/s]); False on failure.
+
+        Records the latency from ``t_ns`` (wake-up for the robot message) to the send.
+        """
+        sock = self._sock
+        addr = self.robot_addr
+        if sock is None or addr is None:
+            self.counters.missed_replies += 1
+            return False
+        tx = self._tx
+        tx.header.seqno = self._tx_seq
+        self._tx_seq = (self._tx_seq + 1) & _MASK32
+        tx.header.tm = ((t_ns - self._epoch_ns) // 1_000_000) & _MASK32
+        pj = self._pj
+        for i in range(_N_MAIN):
+            pj[i] = q_ref_rad[i] * _DEG
+        self._pe[0] = q_ref_rad[_N_MAIN] * _DEG
+        if self._send_speed and qd_ref_rad_s is not None:
+            sj = self._sj
+            for i in range(_N_MAIN):
+                sj[i] = qd_ref_rad_s[i] * _DEG
+            self._se[0] = qd_ref_rad_s[_N_MAIN] * _DEG
+        data = tx.SerializeToString()
+        try:
+            sock.sendto(data, addr)
+        except OSError:
+            self.counters.send_errors += 1
+            self.counters.missed_replies += 1
+            return False
+        self.counters.replies += 1
+        self.latency.push(time.perf_counter_ns() - t_ns)
+        return True
+
+
+class EgmBackend(ArmBackend):
+    """Both YuMi arms over EGM (sensor side), one :class:`EgmArmChannel` and one Ruckig
+    :class:`~rtdom.motion.smoothing.JointSmoother` per arm.
+
+    Loop (servo thread, hardware-clocked)::
+
+        with EgmBackend(cfg) as egm:
+            while running:
+                status = egm.serve_once(timeout_s=0.1)   # blocks on the robot, replies
+                egm.read()                               # state for the controller
+                if new_target: egm.write(q_target_rad)   # (n_arms, 7) [rad]
+
+    Before :meth:`activate` (and after :meth:`deactivate`) messages are tracked but not
+    answered. Every reference sent has passed the :class:`ReferenceGuard`.
+    """
+
+    def __init__(self, cfg: EgmConfig | None = None) -> None:
+        cfg = EgmConfig() if cfg is None else cfg
+        cfg.validate()
+        super().__init__(cfg.arms, event_capacity=cfg.event_capacity)
+        self.cfg = cfg
+        n = len(self.arms)
+        self._channels: list[EgmArmChannel] = []
+        self._smoothers: list[JointSmoother] = []
+        self._guards: list[ReferenceGuard] = []
+        self._fd_index: dict[int, int] = {}
+        self._epoll: select.epoll | None = None
+        self._q_ref = np.zeros((n, N_ARM_JOINTS))  # the reference sent last, per arm
+        self._last_write_ns = np.zeros(n, dtype=np.int64)
+        self._has_target = np.zeros(n, dtype=bool)
+        self._needs_reseed = np.ones(n, dtype=bool)
+        self._comm_lost = np.zeros(n, dtype=bool)
+        self._fault = np.zeros(n, dtype=bool)
+        self._prev_mci = [MciState.UNDEFINED] * n
+        self._comm_timeout_ns = round(cfg.comm_timeout_s * 1e9)
+        self._target_timeout_ns = round(cfg.target_timeout_s * 1e9)
+
+    # ------------------------------------------------------------------ accessors (after configure)
+    def channel(self, arm: str) -> EgmArmChannel:
+        return self._channels[self.state.index(arm)]
+
+    def smoother(self, arm: str) -> JointSmoother:
+        return self._smoothers[self.state.index(arm)]
+
+    def counters(self, arm: str) -> EgmArmCounters:
+        return self.channel(arm).counters
+
+    def reply_latency_ns(self) -> np.ndarray:
+        """Reply latencies of all arms [ns] (robot message woke the loop → reply sent)."""
+        rings = [ch.latency.samples_ns() for ch in self._channels]
+        return np.concatenate(rings) if rings else np.zeros(0, dtype=np.int64)
+
+    # ------------------------------------------------------------------ lifecycle
+    def _on_configure(self) -> Status:
+        cfg = self.cfg
+        channels = [
+            EgmArmChannel(
+                arm,
+                bind_host=cfg.bind_host,
+                port=cfg.port(arm),
+                cycle_s=cfg.cycle_s,
+                robot_host=cfg.robot_host,
+                mech_unit=cfg.mech_unit(arm),
+                latency_capacity=cfg.latency_capacity,
+                send_speed_ref=cfg.send_speed_ref,
+            )
+            for arm in self.arms
+        ]
+        try:
+            for ch in channels:
+                ch.open()
+        except OSError as exc:
+            log.error("EGM: cannot bind %s:%s: %s", cfg.bind_host, ch.port, exc.strerror)
+            for c in channels:
+                c.close()
+            return Status.ERROR
+        self._channels = channels
+        self._smoothers = []
+        self._guards = []
+        v_max = np.asarray(cfg.smoother.max_velocity_rad_s)
+        for arm in self.arms:
+            spec = YUMI.arm(arm)
+            q_mid = 0.5 * (spec.lower_rad + spec.upper_rad)
+            self._smoothers.append(
+                JointSmoother.from_config(cfg.smoother, arm, dt_s=cfg.cycle_s, q0=q_mid)
+            )
+            # 1e-6 relative slack: Ruckig's own rounding must not count as a clamp.
+            self._guards.append(
+                ReferenceGuard(spec.lower_rad, spec.upper_rad, v_max * cfg.cycle_s * (1 + 1e-6))
+            )
+        self._epoll = select.epoll()
+        self._fd_index = {}
+        for i, ch in enumerate(self._channels):
+            self._epoll.register(ch.fileno(), select.EPOLLIN)
+            self._fd_index[ch.fileno()] = i
+        self._needs_reseed[:] = True
+        return Status.OK
+
+    def _on_activate(self) -> Status:
+        for i, ch in enumerate(self._channels):
+            if ch.has_feedback:
+                self._reseed(i)
+            else:
+                self._needs_reseed[i] = True
+        return Status.OK
+
+    def _on_deactivate(self) -> Status:
+        """Brake both arms to rest through Ruckig while still answering the robot."""
+        for i, sm in enumerate(self._smoothers):
+            sm.stop()
+            self._has_target[i] = False
+        deadline = time.perf_counter_ns() + round(self.cfg.stop_timeout_s * 1e9)
+        while True:
+            moving = [
+                i
+                for i, ch in enumerate(self._channels)
+                if ch.in_session and not self._comm_lost[i] and not self._smoothers[i].at_rest
+            ]
+            if not moving:
+                return Status.OK
+            remaining = deadline - time.perf_counter_ns()
+            if remaining <= 0:
+                log.warning(
+                    "EGM: arms %s not at rest after %.1f s", moving, self.cfg.stop_timeout_s
+                )
+                return Status.ERROR
+            self.serve_once(min(0.05, remaining * 1e-9))
+
+    def _on_cleanup(self) -> Status:
+        if self._epoll is not None:
+            self._epoll.close()
+            self._epoll = None
+        for ch in self._channels:
+            ch.close()
+        self._fd_index = {}
+        return Status.OK
+
+    # ------------------------------------------------------------------ loop
+    def serve_once(self, timeout_s: float) -> Status:
+        """Block up to ``timeout_s`` [s] for robot messages; answer each one (stepping Ruckig
+        once per new message when active); return the combined status of the arms.
+
+        ``TIMEOUT`` means nothing arrived (and nothing is wrong yet). Runs in the servo thread
+        at the robot's rate (250 Hz per arm); handles at most one datagram per arm per call.
+        """
+        if self._epoll is None:
+            return Status.ERROR
+        self._fault[:] = False
+        ready = self._epoll.poll(timeout_s)
+        t_wake = time.perf_counter_ns()
+        received = False
+        for fd, _mask in ready:
+            i = self._fd_index[fd]
+            kind = self._channels[i].receive(t_wake)
+            if kind is RxKind.NONE or kind is RxKind.FOREIGN:
+                continue
+            if kind is RxKind.MALFORMED or kind is RxKind.IO_ERROR:
+                self._fault[i] = True
+                event = (
+                    BackendEvent.MALFORMED if kind is RxKind.MALFORMED else BackendEvent.IO_ERROR
+                )
+                self.events.push(t_wake, i, event)
+                continue
+            received = True
+            self._on_robot_message(i, kind, t_wake)
+        return self._status(time.perf_counter_ns(), received)
+
+    def _on_robot_message(self, i: int, kind: RxKind, t_ns: int) -> None:
+        ch = self._channels[i]
+        if self._comm_lost[i]:
+            self._comm_lost[i] = False
+            self.events.push(t_ns, i, BackendEvent.COMM_RESTORED)
+        mci = ch.mci
+        prev = self._prev_mci[i]
+        if mci is not prev:
+            if mci is MciState.STOPPED:
+                self.events.push(t_ns, i, BackendEvent.SESSION_END)
+            elif mci is MciState.ERROR:
+                self.events.push(t_ns, i, BackendEvent.ROBOT_ERROR)
+            self._prev_mci[i] = mci
+        if kind is RxKind.NEW_SESSION:
+            self.events.push(t_ns, i, BackendEvent.SESSION_START)
+            self._needs_reseed[i] = True
+        running = ch.in_session
+        if self._lifecycle is not Lifecycle.ACTIVE:
+            self._needs_reseed[i] = True  # track only; seed at activation
+            return
+        q_ref = self._q_ref[i]
+        if not running:
+            # Hold at the robot's position so a restart never sees a stale reference.
+            guard = self._guards[i]
+            np.clip(ch.q_fb_rad, guard.lower, guard.upper, out=q_ref)
+            self._needs_reseed[i] = True
+        else:
+            if self._needs_reseed[i]:
+                self._reseed(i)
+            if kind is RxKind.DATA or kind is RxKind.NEW_SESSION:
+                self._step(i, t_ns)
+        qd = self._smoothers[i].qd_rad_s if running else None
+        if not ch.send_reference(q_ref, qd, t_ns):
+            self._fault[i] = True
+            self.events.push(t_ns, i, BackendEvent.IO_ERROR)
+
+    def _step(self, i: int, t_ns: int) -> None:
+        sm = self._smoothers[i]
+        counters = self._channels[i].counters
+        if self._has_target[i] and t_ns - self._last_write_ns[i] > self._target_timeout_ns:
+            sm.stop()  # watchdog: the controller's targets went stale
+            self._has_target[i] = False
+            counters.stale_stops += 1
+            self.events.push(t_ns, i, BackendEvent.TARGET_STALE)
+        result = sm.step()
+        counters.steps += 1
+        if result.is_error:
+            counters.smoother_errors += 1
+            self._fault[i] = True
+            self.events.push(t_ns, i, BackendEvent.SMOOTHER_ERROR)
+        if self._guards[i].apply(sm.q_rad, self._q_ref[i]):
+            counters.guard_clamps += 1
+            self.events.push(t_ns, i, BackendEvent.GUARD_CLAMP)
+
+    def _reseed(self, i: int) -> None:
+        """Seed arm ``i``'s smoother at the robot's feedback, at rest, holding there."""
+        q = self._channels[i].q_fb_rad
+        spec = YUMI.arm(self.arms[i])
+        q_hold = np.clip(q, spec.lower_rad, spec.upper_rad)
+        self._smoothers[i].reset(q_hold)
+        self._q_ref[i] = q_hold
+        self._has_target[i] = False
+        self._needs_reseed[i] = False
+
+    def _status(self, now_ns: int, received: bool) -> Status:
+        status = Status.OK
+        for i, ch in enumerate(self._channels):
+            status = worst(status, self._arm_status(i, ch, now_ns))
+        if not received and status is Status.OK:
+            return Status.TIMEOUT
+        return status
+
+    def _arm_status(self, i: int, ch: EgmArmChannel, now_ns: int) -> Status:
+        if self._fault[i]:
+            return Status.ERROR
+        if ch.in_session:
+            if now_ns - ch.last_rx_ns > self._comm_timeout_ns:
+                if not self._comm_lost[i]:
+                    self._comm_lost[i] = True
+                    ch.counters.comm_losses += 1
+                    self.events.push(now_ns, i, BackendEvent.COMM_LOSS)
+                return Status.COMM_LOSS
+            if ch.motors is MotorState.OFF:
+                return Status.ERROR
+            if ch.rapid is RapidState.STOPPED:
+                return Status.DEACTIVATE
+            return Status.OK
+        if ch.mci is MciState.ERROR:
+            return Status.ERROR
+        if ch.mci is MciState.STOPPED:
+            return Status.DEACTIVATE
+        return Status.OK
+
+    def read(self) -> Status:
+        """Copy the newest feedback into :attr:`state` (no I/O); status of the arms now."""
+        if self._lifecycle is Lifecycle.UNCONFIGURED:
+            return Status.ERROR
+        st = self.state
+        stamp = 0
+        for i, ch in enumerate(self._channels):
+            st.q_rad[i] = ch.q_fb_rad
+            st.qd_rad_s[i] = ch.qd_fb_rad_s
+            st.q_ref_rad[i] = self._q_ref[i]
+            st.valid[i] = ch.has_feedback and ch.in_session and not self._comm_lost[i]
+            stamp = max(stamp, ch.last_rx_ns)
+        st.stamp_ns = stamp
+        return self._status(time.perf_counter_ns(), True)
+
+    def write(self, q_target_rad: np.ndarray) -> Status:
+        """Set each arm's Ruckig target, ``(n_arms, 7)`` [rad]; clamps into the joint limits
+        (minus the smoother margin), refuses non-finite rows (``ERROR``). No I/O.
+
+        An arm without a running EGM session ignores targets: when its session starts it
+        holds at the robot's position until the next target (targets written before the
+        session would be based on a state the robot may have left).
+        """
+        if self._lifecycle is not Lifecycle.ACTIVE:
+            return Status.ERROR
+        now = time.perf_counter_ns()
+        if not isinstance(q_target_rad, np.ndarray) or q_target_rad.shape != (
+            len(self.arms),
+            N_ARM_JOINTS,
+        ):
+            for ch in self._channels:
+                ch.counters.targets_refused += 1
+            self.events.push(now, 0, BackendEvent.TARGET_REFUSED)
+            return Status.ERROR
+        status = Status.OK
+        for i, sm in enumerate(self._smoothers):
+            counters = self._channels[i].counters
+            if self._needs_reseed[i]:
+                # No session yet (or one about to be re-seeded): a target now would be
+                # thrown away by the re-seed, so it is not taken.
+                continue
+            result = sm.set_target(q_target_rad[i])
+            if result is TargetStatus.REFUSED:
+                counters.targets_refused += 1
+                self.events.push(now, i, BackendEvent.TARGET_REFUSED)
+                status = Status.ERROR
+                continue
+            if result is TargetStatus.CLAMPED:
+                counters.targets_clamped += 1
+                self.events.push(now, i, BackendEvent.TARGET_CLAMPED)
+            self._last_write_ns[i] = now
+            self._has_target[i] = True
+        return status
+
+    def counters_dict(self) -> dict[str, dict[str, int]]:
+        """All counters by arm (telemetry; allocates)."""
+        return {arm: self._channels[i].counters.as_dict() for i, arm in enumerate(self.arms)}
