@@ -79,6 +79,23 @@ def _cmd_config_show(args: argparse.Namespace) -> int:
     return EXIT_OK
 
 
+def _cmd_report_latency(args: argparse.Namespace) -> int:
+    from rtdom.runtime.report import format_table, write_report
+
+    try:
+        metrics = write_report(args.run, args.out)
+    except (FileNotFoundError, ValueError) as exc:
+        print(f"rtdom report: {exc}", file=sys.stderr)
+        return EXIT_FAILURE
+    out = Path(args.out or args.run)
+    print(f"latency report for {args.run}")
+    print(format_table(metrics))
+    print(
+        f"wrote {out / 'latency.html'} (plots: jitter_hist.png, stage_latency.png, compute_error.png)"
+    )
+    return EXIT_OK
+
+
 def _cmd_bench(args: argparse.Namespace) -> int:
     module = importlib.import_module(BENCHMARKS[args.name])
     rc: int = module.main(list(args.rest))
@@ -114,6 +131,13 @@ def build_parser() -> argparse.ArgumentParser:
     show = csub.add_parser("show", help="print the effective config as TOML")
     show.add_argument("--config", help="TOML config (default: embedded)")
     show.set_defaults(func=_cmd_config_show)
+
+    report = sub.add_parser("report", help="reports from recorded runs")
+    rsub = report.add_subparsers(dest="report_command", required=True)
+    lat = rsub.add_parser("latency", help="HTML page, PNG plots and p50/p99/max table of a run")
+    lat.add_argument("run", help="run folder (holds telemetry.json and telemetry.bin)")
+    lat.add_argument("--out", help="output folder (default: the run folder)")
+    lat.set_defaults(func=_cmd_report_latency)
 
     bench = sub.add_parser("bench", help="run a benchmark (same as tools/bench_NAME.py)")
     bench.add_argument("name", choices=sorted(BENCHMARKS))
