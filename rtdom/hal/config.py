@@ -18,10 +18,12 @@ class CameraConfig:
     height_px: int = param(480, "image height [px]", ge=16, le=4096)
     fovy_deg: float = param(45.0, "vertical field of view [deg]", gt=1.0, lt=170.0)
     pos_m: tuple[float, float, float] = param(
-        (0.95, 0.0, 0.85), "camera position in the world frame [m]", length=3
+        (0.98, 0.0, 0.80),
+        "camera position in the world frame [m] (default: across the table, facing the robot)",
+        length=3,
     )
     lookat_m: tuple[float, float, float] = param(
-        (0.5, 0.0, 0.2), "point the optical axis passes through, world frame [m]", length=3
+        (0.53, 0.0, 0.10), "point the optical axis passes through, world frame [m]", length=3
     )
     depth_max_m: float = param(3.0, "depth beyond this is reported invalid (0) [m]", gt=0.1)
 
@@ -63,9 +65,22 @@ class WorldConfig:
     control_rate_hz: float = param(30.0, "control (and camera) rate [Hz]", gt=0.0, le=250.0)
     seed: int = param(0, "seed of the scripted human and any world randomness", ge=0)
     cloth_grid: tuple[int, int] = param(
-        (13, 15), "cloth vertices along its 0.30 m and 0.35 m edges", length=2, ge=3, le=60
+        (13, 15), "cloth vertices along its 0.30 m and 0.35 m edges", length=2, ge=5, le=60
     )
     joint_kp: float = param(400.0, "position actuator gain of every arm joint [N·m/rad]", gt=0.0)
+    robot_base_pos_m: tuple[float, float, float] = param(
+        (0.0, 0.0, 0.0),
+        "robot base (yumi_base_link) position in the world frame [m]; the table top is z = 0",
+        length=3,
+        ge=-1.0,
+        le=1.0,
+    )
+    settle_s: float = param(
+        0.5,
+        "simulated time reset() lets the object settle, human idle, before t = 0 [s]",
+        ge=0.0,
+        le=10.0,
+    )
     camera: CameraConfig = param(CameraConfig(), "RGB-D camera")
     human: HumanConfig = param(HumanConfig(), "scripted human holding v2, v3")
 

@@ -1,0 +1,452 @@
+"""The MJCF scene of the simulated world: table, YuMi, one deformable object, human, camera.
+
+:func:`build_scene_xml` returns one complete, self-contained MJCF document (compile it with
+``mujoco.MjModel.from_xml_string``); :func:`scene_layout` returns the same layout as plain
+numbers (no MuJoCo) for the world and for tests. Both are pure functions of the
+:class:`~rtdom.hal.config.WorldConfig`.
+
+Frames and layout (all [m], [rad])
+----------------------------------
+- **World frame**: z up, origin on the table top (the table top is the plane z = 0), x pointing
+  away from the robot across the table, y to the robot's left.
+- **Robot base** ``yumi_base_link`` stands on the table at ``cfg.robot_base_pos_m`` (default the
+  world origin), axes parallel to the world's: ``T_world_base`` is a pure translation. The
+  YuMi's body occupies x ∈ [−0.17, 0.07] of the base frame; its arms reach forward (+x).
+- **Home**: at :data:`HOME_Q_RAD` the TCPs are at :data:`HOME_TCP_POS_BASE_M` (0.40, ±0.15,
+  0.20) in the base frame, 0.30 m apart, with the tool z axis pointing down
+  (:data:`HOME_TCP_RPY_BASE_RAD` = (π, 0, 0), the IK's default orientation). Found offline by
+  least squares on :func:`~rtdom.motion.description.compose_flange_pose` ·
+  :func:`~rtdom.motion.description.flange_to_tcp` maximising the smallest joint-limit margin
+  (0.71 rad, joint_3); ``tests/hal/test_scene.py`` checks the numbers against the FK.
+- **Object frame** (:mod:`rtdom.tasks.objects`): origin at the left TCP's home position, x
+  toward the right TCP (world −y), z up, y = z × x away from the robot (world +x). Every object
+  rests flat (or straight) at the TCP height, 0.20 m above the table: the cloth spans world
+  x ∈ [0.40, 0.75], y ∈ [−0.15, 0.15]; the human's hands hold v2, v3 at x = 0.75.
+- **Camera** ``camera``: fixed at ``cfg.camera.pos_m`` looking at ``cfg.camera.lookat_m`` with
+  the image's "up" toward world +z, vertical field of view ``cfg.camera.fovy_deg``. MuJoCo's
+  camera frame is x right, y up, z backward; the world's ``T_world_camera`` converts to OpenCV.
+
+Physics (why these settings)
+----------------------------
+- Arms: position actuators (``cfg.joint_kp``) with gravity compensation on every arm link
+  (``gravcomp=1``), as the YuMi's own controller compensates gravity: without it the 2 kg
+  links would sag a few hundredths of a radian below their targets and the TCP would miss the
+  home grasp points by centimetres.
+- Grasps: ``connect`` equality constraints between a site at the holder (the TCP, a clamp
+  point beside it, or a human hand) and a site on the grasped vertex's body. Site semantics
+  make the anchors independent of ``qpos0`` (the robot compiles at zero joint angles, the world
+  resets it to home). ``solref = (max(5 ms, 2.5 dt), 1)`` and ``solimp = (0.99, 0.999, …)``
+  keep a held vertex within ~1 mm of its holder under the cloth's tension; softer grasps let
+  it trail by 3–5 mm.
+- cloth, fabric: inextensible, no bending stiffness — flex edge equality constraints
+  (``solref`` as the grasps, default ``solimp``: edge strain ≤ 4 % at the held corners) and a
+  little edge damping, ``integrator="implicitfast"`` (edge damping and the joints' damping
+  implicit) with the ``CG`` solver: 13×15 cloth, robot and four grasps take ≈ 3–4 ms of CPU
+  per 33 ms control period (``rtdom.benchmarks.sim``); ``Newton`` on the same model takes
+  about three times longer. MuJoCo 4.0 integrates flex elasticity only under ``discrete`` (it
+  refuses ``young`` under implicit/implicitfast), and edge constraints make elasticity
+  unnecessary for cloth.
+- towel: 1-D discrete elastic rod (bending, ``young`` 2e5 Pa, radius 2 cm) with edge equality
+  (rods have no stretching elasticity), ``integrator="discrete"``, ``CG``. Each end is clamped:
+  the end vertex and its neighbour are both connected to the gripper, so turning a gripper
+  bends the towel.
+- sheet: 2-D shell with stretching and bending (``elastic2d="both"``, 1 GPa, 0.8 mm, a PET-like
+  sheet), ``integrator="discrete"`` (the only integrator that takes flex elasticity
+  implicitly), ``CG``; 9×7 vertices keep it ≈ 4 ms per control period. Corners clamped as the
+  towel's ends.
+- Solver: ``CG``, at most 50 iterations with tolerance 1e-6 (warm-started, it usually stops
+  after a few); timestep exactly ``1 / cfg.physics_rate_hz`` (480 Hz default; 300 and 960 Hz
+  were checked stable with the grasps within 2 mm).
+- Contacts: the object's flex collides with the table and the pegs (no self-collision); robot,
+  markers and hands are visual only (``contype = conaffinity = 0``).
+- Rendering: shadows off (``<quality shadowsize="0"/>``; with shadows a frame costs ~115 ms)
+  and no multisampling (``offsamples="0"``): the resolved depth of a multisampled buffer is
+  one sub-sample, 0.3–0.4 mm off the pixel centre on the tilted table, while single-sampled
+  depth is exact at the pixel centre, and a 640×480 RGB-D frame drops from ≈ 12 ms to ≈ 4 ms.
+  ``statistic extent = 1`` so ``znear`` (0.02) and ``zfar`` (20) are metres. Markers use an
+  emissive material so their pixels keep their exact colour under any lighting.
+
+The scripted human's two mocap bodies ``human/hand_v2`` and ``human/hand_v3`` exist for the
+cloth only; the other objects are held by the robot alone.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import re
+from dataclasses import dataclass
+
+# mujoco picks its GL backend when first imported; the world renders headless (EGL).
+os.environ.setdefault("MUJOCO_GL", "egl")
+
+import mujoco
+import numpy as np
+
+from rtdom.hal.config import WorldConfig
+from rtdom.motion.description import (
+    ARMS,
+    compose_flange_pose,
+    flange_to_tcp,
+    mjcf_robot_xml,
+)
+from rtdom.tasks.objects import ObjectSpec, object_spec
+
+__all__ = [
+    "CAMERA_NAME",
+    "HOME_Q_RAD",
+    "HOME_TCP_POS_BASE_M",
+    "HOME_TCP_RPY_BASE_RAD",
+    "HUMAN_MOCAP_BODIES",
+    "MARKER_RADIUS_M",
+    "TABLE_TOP_Z_M",
+    "GraspPoint",
+    "SceneLayout",
+    "build_scene_xml",
+    "scene_layout",
+    "vertex_body_name",
+]
+
+#: Height of the table top in the world frame [m] (the world's z = 0 plane).
+TABLE_TOP_Z_M = 0.0
+#: Table box half-sizes [m] and centre (x, y) in the world frame [m]: x ∈ [−0.25, 1.05].
+_TABLE_HALF_M = (0.65, 0.75, 0.025)
+_TABLE_CENTER_XY_M = (0.40, 0.0)
+
+#: Home TCP positions in the robot base frame [m]: 0.30 m apart, in front of the body.
+HOME_TCP_POS_BASE_M: dict[str, tuple[float, float, float]] = {
+    "left": (0.40, 0.15, 0.20),
+    "right": (0.40, -0.15, 0.20),
+}
+#: Home TCP orientation, base-frame roll-pitch-yaw [rad]: tool z axis pointing down.
+HOME_TCP_RPY_BASE_RAD: tuple[float, float, float] = (math.pi, 0.0, 0.0)
+#: Home joint configuration per arm, ABB order joint_1 … joint_7 [rad]. At these angles the
+#: TCP is at HOME_TCP_POS_BASE_M with HOME_TCP_RPY_BASE_RAD (FK residual < 1e-9 m); smallest
+#: margin to a joint limit 0.709 rad (joint_3, upper limit).
+HOME_Q_RAD: dict[str, tuple[float, ...]] = {
+    "left": (
+        0.3877585347,
+        -0.1943684315,
+        0.6874128327,
+        -1.5649821655,
+        -0.2797383008,
+        -1.2792263211,
+        0.2342893972,
+    ),
+    "right": (
+        -0.3891530786,
+        -0.1942881811,
+        0.6873378291,
+        1.5646327476,
+        -0.2803546591,
+        1.2793121176,
+        -0.2365148373,
+    ),
+}
+
+CAMERA_NAME = "camera"
+#: Marker sphere radius [m]: ≈ 11 px across at 0.85 m with the default 45° / 480 px camera.
+MARKER_RADIUS_M = 0.008
+#: Holder name (tasks.objects) → mocap body of the scripted human.
+HUMAN_MOCAP_BODIES: dict[str, str] = {"human_v2": "human/hand_v2", "human_v3": "human/hand_v3"}
+_HAND_RADIUS_M = 0.03
+_SITE_GROUP_HIDDEN = 5  # sites the camera must not see (grasp anchors)
+
+
+@dataclass(frozen=True)
+class GraspPoint:
+    """One grasp of the built scene: vertex ``vertex`` of the object held by ``holder``.
+
+    ``holder_site`` is the MJCF site the vertex is connected to (the TCP site, a clamp site on
+    the gripper's link, or the human hand's site); ``vertex_site`` is on the vertex's body;
+    ``rest_world_m`` is the vertex's rest position in the world frame [m].
+    """
+
+    name: str
+    vertex: int
+    holder: str
+    primary: bool
+    holder_site: str
+    vertex_site: str
+    rest_world_m: tuple[float, float, float]
+
+
+@dataclass(frozen=True)
+class SceneLayout:
+    """Where everything is, in the world frame [m] (4×4 transforms, positions (3,))."""
+
+    object: ObjectSpec
+    T_world_base: np.ndarray
+    T_world_object: np.ndarray
+    T_world_tcp_home: dict[str, np.ndarray]
+    points_world_m: np.ndarray
+    grasps: tuple[GraspPoint, ...]
+    has_human: bool
+    integrator: str
+    solver: str
+
+    def human_rest_m(self) -> tuple[np.ndarray, np.ndarray]:
+        """Rest positions of the human's hands (v2, v3) in the world frame [m]."""
+        if not self.has_human:
+            raise ValueError(f"object {self.object.name!r} has no human")
+        by = {g.holder: np.array(g.rest_world_m) for g in self.grasps}
+        return by["human_v2"], by["human_v3"]
+
+
+def vertex_body_name(object_name: str, vertex: int) -> str:
+    """The MuJoCo body of vertex ``vertex`` (flexcomp naming ``<name>_<i>``)."""
+    return f"{object_name}_{vertex}"
+
+
+def _home_tcp_base(arm: str) -> np.ndarray:
+    return compose_flange_pose(arm, np.asarray(HOME_Q_RAD[arm])) @ flange_to_tcp()
+
+
+def scene_layout(cfg: WorldConfig) -> SceneLayout:
+    """The scene's layout for ``cfg`` (pure numpy; see the module docstring for the frames)."""
+    obj = object_spec(cfg.object, cfg.cloth_grid)
+    T_world_base = np.eye(4)
+    T_world_base[:3, 3] = cfg.robot_base_pos_m
+    T_tcp = {arm: T_world_base @ _home_tcp_base(arm) for arm in ARMS}
+    p_left, p_right = T_tcp["left"][:3, 3], T_tcp["right"][:3, 3]
+    x = p_right - p_left
+    x[2] = 0.0  # the home TCPs are level; keep the object frame exactly horizontal
+    x /= np.linalg.norm(x)
+    z = np.array([0.0, 0.0, 1.0])
+    y = np.cross(z, x)
+    T_world_object = np.eye(4)
+    T_world_object[:3, :3] = np.column_stack([x, y, z])
+    T_world_object[:3, 3] = p_left
+    pts = obj.points_m @ T_world_object[:3, :3].T + T_world_object[:3, 3]
+    grasps = []
+    for g in obj.grasps:
+        if g.holder in ARMS:
+            holder_site = f"{g.holder}/tcp" if g.primary else f"{g.holder}/grasp_{g.name}"
+        else:
+            holder_site = HUMAN_MOCAP_BODIES[g.holder]
+        grasps.append(
+            GraspPoint(
+                name=g.name,
+                vertex=g.vertex,
+                holder=g.holder,
+                primary=g.primary,
+                holder_site=holder_site,
+                vertex_site=f"{obj.name}/grasp_{g.name}",
+                rest_world_m=tuple(float(v) for v in pts[g.vertex]),  # type: ignore[arg-type]
+            )
+        )
+    has_human = any(g.holder in HUMAN_MOCAP_BODIES for g in obj.grasps)
+    integrator = "implicitfast" if obj.name in ("cloth", "fabric") else "discrete"
+    return SceneLayout(
+        object=obj,
+        T_world_base=T_world_base,
+        T_world_object=T_world_object,
+        T_world_tcp_home=T_tcp,
+        points_world_m=pts,
+        grasps=tuple(grasps),
+        has_human=has_human,
+        integrator=integrator,
+        solver="CG",
+    )
+
+
+def _f(v: np.ndarray | tuple[float, ...] | list[float]) -> str:
+    return " ".join(f"{float(x):.10g}" for x in v)
+
+
+def _grasp_timeconst_s(cfg: WorldConfig) -> float:
+    """Time constant of grasp and edge constraints [s]: stiff, but ≥ 2.5 physics steps."""
+    return max(0.005, 2.5 * cfg.physics_dt_s)
+
+
+def _camera_xyaxes(cfg: WorldConfig) -> tuple[np.ndarray, np.ndarray]:
+    pos = np.asarray(cfg.camera.pos_m, dtype=float)
+    forward = np.asarray(cfg.camera.lookat_m, dtype=float) - pos
+    forward /= np.linalg.norm(forward)
+    up_hint = np.array([0.0, 0.0, 1.0])
+    right = np.cross(forward, up_hint)
+    if np.linalg.norm(right) < 1e-6:  # looking straight down or up: image up = world +x
+        right = np.cross(forward, np.array([1.0, 0.0, 0.0]))
+    right /= np.linalg.norm(right)
+    up = np.cross(right, forward)
+    return right, up
+
+
+def _object_xml(layout: SceneLayout, cfg: WorldConfig) -> str:
+    obj = layout.object
+    tc = _grasp_timeconst_s(cfg)
+    points = " ".join(_f(p) for p in layout.points_world_m)
+    elements = " ".join(str(int(i)) for i in obj.elements.ravel())
+    rgba = _f(obj.rgba)
+    head = (
+        f'<flexcomp name="{obj.name}" type="direct" dim="{obj.dim}" point="{points}" '
+        f'element="{elements}" radius="{obj.radius_m}" mass="{obj.mass_kg}" rgba="{rgba}">'
+    )
+    contact = '<contact selfcollide="none" condim="3" friction="0.6"/>'
+    if obj.name in ("cloth", "fabric"):
+        body = (
+            f'<edge equality="true" damping="0.002" solref="{tc:.6g} 1"/>'
+            # A flat, inextensible cloth held at its corners: no elasticity (see module doc).
+        )
+    elif obj.name == "towel":
+        body = (
+            f'<edge equality="true" solref="{tc:.6g} 1"/>'
+            '<elasticity young="2e5" poisson="0.3" damping="0.01"/>'
+        )
+    elif obj.name == "sheet":
+        body = (
+            '<elasticity young="1e9" poisson="0.3" thickness="0.0008" damping="0.002" '
+            'elastic2d="both"/>'
+        )
+    else:  # pragma: no cover - object_spec already rejected unknown names
+        raise ValueError(f"object: no physics for {obj.name!r}")
+    return f"{head}{contact}{body}</flexcomp>"
+
+
+def _base_xml(cfg: WorldConfig, layout: SceneLayout) -> str:
+    robot_body, robot_act = mjcf_robot_xml(
+        base_pos_m=tuple(float(v) for v in cfg.robot_base_pos_m),  # type: ignore[arg-type]
+        kp=cfg.joint_kp,
+    )
+    cam = cfg.camera
+    right, up = _camera_xyaxes(cfg)
+    tx, ty, tz = _TABLE_HALF_M
+    table = (
+        f'<geom name="table" type="box" pos="{_TABLE_CENTER_XY_M[0]} {_TABLE_CENTER_XY_M[1]} '
+        f'{TABLE_TOP_Z_M - tz}" size="{tx} {ty} {tz}" material="table" friction="0.6"/>'
+    )
+    floor_z = TABLE_TOP_Z_M - 0.75
+    human = ""
+    if layout.has_human:
+        v2, v3 = layout.human_rest_m()
+        for name, p in (("hand_v2", v2), ("hand_v3", v3)):
+            human += (
+                f'<body name="human/{name}" mocap="true" pos="{_f(p)}">'
+                f'<site name="human/{name}" size="0.005" group="{_SITE_GROUP_HIDDEN}"/>'
+                # The hand sphere sits behind the held corner (away from the robot) so it
+                # does not cover the cloth's top surface.
+                f'<geom name="human/{name}" type="sphere" size="{_HAND_RADIUS_M}" '
+                f'pos="{_f(layout.T_world_object[:3, 1] * (_HAND_RADIUS_M + 0.005))}" '
+                'rgba="0.85 0.65 0.55 1" contype="0" conaffinity="0" mass="0"/></body>'
+            )
+    pegs = ""
+    for peg in layout.object.pegs:
+        p = layout.T_world_object @ np.array([peg.xy_m[0], peg.xy_m[1], 0.0, 1.0])
+        pegs += (
+            f'<geom name="{peg.name}" type="cylinder" size="{peg.radius_m} {peg.height_m / 2}" '
+            f'pos="{p[0]:.10g} {p[1]:.10g} {TABLE_TOP_Z_M + peg.height_m / 2:.10g}" '
+            'rgba="0.25 0.25 0.28 1"/>'
+        )
+    dt = cfg.physics_dt_s
+    return f"""<mujoco model="rtdom_{cfg.object}">
+  <compiler angle="radian" autolimits="true"/>
+  <option timestep="{dt:.12g}" integrator="{layout.integrator}" solver="{layout.solver}"
+          iterations="50" ls_iterations="20" tolerance="1e-6" cone="pyramidal"/>
+  <statistic extent="1" center="0.4 0 0.2"/>
+  <visual>
+    <global offwidth="{max(cam.width_px, 640)}" offheight="{max(cam.height_px, 480)}"/>
+    <quality shadowsize="0" offsamples="0"/>
+    <map znear="0.02" zfar="20"/>
+    <headlight ambient="0.25 0.25 0.25" diffuse="0.25 0.25 0.25" specular="0 0 0"/>
+  </visual>
+  <asset>
+    <material name="table" rgba="0.32 0.28 0.26 1" specular="0.1"/>
+    <material name="floor" rgba="0.18 0.18 0.2 1" specular="0"/>
+    <material name="marker" emission="1" specular="0" shininess="0"/>
+  </asset>
+  <worldbody>
+    <light name="top" directional="true" castshadow="false" pos="0.5 0 2" dir="0 0 -1"
+           diffuse="0.45 0.45 0.45" specular="0.1 0.1 0.1"/>
+    <geom name="floor" type="plane" pos="0 0 {floor_z}" size="3 3 0.1" material="floor"
+          contype="0" conaffinity="0"/>
+    {table}
+    {pegs}
+    <camera name="{CAMERA_NAME}" mode="fixed" pos="{_f(cam.pos_m)}" xyaxes="{_f(right)} {_f(up)}"
+            fovy="{cam.fovy_deg}" resolution="{cam.width_px} {cam.height_px}"/>
+    {robot_body}
+    {human}
+    {_object_xml(layout, cfg)}
+  </worldbody>
+  <actuator>
+    {robot_act}
+  </actuator>
+</mujoco>
+"""
+
+
+def build_spec(cfg: WorldConfig) -> tuple[mujoco.MjSpec, SceneLayout]:
+    """The scene as an editable :class:`mujoco.MjSpec` plus its layout.
+
+    The flexcomp is expanded by the parser, so its vertex bodies ``<name>_<i>`` exist here and
+    receive the grasp sites, marker geoms and grasp equality constraints.
+    """
+    layout = scene_layout(cfg)
+    spec = mujoco.MjSpec.from_string(_base_xml(cfg, layout))
+    obj = layout.object
+    for body in spec.bodies:
+        if body.name.startswith(tuple(f"{arm}/" for arm in ARMS)):
+            body.gravcomp = 1.0
+    for marker in obj.markers:
+        spec.body(vertex_body_name(obj.name, marker.vertex)).add_geom(
+            name=f"marker/{marker.name}",
+            type=mujoco.mjtGeom.mjGEOM_SPHERE,
+            size=[max(MARKER_RADIUS_M, obj.radius_m + 0.003), 0.0, 0.0],
+            rgba=list(marker.rgba),
+            material="marker",
+            contype=0,
+            conaffinity=0,
+            mass=0.0,
+        )
+    tc = _grasp_timeconst_s(cfg)
+    for g in layout.grasps:
+        spec.body(vertex_body_name(obj.name, g.vertex)).add_site(
+            name=g.vertex_site, size=[0.003, 0.0, 0.0], group=_SITE_GROUP_HIDDEN
+        )
+        if g.holder in ARMS and not g.primary:
+            # A clamp point: fixed beside the TCP at the vertex's rest offset in the TCP frame.
+            tcp_site = spec.site(f"{g.holder}/tcp")
+            T_world_tcp = layout.T_world_tcp_home[g.holder]
+            offset_tcp = T_world_tcp[:3, :3].T @ (np.asarray(g.rest_world_m) - T_world_tcp[:3, 3])
+            R_link_tcp = _quat_to_matrix(np.asarray(tcp_site.quat))
+            tcp_site.parent.add_site(
+                name=g.holder_site,
+                pos=list(np.asarray(tcp_site.pos) + R_link_tcp @ offset_tcp),
+                size=[0.003, 0.0, 0.0],
+                group=_SITE_GROUP_HIDDEN,
+            )
+        spec.add_equality(
+            type=mujoco.mjtEq.mjEQ_CONNECT,
+            name=f"grasp/{g.name}",
+            name1=g.holder_site,
+            name2=g.vertex_site,
+            objtype=mujoco.mjtObj.mjOBJ_SITE,
+            solref=[tc, 1.0],
+            solimp=[0.99, 0.999, 0.001, 0.5, 2.0],
+        )
+    return spec, layout
+
+
+def _quat_to_matrix(quat_wxyz: np.ndarray) -> np.ndarray:
+    m = np.zeros(9)
+    mujoco.mju_quat2Mat(m, quat_wxyz / np.linalg.norm(quat_wxyz))
+    return m.reshape(3, 3)
+
+
+def build_scene_xml(cfg: WorldConfig) -> str:
+    """A complete MJCF document of the world for ``cfg`` (see the module docstring).
+
+    The document is self-contained (no includes, no assets on disk): the flexcomp is written
+    out as explicit vertex bodies and a flex, with the marker geoms, grasp sites and grasp
+    ``connect`` constraints attached. ``mujoco.MjModel.from_xml_string`` compiles it.
+    """
+    spec, _ = build_spec(cfg)
+    spec.compile()  # surfaces model errors here, with the spec's own message
+    xml = str(spec.to_xml())
+    # to_xml writes 6 significant digits; the physics step must be exact so that
+    # substeps × timestep is the control period (no drift of the simulated clock).
+    xml, n = re.subn(
+        r'(<option\b[^>]*?\btimestep=")[^"]*(")', rf"\g<1>{cfg.physics_dt_s!r}\g<2>", xml, count=1
+    )
+    if n != 1:
+        raise RuntimeError("build_scene_xml: no <option timestep> in the saved MJCF")
+    return xml

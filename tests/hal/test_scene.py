@@ -1,0 +1,175 @@
+"""The MJCF scene: home configuration, object facts, every object compiles, layout and frames."""
+
+from __future__ import annotations
+
+import os
+from dataclasses import replace
+
+os.environ.setdefault("MUJOCO_GL", "egl")  # before mujoco's first import picks a GL backend
+
+import mujoco
+import numpy as np
+import pytest
+
+from rtdom.hal.config import WorldConfig
+from rtdom.hal.scene import (
+    CAMERA_NAME,
+    HOME_Q_RAD,
+    HOME_TCP_POS_BASE_M,
+    HOME_TCP_RPY_BASE_RAD,
+    build_scene_xml,
+    scene_layout,
+    vertex_body_name,
+)
+from rtdom.motion.description import (
+    ARMS,
+    YUMI,
+    compose_flange_pose,
+    flange_to_tcp,
+    rpy_to_matrix,
+)
+from rtdom.tasks.objects import CLOTH_CORNERS_M, OBJECT_NAMES, grid_index, object_spec
+
+GRASP_ATOL_M = 0.002  # home TCPs on the grasp points (the issue's 2 mm)
+FK_ATOL_M = 1e-6
+ROT_ATOL = 1e-6
+MIN_LIMIT_MARGIN_RAD = 0.5
+
+
+def _compiled(cfg: WorldConfig) -> tuple[mujoco.MjModel, mujoco.MjData]:
+    m = mujoco.MjModel.from_xml_string(build_scene_xml(cfg))
+    d = mujoco.MjData(m)
+    for arm in ARMS:
+        for n, q in zip(YUMI.arm(arm).joint_names(), HOME_Q_RAD[arm], strict=True):
+            d.qpos[m.joint(n).qposadr[0]] = q
+    mujoco.mj_forward(m, d)
+    return m, d
+
+
+@pytest.mark.parametrize("arm", ARMS)
+def test_home_configuration_puts_the_tcp_on_its_grasp_point(arm: str) -> None:
+    q = np.asarray(HOME_Q_RAD[arm])
+    T = compose_flange_pose(arm, q) @ flange_to_tcp()
+    np.testing.assert_allclose(T[:3, 3], HOME_TCP_POS_BASE_M[arm], atol=FK_ATOL_M)
+    np.testing.assert_allclose(T[:3, :3], rpy_to_matrix(HOME_TCP_RPY_BASE_RAD), atol=ROT_ATOL)
+    spec = YUMI.arm(arm)
+    margin = np.minimum(q - spec.lower_rad, spec.upper_rad - q)
+    assert margin.min() >= MIN_LIMIT_MARGIN_RAD
+
+
+def test_home_tcps_are_0_30_m_apart_in_front_of_the_robot() -> None:
+    left, right = (np.asarray(HOME_TCP_POS_BASE_M[a]) for a in ARMS)
+    assert np.linalg.norm(left - right) == pytest.approx(0.30)
+    assert left[0] > 0.3 and right[0] > 0.3  # in front of the body (x < 0.07)
+
+
+def test_cloth_facts_match_the_paper() -> None:
+    obj = object_spec("cloth")
+    assert obj.grid == (13, 15) and obj.n_vertices == 195
+    holders = {g.name: (g.vertex, g.holder) for g in obj.grasps}
+    assert holders == {
+        "v0": (0, "left"),
+        "v1": (12, "right"),
+        "v2": (182, "human_v2"),
+        "v3": (194, "human_v3"),
+    }
+    for name, (vertex, _) in holders.items():
+        np.testing.assert_allclose(obj.points_m[vertex], CLOTH_CORNERS_M[name], atol=1e-12)
+    assert [mk.vertex for mk in obj.markers] == [55, 61, 133, 139]
+    assert len({mk.rgba for mk in obj.markers}) == len(obj.markers)
+    # Every triangle is counter-clockwise seen from +z (normal up).
+    p = obj.points_m[obj.elements]
+    normals = np.cross(p[:, 1] - p[:, 0], p[:, 2] - p[:, 0])
+    assert np.all(normals[:, 2] > 0)
+
+
+def test_cloth_grid_is_configurable() -> None:
+    obj = object_spec("cloth", (7, 9))
+    assert obj.n_vertices == 63
+    assert obj.grasp("v3").vertex == grid_index(6, 8, 7)
+    np.testing.assert_allclose(obj.points_m[obj.grasp("v3").vertex], CLOTH_CORNERS_M["v3"])
+
+
+def test_fabric_has_two_holes_with_pegs_under_them() -> None:
+    obj = object_spec("fabric")
+    nx = obj.grid[0]
+    assert len(obj.holes) == 2 and len(obj.pegs) == 2
+    cells = (obj.grid[0] - 1) * (obj.grid[1] - 1)
+    assert len(obj.elements) == 2 * (cells - 2)
+    for (hx, hy), peg in zip(obj.holes, obj.pegs, strict=True):
+        corners = {grid_index(hx + i, hy + j, nx) for i in (0, 1) for j in (0, 1)}
+        # No element spans the hole cell (all three vertices among its corners).
+        assert not any(set(tri.tolist()) <= corners for tri in obj.elements)
+        centre = obj.points_m[sorted(corners)].mean(axis=0)
+        np.testing.assert_allclose(peg.xy_m, centre[:2], atol=1e-12)
+
+
+def test_unknown_object_lists_the_valid_ones() -> None:
+    with pytest.raises(ValueError, match="cloth, towel, sheet, fabric"):
+        object_spec("rope")
+
+
+@pytest.mark.parametrize("name", OBJECT_NAMES)
+def test_scene_compiles_with_everything_in_place(name: str) -> None:
+    cfg = WorldConfig(object=name)  # type: ignore[arg-type]
+    m, d = _compiled(cfg)
+    layout = scene_layout(cfg)
+    obj = layout.object
+    assert m.opt.timestep == cfg.physics_dt_s  # exact: substeps × dt = control period
+    assert m.vis.quality.shadowsize == 0
+    assert m.nu == 14
+    assert m.camera(CAMERA_NAME).id >= 0
+    for i in range(obj.n_vertices):
+        assert m.body(vertex_body_name(obj.name, i)).id > 0
+    for mk in obj.markers:
+        np.testing.assert_allclose(m.geom(f"marker/{mk.name}").rgba, mk.rgba)
+    assert m.neq == len(obj.grasps) + (1 if obj.name in ("cloth", "fabric", "towel") else 0)
+    expected_integrator = {
+        "cloth": mujoco.mjtIntegrator.mjINT_IMPLICITFAST,
+        "fabric": mujoco.mjtIntegrator.mjINT_IMPLICITFAST,
+        "towel": mujoco.mjtIntegrator.mjINT_DISCRETE,
+        "sheet": mujoco.mjtIntegrator.mjINT_DISCRETE,
+    }[name]
+    assert m.opt.integrator == expected_integrator
+    # Gravity compensation on every arm link, none on the object.
+    for arm in ARMS:
+        assert m.body_gravcomp[m.body(f"{arm}/link_3").id] == 1.0
+    assert m.body_gravcomp[m.body(vertex_body_name(obj.name, 0)).id] == 0.0
+    # Human mocap bodies for the cloth only.
+    assert (m.nmocap == 2) == (name == "cloth")
+    # At home, every grasped vertex coincides with its holder (TCP, clamp point or hand).
+    for g in layout.grasps:
+        err = np.linalg.norm(d.site(g.holder_site).xpos - d.site(g.vertex_site).xpos)
+        assert err < GRASP_ATOL_M, (g.name, err)
+    for arm, g in (("left", "v0"), ("right", "v1")):
+        np.testing.assert_allclose(
+            d.site(f"{arm}/tcp").xpos, layout.points_world_m[obj.grasp(g).vertex], atol=GRASP_ATOL_M
+        )
+
+
+def test_layout_frames_follow_the_robot_base() -> None:
+    base = (0.1, -0.05, 0.0)
+    cfg = replace(WorldConfig(), robot_base_pos_m=base)
+    layout = scene_layout(cfg)
+    np.testing.assert_allclose(layout.T_world_base[:3, 3], base)
+    np.testing.assert_allclose(
+        layout.T_world_object[:3, 3], np.asarray(HOME_TCP_POS_BASE_M["left"]) + base, atol=1e-6
+    )
+    # Object x toward the right gripper (world -y), y away from the robot (world +x), z up.
+    np.testing.assert_allclose(
+        layout.T_world_object[:3, :3], [[0, 1, 0], [-1, 0, 0], [0, 0, 1]], atol=1e-6
+    )
+    v2, v3 = layout.human_rest_m()
+    np.testing.assert_allclose(v2, np.array([0.75, 0.15, 0.20]) + base, atol=1e-6)
+    np.testing.assert_allclose(v3, np.array([0.75, -0.15, 0.20]) + base, atol=1e-6)
+    m, d = _compiled(cfg)
+    np.testing.assert_allclose(d.body("yumi_base_link").xpos, base)
+    np.testing.assert_allclose(
+        d.site("left/tcp").xpos, layout.T_world_object[:3, 3], atol=GRASP_ATOL_M
+    )
+
+
+def test_table_top_is_the_world_z0_plane() -> None:
+    m, d = _compiled(WorldConfig())
+    g = m.geom("table")
+    assert d.geom_xpos[g.id][2] + m.geom_size[g.id][2] == pytest.approx(0.0)
