@@ -96,6 +96,99 @@ def _cmd_report_latency(args: argparse.Namespace) -> int:
     return EXIT_OK
 
 
+def _setup_logging(verbose: bool = False) -> None:
+    import logging
+
+    logging.basicConfig(
+        level=logging.DEBUG if verbose else logging.INFO,
+        format="%(asctime)s %(name)s %(levelname)s: %(message)s",
+    )
+
+
+def _run_dir(cfg: Config, given: str | None) -> Path | None:
+    if given:
+        return Path(given)
+    if not cfg.daemon.telemetry:
+        return None
+    import time as _time
+
+    return Path(cfg.daemon.runs_dir) / _time.strftime("run-%Y%m%d-%H%M%S")
+
+
+def _cmd_run(args: argparse.Namespace) -> int:
+    cfg = _load_or_exit(args.config)
+    _setup_logging(args.verbose)
+    from rtdom.runtime.daemon import run_daemon
+
+    return run_daemon(cfg, seconds=args.seconds, run_dir=_run_dir(cfg, args.run_dir))
+
+
+def _cmd_servo(args: argparse.Namespace) -> int:
+    cfg = _load_or_exit(args.config)
+    _setup_logging(args.verbose)
+    from rtdom.runtime.servo import run_servo
+
+    return run_servo(cfg, seconds=args.seconds)
+
+
+def _cmd_sim(args: argparse.Namespace) -> int:
+    cfg = _load_or_exit(args.config)
+    _setup_logging(args.verbose)
+    from rtdom.runtime.sim_process import run_sim
+
+    return run_sim(
+        cfg,
+        egm=args.egm,
+        seconds=args.seconds,
+        sensor_host=args.sensor_host,
+        left_port=args.left_port,
+        right_port=args.right_port,
+    )
+
+
+def _cmd_perception(args: argparse.Namespace) -> int:
+    cfg = _load_or_exit(args.config)
+    _setup_logging(args.verbose)
+    from rtdom.runtime.perception_process import run_perception
+
+    return run_perception(cfg, seconds=args.seconds)
+
+
+def _parse_target(text: str) -> list[float]:
+    try:
+        values = [float(v) for v in text.replace(" ", "").split(",") if v]
+    except ValueError:
+        raise argparse.ArgumentTypeError(
+            f"--target: not a comma-separated list of numbers: {text!r}"
+        ) from None
+    if not values:
+        raise argparse.ArgumentTypeError("--target: empty")
+    return values
+
+
+def _cmd_goal(args: argparse.Namespace) -> int:
+    cfg = _load_or_exit(args.config)
+    from rtdom.runtime.client import send_goal
+
+    return send_goal(
+        cfg,
+        targets=args.target,
+        mode=args.mode,
+        tolerance=args.tolerance,
+        timeout_s=args.timeout,
+        feature=args.feature,
+        wait=args.wait,
+        request_timeout_s=args.request_timeout,
+    )
+
+
+def _cmd_command(args: argparse.Namespace) -> int:
+    cfg = _load_or_exit(args.config)
+    from rtdom.runtime.client import send_command
+
+    return send_command(cfg, args.name, request_timeout_s=args.request_timeout)
+
+
 def _cmd_bench(args: argparse.Namespace) -> int:
     module = importlib.import_module(BENCHMARKS[args.name])
     rc: int = module.main(list(args.rest))
@@ -114,6 +207,74 @@ def build_parser() -> argparse.ArgumentParser:
     demo.add_argument("--seconds", type=float, default=8.0, help="simulated time [s]")
     demo.add_argument("--out", default="runs/demo", help="folder for the picture and summary")
     demo.set_defaults(func=_cmd_demo)
+
+    run = sub.add_parser(
+        "run", help="the controller daemon (30 Hz loop, Zenoh goals and telemetry)"
+    )
+    run.add_argument("--config", help="TOML config (default: embedded simulated world)")
+    run.add_argument("--seconds", type=float, default=None, help="stop after this long [s]")
+    run.add_argument("--run-dir", default=None, help="telemetry folder (default: runs/run-<time>)")
+    run.add_argument("-v", "--verbose", action="store_true")
+    run.set_defaults(func=_cmd_run)
+
+    servo = sub.add_parser("servo", help="the servo process: Ruckig at the backend's rate")
+    servo.add_argument("--config", help="TOML config")
+    servo.add_argument("--seconds", type=float, default=None)
+    servo.add_argument("-v", "--verbose", action="store_true")
+    servo.set_defaults(func=_cmd_servo)
+
+    sim = sub.add_parser("sim", help="the simulated world process (MuJoCo), optionally behind EGM")
+    sim.add_argument("--config", help="TOML config")
+    sim.add_argument("--egm", action="store_true", help="play the YuMi controller over EGM (UDP)")
+    sim.add_argument("--sensor-host", default=None, help="EGM sensor address (overrides config)")
+    sim.add_argument(
+        "--left-port", type=int, default=None, help="EGM left-arm port (overrides config)"
+    )
+    sim.add_argument(
+        "--right-port", type=int, default=None, help="EGM right-arm port (overrides config)"
+    )
+    sim.add_argument("--seconds", type=float, default=None)
+    sim.add_argument("-v", "--verbose", action="store_true")
+    sim.set_defaults(func=_cmd_sim)
+
+    perc = sub.add_parser("perception", help="the perception process: frames in, features out")
+    perc.add_argument("--config", help="TOML config")
+    perc.add_argument("--seconds", type=float, default=None)
+    perc.add_argument("-v", "--verbose", action="store_true")
+    perc.set_defaults(func=_cmd_perception)
+
+    goal = sub.add_parser("goal", help="send a goal to the daemon and print the reply")
+    goal.add_argument(
+        "--target",
+        type=_parse_target,
+        action="append",
+        required=True,
+        help="feature target, comma-separated; repeat for a set or a sequence",
+    )
+    goal.add_argument(
+        "--mode",
+        choices=("single", "set", "sequence"),
+        default=None,
+        help="default: single for one target, set for several",
+    )
+    goal.add_argument("--tolerance", type=float, required=True, help="reach radius (feature units)")
+    goal.add_argument("--timeout", type=float, default=0.0, help="time allowed [s]; 0 = none")
+    goal.add_argument("--feature", default=None, help="feature name (default: the config's)")
+    goal.add_argument("--wait", action="store_true", help="wait until the goal is reached or ends")
+    goal.add_argument("--request-timeout", type=float, default=3.0, help="reply timeout [s]")
+    goal.add_argument("--config", help="TOML config")
+    goal.set_defaults(func=_cmd_goal)
+
+    status = sub.add_parser("status", help="print the daemon's status")
+    status.add_argument("--config", help="TOML config")
+    status.add_argument("--request-timeout", type=float, default=3.0, help="reply timeout [s]")
+    status.set_defaults(func=_cmd_command, name="status")
+
+    cmd = sub.add_parser("cmd", help="send a command to the daemon: start, stop, hold, reset")
+    cmd.add_argument("name", choices=("start", "stop", "hold", "reset", "status"))
+    cmd.add_argument("--config", help="TOML config")
+    cmd.add_argument("--request-timeout", type=float, default=3.0, help="reply timeout [s]")
+    cmd.set_defaults(func=_cmd_command)
 
     model = sub.add_parser("model", help="robot and scene models")
     msub = model.add_subparsers(dest="model_command", required=True)

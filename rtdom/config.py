@@ -14,11 +14,12 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from rtdom.control.config import ControllerConfig
 from rtdom.hal.config import WorldConfig
 from rtdom.hal.egm_config import EgmConfig, EgmEmulatorConfig
 from rtdom.motion.config import EnvelopeConfig, IKConfig
 from rtdom.perception.config import PerceptionConfig
-from rtdom.runtime.config import LoopConfig
+from rtdom.runtime.config import DaemonConfig, LoopConfig
 from rtdom.schema import ConfigError, build, param
 from rtdom.transport.config import ZenohConfig
 
@@ -32,6 +33,7 @@ class Config:
     robot: str = param("yumi", "robot name; the {robot} part of every Zenoh key")
     world: WorldConfig = param(WorldConfig(), "simulated world")
     ik: IKConfig = param(IKConfig(), "inverse kinematics")
+    controller: ControllerConfig = param(ControllerConfig(), "controller and its parameters")
     perception: PerceptionConfig = param(PerceptionConfig(), "feature extraction and markers")
     egm: EgmConfig = param(EgmConfig(), "EGM sensor side (the servo talking to the YuMi)")
     egm_emulator: EgmEmulatorConfig = param(
@@ -39,6 +41,7 @@ class Config:
     )
     zenoh: ZenohConfig = param(ZenohConfig(), "Zenoh session: endpoints, scouting, security file")
     loop: LoopConfig = param(LoopConfig(), "controller loop: rate, clock mode, budgets, watchdogs")
+    daemon: DaemonConfig = param(DaemonConfig(), "the controller daemon process")
     envelope: EnvelopeConfig = param(EnvelopeConfig(), "safety envelope applied to every δr")
 
     def validate(self) -> None:

@@ -18,7 +18,6 @@ from rtdom.schema import param
 ClockModeName = Literal["wall_periodic", "sim_stepped", "hardware_clocked"]
 
 
-
 @dataclass(frozen=True)
 class BudgetsConfig:
     """Per-stage compute budgets of one controller tick [ms].
@@ -128,3 +127,27 @@ class LoopConfig:
                 f"feature_max_age_s: {self.feature_max_age_s:g} s is shorter than one tick "
                 f"({1.0 / self.rate_hz:.4f} s); every feature would be stale"
             )
+
+
+@dataclass(frozen=True)
+class DaemonConfig:
+    """The controller daemon process (``rtdom run``)."""
+
+    feature: str = param(
+        "shape", "name of the feature the daemon controls (rtdom/{robot}/features/{name})"
+    )
+    zenoh_port: int = param(
+        7447,
+        "loopback TCP port the daemon listens on; every other rtdom process connects to it",
+        ge=1,
+        le=65535,
+    )
+    runs_dir: str = param("runs", "folder for per-run telemetry (one sub-folder per run)")
+    telemetry: bool = param(True, "record per-tick telemetry to the run folder")
+    stop_timeout_s: float = param(
+        0.8, "on SIGTERM, time allowed for the servo to bring the arms to rest [s]", gt=0.0, le=0.95
+    )
+
+    def validate(self) -> None:
+        if not self.feature or not self.feature.replace("_", "").replace("-", "").isalnum():
+            raise ValueError("feature: must be a name of letters, digits, '-' or '_'")

@@ -1,0 +1,147 @@
+"""Config section of the controller: which law runs (by registry name) and its parameters.
+
+``[controller]`` in the TOML config. ``name`` picks the controller from
+:mod:`rtdom.control.registry`; ``eta`` and ``max_step_m`` are shared by all of them; each
+controller reads its own sub-table (``[controller.fogpr]``, ``[controller.jacobian]``,
+``[controller.linear]``). Units: features in the extractor's units, ``δr`` in [m] per tick.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Literal
+
+from rtdom.control.fogpr import (
+    DEFAULT_CHECK_EVERY,
+    DEFAULT_DRIFT_TOL,
+    DEFAULT_REFRESH_EVERY,
+    MIN_SIGMA_N,
+    PAPER_MAX_SIZE,
+    PAPER_SIGMA_N,
+    PAPER_SIGMA_RBF,
+    MeanName,
+    MethodName,
+)
+from rtdom.schema import param
+
+__all__ = ["ControllerConfig", "ControllerName", "FOGPRConfig", "JacobianConfig", "LinearConfig"]
+
+#: Names in :data:`rtdom.control.registry.CONTROLLERS` (a test keeps the two in step).
+ControllerName = Literal["fogpr", "jacobian", "linear"]
+
+
+@dataclass(frozen=True)
+class FOGPRConfig:
+    """FO-GPR (paper defaults: M = 300, σ_RBF = 0.6, σ_n = 0.001)."""
+
+    max_size: int = param(
+        PAPER_MAX_SIZE, "M, the most (δs, δr) pairs the GP keeps (paper: 300)", ge=2, le=5000
+    )
+    #: rtdom's default differs from the paper's 0.6 on purpose: the GP is queried with
+    #: η·(s* − s) and trained on per-tick feature velocities δs, which for rtdom's metre-valued
+    #: point features are millimetres. With σ_RBF = 0.6 m every pair of inputs has kernel ≈ 1
+    #: and the GP cannot tell directions apart (measured: the lockstep cloth task diverged);
+    #: 0.01 m matches the scale of δs and converges (tests/integration). The paper's features
+    #: were in other units; ``FOGPR``'s own default stays the paper's 0.6.
+    sigma_rbf: float = param(
+        0.01,
+        "RBF spread σ_RBF: the kernel length scale, a standard deviation [feature units]; "
+        f"paper: {PAPER_SIGMA_RBF} in its units",
+        gt=0.0,
+    )
+    sigma_n: float = param(
+        PAPER_SIGMA_N,
+        "observation noise σ_n, a standard deviation; the Gram diagonal adds σ_n² [m]",
+        ge=MIN_SIGMA_N,
+        le=1.0,
+    )
+    # 'linear' by default: with a zero mean the GP's answer decays to 0 wherever the query
+    # η·(s* − s) leaves the data and the servo stalls (5 of 20 synthetic runs); the linear
+    # mean falls back to a learned Jacobian-like map there (0 of 20).
+    mean: MeanName = param(
+        "linear", "mean function: 'linear' m(δs) = W·δs learned online (paper's choice) or 'zero'"
+    )
+    mean_rate: float = param(
+        0.5, "normalised LMS step of the linear mean's W (stable in (0, 2))", gt=0.0, lt=2.0
+    )
+    exploration_scale_m: float = param(
+        0.002,
+        "exploration: δr = μ + scale·σ·ξ, ξ ~ N(0, I), σ the dimensionless predictive std; "
+        "0 = deterministic mean [m]",
+        ge=0.0,
+        le=0.1,
+    )
+    seed: int = param(0, "seed of the exploration generator", ge=0)
+    method: MethodName = param(
+        "cholesky",
+        "Gram representation: 'cholesky' (exact, default) or 'inverse' (paper's explicit "
+        "inverse with drift check and refresh)",
+    )
+    refresh_every: int = param(
+        DEFAULT_REFRESH_EVERY, "rebuild the factor from scratch every N updates (0 = never)", ge=0
+    )
+    check_every: int = param(
+        DEFAULT_CHECK_EVERY, "drift check (one row of RᵀR against the kernel) every N updates", ge=1
+    )
+    drift_tol: float = param(
+        DEFAULT_DRIFT_TOL, "refresh when the checked row's |RᵀR − A| exceeds this", gt=0.0, le=1e-3
+    )
+
+
+@dataclass(frozen=True)
+class JacobianConfig:
+    """Adaptive Jacobian (Navarro-Alarcon et al.): Broyden-type normalised update."""
+
+    gain: float = param(
+        0.5, "γ of Ĵ += γ(δs − Ĵδr)δrᵀ/(ε + ‖δr‖²); stable in (0, 2)", gt=0.0, lt=2.0
+    )
+    damping: float = param(
+        1e-3, "λ of the damped pseudo-inverse (ĴᵀĴ + λ²I)⁻¹Ĵᵀ [feature units per m]", ge=0.0
+    )
+    epsilon: float = param(1e-9, "ε regulariser of the update's normalisation [m²]", gt=0.0)
+    min_step_m: float = param(1e-6, "steps shorter than this do not update Ĵ [m]", ge=0.0)
+    init_gain: float = param(
+        1.0, "initial Ĵ = init_gain·E (E: ones on the diagonal) [feature units per m]"
+    )
+
+    def validate(self) -> None:
+        if self.init_gain == 0.0:
+            raise ValueError("init_gain: must be non-zero (a zero Jacobian never moves)")
+
+
+@dataclass(frozen=True)
+class LinearConfig:
+    """Linear visual servo δr = η·G·(s − s*) with G = gain·E (paper's sign convention)."""
+
+    gain: float = param(
+        -1.0,
+        "scalar of G = gain·E; negative moves features that follow the effector toward the "
+        "goal [m per feature unit]",
+    )
+
+    def validate(self) -> None:
+        if self.gain == 0.0:
+            raise ValueError("gain: must be non-zero")
+
+
+@dataclass(frozen=True)
+class ControllerConfig:
+    """The feature-space controller run by the daemon at the control rate."""
+
+    name: ControllerName = param("fogpr", "controller: 'fogpr', 'jacobian' or 'linear'")
+    eta: float = param(
+        0.1, "feedback gain η on the feature error s* − s (dimensionless)", gt=0.0, le=2.0
+    )
+    max_step_m: float = param(
+        0.005, "saturation of the per-tick end-effector displacement ‖δr‖ [m]", gt=0.0, le=0.1
+    )
+    fogpr: FOGPRConfig = param(FOGPRConfig(), "FO-GPR parameters")
+    jacobian: JacobianConfig = param(JacobianConfig(), "adaptive Jacobian parameters")
+    linear: LinearConfig = param(LinearConfig(), "linear servo parameters")
+
+    def validate(self) -> None:
+        if self.fogpr.exploration_scale_m > self.max_step_m:
+            raise ValueError(
+                "fogpr.exploration_scale_m: must not exceed max_step_m "
+                f"({self.fogpr.exploration_scale_m} > {self.max_step_m})"
+            )

@@ -1,0 +1,684 @@
+"""FO-GPR: the paper's fast online Gaussian process regression, and its controller.
+
+The regressor learns the interaction function ``H: δs ↦ δr`` from streaming pairs
+``(δs, δr)`` (feature change, end-effector displacement) with an RBF kernel
+``k(a, b) = exp(−‖a − b‖² / (2 σ_RBF²))`` (unit amplitude) and the Gram matrix
+``A = K + σ_n² I``. ``σ_RBF`` is a length scale in feature units (a standard deviation of the
+kernel, not a variance); ``σ_n`` is the observation-noise *standard deviation* in the units of
+``δr`` (the Gram diagonal adds the variance ``σ_n²``). Paper defaults: ``M = 300``,
+``σ_RBF = 0.6``, ``σ_n = 0.001``. All output dimensions share one Gram matrix.
+
+Algorithm FO-GPR of the paper, per :meth:`FOGPR.update`:
+
+- while the set holds fewer than ``M`` points, the new pair is appended and the factorisation
+  of ``A`` grows by one row/column (the paper's block inversion);
+- once full, the point ``i* = argmax_i Σ_j A[i, j]`` (the one most similar to the others) is
+  forgotten and the new pair takes its place (the paper's rank-2 replacement).
+
+How the Gram matrix is represented (``method``), and why:
+
+- ``"cholesky"`` (default): an upper Cholesky factor ``R`` with ``A = RᵀR``. Growth appends a
+  column by one triangular solve; forgetting deletes column ``i*`` by Givens rotations
+  (``scipy.linalg.qr_delete``, compiled, O(M²)) and the new point is appended at the end.
+  Prediction is two triangular solves. Every step is backward stable, so the model stays
+  equal to an exact GP on the retained set even at condition numbers near 1e8.
+- ``"inverse"``: the paper's explicit ``A⁻¹``, grown by the block-inverse formula and
+  replaced by ``A⁻¹ ← A⁻¹ − A⁻¹U(I + VᵀA⁻¹U)⁻¹VᵀA⁻¹``, with a drift check after every update
+  (the residual ``‖A⁻¹a − e‖∞`` of the changed column and of one rotating column) and a refresh
+  from a Cholesky factorisation when the residual exceeds ``inverse_drift_tol``.
+  Kept as the paper's reference path and for the benchmark comparison.
+
+Why the factor and not the paper's explicit inverse (``tools/bench_gpr.py``, M = 300, d = 6,
+clustered stream, cond(A) ≈ 1e8): with the explicit inverse the drift check fired on every
+one of the timed updates (unchecked, the column residual ‖A⁻¹a − e‖∞ is 1e-9 after the
+block-inverse growth, 45 after the first rank-2 replacement and 1e8 sixteen updates later),
+so each update paid a full refresh (1.6 ms p50), and even a freshly refreshed explicit inverse
+gives variances 8% off, because ``1 − kᵀA⁻¹k`` cancels at the 1e-8 level with A⁻¹ entries of
+order 1e6. The Cholesky factor costs 31 µs p50 / 87 µs p99 per update, its rows match the
+kernel to 2e-15 after thousands of updates, and its predictions match an exact GP to 2e-12
+(mean) and 7e-9 (variance, relative). On top of it a cheap drift check (one row of ``RᵀR``
+against the kernel every ``check_every`` updates, O(M²)) triggers a refresh from scratch if
+that ever changes, and a periodic refresh (``refresh_every``) bounds any slow accumulation.
+
+Mean function: ``"zero"``, or ``"linear"`` ``m(δs) = W·δs`` with ``W`` (``output_dim ×
+input_dim``) learned online by a normalised gradient step on ``½‖δr − W·δs‖²`` (the paper's
+choice); the GP then models the residual ``δr − W·δs`` with the current ``W``.
+
+Threads and rates: one thread. :meth:`FOGPR.predict` runs inside the controller's ``act`` at
+the control rate (30 Hz); :meth:`FOGPR.update` runs after the tick's write. Both are
+allocation-free apart from numpy's small fixed iteration buffers: every array they touch is
+preallocated at construction.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Literal
+
+import numpy as np
+from scipy.linalg import blas, lapack, qr_delete
+from scipy.spatial.distance import cdist
+
+from rtdom.control.base import (
+    ActionSource,
+    Controller,
+    ControllerInputError,
+    check_vector,
+)
+
+__all__ = [
+    "DEFAULT_CHECK_EVERY",
+    "DEFAULT_DRIFT_TOL",
+    "DEFAULT_INVERSE_DRIFT_TOL",
+    "DEFAULT_REFRESH_EVERY",
+    "FOGPR",
+    "FOGPRController",
+    "GPStats",
+    "LMS_EPSILON",
+    "MIN_SIGMA_N",
+    "MeanName",
+    "MethodName",
+    "PAPER_MAX_SIZE",
+    "PAPER_SIGMA_N",
+    "PAPER_SIGMA_RBF",
+    "rbf_row",
+]
+
+MeanName = Literal["zero", "linear"]
+MethodName = Literal["cholesky", "inverse"]
+
+#: Paper, "Nonlinear DOM controller based on GPR": maximum Gram size M.
+PAPER_MAX_SIZE = 300
+#: Paper: RBF spread σ_RBF (kernel length scale, a standard deviation) [feature units].
+PAPER_SIGMA_RBF = 0.6
+#: Paper: observation noise σ_n (a standard deviation; the Gram diagonal adds σ_n²) [δr units].
+PAPER_SIGMA_N = 0.001
+
+#: Cholesky path: rebuild the factor from the kernel every this many updates. The measured
+#: backward error stays at a few 1e-15 over 20,000 updates, so this is a safety net whose cost
+#: (one O(M³) factorisation: 0.6 ms at M = 300, d = 6; 33 ms at M = 1000, d = 135) amortises
+#: to well under a microsecond per update.
+DEFAULT_REFRESH_EVERY = 5000
+#: Cholesky path: compare one row of RᵀR with the kernel every this many updates.
+DEFAULT_CHECK_EVERY = 10
+#: Cholesky path: refresh when |RᵀR − A| in the checked row exceeds this (A's diagonal is ~1).
+#: A fresh factor sits at ~1e-15; 1e-12 is where predictions at cond(A) ≈ 1e8 could start to
+#: move at the 1e-6 level.
+DEFAULT_DRIFT_TOL = 1e-12
+#: Inverse path: refresh when the column residual ‖A⁻¹a − e‖∞ exceeds this.
+DEFAULT_INVERSE_DRIFT_TOL = 1e-8
+
+#: scipy's public ``qr_delete`` sits behind a batch-dispatch wrapper that costs ~5-10 µs per
+#: call (several times the Givens sweep when the newest point is forgotten, the common case);
+#: the compiled function it wraps is the same routine, reached through ``functools.wraps``.
+_qr_delete = getattr(qr_delete, "__wrapped__", qr_delete)
+
+#: Smallest σ_n accepted: below it σ_n² no longer dominates the rounding of a Gram matrix of
+#: up to a few thousand points (‖A‖·eps ≈ 1e-12), and the factorisation can fail.
+MIN_SIGMA_N = 1e-5
+#: Normalised-LMS regulariser for the linear mean: W's step divides by (ε + ‖δs‖²).
+LMS_EPSILON = 1e-9
+
+
+def rbf_row(
+    S: np.ndarray, x: np.ndarray, neg_gamma: float, diff: np.ndarray, out: np.ndarray
+) -> None:
+    """``out[i] = exp(neg_gamma · ‖S[i] − x‖²)`` for the rows of ``S``, with no allocation.
+
+    ``neg_gamma = −1 / (2 σ_RBF²)``. ``diff`` is scratch of ``S``'s shape. The distance is
+    formed from differences rather than ``‖a‖² + ‖b‖² − 2aᵀb``, which cancels catastrophically
+    for the close points a clustered stream produces.
+    """
+    np.subtract(S, x, out=diff)
+    np.einsum("ij,ij->i", diff, diff, out=out)  # one pass; faster than multiply + sum here
+    np.multiply(out, neg_gamma, out=out)
+    np.exp(out, out=out)
+
+
+@dataclass(frozen=True)
+class GPStats:
+    """Counters of an :class:`FOGPR` since construction or :meth:`FOGPR.reset`."""
+
+    updates: int
+    forgotten: int
+    refreshes: int
+    drift_checks: int
+    last_drift: float
+    max_drift: float
+
+
+class FOGPR:
+    """Fast online GP regression with a bounded set and selective forgetting (the paper's FO-GPR).
+
+    Args:
+        input_dim: dimension ``d`` of ``δs`` (the GP input).
+        output_dim: dimension ``p`` of ``δr`` (the GP outputs, one shared Gram matrix).
+        max_size: ``M``, the most points kept.
+        sigma_rbf: RBF length scale ``σ_RBF`` (standard deviation) [feature units].
+        sigma_n: observation-noise standard deviation ``σ_n``; ``A = K + σ_n² I`` [δr units].
+        mean: ``"zero"`` or ``"linear"`` (``m(δs) = W·δs``, ``W`` learned online).
+        mean_rate: normalised step size in (0, 2) of the linear mean's update.
+        method: ``"cholesky"`` (default, exact) or ``"inverse"`` (the paper's explicit
+            inverse with drift check and refresh). See the module docstring.
+        refresh_every: rebuild the representation from the kernel every this many updates
+            (0: never, except when a drift check fires).
+        check_every: run the cheap drift check every this many updates (Cholesky path; the
+            inverse path checks every update).
+        drift_tol: Cholesky drift threshold on ``|RᵀR − A|`` of one row.
+        inverse_drift_tol: inverse drift threshold on ``‖A⁻¹a − e‖∞``.
+    """
+
+    def __init__(
+        self,
+        input_dim: int,
+        output_dim: int,
+        *,
+        max_size: int = PAPER_MAX_SIZE,
+        sigma_rbf: float = PAPER_SIGMA_RBF,
+        sigma_n: float = PAPER_SIGMA_N,
+        mean: MeanName = "zero",
+        mean_rate: float = 0.5,
+        method: MethodName = "cholesky",
+        refresh_every: int = DEFAULT_REFRESH_EVERY,
+        check_every: int = DEFAULT_CHECK_EVERY,
+        drift_tol: float = DEFAULT_DRIFT_TOL,
+        inverse_drift_tol: float = DEFAULT_INVERSE_DRIFT_TOL,
+    ) -> None:
+        if input_dim < 1:
+            raise ValueError(f"input_dim: must be >= 1 (got {input_dim})")
+        if output_dim < 1:
+            raise ValueError(f"output_dim: must be >= 1 (got {output_dim})")
+        if max_size < 2:
+            raise ValueError(f"max_size: must be >= 2 (got {max_size})")
+        if not (sigma_rbf > 0.0 and math.isfinite(sigma_rbf)):
+            raise ValueError(f"sigma_rbf: must be a positive number (got {sigma_rbf})")
+        if not (sigma_n >= MIN_SIGMA_N and math.isfinite(sigma_n)):
+            raise ValueError(f"sigma_n: must be >= {MIN_SIGMA_N} (got {sigma_n})")
+        if mean not in ("zero", "linear"):
+            raise ValueError(f"mean: must be 'zero' or 'linear' (got {mean!r})")
+        if not 0.0 < mean_rate < 2.0:
+            raise ValueError(f"mean_rate: must be in (0, 2) (got {mean_rate})")
+        if method not in ("cholesky", "inverse"):
+            raise ValueError(f"method: must be 'cholesky' or 'inverse' (got {method!r})")
+        if refresh_every < 0:
+            raise ValueError(f"refresh_every: must be >= 0 (got {refresh_every})")
+        if check_every < 1:
+            raise ValueError(f"check_every: must be >= 1 (got {check_every})")
+        if not drift_tol > 0.0:
+            raise ValueError(f"drift_tol: must be > 0 (got {drift_tol})")
+        if not inverse_drift_tol > 0.0:
+            raise ValueError(f"inverse_drift_tol: must be > 0 (got {inverse_drift_tol})")
+        self.input_dim = int(input_dim)
+        self.output_dim = int(output_dim)
+        self.max_size = int(max_size)
+        self.sigma_rbf = float(sigma_rbf)
+        self.sigma_n = float(sigma_n)
+        self.mean: MeanName = mean
+        self.mean_rate = float(mean_rate)
+        self.method: MethodName = method
+        self.refresh_every = int(refresh_every)
+        self.check_every = int(check_every)
+        self.drift_tol = float(drift_tol)
+        self.inverse_drift_tol = float(inverse_drift_tol)
+        #: σ_n², added to the Gram diagonal.
+        self.noise_variance = self.sigma_n**2
+        self._neg_gamma = -1.0 / (2.0 * self.sigma_rbf**2)
+        self._diag = 1.0 + self.noise_variance  # A[i, i]: k(x, x) = 1 plus the noise variance
+
+        M, d, p = self.max_size, self.input_dim, self.output_dim
+        # Data in the representation's order (factor order for Cholesky, slot order for the
+        # inverse). The Cholesky path shifts rows on forgetting, so it double-buffers them.
+        self._S = [np.zeros((M, d)), np.zeros((M, d))]
+        self._Y = [np.zeros((M, p)), np.zeros((M, p))]
+        self._rowsum = [np.zeros(M), np.zeros(M)]  # Σ_j K[i, j] over the retained points
+        self._cur = 0
+        # Cholesky: upper R (Fortran order, for LAPACK/BLAS without copies), A = RᵀR, padded
+        # with the identity beyond the n retained points so that full-size triangular solves
+        # on zero-padded right-hand sides give the leading solution. Q only receives the
+        # Givens rotations of qr_delete (its API needs one; applying them roughly doubles the
+        # sweep's cost, still O(M²) in compiled code); it is never read.
+        # Inverse: A⁻¹ in a C-order buffer, zero beyond n.
+        if method == "cholesky":
+            self._R = np.asfortranarray(np.eye(M))
+            self._Q = np.asfortranarray(np.eye(M))
+        else:
+            self._Ainv = np.zeros((M, M))
+        # Scratch.
+        self._diff = np.zeros((M, d))
+        self._k = np.zeros(M)
+        self._k2 = np.zeros(M)
+        self._v = np.zeros(M)
+        self._w = np.zeros(M)
+        self._au0 = np.zeros(M)
+        self._xp = np.zeros(d)
+        self._sd = np.zeros(d)
+        self._mp = np.zeros(p)
+        self._resid = np.zeros(p)
+        self._W = np.zeros((p, d))
+        self.reset()
+
+    # ------------------------------------------------------------------ public API
+
+    @property
+    def size(self) -> int:
+        """Number of retained points ``n ≤ M``."""
+        return self._n
+
+    @property
+    def weights(self) -> np.ndarray:
+        """The linear mean's ``W`` (``output_dim × input_dim``, a copy; zero for mean="zero")."""
+        return self._W.copy()
+
+    @property
+    def stats(self) -> GPStats:
+        """Update, forgetting, refresh and drift-check counters, and the drift seen."""
+        return GPStats(
+            self._updates,
+            self._forgotten,
+            self._refreshes,
+            self._checks,
+            self._last_drift,
+            self._max_drift,
+        )
+
+    def reset(self) -> None:
+        """Forget everything: no retained points, ``W = 0``, counters at zero."""
+        self._n = 0
+        self._cur = 0
+        for a in (*self._S, *self._Y, *self._rowsum):
+            a.fill(0.0)
+        self._W.fill(0.0)
+        if self.method == "cholesky":
+            for a in (self._R, self._Q):
+                a.fill(0.0)
+                np.fill_diagonal(a, 1.0)
+        else:
+            self._Ainv.fill(0.0)
+        self._updates = 0
+        self._forgotten = 0
+        self._refreshes = 0
+        self._checks = 0
+        self._since_refresh = 0
+        self._check_row = 0
+        self._last_drift = 0.0
+        self._max_drift = 0.0
+
+    def retained(self) -> tuple[np.ndarray, np.ndarray]:
+        """Copies of the retained inputs ``S`` (n × d) and raw targets ``R`` (n × p)."""
+        n = self._n
+        return self._S[self._cur][:n].copy(), self._Y[self._cur][:n].copy()
+
+    def next_forget(self) -> int | None:
+        """Row of :meth:`retained` that the next update would forget, or None while not full.
+
+        The paper's criterion ``i* = argmax_i Σ_j A[i, j]`` (ties: the lowest row).
+        """
+        if self._n < self.max_size:
+            return None
+        return int(np.argmax(self._rowsum[self._cur][: self._n]))
+
+    def update(self, ds: np.ndarray, dr: np.ndarray) -> None:
+        """Add the pair (``ds`` [feature units], ``dr`` [δr units]); forget one point if full.
+
+        Runs after the control tick's write. Raises :class:`ControllerInputError` (state
+        unchanged) on a wrong shape or a non-finite value.
+        """
+        x = check_vector("ds", ds, self.input_dim)
+        y = check_vector("dr", dr, self.output_dim)
+        if self.mean == "linear":
+            self._update_mean(x, y)
+        if self.method == "cholesky":
+            needs_refresh = self._chol_insert(x, y)
+        else:
+            needs_refresh = self._inv_insert(x, y)
+        self._updates += 1
+        self._since_refresh += 1
+        if (
+            not needs_refresh
+            and self.method == "cholesky"
+            and self._updates % self.check_every == 0
+        ):
+            needs_refresh = self._chol_drift() > self.drift_tol
+        if needs_refresh or (self.refresh_every and self._since_refresh >= self.refresh_every):
+            self.refresh()
+
+    def predict(self, ds: np.ndarray, out: np.ndarray | None = None) -> tuple[np.ndarray, float]:
+        """Predictive mean (shape ``(output_dim,)``) and latent variance at ``ds``.
+
+        The variance ``k(x, x) − kᵀA⁻¹k`` is the same for every output dimension (shared Gram
+        matrix); it is dimensionless in [0, 1] (unit kernel amplitude) and excludes the
+        observation noise, as in the paper. With ``out`` the mean is written there (no
+        allocation); otherwise a new array is returned. Runs inside ``act`` at 30 Hz.
+        """
+        x = check_vector("ds", ds, self.input_dim)
+        if out is None:
+            out = np.empty(self.output_dim)
+        elif out.shape != (self.output_dim,) or out.dtype != np.float64:
+            raise ControllerInputError(
+                f"out: expected a float64 array of shape ({self.output_dim},), "
+                f"got {out.dtype} {out.shape}"
+            )
+        n = self._n
+        if n == 0:
+            out.fill(0.0)
+            if self.mean == "linear":
+                np.dot(self._W, x, out=out)
+            return out, 1.0
+        S, Y = self._S[self._cur], self._Y[self._cur]
+        k = self._k
+        rbf_row(S[:n], x, self._neg_gamma, self._diff[:n], k[:n])
+        k[n:] = 0.0
+        if self.method == "cholesky":
+            # v = R⁻ᵀk, var = 1 − vᵀv (the stable form), u = R⁻¹v = A⁻¹k.
+            blas.dtrsv(self._R, k, lower=0, trans=1, overwrite_x=1)
+            var = 1.0 - float(np.dot(k, k))
+            u = blas.dtrsv(self._R, k, lower=0, trans=0, overwrite_x=1)
+        else:
+            u = self._w
+            np.dot(self._Ainv, k, out=u)
+            var = 1.0 - float(np.dot(k, u))
+        np.dot(u, Y, out=out)
+        if self.mean == "linear":
+            # μ = Wx + uᵀ(Y − SWᵀ) = uᵀY + W(x − Sᵀu)
+            sd = self._sd
+            np.dot(u, S, out=sd)
+            np.subtract(x, sd, out=sd)
+            np.dot(self._W, sd, out=self._mp)
+            out += self._mp
+        return out, max(var, 0.0)
+
+    def refresh(self) -> None:
+        """Rebuild the Gram representation (and the row sums) from the retained points.
+
+        O(n²d + n³): about 0.6 ms at M = 300, d = 6 and 33 ms at M = 1000, d = 135 on the
+        project's 2-core machine. Called automatically when a drift check fires and every
+        ``refresh_every`` updates; the daemon may also call it when it has slack. The Cholesky
+        path allocates nothing (the pairwise distances go into the rotation scratch ``Q``);
+        the inverse path allocates O(M²) temporaries.
+        """
+        n, M = self._n, self.max_size
+        S = self._S[self._cur]
+        rs = self._rowsum[self._cur]
+        if self.method == "cholesky":
+            R, Q = self._R, self._Q
+            if n:
+                K = Q.reshape(-1, order="F")[: n * n].reshape(n, n)  # C-contiguous scratch view
+                cdist(S[:n], S[:n], "sqeuclidean", out=K)
+                K *= self._neg_gamma
+                np.exp(K, out=K)
+                np.sum(K, axis=1, out=rs[:n])
+            R.fill(0.0)
+            if n:
+                R[:n, :n] = K  # symmetric: orientation does not matter
+            diag = R.reshape(-1, order="F")[:: M + 1]
+            diag[:n] = self._diag
+            diag[n:] = 1.0
+            _, info = lapack.dpotrf(R, lower=0, clean=1, overwrite_a=1)
+            Q.fill(0.0)
+            np.fill_diagonal(Q, 1.0)
+        else:
+            K = np.eye(M)
+            if n:
+                K[:n, :n] = np.exp(self._neg_gamma * cdist(S[:n], S[:n], "sqeuclidean"))
+                rs[:n] = K[:n, :n].sum(axis=1)
+                K[np.arange(n), np.arange(n)] = self._diag
+            c, info = lapack.dpotrf(K, lower=1, clean=1, overwrite_a=1)
+            if info == 0:
+                c, info = lapack.dpotri(c, lower=1, overwrite_c=1)
+            if info == 0:
+                lower = np.tril(c)
+                self._Ainv[...] = lower + lower.T - np.diag(np.diag(lower))
+                self._Ainv[n:, :] = 0.0
+                self._Ainv[:, n:] = 0.0
+        if info != 0:
+            # Cannot happen for K + σ_n²I with σ_n >= MIN_SIGMA_N and finite inputs; it would
+            # mean corrupted state, which must not be servoed on.
+            raise RuntimeError(f"FO-GPR refresh: Gram matrix not positive definite (info={info})")
+        self._refreshes += 1
+        self._since_refresh = 0
+
+    # ------------------------------------------------------------------ internals
+
+    def _update_mean(self, x: np.ndarray, y: np.ndarray) -> None:
+        """Normalised LMS step on ½‖δr − W·δs‖²: W += rate·(δr − Wδs)δsᵀ / (ε + ‖δs‖²)."""
+        r = self._resid
+        np.dot(self._W, x, out=r)
+        np.subtract(y, r, out=r)
+        scale = self.mean_rate / (LMS_EPSILON + float(np.dot(x, x)))
+        r *= scale
+        blas.dger(1.0, x, r, a=self._W.T, overwrite_a=1)  # Wᵀ += x rᵀ  (W += r xᵀ)
+
+    def _chol_insert(self, x: np.ndarray, y: np.ndarray) -> bool:
+        """Cholesky path of one update; True when the representation needs a refresh."""
+        n, M = self._n, self.max_size
+        neg_gamma = self._neg_gamma
+        src = self._cur
+        S, Y, rs = self._S[src], self._Y[src], self._rowsum[src]
+        b = self._k2
+        if n < M:
+            S[n] = x
+            Y[n] = y
+            rbf_row(S[:n], x, neg_gamma, self._diff[:n], b[:n])
+            b[n:] = 0.0
+            rs[:n] += b[:n]
+            rs[n] = float(b[:n].sum()) + 1.0
+            ok = self._chol_append(n, b)
+            self._n = n + 1
+            return not ok
+        # Full: forget i* (position p), shift the later points down one, append x at the end.
+        p = int(np.argmax(rs[:n]))
+        dst = 1 - src
+        Sd, Yd, rd = self._S[dst], self._Y[dst], self._rowsum[dst]
+        self._xp[:] = S[p]
+        Sd[:p] = S[:p]
+        Sd[p : n - 1] = S[p + 1 : n]
+        Sd[n - 1] = x
+        Yd[:p] = Y[:p]
+        Yd[p : n - 1] = Y[p + 1 : n]
+        Yd[n - 1] = y
+        rd[:p] = rs[:p]
+        rd[p : n - 1] = rs[p + 1 : n]
+        kold = self._v
+        rbf_row(Sd[: n - 1], self._xp, neg_gamma, self._diff[: n - 1], kold[: n - 1])
+        rbf_row(Sd[: n - 1], x, neg_gamma, self._diff[: n - 1], b[: n - 1])
+        rd[: n - 1] -= kold[: n - 1]
+        rd[: n - 1] += b[: n - 1]
+        rd[n - 1] = float(b[: n - 1].sum()) + 1.0
+        b[n - 1] = 0.0
+        # Givens deletion of column p of R: R[:, :M-1] becomes the factor of A without p.
+        _qr_delete(self._Q, self._R, p, 1, which="col", overwrite_qr=True, check_finite=False)
+        self._cur = dst
+        self._forgotten += 1
+        return not self._chol_append(n - 1, b)
+
+    def _chol_append(self, q: int, rhs: np.ndarray) -> bool:
+        """Append the point with kernel column ``rhs[:q]`` at factor position ``q``.
+
+        ``rhs`` must be zero from ``q`` on; it is overwritten. False when the new pivot came
+        out below half the noise variance (it is ≥ σ_n² in exact arithmetic), which means the
+        factor has drifted; the pivot is then clamped and a refresh is requested.
+        """
+        R = self._R
+        R[q, q] = 1.0  # row/column q act as the identity for the solve below
+        blas.dtrsv(R, rhs, lower=0, trans=1, overwrite_x=1)  # rhs[:q] = R11⁻ᵀ b
+        l = rhs[:q]
+        pivot = self._diag - float(np.dot(l, l))
+        R[:q, q] = l
+        ok = pivot >= 0.5 * self.noise_variance
+        R[q, q] = math.sqrt(pivot if ok else self.noise_variance)
+        return ok
+
+    def _chol_drift(self) -> float:
+        """max_i |(RᵀR)[j, i] − A[j, i]| for one rotating row j; O(M² + Md)."""
+        n = self._n
+        j = self._check_row % n
+        self._check_row += 1
+        R = self._R
+        S = self._S[self._cur]
+        col = self._w
+        col[:] = R[:, j]  # zero below j
+        row = blas.dgemv(1.0, R, col, trans=1, y=self._v, overwrite_y=1)  # Rᵀ R[:, j]
+        a = self._k2
+        rbf_row(S[:n], S[j], self._neg_gamma, self._diff[:n], a[:n])
+        a[j] += self.noise_variance
+        np.subtract(row[:n], a[:n], out=a[:n])
+        drift = float(np.abs(a[:n], out=a[:n]).max())
+        self._checks += 1
+        self._last_drift = drift
+        self._max_drift = max(self._max_drift, drift)
+        return drift
+
+    def _inv_insert(self, x: np.ndarray, y: np.ndarray) -> bool:
+        """Paper's explicit-inverse update (block inverse, then rank-2); True to refresh."""
+        n, M = self._n, self.max_size
+        S, Y, rs = self._S[0], self._Y[0], self._rowsum[0]
+        Ainv = self._Ainv
+        neg_gamma = self._neg_gamma
+        k, Ak = self._k2, self._v
+        if n < M:
+            rbf_row(S[:n], x, neg_gamma, self._diff[:n], k[:n])
+            k[n:] = 0.0
+            np.dot(Ainv, k, out=Ak)
+            r = self._diag - float(np.dot(k, Ak))
+            if not r > 0.0:
+                S[n], Y[n] = x, y
+                self._n = n + 1
+                return True
+            # A⁻¹_t = [[A⁻¹ + A⁻¹bbᵀA⁻¹/r, −A⁻¹b/r], [−bᵀA⁻¹/r, 1/r]]
+            blas.dger(1.0 / r, Ak, Ak, a=Ainv.T, overwrite_a=1)
+            Ainv[:n, n] = Ak[:n]
+            Ainv[:n, n] *= -1.0 / r
+            Ainv[n, :n] = Ainv[:n, n]
+            Ainv[n, n] = 1.0 / r
+            rs[:n] += k[:n]
+            rs[n] = float(k[:n].sum()) + 1.0
+            S[n], Y[n] = x, y
+            self._n = n + 1
+            k[n] = self._diag
+            return self._inv_check(n, k)
+        i = int(np.argmax(rs))
+        kold = self._w
+        rbf_row(S, S[i], neg_gamma, self._diff, kold)
+        S[i] = x
+        Y[i] = y
+        rbf_row(S, x, neg_gamma, self._diff, k)
+        rs -= kold
+        rs += k
+        rs[i] = float(k.sum())
+        # U = [e_i, d], V = [d, e_i], d = k_new − k_old with d[i] = 0 (the diagonal is fixed).
+        dvec = kold
+        np.subtract(k, kold, out=dvec)
+        dvec[i] = 0.0
+        au0 = self._au0
+        au0[:] = Ainv[:, i]
+        au1 = Ak
+        np.dot(Ainv, dvec, out=au1)
+        m00 = 1.0 + float(np.dot(dvec, au0))
+        m01 = float(np.dot(dvec, au1))
+        m10 = float(au0[i])
+        m11 = 1.0 + float(au1[i])
+        det = m00 * m11 - m01 * m10
+        self._forgotten += 1
+        if det == 0.0 or not math.isfinite(det):
+            return True
+        i00, i01, i10, i11 = m11 / det, -m01 / det, -m10 / det, m00 / det
+        # A⁻¹ −= [au0 au1]·Minv·[au1 au0]ᵀ = t0 au1ᵀ + t1 au0ᵀ
+        t0 = dvec
+        np.multiply(au0, i00, out=t0)
+        blas.daxpy(au1, t0, a=i10)  # t0 += i10·au1
+        t1 = self._k
+        np.multiply(au0, i01, out=t1)
+        blas.daxpy(au1, t1, a=i11)
+        blas.dger(-1.0, au1, t0, a=Ainv.T, overwrite_a=1)  # Ainv −= t0 au1ᵀ
+        blas.dger(-1.0, au0, t1, a=Ainv.T, overwrite_a=1)  # Ainv −= t1 au0ᵀ
+        k[i] = self._diag
+        return self._inv_check(i, k)
+
+    def _inv_check(self, i: int, a_i: np.ndarray) -> bool:
+        """Drift check of the inverse: residual of the changed column i and a rotating one."""
+        n = self._n
+        r = self._w
+        worst = 0.0
+        j = self._check_row % n
+        self._check_row += 1
+        for col_index, col in ((i, a_i), (j, None)):
+            if col is None:
+                col = self._k
+                rbf_row(self._S[0][:n], self._S[0][j], self._neg_gamma, self._diff[:n], col[:n])
+                col[n:] = 0.0
+                col[j] = self._diag
+            np.dot(self._Ainv, col, out=r)
+            r[col_index] -= 1.0
+            worst = max(worst, float(np.abs(r[:n]).max()))
+        self._checks += 1
+        self._last_drift = worst
+        self._max_drift = max(self._max_drift, worst)
+        return not worst <= self.inverse_drift_tol
+
+
+class FOGPRController(Controller):
+    """The paper's FO-GPR servo: ``δr ~ N(μ, σ²)`` of ``H`` at the query ``η·(s* − s)``.
+
+    The GP is queried with the desired feature change ``η·(s* − s)`` (Eq. "predic" of the
+    paper) and learns from measured pairs: ``learn(ds, dr)`` with ``ds = s_t − s_{t−1}`` and
+    ``dr`` the displacement commanded in between. Exploration (the paper's sampling from
+    ``N(μ_t, σ_t²)``): with ``exploration_scale_m > 0`` the action is
+    ``μ + exploration_scale_m · σ · ξ``, ``ξ ~ N(0, I)`` from a generator seeded with ``seed``;
+    ``σ`` is the dimensionless predictive standard deviation (unit kernel amplitude), so the
+    scale says how many metres one prior standard deviation is worth. With scale 0 the action
+    is the deterministic mean.
+    """
+
+    name = "fogpr"
+
+    def __init__(
+        self,
+        feature_dim: int,
+        action_dim: int,
+        *,
+        eta: float,
+        max_step_m: float,
+        exploration_scale_m: float = 0.0,
+        seed: int = 0,
+        gp: FOGPR | None = None,
+    ) -> None:
+        super().__init__(feature_dim, action_dim, max_step_m=max_step_m)
+        if not (eta > 0.0 and math.isfinite(eta)):
+            raise ValueError(f"eta: must be a positive number (got {eta})")
+        if not (exploration_scale_m >= 0.0 and math.isfinite(exploration_scale_m)):
+            raise ValueError(f"exploration_scale_m: must be >= 0 (got {exploration_scale_m})")
+        if gp is None:
+            gp = FOGPR(feature_dim, action_dim)
+        if (gp.input_dim, gp.output_dim) != (feature_dim, action_dim):
+            raise ValueError(
+                f"gp: dimensions ({gp.input_dim}, {gp.output_dim}) do not match "
+                f"(feature_dim, action_dim) = ({feature_dim}, {action_dim})"
+            )
+        self.gp = gp
+        self.eta = float(eta)
+        self.exploration_scale_m = float(exploration_scale_m)
+        self.seed = int(seed)
+        self._rng = np.random.default_rng(self.seed)
+        self._query = np.zeros(feature_dim)
+        self._noise = np.zeros(action_dim)
+
+    def clear(self) -> None:
+        """Discard the GP's data and restart the exploration generator from ``seed``."""
+        self.gp.reset()
+        self._rng = np.random.default_rng(self.seed)
+
+    def _act(self, s: np.ndarray, goal: np.ndarray, out: np.ndarray) -> tuple[float, ActionSource]:
+        q = self._query
+        np.subtract(goal, s, out=q)
+        q *= self.eta
+        _, var = self.gp.predict(q, out=out)
+        if self.exploration_scale_m == 0.0:
+            return var, ActionSource.MEAN
+        self._rng.standard_normal(out=self._noise)
+        self._noise *= self.exploration_scale_m * math.sqrt(var)
+        out += self._noise
+        return var, ActionSource.SAMPLE
+
+    def _learn(self, ds: np.ndarray, dr: np.ndarray) -> None:
+        self.gp.update(ds, dr)

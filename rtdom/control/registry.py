@@ -1,0 +1,100 @@
+"""The controller registry: ``ControllerConfig.name`` → a constructed :class:`Controller`.
+
+``make_controller(cfg, feature_dim, action_dim)`` is what the daemon calls once at start-up
+(not in the loop). An unknown name raises :class:`UnknownControllerError` listing the valid
+names; :data:`ControllerName` in :mod:`rtdom.control.config` must list the same names.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+
+from rtdom.control.base import Controller
+from rtdom.control.config import ControllerConfig
+from rtdom.control.fogpr import FOGPR, FOGPRController
+from rtdom.control.jacobian import AdaptiveJacobianController
+from rtdom.control.linear import LinearServoController
+
+__all__ = ["CONTROLLERS", "UnknownControllerError", "controller_names", "make_controller"]
+
+#: ``factory(cfg, feature_dim, action_dim) -> Controller``
+ControllerFactory = Callable[[ControllerConfig, int, int], Controller]
+
+
+class UnknownControllerError(ValueError):
+    """A controller name that is not in the registry."""
+
+
+def _make_fogpr(cfg: ControllerConfig, feature_dim: int, action_dim: int) -> Controller:
+    c = cfg.fogpr
+    gp = FOGPR(
+        feature_dim,
+        action_dim,
+        max_size=c.max_size,
+        sigma_rbf=c.sigma_rbf,
+        sigma_n=c.sigma_n,
+        mean=c.mean,
+        mean_rate=c.mean_rate,
+        method=c.method,
+        refresh_every=c.refresh_every,
+        check_every=c.check_every,
+        drift_tol=c.drift_tol,
+    )
+    return FOGPRController(
+        feature_dim,
+        action_dim,
+        eta=cfg.eta,
+        max_step_m=cfg.max_step_m,
+        exploration_scale_m=c.exploration_scale_m,
+        seed=c.seed,
+        gp=gp,
+    )
+
+
+def _make_jacobian(cfg: ControllerConfig, feature_dim: int, action_dim: int) -> Controller:
+    c = cfg.jacobian
+    return AdaptiveJacobianController(
+        feature_dim,
+        action_dim,
+        eta=cfg.eta,
+        max_step_m=cfg.max_step_m,
+        gain=c.gain,
+        damping=c.damping,
+        epsilon=c.epsilon,
+        min_step_m=c.min_step_m,
+        init_gain=c.init_gain,
+    )
+
+
+def _make_linear(cfg: ControllerConfig, feature_dim: int, action_dim: int) -> Controller:
+    return LinearServoController(
+        feature_dim, action_dim, eta=cfg.eta, max_step_m=cfg.max_step_m, gain=cfg.linear.gain
+    )
+
+
+#: Registered controllers by name.
+CONTROLLERS: dict[str, ControllerFactory] = {
+    "fogpr": _make_fogpr,
+    "jacobian": _make_jacobian,
+    "linear": _make_linear,
+}
+
+
+def controller_names() -> tuple[str, ...]:
+    """The registered names, sorted."""
+    return tuple(sorted(CONTROLLERS))
+
+
+def make_controller(cfg: ControllerConfig, feature_dim: int, action_dim: int) -> Controller:
+    """Build the controller ``cfg.name`` for ``feature_dim`` features and ``action_dim`` outputs."""
+    factory = CONTROLLERS.get(cfg.name)
+    if factory is None:
+        raise UnknownControllerError(
+            f"controller.name: unknown controller {cfg.name!r} "
+            f"(valid names: {', '.join(controller_names())})"
+        )
+    if feature_dim < 1:
+        raise ValueError(f"feature_dim: must be >= 1 (got {feature_dim})")
+    if action_dim < 1:
+        raise ValueError(f"action_dim: must be >= 1 (got {action_dim})")
+    return factory(cfg, feature_dim, action_dim)

@@ -1,0 +1,141 @@
+"""Zenoh clients of the daemon: ``rtdom goal``, ``rtdom status``, ``rtdom cmd``.
+
+Each opens a short-lived Zenoh session connected to the daemon's hub port, sends one query
+and prints the reply. Exit status: 0 accepted / ok (and, with ``--wait``, reached), 1
+rejected or not reached, 3 no daemon answered.
+"""
+
+from __future__ import annotations
+
+import sys
+import time
+from collections.abc import Sequence
+
+import numpy as np
+import zenoh
+
+from rtdom.config import Config
+from rtdom.runtime.daemon import client_zenoh
+from rtdom.transport import keys
+from rtdom.transport.base import MessageError, RequestTimeout, TransportError
+from rtdom.transport.messages import CmdReply, CmdRequest, Command, GoalMode, GoalRequest
+from rtdom.transport.session import open_session, request
+
+EXIT_OK = 0
+EXIT_REJECTED = 1
+EXIT_NO_DAEMON = 3
+
+
+def send_goal(
+    cfg: Config,
+    *,
+    targets: Sequence[Sequence[float]],
+    mode: str | None,
+    tolerance: float,
+    timeout_s: float,
+    feature: str | None,
+    wait: bool = False,
+    request_timeout_s: float = 3.0,
+) -> int:
+    """Send one goal; print the reply (and, with ``wait``, the outcome)."""
+    mode_name = mode or ("single" if len(targets) == 1 else "set")
+    dims = {len(t) for t in targets}
+    if len(dims) != 1:
+        print(
+            f"rtdom goal: all targets must have the same dimension (got {sorted(dims)})",
+            file=sys.stderr,
+        )
+        return EXIT_REJECTED
+    try:
+        msg = GoalRequest(
+            mode=GoalMode(mode_name),
+            targets=np.array(targets, dtype=np.float64),
+            tolerance=tolerance,
+            timeout_s=timeout_s,
+            feature=feature or cfg.daemon.feature,
+        )
+    except MessageError as exc:
+        print(f"rtdom goal: rejected before sending: {exc}", file=sys.stderr)
+        return EXIT_REJECTED
+    session = open_session(client_zenoh(cfg))
+    try:
+        try:
+            reply = request(session, keys.goal(cfg.robot), msg, timeout_s=request_timeout_s)
+        except (RequestTimeout, TransportError) as exc:
+            print(f"rtdom goal: {exc}", file=sys.stderr)
+            return EXIT_NO_DAEMON
+        if not reply.accepted:
+            print(f"rejected: {reply.reason}")
+            return EXIT_REJECTED
+        print(f"accepted: goal {reply.goal_id}")
+        if not wait:
+            return EXIT_OK
+        return _wait_for_goal(cfg, session, reply.goal_id, timeout_s, request_timeout_s)
+    finally:
+        session.close()
+
+
+def _wait_for_goal(
+    cfg: Config, session: zenoh.Session, goal_id: int, timeout_s: float, request_timeout_s: float
+) -> int:
+    deadline = time.monotonic() + (timeout_s if timeout_s > 0 else 3600.0) + 1.0
+    last = ""
+    while time.monotonic() < deadline:
+        try:
+            rep = request(
+                session,
+                keys.cmd(cfg.robot),
+                CmdRequest(command=Command.STATUS),
+                timeout_s=request_timeout_s,
+            )
+        except (RequestTimeout, TransportError) as exc:
+            print(f"rtdom goal: lost the daemon: {exc}", file=sys.stderr)
+            return EXIT_NO_DAEMON
+        st = rep.status
+        if st.get("goal_id") != goal_id:
+            print("superseded by another goal")
+            return EXIT_REJECTED
+        line = f"  {st.get('goal_status')}  error {_num(st.get('feature_error')):.5f}  mode {st.get('mode')}"
+        if line != last and sys.stdout.isatty():
+            sys.stdout.write("\r" + line)
+            sys.stdout.flush()
+        last = line
+        status = st.get("goal_status")
+        if status == "reached":
+            print(f"\nreached: goal {goal_id} (error {_num(st.get('feature_error')):.5f})")
+            return EXIT_OK
+        if status in ("timed_out", "cancelled"):
+            print(f"\n{status}: goal {goal_id}")
+            return EXIT_REJECTED
+        time.sleep(0.1)
+    print(f"\nnot reached: goal {goal_id}")
+    return EXIT_REJECTED
+
+
+def _num(v: object) -> float:
+    return float(v) if isinstance(v, int | float) else float("nan")
+
+
+def send_command(cfg: Config, name: str, *, request_timeout_s: float = 3.0) -> int:
+    """Send one command (``status`` included) and print the reply's status map."""
+    session = open_session(client_zenoh(cfg))
+    try:
+        try:
+            reply: CmdReply = request(
+                session,
+                keys.cmd(cfg.robot),
+                CmdRequest(command=Command(name)),
+                timeout_s=request_timeout_s,
+            )
+        except (RequestTimeout, TransportError) as exc:
+            print(f"rtdom {name}: {exc}", file=sys.stderr)
+            return EXIT_NO_DAEMON
+    finally:
+        session.close()
+    if not reply.ok:
+        print(f"refused: {reply.reason}")
+        return EXIT_REJECTED
+    width = max((len(k) for k in reply.status), default=0)
+    for k, v in reply.status.items():
+        print(f"{k:<{width}}  {v}")
+    return EXIT_OK

@@ -1,0 +1,398 @@
+"""``rtdom run``: the controller daemon (the process a robot PC runs under systemd).
+
+Start-up allocates everything (Zenoh session, subscribers, queryables, the shared-memory
+channels to the servo, the controller, IK, telemetry) and then runs the 30 Hz
+:class:`~rtdom.runtime.loop.ControllerLoop` on the wall-periodic :class:`LoopClock`. After each
+tick, in the slack, it answers queued goal and command queries, publishes events, pets the
+systemd watchdog and lets the garbage collector run if there is time (the collector is
+frozen and disabled otherwise).
+
+Zenoh topology: the daemon is the hub. It listens on ``tcp/127.0.0.1:{daemon.zenoh_port}``
+(loopback, multicast scouting off) and every other rtdom process connects there; extra
+endpoints in ``[zenoh]`` (a router, TLS) are added on top.
+
+Stopping: SIGTERM or SIGINT cancels the goal and commands the servo's Ruckig stop (velocity
+interface, zero target); the daemon keeps ticking until the servo reports rest or
+``daemon.stop_timeout_s`` passes (within 1 s), sends ``STOPPING`` to systemd and exits 0.
+"""
+
+from __future__ import annotations
+
+import gc
+import logging
+import math
+import signal
+import threading
+import time
+from collections.abc import Mapping
+from pathlib import Path
+from types import FrameType
+
+import numpy as np
+
+from rtdom.config import Config
+from rtdom.control.registry import make_controller
+from rtdom.perception.spec import build_feature_set
+from rtdom.runtime import channels
+from rtdom.runtime.channels import ServoCommand
+from rtdom.runtime.clock import LoopClock
+from rtdom.runtime.deadline import Stage
+from rtdom.runtime.goals import Goal
+from rtdom.runtime.goals import GoalMode as LoopGoalMode
+from rtdom.runtime.loop import ControllerLoop, FeatureSample, Mode
+from rtdom.runtime.rt import apply_realtime, collect_in_slack, restore_gc
+from rtdom.runtime.sdnotify import SdNotify
+from rtdom.runtime.telemetry import TelemetryRecorder
+from rtdom.transport import keys
+from rtdom.transport.base import ChannelNotFoundError
+from rtdom.transport.config import ZenohConfig
+from rtdom.transport.messages import (
+    CmdReply,
+    CmdRequest,
+    Command,
+    DaemonMode,
+    EventKind,
+    EventMsg,
+    FeatureMsg,
+    GoalReply,
+    GoalRequest,
+    LoopStats,
+    StateMsg,
+)
+from rtdom.transport.session import LatestValue, MsgPublisher, RequestServer, open_session
+from rtdom.transport.shm_channel import ShmChannelReader, ShmChannelWriter
+
+log = logging.getLogger("rtdom.daemon")
+
+_MODE_MSG = {
+    Mode.IDLE: DaemonMode.IDLE,
+    Mode.RUNNING: DaemonMode.RUNNING,
+    Mode.HOLDING: DaemonMode.HOLDING,
+    Mode.FAULT: DaemonMode.FAULT,
+}
+_GOAL_MODE = {
+    "single": LoopGoalMode.SINGLE,
+    "set": LoopGoalMode.SET,
+    "sequence": LoopGoalMode.SEQUENCE,
+}
+#: The servo's joint state is stale after this long [ns] (it writes at 250 Hz).
+SERVO_STALE_NS = 100_000_000
+
+
+def hub_zenoh(cfg: Config) -> ZenohConfig:
+    """The daemon's Zenoh config: listen on the hub port (plus the configured endpoints)."""
+    hub = f"tcp/127.0.0.1:{cfg.daemon.zenoh_port}"
+    listen = tuple(ep for ep in cfg.zenoh.listen if not ep.endswith(":0")) + (hub,)
+    return cfg.zenoh.replace(listen=listen)
+
+
+def client_zenoh(cfg: Config) -> ZenohConfig:
+    """Zenoh config of every other rtdom process: connect to the daemon's hub port."""
+    hub = f"tcp/127.0.0.1:{cfg.daemon.zenoh_port}"
+    connect = tuple(cfg.zenoh.connect) + (hub,)
+    listen = cfg.zenoh.listen or ("tcp/127.0.0.1:0",)
+    return cfg.zenoh.replace(connect=connect, listen=listen)
+
+
+class ZenohFeatures:
+    """Feature source over Zenoh: decode the newest FeatureMsg once per tick (loop thread)."""
+
+    def __init__(self, sub: LatestValue[FeatureMsg], dim: int) -> None:
+        self.sub = sub
+        self.dim = dim
+        self.sample = FeatureSample(values=np.zeros(dim))
+        self._have = False
+        self.dimension_errors = 0
+
+    def latest(self) -> FeatureSample | None:
+        rec = self.sub.take()
+        if rec is not None:
+            msg = rec.msg
+            s = self.sample
+            s.seq = msg.seq
+            s.stamp_ns = msg.stamp_ns
+            s.recv_ns = rec.recv_ns
+            if msg.valid and msg.values.shape == (self.dim,):
+                s.values[:] = msg.values
+                s.valid, s.reason = True, ""
+            elif msg.valid:
+                self.dimension_errors += 1
+                s.valid = False
+                s.reason = f"feature {msg.name!r} has {msg.values.size} values, the controller expects {self.dim}"
+            else:
+                s.valid, s.reason = False, msg.reason or "invalid"
+            self._have = True
+        return self.sample if self._have else None
+
+
+class ShmServoLink:
+    """The daemon's side of the servo: joint targets down, joint state up (shared memory).
+
+    The servo may start after the daemon: the joint_state reader attaches on first use and
+    re-tries (cheaply, at most every 0.5 s) until the channel exists.
+    """
+
+    def __init__(self, robot: str) -> None:
+        self.robot = robot
+        self.writer = ShmChannelWriter(
+            channels.joint_targets(robot), channels.TARGETS_LEN, replace=True
+        )
+        self.reader: ShmChannelReader | None = None
+        self._buf = np.zeros(channels.TARGETS_LEN)
+        self._state = np.zeros(channels.STATE_LEN)
+        self._next_attach_ns = 0
+        self.stopping = False
+        self.status = np.zeros(2)
+
+    def _attach(self) -> bool:
+        if self.reader is not None:
+            return True
+        now = time.monotonic_ns()
+        if now < self._next_attach_ns:
+            return False
+        self._next_attach_ns = now + 500_000_000
+        try:
+            self.reader = ShmChannelReader(channels.joint_state(self.robot), channels.STATE_LEN)
+        except ChannelNotFoundError:
+            return False
+        return True
+
+    def read(self, q_out: np.ndarray) -> bool:
+        if not self._attach() or self.reader is None:
+            return False
+        seq = self.reader.read(self._state)
+        if seq <= 0 or time.monotonic_ns() - self.reader.stamp_ns > SERVO_STALE_NS:
+            return False
+        q_out[:] = self._state[channels.STATE_Q].reshape(2, 7)
+        self.status[:] = self._state[channels.STATE_STATUS]
+        self.stopping = bool(self._state[channels.STATE_STOPPING])
+        return bool(np.all(self.status == 0))
+
+    def at_rest(self, tol_rad_s: float = 1e-3) -> bool:
+        return bool(np.max(np.abs(self._state[channels.STATE_QD])) < tol_rad_s)
+
+    def write(self, q_target: np.ndarray, command: ServoCommand) -> bool:
+        self._buf[: channels.NQ] = q_target.reshape(-1)
+        self._buf[channels.TARGETS_COMMAND] = float(command)
+        self.writer.write(self._buf, time.monotonic_ns())
+        return True
+
+    def close(self) -> None:
+        if self.reader is not None:
+            self.reader.close()
+        self.writer.close()
+
+
+class Daemon:
+    """The daemon's state and its per-tick slack work (see the module docstring)."""
+
+    def __init__(self, cfg: Config, run_dir: Path | None) -> None:
+        self.cfg = cfg
+        self.stop_requested = threading.Event()
+        n_markers = len(cfg.perception.markers.colours_rgb)
+        self.feature_dim = build_feature_set(cfg.perception, n_points=n_markers).dim
+        self.session = open_session(hub_zenoh(cfg))
+        robot = cfg.robot
+        self.feature_sub: LatestValue[FeatureMsg] = LatestValue(
+            self.session, keys.features(cfg.daemon.feature, robot), FeatureMsg
+        )
+        self.features = ZenohFeatures(self.feature_sub, self.feature_dim)
+        self.goal_server: RequestServer[GoalRequest, GoalReply] = RequestServer(
+            self.session, keys.goal(robot), GoalRequest, GoalReply
+        )
+        self.cmd_server: RequestServer[CmdRequest, CmdReply] = RequestServer(
+            self.session, keys.cmd(robot), CmdRequest, CmdReply
+        )
+        self.state_pub = MsgPublisher(self.session, keys.state(robot))
+        self.events_pub = MsgPublisher(self.session, keys.events(robot))
+        self.link = ShmServoLink(robot)
+        self.telemetry = (
+            TelemetryRecorder(
+                run_dir,
+                {"rate_hz": cfg.loop.rate_hz, "controller": cfg.controller.name, "robot": robot},
+            )
+            if run_dir is not None
+            else None
+        )
+        controller = make_controller(cfg.controller, self.feature_dim, 6)
+        self.loop = ControllerLoop(
+            cfg,
+            controller,
+            self.features,
+            self.link,
+            publish=self._publish,
+            telemetry=self.telemetry,
+        )
+        self.clock = LoopClock.from_config(cfg.loop)
+        self._state_seq = 0
+        self._deadline_keys = [s.label for s in Stage]
+
+    # -- slack work ------------------------------------------------------------------------
+
+    def _publish(self, loop: ControllerLoop) -> None:
+        """Publish stage: the state message, then pending events."""
+        mon = loop.monitor
+        info = loop.last_tick
+        self._state_seq += 1
+        stats = LoopStats(
+            ticks=loop.ticks,
+            overruns=self.clock.overruns,
+            deadline_misses={
+                k: mon.misses(s) for k, s in zip(self._deadline_keys, Stage, strict=True)
+            },
+            last_compute_ms=mon.last_compute_ns / 1e6,
+            prev_tick_latency_ms=mon.last_compute_ns / 1e6,
+        )
+        err = loop.out.feature_error
+        msg = StateMsg(
+            seq=self._state_seq,
+            stamp_ns=info.start_ns if info is not None else time.monotonic_ns(),
+            mode=_MODE_MSG[loop.out.mode],
+            controller=loop.controller.name,
+            goal_id=loop.goal_id,
+            feature_error=None if not math.isfinite(err) else float(err),
+            loop=stats,
+            left_q_target_rad=loop.q_target[0],
+            right_q_target_rad=loop.q_target[1],
+            left_q_rad=loop.q_meas[0],
+            right_q_rad=loop.q_meas[1],
+        )
+        self.state_pub.put(msg)
+        while loop.events:
+            ev = loop.events.popleft()
+            try:
+                kind = EventKind(ev.kind)
+            except ValueError:
+                kind = EventKind.FAULT
+            self.events_pub.put(
+                EventMsg(kind=kind, text=ev.text, stamp_ns=ev.stamp_ns, data=ev.data)
+            )
+            log.info("event %s: %s", ev.kind, ev.text)
+
+    def handle_goal(self, req: GoalRequest) -> GoalReply:
+        if req.feature != self.cfg.daemon.feature:
+            return GoalReply.rejected(
+                f"goal is for feature {req.feature!r}; this daemon controls {self.cfg.daemon.feature!r}"
+            )
+        if req.targets.shape[1] != self.feature_dim:
+            return GoalReply.rejected(
+                f"goal targets have dimension {req.targets.shape[1]}; feature "
+                f"{self.cfg.daemon.feature!r} has dimension {self.feature_dim}"
+            )
+        goal = Goal(
+            _GOAL_MODE[req.mode.value],
+            np.array(req.targets, dtype=np.float64),
+            float(req.tolerance),
+            math.inf if req.timeout_s == 0 else float(req.timeout_s),
+        )
+        reason = self.loop.set_goal(goal)
+        if reason is not None:
+            return GoalReply.rejected(reason)
+        return GoalReply(accepted=True, reason="", goal_id=self.loop.goal_id)
+
+    def status_map(self) -> Mapping[str, str | int | float | bool]:
+        loop = self.loop
+        err = loop.out.feature_error
+        return {
+            "mode": _MODE_MSG[loop.out.mode].value,
+            "hold": loop.out.hold.name.lower(),
+            "goal_id": loop.goal_id,
+            "goal_status": loop.goals.status.value,
+            "feature_error": float(err) if math.isfinite(err) else -1.0,
+            "ticks": loop.ticks,
+            "overruns": self.clock.overruns,
+            "deadline_misses": int(loop.monitor.ticks_with_miss),
+            "learned": loop.learned,
+            "controller": loop.controller.name,
+            "feature": self.cfg.daemon.feature,
+            "feature_dim": self.feature_dim,
+        }
+
+    def handle_cmd(self, req: CmdRequest) -> CmdReply:
+        loop = self.loop
+        if req.command is Command.START:
+            loop.resume()
+        elif req.command is Command.HOLD:
+            loop.hold()
+        elif req.command is Command.STOP:
+            loop.stop()
+        elif req.command is Command.RESET:
+            loop.reset_model()
+        return CmdReply(ok=True, reason="", status=self.status_map())
+
+    def slack_work(self) -> None:
+        self.goal_server.poll(self.handle_goal, max_requests=4)
+        self.cmd_server.poll(self.handle_cmd, max_requests=4)
+
+    # -- lifecycle -------------------------------------------------------------------------
+
+    def run(self, seconds: float | None, notify: SdNotify) -> int:
+        for line in apply_realtime(self.cfg.loop.realtime, logger=log):
+            log.info("%s", line)
+        end_ns = None if seconds is None else time.monotonic_ns() + round(seconds * 1e9)
+        notify.ready(status=f"rtdom daemon: {self.cfg.robot}, {self.cfg.controller.name}")
+        log.info(
+            "daemon running: robot %s, controller %s, feature %s (%d-D), %g Hz",
+            self.cfg.robot,
+            self.cfg.controller.name,
+            self.cfg.daemon.feature,
+            self.feature_dim,
+            self.cfg.loop.rate_hz,
+        )
+        self.clock.start()
+        mon = self.loop.monitor
+        while not self.stop_requested.is_set():
+            info = self.clock.tick()
+            self.loop.tick(info)
+            self.slack_work()
+            notify.watchdog_if_due(time.monotonic_ns())
+            collect_in_slack(mon.slack_ns())
+            if end_ns is not None and time.monotonic_ns() >= end_ns:
+                break
+        return self._shutdown(notify)
+
+    def _shutdown(self, notify: SdNotify) -> int:
+        notify.stopping()
+        log.info("stopping: bringing the arms to rest")
+        self.loop.stop()
+        deadline = time.monotonic_ns() + round(self.cfg.daemon.stop_timeout_s * 1e9)
+        while time.monotonic_ns() < deadline:
+            info = self.clock.tick()
+            self.loop.tick(info)
+            if self.link.reader is None or (self.link.stopping and self.link.at_rest()):
+                break
+        self.close()
+        log.info("stopped after %d ticks (%d overruns)", self.loop.ticks, self.clock.overruns)
+        return 0
+
+    def close(self) -> None:
+        if self.telemetry is not None:
+            self.telemetry.close()
+        for closer in (
+            self.feature_sub,
+            self.goal_server,
+            self.cmd_server,
+            self.state_pub,
+            self.events_pub,
+        ):
+            closer.close()
+        self.link.close()
+        self.session.close()
+        restore_gc()
+
+
+def run_daemon(cfg: Config, *, seconds: float | None = None, run_dir: Path | None = None) -> int:
+    """Run the daemon until SIGTERM/SIGINT (or ``seconds``); returns the exit status."""
+    notify = SdNotify()
+    daemon = Daemon(cfg, run_dir)
+
+    def on_signal(signum: int, _frame: FrameType | None) -> None:
+        daemon.stop_requested.set()
+
+    old = {s: signal.signal(s, on_signal) for s in (signal.SIGTERM, signal.SIGINT)}
+    try:
+        return daemon.run(seconds, notify)
+    finally:
+        for s, h in old.items():
+            signal.signal(s, h)
+        gc.enable()

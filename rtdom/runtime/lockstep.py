@@ -1,0 +1,187 @@
+"""Lockstep mode: world → perception → controller → servo in one process, in order.
+
+Deterministic and faster than real time; tests and training use it. The controller tick is
+the same :class:`~rtdom.runtime.loop.ControllerLoop` the daemon runs; only the clock (the
+sim-stepped :class:`~rtdom.runtime.clock.LoopClock`, paced by ``World.step``) and the two
+seams differ:
+
+- :class:`WorldFeatures` computes the configured point features from the world's marked
+  feedback points, in the robot base frame: ground truth by default, or tracked from the
+  rendered RGB-D frame (``tracked=True``, the perception path).
+- :class:`LocalServo` plays the servo: one Ruckig smoother per arm stepped once per tick
+  (the servo process steps it at 250 Hz), its setpoint sent to the world's position
+  actuators.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from rtdom.config import Config
+from rtdom.control.base import Controller
+from rtdom.control.registry import make_controller
+from rtdom.hal.world import World
+from rtdom.motion.description import ARMS, YUMI
+from rtdom.motion.smoothing import JointSmoother, SmootherConfig
+from rtdom.perception.spec import FeatureSet, build_feature_set
+from rtdom.runtime.channels import ServoCommand
+from rtdom.runtime.clock import ClockMode, LoopClock
+from rtdom.runtime.loop import ControllerLoop, FeatureSample
+from rtdom.runtime.telemetry import TelemetryRecorder
+
+
+class SimTime:
+    """The lockstep clock [ns]: world time, so feature stamps and goal timeouts use it."""
+
+    def __init__(self, world: World, t0_ns: int = 1_000_000_000) -> None:
+        self.world = world
+        self.t0_ns = t0_ns
+
+    def now_ns(self) -> int:
+        return self.t0_ns + round(self.world.time_s * 1e9)
+
+
+class WorldFeatures:
+    """Point features of the world's markers, base frame (ground truth or tracked)."""
+
+    def __init__(
+        self,
+        world: World,
+        features: FeatureSet,
+        clock: SimTime,
+        *,
+        tracked: bool = False,
+        cfg: Config | None = None,
+    ) -> None:
+        self.world = world
+        self.features = features
+        self.clock = clock
+        self.sample = FeatureSample(values=np.zeros(features.dim))
+        self._T_base_world = np.linalg.inv(world.T_world_base)
+        self._points = np.zeros((len(world.marker_names), 3))
+        self._seq = 0
+        self._tracker = None
+        if tracked:
+            from rtdom.perception.markers import CameraIntrinsics, MarkerTracker
+
+            fx, fy, cx, cy = world.camera_intrinsics
+            w, h = world.camera_resolution
+            T_base_camera = self._T_base_world @ world.T_world_camera
+            colours = [
+                (int(round(255 * r)), int(round(255 * g)), int(round(255 * b)))
+                for r, g, b, _a in world.marker_rgba
+            ]
+            self._tracker = MarkerTracker(
+                colours, CameraIntrinsics(fx, fy, cx, cy, w, h), T_base_camera
+            )
+
+    def latest(self) -> FeatureSample:
+        """Compute the features of the current world state (one per tick)."""
+        now = self.clock.now_ns()
+        if self._tracker is not None:
+            rgb, depth = self.world.render_rgbd()
+            obs = self._tracker.track(rgb, depth)
+            result = self.features.extract(points=np.nan_to_num(obs.points_base_m), valid=obs.valid)
+        else:
+            world_pts = self.world.marker_positions()
+            self._points[:] = world_pts @ self._T_base_world[:3, :3].T + self._T_base_world[:3, 3]
+            result = self.features.extract(points=self._points)
+        s = self.sample
+        s.valid = bool(result.valid and result.values is not None)
+        s.reason = result.reason
+        if s.valid and result.values is not None:
+            s.values[:] = result.values
+        self._seq += 1
+        s.seq = self._seq
+        s.stamp_ns = now
+        s.recv_ns = now
+        return s
+
+
+class LocalServo:
+    """The servo in lockstep: Ruckig per arm, one step per tick, into the world's actuators."""
+
+    def __init__(self, world: World, smoother: SmootherConfig, dt_s: float) -> None:
+        self.world = world
+        self.smoothers = {
+            arm: JointSmoother.from_config(smoother, arm, dt_s=dt_s, q0=world.joint_state(arm)[0])
+            for arm in ARMS
+        }
+        self._lower = np.stack([YUMI.arm(a).lower_rad for a in ARMS])
+        self._upper = np.stack([YUMI.arm(a).upper_rad for a in ARMS])
+
+    def read(self, q_out: np.ndarray) -> bool:
+        for i, arm in enumerate(ARMS):
+            q_out[i] = self.world.joint_state(arm)[0]
+        return True
+
+    def write(self, q_target: np.ndarray, command: ServoCommand) -> bool:
+        for i, arm in enumerate(ARMS):
+            sm = self.smoothers[arm]
+            if command is ServoCommand.STOP:
+                if not sm.stopping:
+                    sm.stop()
+            else:
+                sm.set_target(q_target[i])
+            sm.step()
+            self.world.set_joint_targets(arm, sm.q_rad)
+        return True
+
+
+@dataclass
+class LockstepRun:
+    """What :func:`make_lockstep` builds; ``step()`` advances one tick."""
+
+    cfg: Config
+    world: World
+    loop: ControllerLoop
+    clock: LoopClock
+    features: WorldFeatures
+    servo: LocalServo
+
+    def step(self) -> None:
+        """One tick: world step (paced by the clock), then the controller tick."""
+        info = self.clock.tick()
+        self.loop.tick(info)
+
+    def run(self, ticks: int) -> None:
+        for _ in range(ticks):
+            self.step()
+
+    def close(self) -> None:
+        if self.loop.telemetry is not None:
+            self.loop.telemetry.close()
+        self.world.close()
+
+    def __enter__(self) -> LockstepRun:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+
+def make_lockstep(
+    cfg: Config,
+    *,
+    controller: Controller | None = None,
+    tracked: bool = False,
+    telemetry: TelemetryRecorder | None = None,
+    seed: int | None = None,
+) -> LockstepRun:
+    """Build the lockstep pipeline from a config (world reset with ``seed``)."""
+    world = World(cfg.world)
+    world.reset(cfg.world.seed if seed is None else seed)
+    simtime = SimTime(world)
+    fs = build_feature_set(cfg.perception, n_points=len(world.marker_names))
+    if controller is None:
+        controller = make_controller(cfg.controller, fs.dim, 6)
+    features = WorldFeatures(world, fs, simtime, tracked=tracked, cfg=cfg)
+    smoother = getattr(getattr(cfg, "servo", None), "smoother", SmootherConfig())
+    servo = LocalServo(world, smoother, cfg.world.control_period_s)
+    loop = ControllerLoop(
+        cfg, controller, features, servo, telemetry=telemetry, now_ns=simtime.now_ns
+    )
+    clock = LoopClock(ClockMode.SIM_STEPPED, cfg.world.control_period_s, pace=world.step)
+    return LockstepRun(cfg, world, loop, clock, features, servo)

@@ -1,0 +1,483 @@
+"""One controller tick, the same object in the daemon and in lockstep.
+
+Per tick (30 Hz, the loop thread), in order, each stage timed by the
+:class:`~rtdom.runtime.deadline.DeadlineMonitor`:
+
+1. **read** — newest feature sample (:class:`FeatureSource`) and measured joints
+   (:class:`ServoLink`); the watchdogs decide whether this tick may move: features missing,
+   invalid or older than ``loop.feature_max_age_s`` → hold; no active goal → hold; servo
+   state invalid → hold (and the mode turns ``fault``).
+2. **act** — the goal manager picks the active target ``s*`` and the controller computes
+   ``δr = H(η·(s* − s))``. If ``act`` raised or exceeded its budget, the late result is
+   discarded and the tick commands the fallback, zero ``δr`` (hold).
+3. **envelope** — :class:`~rtdom.motion.envelope.SafetyEnvelope` limits ``δr`` (workspace
+   box per TCP, max step per tick, gripper separation band), whatever the controller said.
+4. **ik** — the commanded TCP positions ``r_cmd += δr`` go through the IK (orientation held
+   at the grippers' orientation when the loop started), seeded with the previous joint
+   targets. A late IK keeps the previous joint targets (``HOLD_LAST_TARGET``). A target the
+   IK cannot reach is replaced by the reachable point it found, so the command never winds
+   up beyond the robot's reach; the IK never returns joints outside the limits.
+5. **write** — joint targets to the servo (Ruckig smooths them at the servo's rate).
+6. **publish** — the state message and pending events (the daemon's callback).
+7. **learn** — in the slack only: the pair ``(δs, δr)`` with ``δs`` the measured feature
+   change between two fresh samples and ``δr`` the *measured* TCP displacement over the same
+   interval (FK of the servo's joint state), so the model learns what the object did under
+   what the grippers really did, not under what was asked. Pairs with almost no gripper
+   motion (< :data:`MIN_LEARN_STEP_M`) carry no information about H and are skipped.
+
+Action space: ``δr`` is 6-D, left TCP xyz then right TCP xyz, robot base frame [m].
+
+Modes: ``idle`` (no goal, or after ``stop``), ``running`` (a goal is active and motion is
+enabled), ``holding`` (enabled but a watchdog or ``hold`` command holds), ``fault`` (the
+servo link is down). Accepting a goal enables motion unless a ``hold`` command is in force;
+``start`` lifts a ``hold``; ``stop`` cancels the goal and brakes the arms through Ruckig.
+"""
+
+from __future__ import annotations
+
+import collections
+import enum
+import math
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Protocol
+
+import numpy as np
+
+from rtdom.config import Config
+from rtdom.control.base import Controller, ControllerInputError
+from rtdom.motion.description import ARMS
+from rtdom.motion.envelope import SafetyEnvelope
+from rtdom.motion.kinematics import YumiKinematics
+from rtdom.runtime.channels import ServoCommand
+from rtdom.runtime.clock import TickInfo
+from rtdom.runtime.deadline import DeadlineMonitor, Stage
+from rtdom.runtime.goals import Goal, GoalManager, GoalStatus
+from rtdom.runtime.telemetry import TelemetryRecorder
+
+#: Gripper motion below this between two samples is not learned from [m].
+MIN_LEARN_STEP_M = 1e-4
+#: Events kept for publication; older ones are dropped (and counted) if nobody publishes.
+EVENT_QUEUE_LEN = 64
+
+
+class Mode(enum.IntEnum):
+    """Daemon mode (same order as :class:`rtdom.transport.messages.DaemonMode`)."""
+
+    IDLE = 0
+    RUNNING = 1
+    HOLDING = 2
+    FAULT = 3
+
+
+class HoldReason(enum.IntEnum):
+    NONE = 0
+    NO_GOAL = 1
+    NO_FEATURES = 2
+    INVALID_FEATURES = 3
+    STALE_FEATURES = 4
+    SERVO_DOWN = 5
+    ACT_LATE = 6
+    ACT_ERROR = 7
+    ENVELOPE = 8
+    COMMANDED = 9
+
+
+@dataclass
+class FeatureSample:
+    """The newest feature vector as the loop sees it (one preallocated instance per source).
+
+    Attributes:
+        values: feature vector ``(D,)`` (meaningful only when ``valid``).
+        valid: whether the extractor produced a usable vector.
+        reason: why not, when invalid.
+        seq: the extractor's sequence number (a new sample has a new seq).
+        stamp_ns: capture time of the frame it came from (``time.monotonic_ns``).
+        recv_ns: when the daemon received it (``time.monotonic_ns``).
+    """
+
+    values: np.ndarray
+    valid: bool = False
+    reason: str = "no features yet"
+    seq: int = -1
+    stamp_ns: int = 0
+    recv_ns: int = 0
+
+
+class FeatureSource(Protocol):
+    """Where the loop gets features: Zenoh in the daemon, the world in lockstep."""
+
+    def latest(self) -> FeatureSample | None:
+        """The newest sample, or None if nothing ever arrived. Never blocks, never raises."""
+
+
+class ServoLink(Protocol):
+    """The loop's side of the servo: measured joints up, joint targets down."""
+
+    def read(self, q_out: np.ndarray) -> bool:
+        """Fill ``q_out`` (2, 7) [rad] with the newest measured joints; False if unavailable."""
+
+    def write(self, q_target: np.ndarray, command: ServoCommand) -> bool:
+        """Send joint targets (2, 7) [rad] and the servo command; False if it failed."""
+
+
+@dataclass
+class LoopEvent:
+    kind: str  # an rtdom.transport.messages.EventKind value
+    text: str
+    stamp_ns: int
+    data: dict[str, float | int | str] = field(default_factory=dict)
+
+
+@dataclass
+class TickOutput:
+    """What the last tick did (preallocated, overwritten every tick)."""
+
+    mode: Mode = Mode.IDLE
+    hold: HoldReason = HoldReason.NO_GOAL
+    feature_error: float = math.nan
+    feature_age_ns: int = -1
+    feature_to_command_ns: int = -1
+    variance: float = math.nan
+    envelope_flags: int = 0
+    ik_converged: bool = True
+
+
+class ControllerLoop:
+    """The controller's tick; see the module docstring. One instance per loop thread.
+
+    Args:
+        cfg: the validated config (loop, envelope, ik sections are used).
+        controller: the controller (feature_dim, action_dim = 6).
+        features: the feature source.
+        link: the servo link.
+        publish: called in the publish stage with the loop (state message, events).
+        telemetry: optional per-tick recorder (flushed in the slack).
+        now_ns: monotonic clock for staleness and goal timeouts [ns].
+        perf_ns: clock for stage timing [ns].
+    """
+
+    def __init__(
+        self,
+        cfg: Config,
+        controller: Controller,
+        features: FeatureSource,
+        link: ServoLink,
+        *,
+        publish: Callable[[ControllerLoop], None] | None = None,
+        telemetry: TelemetryRecorder | None = None,
+        kinematics: YumiKinematics | None = None,
+        now_ns: Callable[[], int] = time.monotonic_ns,
+        perf_ns: Callable[[], int] = time.perf_counter_ns,
+    ) -> None:
+        if controller.action_dim != 6:
+            raise ValueError(
+                f"controller: action_dim must be 6 (two TCPs xyz), got {controller.action_dim}"
+            )
+        self.cfg = cfg
+        self.controller = controller
+        self.feature_dim = controller.feature_dim
+        self.features = features
+        self.link = link
+        self.publish_cb = publish
+        self.telemetry = telemetry
+        self.kin = kinematics or YumiKinematics(cfg.ik)
+        self.goals = GoalManager(self.feature_dim, cfg.loop.goal_max_targets)
+        self.monitor = DeadlineMonitor.from_config(cfg.loop, now_ns=perf_ns)
+        self.envelope = SafetyEnvelope(cfg.envelope)
+        self._now_ns = now_ns
+        self._perf_ns = perf_ns
+        self.max_feature_age_ns = round(cfg.loop.feature_max_age_s * 1e9)
+        # Preallocated state.
+        self.q_meas = np.zeros((2, 7))
+        self.q_target = np.zeros((2, 7))
+        self.r_cmd = np.zeros((2, 3))  # commanded TCP positions, base frame [m]
+        self.R_hold = np.tile(np.eye(3), (2, 1, 1))
+        self._dr = np.zeros(6)
+        self._s = np.zeros(self.feature_dim)
+        self._s_prev = np.zeros(self.feature_dim)
+        self._ds = np.zeros(self.feature_dim)
+        self._r_meas = np.zeros((2, 3))
+        self._r_meas_prev = np.zeros((2, 3))
+        self._dr_meas = np.zeros(6)
+        self._r_new = np.zeros((2, 3))
+        self._q_new = np.zeros((2, 7))
+        self._have_prev = False
+        self._last_seq = -1
+        self.out = TickOutput()
+        self.events: collections.deque[LoopEvent] = collections.deque(maxlen=EVENT_QUEUE_LEN)
+        self.started = False
+        self.hold_commanded = False
+        self.stopped = True
+        self.command = ServoCommand.TRACK
+        self.goal_id = 0
+        self.ticks = 0
+        self.learned = 0
+        self.act_errors = 0
+        self.ik_failures = 0
+        self.last_tick: TickInfo | None = None
+        self._last_goal_status = GoalStatus.NONE
+        self._last_mode = Mode.IDLE
+        self._last_hold = HoldReason.NO_GOAL
+
+    # -- lifecycle and commands (loop thread) ---------------------------------------------
+
+    def start(self) -> bool:
+        """Anchor the commanded TCPs at the measured pose. False if the servo has no state."""
+        if not self.link.read(self.q_meas):
+            return False
+        self.q_target[:] = self.q_meas
+        for i, arm in enumerate(ARMS):
+            T = self.kin.fk(arm, self.q_meas[i])
+            self.r_cmd[i] = T[:3, 3]
+            self.R_hold[i] = T[:3, :3]
+        self._have_prev = False
+        self.started = True
+        return True
+
+    def set_goal(self, goal: Goal, now_ns: int | None = None) -> str | None:
+        """Accept or reject a goal (None = accepted). Accepting enables motion."""
+        now = self._now_ns() if now_ns is None else now_ns
+        reason = self.goals.set_goal(goal, now)
+        if reason is not None:
+            return reason
+        self.goal_id += 1
+        self.controller.reset(None)  # the loop passes the active target to act() each tick
+        self.stopped = False
+        self.command = ServoCommand.TRACK
+        self._event(
+            "goal_accepted",
+            f"goal {self.goal_id} accepted ({goal.mode.value}, {len(goal.targets)} targets)",
+        )
+        return None
+
+    def hold(self) -> None:
+        self.hold_commanded = True
+
+    def resume(self) -> None:
+        self.hold_commanded = False
+
+    def stop(self) -> None:
+        """Cancel the goal and brake the arms to rest through the servo's Ruckig."""
+        self.goals.cancel()
+        self.stopped = True
+        self.command = ServoCommand.STOP
+
+    def reset_model(self) -> None:
+        """Cancel the goal, forget what the controller learned, re-anchor at the measured pose."""
+        self.goals.cancel()
+        self.controller.clear()
+        self.stopped = True
+        self.command = ServoCommand.TRACK
+        self.start()
+
+    # -- the tick --------------------------------------------------------------------------
+
+    def tick(self, info: TickInfo) -> TickOutput:
+        """Run one tick (see the module docstring). Never raises for bad inputs."""
+        mon = self.monitor
+        out = self.out
+        self.last_tick = info
+        mon.begin_tick(max(info.jitter_ns, 0))
+        now = self._now_ns()
+        row = self.telemetry.row() if self.telemetry is not None else None
+
+        # 1. read
+        mon.begin(Stage.READ)
+        servo_ok = self.link.read(self.q_meas)
+        if servo_ok and not self.started:
+            self.start()
+        sample = self.features.latest()
+        hold = HoldReason.NONE
+        fresh = False
+        out.feature_age_ns = -1
+        if not (servo_ok and self.started):
+            hold = HoldReason.SERVO_DOWN
+        elif sample is None:
+            hold = HoldReason.NO_FEATURES
+        else:
+            out.feature_age_ns = now - sample.stamp_ns
+            if not sample.valid:
+                hold = HoldReason.INVALID_FEATURES
+            elif out.feature_age_ns > self.max_feature_age_ns:
+                hold = HoldReason.STALE_FEATURES
+            else:
+                self._s[:] = sample.values
+                fresh = sample.seq != self._last_seq
+        if hold is HoldReason.NONE and self.hold_commanded:
+            hold = HoldReason.COMMANDED
+        if not mon.end(Stage.READ) and hold is HoldReason.NONE:
+            hold = HoldReason.ACT_LATE
+
+        # 2. act
+        mon.begin(Stage.ACT)
+        self._dr[:] = 0.0
+        out.variance = math.nan
+        target = None
+        if hold is HoldReason.NONE or hold is HoldReason.COMMANDED:
+            target = self.goals.active_target(self._s, now)
+            out.feature_error = self.goals.distance
+        if hold is HoldReason.NONE:
+            if target is None or self.stopped:
+                hold = HoldReason.NO_GOAL
+            else:
+                try:
+                    action = self.controller.act(self._s, target)
+                    self._dr[:] = action.dr
+                    out.variance = action.variance
+                except ControllerInputError as exc:
+                    self.act_errors += 1
+                    hold = HoldReason.ACT_ERROR
+                    self._event("fault", f"controller rejected its input: {exc}")
+        if not mon.end(Stage.ACT) and hold is HoldReason.NONE:
+            hold = HoldReason.ACT_LATE  # fallback HOLD: the late result is discarded
+        if hold is not HoldReason.NONE:
+            self._dr[:] = 0.0
+
+        # 3. envelope
+        mon.begin(Stage.ENVELOPE)
+        res = self.envelope.limit(self.r_cmd, self._dr)
+        out.envelope_flags = int(res.flags)
+        if not mon.end(Stage.ENVELOPE) and hold is HoldReason.NONE:
+            hold = HoldReason.ENVELOPE
+        moved = hold is HoldReason.NONE and not res.flags.held
+
+        # 4. ik
+        mon.begin(Stage.IK)
+        out.ik_converged = True
+        if moved:
+            r_new, q_new = self._r_new, self._q_new
+            np.add(self.r_cmd, res.dr_m.reshape(2, 3), out=r_new)
+            q_new[:] = self.q_target
+            for i, arm in enumerate(ARMS):
+                result = self.kin.ik(arm, r_new[i], self.q_target[i], R_target=self.R_hold[i])
+                q_new[i] = result.q_rad
+                if not result.converged:
+                    out.ik_converged = False
+                    self.ik_failures += 1
+                    r_new[i] = self.kin.fk(arm, result.q_rad)[:3, 3]
+            if mon.end(Stage.IK):
+                self.r_cmd[:] = r_new
+                self.q_target[:] = q_new
+        else:
+            mon.end(Stage.IK)
+
+        # 5. write
+        mon.begin(Stage.WRITE)
+        written = self.link.write(self.q_target, self.command)
+        mon.end(Stage.WRITE)
+        if written and fresh and sample is not None and moved:
+            out.feature_to_command_ns = self._now_ns() - sample.recv_ns
+        else:
+            out.feature_to_command_ns = -1
+
+        # mode and events
+        out.hold = hold
+        mode = self._mode(hold)
+        out.mode = mode
+        self._transitions(mode, hold)
+
+        # 6. publish
+        mon.begin(Stage.PUBLISH)
+        if self.publish_cb is not None:
+            self.publish_cb(self)
+        mon.end(Stage.PUBLISH)
+
+        # 7. learn (slack only)
+        if fresh and servo_ok and sample is not None:
+            self._learn_from(sample.seq)
+        if self.telemetry is not None and self.telemetry.flush_due and mon.slack_ns() > 2_000_000:
+            self.telemetry.flush()
+        compute_ns = mon.end_tick()
+        if row is not None and self.telemetry is not None:
+            self._fill_row(row, info, compute_ns)
+            self.telemetry.commit()
+        self.ticks += 1
+        return out
+
+    # -- helpers ---------------------------------------------------------------------------
+
+    def _learn_from(self, seq: int) -> None:
+        for i, arm in enumerate(ARMS):
+            self._r_meas[i] = self.kin.fk(arm, self.q_meas[i])[:3, 3]
+        if self._have_prev:
+            np.subtract(self._s, self._s_prev, out=self._ds)
+            np.subtract(self._r_meas, self._r_meas_prev, out=self._dr_meas.reshape(2, 3))
+            if (
+                float(np.linalg.norm(self._dr_meas)) >= MIN_LEARN_STEP_M
+                and self.monitor.should_learn()
+            ):
+                self.monitor.begin(Stage.LEARN)
+                try:
+                    self.controller.learn(self._ds, self._dr_meas)
+                    self.learned += 1
+                except ControllerInputError as exc:
+                    self._event("fault", f"controller rejected a learning pair: {exc}")
+                self.monitor.end(Stage.LEARN)
+        self._s_prev[:] = self._s
+        self._r_meas_prev[:] = self._r_meas
+        self._have_prev = True
+        self._last_seq = seq
+
+    def _mode(self, hold: HoldReason) -> Mode:
+        if hold is HoldReason.SERVO_DOWN:
+            return Mode.FAULT
+        if self.stopped or self.goals.status is not GoalStatus.ACTIVE:
+            return Mode.IDLE
+        return Mode.RUNNING if hold is HoldReason.NONE else Mode.HOLDING
+
+    def _transitions(self, mode: Mode, hold: HoldReason) -> None:
+        status = self.goals.status
+        if status is not self._last_goal_status:
+            if status is GoalStatus.REACHED:
+                self._event(
+                    "goal_reached", f"goal {self.goal_id} reached", error=self.goals.distance
+                )
+            elif status is GoalStatus.TIMED_OUT:
+                self._event(
+                    "goal_timeout", f"goal {self.goal_id} timed out", error=self.goals.distance
+                )
+            self._last_goal_status = status
+        if mode is not self._last_mode:
+            self._event(
+                "mode_change", f"mode {self._last_mode.name.lower()} -> {mode.name.lower()}"
+            )
+            self._last_mode = mode
+        if hold is not self._last_hold:
+            if hold in (
+                HoldReason.STALE_FEATURES,
+                HoldReason.NO_FEATURES,
+                HoldReason.INVALID_FEATURES,
+            ):
+                self._event("stale_features", f"holding: {hold.name.lower().replace('_', ' ')}")
+            elif hold is HoldReason.ACT_LATE:
+                self._event("deadline_miss", "act exceeded its budget: holding this tick")
+            self._last_hold = hold
+
+    def _event(self, kind: str, text: str, **data: float | int | str) -> None:
+        self.events.append(LoopEvent(kind, text, self._now_ns(), dict(data)))
+
+    def _fill_row(self, row: np.void, info: TickInfo, compute_ns: int) -> None:
+        mon = self.monitor
+        row["tick"] = info.index
+        row["scheduled_ns"] = info.scheduled_ns
+        row["start_ns"] = info.start_ns
+        row["jitter_ns"] = info.jitter_ns
+        row["missed"] = info.missed
+        row["compute_ns"] = compute_ns
+        for s in Stage:
+            row["stage_ns"][s] = mon.last_ns(s)
+        mask = 0
+        for s in Stage:
+            if mon.missed(s):
+                mask |= 1 << int(s)
+        row["miss_mask"] = mask
+        out = self.out
+        row["feature_age_ns"] = out.feature_age_ns
+        row["feature_to_command_ns"] = out.feature_to_command_ns
+        row["feature_error"] = out.feature_error
+        row["mode"] = int(out.mode)
+        row["held"] = 0 if out.hold is HoldReason.NONE else 1
+        row["envelope_flags"] = out.envelope_flags
+        row["variance"] = out.variance

@@ -1,0 +1,115 @@
+"""The controller loop closes on the simulated world in lockstep (FO-GPR, baselines)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from rtdom.config import Config, loads
+from rtdom.runtime.goals import Goal, GoalStatus
+from rtdom.runtime.lockstep import LockstepRun, make_lockstep
+
+#: Feature-space tolerance of the goals [m] (centroid in m, distance in m²).
+GOAL_TOL = 0.002
+#: Gripper offsets (base frame [m]) that produce the goal shapes: lift and push the left
+#: gripper, push the right one; the separation stays inside the envelope's band.
+GOAL_OFFSETS_M = np.array([[0.06, 0.01, 0.06], [0.04, -0.02, 0.0]])
+
+
+def task_config(obj: str, controller: str = "fogpr") -> Config:
+    return loads(
+        f"""
+[world]
+object = "{obj}"
+[world.human]
+enabled = false
+[perception]
+features = ["centroid", "distance(0,1)"]
+[controller]
+name = "{controller}"
+[controller.fogpr]
+sigma_rbf = 0.01
+mean = "linear"
+"""
+    )
+
+
+def goal_features(cfg: Config) -> np.ndarray:
+    """Features of the object after moving the grippers by GOAL_OFFSETS_M (open loop, IK)."""
+    with make_lockstep(cfg) as run:
+        world, kin = run.world, run.loop.kin
+        start = {arm: kin.fk(arm, world.joint_state(arm)[0]) for arm in ("left", "right")}
+        for k in range(90):
+            a = min(1.0, k / 45)
+            for i, arm in enumerate(("left", "right")):
+                T = start[arm]
+                r = kin.ik(
+                    arm,
+                    T[:3, 3] + a * GOAL_OFFSETS_M[i],
+                    world.joint_state(arm)[0],
+                    R_target=T[:3, :3],
+                )
+                world.set_joint_targets(arm, r.q_rad)
+            world.step()
+        return run.features.latest().values.copy()
+
+
+def servo_to(run: LockstepRun, goal: np.ndarray, max_ticks: int) -> list[float]:
+    run.step()
+    assert run.loop.set_goal(Goal.single(goal, GOAL_TOL, timeout_s=60.0)) is None
+    errors = []
+    for _ in range(max_ticks):
+        run.step()
+        errors.append(run.loop.out.feature_error)
+        if run.loop.goals.status is not GoalStatus.ACTIVE:
+            break
+    return errors
+
+
+@pytest.mark.parametrize("obj", ["towel", "cloth"])
+def test_fogpr_drives_the_feature_error_below_tolerance(obj: str) -> None:
+    cfg = task_config(obj)
+    goal = goal_features(cfg)
+    with make_lockstep(cfg) as run:
+        start_error = float(np.linalg.norm(goal - run.features.latest().values))
+        assert start_error > 5 * GOAL_TOL  # a real task, not already solved
+        errors = servo_to(run, goal, max_ticks=600)
+        assert run.loop.goals.status is GoalStatus.REACHED, f"error stayed at {errors[-1]:.4f}"
+        assert run.loop.learned > 10  # it learned online from its own motion
+        assert run.loop.ik_failures == 0
+        # The grippers stayed inside the envelope the whole time.
+        sep = np.linalg.norm(run.loop.r_cmd[0] - run.loop.r_cmd[1])
+        assert cfg.envelope.min_separation_m <= sep <= cfg.envelope.max_separation_m
+
+
+def test_same_seed_same_trajectory() -> None:
+    cfg = task_config("towel")
+    goal = goal_features(cfg)
+    trajectories = []
+    for _ in range(2):
+        with make_lockstep(cfg) as run:
+            servo_to(run, goal, max_ticks=40)
+            trajectories.append((run.loop.q_target.copy(), run.world.marker_positions().copy()))
+    assert np.array_equal(trajectories[0][0], trajectories[1][0])
+    assert np.array_equal(trajectories[0][1], trajectories[1][1])
+
+
+def test_stale_features_hold_the_arms() -> None:
+    """With the feature source frozen (old stamps), the loop commands nothing new."""
+    cfg = task_config("towel")
+    goal = goal_features(cfg)
+    with make_lockstep(cfg) as run:
+        servo_to(run, goal, max_ticks=5)
+        frozen = run.features.latest()
+        run.features.latest = lambda: frozen  # type: ignore[method-assign]
+        q_before = run.loop.q_target.copy()
+        for _ in range(10):  # 10 ticks = 333 ms > feature_max_age_s (100 ms)
+            run.step()
+        assert run.loop.out.hold.name == "STALE_FEATURES"
+        assert run.loop.out.mode.name == "HOLDING"
+        q_after = run.loop.q_target.copy()
+        run.step()
+        assert np.array_equal(run.loop.q_target, q_after)
+        assert not np.array_equal(q_before, q_after)  # it moved before the features froze
+        kinds = [e.kind for e in run.loop.events]
+        assert "stale_features" in kinds
