@@ -2,7 +2,8 @@
 
 ``load(path)`` returns a :class:`Config` or raises :class:`~rtdom.schema.ConfigError` naming
 the file and the field. ``Config()`` is the embedded default: the simulated world with the
-cloth, which is what ``rtdom demo`` (``make demo``) runs when no file is given.
+rolled towel and the FO-GPR controller, which is what ``rtdom demo`` (``make demo``) runs
+when no file is given.
 Sections live beside the code they configure (``rtdom/hal/config.py`` …); this module
 composes them.
 """
@@ -15,7 +16,7 @@ from pathlib import Path
 from typing import Any
 
 from rtdom.control.config import ControllerConfig
-from rtdom.hal.config import WorldConfig
+from rtdom.hal.config import HumanConfig, WorldConfig
 from rtdom.hal.egm_config import EgmConfig, EgmEmulatorConfig
 from rtdom.motion.config import EnvelopeConfig, IKConfig
 from rtdom.perception.config import PerceptionConfig
@@ -26,15 +27,24 @@ from rtdom.transport.config import ZenohConfig
 __all__ = ["Config", "ConfigError", "load", "loads"]
 
 
+#: The embedded default is the paper's FO-GPR rolled-towel task: the robot holds a rolled
+#: towel by both ends and servos its 4-D feature [centroid of the marked points, squared
+#: distance between the first two] to a goal. (``configs/cloth.toml`` is the 35 × 30 cm
+#: cloth world of the random-forest experiments.) Both differ from the sections' own
+#: defaults only in the fields set here.
+DEFAULT_WORLD = WorldConfig(object="towel", human=HumanConfig(enabled=False))
+DEFAULT_PERCEPTION = PerceptionConfig(features=("centroid", "distance(0,1)"))
+
+
 @dataclass(frozen=True)
 class Config:
     """Top-level rtdom configuration."""
 
     robot: str = param("yumi", "robot name; the {robot} part of every Zenoh key")
-    world: WorldConfig = param(WorldConfig(), "simulated world")
+    world: WorldConfig = param(DEFAULT_WORLD, "simulated world")
     ik: IKConfig = param(IKConfig(), "inverse kinematics")
     controller: ControllerConfig = param(ControllerConfig(), "controller and its parameters")
-    perception: PerceptionConfig = param(PerceptionConfig(), "feature extraction and markers")
+    perception: PerceptionConfig = param(DEFAULT_PERCEPTION, "feature extraction and markers")
     egm: EgmConfig = param(EgmConfig(), "EGM sensor side (the servo talking to the YuMi)")
     egm_emulator: EgmEmulatorConfig = param(
         EgmEmulatorConfig(), "EGM robot emulator (rtdom sim --egm, hardware-in-the-loop)"

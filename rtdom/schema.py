@@ -134,11 +134,19 @@ def _coerce(tp: Any, value: Any, meta: Mapping[str, Any], source: str, name: str
     raise ConfigError(source, name, f"unsupported field type {_type_name(tp)}")
 
 
-def build(cls: type[T], data: Mapping[str, Any], *, source: str = "", prefix: str = "") -> T:
+def build(
+    cls: type[T],
+    data: Mapping[str, Any],
+    *,
+    source: str = "",
+    prefix: str = "",
+    base: T | None = None,
+) -> T:
     """Build and validate the dataclass ``cls`` from a (TOML) mapping.
 
-    Missing keys take their defaults; unknown keys are rejected with the list of valid
-    names. After the fields, ``cls.validate(self)`` (if defined) checks invariants and
+    Missing keys take their values from ``base`` (default: ``cls()``), and a nested section
+    starts from its parent's default instance, so a file only states what differs from the
+    embedded default. Unknown keys are rejected with the list of valid names. After the fields, ``cls.validate(self)`` (if defined) checks invariants and
     raises ``ValueError("field: message")``, which is re-raised as :class:`ConfigError`.
     """
     hints = typing.get_type_hints(cls)
@@ -151,13 +159,24 @@ def build(cls: type[T], data: Mapping[str, Any], *, source: str = "", prefix: st
             f"{prefix}.{unknown[0]}" if prefix else unknown[0],
             f"unknown key {where}(valid keys: {', '.join(sorted(fields))})",
         )
+    start = cls() if base is None else base
     kwargs: dict[str, Any] = {}
     for fname, f in fields.items():
         if fname not in data:
             continue
         dotted = f"{prefix}.{fname}" if prefix else fname
-        kwargs[fname] = _coerce(hints[fname], data[fname], f.metadata, source, dotted)
-    obj = cls(**kwargs)
+        tp = hints[fname]
+        if dataclasses.is_dataclass(tp) and isinstance(data[fname], Mapping):
+            kwargs[fname] = build(
+                tp,  # type: ignore[arg-type]
+                data[fname],
+                source=source,
+                prefix=dotted,
+                base=getattr(start, fname),
+            )
+        else:
+            kwargs[fname] = _coerce(tp, data[fname], f.metadata, source, dotted)
+    obj = dataclasses.replace(start, **kwargs)  # type: ignore[type-var]
     validate = getattr(obj, "validate", None)
     if validate is not None:
         try:
@@ -172,20 +191,23 @@ def build(cls: type[T], data: Mapping[str, Any], *, source: str = "", prefix: st
     return obj
 
 
-def describe(cls: type, prefix: str = "") -> list[tuple[str, str, str, str]]:
-    """(dotted name, type, default, doc) rows for the README's config reference."""
+def describe(cls: type, prefix: str = "", default: Any = None) -> list[tuple[str, str, str, str]]:
+    """(dotted name, type, default, doc) rows for the README's config reference.
+
+    Defaults are read from ``default`` (an instance; ``cls()`` when None), so a section
+    whose parent sets a different default instance shows the parent's values.
+    """
     rows: list[tuple[str, str, str, str]] = []
     hints = typing.get_type_hints(cls)
+    obj = cls() if default is None else default
     for f in dataclasses.fields(cls):
         dotted = f"{prefix}.{f.name}" if prefix else f.name
         tp = hints[f.name]
+        value = getattr(obj, f.name)
         if dataclasses.is_dataclass(tp):
-            rows.extend(describe(tp, dotted))  # type: ignore[arg-type]
+            rows.extend(describe(tp, dotted, value))  # type: ignore[arg-type]
             continue
-        default = (
-            f.default if f.default is not dataclasses.MISSING else f.default_factory()  # type: ignore[misc,operator]
-        )
-        rows.append((dotted, _type_name(tp), repr(default), f.metadata.get("doc", "")))
+        rows.append((dotted, _type_name(tp), repr(value), f.metadata.get("doc", "")))
     return rows
 
 

@@ -24,9 +24,9 @@ def test_every_shipped_config_loads(path: Path) -> None:
     assert isinstance(cfg, Config)
 
 
-def test_default_is_the_simulated_cloth_world() -> None:
+def test_default_is_the_simulated_towel_task() -> None:
     cfg = load(None)
-    assert cfg.world.object == "cloth"
+    assert cfg.world.object == "towel" and cfg.controller.name == "fogpr"
     assert cfg.world.substeps * cfg.world.physics_dt_s == pytest.approx(cfg.world.control_period_s)
 
 
@@ -56,6 +56,14 @@ def test_bad_values_name_the_field(text: str, field: str, words: str) -> None:
     assert info.value.field == field
     assert words in str(info.value)
     assert str(info.value).startswith("bad.toml: ")
+
+
+def test_missing_keys_take_the_embedded_default() -> None:
+    cfg = loads("[world]\nobject = 'cloth'\n[world.camera]\nwidth_px = 320", source="partial.toml")
+    assert cfg.world.object == "cloth"
+    assert cfg.world.human.enabled is False  # from the embedded default, not HumanConfig()
+    assert cfg.world.camera.width_px == 320 and cfg.world.camera.height_px == 480
+    assert cfg.perception.features == ("centroid", "distance(0,1)")
 
 
 def test_invalid_toml_is_a_config_error() -> None:

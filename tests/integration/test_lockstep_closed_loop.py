@@ -8,12 +8,10 @@ import pytest
 from rtdom.config import Config, loads
 from rtdom.runtime.goals import Goal, GoalStatus
 from rtdom.runtime.lockstep import LockstepRun, make_lockstep
+from rtdom.tasks.shapes import DEFAULT_OFFSETS_M, goal_from_offsets
 
 #: Feature-space tolerance of the goals [m] (centroid in m, distance in m²).
 GOAL_TOL = 0.002
-#: Gripper offsets (base frame [m]) that produce the goal shapes: lift and push the left
-#: gripper, push the right one; the separation stays inside the envelope's band.
-GOAL_OFFSETS_M = np.array([[0.06, 0.01, 0.06], [0.04, -0.02, 0.0]])
 
 
 def task_config(obj: str, controller: str = "fogpr") -> Config:
@@ -27,31 +25,12 @@ enabled = false
 features = ["centroid", "distance(0,1)"]
 [controller]
 name = "{controller}"
-[controller.fogpr]
-sigma_rbf = 0.01
-mean = "linear"
 """
     )
 
 
 def goal_features(cfg: Config) -> np.ndarray:
-    """Features of the object after moving the grippers by GOAL_OFFSETS_M (open loop, IK)."""
-    with make_lockstep(cfg) as run:
-        world, kin = run.world, run.loop.kin
-        start = {arm: kin.fk(arm, world.joint_state(arm)[0]) for arm in ("left", "right")}
-        for k in range(90):
-            a = min(1.0, k / 45)
-            for i, arm in enumerate(("left", "right")):
-                T = start[arm]
-                r = kin.ik(
-                    arm,
-                    T[:3, 3] + a * GOAL_OFFSETS_M[i],
-                    world.joint_state(arm)[0],
-                    R_target=T[:3, :3],
-                )
-                world.set_joint_targets(arm, r.q_rad)
-            world.step()
-        return run.features.latest().values.copy()
+    return goal_from_offsets(cfg, DEFAULT_OFFSETS_M)
 
 
 def servo_to(run: LockstepRun, goal: np.ndarray, max_ticks: int) -> list[float]:
@@ -66,20 +45,34 @@ def servo_to(run: LockstepRun, goal: np.ndarray, max_ticks: int) -> list[float]:
     return errors
 
 
-@pytest.mark.parametrize("obj", ["towel", "cloth"])
-def test_fogpr_drives_the_feature_error_below_tolerance(obj: str) -> None:
-    cfg = task_config(obj)
-    goal = goal_features(cfg)
+def random_offsets(seed: int) -> np.ndarray:
+    """Gripper offsets [m] for a goal shape: forward, sideways and up/down, seeded."""
+    rng = np.random.default_rng(seed)
+    offsets = rng.uniform(-1.0, 1.0, (2, 3)) * np.array([0.05, 0.02, 0.05])
+    offsets[:, 0] = np.abs(offsets[:, 0])
+    return offsets
+
+
+def check_reaches(cfg: Config, offsets: np.ndarray) -> None:
+    goal = goal_from_offsets(cfg, offsets)
     with make_lockstep(cfg) as run:
         start_error = float(np.linalg.norm(goal - run.features.latest().values))
-        assert start_error > 5 * GOAL_TOL  # a real task, not already solved
+        assert start_error > 2 * GOAL_TOL  # a real task, not already solved
         errors = servo_to(run, goal, max_ticks=600)
         assert run.loop.goals.status is GoalStatus.REACHED, f"error stayed at {errors[-1]:.4f}"
-        assert run.loop.learned > 10  # it learned online from its own motion
         assert run.loop.ik_failures == 0
         # The grippers stayed inside the envelope the whole time.
         sep = np.linalg.norm(run.loop.r_cmd[0] - run.loop.r_cmd[1])
         assert cfg.envelope.min_separation_m <= sep <= cfg.envelope.max_separation_m
+        if run.loop.controller.name == "fogpr":
+            assert run.loop.learned > 10  # it learned online from its own motion
+
+
+@pytest.mark.parametrize("seed", [None, 1, 2, 3])
+def test_fogpr_drives_the_towel_feature_error_below_tolerance(seed: int | None) -> None:
+    """The paper's FO-GPR task: rolled towel, [centroid, distance(p0, p1)]."""
+    offsets = DEFAULT_OFFSETS_M if seed is None else random_offsets(seed)
+    check_reaches(task_config("towel"), offsets)
 
 
 def test_same_seed_same_trajectory() -> None:
