@@ -40,9 +40,11 @@ def _load_or_exit(path: str | None) -> Config:
 
 def _cmd_demo(args: argparse.Namespace) -> int:
     cfg = _load_or_exit(args.config)
-    from rtdom.runtime.demo import run_demo
+    from rtdom.runtime.demo import run_closed_loop_demo, run_demo
 
-    return run_demo(cfg, seconds=args.seconds, out_dir=Path(args.out))
+    if args.scripted:
+        return run_demo(cfg, seconds=args.seconds or 8.0, out_dir=Path(args.out))
+    return run_closed_loop_demo(cfg, seconds=args.seconds or 30.0, out_dir=Path(args.out))
 
 
 def _cmd_model_export(args: argparse.Namespace) -> int:
@@ -204,7 +206,17 @@ def build_parser() -> argparse.ArgumentParser:
 
     demo = sub.add_parser("demo", help="run the simulated demo (the README's `make demo`)")
     demo.add_argument("--config", help="TOML config (default: embedded simulated world)")
-    demo.add_argument("--seconds", type=float, default=8.0, help="simulated time [s]")
+    demo.add_argument(
+        "--seconds",
+        type=float,
+        default=None,
+        help="time allowed to reach the goal [s] (default 30; scripted: simulated time, default 8)",
+    )
+    demo.add_argument(
+        "--scripted",
+        action="store_true",
+        help="the first demo: lockstep, scripted stretch-and-relax through the IK, no controller",
+    )
     demo.add_argument("--out", default="runs/demo", help="folder for the picture and summary")
     demo.set_defaults(func=_cmd_demo)
 

@@ -12,14 +12,35 @@ Metrics [ms]: ``how_640x480``, ``hog_640x480``, ``color_hist_640x480``,
 resize/grey/segmentation stage alone), ``centroid_distance_4pts`` (the rolled towel's point
 feature on the tracked markers), ``fpfh135_1000pts`` (the towel's FPFH on a 1000-point
 cloud) and the dimension of each feature.
+
+End to end (``--e2e``, on by default; ``--no-e2e`` skips it): ``frame_to_feature_msg`` [ms],
+from the moment a 640×480 RGB-D frame of the simulated world is stamped and published
+(``FramePublisher``, Zenoh shared memory; message construction and encoding included) to the
+arrival of its ``FeatureMsg`` in the benchmark's subscriber callback, through the real
+perception process (``python -m rtdom.runtime.perception_process``, features
+``["positions"]``: marker tracking with the sphere fit). The frames are rendered from the
+MuJoCo world beforehand (arms and human moving) and published at 30 Hz; the latency is
+matched by the frame's capture stamp, which the feature message carries. Also reported:
+frames published, feature messages received, the valid fraction, the largest marker error
+against the ground truth [mm] and the frames the process dropped. Target ≤ 20 ms p99.
 """
 
 from __future__ import annotations
 
+import argparse
 import math
 import os
+import re
+import signal
+import subprocess
+import sys
+import tempfile
+import threading
 import time
 from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
 
 import cv2
 import numpy as np
@@ -31,7 +52,15 @@ from rtdom.perception.segmentation import ColourGmmSegmenter
 from rtdom.perception.spec import build_feature_set
 from rtdom.perception.synthetic import SyntheticScene, Wrinkle, default_markers, render
 
-__all__ = ["main"]
+__all__ = ["bench_frame_to_feature", "main", "world_frames"]
+
+#: End-to-end run: camera rate [Hz], distinct world frames cycled, warm-up before timing [s],
+#: the perception process's start-up allowance [s] (imports, Zenoh discovery).
+E2E_RATE_HZ = 30.0
+E2E_DISTINCT_FRAMES = 30
+E2E_WARMUP_S = 1.0
+E2E_STARTUP_TIMEOUT_S = 60.0
+E2E_FEATURE_NAME = "bench_positions"
 
 
 def _frames(n: int, cfg: PerceptionConfig) -> list[tuple[np.ndarray, np.ndarray, np.ndarray]]:
@@ -61,11 +90,246 @@ def _time(fn: Callable[[int], object], frames: int, warmup: int = 3) -> np.ndarr
     return t
 
 
+@dataclass(frozen=True)
+class WorldFrames:
+    """RGB-D frames of the simulated world with the ground truth of each.
+
+    ``rgb`` (F, H, W, 3) uint8, ``depth_m`` (F, H, W) float32 [m]; ``markers_base_m``
+    (F, M, 3) ground-truth marker centres in the robot base frame [m]; ``intrinsics``
+    (fx, fy, cx, cy) [px]; ``T_world_camera`` (4×4); ``robot_base_pos_m`` the world config's.
+    """
+
+    rgb: np.ndarray
+    depth_m: np.ndarray
+    markers_base_m: np.ndarray
+    intrinsics: tuple[float, float, float, float]
+    T_world_camera: np.ndarray
+    robot_base_pos_m: tuple[float, float, float]
+
+
+def world_frames(
+    n: int, *, obj: str = "cloth", steps_per_frame: int = 4, seed: int = 0
+) -> WorldFrames:
+    """``n`` camera frames of the simulated world while the arms and the human move.
+
+    The arms swing joint_1 (mirrored, ±0.08 rad) and joint_2 (±0.06 rad); the cloth's
+    scripted human moves its corners. One frame every ``steps_per_frame`` control periods.
+    Used by the end-to-end benchmark and by tests/integration/test_perception_process.py.
+    """
+    from rtdom.hal.config import WorldConfig
+    from rtdom.hal.world import World
+
+    wcfg = WorldConfig(object=obj, seed=seed)  # type: ignore[arg-type]  # checked by World
+    with World(wcfg) as world:
+        T_base_world = np.linalg.inv(world.T_world_base)
+        home = {arm: world.home_q(arm) for arm in ("left", "right")}
+        rgb, depth, truth = [], [], []
+        for _ in range(n):
+            for _ in range(steps_per_frame):
+                t = world.time_s
+                for arm, sign in (("left", 1.0), ("right", -1.0)):
+                    q = home[arm].copy()
+                    q[0] += sign * 0.08 * math.sin(2.0 * math.pi * 0.5 * t)
+                    q[1] += 0.06 * math.sin(2.0 * math.pi * 0.4 * t)
+                    world.set_joint_targets(arm, q)
+                world.step()
+            c, d = world.render_rgbd()
+            rgb.append(c)
+            depth.append(d)
+            truth.append(world.marker_positions() @ T_base_world[:3, :3].T + T_base_world[:3, 3])
+        return WorldFrames(
+            rgb=np.stack(rgb),
+            depth_m=np.stack(depth),
+            markers_base_m=np.stack(truth),
+            intrinsics=world.camera_intrinsics,
+            T_world_camera=world.T_world_camera,
+            robot_base_pos_m=wcfg.robot_base_pos_m,
+        )
+
+
+def perception_config_toml(
+    port: int,
+    features: list[str],
+    name: str,
+    *,
+    obj: str = "cloth",
+    robot_base_pos_m: tuple[float, ...] = (0.0, 0.0, 0.0),
+) -> str:
+    """A TOML config for a perception process that connects to ``tcp/127.0.0.1:{port}``.
+
+    ``obj`` is the simulated world's object: the marker radius follows it.
+    """
+    specs = ", ".join(f'"{f}"' for f in features)
+    base = ", ".join(repr(float(v)) for v in robot_base_pos_m)
+    return (
+        f'[world]\nobject = "{obj}"\nrobot_base_pos_m = [{base}]\n'
+        f'[zenoh]\nlisten = ["tcp/127.0.0.1:0"]\nconnect = ["tcp/127.0.0.1:{port}"]\n'
+        f'[perception]\nfeatures = [{specs}]\nname = "{name}"\n'
+        f'[perception.source]\nkind = "zenoh"\n'
+    )
+
+
+def start_perception_process(config_path: Path, log_path: Path) -> subprocess.Popen[bytes]:
+    """``python -m rtdom.runtime.perception_process --config FILE``, stderr to ``log_path``."""
+    with open(log_path, "wb") as log:
+        return subprocess.Popen(
+            [
+                sys.executable,
+                "-m",
+                "rtdom.runtime.perception_process",
+                "--config",
+                str(config_path),
+            ],
+            stdout=subprocess.DEVNULL,
+            stderr=log,
+        )
+
+
+def stop_process(proc: subprocess.Popen[bytes], timeout_s: float = 10.0) -> int | None:
+    """SIGTERM, wait up to ``timeout_s`` [s], then SIGKILL; the exit code (None if killed)."""
+    if proc.poll() is None:
+        proc.send_signal(signal.SIGTERM)
+        try:
+            return proc.wait(timeout_s)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait(timeout_s)
+            return None
+    return proc.returncode
+
+
+_SUMMARY = re.compile(r"perception summary: (.*)$", re.MULTILINE)
+
+
+def parse_summary(log_text: str) -> dict[str, str]:
+    """The ``key=value`` fields of the perception process's exit summary line ({} if none)."""
+    m = _SUMMARY.search(log_text)
+    if m is None:
+        return {}
+    return dict(kv.split("=", 1) for kv in m.group(1).split() if "=" in kv)
+
+
+def bench_frame_to_feature(seconds: float) -> dict[str, Any]:
+    """End-to-end latencies [ms] frame published → feature received (see the module doc)."""
+    from rtdom.transport import keys
+    from rtdom.transport.base import TransportError
+    from rtdom.transport.config import ZenohConfig
+    from rtdom.transport.messages import FeatureMsg, RgbdFrameMsg
+    from rtdom.transport.session import FramePublisher, free_tcp_port, open_session
+    from rtdom.transport.testing import wait_until
+
+    frames = world_frames(E2E_DISTINCT_FRAMES)
+    hub = None
+    for _ in range(5):
+        port = free_tcp_port()
+        try:
+            hub = open_session(ZenohConfig.listening_on(port))
+            break
+        except TransportError:
+            continue
+    if hub is None:
+        raise RuntimeError("no free loopback port for the Zenoh hub")
+    arrivals: list[tuple[int, bytes]] = []
+    lock = threading.Lock()
+
+    def on_feature(sample: Any) -> None:
+        now = time.monotonic_ns()
+        data = sample.payload.to_bytes()
+        with lock:
+            arrivals.append((now, data))
+
+    with tempfile.TemporaryDirectory(prefix="rtdom_bench_e2e_") as tmp:
+        cfg_path, log_path = Path(tmp) / "perception.toml", Path(tmp) / "perception.log"
+        cfg_path.write_text(
+            perception_config_toml(
+                port, ["positions"], E2E_FEATURE_NAME, robot_base_pos_m=frames.robot_base_pos_m
+            )
+        )
+        proc = start_perception_process(cfg_path, log_path)
+        sub = hub.declare_subscriber(keys.features(E2E_FEATURE_NAME), on_feature)
+        pub = FramePublisher(hub, keys.camera_rgbd())
+        sent: dict[int, int] = {}  # stamp → frame index
+        published = 0
+        try:
+            if not wait_until(
+                lambda: pub.matching or proc.poll() is not None, E2E_STARTUP_TIMEOUT_S
+            ):
+                raise RuntimeError("the perception process did not subscribe to camera frames")
+            if proc.poll() is not None:
+                raise RuntimeError(f"the perception process exited with {proc.returncode}")
+            period_ns = round(1e9 / E2E_RATE_HZ)
+            n_warm = round(E2E_WARMUP_S * E2E_RATE_HZ)
+            n_total = n_warm + max(1, round(seconds * E2E_RATE_HZ))
+            timed_from_ns = 0
+            next_ns = time.monotonic_ns()
+            for k in range(n_total):
+                next_ns += period_ns
+                delay = (next_ns - time.monotonic_ns()) * 1e-9
+                if delay > 0.0:
+                    time.sleep(delay)
+                i = k % E2E_DISTINCT_FRAMES
+                stamp = time.monotonic_ns()
+                if k == n_warm:
+                    timed_from_ns = stamp
+                msg = RgbdFrameMsg(
+                    seq=k,
+                    stamp_ns=stamp,
+                    rgb=frames.rgb[i],
+                    depth_m=frames.depth_m[i],
+                    intrinsics=frames.intrinsics,
+                    T_world_camera=frames.T_world_camera,
+                )
+                if pub.put(msg):
+                    published += int(k >= n_warm)
+                    sent[stamp] = i
+            time.sleep(0.3)  # let the last feature messages land
+        finally:
+            code = stop_process(proc)
+            sub.undeclare()
+            pub.close()
+            hub.close()
+        summary = parse_summary(log_path.read_text(errors="replace"))
+    with lock:
+        got = list(arrivals)
+    latency_ms, errors_mm = [], []
+    n_valid = n_received = 0
+    for recv_ns, data in got:
+        fmsg = FeatureMsg.decode(data)
+        if fmsg.stamp_ns < timed_from_ns or fmsg.stamp_ns not in sent:
+            continue
+        n_received += 1
+        latency_ms.append((recv_ns - fmsg.stamp_ns) * 1e-6)
+        if fmsg.valid:
+            n_valid += 1
+            truth = frames.markers_base_m[sent[fmsg.stamp_ns]]
+            errors_mm.append(
+                1e3 * float(np.linalg.norm(fmsg.values.reshape(-1, 3) - truth, axis=1).max())
+            )
+    return {
+        "latency_ms": np.asarray(latency_ms),
+        "published": published,
+        "received": n_received,
+        "valid_fraction": n_valid / n_received if n_received else 0.0,
+        "max_error_mm": max(errors_mm) if errors_mm else float("nan"),
+        "dropped": int(summary.get("dropped", -1)),
+        "exit_code": code,
+    }
+
+
 def main(argv: list[str] | None = None) -> int:
     p = parser("Per-frame latency of the perception feature extractors at 640x480 on one core.")
     p.add_argument("--frames", type=int, default=300, help="timed frames per extractor")
-    p.add_argument("--smoke", action="store_true", help="tiny run for CI (5 frames)")
+    p.add_argument("--smoke", action="store_true", help="tiny run for CI (5 frames, 1 s e2e)")
     p.add_argument("--cpu", type=int, default=None, help="pin the process to this CPU")
+    p.add_argument(
+        "--e2e",
+        action=argparse.BooleanOptionalAction,
+        default=True,
+        help="also measure frame_to_feature_msg through the real perception process",
+    )
+    p.add_argument(
+        "--seconds", type=float, default=20.0, help="timed seconds of the end-to-end run"
+    )
     args = p.parse_args(argv)
     frames = 5 if args.smoke else max(1, args.frames)
     cv2.setNumThreads(1)
@@ -150,4 +414,16 @@ def main(argv: list[str] | None = None) -> int:
     report.value("markers", tracker.n_markers, "count")
     for name, fs in sets.items():
         report.value(f"{name}_dim", fs.dim, "values")
+    if args.e2e:
+        e2e_s = 1.0 if args.smoke else max(1.0, args.seconds)
+        report.params["e2e_seconds"] = e2e_s
+        report.params["e2e_rate_hz"] = E2E_RATE_HZ
+        e2e = bench_frame_to_feature(e2e_s)
+        report.latency("frame_to_feature_msg", e2e["latency_ms"], "ms")
+        report.value("e2e_frames_published", e2e["published"], "count")
+        report.value("e2e_features_received", e2e["received"], "count")
+        report.value("e2e_valid_fraction", round(e2e["valid_fraction"], 4), "fraction")
+        report.value("e2e_max_marker_error", round(e2e["max_error_mm"], 3), "mm")
+        report.value("e2e_dropped_frames", e2e["dropped"], "count")
+        report.value("e2e_exit_code", -1 if e2e["exit_code"] is None else e2e["exit_code"], "code")
     return report.finish(args.json)

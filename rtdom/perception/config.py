@@ -6,11 +6,15 @@ rolled-towel feature), ``["centroid", "surface_variation"]`` (the plastic sheet)
 ``["positions"]`` (peg-in-hole), ``["fpfh(bins=135)"]`` (towel folding),
 ``["how", "hog"]`` (HOW + HOG). Point features read the markers' 3-D positions; their
 number is the number of marker colours.
+
+The perception process (:mod:`rtdom.runtime.perception_process`) publishes that vector as
+the feature ``name`` and reads its frames from ``source`` (:class:`SourceConfig`).
 """
 
 from __future__ import annotations
 
 import math
+import re
 from dataclasses import dataclass
 from typing import Literal
 
@@ -24,7 +28,12 @@ __all__ = [
     "PerceptionConfig",
     "PointFeaturesConfig",
     "SegmentationConfig",
+    "SourceConfig",
 ]
+
+#: A feature name is one Zenoh key chunk (rtdom.transport.keys.check_chunk, copied here
+#: because perception does not import transport).
+_NAME_RE = re.compile(r"[A-Za-z0-9_-]{1,64}")
 
 
 @dataclass(frozen=True)
@@ -136,6 +145,15 @@ class MarkerConfig:
     min_depth_fraction: float = param(
         0.3, "fraction of a marker's pixels that need a valid depth", gt=0.0, le=1.0
     )
+    radius_m: float | Literal["auto"] = param(
+        "auto",
+        "radius of spherical markers centred on the feedback points [m]: the perception "
+        "process fits a sphere of this radius to each marker's surface pixels to find its "
+        "centre; 0 for flat markers (stickers); 'auto': the simulated world's marker radius "
+        "for [world].object (0.008 m; 0.023 m on the towel)",
+        ge=0.0,
+        le=0.1,
+    )
 
     def validate(self) -> None:
         if not self.colours_rgb:
@@ -147,12 +165,54 @@ class MarkerConfig:
 
 
 @dataclass(frozen=True)
+class SourceConfig:
+    """Where the perception process reads camera frames.
+
+    ``zenoh`` (alias ``sim``): RGB-D frames (``RgbdFrameMsg``) on ``rtdom/{robot}/camera/rgbd``,
+    from the simulated world's process or a camera driver, with intrinsics and the camera
+    pose in every frame. ``opencv``: a ``cv2.VideoCapture`` device; ``video``: a recorded
+    file. Both of these are RGB only: point features (markers to 3-D) are invalid, image
+    features work.
+    """
+
+    kind: Literal["zenoh", "sim", "opencv", "video"] = param(
+        "zenoh",
+        "zenoh / sim (RGB-D frames over Zenoh), opencv (a capture device, RGB only) or "
+        "video (a recorded file, RGB only)",
+    )
+    device: int = param(0, "opencv: cv2.VideoCapture device index", ge=0, le=255)
+    path: str = param("", "video: path of the recorded file (.mp4, .avi, …)")
+    loop: bool = param(False, "video: start again at the end (false: the process exits 0)")
+    rate_hz: float = param(
+        0.0, "video: playback rate [Hz]; 0 = the file's frame rate (30 if it has none)", ge=0.0
+    )
+    stall_warn_s: float = param(
+        2.0, "warn (at most once per this interval) when no frame arrives for this long [s]", gt=0.0
+    )
+
+    def validate(self) -> None:
+        if self.kind == "video" and not self.path:
+            raise ValueError("path: the video source needs the path of a recorded file")
+
+
+@dataclass(frozen=True)
 class PerceptionConfig:
     """Perception: the composed feature vector and the extractors' parameters."""
 
     features: tuple[str, ...] = param(
         ("how",), "feature specs composed in order, e.g. ['centroid', 'distance(0,1)']"
     )
+    name: str = param(
+        "shape",
+        "feature name: the process publishes the composed vector on rtdom/{robot}/features/{name}",
+    )
+    cv_threads: int = param(
+        1,
+        "OpenCV worker threads in the perception process (1: leave the other cores free)",
+        ge=1,
+        le=64,
+    )
+    source: SourceConfig = param(SourceConfig(), "camera frames of the perception process")
     width_px: int = param(640, "camera image width [px]", ge=16, le=4096)
     height_px: int = param(480, "camera image height [px]", ge=16, le=4096)
     working_scale: int = param(
@@ -171,6 +231,11 @@ class PerceptionConfig:
     def validate(self) -> None:
         if not self.features:
             raise ValueError("features: needs at least one feature spec")
+        if not _NAME_RE.fullmatch(self.name):
+            raise ValueError(
+                f"name: must be 1-64 letters, digits, '-' or '_' (got {self.name!r}); it is "
+                "one chunk of a Zenoh key"
+            )
         if self.width_px % self.working_scale or self.height_px % self.working_scale:
             raise ValueError(
                 f"working_scale: {self.working_scale} must divide {self.width_px}x{self.height_px}"

@@ -53,6 +53,11 @@ class CameraIntrinsics:
             raise ValueError("width_px, height_px: must be >= 1")
 
 
+#: A second blob of a marker's colour makes it ambiguous only if it has at least this
+#: fraction of the largest blob's area.
+AMBIGUITY_AREA_RATIO = 0.25
+
+
 class MarkerStatus(enum.IntEnum):
     """Outcome of one marker in one frame."""
 
@@ -196,6 +201,13 @@ class MarkerTracker:
                     f"marker {m}: not visible (no pixels of its colour; occluded or out of view)"
                 )
                 continue
+            if len(blobs) > 1:
+                # A sliver of the marker's colour beside its disc (an edge seen past a fold)
+                # is not a second marker: only blobs of comparable size make it ambiguous.
+                largest = max(int(stats[i, cv2.CC_STAT_AREA]) for i in blobs)
+                blobs = [
+                    i for i in blobs if stats[i, cv2.CC_STAT_AREA] >= AMBIGUITY_AREA_RATIO * largest
+                ]
             if len(blobs) > 1:
                 status.append(MarkerStatus.AMBIGUOUS)
                 reasons.append(f"marker {m}: ambiguous ({len(blobs)} separate blobs of its colour)")

@@ -52,7 +52,7 @@ def send_goal(
             targets=np.array(targets, dtype=np.float64),
             tolerance=tolerance,
             timeout_s=timeout_s,
-            feature=feature or cfg.daemon.feature,
+            feature=feature or cfg.perception.name,
         )
     except MessageError as exc:
         print(f"rtdom goal: rejected before sending: {exc}", file=sys.stderr)

@@ -133,9 +133,6 @@ class LoopConfig:
 class DaemonConfig:
     """The controller daemon process (``rtdom run``)."""
 
-    feature: str = param(
-        "shape", "name of the feature the daemon controls (rtdom/{robot}/features/{name})"
-    )
     zenoh_port: int = param(
         7447,
         "loopback TCP port the daemon listens on; every other rtdom process connects to it",
@@ -147,7 +144,3 @@ class DaemonConfig:
     stop_timeout_s: float = param(
         0.8, "on SIGTERM, time allowed for the servo to bring the arms to rest [s]", gt=0.0, le=0.95
     )
-
-    def validate(self) -> None:
-        if not self.feature or not self.feature.replace("_", "").replace("-", "").isalnum():
-            raise ValueError("feature: must be a name of letters, digits, '-' or '_'")

@@ -194,7 +194,7 @@ class Daemon:
         self.session = open_session(hub_zenoh(cfg))
         robot = cfg.robot
         self.feature_sub: LatestValue[FeatureMsg] = LatestValue(
-            self.session, keys.features(cfg.daemon.feature, robot), FeatureMsg
+            self.session, keys.features(cfg.perception.name, robot), FeatureMsg
         )
         self.features = ZenohFeatures(self.feature_sub, self.feature_dim)
         self.goal_server: RequestServer[GoalRequest, GoalReply] = RequestServer(
@@ -270,14 +270,14 @@ class Daemon:
             log.info("event %s: %s", ev.kind, ev.text)
 
     def handle_goal(self, req: GoalRequest) -> GoalReply:
-        if req.feature != self.cfg.daemon.feature:
+        if req.feature != self.cfg.perception.name:
             return GoalReply.rejected(
-                f"goal is for feature {req.feature!r}; this daemon controls {self.cfg.daemon.feature!r}"
+                f"goal is for feature {req.feature!r}; this daemon controls {self.cfg.perception.name!r}"
             )
         if req.targets.shape[1] != self.feature_dim:
             return GoalReply.rejected(
                 f"goal targets have dimension {req.targets.shape[1]}; feature "
-                f"{self.cfg.daemon.feature!r} has dimension {self.feature_dim}"
+                f"{self.cfg.perception.name!r} has dimension {self.feature_dim}"
             )
         goal = Goal(
             _GOAL_MODE[req.mode.value],
@@ -304,7 +304,7 @@ class Daemon:
             "deadline_misses": int(loop.monitor.ticks_with_miss),
             "learned": loop.learned,
             "controller": loop.controller.name,
-            "feature": self.cfg.daemon.feature,
+            "feature": self.cfg.perception.name,
             "feature_dim": self.feature_dim,
         }
 
@@ -335,7 +335,7 @@ class Daemon:
             "daemon running: robot %s, controller %s, feature %s (%d-D), %g Hz",
             self.cfg.robot,
             self.cfg.controller.name,
-            self.cfg.daemon.feature,
+            self.cfg.perception.name,
             self.feature_dim,
             self.cfg.loop.rate_hz,
         )

@@ -1,14 +1,21 @@
-"""``rtdom demo``: the simulated YuMi holding the cloth, moving its grippers through the IK.
+"""``rtdom demo``: the closed loop on the simulated YuMi, and the scripted first demo.
 
-This is the first demo (Foundation issue): lockstep, headless. Both TCPs follow a scripted
+:func:`run_closed_loop_demo` (``rtdom demo``, ``make demo``) starts the real deployment —
+the simulated world (``rtdom sim``), the servo, the perception process and the controller
+daemon, each in its own process (:class:`~rtdom.runtime.supervisor.Deployment`) — computes a
+goal shape (the features the object shows after a known gripper move, made in lockstep on a
+fresh world), sends it like ``rtdom goal`` does, shows a live one-line status (feature
+error, loop rate, deadline misses), and at the end prints a summary, writes a PNG of the
+last camera frame and the latency report of the daemon's telemetry.
+
+:func:`run_demo` (``rtdom demo --scripted``) is the first demo (Foundation issue): lockstep,
+headless, no controller. Both TCPs follow a scripted
 stretch-and-relax in the robot base frame (apart and up, then back together and down),
 each 30 Hz tick solves the TCP-position IK (pinocchio, orientation held at the home pose)
 seeded from the measured joints, sends the joint targets to the MuJoCo world's position
 actuators and steps the physics. At the end it writes a PNG of the final camera frame
 (RGB beside the depth) and ``summary.json``, and prints a one-screen summary.
 
-The closed loop with a learned controller, perception and the daemon replaces this script
-when the daemon issue lands.
 """
 
 from __future__ import annotations
@@ -24,6 +31,8 @@ import numpy as np
 from rtdom.config import Config
 from rtdom.motion.description import ARMS
 
+#: Goal tolerance of the closed-loop demo (feature units: m for the centroid, m² distance).
+DEMO_TOLERANCE = 0.003
 #: Amplitudes of the scripted motion, base frame [m].
 STRETCH_M = 0.02  # each gripper moves outward (±y) by up to this much
 LIFT_M = 0.04  # both grippers rise by up to this much
@@ -145,3 +154,121 @@ def run_demo(cfg: Config, *, seconds: float, out_dir: Path) -> int:
     print(f"  picture                {picture}")
     print(f"  summary                {out_dir / 'summary.json'}")
     return 0
+
+
+def run_closed_loop_demo(cfg: Config, *, seconds: float, out_dir: Path) -> int:
+    """The closed-loop demo on the real process deployment; returns the exit status."""
+    from rtdom.runtime.report import format_table, write_report
+    from rtdom.runtime.supervisor import Deployment
+    from rtdom.tasks.shapes import DEFAULT_OFFSETS_M, goal_from_offsets
+
+    if not (seconds > 0 and math.isfinite(seconds)):
+        print("rtdom demo: --seconds must be a positive number", file=sys.stderr)
+        return 2
+    tolerance = DEMO_TOLERANCE
+    print(
+        f"rtdom demo: YuMi holding the {cfg.world.object}; controller {cfg.controller.name}; "
+        f"feature {list(cfg.perception.features)}"
+    )
+    print("  making the goal shape (open-loop gripper move in lockstep) ...")
+    goal = goal_from_offsets(cfg, DEFAULT_OFFSETS_M, tracked=True)
+    print(f"  goal s* = [{', '.join(f'{v:.4f}' for v in goal)}], tolerance {tolerance}")
+    t_start = time.monotonic()
+    reached_at: float | None = None
+    final_error = math.nan
+    with Deployment(cfg, out_dir) as dep:
+        print(f"  starting sim, servo, perception and daemon (logs in {dep.logs}) ...")
+        dep.start()
+        why = dep.wait_ready(timeout_s=90.0)
+        if why is not None:
+            print(f"rtdom demo: the deployment did not come up: {why}", file=sys.stderr)
+            dep.stop()
+            return 1
+        reply = dep.send_goal(goal, tolerance, timeout_s=seconds)
+        if not reply.accepted:
+            print(f"rtdom demo: goal rejected: {reply.reason}", file=sys.stderr)
+            dep.stop()
+            return 1
+        print(f"  goal {reply.goal_id} accepted; servoing (up to {seconds:g} s)")
+        t_goal = time.monotonic()
+        ticks0, t_rate = None, t_goal
+        rate = 0.0
+        end = t_goal + seconds
+        while time.monotonic() < end:
+            time.sleep(0.25)
+            if dep.dead():
+                print(f"\nrtdom demo: a process exited early: {dep.dead()}", file=sys.stderr)
+                break
+            st = dep.poll_state()
+            status = dep.status()
+            err = status.get("feature_error")
+            final_error = float(err) if isinstance(err, int | float) and err >= 0 else math.nan
+            if st is not None:
+                now = time.monotonic()
+                if ticks0 is not None and now > t_rate:
+                    rate = (st.loop.ticks - ticks0) / (now - t_rate)
+                ticks0, t_rate = st.loop.ticks, now
+                misses = sum(st.loop.deadline_misses.values())
+                _status_line(
+                    f"  t={now - t_goal:5.1f} s  {status.get('goal_status')!s:<9} error {final_error:8.5f}  "
+                    f"{rate:5.1f} Hz  misses {misses}  overruns {st.loop.overruns}  mode {st.mode.value}"
+                )
+            if status.get("goal_status") == "reached" and reached_at is None:
+                reached_at = time.monotonic() - t_goal
+                end = min(end, time.monotonic() + 2.0)  # show it holding the shape
+            elif status.get("goal_status") in ("timed_out", "cancelled"):
+                break
+        if sys.stdout.isatty():
+            print()
+        frame = dep.latest_frame()
+        codes = dep.stop()
+    picture = out_dir / "final_frame.png"
+    if frame is not None:
+        _save_picture(picture, frame.rgb, frame.depth_m)
+    report_dir = out_dir / "report"
+    try:
+        metrics = write_report(out_dir / "daemon", report_dir)
+    except (FileNotFoundError, ValueError) as exc:
+        print(f"rtdom demo: no latency report: {exc}", file=sys.stderr)
+        metrics = {}
+    summary = {
+        "object": cfg.world.object,
+        "controller": cfg.controller.name,
+        "goal": [float(v) for v in goal],
+        "tolerance": tolerance,
+        "reached": reached_at is not None,
+        "time_to_reach_s": reached_at,
+        "final_feature_error": final_error,
+        "exit_codes": codes,
+        "wall_time_s": time.monotonic() - t_start,
+        "latency": metrics,
+    }
+    (out_dir / "summary.json").write_text(json.dumps(summary, indent=2) + "\n", encoding="utf-8")
+    print("\nSummary")
+    reached_text = "no" if reached_at is None else f"yes, after {reached_at:.1f} s"
+    print(f"  goal reached           {reached_text}")
+    print(f"  final feature error    {final_error:.5f} (tolerance {tolerance})")
+    print(f"  process exit codes     {', '.join(f'{k} {v}' for k, v in codes.items())}")
+    if metrics:
+        print(
+            format_table(
+                {
+                    k: metrics[k]
+                    for k in (
+                        "tick_jitter",
+                        "tick_compute",
+                        "feature_to_command",
+                        "deadline_misses",
+                        "overruns",
+                        "ticks",
+                    )
+                    if k in metrics
+                }
+            )
+        )
+    if frame is not None:
+        print(f"  picture                {picture}")
+    print(f"  latency report         {report_dir / 'latency.html'}")
+    print(f"  summary                {out_dir / 'summary.json'}")
+    clean = all(c == 0 for c in codes.values())
+    return 0 if reached_at is not None and clean else 1

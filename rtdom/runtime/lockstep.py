@@ -64,17 +64,19 @@ class WorldFeatures:
         self._seq = 0
         self._tracker = None
         if tracked:
-            from rtdom.perception.markers import CameraIntrinsics, MarkerTracker
+            from rtdom.perception.markers import CameraIntrinsics
+            from rtdom.runtime.perception_process import MarkerLocator, marker_radius_m
 
+            if cfg is None:
+                raise ValueError("cfg: tracked features need the config (markers section)")
             fx, fy, cx, cy = world.camera_intrinsics
             w, h = world.camera_resolution
             T_base_camera = self._T_base_world @ world.T_world_camera
-            colours = [
-                (int(round(255 * r)), int(round(255 * g)), int(round(255 * b)))
-                for r, g, b, _a in world.marker_rgba
-            ]
-            self._tracker = MarkerTracker(
-                colours, CameraIntrinsics(fx, fy, cx, cy, w, h), T_base_camera
+            self._tracker = MarkerLocator(
+                cfg.perception.markers,
+                CameraIntrinsics(fx, fy, cx, cy, w, h),
+                T_base_camera,
+                radius_m=marker_radius_m(cfg),
             )
 
     def latest(self) -> FeatureSample:
@@ -82,7 +84,7 @@ class WorldFeatures:
         now = self.clock.now_ns()
         if self._tracker is not None:
             rgb, depth = self.world.render_rgbd()
-            obs = self._tracker.track(rgb, depth)
+            obs = self._tracker.locate(rgb, depth)
             result = self.features.extract(points=np.nan_to_num(obs.points_base_m), valid=obs.valid)
         else:
             world_pts = self.world.marker_positions()

@@ -13,6 +13,7 @@ REQUIRED = (
     "color_hist_640x480",
     "how_hog_640x480",
     "marker_tracking_640x480",
+    "frame_to_feature_msg",
 )
 
 
@@ -22,6 +23,7 @@ def test_bench_features_smoke(tmp_path: Path) -> None:
     data = json.loads(out.read_text())
     for name in REQUIRED:
         m = data["metrics"][name]
-        assert m["unit"] == "ms" and m["n"] == 5 and m["p99"] >= m["p50"] > 0.0
+        # Extractors run 5 smoke frames; the end-to-end metric counts the frames it received.
+        assert m["unit"] == "ms" and m["n"] >= 5 and m["p99"] >= m["p50"] > 0.0
     assert data["metrics"]["how_dim"]["value"] == 768
     assert data["params"]["cv2_threads"] == 1

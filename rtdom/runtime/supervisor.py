@@ -1,0 +1,193 @@
+"""Start, watch and stop the real process deployment: sim world, servo, perception, daemon.
+
+``rtdom demo`` and ``tools/bench_loop.py`` use :class:`Deployment`, which runs the same four
+commands a robot PC runs (``rtdom sim`` standing in for the robot and camera), each in its
+own process with its log in ``<out>/logs/``, all from one effective config written to
+``<out>/config.toml``. The supervisor itself is a Zenoh client of the daemon: it watches
+the 30 Hz state messages and sends goals like ``rtdom goal`` does.
+
+Stopping order: daemon first (SIGTERM: it brakes the arms through the servo and exits 0),
+then perception, servo and sim; anything still running after its grace period is killed
+and reported.
+"""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from rtdom.config import Config
+from rtdom.schema import to_dict
+from rtdom.transport import keys
+from rtdom.transport.base import RequestTimeout, TransportError
+from rtdom.transport.messages import (
+    CmdRequest,
+    Command,
+    GoalMode,
+    GoalReply,
+    GoalRequest,
+    RgbdFrameMsg,
+    StateMsg,
+)
+from rtdom.transport.session import LatestValue, open_session, request
+
+#: Start order; stop order is daemon first, then the reverse of the rest.
+PROCESSES = ("daemon", "sim", "servo", "perception")
+GRACE_S = 3.0
+
+
+@dataclass
+class Child:
+    name: str
+    proc: subprocess.Popen[bytes]
+    log_path: Path
+    exit_code: int | None = None
+    stop_s: float = field(default=float("nan"))
+
+
+class Deployment:
+    """The four rtdom processes on one host, supervised (see the module docstring)."""
+
+    def __init__(
+        self, cfg: Config, out_dir: Path, *, processes: tuple[str, ...] = PROCESSES
+    ) -> None:
+        import tomli_w
+
+        self.cfg = cfg
+        self.out_dir = Path(out_dir)
+        self.logs = self.out_dir / "logs"
+        self.logs.mkdir(parents=True, exist_ok=True)
+        self.config_path = self.out_dir / "config.toml"
+        self.config_path.write_text(tomli_w.dumps(to_dict(cfg)), encoding="utf-8")
+        self.run_dir = self.out_dir / "daemon"
+        self.processes = processes
+        self.children: dict[str, Child] = {}
+        from rtdom.runtime.daemon import client_zenoh
+
+        self.session = open_session(client_zenoh(cfg))
+        self.state: LatestValue[StateMsg] = LatestValue(
+            self.session, keys.state(cfg.robot), StateMsg
+        )
+        self.frames: LatestValue[RgbdFrameMsg] = LatestValue(
+            self.session, keys.camera_rgbd(cfg.robot), RgbdFrameMsg
+        )
+        self.last_state: StateMsg | None = None
+
+    # -- processes -------------------------------------------------------------------------
+
+    def _argv(self, name: str) -> list[str]:
+        base = [sys.executable, "-m", "rtdom.cli"]
+        cfg = ["--config", str(self.config_path)]
+        if name == "daemon":
+            return [*base, "run", *cfg, "--run-dir", str(self.run_dir)]
+        return [*base, name, *cfg]
+
+    def start(self) -> None:
+        env = dict(os.environ)
+        env.setdefault("MUJOCO_GL", "egl")
+        for name in self.processes:
+            log_path = self.logs / f"{name}.log"
+            log = open(log_path, "wb")  # noqa: SIM115 - closed when the child is reaped
+            proc = subprocess.Popen(self._argv(name), stdout=log, stderr=subprocess.STDOUT, env=env)
+            log.close()
+            self.children[name] = Child(name, proc, log_path)
+            if name == "daemon":
+                time.sleep(0.3)  # the hub listens before the others connect (they retry anyway)
+
+    def dead(self) -> list[str]:
+        """Names of children that exited (with their codes recorded)."""
+        out = []
+        for c in self.children.values():
+            code = c.proc.poll()
+            if code is not None:
+                c.exit_code = code
+                out.append(c.name)
+        return out
+
+    def stop(self) -> dict[str, int | None]:
+        """SIGTERM in order (daemon first), kill after the grace period; exit codes."""
+        order = ["daemon"] + [n for n in reversed(self.processes) if n != "daemon"]
+        for name in order:
+            c = self.children.get(name)
+            if c is None:
+                continue
+            t0 = time.monotonic()
+            if c.proc.poll() is None:
+                c.proc.send_signal(signal.SIGTERM)
+                try:
+                    c.proc.wait(timeout=GRACE_S)
+                except subprocess.TimeoutExpired:
+                    c.proc.kill()
+                    c.proc.wait(timeout=GRACE_S)
+            c.stop_s = time.monotonic() - t0
+            c.exit_code = c.proc.returncode
+        return {n: c.exit_code for n, c in self.children.items()}
+
+    def close(self) -> None:
+        if any(c.proc.poll() is None for c in self.children.values()):
+            self.stop()
+        self.state.close()
+        self.frames.close()
+        self.session.close()
+
+    def __enter__(self) -> Deployment:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    # -- watching and commanding -----------------------------------------------------------
+
+    def poll_state(self) -> StateMsg | None:
+        rec = self.state.take()
+        if rec is not None:
+            self.last_state = rec.msg
+        return self.last_state
+
+    def status(self, timeout_s: float = 2.0) -> dict[str, object]:
+        rep = request(
+            self.session, keys.cmd(self.cfg.robot), CmdRequest(command=Command.STATUS), timeout_s
+        )
+        return dict(rep.status)
+
+    def wait_ready(self, timeout_s: float = 60.0) -> str | None:
+        """Wait until the daemon runs with servo state and fresh features; None or why not."""
+        deadline = time.monotonic() + timeout_s
+        why = "no state from the daemon"
+        while time.monotonic() < deadline:
+            dead = self.dead()
+            if dead:
+                return f"process {dead[0]} exited with code {self.children[dead[0]].exit_code} (see {self.children[dead[0]].log_path})"
+            try:
+                st = self.status(timeout_s=1.0)
+            except (RequestTimeout, TransportError) as exc:
+                why = str(exc)
+                time.sleep(0.2)
+                continue
+            hold = str(st.get("hold"))
+            if hold in ("no_goal", "none"):
+                return None
+            why = f"daemon holds: {hold.replace('_', ' ')}"
+            time.sleep(0.2)
+        return f"not ready after {timeout_s:g} s: {why}"
+
+    def send_goal(self, target: np.ndarray, tolerance: float, timeout_s: float) -> GoalReply:
+        msg = GoalRequest(
+            mode=GoalMode.SINGLE,
+            targets=np.atleast_2d(target).astype(np.float64),
+            tolerance=tolerance,
+            timeout_s=timeout_s,
+            feature=self.cfg.perception.name,
+        )
+        return request(self.session, keys.goal(self.cfg.robot), msg, timeout_s=3.0)
+
+    def latest_frame(self) -> RgbdFrameMsg | None:
+        rec = self.frames.peek()
+        return None if rec is None else rec.msg
