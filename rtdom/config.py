@@ -21,6 +21,7 @@ from rtdom.hal.egm_config import EgmConfig, EgmEmulatorConfig
 from rtdom.motion.config import EnvelopeConfig, IKConfig
 from rtdom.perception.config import PerceptionConfig
 from rtdom.runtime.config import DaemonConfig, LoopConfig
+from rtdom.runtime.proc_config import ServoConfig, SimConfig
 from rtdom.schema import ConfigError, build, param
 from rtdom.transport.config import ZenohConfig
 
@@ -52,6 +53,8 @@ class Config:
     zenoh: ZenohConfig = param(ZenohConfig(), "Zenoh session: endpoints, scouting, security file")
     loop: LoopConfig = param(LoopConfig(), "controller loop: rate, clock mode, budgets, watchdogs")
     daemon: DaemonConfig = param(DaemonConfig(), "the controller daemon process")
+    servo: ServoConfig = param(ServoConfig(), "the servo process (Ruckig at the backend's rate)")
+    sim: SimConfig = param(SimConfig(), "the simulated world process (rtdom sim)")
     envelope: EnvelopeConfig = param(EnvelopeConfig(), "safety envelope applied to every δr")
 
     def validate(self) -> None:

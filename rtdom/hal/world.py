@@ -190,14 +190,27 @@ class World:
     # ------------------------------------------------------------------ stepping
     def step(self) -> None:
         """Advance one control period: ``cfg.substeps`` physics steps, the human every step."""
+        self.step_physics(self._substeps)
+
+    def step_physics(self, n_steps: int) -> None:
+        """Advance ``n_steps`` physics steps of ``cfg.physics_dt_s`` [s], the human every step.
+
+        For callers on their own schedule (the real-time world process, the EGM emulator's
+        plant), whose period is not one control period. ``step()`` is ``step_physics(substeps)``.
+        Raises ValueError for a count that is not a non-negative integer; 0 does nothing.
+        """
+        if isinstance(n_steps, bool) or not isinstance(n_steps, int | np.integer) or n_steps < 0:
+            raise ValueError(f"n_steps: must be a non-negative integer (got {n_steps!r})")
+        if n_steps == 0:
+            return
         m, d = self.model, self.data
         if self._human is None or not self.cfg.human.enabled:
-            mujoco.mj_step(m, d, nstep=self._substeps)
+            mujoco.mj_step(m, d, nstep=int(n_steps))
         else:
             dt = self.cfg.physics_dt_s
             rows = self._mocap_rows
             human = self._human
-            for _ in range(self._substeps):
+            for _ in range(n_steps):
                 d.mocap_pos[rows] = human.step(dt)
                 mujoco.mj_step(m, d)
         self._sync_positions()
@@ -246,6 +259,16 @@ class World:
         """Measured (q [rad], qd [rad/s]) of ``arm``, ABB order (copies)."""
         self._check_arm(arm)
         return self.data.qpos[self._qadr[arm]].copy(), self.data.qvel[self._vadr[arm]].copy()
+
+    def joint_state_into(self, arm: str, q_out: np.ndarray, qd_out: np.ndarray) -> None:
+        """Measured q [rad] and qd [rad/s] of ``arm``, ABB order, into ``q_out`` / ``qd_out``.
+
+        The allocation-free form of :meth:`joint_state` for loops (float64 arrays of shape (7,),
+        e.g. rows of a preallocated buffer); numpy raises if the shapes are wrong.
+        """
+        self._check_arm(arm)
+        np.take(self.data.qpos, self._qadr[arm], out=q_out)
+        np.take(self.data.qvel, self._vadr[arm], out=qd_out)
 
     def tcp_pose(self, arm: str) -> np.ndarray:
         """T_world_tcp of ``arm`` (4×4, world frame [m])."""

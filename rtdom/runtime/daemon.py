@@ -33,8 +33,6 @@ import numpy as np
 from rtdom.config import Config
 from rtdom.control.registry import make_controller
 from rtdom.perception.spec import build_feature_set
-from rtdom.runtime import channels
-from rtdom.runtime.channels import ServoCommand
 from rtdom.runtime.clock import LoopClock
 from rtdom.runtime.deadline import Stage
 from rtdom.runtime.goals import Goal
@@ -43,8 +41,9 @@ from rtdom.runtime.loop import ControllerLoop, FeatureSample, Mode
 from rtdom.runtime.rt import apply_realtime, collect_in_slack, restore_gc
 from rtdom.runtime.sdnotify import SdNotify
 from rtdom.runtime.telemetry import TelemetryRecorder
-from rtdom.transport import keys
+from rtdom.transport import channels, keys
 from rtdom.transport.base import ChannelNotFoundError
+from rtdom.transport.channels import ServoCommand
 from rtdom.transport.config import ZenohConfig
 from rtdom.transport.messages import (
     CmdReply,

@@ -26,10 +26,10 @@ from rtdom.hal.world import World
 from rtdom.motion.description import ARMS, YUMI
 from rtdom.motion.smoothing import JointSmoother, SmootherConfig
 from rtdom.perception.spec import FeatureSet, build_feature_set
-from rtdom.runtime.channels import ServoCommand
 from rtdom.runtime.clock import ClockMode, LoopClock
 from rtdom.runtime.loop import ControllerLoop, FeatureSample
 from rtdom.runtime.telemetry import TelemetryRecorder
+from rtdom.transport.channels import ServoCommand
 
 
 class SimTime:

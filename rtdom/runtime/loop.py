@@ -50,11 +50,11 @@ from rtdom.control.base import Controller, ControllerInputError
 from rtdom.motion.description import ARMS
 from rtdom.motion.envelope import SafetyEnvelope
 from rtdom.motion.kinematics import YumiKinematics
-from rtdom.runtime.channels import ServoCommand
 from rtdom.runtime.clock import TickInfo
 from rtdom.runtime.deadline import DeadlineMonitor, Stage
 from rtdom.runtime.goals import Goal, GoalManager, GoalStatus
 from rtdom.runtime.telemetry import TelemetryRecorder
+from rtdom.transport.channels import ServoCommand
 
 #: Gripper motion below this between two samples is not learned from [m].
 MIN_LEARN_STEP_M = 1e-4

@@ -1,0 +1,428 @@
+"""The servo's MuJoCo backend: Ruckig setpoints to the world process through shared memory.
+
+In simulation the servo and the world are separate processes (DESIGN.md, "Processes and data
+flow"). The world process (:mod:`rtdom.runtime.sim_process`) writes the measured joints to the
+``sim_feedback`` channel and applies the newest ``sim_reference`` to its position actuators;
+:class:`SimShmBackend` is the servo's side of that pair. Payload layouts are in
+:mod:`rtdom.transport.channels`.
+
+Per servo cycle (the servo thread, ``rate_hz``, wall-periodic)::
+
+    backend.read()          # newest sim_feedback → state (COMM_LOSS when stale)
+    backend.write(q_target) # newest daemon target → per-arm Ruckig targets (when one is new)
+    backend.cycle()         # one Ruckig step per arm → reference guard → sim_reference
+
+:class:`ChannelFollower` is the reader both processes use for a channel whose writer may start
+later, stop, or restart (a new segment under the same name): it attaches lazily and attaches
+again while the channel is stale.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import time
+from collections.abc import Callable
+
+import numpy as np
+
+from rtdom.hal.base import ArmBackend, BackendEvent, Lifecycle, Status
+from rtdom.hal.egm import ReferenceGuard
+from rtdom.motion.description import ARMS, N_ARM_JOINTS, YUMI
+from rtdom.motion.smoothing import JointSmoother, SmootherConfig, TargetStatus
+from rtdom.transport.base import ChannelError
+from rtdom.transport.channels import (
+    SIM_FEEDBACK_LEN,
+    SIM_FEEDBACK_Q,
+    SIM_FEEDBACK_QD,
+    SIM_REFERENCE_LEN,
+    sim_feedback,
+    sim_reference,
+)
+from rtdom.transport.shm_channel import ShmChannelReader, ShmChannelWriter
+
+__all__ = ["ChannelFollower", "SimShmBackend"]
+
+log = logging.getLogger(__name__)
+
+NowNs = Callable[[], int]
+
+
+class ChannelFollower:
+    """Latest-value reader of one shm channel that survives its writer starting late or restarting.
+
+    :meth:`poll` copies the newest complete value into :attr:`values` (with the writer's
+    stamp in :attr:`stamp_ns`, ``time.monotonic_ns()`` [ns]). Without a segment it tries to
+    attach at most every ``retry_s``; while the value is older than ``stale_after_s`` it also
+    re-attaches every ``retry_s``, because a restarted writer creates a new segment under the
+    same name and the old mapping would never change again. Attach failures are kept in
+    :attr:`last_error` (a new reason is logged once). Thread: the one loop thread that polls.
+    """
+
+    def __init__(
+        self,
+        name: str,
+        n: int,
+        *,
+        stale_after_s: float,
+        retry_s: float = 0.25,
+        now_ns: NowNs = time.monotonic_ns,
+    ) -> None:
+        if not (math.isfinite(stale_after_s) and stale_after_s > 0.0):
+            raise ValueError(f"stale_after_s: must be > 0 (got {stale_after_s!r})")
+        if not (math.isfinite(retry_s) and retry_s > 0.0):
+            raise ValueError(f"retry_s: must be > 0 (got {retry_s!r})")
+        self.name = name
+        self.n = n
+        self._stale_ns = round(stale_after_s * 1e9)
+        self._retry_ns = round(retry_s * 1e9)
+        self._now_ns = now_ns
+        self._reader: ShmChannelReader | None = None
+        self._next_attach_ns = 0
+        self._scratch = np.zeros(n)
+        #: The newest value read (zeros until :attr:`has_value`).
+        self.values = np.zeros(n)
+        #: The writer's stamp of :attr:`values` [ns] (0 until :attr:`has_value`).
+        self.stamp_ns = 0
+        #: Seq of :attr:`values` in its segment (restarts when the writer restarts).
+        self.seq = 0
+        #: Values read so far (each new seq once), and successful attaches.
+        self.updates = 0
+        self.attaches = 0
+        self.has_value = False
+        self.last_error = ""
+
+    @property
+    def attached(self) -> bool:
+        return self._reader is not None
+
+    def age_ns(self, now_ns: int) -> int:
+        """How old :attr:`values` is at ``now_ns`` [ns] (a huge number before the first value)."""
+        return now_ns - self.stamp_ns if self.has_value else 1 << 62
+
+    def try_attach(self) -> bool:
+        """Attach (or re-attach) to the channel now; False if it does not exist (yet)."""
+        try:
+            reader = ShmChannelReader(self.name, self.n)
+        except ChannelError as exc:
+            text = str(exc)
+            if text != self.last_error:
+                self.last_error = text
+                log.debug("shm channel %s: %s", self.name, text)
+            return False
+        if self._reader is not None:
+            self._reader.close()
+        self._reader = reader
+        self.attaches += 1
+        self.last_error = ""
+        return True
+
+    def poll(self, now_ns: int | None = None) -> bool:
+        """Read the newest value; True when :attr:`values` changed (a new write). No blocking;
+        allocates only when (re-)attaching."""
+        now = self._now_ns() if now_ns is None else now_ns
+        if (self._reader is None or self.age_ns(now) > self._stale_ns) and (
+            now >= self._next_attach_ns
+        ):
+            self._next_attach_ns = now + self._retry_ns
+            self.try_attach()
+        reader = self._reader
+        if reader is None:
+            return False
+        seq = reader.read(self._scratch)
+        if seq <= 0:  # NEVER_WRITTEN or BUSY (a writer that died mid-write): keep the old value
+            return False
+        # (seq, stamp) names one write, also across a re-attach to a restarted writer's segment.
+        if seq == self.seq and reader.stamp_ns == self.stamp_ns:
+            return False
+        np.copyto(self.values, self._scratch)
+        self.stamp_ns = reader.stamp_ns
+        self.seq = seq
+        self.updates += 1
+        self.has_value = True
+        return True
+
+    def close(self) -> None:
+        """Unmap the segment (idempotent); :meth:`poll` attaches again if called later."""
+        if self._reader is not None:
+            self._reader.close()
+            self._reader = None
+
+
+class SimShmBackend(ArmBackend):
+    """Both YuMi arms of the MuJoCo world process, through ``sim_reference`` / ``sim_feedback``.
+
+    One Ruckig :class:`~rtdom.motion.smoothing.JointSmoother` per arm, stepped once per
+    :meth:`cycle` (``dt`` = 1 / ``rate_hz``); every reference passes a
+    :class:`~rtdom.hal.egm.ReferenceGuard` (joint limits, per-cycle velocity bound), so no
+    reference outside the joint limits is ever written. Until the first fresh feedback the
+    smoothers are not seeded and nothing is written (the world holds its pose); at the first
+    fresh feedback, and again after a communication loss (the world may have restarted at its
+    home pose), they are re-seeded at the measured joints and hold there until a target.
+
+    Configure creates the ``sim_reference`` writer (replacing a stale segment: the servo owns
+    the channel) and the ``sim_feedback`` follower; cleanup unlinks the reference channel.
+    Thread: the servo thread only. Feedback stamps (:attr:`state` ``.stamp_ns``) are the world
+    process's ``time.monotonic_ns()`` [ns].
+    """
+
+    def __init__(
+        self,
+        robot: str = "yumi",
+        *,
+        smoother: SmootherConfig | None = None,
+        rate_hz: float = 250.0,
+        feedback_timeout_s: float = 0.05,
+        stop_timeout_s: float = 1.0,
+        event_capacity: int = 256,
+        now_ns: NowNs = time.monotonic_ns,
+    ) -> None:
+        super().__init__(ARMS, event_capacity=event_capacity)
+        if not (math.isfinite(rate_hz) and rate_hz > 0.0):
+            raise ValueError(f"rate_hz: must be > 0 (got {rate_hz!r})")
+        if not (math.isfinite(feedback_timeout_s) and feedback_timeout_s > 0.0):
+            raise ValueError(f"feedback_timeout_s: must be > 0 (got {feedback_timeout_s!r})")
+        if not (math.isfinite(stop_timeout_s) and stop_timeout_s > 0.0):
+            raise ValueError(f"stop_timeout_s: must be > 0 (got {stop_timeout_s!r})")
+        self.smoother_cfg = SmootherConfig() if smoother is None else smoother
+        self.smoother_cfg.validate()
+        self.robot = robot
+        self.reference_name = sim_reference(robot)
+        self.feedback_name = sim_feedback(robot)
+        self.rate_hz = float(rate_hz)
+        self.dt_s = 1.0 / self.rate_hz
+        self.stop_timeout_s = float(stop_timeout_s)
+        self._feedback_timeout_ns = round(feedback_timeout_s * 1e9)
+        self._now_ns = now_ns
+        n = len(self.arms)
+        self._smoothers: list[JointSmoother] = []
+        self._guards: list[ReferenceGuard] = []
+        self._writer: ShmChannelWriter | None = None
+        self._follower: ChannelFollower | None = None
+        self._q_ref = np.zeros((n, N_ARM_JOINTS))  # the reference written last, per arm
+        self._reference = np.zeros(SIM_REFERENCE_LEN)
+        self._seeded = False
+        self._comm_lost = True  # no feedback yet
+        self._fault = False
+        #: Cycles run, references written, and counts of what went wrong.
+        self.cycles = 0
+        self.references_written = 0
+        self.comm_losses = 0
+        self.smoother_errors = 0
+        self.guard_clamps = 0
+        self.targets_clamped = 0
+        self.targets_refused = 0
+
+    # ------------------------------------------------------------------ accessors
+    def smoother(self, arm: str) -> JointSmoother:
+        """The Ruckig smoother of ``arm`` (after configure)."""
+        return self._smoothers[self.state.index(arm)]
+
+    @property
+    def seeded(self) -> bool:
+        """Whether the smoothers start from fresh world feedback (references are written)."""
+        return self._seeded
+
+    @property
+    def reference_rad(self) -> np.ndarray:
+        """The reference written last, ``(2, 7)`` [rad] (a read-only view)."""
+        view = self._q_ref.view()
+        view.flags.writeable = False
+        return view
+
+    def arm_status(self, index: int) -> Status:
+        """Status of arm ``index`` now (both arms share the feedback channel)."""
+        if self._lifecycle is Lifecycle.UNCONFIGURED:
+            return Status.ERROR
+        if self._fault:
+            return Status.ERROR
+        return Status.COMM_LOSS if self._comm_lost else Status.OK
+
+    @property
+    def at_rest(self) -> bool:
+        """Every smoother's setpoint is at rest (trivially true before seeding)."""
+        return not self._seeded or all(sm.at_rest for sm in self._smoothers)
+
+    # ------------------------------------------------------------------ lifecycle
+    def _on_configure(self) -> Status:
+        try:
+            self._writer = ShmChannelWriter(self.reference_name, SIM_REFERENCE_LEN, replace=True)
+        except (ChannelError, OSError) as exc:
+            log.error("sim backend: cannot create %s: %s", self.reference_name, exc)
+            return Status.ERROR
+        self._follower = ChannelFollower(
+            self.feedback_name,
+            SIM_FEEDBACK_LEN,
+            stale_after_s=self._feedback_timeout_ns * 1e-9,
+            now_ns=self._now_ns,
+        )
+        cfg = self.smoother_cfg
+        v_max = np.asarray(cfg.max_velocity_rad_s)
+        self._smoothers = []
+        self._guards = []
+        for arm in self.arms:
+            spec = YUMI.arm(arm)
+            q_mid = 0.5 * (spec.lower_rad + spec.upper_rad)
+            self._smoothers.append(JointSmoother.from_config(cfg, arm, dt_s=self.dt_s, q0=q_mid))
+            # 1e-6 relative slack: Ruckig's own rounding must not count as a clamp.
+            self._guards.append(
+                ReferenceGuard(spec.lower_rad, spec.upper_rad, v_max * self.dt_s * (1 + 1e-6))
+            )
+        self._seeded = False
+        self._comm_lost = True
+        return Status.OK
+
+    def _on_activate(self) -> Status:
+        self._seeded = False  # seed at the next fresh feedback
+        return Status.OK
+
+    def _on_deactivate(self) -> Status:
+        """Brake both arms to rest through Ruckig, still cycling at ``rate_hz`` on an absolute
+        schedule, for at most ``stop_timeout_s``."""
+        self.stop()
+        period_ns = round(self.dt_s * 1e9)
+        start = self._now_ns()
+        deadline = start + round(self.stop_timeout_s * 1e9)
+        k = 0
+        while not self.at_rest:
+            now = self._now_ns()
+            if now >= deadline:
+                log.warning("sim backend: arms not at rest after %.2f s", self.stop_timeout_s)
+                return Status.ERROR
+            wake = start + k * period_ns
+            if wake > now:
+                time.sleep((wake - now) * 1e-9)
+            k += 1
+            self.read()
+            self._cycle_active()
+        return Status.OK
+
+    def _on_cleanup(self) -> Status:
+        if self._follower is not None:
+            self._follower.close()
+            self._follower = None
+        if self._writer is not None:
+            self._writer.close()
+            self._writer = None
+        self._seeded = False
+        return Status.OK
+
+    # ------------------------------------------------------------------ loop
+    def read(self) -> Status:
+        """Copy the newest world feedback into :attr:`state`; ``COMM_LOSS`` when it is older
+        than ``feedback_timeout_s`` (or absent). Servo thread, every cycle; no blocking."""
+        follower = self._follower
+        if follower is None:
+            return Status.ERROR
+        now = self._now_ns()
+        follower.poll(now)
+        st = self.state
+        if not follower.has_value or follower.age_ns(now) > self._feedback_timeout_ns:
+            if not self._comm_lost:
+                self._comm_lost = True
+                self.comm_losses += 1
+                self.events.push(now, 0, BackendEvent.COMM_LOSS)
+                log.warning(
+                    "sim backend: no fresh feedback on %s for %.0f ms (world process stopped?)",
+                    self.feedback_name,
+                    self._feedback_timeout_ns * 1e-6,
+                )
+            st.valid[:] = False
+            return Status.ERROR if self._fault else Status.COMM_LOSS
+        fb = follower.values
+        st.q_rad.reshape(-1)[:] = fb[SIM_FEEDBACK_Q]
+        st.qd_rad_s.reshape(-1)[:] = fb[SIM_FEEDBACK_QD]
+        st.q_ref_rad[:] = self._q_ref
+        st.valid[:] = True
+        st.stamp_ns = follower.stamp_ns
+        if self._comm_lost:
+            if self.comm_losses > 0:
+                self.events.push(now, 0, BackendEvent.COMM_RESTORED)
+                log.info("sim backend: feedback on %s restored", self.feedback_name)
+            self._comm_lost = False
+            # Fresh start, or the world may have restarted elsewhere: start from what it measures.
+            self._seeded = False
+        if not self._seeded and self._lifecycle is Lifecycle.ACTIVE:
+            self._seed()
+        return Status.ERROR if self._fault else Status.OK
+
+    def _seed(self) -> None:
+        """Re-seed each smoother at the measured joints (clipped into the limits), holding there
+        with the measured velocity braked away. Allocates (not every cycle: only on a (re)start)."""
+        st = self.state
+        for i, sm in enumerate(self._smoothers):
+            g = self._guards[i]
+            q = np.clip(st.q_rad[i], g.lower, g.upper)
+            v_max = sm.v_max
+            qd = np.clip(st.qd_rad_s[i], -v_max, v_max)
+            sm.reset(q, qd)
+            self._q_ref[i] = q
+        self._seeded = True
+        log.info("sim backend: smoothers seeded at the world's joints")
+
+    def write(self, q_target_rad: np.ndarray) -> Status:
+        """Set each arm's Ruckig target, ``(2, 7)`` [rad] (left, right; ABB order); clamps into
+        the joint limits minus the smoother margin, refuses non-finite rows (``ERROR``).
+
+        Before the smoothers are seeded (no fresh feedback yet) targets are not taken: they
+        would be based on a state the world may not be in. Servo thread; no I/O.
+        """
+        if self._lifecycle is not Lifecycle.ACTIVE:
+            return Status.ERROR
+        now = self._now_ns()
+        if not isinstance(q_target_rad, np.ndarray) or q_target_rad.shape != (
+            len(self.arms),
+            N_ARM_JOINTS,
+        ):
+            self.targets_refused += 1
+            self.events.push(now, 0, BackendEvent.TARGET_REFUSED)
+            return Status.ERROR
+        if not self._seeded:
+            return Status.OK
+        status = Status.OK
+        for i, sm in enumerate(self._smoothers):
+            result = sm.set_target(q_target_rad[i])
+            if result is TargetStatus.REFUSED:
+                self.targets_refused += 1
+                self.events.push(now, i, BackendEvent.TARGET_REFUSED)
+                status = Status.ERROR
+            elif result is TargetStatus.CLAMPED:
+                self.targets_clamped += 1
+                self.events.push(now, i, BackendEvent.TARGET_CLAMPED)
+        return status
+
+    def stop(self) -> None:
+        """Brake both arms to rest through Ruckig (velocity interface, zero target); the next
+        :meth:`write` resumes tracking. Servo thread."""
+        for sm in self._smoothers:
+            sm.stop()
+
+    def cycle(self) -> Status:
+        """One servo cycle: step each arm's smoother once (``dt`` = 1 / ``rate_hz``), guard the
+        setpoint and write both arms' references to ``sim_reference``. Servo thread, at
+        ``rate_hz``; allocation-free. Before seeding nothing is written (``COMM_LOSS``)."""
+        if self._lifecycle is not Lifecycle.ACTIVE:
+            return Status.ERROR
+        return self._cycle_active()
+
+    def _cycle_active(self) -> Status:
+        self.cycles += 1
+        self._fault = False
+        if not self._seeded or self._writer is None:
+            return Status.COMM_LOSS
+        now = self._now_ns()
+        for i, sm in enumerate(self._smoothers):
+            result = sm.step()
+            if result.is_error:
+                self.smoother_errors += 1
+                self._fault = True
+                self.events.push(now, i, BackendEvent.SMOOTHER_ERROR)
+            if self._guards[i].apply(sm.q_rad, self._q_ref[i]):
+                self.guard_clamps += 1
+                self.events.push(now, i, BackendEvent.GUARD_CLAMP)
+        self._reference.reshape(len(self.arms), N_ARM_JOINTS)[:] = self._q_ref
+        self._writer.write(self._reference, now)
+        self.references_written += 1
+        if self._fault:
+            return Status.ERROR
+        return Status.COMM_LOSS if self._comm_lost else Status.OK

@@ -1,0 +1,142 @@
+"""Config sections of the servo process (``[servo]``) and the simulated-world process (``[sim]``).
+
+The servo (:mod:`rtdom.runtime.servo`) takes the controller daemon's joint targets from the
+``joint_targets`` shared-memory channel, smooths them with Ruckig and drives either the MuJoCo
+world (backend ``mujoco``, through the ``sim_reference`` / ``sim_feedback`` channels, paced by
+the monotonic clock at ``rate_hz``) or the YuMi over EGM (backend ``egm``, clocked by the
+robot's 4 ms messages; the sockets and EGM timeouts are in ``[egm]``). The world process
+(:mod:`rtdom.runtime.sim_process`) advances the physics in real time, renders the camera and
+publishes frames and ground truth over Zenoh.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Literal
+
+from rtdom.motion.smoothing import SmootherConfig
+from rtdom.runtime.config import RealtimeConfig
+from rtdom.schema import param
+
+__all__ = ["ServoBackendName", "ServoConfig", "SimConfig"]
+
+ServoBackendName = Literal["mujoco", "egm"]
+
+
+@dataclass(frozen=True)
+class ServoConfig:
+    """The servo process: backend, rate, watchdogs, Ruckig limits, real-time options.
+
+    ``smoother`` and ``target_timeout_s`` apply to both backends: with ``backend = "egm"`` the
+    servo hands them to the EGM backend in place of ``[egm].smoother`` and
+    ``[egm].target_timeout_s`` (one place for the servo's limits).
+    """
+
+    backend: ServoBackendName = param(
+        "mujoco",
+        "mujoco (the simulated world through shared memory) or egm (the YuMi, or the EGM "
+        "emulator of `rtdom sim --egm`, over UDP)",
+    )
+    rate_hz: float = param(
+        250.0,
+        "servo rate of the mujoco backend [Hz]; the egm backend is clocked by the robot "
+        "(one Ruckig step per EGM message, [egm].cycle_s)",
+        ge=10.0,
+        le=1000.0,
+    )
+    target_timeout_s: float = param(
+        0.2,
+        "daemon targets older than this are stale: the arms stop through Ruckig [s]",
+        gt=0.0,
+        le=10.0,
+    )
+    feedback_timeout_s: float = param(
+        0.05,
+        "mujoco backend: world feedback older than this is a communication loss [s]",
+        gt=0.0,
+        le=10.0,
+    )
+    stop_timeout_s: float = param(
+        0.8,
+        "on SIGTERM/SIGINT, brake for at most this long before exiting [s]; the default "
+        "leaves room to exit within 1 s",
+        gt=0.0,
+        le=10.0,
+    )
+    targets_wait_s: float = param(
+        10.0,
+        "at start, wait this long for the daemon to create the joint_targets channel [s]",
+        ge=0.0,
+        le=600.0,
+    )
+    spin_us: float = param(
+        100.0,
+        "mujoco backend: busy-wait this long before each cycle instead of sleeping [us]",
+        ge=0.0,
+        le=5000.0,
+    )
+    smoother: SmootherConfig = param(SmootherConfig(), "Ruckig limits per joint")
+    realtime: RealtimeConfig = param(
+        RealtimeConfig(), "real-time options of the servo thread (SCHED_FIFO, affinity, GC)"
+    )
+
+    @property
+    def period_s(self) -> float:
+        """Servo period of the mujoco backend [s]."""
+        return 1.0 / self.rate_hz
+
+    def validate(self) -> None:
+        period_s = 1.0 / self.rate_hz
+        if self.target_timeout_s <= 2.0 * period_s:
+            raise ValueError(
+                f"target_timeout_s: {self.target_timeout_s:g} s must span more than two servo "
+                f"cycles ({2.0 * period_s:g} s)"
+            )
+        if self.feedback_timeout_s <= 2.0 * period_s:
+            raise ValueError(
+                f"feedback_timeout_s: {self.feedback_timeout_s:g} s must span more than two "
+                f"servo cycles ({2.0 * period_s:g} s)"
+            )
+        if self.spin_us * 1e-6 >= period_s:
+            raise ValueError(
+                f"spin_us: {self.spin_us:g} us must be < the servo period ({period_s * 1e6:g} us)"
+            )
+
+
+@dataclass(frozen=True)
+class SimConfig:
+    """The simulated-world process (``rtdom sim``): pacing, camera and ground-truth output."""
+
+    camera_rate_hz: float = param(
+        30.0, "camera frames per simulated second [Hz] (paper: 30 FPS)", gt=0.0, le=240.0
+    )
+    publish_frames: bool = param(
+        True, "render the camera and publish RGB-D frames on rtdom/{robot}/camera/rgbd"
+    )
+    publish_ground_truth: bool = param(
+        True,
+        "publish the marker positions in the robot base frame (3N values [m]) as the feature "
+        "'gt_markers' at the camera rate (tests and the demo use it as ground truth)",
+    )
+    realtime_pacing: bool = param(
+        True,
+        "advance the physics in step with the monotonic clock; false runs it as fast as the "
+        "CPU allows (offline runs; a servo then sees sim time run fast)",
+    )
+    chunk_steps: int = param(
+        2,
+        "physics steps per chunk: the newest servo reference is applied and the feedback "
+        "written once per chunk (2 steps of 1/480 s ≈ the servo's 4 ms)",
+        ge=1,
+        le=100,
+    )
+    max_lag_s: float = param(
+        0.1,
+        "when the physics falls behind real time by more than this, the backlog is dropped "
+        "(no catch-up burst) and a warning logged [s]",
+        gt=0.0,
+        le=10.0,
+    )
+    warn_interval_s: float = param(
+        1.0, "at most one falling-behind warning per this interval [s]", gt=0.0
+    )
