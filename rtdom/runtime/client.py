@@ -15,7 +15,6 @@ import numpy as np
 import zenoh
 
 from rtdom.config import Config
-from rtdom.runtime.daemon import client_zenoh
 from rtdom.transport import keys
 from rtdom.transport.base import MessageError, RequestTimeout, TransportError
 from rtdom.transport.messages import CmdReply, CmdRequest, Command, GoalMode, GoalRequest
@@ -57,7 +56,7 @@ def send_goal(
     except MessageError as exc:
         print(f"rtdom goal: rejected before sending: {exc}", file=sys.stderr)
         return EXIT_REJECTED
-    session = open_session(client_zenoh(cfg))
+    session = open_session(cfg.zenoh.as_client())
     try:
         try:
             reply = request(session, keys.goal(cfg.robot), msg, timeout_s=request_timeout_s)
@@ -118,7 +117,7 @@ def _num(v: object) -> float:
 
 def send_command(cfg: Config, name: str, *, request_timeout_s: float = 3.0) -> int:
     """Send one command (``status`` included) and print the reply's status map."""
-    session = open_session(client_zenoh(cfg))
+    session = open_session(cfg.zenoh.as_client())
     try:
         try:
             reply: CmdReply = request(

@@ -224,6 +224,26 @@ class LoopClock:
             return self._sim_now_ns
         return self._now_ns()
 
+    def shift_phase(self, delta_ns: int) -> int:
+        """Move the wall-periodic schedule by ``delta_ns`` [ns] (positive: later); returns the
+        shift applied.
+
+        The schedule stays absolute (``t0 + k·period``); only ``t0`` moves. The shift is cut
+        so the next slot stays at least one spin interval in the future, so it can never
+        cause an overrun. Used to lock the loop's phase to its input (the camera). No-op in
+        the other modes.
+        """
+        if self.mode is not ClockMode.WALL_PERIODIC or self._info.index < 0:
+            return 0
+        now = self._now_ns()
+        next_slot = self._t0_ns + (self._info.slot + 1) * self.period_ns
+        room = next_slot - now - 2 * self._spin_ns
+        shift = int(delta_ns)
+        if shift < 0:
+            shift = max(shift, -max(room, 0))
+        self._t0_ns += shift
+        return shift
+
     def next_slot_ns(self) -> int:
         """Scheduled start of the next slot [ns] (nominal for hardware pacing)."""
         info = self._info

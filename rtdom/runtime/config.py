@@ -88,6 +88,17 @@ class LoopConfig:
     overrun_warn_interval_s: float = param(
         1.0, "at most one overrun warning per this interval [s]", gt=0.0
     )
+    phase_lock: bool = param(
+        True,
+        "shift the wall-periodic schedule so ticks start just after features arrive "
+        "(cuts feature-to-command latency from up to a period to about phase_lead_ms)",
+    )
+    phase_lead_ms: float = param(
+        2.5,
+        "phase lock: aim to start the tick this long after a feature arrives [ms]",
+        ge=0.0,
+        le=20.0,
+    )
     feature_max_age_s: float = param(
         0.1, "features older than this are stale and the tick holds [s]", gt=0.0, le=10.0
     )
@@ -133,12 +144,6 @@ class LoopConfig:
 class DaemonConfig:
     """The controller daemon process (``rtdom run``)."""
 
-    zenoh_port: int = param(
-        7447,
-        "loopback TCP port the daemon listens on; every other rtdom process connects to it",
-        ge=1,
-        le=65535,
-    )
     runs_dir: str = param("runs", "folder for per-run telemetry (one sub-folder per run)")
     telemetry: bool = param(True, "record per-tick telemetry to the run folder")
     stop_timeout_s: float = param(

@@ -7,7 +7,7 @@ tick, in the slack, it answers queued goal and command queries, publishes events
 systemd watchdog and lets the garbage collector run if there is time (the collector is
 frozen and disabled otherwise).
 
-Zenoh topology: the daemon is the hub. It listens on ``tcp/127.0.0.1:{daemon.zenoh_port}``
+Zenoh topology: the daemon is the hub. It listens on ``tcp/127.0.0.1:{zenoh.hub_port}``
 (loopback, multicast scouting off) and every other rtdom process connects there; extra
 endpoints in ``[zenoh]`` (a router, TLS) are added on top.
 
@@ -44,7 +44,6 @@ from rtdom.runtime.telemetry import TelemetryRecorder
 from rtdom.transport import channels, keys
 from rtdom.transport.base import ChannelNotFoundError
 from rtdom.transport.channels import ServoCommand
-from rtdom.transport.config import ZenohConfig
 from rtdom.transport.messages import (
     CmdReply,
     CmdRequest,
@@ -76,21 +75,6 @@ _GOAL_MODE = {
 }
 #: The servo's joint state is stale after this long [ns] (it writes at 250 Hz).
 SERVO_STALE_NS = 100_000_000
-
-
-def hub_zenoh(cfg: Config) -> ZenohConfig:
-    """The daemon's Zenoh config: listen on the hub port (plus the configured endpoints)."""
-    hub = f"tcp/127.0.0.1:{cfg.daemon.zenoh_port}"
-    listen = tuple(ep for ep in cfg.zenoh.listen if not ep.endswith(":0")) + (hub,)
-    return cfg.zenoh.replace(listen=listen)
-
-
-def client_zenoh(cfg: Config) -> ZenohConfig:
-    """Zenoh config of every other rtdom process: connect to the daemon's hub port."""
-    hub = f"tcp/127.0.0.1:{cfg.daemon.zenoh_port}"
-    connect = tuple(cfg.zenoh.connect) + (hub,)
-    listen = cfg.zenoh.listen or ("tcp/127.0.0.1:0",)
-    return cfg.zenoh.replace(connect=connect, listen=listen)
 
 
 class ZenohFeatures:
@@ -142,6 +126,7 @@ class ShmServoLink:
         self._next_attach_ns = 0
         self.stopping = False
         self.status = np.zeros(2)
+        self.stamp_ns = 0
 
     def _attach(self) -> bool:
         if self.reader is not None:
@@ -163,6 +148,7 @@ class ShmServoLink:
         if seq <= 0 or time.monotonic_ns() - self.reader.stamp_ns > SERVO_STALE_NS:
             return False
         q_out[:] = self._state[channels.STATE_Q].reshape(2, 7)
+        self.stamp_ns = self.reader.stamp_ns
         self.status[:] = self._state[channels.STATE_STATUS]
         self.stopping = bool(self._state[channels.STATE_STOPPING])
         return bool(np.all(self.status == 0))
@@ -190,7 +176,7 @@ class Daemon:
         self.stop_requested = threading.Event()
         n_markers = len(cfg.perception.markers.colours_rgb)
         self.feature_dim = build_feature_set(cfg.perception, n_points=n_markers).dim
-        self.session = open_session(hub_zenoh(cfg))
+        self.session = open_session(cfg.zenoh.as_hub())
         robot = cfg.robot
         self.feature_sub: LatestValue[FeatureMsg] = LatestValue(
             self.session, keys.features(cfg.perception.name, robot), FeatureMsg
@@ -225,6 +211,27 @@ class Daemon:
         self.clock = LoopClock.from_config(cfg.loop)
         self._state_seq = 0
         self._deadline_keys = [s.label for s in Stage]
+        self._phase_seq = -1
+        self._phase_err_ns = 0.0
+
+    def lock_phase(self, tick_start_ns: int) -> None:
+        """Phase-lock the schedule to feature arrivals (slack work, once per tick).
+
+        The phase error is how long the newest feature waited before this tick started,
+        minus the configured lead, wrapped to ±half a period; a low-pass of it moves the
+        schedule by at most 0.5 ms per tick, so the loop settles within a few seconds and
+        follows a camera whose clock drifts, without ever bunching ticks together.
+        """
+        s = self.features.sample
+        if not self.cfg.loop.phase_lock or s.seq == self._phase_seq or s.recv_ns == 0:
+            return
+        self._phase_seq = s.seq
+        period = self.clock.period_ns
+        lead = self.cfg.loop.phase_lead_ms * 1e6
+        err = (tick_start_ns - s.recv_ns - lead + period / 2) % period - period / 2
+        self._phase_err_ns += 0.3 * (err - self._phase_err_ns)
+        shift = -max(-500_000.0, min(500_000.0, 0.5 * self._phase_err_ns))
+        self.clock.shift_phase(round(shift))
 
     # -- slack work ------------------------------------------------------------------------
 
@@ -344,6 +351,7 @@ class Daemon:
             info = self.clock.tick()
             self.loop.tick(info)
             self.slack_work()
+            self.lock_phase(info.start_ns)
             notify.watchdog_if_due(time.monotonic_ns())
             collect_in_slack(mon.slack_ns())
             if end_ns is not None and time.monotonic_ns() >= end_ns:

@@ -80,7 +80,14 @@ class WorldFeatures:
             )
 
     def latest(self) -> FeatureSample:
-        """Compute the features of the current world state (one per tick)."""
+        """The features captured after the last world step (the loop's read stage)."""
+        if self.sample.seq < 0:
+            self.capture()
+        return self.sample
+
+    def capture(self) -> FeatureSample:
+        """Compute the features of the current world state: the camera's shutter, once per
+        world step, outside the controller's tick (as the perception process is)."""
         now = self.clock.now_ns()
         if self._tracker is not None:
             rgb, depth = self.world.render_rgbd()
@@ -105,8 +112,10 @@ class WorldFeatures:
 class LocalServo:
     """The servo in lockstep: Ruckig per arm, one step per tick, into the world's actuators."""
 
-    def __init__(self, world: World, smoother: SmootherConfig, dt_s: float) -> None:
+    def __init__(self, world: World, smoother: SmootherConfig, dt_s: float, clock: SimTime) -> None:
         self.world = world
+        self.clock = clock
+        self.stamp_ns = 0
         self.smoothers = {
             arm: JointSmoother.from_config(smoother, arm, dt_s=dt_s, q0=world.joint_state(arm)[0])
             for arm in ARMS
@@ -117,6 +126,7 @@ class LocalServo:
     def read(self, q_out: np.ndarray) -> bool:
         for i, arm in enumerate(ARMS):
             q_out[i] = self.world.joint_state(arm)[0]
+        self.stamp_ns = self.clock.now_ns()
         return True
 
     def write(self, q_target: np.ndarray, command: ServoCommand) -> bool:
@@ -181,9 +191,14 @@ def make_lockstep(
         controller = make_controller(cfg.controller, fs.dim, 6)
     features = WorldFeatures(world, fs, simtime, tracked=tracked, cfg=cfg)
     smoother = getattr(getattr(cfg, "servo", None), "smoother", SmootherConfig())
-    servo = LocalServo(world, smoother, cfg.world.control_period_s)
+    servo = LocalServo(world, smoother, cfg.world.control_period_s, simtime)
     loop = ControllerLoop(
         cfg, controller, features, servo, telemetry=telemetry, now_ns=simtime.now_ns
     )
-    clock = LoopClock(ClockMode.SIM_STEPPED, cfg.world.control_period_s, pace=world.step)
+
+    def pace() -> None:
+        world.step()
+        features.capture()
+
+    clock = LoopClock(ClockMode.SIM_STEPPED, cfg.world.control_period_s, pace=pace)
     return LockstepRun(cfg, world, loop, clock, features, servo)

@@ -22,7 +22,11 @@ Per tick (30 Hz, the loop thread), in order, each stage timed by the
 7. **learn** — in the slack only: the pair ``(δs, δr)`` with ``δs`` the measured feature
    change between two fresh samples and ``δr`` the *measured* TCP displacement over the same
    interval (FK of the servo's joint state), so the model learns what the object did under
-   what the grippers really did, not under what was asked. Pairs with almost no gripper
+   what the grippers really did, not under what was asked. The interval is the one between
+   the two frames' capture stamps: the TCP positions at those instants are interpolated
+   from a short history of stamped joint measurements, because a frame is 10–40 ms old when
+   its features arrive and pairing it with the newest joints would credit the object's
+   motion to the wrong gripper motion. Pairs with almost no gripper
    motion (< :data:`MIN_LEARN_STEP_M`) carry no information about H and are skipped.
 
 Action space: ``δr`` is 6-D, left TCP xyz then right TCP xyz, robot base frame [m].
@@ -60,6 +64,8 @@ from rtdom.transport.channels import ServoCommand
 MIN_LEARN_STEP_M = 1e-4
 #: Events kept for publication; older ones are dropped (and counted) if nobody publishes.
 EVENT_QUEUE_LEN = 64
+#: Measured TCP positions kept to pair feature changes with gripper motion (≈ 1 s at 30 Hz).
+TCP_HISTORY_LEN = 32
 
 
 class Mode(enum.IntEnum):
@@ -114,6 +120,10 @@ class FeatureSource(Protocol):
 
 class ServoLink(Protocol):
     """The loop's side of the servo: measured joints up, joint targets down."""
+
+    #: When the joints returned by the last successful :meth:`read` were measured
+    #: (``time.monotonic_ns``, or the sim clock in lockstep) [ns].
+    stamp_ns: int
 
     def read(self, q_out: np.ndarray) -> bool:
         """Fill ``q_out`` (2, 7) [rad] with the newest measured joints; False if unavailable."""
@@ -205,6 +215,9 @@ class ControllerLoop:
         self._q_new = np.zeros((2, 7))
         self._have_prev = False
         self._last_seq = -1
+        self._hist_t = np.zeros(TCP_HISTORY_LEN, dtype=np.int64)
+        self._hist_r = np.zeros((TCP_HISTORY_LEN, 2, 3))
+        self._hist_n = 0  # entries written (the ring index is n % len)
         self.out = TickOutput()
         self.events: collections.deque[LoopEvent] = collections.deque(maxlen=EVENT_QUEUE_LEN)
         self.started = False
@@ -288,6 +301,8 @@ class ControllerLoop:
         servo_ok = self.link.read(self.q_meas)
         if servo_ok and not self.started:
             self.start()
+        if servo_ok:
+            self._record_tcp(self.link.stamp_ns)
         sample = self.features.latest()
         hold = HoldReason.NONE
         fresh = False
@@ -386,21 +401,57 @@ class ControllerLoop:
 
         # 7. learn (slack only)
         if fresh and servo_ok and sample is not None:
-            self._learn_from(sample.seq)
-        if self.telemetry is not None and self.telemetry.flush_due and mon.slack_ns() > 2_000_000:
-            self.telemetry.flush()
+            self._learn_from(sample.seq, sample.stamp_ns)
         compute_ns = mon.end_tick()
         if row is not None and self.telemetry is not None:
             self._fill_row(row, info, compute_ns)
             self.telemetry.commit()
+            # After the tick's work: one ~40 kB write every CHUNK_ROWS ticks, in the slack.
+            self.telemetry.flush_if_due()
         self.ticks += 1
         return out
 
     # -- helpers ---------------------------------------------------------------------------
 
-    def _learn_from(self, seq: int) -> None:
-        for i, arm in enumerate(ARMS):
-            self._r_meas[i] = self.kin.fk(arm, self.q_meas[i])[:3, 3]
+    def _record_tcp(self, stamp_ns: int) -> None:
+        """Append the measured TCPs (FK of the servo's joints) at ``stamp_ns`` to the ring."""
+        n = self._hist_n
+        if n and stamp_ns <= self._hist_t[(n - 1) % TCP_HISTORY_LEN]:
+            return  # the servo has not written since the last read
+        i = n % TCP_HISTORY_LEN
+        self._hist_t[i] = stamp_ns
+        for a, arm in enumerate(ARMS):
+            self._hist_r[i, a] = self.kin.fk(arm, self.q_meas[a])[:3, 3]
+        self._hist_n = n + 1
+
+    def _tcp_at(self, stamp_ns: int, out: np.ndarray) -> bool:
+        """Measured TCPs (2, 3) at ``stamp_ns``, interpolated; False if outside the history."""
+        n = min(self._hist_n, TCP_HISTORY_LEN)
+        if n < 2:
+            return False
+        newest = (self._hist_n - 1) % TCP_HISTORY_LEN
+        oldest = (self._hist_n - n) % TCP_HISTORY_LEN
+        if stamp_ns < self._hist_t[oldest]:
+            return False
+        if stamp_ns >= self._hist_t[newest]:
+            out[:] = self._hist_r[newest]  # newer than any measurement: the newest is closest
+            return True
+        for k in range(1, n):
+            j = (self._hist_n - 1 - k) % TCP_HISTORY_LEN
+            if self._hist_t[j] <= stamp_ns:
+                j1 = (j + 1) % TCP_HISTORY_LEN
+                t0, t1 = int(self._hist_t[j]), int(self._hist_t[j1])
+                w = (stamp_ns - t0) / max(t1 - t0, 1)
+                np.multiply(self._hist_r[j], 1.0 - w, out=out)
+                out += w * self._hist_r[j1]
+                return True
+        return False
+
+    def _learn_from(self, seq: int, stamp_ns: int) -> None:
+        if not self._tcp_at(stamp_ns, self._r_meas):
+            self._have_prev = False  # no gripper position for this frame: restart the pair
+            self._last_seq = seq
+            return
         if self._have_prev:
             np.subtract(self._s, self._s_prev, out=self._ds)
             np.subtract(self._r_meas, self._r_meas_prev, out=self._dr_meas.reshape(2, 3))

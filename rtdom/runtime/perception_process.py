@@ -707,7 +707,7 @@ def run_perception(
     source: FrameSource | None = None
     try:
         try:
-            session = open_session(cfg.zenoh)
+            session = open_session(cfg.zenoh.as_client())
         except TransportError as exc:
             _log.error("perception: %s", exc)
             return 1

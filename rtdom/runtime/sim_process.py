@@ -256,7 +256,7 @@ def _run(
     try:
         if sim_cfg.publish_frames or sim_cfg.publish_ground_truth:
             try:
-                session = open_session(cfg.zenoh)
+                session = open_session(cfg.zenoh.as_client())
             except TransportError as exc:
                 log.error("sim: %s", exc)
                 return EXIT_FAILURE

@@ -69,9 +69,7 @@ class Deployment:
         self.run_dir = self.out_dir / "daemon"
         self.processes = processes
         self.children: dict[str, Child] = {}
-        from rtdom.runtime.daemon import client_zenoh
-
-        self.session = open_session(client_zenoh(cfg))
+        self.session = open_session(cfg.zenoh.as_client())
         self.state: LatestValue[StateMsg] = LatestValue(
             self.session, keys.state(cfg.robot), StateMsg
         )

@@ -71,6 +71,8 @@ class TelemetryRecorder:
 
     def row(self) -> np.void:
         """The next row to fill (a view into the preallocated chunk)."""
+        if self._n >= CHUNK_ROWS:  # nobody flushed in the slack: write now, keep every row
+            self.flush()
         r = self._chunk[self._n]
         r["stage_ns"][:] = -1
         r["feature_age_ns"] = -1

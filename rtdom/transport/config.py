@@ -89,6 +89,29 @@ class ZenohConfig:
         "",
         "Zenoh JSON5 file loaded first (TLS, access control); the fields above override it",
     )
+    hub_port: int = param(
+        7447,
+        "the deployment's hub: the daemon listens on tcp/127.0.0.1:<port> and every other "
+        "rtdom process connects there (0: no hub, only the listen/connect endpoints)",
+        ge=0,
+        le=65535,
+    )
+
+    def as_hub(self) -> ZenohConfig:
+        """The daemon's session: also listen on the hub port (replacing a port-0 listener)."""
+        if self.hub_port == 0:
+            return self
+        hub = f"tcp/127.0.0.1:{self.hub_port}"
+        listen = tuple(ep for ep in self.listen if not ep.endswith(":0") and ep != hub)
+        return self.replace(listen=(*listen, hub))
+
+    def as_client(self) -> ZenohConfig:
+        """Every other process's session: also connect to the hub port."""
+        if self.hub_port == 0:
+            return self
+        hub = f"tcp/127.0.0.1:{self.hub_port}"
+        connect = tuple(ep for ep in self.connect if ep != hub)
+        return self.replace(connect=(*connect, hub))
 
     def validate(self) -> None:
         for name in ("listen", "connect"):
@@ -114,7 +137,7 @@ class ZenohConfig:
     @classmethod
     def listening_on(cls, port: int, host: str = "127.0.0.1") -> ZenohConfig:
         """A peer that listens on ``tcp/{host}:{port}`` and connects nowhere (the hub)."""
-        cfg = cls(listen=(f"tcp/{host}:{port}",), connect=())
+        cfg = cls(listen=(f"tcp/{host}:{port}",), connect=(), hub_port=0)
         cfg.validate()
         return cfg
 
@@ -126,7 +149,7 @@ class ZenohConfig:
         and connect to it directly (peers do not route for each other), so a peer that
         listens nowhere can only talk to the hub itself.
         """
-        cfg = cls(listen=("tcp/127.0.0.1:0",), connect=(f"tcp/{host}:{port}",))
+        cfg = cls(listen=("tcp/127.0.0.1:0",), connect=(f"tcp/{host}:{port}",), hub_port=0)
         cfg.validate()
         return cfg
 

@@ -94,7 +94,7 @@ def test_stale_features_hold_the_arms() -> None:
     with make_lockstep(cfg) as run:
         servo_to(run, goal, max_ticks=5)
         frozen = run.features.latest()
-        run.features.latest = lambda: frozen  # type: ignore[method-assign]
+        run.features.capture = lambda: frozen  # type: ignore[method-assign]  # camera stops
         q_before = run.loop.q_target.copy()
         for _ in range(10):  # 10 ticks = 333 ms > feature_max_age_s (100 ms)
             run.step()

@@ -1,0 +1,116 @@
+"""Benchmark of the real deployment's 30 Hz loop: world, servo, perception and daemon processes.
+
+Starts the four processes (:class:`~rtdom.runtime.supervisor.Deployment`) on the embedded
+default task, sends a goal that is never reached (tolerance 1e-9) so the controller works
+every tick, runs for ``--seconds`` and reads the daemon's telemetry. Metrics (DESIGN.md
+conventions): ``tick_jitter`` (|tick start − scheduled start|), ``tick_compute`` (tick
+start → publish done), ``feature_to_command`` (feature message received → joint targets
+written, ticks that commanded motion) in ms, ``deadline_misses`` (ticks with a stage over
+budget) and ``overruns`` (ticks that skipped cycles) as counts. The first ``--warmup`` seconds
+after the goal (phase lock settling) are left out and reported separately as a count.
+
+    .venv/bin/python tools/bench_loop.py --seconds 600 --json out/bench_loop.json
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+from rtdom.benchmarks.common import Report, parser
+from rtdom.config import Config
+from rtdom.runtime.report import latency_metrics
+from rtdom.runtime.supervisor import Deployment
+from rtdom.runtime.telemetry import read_run
+from rtdom.tasks.shapes import DEFAULT_OFFSETS_M, goal_from_offsets
+from rtdom.transport.session import free_tcp_port
+
+
+def bench_config(rt_priority: int) -> Config:
+    """The embedded default with a free hub port and, optionally, SCHED_FIFO."""
+    cfg = Config()
+    zenoh = cfg.zenoh.replace(hub_port=free_tcp_port())
+    loop = cfg.loop
+    servo = cfg.servo
+    if rt_priority > 0:
+        loop = dataclasses.replace(
+            loop, realtime=dataclasses.replace(loop.realtime, sched_fifo_priority=rt_priority)
+        )
+        servo = dataclasses.replace(
+            servo, realtime=dataclasses.replace(servo.realtime, sched_fifo_priority=rt_priority + 1)
+        )
+    return dataclasses.replace(
+        cfg, zenoh=zenoh, loop=loop, servo=servo, robot=f"bench{int(time.time()) % 100000}"
+    )
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = parser(__doc__.splitlines()[0])
+    p.add_argument("--seconds", type=float, default=60.0, help="measured run length [s]")
+    p.add_argument("--warmup", type=float, default=3.0, help="left out after the goal [s]")
+    p.add_argument("--rt-priority", type=int, default=0, help="SCHED_FIFO priority (0: off)")
+    p.add_argument("--smoke", action="store_true", help="CI size: 20 s")
+    p.add_argument("--out", default=None, help="keep the run folder here (default: temporary)")
+    args = p.parse_args(argv)
+    seconds = 20.0 if args.smoke else args.seconds
+    cfg = bench_config(args.rt_priority)
+    goal = goal_from_offsets(cfg, DEFAULT_OFFSETS_M, tracked=True)
+    with tempfile.TemporaryDirectory(prefix="rtdom-bench-loop-") as tmp:
+        out = Path(args.out) if args.out else Path(tmp)
+        report = Report(
+            "loop",
+            {
+                "seconds": seconds,
+                "warmup_s": args.warmup,
+                "rate_hz": cfg.loop.rate_hz,
+                "controller": cfg.controller.name,
+                "object": cfg.world.object,
+                "sched_fifo": args.rt_priority or "off",
+                "phase_lock": cfg.loop.phase_lock,
+            },
+        )
+        with Deployment(cfg, out) as dep:
+            dep.start()
+            why = dep.wait_ready(timeout_s=90.0)
+            if why is not None:
+                print(f"bench loop: deployment did not come up: {why}")
+                dep.stop()
+                return 0
+            reply = dep.send_goal(goal, tolerance=1e-9, timeout_s=0.0)
+            t_goal = time.monotonic_ns()
+            deadline = time.monotonic() + seconds + args.warmup
+            last_print = 0.0
+            while time.monotonic() < deadline and not dep.dead():
+                time.sleep(0.5)
+                if seconds >= 60 and time.monotonic() - last_print > 30:
+                    last_print = time.monotonic()
+                    left = deadline - time.monotonic()
+                    print(f"  bench loop: {left:5.0f} s left", flush=True)
+            codes = dep.stop()
+        _, rows = read_run(out / "daemon")
+        measured = rows[rows["start_ns"] >= t_goal + round(args.warmup * 1e9)]
+        m = latency_metrics(measured)
+        for name in ("tick_jitter", "tick_compute", "feature_to_command"):
+            report.metrics[name] = m[name]
+        report.value("deadline_misses", m["deadline_misses"]["value"], "count")
+        report.value("overruns", m["overruns"]["value"], "count")
+        report.value("ticks", int(measured.size), "count")
+        report.value("warmup_ticks_left_out", int(rows.size - measured.size), "count")
+        period_ms = 1e3 / cfg.loop.rate_hz
+        dt = np.diff(measured["start_ns"]) / 1e6 if measured.size > 1 else np.zeros(0)
+        report.value(
+            "mean_period",
+            float(dt.mean()) if dt.size else float("nan"),
+            f"ms (nominal {period_ms:.3f})",
+        )
+        report.value("goal_accepted", int(reply.accepted), "bool")
+        report.value("processes_exit_nonzero", sum(1 for c in codes.values() if c != 0), "count")
+    return report.finish(args.json)
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
