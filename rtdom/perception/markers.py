@@ -56,6 +56,9 @@ class CameraIntrinsics:
 #: A second blob of a marker's colour makes it ambiguous only if it has at least this
 #: fraction of the largest blob's area.
 AMBIGUITY_AREA_RATIO = 0.25
+#: Blobs of one colour whose union spans at most this many times the largest blob's size
+#: are pieces of one partly occluded marker and are merged.
+MERGE_EXTENT = 3.0
 
 
 class MarkerStatus(enum.IntEnum):
@@ -208,11 +211,25 @@ class MarkerTracker:
                 blobs = [
                     i for i in blobs if stats[i, cv2.CC_STAT_AREA] >= AMBIGUITY_AREA_RATIO * largest
                 ]
-            if len(blobs) > 1:
-                status.append(MarkerStatus.AMBIGUOUS)
-                reasons.append(f"marker {m}: ambiguous ({len(blobs)} separate blobs of its colour)")
-                continue
             x0, y0, bw, bh = (int(v) for v in stats[blobs[0], :4])
+            if len(blobs) > 1:
+                # Pieces of one marker split by an occluder (a sphere half-buried in a rolled
+                # towel shows as caps around it) lie within a few marker sizes of each other:
+                # take their union. Blobs farther apart are two things of the marker's colour,
+                # and the marker is ambiguous rather than a wrong number.
+                xs0 = min(int(stats[i, 0]) for i in blobs)
+                ys0 = min(int(stats[i, 1]) for i in blobs)
+                xs1 = max(int(stats[i, 0] + stats[i, 2]) for i in blobs)
+                ys1 = max(int(stats[i, 1] + stats[i, 3]) for i in blobs)
+                big = max(blobs, key=lambda i: int(stats[i, cv2.CC_STAT_AREA]))
+                size = max(int(stats[big, 2]), int(stats[big, 3]), 2)
+                if max(xs1 - xs0, ys1 - ys0) > MERGE_EXTENT * size:
+                    status.append(MarkerStatus.AMBIGUOUS)
+                    reasons.append(
+                        f"marker {m}: ambiguous ({len(blobs)} separate blobs of its colour)"
+                    )
+                    continue
+                x0, y0, bw, bh = xs0, ys0, xs1 - xs0, ys1 - ys0
             # Blob box in full-resolution pixels, grown by one search step on every side.
             u0, v0 = max(0, (x0 - 1) * s), max(0, (y0 - 1) * s)
             u1, v1 = min(shape[1], (x0 + bw + 1) * s), min(shape[0], (y0 + bh + 1) * s)

@@ -52,7 +52,7 @@ import numpy as np
 from rtdom.config import Config
 from rtdom.control.base import Controller, ControllerInputError
 from rtdom.motion.description import ARMS
-from rtdom.motion.envelope import SafetyEnvelope
+from rtdom.motion.envelope import EnvelopeFlag, SafetyEnvelope
 from rtdom.motion.kinematics import YumiKinematics
 from rtdom.runtime.clock import TickInfo
 from rtdom.runtime.deadline import DeadlineMonitor, Stage
@@ -60,10 +60,13 @@ from rtdom.runtime.goals import Goal, GoalManager, GoalStatus
 from rtdom.runtime.telemetry import TelemetryRecorder
 from rtdom.transport.channels import ServoCommand
 
+#: How far the commanded TCP may lead the measured one [m] (two max steps).
+MAX_LEAD_M = 0.01
 #: Gripper motion below this between two samples is not learned from [m].
 MIN_LEARN_STEP_M = 1e-4
 #: Events kept for publication; older ones are dropped (and counted) if nobody publishes.
 EVENT_QUEUE_LEN = 64
+_SEPARATION = EnvelopeFlag.SEPARATION_MAX | EnvelopeFlag.SEPARATION_MIN
 #: Measured TCP positions kept to pair feature changes with gripper motion (≈ 1 s at 30 Hz).
 TCP_HISTORY_LEN = 32
 
@@ -352,7 +355,18 @@ class ControllerLoop:
 
         # 3. envelope
         mon.begin(Stage.ENVELOPE)
+        if servo_ok and self.started and self._hist_n:
+            self._leash(self._hist_r[(self._hist_n - 1) % TCP_HISTORY_LEN])
         res = self.envelope.limit(self.r_cmd, self._dr)
+        # The separation band stopped (most of) the step: ask again without the part of the
+        # relative motion that pushes past the band, so the grippers can still move along
+        # it; the envelope checks the new request in full like any other.
+        if (
+            res.flags & _SEPARATION
+            and res.separation_scale < 0.5
+            and self._slide_along_band(res.flags)
+        ):
+            res = self.envelope.limit(self.r_cmd, self._dr)
         out.envelope_flags = int(res.flags)
         if not mon.end(Stage.ENVELOPE) and hold is HoldReason.NONE:
             hold = HoldReason.ENVELOPE
@@ -412,6 +426,44 @@ class ControllerLoop:
         return out
 
     # -- helpers ---------------------------------------------------------------------------
+
+    def _leash(self, r_meas: np.ndarray) -> None:
+        """Keep each commanded TCP within ``MAX_LEAD_M`` of the measured one.
+
+        The command integrates δr every tick while the arm follows through Ruckig a few ticks
+        later; without a bound the command would run ahead of the object's response (and
+        wind up against anything that holds the arm back), and the loop would act on an
+        error the arm has not had time to reduce.
+        """
+        for i in range(2):
+            d = self.r_cmd[i] - r_meas[i]
+            n = float(np.linalg.norm(d))
+            if n > MAX_LEAD_M:
+                self.r_cmd[i] = r_meas[i] + d * (MAX_LEAD_M / n)
+
+    def _slide_along_band(self, flags: EnvelopeFlag) -> bool:
+        """Remove from ``self._dr`` the relative motion that leaves the separation band."""
+        sep = self.r_cmd[0] - self.r_cmd[1]
+        n = float(np.linalg.norm(sep))
+        if n < 1e-9:
+            return False
+        u = sep / n
+        dr = self._dr.reshape(2, 3)
+        rate = float(u @ (dr[0] - dr[1]))
+        if (flags & EnvelopeFlag.SEPARATION_MAX and rate > 0.0) or (
+            flags & EnvelopeFlag.SEPARATION_MIN and rate < 0.0
+        ):
+            # Remove the radial part; then, at the upper bound, pull in by the second-order
+            # growth |rel⊥|²/(2n) (with 10 % margin) so turning the pair does not lengthen it.
+            dr[0] -= 0.5 * rate * u
+            dr[1] += 0.5 * rate * u
+            if flags & EnvelopeFlag.SEPARATION_MAX:
+                rel = dr[0] - dr[1]
+                pull = 1.1 * float(rel @ rel) / (2.0 * n)
+                dr[0] -= 0.5 * pull * u
+                dr[1] += 0.5 * pull * u
+            return True
+        return False
 
     def _record_tcp(self, stamp_ns: int) -> None:
         """Append the measured TCPs (FK of the servo's joints) at ``stamp_ns`` to the ring."""

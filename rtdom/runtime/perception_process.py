@@ -636,6 +636,8 @@ class _Publisher:
         self._name = name
         self._stats = stats
         self._seq = 0
+        self._last_valid = True
+        self._last_reason = ""
 
     def publish(self, result: FeatureResult, stamp_ns: int) -> None:
         self._seq += 1
@@ -654,6 +656,13 @@ class _Publisher:
             st.valid += 1
         else:
             st.invalid += 1
+        if msg.valid != self._last_valid or (not msg.valid and msg.reason != self._last_reason):
+            # Log transitions (and a changed reason), not every frame: one line per episode.
+            if msg.valid:
+                _log.info("features valid again (frame %d)", self._seq)
+            else:
+                _log.info("features invalid (frame %d): %s", self._seq, msg.reason)
+            self._last_valid, self._last_reason = msg.valid, msg.reason
         if self._pub.put(msg):
             st.published += 1
         else:

@@ -13,8 +13,9 @@ import numpy as np
 from rtdom.config import Config
 
 #: Default gripper offsets from home, base frame [m]: lift and push the left gripper, push
-#: the right one; the separation stays inside the safety envelope's band.
-DEFAULT_OFFSETS_M = np.array([[0.06, 0.01, 0.06], [0.04, -0.02, 0.0]])
+#: the right one. The grippers' separation grows by about 1 cm, well inside the safety
+#: envelope's band (0.30 m held, 0.34 m at most), so the goal does not sit on a limit.
+DEFAULT_OFFSETS_M = np.array([[0.06, 0.005, 0.05], [0.03, -0.005, 0.0]])
 
 
 def goal_from_offsets(

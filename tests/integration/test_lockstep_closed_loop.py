@@ -48,7 +48,7 @@ def servo_to(run: LockstepRun, goal: np.ndarray, max_ticks: int) -> list[float]:
 def random_offsets(seed: int) -> np.ndarray:
     """Gripper offsets [m] for a goal shape: forward, sideways and up/down, seeded."""
     rng = np.random.default_rng(seed)
-    offsets = rng.uniform(-1.0, 1.0, (2, 3)) * np.array([0.05, 0.02, 0.05])
+    offsets = rng.uniform(-1.0, 1.0, (2, 3)) * np.array([0.05, 0.01, 0.05])
     offsets[:, 0] = np.abs(offsets[:, 0])
     return offsets
 

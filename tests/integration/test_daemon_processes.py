@@ -1,0 +1,188 @@
+"""The daemon with real processes: sim world, servo, perception, daemon, and Zenoh clients.
+
+Each deployment uses its own robot name (so its shared-memory channels are its own) and a
+free hub port, so the tests can run beside anything else on the machine.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import os
+import re
+import signal
+import subprocess
+import sys
+import threading
+import time
+from collections.abc import Iterator
+from pathlib import Path
+
+import numpy as np
+import pytest
+import zenoh
+
+from rtdom.config import Config
+from rtdom.runtime.supervisor import Deployment
+from rtdom.runtime.telemetry import read_run
+from rtdom.tasks.shapes import DEFAULT_OFFSETS_M, goal_from_offsets
+from rtdom.transport import keys
+from rtdom.transport.messages import EventKind, EventMsg, FeatureMsg, GoalMode, GoalRequest
+from rtdom.transport.session import free_tcp_port
+
+pytestmark = pytest.mark.slow
+
+GOAL_TOL = 0.003
+#: The daemon must hold this soon after its features stop (issue: 150 ms) [s].
+HOLD_WITHIN_S = 0.150
+
+
+def make_cfg(tag: str) -> Config:
+    cfg = Config()
+    return dataclasses.replace(
+        cfg, robot=f"{tag}{os.getpid() % 100000}", zenoh=cfg.zenoh.replace(hub_port=free_tcp_port())
+    )
+
+
+@pytest.fixture(scope="module")
+def goal() -> np.ndarray:
+    return goal_from_offsets(Config(), DEFAULT_OFFSETS_M, tracked=True)
+
+
+@pytest.fixture()
+def deployment(tmp_path: Path) -> Iterator[Deployment]:
+    dep = Deployment(make_cfg("t"), tmp_path)
+    try:
+        dep.start()
+        why = dep.wait_ready(timeout_s=90.0)
+        assert why is None, why
+        yield dep
+    finally:
+        dep.close()
+
+
+def cli(dep: Deployment, *args: str, timeout: float = 60.0) -> subprocess.CompletedProcess[str]:
+    return subprocess.run(
+        [sys.executable, "-m", "rtdom.cli", *args, "--config", str(dep.config_path)],
+        capture_output=True,
+        text=True,
+        timeout=timeout,
+    )
+
+
+def test_goal_reached_malformed_goal_rejected_sigterm_exits_0(
+    deployment: Deployment, goal: np.ndarray
+) -> None:
+    dep = deployment
+    bad = cli(dep, "goal", "--target", "0.1,0.2,0.3", "--tolerance", "0.01")
+    assert bad.returncode == 1
+    assert "rejected" in bad.stdout and "dimension 3" in bad.stdout
+
+    target = ",".join(f"{v:.6f}" for v in goal)
+    ok = cli(
+        dep, "goal", "--target", target, "--tolerance", str(GOAL_TOL), "--timeout", "40", "--wait"
+    )
+    assert ok.returncode == 0, ok.stdout + ok.stderr
+    assert "accepted: goal" in ok.stdout and "reached: goal" in ok.stdout
+
+    status = cli(dep, "status")
+    assert status.returncode == 0
+    assert re.search(r"^goal_status\s+reached$", status.stdout, re.MULTILINE), status.stdout
+
+    daemon = dep.children["daemon"].proc
+    t0 = time.monotonic()
+    daemon.send_signal(signal.SIGTERM)
+    code = daemon.wait(timeout=5.0)
+    elapsed = time.monotonic() - t0
+    assert code == 0
+    assert elapsed < 1.0, f"daemon took {elapsed:.2f} s to stop"
+
+
+def test_killing_perception_makes_the_daemon_hold_and_publish_an_event(
+    deployment: Deployment, goal: np.ndarray
+) -> None:
+    dep = deployment
+    events: list[tuple[int, EventMsg]] = []
+    lock = threading.Lock()
+
+    def on_event(sample: zenoh.Sample) -> None:
+        with lock:
+            events.append((time.monotonic_ns(), EventMsg.decode(sample.payload.to_bytes())))
+
+    sub = dep.session.declare_subscriber(keys.events(dep.cfg.robot), on_event)
+    try:
+        reply = dep.send_goal(goal, tolerance=1e-9, timeout_s=0.0)  # keep servoing
+        assert reply.accepted
+        time.sleep(1.5)
+        perception = dep.children["perception"].proc
+        t_kill = time.monotonic_ns()
+        perception.send_signal(signal.SIGKILL)
+        perception.wait(timeout=5.0)
+        time.sleep(1.0)
+    finally:
+        sub.undeclare()
+    with lock:
+        stale = [
+            (t, e) for t, e in events if e.kind is EventKind.STALE_FEATURES and e.stamp_ns > t_kill
+        ]
+    assert stale, f"no stale_features event after the kill; events: {[e.kind for _, e in events]}"
+    held_after_s = (stale[0][1].stamp_ns - t_kill) / 1e9
+    assert held_after_s <= HOLD_WITHIN_S, f"held {held_after_s * 1e3:.0f} ms after the kill"
+    st = dep.status()
+    assert st["mode"] == "holding" and str(st["hold"]).startswith("stale")
+
+
+def test_goal_flood_and_malformed_features_leave_the_tick_rate_unchanged(
+    deployment: Deployment, goal: np.ndarray
+) -> None:
+    dep = deployment
+    reply = dep.send_goal(goal, tolerance=1e-9, timeout_s=0.0)
+    assert reply.accepted
+    quiet_from = time.monotonic_ns()
+    time.sleep(5.0)
+    flood_from = time.monotonic_ns()
+    good = GoalRequest(
+        mode=GoalMode.SINGLE,
+        targets=np.atleast_2d(goal),
+        tolerance=1e-9,
+        timeout_s=0.0,
+        feature=dep.cfg.perception.name,
+    ).encode()
+    garbage = [b"", b"\xc1\xff\x00", os.urandom(64)]
+    bad_feature = FeatureMsg(
+        name="shape", values=np.zeros(3), valid=True, reason="", seq=1, stamp_ns=1
+    ).encode()
+    pub = dep.session.declare_publisher(keys.features(dep.cfg.perception.name, dep.cfg.robot))
+    goal_key = keys.goal(dep.cfg.robot)
+    sent = 0
+    t_end = time.monotonic() + 10.0
+    next_t = time.monotonic()
+    while time.monotonic() < t_end:  # 1 kHz of goal queries, malformed features at 100 Hz
+        dep.session.get(goal_key, payload=good if sent % 4 else garbage[sent % 3])
+        if sent % 10 == 0:
+            pub.put(bad_feature if sent % 20 == 0 else garbage[(sent // 10) % 3])
+        sent += 1
+        next_t += 0.001
+        delay = next_t - time.monotonic()
+        if delay > 0:
+            time.sleep(delay)
+    flood_to = time.monotonic_ns()
+    pub.undeclare()
+    assert sent >= 9000
+    dep.stop()
+    _, rows = read_run(dep.run_dir)
+
+    def window(t0: int, t1: int) -> np.ndarray:
+        return rows[(rows["start_ns"] >= t0) & (rows["start_ns"] < t1)]
+
+    quiet, flood = window(quiet_from, flood_from), window(flood_from, flood_to)
+    assert quiet.size >= 140 and flood.size >= 290
+    period_ms = 1e3 / dep.cfg.loop.rate_hz
+    for w in (quiet, flood):
+        mean_period = float(np.diff(w["start_ns"]).mean()) / 1e6
+        assert abs(mean_period - period_ms) < 0.01 * period_ms
+        assert int(np.count_nonzero(w["missed"])) == 0
+    jitter_quiet = float(np.percentile(np.abs(quiet["jitter_ns"]), 99)) / 1e6
+    jitter_flood = float(np.percentile(np.abs(flood["jitter_ns"]), 99)) / 1e6
+    assert jitter_flood <= jitter_quiet + 1.0, (
+        f"jitter p99 {jitter_quiet:.3f} -> {jitter_flood:.3f} ms"
+    )
