@@ -394,7 +394,10 @@ class ControllerLoop:
 
         # 5. write
         mon.begin(Stage.WRITE)
-        written = self.link.write(self.q_target, self.command)
+        # Nothing is written before the loop has anchored its targets at measured joints:
+        # the servo then holds the arm (stale targets → Ruckig stop) instead of being sent
+        # the zero-initialised buffer.
+        written = self.started and self.link.write(self.q_target, self.command)
         mon.end(Stage.WRITE)
         if written and fresh and sample is not None and moved:
             out.feature_to_command_ns = self._now_ns() - sample.recv_ns

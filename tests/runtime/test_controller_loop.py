@@ -1,0 +1,162 @@
+"""ControllerLoop with shipped fakes: watchdogs, deadline fallback, envelope, write discipline."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from rtdom.config import Config
+from rtdom.control.base import ActionSource, Controller
+from rtdom.hal.scene import HOME_Q_RAD
+from rtdom.runtime.clock import ClockMode, FakeTime, LoopClock
+from rtdom.runtime.deadline import Stage
+from rtdom.runtime.goals import Goal
+from rtdom.runtime.loop import ControllerLoop, FeatureSample, HoldReason, Mode
+from rtdom.transport.channels import ServoCommand
+
+DIM = 4
+
+
+class Features:
+    def __init__(self, now: FakeTime) -> None:
+        self.now = now
+        self.sample = FeatureSample(values=np.zeros(DIM), valid=True, reason="", seq=0)
+        self.frozen = False
+
+    def latest(self) -> FeatureSample:
+        if not self.frozen:
+            self.sample.seq += 1
+            self.sample.stamp_ns = self.sample.recv_ns = self.now.now_ns()
+        return self.sample
+
+
+class Link:
+    def __init__(self, now: FakeTime) -> None:
+        self.now = now
+        self.up = True
+        self.writes: list[tuple[np.ndarray, ServoCommand]] = []
+        self.stamp_ns = 0
+
+    def read(self, q_out: np.ndarray) -> bool:
+        if not self.up:
+            return False
+        q_out[0] = HOME_Q_RAD["left"]
+        q_out[1] = HOME_Q_RAD["right"]
+        self.stamp_ns = self.now.now_ns()
+        return True
+
+    def write(self, q_target: np.ndarray, command: ServoCommand) -> bool:
+        self.writes.append((q_target.copy(), command))
+        return True
+
+
+class Scripted(Controller):
+    """Returns a fixed δr; optionally burns fake time in act (a late controller)."""
+
+    name = "scripted"
+
+    def __init__(self, dr: np.ndarray, perf: FakeTime, act_ns: int = 0) -> None:
+        super().__init__(DIM, 6, max_step_m=1e9)
+        self.dr, self.perf, self.act_ns = dr, perf, act_ns
+
+    def clear(self) -> None:
+        pass
+
+    def _act(self, s: np.ndarray, goal: np.ndarray, out: np.ndarray) -> tuple[float, ActionSource]:
+        self.perf.advance(self.act_ns)
+        out[:] = self.dr
+        return 0.0, ActionSource.MEAN
+
+    def _learn(self, ds: np.ndarray, dr: np.ndarray) -> None:
+        pass
+
+
+def build(dr: np.ndarray, act_ns: int = 0) -> tuple[ControllerLoop, LoopClock, Features, Link]:
+    now, perf = FakeTime(), FakeTime()
+    features, link = Features(now), Link(now)
+    loop = ControllerLoop(
+        Config(), Scripted(dr, perf, act_ns), features, link, now_ns=now.now_ns, perf_ns=perf.now_ns
+    )
+    clock = LoopClock(ClockMode.SIM_STEPPED, 1 / 30, pace=lambda: now.advance(33_333_333))
+    return loop, clock, features, link
+
+
+def test_nothing_is_written_before_the_servo_reports_joints() -> None:
+    loop, clock, _, link = build(np.zeros(6))
+    link.up = False
+    for _ in range(5):
+        out = loop.tick(clock.tick())
+    assert link.writes == []
+    assert out.hold is HoldReason.SERVO_DOWN and out.mode is Mode.FAULT
+    link.up = True
+    loop.tick(clock.tick())
+    assert len(link.writes) == 1
+    assert np.allclose(link.writes[0][0][0], HOME_Q_RAD["left"])  # anchored at the measured pose
+
+
+def test_no_goal_holds_and_writes_the_measured_pose() -> None:
+    loop, clock, _, link = build(np.full(6, 0.003))
+    for _ in range(3):
+        out = loop.tick(clock.tick())
+    assert out.hold is HoldReason.NO_GOAL
+    assert all(np.allclose(q, link.writes[0][0]) for q, _ in link.writes)
+
+
+def test_late_act_is_discarded_for_the_hold_fallback() -> None:
+    loop, clock, _, link = build(np.full(6, 0.003), act_ns=20_000_000)  # 20 ms > 5 ms budget
+    loop.tick(clock.tick())
+    assert loop.set_goal(Goal.single(np.ones(DIM), 0.01)) is None
+    q0 = link.writes[-1][0].copy()
+    for _ in range(3):
+        out = loop.tick(clock.tick())
+        assert out.hold is HoldReason.ACT_LATE
+    assert np.array_equal(link.writes[-1][0], q0)
+    assert loop.monitor.misses(Stage.ACT) == 3
+    assert any(e.kind == "deadline_miss" for e in loop.events)
+
+
+def test_envelope_holds_whatever_the_controller_outputs() -> None:
+    cfg = Config()
+    for dr in (
+        np.full(6, 1e6),
+        np.array([np.nan, 0, 0, 0, 0, 0]),
+        np.array([0.0, 5.0, 0, 0, -5.0, 0]),
+    ):
+        loop, clock, _, _ = build(dr)
+        loop.tick(clock.tick())
+        loop.set_goal(Goal.single(np.ones(DIM), 0.01))
+        r0 = loop.r_cmd.copy()
+        for _ in range(20):
+            prev = loop.r_cmd.copy()
+            loop.tick(clock.tick())
+            steps = np.linalg.norm(loop.r_cmd - prev, axis=1)
+            assert np.all(steps <= cfg.envelope.max_step_m + 1e-9)
+            sep = np.linalg.norm(loop.r_cmd[0] - loop.r_cmd[1])
+            assert (
+                cfg.envelope.min_separation_m - 1e-9 <= sep <= cfg.envelope.max_separation_m + 1e-9
+            )
+            assert np.all(np.isfinite(loop.q_target))
+        if not np.all(np.isfinite(dr)):
+            assert np.array_equal(loop.r_cmd, r0)  # a NaN action commands nothing
+
+
+def test_stale_features_hold_then_resume() -> None:
+    loop, clock, features, link = build(np.full(6, 0.001))
+    loop.tick(clock.tick())
+    loop.set_goal(Goal.single(np.ones(DIM), 0.01))
+    loop.tick(clock.tick())
+    features.frozen = True
+    outs = [loop.tick(clock.tick()).hold for _ in range(6)]
+    assert outs[-1] is HoldReason.STALE_FEATURES  # 100 ms = 3 ticks of age
+    features.frozen = False
+    assert loop.tick(clock.tick()).hold is HoldReason.NONE
+
+
+def test_stop_command_brakes_through_the_servo() -> None:
+    loop, clock, _, link = build(np.full(6, 0.001))
+    loop.tick(clock.tick())
+    loop.set_goal(Goal.single(np.ones(DIM), 0.01))
+    loop.tick(clock.tick())
+    loop.stop()
+    out = loop.tick(clock.tick())
+    assert link.writes[-1][1] is ServoCommand.STOP
+    assert out.mode is Mode.IDLE
