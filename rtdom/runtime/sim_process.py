@@ -462,7 +462,8 @@ def _run_egm(
         emulator.overruns,
         outputs.frames,
         ", ".join(
-            f"{arm}: {st.state.value}, {st.references} references" for arm, st in stats.items()
+            f"{arm}: {st.state.value} ({st.stop_reason.value}), {st.references} references"
+            for arm, st in stats.items()
         ),
     )
     return EXIT_OK

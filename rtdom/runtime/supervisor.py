@@ -85,6 +85,8 @@ class Deployment:
         cfg = ["--config", str(self.config_path)]
         if name == "daemon":
             return [*base, "run", *cfg, "--run-dir", str(self.run_dir)]
+        if name == "sim" and self.cfg.servo.backend == "egm":
+            return [*base, "sim", "--egm", *cfg]  # the world behind the EGM emulator (HIL)
         return [*base, name, *cfg]
 
     def start(self) -> None:
