@@ -47,24 +47,26 @@ class IKConfig:
 class EnvelopeConfig:
     """Safety envelope on δr before IK, robot base frame [m].
 
-    Defaults around the home pose (TCPs about 0.40 m in front of the base, ±0.15 m to the
-    side, 0.25 m up; the cloth's grasped corners are 0.30 m apart).
+    Defaults: a box of about ±0.12 m around each TCP's home position (0.40 m in front of
+    the base, ±0.15 m to the side, 0.20 m up; the grasped points are 0.30 m apart), the
+    region the paper's tasks use. A wider box lets an exploring controller carry the object
+    into poses where the camera loses its markers; widen it per task in the config.
     """
 
     max_step_m: float = param(
         0.005, "largest TCP displacement per arm per tick [m] (0.15 m/s at 30 Hz)", gt=0.0, le=0.1
     )
     left_box_min_m: Vec3 = param(
-        (0.20, -0.05, 0.05), "left TCP workspace box, lower corner, base frame [m]", length=3
+        (0.28, 0.03, 0.08), "left TCP workspace box, lower corner, base frame [m]", length=3
     )
     left_box_max_m: Vec3 = param(
-        (0.65, 0.45, 0.55), "left TCP workspace box, upper corner, base frame [m]", length=3
+        (0.56, 0.27, 0.36), "left TCP workspace box, upper corner, base frame [m]", length=3
     )
     right_box_min_m: Vec3 = param(
-        (0.20, -0.45, 0.05), "right TCP workspace box, lower corner, base frame [m]", length=3
+        (0.28, -0.27, 0.08), "right TCP workspace box, lower corner, base frame [m]", length=3
     )
     right_box_max_m: Vec3 = param(
-        (0.65, 0.05, 0.55), "right TCP workspace box, upper corner, base frame [m]", length=3
+        (0.56, -0.03, 0.36), "right TCP workspace box, upper corner, base frame [m]", length=3
     )
     max_separation_m: float = param(
         0.34,

@@ -1,0 +1,925 @@
+"""The random-forest controller (paper, "Controller design: random forest controller").
+
+Training (offline, :func:`train_forest`), from a dataset of feature vectors ``s`` (HOW
+features, 768-D in the paper) and expert actions ``r*``:
+
+1. **Labels.** Mean-shift clustering of the expert actions ``r*`` (all tasks' actions side
+   by side for a multi-task forest) gives each sample a discrete class; the bandwidth is
+   estimated from the data (``sklearn.cluster.estimate_bandwidth``) unless given.
+2. **Topology α.** ``K`` decision trees (``sklearn.ensemble.RandomForestClassifier``) grown
+   top-down on those labels, each on a bootstrap sample of the dataset, each split chosen
+   among a random subset of the features by the Shannon entropy gain; a node stops splitting
+   at the maximum depth or when the (sample-weighted) impurity decrease would be below the
+   paper's threshold 1e-4.
+3. **Leaf parameters β.** Every leaf ``l`` of every tree ``k`` gets an action ``r*_{l,k}``
+   (one per task) and a confidence ``γ_{l,k} ∈ [0.01, 1]``. The forest's action for ``s`` is
+   the confidence-weighted mean over the ``K`` leaves ``l_k(s)`` it reaches,
+
+       π(s) = Σ_k γ_{l_k(s),k} r*_{l_k(s),k} / Σ_k γ_{l_k(s),k},
+
+   and the leaf parameters minimise the paper's objective (Eq. "opt_sparse")
+
+       f(r*, γ) = Σ_i ‖r*_i − π(s_i)‖² + θ‖γ‖₁,   γ ∈ [0.01, 1],   θ = 1e-5,
+
+   summed over the training samples as in the paper (not averaged: θ was chosen against the
+   sum). Solved by L-BFGS-B (``scipy.optimize.minimize``) with the analytic gradient: with
+   ``W_i = Σ_k γ_{j_ik}``, ``p_i = π(s_i)``, ``e_i = p_i − r*_i`` and ``j_ik`` the leaf of
+   sample ``i`` in tree ``k`` (a leaf belongs to one tree, so it appears at most once per
+   sample),
+
+       ∂f/∂r*_j = Σ_{i: j ∈ leaves(i)} 2 e_i γ_j / W_i,
+       ∂f/∂γ_j  = Σ_{i: j ∈ leaves(i)} 2 e_iᵀ (r*_j − p_i) / W_i + θ.
+
+   **Start: the closed-form unweighted solution.** With every ``γ = 1`` the action is the
+   plain mean ``(1/K) Σ_k r*_{l_k,k}`` (the paper's first, quadratic energy) and ``f`` is
+   linear least squares ``‖Y − B·A‖²`` in the stacked leaf actions ``A`` (``L × C``), with
+   ``B`` (``N × L``) holding ``1/K`` at (sample, leaf reached). ``B`` is rank-deficient
+   whenever ``K ≥ 2`` (adding ``v`` to every leaf of one tree and subtracting it from every
+   leaf of another changes no prediction), so the start is the least-squares solution
+   *closest to the per-leaf means* ``M``: ``A₀ = M + Δ`` with ``Δ`` the minimum-norm solution
+   of ``min ‖(Y − B·M) − B·Δ‖²`` (LSQR from zero converges to exactly that). When the leaves
+   are pure the residual ``Y − B·M`` is zero and ``A₀`` is the leaf means.
+
+   Because ``π`` is invariant to scaling all ``γ`` together, the L1 term mostly shrinks the
+   confidences toward the lower bound while keeping their ratios (the bound 0.01 caps a
+   ratio at 100:1); the paper fixes θ very small for that reason.
+
+Multi-task (paper, third experiment): one forest, one action per task on each leaf
+(``leaf_actions`` has shape ``(T, L, A)``), one confidence per leaf shared by the tasks (the
+paper's formula has a single ``γ_{l,k}``). Training labels, fits and the objective use all
+tasks' actions side by side.
+
+Inference (:meth:`ForestModel.predict`, inside ``act`` at 30 Hz): scikit-learn's ``apply``
+costs ~0.5 ms per call for 10 trees on one 768-D vector (input validation and per-tree
+dispatch), so the trees are exported to flat arrays (feature, threshold, left, right, leaf
+index per node over all trees) and all ``K`` trees are walked together, one vectorised numpy
+step per tree level, into preallocated buffers. A leaf points to itself with an always-true
+threshold, so ``depth`` steps bring every tree to its leaf. As in scikit-learn the input is
+compared in float32 (``x32 <= threshold``), which makes the walk reach exactly the leaves
+``apply`` reaches (tested). ``tools/bench_forest.py`` measures it.
+
+Controller (:class:`ForestController`): the policy predicts the expert's action. A model is
+trained either on ``target = "absolute"`` actions (the paper's ``r*``: the optimal
+end-effector configuration, [m] in the frame handed to IK) or on ``target = "displacement"``
+actions (``r* − r``, the displacement to that configuration). The daemon's interface asks
+for a per-tick displacement ``δr``, so:
+
+- absolute: ``δr = gain · (π(s) − r)`` with ``r`` the current configuration given by
+  :meth:`ForestController.set_state` before ``act`` (without a state the action is ``HOLD``);
+- displacement: ``δr = gain · π(s)``;
+
+and the base class saturates ``‖δr‖`` to ``max_step_m``. The goal passed to ``reset``/``act``
+only enables the controller (no goal → ``HOLD``, as for every controller): the task's target
+is implicit in the trained policy. ``learn`` does nothing (offline model; DAgger retrains).
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping, Sequence
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Any, Literal
+
+import numpy as np
+import scipy.sparse
+from scipy.optimize import Bounds, minimize
+from scipy.sparse.linalg import lsqr
+
+from rtdom.control.base import ActionSource, Controller, ControllerInputError, check_vector
+from rtdom.control.modelfile import (
+    ModelFileError,
+    ShapeSpec,
+    read_model_file,
+    write_model_file,
+)
+from rtdom.schema import param
+
+__all__ = [
+    "DEFAULT_MAX_DEPTH",
+    "DEFAULT_N_TREES",
+    "ForestController",
+    "ForestModel",
+    "ForestTrainParams",
+    "GAMMA_MAX",
+    "GAMMA_MIN",
+    "LeafFit",
+    "PAPER_MIN_IMPURITY_DECREASE",
+    "PAPER_THETA",
+    "TargetKind",
+    "closed_form_leaf_actions",
+    "leaf_objective",
+    "mean_shift_labels",
+    "optimise_leaves",
+    "train_forest",
+]
+
+TargetKind = Literal["absolute", "displacement"]
+MaxFeatures = Literal["sqrt", "log2", "all"]
+
+#: Paper, Table "Meta-parameters used for training": stop splitting below this impurity decrease.
+PAPER_MIN_IMPURITY_DECREASE = 1e-4
+#: Paper, same table: L1 weight θ on the leaf confidences.
+PAPER_THETA = 1e-5
+#: Paper: bounds of the leaf confidence γ (the lower bound avoids a division by zero).
+GAMMA_MIN = 0.01
+GAMMA_MAX = 1.0
+#: The paper does not state K. Ten trees: the leaf fit stays small (|β| ∝ K) for the paper's
+#: small-data regime (500 samples per IL iteration) and inference costs ~0.1 ms; the benchmark
+#: also measures K = 50 and 100.
+DEFAULT_N_TREES = 10
+#: The paper does not state the depth limit; 20 is Shotton et al.'s (the construction the
+#: paper follows). With min_impurity_decrease = 1e-4 most trees stop earlier.
+DEFAULT_MAX_DEPTH = 20
+
+#: Threshold stored on leaf nodes: every finite float32 input compares ``<=`` to it, so a
+#: leaf's "left child" (itself) is always taken. Finite so the model file can require finite
+#: floats everywhere.
+_LEAF_THRESHOLD = float(np.finfo(np.float64).max)
+
+_MODEL_SHAPES: dict[str, ShapeSpec] = {
+    "node_feature": ("n_nodes",),
+    "node_threshold": ("n_nodes",),
+    "node_left": ("n_nodes",),
+    "node_right": ("n_nodes",),
+    "node_leaf": ("n_nodes",),
+    "roots": ("K",),
+    "leaf_actions": ("T", "L", "A"),
+    "leaf_gamma": ("L",),
+}
+
+
+@dataclass(frozen=True)
+class ForestTrainParams:
+    """Training parameters of :func:`train_forest` (paper defaults where it gives them)."""
+
+    n_trees: int = param(DEFAULT_N_TREES, "K, the number of decision trees", ge=1, le=1000)
+    max_depth: int = param(DEFAULT_MAX_DEPTH, "maximum depth of a tree", ge=1, le=64)
+    min_impurity_decrease: float = param(
+        PAPER_MIN_IMPURITY_DECREASE,
+        "stop splitting when the weighted entropy decrease is below this (paper: 1e-4) [bits]",
+        ge=0.0,
+    )
+    max_features: MaxFeatures = param(
+        "sqrt", "features tried per split: 'sqrt' (√D), 'log2' or 'all'"
+    )
+    max_samples: float = param(
+        1.0, "bootstrap sample of each tree as a fraction of the dataset", gt=0.0, le=1.0
+    )
+    theta: float = param(PAPER_THETA, "θ, L1 weight on the leaf confidences (paper: 1e-5)", ge=0.0)
+    bandwidth: float = param(
+        0.0, "mean-shift bandwidth on the expert actions; 0 = estimated from the data [m]", ge=0.0
+    )
+    bandwidth_quantile: float = param(
+        0.3, "quantile of pairwise distances used to estimate the bandwidth", gt=0.0, le=1.0
+    )
+    max_iter: int = param(200, "L-BFGS-B iteration limit of the leaf fit", ge=0)
+    seed: int = param(0, "seed of the bootstrap, the split features and the bandwidth", ge=0)
+
+
+@dataclass(frozen=True)
+class LeafFit:
+    """Result of :func:`optimise_leaves`.
+
+    Attributes:
+        actions: optimised leaf actions, shape ``(L, C)``.
+        gamma: optimised confidences, shape ``(L,)``, within ``[GAMMA_MIN, GAMMA_MAX]``.
+        closed_form: the unweighted least-squares start ``A₀``, shape ``(L, C)``.
+        objective_start: ``f`` at ``(A₀, γ = 1)``.
+        objective: ``f`` at the result (never above ``objective_start``).
+        iterations: L-BFGS-B iterations.
+        converged: L-BFGS-B reported convergence (False also when it hit ``max_iter``).
+        message: L-BFGS-B's message.
+    """
+
+    actions: np.ndarray
+    gamma: np.ndarray
+    closed_form: np.ndarray
+    objective_start: float
+    objective: float
+    iterations: int
+    converged: bool
+    message: str
+
+
+def mean_shift_labels(
+    actions: np.ndarray, *, bandwidth: float = 0.0, quantile: float = 0.3, seed: int = 0
+) -> np.ndarray:
+    """Class labels of the expert actions (N × C) by mean-shift; shape ``(N,)`` int.
+
+    ``bandwidth = 0`` estimates it from the data; when every action is the same (estimated
+    bandwidth 0) all samples get label 0.
+    """
+    from sklearn.cluster import MeanShift, estimate_bandwidth
+
+    Y = np.asarray(actions, dtype=np.float64)
+    if Y.ndim != 2 or Y.shape[0] < 1:
+        raise ValueError(f"actions: expected shape (N, C) with N >= 1, got {Y.shape}")
+    bw = float(bandwidth)
+    if bw <= 0.0:
+        if Y.shape[0] < 2:
+            return np.zeros(Y.shape[0], dtype=np.int64)
+        bw = float(
+            estimate_bandwidth(
+                Y, quantile=quantile, n_samples=min(Y.shape[0], 1000), random_state=seed
+            )
+        )
+    if not bw > 0.0:
+        return np.zeros(Y.shape[0], dtype=np.int64)
+    ms = MeanShift(bandwidth=bw, bin_seeding=True, cluster_all=True)
+    return np.asarray(ms.fit_predict(Y), dtype=np.int64)
+
+
+def _indicator(leaves: np.ndarray, n_leaves: int, value: float) -> scipy.sparse.csr_matrix:
+    """CSR ``N × L`` with ``value`` at (i, leaves[i, k]); one entry per (sample, tree)."""
+    N, K = leaves.shape
+    return scipy.sparse.csr_matrix(
+        (np.full(N * K, value), leaves.ravel().copy(), np.arange(0, N * K + 1, K)),
+        shape=(N, n_leaves),
+    )
+
+
+def _check_fit_inputs(leaves: np.ndarray, targets: np.ndarray, n_leaves: int) -> None:
+    if leaves.ndim != 2 or leaves.shape[0] < 1 or leaves.shape[1] < 1:
+        raise ValueError(f"leaves: expected shape (N, K), got {leaves.shape}")
+    if targets.ndim != 2 or targets.shape[0] != leaves.shape[0]:
+        raise ValueError(f"targets: expected shape ({leaves.shape[0]}, C), got {targets.shape}")
+    if leaves.min() < 0 or leaves.max() >= n_leaves:
+        raise ValueError(f"leaves: indices must lie in [0, {n_leaves})")
+    if not np.all(np.isfinite(targets)):
+        raise ValueError("targets: must be finite")
+
+
+def closed_form_leaf_actions(leaves: np.ndarray, targets: np.ndarray, n_leaves: int) -> np.ndarray:
+    """The unweighted (all γ = 1) least-squares leaf actions closest to the leaf means.
+
+    Args:
+        leaves: ``(N, K)`` global leaf index reached by each sample in each tree.
+        targets: ``(N, C)`` expert actions.
+        n_leaves: ``L``, the number of leaves over all trees.
+
+    Returns ``(L, C)``; see the module docstring for the derivation. A leaf that no sample
+    reaches gets the mean action.
+    """
+    J = np.asarray(leaves, dtype=np.int64)
+    Y = np.asarray(targets, dtype=np.float64)
+    _check_fit_inputs(J, Y, n_leaves)
+    K = J.shape[1]
+    ind = _indicator(J, n_leaves, 1.0)
+    counts = np.bincount(J.ravel(), minlength=n_leaves).astype(np.float64)
+    sums = np.asarray(ind.T @ Y)
+    means = np.empty_like(sums)
+    hit = counts > 0
+    means[hit] = sums[hit] / counts[hit, None]
+    means[~hit] = Y.mean(axis=0)
+    if K == 1:
+        return means  # one tree: the leaf means are the exact least-squares solution
+    B = _indicator(J, n_leaves, 1.0 / K)
+    resid = Y - np.asarray(B @ means)
+    scale = float(np.abs(Y).max()) if Y.size else 0.0
+    if scale == 0.0 or float(np.abs(resid).max()) <= 1e-14 * scale:
+        return means
+    out = means.copy()
+    for c in range(Y.shape[1]):
+        # LSQR from zero converges to the minimum-norm least-squares correction.
+        delta = lsqr(B, resid[:, c], atol=1e-12, btol=1e-12, iter_lim=max(20 * K, 2000))[0]
+        out[:, c] += delta
+    return out
+
+
+def leaf_objective(
+    z: np.ndarray, leaves: np.ndarray, targets: np.ndarray, n_leaves: int, theta: float
+) -> tuple[float, np.ndarray]:
+    """The paper's objective ``f`` and its gradient at ``z = [A.ravel(), γ]``.
+
+    ``A`` is ``(L, C)`` row-major, ``γ`` is ``(L,)``. Used by :func:`optimise_leaves` and by
+    the gradient test. See the module docstring for the formulas.
+    """
+    J = leaves
+    Y = targets
+    L = n_leaves
+    C = Y.shape[1]
+    A = z[: L * C].reshape(L, C)
+    gam = z[L * C :]
+    G = gam[J]  # (N, K) confidences of the leaves reached
+    W = G.sum(axis=1)  # (N,)
+    AJ = A[J]  # (N, K, C)
+    P = np.einsum("nk,nkc->nc", G, AJ) / W[:, None]
+    E = P - Y
+    f = float(np.einsum("nc,nc->", E, E)) + theta * float(gam.sum())
+    Gw = G / W[:, None]
+    gA = np.zeros((L, C))
+    flat = J.ravel()
+    for c in range(C):
+        gA[:, c] = np.bincount(flat, weights=(Gw * E[:, c, None]).ravel(), minlength=L)
+    gA *= 2.0
+    dots = np.einsum("nkc,nc->nk", AJ, E) - np.einsum("nc,nc->n", E, P)[:, None]
+    gg = 2.0 * np.bincount(flat, weights=(dots / W[:, None]).ravel(), minlength=L) + theta
+    return f, np.concatenate([gA.ravel(), gg])
+
+
+def optimise_leaves(
+    leaves: np.ndarray,
+    targets: np.ndarray,
+    n_leaves: int,
+    *,
+    theta: float = PAPER_THETA,
+    max_iter: int = 200,
+) -> LeafFit:
+    """Leaf actions and confidences minimising the paper's objective by L-BFGS-B.
+
+    Args:
+        leaves: ``(N, K)`` global leaf index of each sample in each tree.
+        targets: ``(N, C)`` expert actions (all tasks side by side for multi-task).
+        n_leaves: ``L``.
+        theta: L1 weight θ on the confidences.
+        max_iter: L-BFGS-B iteration limit (0: return the closed-form start with γ = 1).
+
+    Starts from :func:`closed_form_leaf_actions` with every ``γ = 1``. The objective is
+    divided by its starting value inside the solver (same minimiser), because L-BFGS-B's
+    relative stopping test is floored at 1 and the raw sums are often far below 1 in [m²].
+    """
+    J = np.asarray(leaves, dtype=np.int64)
+    Y = np.asarray(targets, dtype=np.float64)
+    _check_fit_inputs(J, Y, n_leaves)
+    if not (theta >= 0.0 and math.isfinite(theta)):
+        raise ValueError(f"theta: must be >= 0 (got {theta})")
+    L, C = int(n_leaves), Y.shape[1]
+    A0 = closed_form_leaf_actions(J, Y, L)
+    z0 = np.concatenate([A0.ravel(), np.full(L, GAMMA_MAX)])
+    f0, _ = leaf_objective(z0, J, Y, L, theta)
+    if max_iter == 0 or f0 == 0.0:
+        return LeafFit(A0.copy(), np.full(L, GAMMA_MAX), A0, f0, f0, 0, True, "not run")
+    scale = 1.0 / f0
+
+    def fun(z: np.ndarray) -> tuple[float, np.ndarray]:
+        f, g = leaf_objective(z, J, Y, L, theta)
+        return f * scale, g * scale
+
+    lb = np.concatenate([np.full(L * C, -np.inf), np.full(L, GAMMA_MIN)])
+    ub = np.concatenate([np.full(L * C, np.inf), np.full(L, GAMMA_MAX)])
+    res = minimize(
+        fun,
+        z0,
+        jac=True,
+        method="L-BFGS-B",
+        bounds=Bounds(lb, ub),
+        options={"maxiter": int(max_iter), "ftol": 1e-13, "gtol": 1e-10, "maxcor": 20},
+    )
+    z = np.asarray(res.x, dtype=np.float64)
+    z[L * C :] = np.clip(z[L * C :], GAMMA_MIN, GAMMA_MAX)
+    f, _ = leaf_objective(z, J, Y, L, theta)
+    if not (f <= f0 and np.all(np.isfinite(z))):
+        z, f = z0, f0  # never return something worse than the closed form
+    return LeafFit(
+        actions=z[: L * C].reshape(L, C).copy(),
+        gamma=z[L * C :].copy(),
+        closed_form=A0,
+        objective_start=float(f0),
+        objective=float(f),
+        iterations=int(res.nit),
+        converged=bool(res.success),
+        message=str(res.message),
+    )
+
+
+class ForestModel:
+    """A trained random-forest policy: flat trees plus leaf actions and confidences.
+
+    Build with :func:`train_forest` or :meth:`load`. Arrays (also the model file's members):
+
+    - ``node_feature`` (n_nodes,) int32: split feature of each node (0 on leaves);
+    - ``node_threshold`` (n_nodes,) float64: go left when ``float32(x[f]) <= threshold``;
+    - ``node_left``, ``node_right`` (n_nodes,) int32: global child indices (a leaf: itself);
+    - ``node_leaf`` (n_nodes,) int32: global leaf index of a leaf node, −1 for a split;
+    - ``roots`` (K,) int32: root node of each tree;
+    - ``leaf_actions`` (T, L, A) float64: action of each leaf per task [m];
+    - ``leaf_gamma`` (L,) float64: confidence of each leaf in ``[0.01, 1]``.
+
+    ``predict`` runs at the control rate and allocates nothing: its buffers are made here.
+    Not thread-safe (one set of buffers); one model per controller.
+    """
+
+    def __init__(
+        self,
+        *,
+        node_feature: np.ndarray,
+        node_threshold: np.ndarray,
+        node_left: np.ndarray,
+        node_right: np.ndarray,
+        node_leaf: np.ndarray,
+        roots: np.ndarray,
+        leaf_actions: np.ndarray,
+        leaf_gamma: np.ndarray,
+        feature_dim: int,
+        tasks: Sequence[str],
+        target: TargetKind,
+        features: str = "",
+        meta: Mapping[str, Any] | None = None,
+    ) -> None:
+        self.node_feature = np.ascontiguousarray(node_feature, dtype=np.int32)
+        self.node_threshold = np.ascontiguousarray(node_threshold, dtype=np.float64)
+        self.node_left = np.ascontiguousarray(node_left, dtype=np.int32)
+        self.node_right = np.ascontiguousarray(node_right, dtype=np.int32)
+        self.node_leaf = np.ascontiguousarray(node_leaf, dtype=np.int32)
+        self.roots = np.ascontiguousarray(roots, dtype=np.int32)
+        self.leaf_actions = np.ascontiguousarray(leaf_actions, dtype=np.float64)
+        self.leaf_gamma = np.ascontiguousarray(leaf_gamma, dtype=np.float64)
+        self.feature_dim = int(feature_dim)
+        self.tasks = tuple(str(t) for t in tasks)
+        self.target: TargetKind = target
+        self.features = str(features)
+        self.meta: dict[str, Any] = dict(meta or {})
+        self.depth = _check_structure(self)
+        T, L, A = self.leaf_actions.shape
+        self.n_trees = int(self.roots.shape[0])
+        self.n_leaves = int(L)
+        self.action_dim = int(A)
+        # Per-call buffers (preallocated: predict runs in the control loop).
+        K = self.n_trees
+        self._x32 = np.empty(self.feature_dim, dtype=np.float32)
+        self._x64 = np.empty(self.feature_dim, dtype=np.float64)
+        self._nodes = np.empty(K, dtype=np.int32)
+        self._f = np.empty(K, dtype=np.int32)
+        self._xv = np.empty(K, dtype=np.float64)
+        self._thr = np.empty(K, dtype=np.float64)
+        self._go = np.empty(K, dtype=bool)
+        self._child = np.empty(K, dtype=np.int32)
+        self._leaves = np.empty(K, dtype=np.int32)
+        self._w = np.empty(K, dtype=np.float64)
+        self._acts = np.empty((K, A), dtype=np.float64)
+
+    @property
+    def n_tasks(self) -> int:
+        return int(self.leaf_actions.shape[0])
+
+    def task_index(self, task: str | None) -> int:
+        """Index of ``task`` (None: the first task); ValueError listing the tasks if unknown."""
+        if task is None or task == "":
+            return 0
+        try:
+            return self.tasks.index(task)
+        except ValueError:
+            raise ValueError(
+                f"task: unknown task {task!r} (model tasks: {', '.join(self.tasks)})"
+            ) from None
+
+    def apply(self, x: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
+        """Global leaf index reached in each tree by the feature vector ``x`` (D,); (K,) int32.
+
+        Allocation-free when ``out`` is given. ``x`` must be a finite float vector of the
+        model's dimension (:meth:`predict`'s callers validate it with ``check_vector``).
+        """
+        np.copyto(self._x32, x, casting="same_kind")
+        # Compare in float64 against the float32-rounded input, as scikit-learn does.
+        np.copyto(self._x64, self._x32)
+        nodes = self._nodes
+        np.copyto(nodes, self.roots)
+        f, xv, thr, go, child = self._f, self._xv, self._thr, self._go, self._child
+        for _ in range(self.depth):
+            np.take(self.node_feature, nodes, out=f)
+            np.take(self._x64, f, out=xv)
+            np.take(self.node_threshold, nodes, out=thr)
+            np.less_equal(xv, thr, out=go)
+            np.take(self.node_right, nodes, out=child)
+            np.take(self.node_left, nodes, out=nodes)
+            np.copyto(nodes, child, where=~go)
+        leaves = self._leaves if out is None else out
+        np.take(self.node_leaf, nodes, out=leaves)
+        return leaves
+
+    def predict(self, x: np.ndarray, task: int = 0, out: np.ndarray | None = None) -> np.ndarray:
+        """The policy's action ``π(x)`` for task index ``task``; (A,) [m].
+
+        Allocation-free when ``out`` (A,) float64 is given. Runs at the control rate.
+        """
+        leaves = self.apply(x)
+        w = self._w
+        np.take(self.leaf_gamma, leaves, out=w)
+        np.take(self.leaf_actions[task], leaves, axis=0, out=self._acts)
+        res = np.empty(self.action_dim) if out is None else out
+        np.dot(w, self._acts, out=res)
+        res /= float(w.sum())
+        return res
+
+    def apply_batch(self, X: np.ndarray) -> np.ndarray:
+        """Leaf indices for a batch ``X`` (N, D); (N, K) int64. For training and evaluation."""
+        X = np.asarray(X, dtype=np.float64)
+        if X.ndim != 2 or X.shape[1] != self.feature_dim:
+            raise ValueError(f"X: expected shape (N, {self.feature_dim}), got {X.shape}")
+        X64 = X.astype(np.float32).astype(np.float64)
+        nodes = np.broadcast_to(self.roots, (X.shape[0], self.n_trees)).copy()
+        rows = np.arange(X.shape[0])[:, None]
+        for _ in range(self.depth):
+            go = X64[rows, self.node_feature[nodes]] <= self.node_threshold[nodes]
+            nodes = np.where(go, self.node_left[nodes], self.node_right[nodes])
+        return self.node_leaf[nodes].astype(np.int64)
+
+    def predict_batch(self, X: np.ndarray, task: int = 0) -> np.ndarray:
+        """Actions for a batch ``X`` (N, D); (N, A)."""
+        J = self.apply_batch(X)
+        G = self.leaf_gamma[J]
+        return np.einsum("nk,nka->na", G, self.leaf_actions[task][J]) / G.sum(axis=1)[:, None]
+
+    def save(self, path: str | Path) -> Path:
+        """Write the model atomically to ``path`` (kind ``"forest"``); return the path."""
+        meta = dict(self.meta)
+        meta.update(
+            {
+                "tasks": list(self.tasks),
+                "feature_dim": self.feature_dim,
+                "action_dim": self.action_dim,
+                "target": self.target,
+                "features": self.features,
+                "depth": self.depth,
+            }
+        )
+        arrays = {
+            "node_feature": self.node_feature,
+            "node_threshold": self.node_threshold,
+            "node_left": self.node_left,
+            "node_right": self.node_right,
+            "node_leaf": self.node_leaf,
+            "roots": self.roots,
+            "leaf_actions": self.leaf_actions,
+            "leaf_gamma": self.leaf_gamma,
+        }
+        return write_model_file(path, "forest", arrays, meta)
+
+    @classmethod
+    def load(cls, path: str | Path) -> ForestModel:
+        """Read a model written by :meth:`save`; :class:`ModelFileError` with the reason if not."""
+        mf = read_model_file(path, "forest", _MODEL_SHAPES)
+        m = mf.meta
+        p = str(path)
+        for key in ("tasks", "feature_dim", "action_dim", "target"):
+            if key not in m:
+                raise ModelFileError(p, f"metadata lacks {key!r}")
+        tasks = m["tasks"]
+        if not (isinstance(tasks, list) and all(isinstance(t, str) for t in tasks)):
+            raise ModelFileError(p, "metadata 'tasks' is not a list of names")
+        T, _, A = mf.arrays["leaf_actions"].shape
+        if len(tasks) != T or len(set(tasks)) != T:
+            raise ModelFileError(p, f"metadata names {len(tasks)} tasks, the arrays hold {T}")
+        if m["action_dim"] != A:
+            raise ModelFileError(p, f"metadata action_dim {m['action_dim']} != arrays' {A}")
+        if m["target"] not in ("absolute", "displacement"):
+            raise ModelFileError(p, f"metadata target {m['target']!r} is not a target kind")
+        fd = m["feature_dim"]
+        if not (isinstance(fd, int) and fd >= 1):
+            raise ModelFileError(p, f"metadata feature_dim {fd!r} is not a positive integer")
+        for key in ("node_feature", "node_left", "node_right", "node_leaf", "roots"):
+            if mf.arrays[key].dtype.kind not in "iu":
+                raise ModelFileError(p, f"array {key!r} is not an integer array")
+        extra = {k: v for k, v in m.items() if k not in ("tasks", "feature_dim", "action_dim")}
+        try:
+            return cls(
+                **{k: mf.arrays[k] for k in _MODEL_SHAPES},
+                feature_dim=fd,
+                tasks=tasks,
+                target=m["target"],
+                features=str(m.get("features", "")),
+                meta={k: v for k, v in extra.items() if k not in ("target", "features", "depth")},
+            )
+        except ValueError as exc:
+            raise ModelFileError(p, f"inconsistent forest: {exc}") from None
+
+    @classmethod
+    def from_sklearn(
+        cls,
+        estimators: Sequence[Any],
+        *,
+        feature_dim: int,
+        leaf_actions_fn: Any = None,
+        tasks: Sequence[str],
+        target: TargetKind,
+        features: str = "",
+        meta: Mapping[str, Any] | None = None,
+        action_dim: int = 1,
+    ) -> tuple[ForestModel, np.ndarray]:
+        """Export fitted scikit-learn trees to a flat model with placeholder leaf parameters.
+
+        Returns the model (every leaf action 0, every γ 1; set ``leaf_actions`` and
+        ``leaf_gamma`` after fitting them) and ``offsets``: the global index of each tree's
+        node 0, so that global node = ``offsets[k] + tree_node``.
+        """
+        feats, thrs, lefts, rights, leafs, roots = [], [], [], [], [], []
+        node_off = 0
+        leaf_off = 0
+        offsets = np.empty(len(estimators), dtype=np.int64)
+        for k, est in enumerate(estimators):
+            t = est.tree_
+            n = int(t.node_count)
+            left = np.asarray(t.children_left, dtype=np.int64)
+            right = np.asarray(t.children_right, dtype=np.int64)
+            is_leaf = left < 0
+            idx = np.arange(n)
+            feats.append(np.where(is_leaf, 0, np.asarray(t.feature, dtype=np.int64)))
+            thrs.append(np.where(is_leaf, _LEAF_THRESHOLD, np.asarray(t.threshold)))
+            lefts.append(np.where(is_leaf, idx, left) + node_off)
+            rights.append(np.where(is_leaf, idx, right) + node_off)
+            leaf_index = np.full(n, -1, dtype=np.int64)
+            leaf_index[is_leaf] = leaf_off + np.arange(int(is_leaf.sum()))
+            leafs.append(leaf_index)
+            roots.append(node_off)
+            offsets[k] = node_off
+            node_off += n
+            leaf_off += int(is_leaf.sum())
+        T = len(tasks)
+        model = cls(
+            node_feature=np.concatenate(feats),
+            node_threshold=np.concatenate(thrs),
+            node_left=np.concatenate(lefts),
+            node_right=np.concatenate(rights),
+            node_leaf=np.concatenate(leafs),
+            roots=np.asarray(roots),
+            leaf_actions=np.zeros((T, leaf_off, action_dim)),
+            leaf_gamma=np.ones(leaf_off),
+            feature_dim=feature_dim,
+            tasks=tasks,
+            target=target,
+            features=features,
+            meta=meta,
+        )
+        return model, offsets
+
+
+def _check_structure(m: ForestModel) -> int:
+    """Validate the flat trees and return the depth (longest root-to-leaf path).
+
+    Raises ValueError for out-of-range indices, a node reachable twice or unreachable, a
+    cycle, leaf bookkeeping that does not match the leaf arrays, or confidences out of bounds.
+    """
+    n = m.node_feature.shape[0]
+    for name in ("node_threshold", "node_left", "node_right", "node_leaf"):
+        if getattr(m, name).shape != (n,):
+            raise ValueError(f"{name}: expected shape ({n},), got {getattr(m, name).shape}")
+    if m.leaf_actions.ndim != 3 or min(m.leaf_actions.shape) < 1:
+        raise ValueError(f"leaf_actions: expected shape (T, L, A), got {m.leaf_actions.shape}")
+    T, L, _ = m.leaf_actions.shape
+    if m.leaf_gamma.shape != (L,):
+        raise ValueError(f"leaf_gamma: expected shape ({L},), got {m.leaf_gamma.shape}")
+    if len(m.tasks) != T:
+        raise ValueError(f"tasks: {len(m.tasks)} names for {T} tasks of leaf actions")
+    if m.feature_dim < 1:
+        raise ValueError(f"feature_dim: must be >= 1 (got {m.feature_dim})")
+    if m.target not in ("absolute", "displacement"):
+        raise ValueError(f"target: must be 'absolute' or 'displacement' (got {m.target!r})")
+    if m.roots.ndim != 1 or m.roots.size < 1:
+        raise ValueError("roots: need at least one tree")
+    for name in ("node_left", "node_right", "roots"):
+        a = getattr(m, name)
+        if a.size and (a.min() < 0 or a.max() >= n):
+            raise ValueError(f"{name}: node indices must lie in [0, {n})")
+    if n == 0:
+        raise ValueError("node arrays are empty")
+    is_leaf = m.node_leaf >= 0
+    if m.node_leaf.min() < -1 or m.node_leaf.max() >= L:
+        raise ValueError(f"node_leaf: must lie in [-1, {L})")
+    if not np.array_equal(np.sort(m.node_leaf[is_leaf]), np.arange(L)):
+        raise ValueError(f"node_leaf: the leaves must be numbered 0..{L - 1} once each")
+    idx = np.arange(n)
+    if not (np.array_equal(m.node_left[is_leaf], idx[is_leaf])) or not np.array_equal(
+        m.node_right[is_leaf], idx[is_leaf]
+    ):
+        raise ValueError("a leaf node must be its own left and right child")
+    split = ~is_leaf
+    f = m.node_feature[split]
+    if f.size and (f.min() < 0 or f.max() >= m.feature_dim):
+        raise ValueError(f"node_feature: split features must lie in [0, {m.feature_dim})")
+    if np.any(m.node_threshold[is_leaf] != _LEAF_THRESHOLD):
+        raise ValueError("node_threshold: a leaf must carry the always-true threshold")
+    if not np.all((m.leaf_gamma >= GAMMA_MIN) & (m.leaf_gamma <= GAMMA_MAX)):
+        raise ValueError(f"leaf_gamma: confidences must lie in [{GAMMA_MIN}, {GAMMA_MAX}]")
+    # Breadth-first from the roots: every node exactly once, so the trees are disjoint trees.
+    seen = np.zeros(n, dtype=bool)
+    frontier = m.roots.astype(np.int64)
+    if np.unique(frontier).size != frontier.size:
+        raise ValueError("roots: a node is the root of two trees")
+    depth = 0
+    while True:
+        if np.any(seen[frontier]):
+            raise ValueError("the node graph is not a set of trees (a node is reached twice)")
+        seen[frontier] = True
+        inner = frontier[~is_leaf[frontier]]
+        if inner.size == 0:
+            break
+        depth += 1
+        frontier = np.concatenate([m.node_left[inner], m.node_right[inner]]).astype(np.int64)
+        if np.unique(frontier).size != frontier.size:
+            raise ValueError("the node graph is not a set of trees (two parents share a child)")
+    if not np.all(seen):
+        raise ValueError(f"{int((~seen).sum())} nodes are not reachable from any root")
+    return depth
+
+
+def train_forest(
+    S: np.ndarray,
+    targets: np.ndarray,
+    *,
+    params: ForestTrainParams | None = None,
+    tasks: Sequence[str] = ("task",),
+    target: TargetKind = "absolute",
+    features: str = "how",
+    meta: Mapping[str, Any] | None = None,
+) -> ForestModel:
+    """Train the random-forest policy on features ``S`` and expert actions ``targets``.
+
+    Args:
+        S: ``(N, D)`` feature vectors (HOW features in the paper) [feature units].
+        targets: ``(N, A)`` expert actions for one task, or ``(T, N, A)`` for ``T`` tasks
+            [m]; ``target`` says whether they are configurations or displacements.
+        params: training parameters (defaults: :class:`ForestTrainParams`).
+        tasks: one name per task.
+        target: ``"absolute"`` (the paper's ``r*``) or ``"displacement"`` (``r* − r``).
+        features: the feature spec the ``S`` came from (stored in the model's metadata).
+        meta: extra metadata to store (e.g. the DAgger iteration).
+
+    Returns the model; ``model.meta["metrics"]`` holds the training figures: leaf count,
+    label count, the paper's mean action error ``err`` (mean over samples and action
+    coordinates of the squared error) with the closed-form start and after L-BFGS-B, the
+    relative error ``Σ‖e‖²/Σ‖r*‖²``, objective values and solver iterations.
+    """
+    from sklearn.ensemble import RandomForestClassifier
+
+    p = ForestTrainParams() if params is None else params
+    X = np.asarray(S, dtype=np.float64)
+    Yt = np.asarray(targets, dtype=np.float64)
+    if X.ndim != 2 or X.shape[0] < 2 or X.shape[1] < 1:
+        raise ValueError(f"S: expected shape (N, D) with N >= 2, got {X.shape}")
+    if Yt.ndim == 2:
+        Yt = Yt[None]
+    if Yt.ndim != 3 or Yt.shape[1] != X.shape[0] or Yt.shape[2] < 1:
+        raise ValueError(
+            f"targets: expected shape ({X.shape[0]}, A) or (T, {X.shape[0]}, A), got "
+            f"{np.shape(targets)}"
+        )
+    if not (np.all(np.isfinite(X)) and np.all(np.isfinite(Yt))):
+        raise ValueError("S, targets: must be finite")
+    T, N, A = Yt.shape
+    if len(tasks) != T or len(set(tasks)) != T:
+        raise ValueError(f"tasks: need {T} distinct names (got {list(tasks)})")
+    if target not in ("absolute", "displacement"):
+        raise ValueError(f"target: must be 'absolute' or 'displacement' (got {target!r})")
+    Y = np.concatenate(list(Yt), axis=1)  # (N, T·A): tasks side by side
+
+    labels = mean_shift_labels(
+        Y, bandwidth=p.bandwidth, quantile=p.bandwidth_quantile, seed=p.seed
+    )
+    max_features: str | None = None if p.max_features == "all" else p.max_features
+    rf = RandomForestClassifier(
+        n_estimators=p.n_trees,
+        criterion="entropy",
+        max_depth=p.max_depth,
+        min_impurity_decrease=p.min_impurity_decrease,
+        max_features=max_features,
+        bootstrap=True,
+        max_samples=None if p.max_samples >= 1.0 else p.max_samples,
+        random_state=p.seed,
+        n_jobs=1,
+    )
+    rf.fit(X, labels)
+    model, offsets = ForestModel.from_sklearn(
+        rf.estimators_,
+        feature_dim=X.shape[1],
+        tasks=tasks,
+        target=target,
+        features=features,
+        action_dim=A,
+    )
+    # Leaves of the training samples from scikit-learn's own apply (the reference).
+    nodes = rf.apply(X).astype(np.int64) + offsets[None, :]
+    J = model.node_leaf[nodes].astype(np.int64)
+    fit = optimise_leaves(J, Y, model.n_leaves, theta=p.theta, max_iter=p.max_iter)
+    model.leaf_actions = np.ascontiguousarray(
+        fit.actions.reshape(model.n_leaves, T, A).transpose(1, 0, 2)
+    )
+    model.leaf_gamma = np.ascontiguousarray(fit.gamma)
+
+    def err(actions: np.ndarray, gamma: np.ndarray) -> tuple[float, float]:
+        G = gamma[J]
+        P = np.einsum("nk,nkc->nc", G, actions[J]) / G.sum(axis=1)[:, None]
+        e2 = float(np.sum((P - Y) ** 2))
+        ref = float(np.sum(Y**2))
+        return e2 / Y.size, (e2 / ref if ref > 0.0 else 0.0)
+
+    err0, rel0 = err(fit.closed_form, np.ones(model.n_leaves))
+    err1, rel1 = err(fit.actions, fit.gamma)
+    metrics = {
+        "n_samples": int(N),
+        "n_labels": int(np.unique(labels).size),
+        "n_trees": int(model.n_trees),
+        "n_leaves": int(model.n_leaves),
+        "depth": int(model.depth),
+        "err_closed_form": err0,
+        "err": err1,
+        "relative_err_closed_form": rel0,
+        "relative_err": rel1,
+        "objective_start": fit.objective_start,
+        "objective": fit.objective,
+        "lbfgsb_iterations": fit.iterations,
+        "lbfgsb_converged": fit.converged,
+        "gamma_min": float(fit.gamma.min()),
+        "gamma_max": float(fit.gamma.max()),
+    }
+    model.meta = dict(meta or {})
+    model.meta.update({"seed": p.seed, "params": asdict(p), "metrics": metrics})
+    return model
+
+
+class ForestController(Controller):
+    """The random-forest policy as a daemon controller; ``act`` at the control rate.
+
+    Args:
+        model: the trained :class:`ForestModel`; ``feature_dim``/``action_dim`` are its own.
+        max_step_m: saturation of ``‖δr‖`` [m].
+        task: which of the model's tasks to run (None: the first).
+        gain: fraction of the predicted displacement commanded per tick (> 0).
+
+    See the module docstring for how the policy's action becomes ``δr``.
+    """
+
+    name = "forest"
+
+    def __init__(
+        self,
+        model: ForestModel,
+        *,
+        max_step_m: float,
+        task: str | None = None,
+        gain: float = 1.0,
+    ) -> None:
+        super().__init__(model.feature_dim, model.action_dim, max_step_m=max_step_m)
+        if not (gain > 0.0 and math.isfinite(gain)):
+            raise ValueError(f"gain: must be a positive number (got {gain})")
+        self.model = model
+        self.gain = float(gain)
+        self._task = model.task_index(task)
+        self._state: np.ndarray = np.zeros(model.action_dim)
+        self._has_state = False
+
+    @property
+    def task(self) -> str:
+        """Name of the task being run."""
+        return self.model.tasks[self._task]
+
+    def select_task(self, task: str) -> None:
+        """Run ``task`` from now on (ValueError listing the model's tasks if unknown)."""
+        self._task = self.model.task_index(task)
+
+    def set_state(self, r: np.ndarray | None) -> None:
+        """The current end-effector configuration ``r`` (A,) [m], in the model's frame.
+
+        Needed before :meth:`act` by models trained on absolute targets; ``None`` forgets
+        it (the controller then holds). Called by the daemon each tick before ``act``.
+        """
+        if r is None:
+            self._has_state = False
+            return
+        a = check_vector("r", r, self.action_dim)
+        np.copyto(self._state, a)
+        self._has_state = True
+
+    def _act(self, s: np.ndarray, goal: np.ndarray, out: np.ndarray) -> tuple[float, ActionSource]:
+        if self.model.target == "absolute" and not self._has_state:
+            out[:] = 0.0
+            return 0.0, ActionSource.HOLD
+        self.model.predict(s, self._task, out=out)
+        if self.model.target == "absolute":
+            out -= self._state
+        out *= self.gain
+        return 0.0, ActionSource.MEAN
+
+    def clear(self) -> None:
+        """Nothing is learned online: the forest is an offline model (DAgger retrains it)."""
+
+    def _learn(self, ds: np.ndarray, dr: np.ndarray) -> None:
+        """Nothing to learn online: the forest is an offline model."""
+
+
+def load_forest_controller(
+    path: str | Path,
+    feature_dim: int,
+    action_dim: int,
+    *,
+    max_step_m: float,
+    task: str | None = None,
+    gain: float = 1.0,
+) -> ForestController:
+    """A :class:`ForestController` from a model file, checked against the daemon's dimensions.
+
+    Raises :class:`ModelFileError` for an unusable file and :class:`ControllerInputError`
+    when the model's dimensions differ from ``feature_dim``/``action_dim``.
+    """
+    model = ForestModel.load(path)
+    if model.feature_dim != feature_dim:
+        raise ControllerInputError(
+            f"feature_dim: the model at {path} takes {model.feature_dim} features, "
+            f"the daemon provides {feature_dim}"
+        )
+    if model.action_dim != action_dim:
+        raise ControllerInputError(
+            f"action_dim: the model at {path} outputs {model.action_dim} coordinates, "
+            f"the daemon expects {action_dim}"
+        )
+    return ForestController(model, max_step_m=max_step_m, task=task, gain=gain)
