@@ -23,6 +23,7 @@ BENCHMARKS: dict[str, str] = {
     "features": "rtdom.benchmarks.features",
     "channel": "rtdom.benchmarks.channel",
     "egm": "rtdom.benchmarks.egm",
+    "forest": "rtdom.benchmarks.forest",
     "loop": "rtdom.benchmarks.loop",
 }
 

@@ -18,7 +18,9 @@ Lifecycle and threads (all calls from the daemon's control thread, never concurr
 Inputs are validated at this boundary (shape, finiteness); a rejected call raises
 :class:`ControllerInputError` naming the argument and leaves the controller unchanged.
 Implementations: :mod:`rtdom.control.linear`, :mod:`rtdom.control.jacobian`,
-:mod:`rtdom.control.fogpr`; they are chosen by name in :mod:`rtdom.control.registry`.
+:mod:`rtdom.control.fogpr` (online), :mod:`rtdom.control.forest` and
+:mod:`rtdom.control.dictionary` (offline models loaded from a file,
+:mod:`rtdom.control.modelfile`); they are chosen by name in :mod:`rtdom.control.registry`.
 """
 
 from __future__ import annotations

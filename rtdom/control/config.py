@@ -3,7 +3,10 @@
 ``[controller]`` in the TOML config. ``name`` picks the controller from
 :mod:`rtdom.control.registry`; ``eta`` and ``max_step_m`` are shared by all of them; each
 controller reads its own sub-table (``[controller.fogpr]``, ``[controller.jacobian]``,
-``[controller.linear]``). Units: features in the extractor's units, ``δr`` in [m] per tick.
+``[controller.linear]``, ``[controller.forest]``, ``[controller.dictionary]``). Units: features
+in the extractor's units, ``δr`` in [m] per tick. The offline controllers (forest, dictionary)
+load their model file (:mod:`rtdom.control.modelfile`) when the registry builds them; a
+relative ``model_path`` is resolved against the daemon's working directory.
 """
 
 from __future__ import annotations
@@ -11,6 +14,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Literal
 
+from rtdom.control.dictionary import DEFAULT_MAX_ITER, DEFAULT_SPARSITY, DEFAULT_TOL
 from rtdom.control.fogpr import (
     DEFAULT_CHECK_EVERY,
     DEFAULT_DRIFT_TOL,
@@ -24,10 +28,18 @@ from rtdom.control.fogpr import (
 )
 from rtdom.schema import param
 
-__all__ = ["ControllerConfig", "ControllerName", "FOGPRConfig", "JacobianConfig", "LinearConfig"]
+__all__ = [
+    "ControllerConfig",
+    "ControllerName",
+    "DictionaryConfig",
+    "FOGPRConfig",
+    "ForestConfig",
+    "JacobianConfig",
+    "LinearConfig",
+]
 
 #: Names in :data:`rtdom.control.registry.CONTROLLERS` (a test keeps the two in step).
-ControllerName = Literal["fogpr", "jacobian", "linear"]
+ControllerName = Literal["dictionary", "fogpr", "forest", "jacobian", "linear"]
 
 
 @dataclass(frozen=True)
@@ -125,10 +137,50 @@ class LinearConfig:
 
 
 @dataclass(frozen=True)
+class ForestConfig:
+    """Random-forest controller: a trained model file and how its action becomes ``δr``."""
+
+    model_path: str = param(
+        "", "forest model file (rtdom-model, kind 'forest'); required when name = 'forest'"
+    )
+    task: str = param("", "task of a multi-task model to run; '' = the model's first task")
+    gain: float = param(
+        1.0,
+        "fraction of the predicted displacement (r* − r, or the predicted δr) commanded per "
+        "tick, before the max_step_m saturation (dimensionless)",
+        gt=0.0,
+        le=1.0,
+    )
+
+
+@dataclass(frozen=True)
+class DictionaryConfig:
+    """Visual feedback dictionary: a dictionary file and its sparse-representation solver."""
+
+    model_path: str = param(
+        "", "dictionary file (rtdom-model, kind 'dictionary'); required when name = 'dictionary'"
+    )
+    sparsity: float = param(
+        DEFAULT_SPARSITY,
+        "ρ of the L1 weight λ = ρ·‖D_s q‖∞ relative to the query (dimensionless, in (0, 1))",
+        gt=0.0,
+        lt=1.0,
+    )
+    max_iter: int = param(
+        DEFAULT_MAX_ITER, "active-set iterations at most per sparse solve (bounds act time)", ge=1
+    )
+    tol: float = param(
+        DEFAULT_TOL, "optimality tolerance of the sparse solve, relative to λ", gt=0.0, lt=1.0
+    )
+
+
+@dataclass(frozen=True)
 class ControllerConfig:
     """The feature-space controller run by the daemon at the control rate."""
 
-    name: ControllerName = param("fogpr", "controller: 'fogpr', 'jacobian' or 'linear'")
+    name: ControllerName = param(
+        "fogpr", "controller: 'fogpr', 'jacobian', 'linear', 'forest' or 'dictionary'"
+    )
     eta: float = param(
         0.1, "feedback gain η on the feature error s* − s (dimensionless)", gt=0.0, le=2.0
     )
@@ -138,6 +190,10 @@ class ControllerConfig:
     fogpr: FOGPRConfig = param(FOGPRConfig(), "FO-GPR parameters")
     jacobian: JacobianConfig = param(JacobianConfig(), "adaptive Jacobian parameters")
     linear: LinearConfig = param(LinearConfig(), "linear servo parameters")
+    forest: ForestConfig = param(ForestConfig(), "random-forest controller parameters")
+    dictionary: DictionaryConfig = param(
+        DictionaryConfig(), "visual feedback dictionary parameters"
+    )
 
     def validate(self) -> None:
         if self.fogpr.exploration_scale_m > self.max_step_m:
@@ -145,3 +201,7 @@ class ControllerConfig:
                 "fogpr.exploration_scale_m: must not exceed max_step_m "
                 f"({self.fogpr.exploration_scale_m} > {self.max_step_m})"
             )
+        if self.name == "forest" and not self.forest.model_path:
+            raise ValueError("forest.model_path: required when name = 'forest'")
+        if self.name == "dictionary" and not self.dictionary.model_path:
+            raise ValueError("dictionary.model_path: required when name = 'dictionary'")

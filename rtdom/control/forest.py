@@ -40,6 +40,12 @@ features, 768-D in the paper) and expert actions ``r*``:
    of ``min ‖(Y − B·M) − B·Δ‖²`` (LSQR from zero converges to exactly that). When the leaves
    are pure the residual ``Y − B·M`` is zero and ``A₀`` is the leaf means.
 
+   After L-BFGS-B the actions are *polished*: for the final ``γ`` the objective is linear
+   least squares in the actions again, and its solution closest to ``A₀`` (LSQR as above)
+   replaces the solver's actions when it is at least as good, which it is up to the LSQR
+   tolerance. That removes the drift the quasi-Newton steps make along the prediction-free
+   directions, so leaves that are pure keep exactly their actions.
+
    Because ``π`` is invariant to scaling all ``γ`` together, the L1 term mostly shrinks the
    confidences toward the lower bound while keeping their ratios (the bound 0.01 caps a
    ratio at 100:1); the paper fixes θ very small for that reason.
@@ -50,13 +56,14 @@ paper's formula has a single ``γ_{l,k}``). Training labels, fits and the object
 tasks' actions side by side.
 
 Inference (:meth:`ForestModel.predict`, inside ``act`` at 30 Hz): scikit-learn's ``apply``
-costs ~0.5 ms per call for 10 trees on one 768-D vector (input validation and per-tree
-dispatch), so the trees are exported to flat arrays (feature, threshold, left, right, leaf
+on one 768-D vector costs 0.41 ms p50 for 10 trees and 2.9 ms for 100 (input validation and
+per-tree dispatch; measured by ``tools/bench_forest.py``), so the trees are exported to flat arrays (feature, threshold, left, right, leaf
 index per node over all trees) and all ``K`` trees are walked together, one vectorised numpy
 step per tree level, into preallocated buffers. A leaf points to itself with an always-true
 threshold, so ``depth`` steps bring every tree to its leaf. As in scikit-learn the input is
 compared in float32 (``x32 <= threshold``), which makes the walk reach exactly the leaves
-``apply`` reaches (tested). ``tools/bench_forest.py`` measures it.
+``apply`` reaches (tested). Measured: 0.06 ms p50 / 0.07 ms p99 for 10 trees of depth 10,
+0.07 / 0.08 ms for 100 trees; the cost grows with the depth, barely with K.
 
 Controller (:class:`ForestController`): the policy predicts the expert's action. A model is
 trained either on ``target = "absolute"`` actions (the paper's ``r*``: the optimal
@@ -86,7 +93,7 @@ import scipy.sparse
 from scipy.optimize import Bounds, minimize
 from scipy.sparse.linalg import lsqr
 
-from rtdom.control.base import ActionSource, Controller, ControllerInputError, check_vector
+from rtdom.control.base import ActionSource, Controller, check_vector
 from rtdom.control.modelfile import (
     ModelFileError,
     ShapeSpec,
@@ -96,6 +103,7 @@ from rtdom.control.modelfile import (
 from rtdom.schema import param
 
 __all__ = [
+    "DEFAULT_BANDWIDTH_QUANTILE",
     "DEFAULT_MAX_DEPTH",
     "DEFAULT_N_TREES",
     "ForestController",
@@ -108,6 +116,8 @@ __all__ = [
     "PAPER_THETA",
     "TargetKind",
     "closed_form_leaf_actions",
+    "flatten_sklearn_trees",
+    "load_forest_controller",
     "leaf_objective",
     "mean_shift_labels",
     "optimise_leaves",
@@ -131,6 +141,9 @@ DEFAULT_N_TREES = 10
 #: The paper does not state the depth limit; 20 is Shotton et al.'s (the construction the
 #: paper follows). With min_impurity_decrease = 1e-4 most trees stop earlier.
 DEFAULT_MAX_DEPTH = 20
+
+#: Quantile for the mean-shift bandwidth estimate (see ForestTrainParams.bandwidth_quantile).
+DEFAULT_BANDWIDTH_QUANTILE = 0.05
 
 #: Threshold stored on leaf nodes: every finite float32 input compares ``<=`` to it, so a
 #: leaf's "left child" (itself) is always taken. Finite so the model file can require finite
@@ -170,8 +183,14 @@ class ForestTrainParams:
     bandwidth: float = param(
         0.0, "mean-shift bandwidth on the expert actions; 0 = estimated from the data [m]", ge=0.0
     )
+    #: Not in the paper. scikit-learn's default 0.3 gave 2 classes (6 levels, mean action
+    #: error 2.1e-3 m²) on the benchmark's continuous 6-D actions; 0.05 gives about 20
+    #: classes and 1e-4 m² with trees of depth 10 (measured, tools/bench_forest.py data).
     bandwidth_quantile: float = param(
-        0.3, "quantile of pairwise distances used to estimate the bandwidth", gt=0.0, le=1.0
+        DEFAULT_BANDWIDTH_QUANTILE,
+        "quantile of the nearest-neighbour distances that sets the mean-shift bandwidth",
+        gt=0.0,
+        le=1.0,
     )
     max_iter: int = param(200, "L-BFGS-B iteration limit of the leaf fit", ge=0)
     seed: int = param(0, "seed of the bootstrap, the split features and the bandwidth", ge=0)
@@ -203,31 +222,42 @@ class LeafFit:
 
 
 def mean_shift_labels(
-    actions: np.ndarray, *, bandwidth: float = 0.0, quantile: float = 0.3, seed: int = 0
+    actions: np.ndarray,
+    *,
+    bandwidth: float = 0.0,
+    quantile: float = DEFAULT_BANDWIDTH_QUANTILE,
+    seed: int = 0,
 ) -> np.ndarray:
-    """Class labels of the expert actions (N × C) by mean-shift; shape ``(N,)`` int.
+    """Class labels of the expert actions (N × C) by mean-shift; shape ``(N,)`` int64.
 
-    ``bandwidth = 0`` estimates it from the data; when every action is the same (estimated
-    bandwidth 0) all samples get label 0.
+    Clustering runs on the distinct action rows (identical actions always share a label).
+    ``bandwidth = 0`` estimates it from those rows (``estimate_bandwidth`` with ``quantile``);
+    when that estimate is (numerically) 0 (few distinct actions: the quantile falls on a
+    point's distance to itself) every distinct action is its own class, and a single
+    distinct action gives one class.
     """
     from sklearn.cluster import MeanShift, estimate_bandwidth
 
     Y = np.asarray(actions, dtype=np.float64)
     if Y.ndim != 2 or Y.shape[0] < 1:
         raise ValueError(f"actions: expected shape (N, C) with N >= 1, got {Y.shape}")
+    U, inverse = np.unique(Y, axis=0, return_inverse=True)
+    inverse = inverse.reshape(-1)
+    if U.shape[0] == 1:
+        return np.zeros(Y.shape[0], dtype=np.int64)
     bw = float(bandwidth)
     if bw <= 0.0:
-        if Y.shape[0] < 2:
-            return np.zeros(Y.shape[0], dtype=np.int64)
         bw = float(
             estimate_bandwidth(
-                Y, quantile=quantile, n_samples=min(Y.shape[0], 1000), random_state=seed
+                U, quantile=quantile, n_samples=min(U.shape[0], 1000), random_state=seed
             )
         )
-    if not bw > 0.0:
-        return np.zeros(Y.shape[0], dtype=np.int64)
-    ms = MeanShift(bandwidth=bw, bin_seeding=True, cluster_all=True)
-    return np.asarray(ms.fit_predict(Y), dtype=np.int64)
+    # estimate_bandwidth returns rounding noise (~1e-9 of the spread) rather than 0 then.
+    if not bw > 1e-6 * float(np.ptp(U, axis=0).max()):
+        return inverse.astype(np.int64)
+    ms = MeanShift(bandwidth=bw, bin_seeding=U.shape[0] > 1000, cluster_all=True)
+    unique_labels = np.asarray(ms.fit_predict(U), dtype=np.int64)
+    return unique_labels[inverse]
 
 
 def _indicator(leaves: np.ndarray, n_leaves: int, value: float) -> scipy.sparse.csr_matrix:
@@ -274,15 +304,30 @@ def closed_form_leaf_actions(leaves: np.ndarray, targets: np.ndarray, n_leaves: 
     means[~hit] = Y.mean(axis=0)
     if K == 1:
         return means  # one tree: the leaf means are the exact least-squares solution
-    B = _indicator(J, n_leaves, 1.0 / K)
-    resid = Y - np.asarray(B @ means)
+    return _least_squares_closest(J, Y, n_leaves, np.full(J.shape, 1.0 / K), means)
+
+
+def _least_squares_closest(
+    J: np.ndarray, Y: np.ndarray, n_leaves: int, weights: np.ndarray, start: np.ndarray
+) -> np.ndarray:
+    """The minimiser of ``Σ_i ‖Y_i − Σ_k w_ik A[J_ik]‖²`` closest to ``start`` (L, C).
+
+    ``weights`` (N, K) are the per-sample tree weights (``1/K`` unweighted, ``γ/W`` for
+    fixed confidences). Solved as ``start + Δ`` with ``Δ`` the minimum-norm least-squares
+    correction, which LSQR from zero converges to.
+    """
+    N, K = J.shape
+    B = scipy.sparse.csr_matrix(
+        (weights.ravel().copy(), J.ravel().copy(), np.arange(0, N * K + 1, K)),
+        shape=(N, n_leaves),
+    )
+    resid = Y - np.asarray(B @ start)
     scale = float(np.abs(Y).max()) if Y.size else 0.0
     if scale == 0.0 or float(np.abs(resid).max()) <= 1e-14 * scale:
-        return means
-    out = means.copy()
+        return start.copy()
+    out = start.copy()
     for c in range(Y.shape[1]):
-        # LSQR from zero converges to the minimum-norm least-squares correction.
-        delta = lsqr(B, resid[:, c], atol=1e-12, btol=1e-12, iter_lim=max(20 * K, 2000))[0]
+        delta = lsqr(B, resid[:, c], atol=1e-14, btol=1e-14, iter_lim=10 * n_leaves + 2000)[0]
         out[:, c] += delta
     return out
 
@@ -367,10 +412,19 @@ def optimise_leaves(
         options={"maxiter": int(max_iter), "ftol": 1e-13, "gtol": 1e-10, "maxcor": 20},
     )
     z = np.asarray(res.x, dtype=np.float64)
-    z[L * C :] = np.clip(z[L * C :], GAMMA_MIN, GAMMA_MAX)
+    gamma = np.clip(z[L * C :], GAMMA_MIN, GAMMA_MAX)
+    z[L * C :] = gamma
     f, _ = leaf_objective(z, J, Y, L, theta)
-    if not (f <= f0 and np.all(np.isfinite(z))):
-        z, f = z0, f0  # never return something worse than the closed form
+    # Polish: for the final confidences the actions are a linear least-squares problem.
+    # Its solution closest to the closed form A₀ fits at least as well as the solver's
+    # actions and drops the drift L-BFGS-B makes along the directions that change no
+    # prediction (see the module docstring), so pure leaves keep their exact actions.
+    G = gamma[J]
+    polished = _least_squares_closest(J, Y, L, G / G.sum(axis=1)[:, None], A0)
+    zp = np.concatenate([polished.ravel(), gamma])
+    fp, _ = leaf_objective(zp, J, Y, L, theta)
+    if fp <= f:
+        z, f = zp, fp
     return LeafFit(
         actions=z[: L * C].reshape(L, C).copy(),
         gamma=z[L * C :].copy(),
@@ -445,6 +499,8 @@ class ForestModel:
         self._thr = np.empty(K, dtype=np.float64)
         self._go = np.empty(K, dtype=bool)
         self._child = np.empty(K, dtype=np.int32)
+        self._left = np.empty(K, dtype=np.int32)
+        self._task_actions = [self.leaf_actions[i] for i in range(T)]
         self._leaves = np.empty(K, dtype=np.int32)
         self._w = np.empty(K, dtype=np.float64)
         self._acts = np.empty((K, A), dtype=np.float64)
@@ -473,19 +529,21 @@ class ForestModel:
         np.copyto(self._x32, x, casting="same_kind")
         # Compare in float64 against the float32-rounded input, as scikit-learn does.
         np.copyto(self._x64, self._x32)
-        nodes = self._nodes
+        nodes, other = self._nodes, self._child
         np.copyto(nodes, self.roots)
-        f, xv, thr, go, child = self._f, self._xv, self._thr, self._go, self._child
+        f, xv, thr, go, left = self._f, self._xv, self._thr, self._go, self._left
+        # mode="clip": no bounds check and no buffering (indices were validated at load).
         for _ in range(self.depth):
-            np.take(self.node_feature, nodes, out=f)
-            np.take(self._x64, f, out=xv)
-            np.take(self.node_threshold, nodes, out=thr)
+            np.take(self.node_feature, nodes, out=f, mode="clip")
+            np.take(self._x64, f, out=xv, mode="clip")
+            np.take(self.node_threshold, nodes, out=thr, mode="clip")
             np.less_equal(xv, thr, out=go)
-            np.take(self.node_right, nodes, out=child)
-            np.take(self.node_left, nodes, out=nodes)
-            np.copyto(nodes, child, where=~go)
+            np.take(self.node_left, nodes, out=left, mode="clip")
+            np.take(self.node_right, nodes, out=other, mode="clip")
+            np.copyto(other, left, where=go)
+            nodes, other = other, nodes
         leaves = self._leaves if out is None else out
-        np.take(self.node_leaf, nodes, out=leaves)
+        np.take(self.node_leaf, nodes, out=leaves, mode="clip")
         return leaves
 
     def predict(self, x: np.ndarray, task: int = 0, out: np.ndarray | None = None) -> np.ndarray:
@@ -495,8 +553,8 @@ class ForestModel:
         """
         leaves = self.apply(x)
         w = self._w
-        np.take(self.leaf_gamma, leaves, out=w)
-        np.take(self.leaf_actions[task], leaves, axis=0, out=self._acts)
+        np.take(self.leaf_gamma, leaves, out=w, mode="clip")
+        np.take(self._task_actions[task], leaves, axis=0, out=self._acts, mode="clip")
         res = np.empty(self.action_dim) if out is None else out
         np.dot(w, self._acts, out=res)
         res /= float(w.sum())
@@ -534,7 +592,7 @@ class ForestModel:
                 "depth": self.depth,
             }
         )
-        arrays = {
+        arrays: dict[str, np.ndarray] = {
             "node_feature": self.node_feature,
             "node_threshold": self.node_threshold,
             "node_left": self.node_left,
@@ -571,7 +629,7 @@ class ForestModel:
         for key in ("node_feature", "node_left", "node_right", "node_leaf", "roots"):
             if mf.arrays[key].dtype.kind not in "iu":
                 raise ModelFileError(p, f"array {key!r} is not an integer array")
-        extra = {k: v for k, v in m.items() if k not in ("tasks", "feature_dim", "action_dim")}
+        reserved = ("tasks", "feature_dim", "action_dim", "target", "features", "depth")
         try:
             return cls(
                 **{k: mf.arrays[k] for k in _MODEL_SHAPES},
@@ -579,69 +637,51 @@ class ForestModel:
                 tasks=tasks,
                 target=m["target"],
                 features=str(m.get("features", "")),
-                meta={k: v for k, v in extra.items() if k not in ("target", "features", "depth")},
+                meta={k: v for k, v in m.items() if k not in reserved},
             )
         except ValueError as exc:
             raise ModelFileError(p, f"inconsistent forest: {exc}") from None
 
-    @classmethod
-    def from_sklearn(
-        cls,
-        estimators: Sequence[Any],
-        *,
-        feature_dim: int,
-        leaf_actions_fn: Any = None,
-        tasks: Sequence[str],
-        target: TargetKind,
-        features: str = "",
-        meta: Mapping[str, Any] | None = None,
-        action_dim: int = 1,
-    ) -> tuple[ForestModel, np.ndarray]:
-        """Export fitted scikit-learn trees to a flat model with placeholder leaf parameters.
 
-        Returns the model (every leaf action 0, every γ 1; set ``leaf_actions`` and
-        ``leaf_gamma`` after fitting them) and ``offsets``: the global index of each tree's
-        node 0, so that global node = ``offsets[k] + tree_node``.
-        """
-        feats, thrs, lefts, rights, leafs, roots = [], [], [], [], [], []
-        node_off = 0
-        leaf_off = 0
-        offsets = np.empty(len(estimators), dtype=np.int64)
-        for k, est in enumerate(estimators):
-            t = est.tree_
-            n = int(t.node_count)
-            left = np.asarray(t.children_left, dtype=np.int64)
-            right = np.asarray(t.children_right, dtype=np.int64)
-            is_leaf = left < 0
-            idx = np.arange(n)
-            feats.append(np.where(is_leaf, 0, np.asarray(t.feature, dtype=np.int64)))
-            thrs.append(np.where(is_leaf, _LEAF_THRESHOLD, np.asarray(t.threshold)))
-            lefts.append(np.where(is_leaf, idx, left) + node_off)
-            rights.append(np.where(is_leaf, idx, right) + node_off)
-            leaf_index = np.full(n, -1, dtype=np.int64)
-            leaf_index[is_leaf] = leaf_off + np.arange(int(is_leaf.sum()))
-            leafs.append(leaf_index)
-            roots.append(node_off)
-            offsets[k] = node_off
-            node_off += n
-            leaf_off += int(is_leaf.sum())
-        T = len(tasks)
-        model = cls(
-            node_feature=np.concatenate(feats),
-            node_threshold=np.concatenate(thrs),
-            node_left=np.concatenate(lefts),
-            node_right=np.concatenate(rights),
-            node_leaf=np.concatenate(leafs),
-            roots=np.asarray(roots),
-            leaf_actions=np.zeros((T, leaf_off, action_dim)),
-            leaf_gamma=np.ones(leaf_off),
-            feature_dim=feature_dim,
-            tasks=tasks,
-            target=target,
-            features=features,
-            meta=meta,
-        )
-        return model, offsets
+def flatten_sklearn_trees(estimators: Sequence[Any]) -> tuple[dict[str, np.ndarray], np.ndarray]:
+    """Export fitted scikit-learn trees to the flat node arrays of :class:`ForestModel`.
+
+    Returns the node arrays (``node_feature`` … ``roots``) and ``offsets``: the global index of
+    each tree's node 0, so that a tree-local node ``j`` of tree ``k`` is ``offsets[k] + j``.
+    Leaves are numbered in tree order, then in node order within a tree.
+    """
+    feats, thrs, lefts, rights, leafs, roots = [], [], [], [], [], []
+    node_off = 0
+    leaf_off = 0
+    offsets = np.empty(len(estimators), dtype=np.int64)
+    for k, est in enumerate(estimators):
+        t = est.tree_
+        n = int(t.node_count)
+        left = np.asarray(t.children_left, dtype=np.int64)
+        right = np.asarray(t.children_right, dtype=np.int64)
+        is_leaf = left < 0
+        idx = np.arange(n)
+        n_leaf = int(is_leaf.sum())
+        feats.append(np.where(is_leaf, 0, np.asarray(t.feature, dtype=np.int64)))
+        thrs.append(np.where(is_leaf, _LEAF_THRESHOLD, np.asarray(t.threshold, dtype=np.float64)))
+        lefts.append(np.where(is_leaf, idx, left) + node_off)
+        rights.append(np.where(is_leaf, idx, right) + node_off)
+        leaf_index = np.full(n, -1, dtype=np.int64)
+        leaf_index[is_leaf] = leaf_off + np.arange(n_leaf)
+        leafs.append(leaf_index)
+        roots.append(node_off)
+        offsets[k] = node_off
+        node_off += n
+        leaf_off += n_leaf
+    arrays = {
+        "node_feature": np.concatenate(feats).astype(np.int32),
+        "node_threshold": np.concatenate(thrs),
+        "node_left": np.concatenate(lefts).astype(np.int32),
+        "node_right": np.concatenate(rights).astype(np.int32),
+        "node_leaf": np.concatenate(leafs).astype(np.int32),
+        "roots": np.asarray(roots, dtype=np.int32),
+    }
+    return arrays, offsets
 
 
 def _check_structure(m: ForestModel) -> int:
@@ -763,9 +803,7 @@ def train_forest(
         raise ValueError(f"target: must be 'absolute' or 'displacement' (got {target!r})")
     Y = np.concatenate(list(Yt), axis=1)  # (N, T·A): tasks side by side
 
-    labels = mean_shift_labels(
-        Y, bandwidth=p.bandwidth, quantile=p.bandwidth_quantile, seed=p.seed
-    )
+    labels = mean_shift_labels(Y, bandwidth=p.bandwidth, quantile=p.bandwidth_quantile, seed=p.seed)
     max_features: str | None = None if p.max_features == "all" else p.max_features
     rf = RandomForestClassifier(
         n_estimators=p.n_trees,
@@ -779,22 +817,12 @@ def train_forest(
         n_jobs=1,
     )
     rf.fit(X, labels)
-    model, offsets = ForestModel.from_sklearn(
-        rf.estimators_,
-        feature_dim=X.shape[1],
-        tasks=tasks,
-        target=target,
-        features=features,
-        action_dim=A,
-    )
-    # Leaves of the training samples from scikit-learn's own apply (the reference).
+    nodes_arrays, offsets = flatten_sklearn_trees(rf.estimators_)
+    # Leaves of the training samples from scikit-learn's own apply (the reference walk).
     nodes = rf.apply(X).astype(np.int64) + offsets[None, :]
-    J = model.node_leaf[nodes].astype(np.int64)
-    fit = optimise_leaves(J, Y, model.n_leaves, theta=p.theta, max_iter=p.max_iter)
-    model.leaf_actions = np.ascontiguousarray(
-        fit.actions.reshape(model.n_leaves, T, A).transpose(1, 0, 2)
-    )
-    model.leaf_gamma = np.ascontiguousarray(fit.gamma)
+    J = nodes_arrays["node_leaf"][nodes].astype(np.int64)
+    n_leaves = int((nodes_arrays["node_leaf"] >= 0).sum())
+    fit = optimise_leaves(J, Y, n_leaves, theta=p.theta, max_iter=p.max_iter)
 
     def err(actions: np.ndarray, gamma: np.ndarray) -> tuple[float, float]:
         G = gamma[J]
@@ -803,14 +831,13 @@ def train_forest(
         ref = float(np.sum(Y**2))
         return e2 / Y.size, (e2 / ref if ref > 0.0 else 0.0)
 
-    err0, rel0 = err(fit.closed_form, np.ones(model.n_leaves))
+    err0, rel0 = err(fit.closed_form, np.ones(n_leaves))
     err1, rel1 = err(fit.actions, fit.gamma)
     metrics = {
         "n_samples": int(N),
         "n_labels": int(np.unique(labels).size),
-        "n_trees": int(model.n_trees),
-        "n_leaves": int(model.n_leaves),
-        "depth": int(model.depth),
+        "n_trees": int(p.n_trees),
+        "n_leaves": n_leaves,
         "err_closed_form": err0,
         "err": err1,
         "relative_err_closed_form": rel0,
@@ -822,9 +849,18 @@ def train_forest(
         "gamma_min": float(fit.gamma.min()),
         "gamma_max": float(fit.gamma.max()),
     }
-    model.meta = dict(meta or {})
-    model.meta.update({"seed": p.seed, "params": asdict(p), "metrics": metrics})
-    return model
+    full_meta = dict(meta or {})
+    full_meta.update({"seed": p.seed, "params": asdict(p), "metrics": metrics})
+    return ForestModel(
+        **nodes_arrays,
+        leaf_actions=fit.actions.reshape(n_leaves, T, A).transpose(1, 0, 2),
+        leaf_gamma=fit.gamma,
+        feature_dim=X.shape[1],
+        tasks=tasks,
+        target=target,
+        features=features,
+        meta=full_meta,
+    )
 
 
 class ForestController(Controller):
@@ -908,17 +944,17 @@ def load_forest_controller(
 ) -> ForestController:
     """A :class:`ForestController` from a model file, checked against the daemon's dimensions.
 
-    Raises :class:`ModelFileError` for an unusable file and :class:`ControllerInputError`
+    Raises :class:`ModelFileError` for an unusable file and ValueError naming the dimension
     when the model's dimensions differ from ``feature_dim``/``action_dim``.
     """
     model = ForestModel.load(path)
     if model.feature_dim != feature_dim:
-        raise ControllerInputError(
+        raise ValueError(
             f"feature_dim: the model at {path} takes {model.feature_dim} features, "
             f"the daemon provides {feature_dim}"
         )
     if model.action_dim != action_dim:
-        raise ControllerInputError(
+        raise ValueError(
             f"action_dim: the model at {path} outputs {model.action_dim} coordinates, "
             f"the daemon expects {action_dim}"
         )

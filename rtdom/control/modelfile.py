@@ -404,4 +404,3 @@ def read_recording(path: str | os.PathLike[str]) -> Recording:
     if mf.arrays["S"].shape[0] < 1:
         raise ModelFileError(str(path), "recording holds no frames")
     return Recording(mf.arrays["S"], mf.arrays["R"], stamps, mf.meta)
-

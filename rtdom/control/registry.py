@@ -2,7 +2,10 @@
 
 ``make_controller(cfg, feature_dim, action_dim)`` is what the daemon calls once at start-up
 (not in the loop). An unknown name raises :class:`UnknownControllerError` listing the valid
-names; :data:`ControllerName` in :mod:`rtdom.control.config` must list the same names.
+names; :data:`ControllerName` in :mod:`rtdom.control.config` must list the same names. The
+offline controllers ("forest", "dictionary") read their model file here and refuse one whose
+dimensions differ from the daemon's (:class:`~rtdom.control.modelfile.ModelFileError` for an
+unusable file, ValueError naming the dimension otherwise).
 """
 
 from __future__ import annotations
@@ -11,7 +14,9 @@ from collections.abc import Callable
 
 from rtdom.control.base import Controller
 from rtdom.control.config import ControllerConfig
+from rtdom.control.dictionary import load_dictionary_controller
 from rtdom.control.fogpr import FOGPR, FOGPRController
+from rtdom.control.forest import load_forest_controller
 from rtdom.control.jacobian import AdaptiveJacobianController
 from rtdom.control.linear import LinearServoController
 
@@ -72,9 +77,41 @@ def _make_linear(cfg: ControllerConfig, feature_dim: int, action_dim: int) -> Co
     )
 
 
+def _make_forest(cfg: ControllerConfig, feature_dim: int, action_dim: int) -> Controller:
+    c = cfg.forest
+    if not c.model_path:
+        raise ValueError("controller.forest.model_path: required for the forest controller")
+    return load_forest_controller(
+        c.model_path,
+        feature_dim,
+        action_dim,
+        max_step_m=cfg.max_step_m,
+        task=c.task or None,
+        gain=c.gain,
+    )
+
+
+def _make_dictionary(cfg: ControllerConfig, feature_dim: int, action_dim: int) -> Controller:
+    c = cfg.dictionary
+    if not c.model_path:
+        raise ValueError("controller.dictionary.model_path: required for the dictionary controller")
+    return load_dictionary_controller(
+        c.model_path,
+        feature_dim,
+        action_dim,
+        eta=cfg.eta,
+        max_step_m=cfg.max_step_m,
+        sparsity=c.sparsity,
+        max_iter=c.max_iter,
+        tol=c.tol,
+    )
+
+
 #: Registered controllers by name.
 CONTROLLERS: dict[str, ControllerFactory] = {
+    "dictionary": _make_dictionary,
     "fogpr": _make_fogpr,
+    "forest": _make_forest,
     "jacobian": _make_jacobian,
     "linear": _make_linear,
 }

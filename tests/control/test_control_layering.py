@@ -8,9 +8,12 @@ import sys
 MODULES = [
     "rtdom.control.base",
     "rtdom.control.config",
+    "rtdom.control.dictionary",
     "rtdom.control.fogpr",
+    "rtdom.control.forest",
     "rtdom.control.jacobian",
     "rtdom.control.linear",
+    "rtdom.control.modelfile",
     "rtdom.control.registry",
     "rtdom.control.standard_gpr",
     "rtdom.control.synthetic",

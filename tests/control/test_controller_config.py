@@ -55,7 +55,7 @@ def test_defaults_are_the_paper_values() -> None:
 @pytest.mark.parametrize(
     ("table", "field"),
     [
-        ({"name": "forest"}, "controller.name"),
+        ({"name": "mpc"}, "controller.name"),
         ({"eta": 0.0}, "controller.eta"),
         ({"fogpr": {"sigma_n": 0.0}}, "controller.fogpr.sigma_n"),
         ({"fogpr": {"max_size": 1}}, "controller.fogpr.max_size"),
@@ -94,8 +94,8 @@ def test_make_controller_by_name(name: str, cls: type) -> None:
 
 
 def test_unknown_name_lists_valid_names() -> None:
-    cfg = dataclasses.replace(ControllerConfig(), name="forest")  # type: ignore[arg-type]
-    with pytest.raises(UnknownControllerError, match="valid names: fogpr, jacobian, linear"):
+    cfg = dataclasses.replace(ControllerConfig(), name="mpc")  # type: ignore[arg-type]
+    with pytest.raises(UnknownControllerError, match="valid names: dictionary, fogpr, forest, jacobian, linear"):
         make_controller(cfg, 4, 6)
 
 
