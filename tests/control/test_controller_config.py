@@ -95,7 +95,9 @@ def test_make_controller_by_name(name: str, cls: type) -> None:
 
 def test_unknown_name_lists_valid_names() -> None:
     cfg = dataclasses.replace(ControllerConfig(), name="mpc")  # type: ignore[arg-type]
-    with pytest.raises(UnknownControllerError, match="valid names: dictionary, fogpr, forest, jacobian, linear"):
+    with pytest.raises(
+        UnknownControllerError, match="valid names: dictionary, fogpr, forest, jacobian, linear"
+    ):
         make_controller(cfg, 4, 6)
 
 
