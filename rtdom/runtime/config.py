@@ -28,7 +28,12 @@ class BudgetsConfig:
     skipped and counted. The sum of all budgets must leave room in the period.
     """
 
-    read_ms: float = param(2.0, "read features, goal and robot state [ms]", gt=0.0, le=1000.0)
+    read_ms: float = param(
+        3.0,
+        "read features, goal and robot state [ms] (includes the bounded wait for a due frame)",
+        gt=0.0,
+        le=1000.0,
+    )
     act_ms: float = param(
         5.0, "controller act(); late result is discarded for hold [ms]", gt=0.0, le=1000.0
     )
@@ -94,8 +99,15 @@ class LoopConfig:
         "(cuts feature-to-command latency from up to a period to about phase_lead_ms)",
     )
     phase_lead_ms: float = param(
-        2.5,
+        1.0,
         "phase lock: aim to start the tick this long after a feature arrives [ms]",
+        ge=0.0,
+        le=20.0,
+    )
+    feature_wait_ms: float = param(
+        2.0,
+        "when the phase-locked frame is not in yet at tick start, wait this long for it [ms] "
+        "(0: never wait); must fit in the read budget",
         ge=0.0,
         le=20.0,
     )
@@ -132,6 +144,11 @@ class LoopConfig:
         if self.spin_us * 1e-3 >= period_ms:
             raise ValueError(
                 f"spin_us: {self.spin_us:g} us must be < the period ({period_ms:.3f} ms)"
+            )
+        if self.feature_wait_ms >= self.budgets.read_ms:
+            raise ValueError(
+                f"feature_wait_ms: {self.feature_wait_ms:g} ms must be < the read budget "
+                f"({self.budgets.read_ms:g} ms)"
             )
         if self.feature_max_age_s < 1.0 / self.rate_hz:
             raise ValueError(

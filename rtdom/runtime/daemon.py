@@ -87,6 +87,15 @@ class ZenohFeatures:
         self._have = False
         self.dimension_errors = 0
 
+    def wait_newer(self, seq: int, timeout_ns: int) -> FeatureSample | None:
+        """Poll (100 µs sleeps) for a sample newer than ``seq`` for up to ``timeout_ns``."""
+        deadline = time.monotonic_ns() + timeout_ns
+        sample = self.latest()
+        while (sample is None or sample.seq == seq) and time.monotonic_ns() < deadline:
+            time.sleep(1e-4)
+            sample = self.latest()
+        return sample
+
     def latest(self) -> FeatureSample | None:
         rec = self.sub.take()
         if rec is not None:

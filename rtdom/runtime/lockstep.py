@@ -85,6 +85,10 @@ class WorldFeatures:
             self.capture()
         return self.sample
 
+    def wait_newer(self, seq: int, timeout_ns: int) -> FeatureSample:
+        """Lockstep never waits: the features of this step were captured before the tick."""
+        return self.latest()
+
     def capture(self) -> FeatureSample:
         """Compute the features of the current world state: the camera's shutter, once per
         world step, outside the controller's tick (as the perception process is)."""
@@ -192,8 +196,17 @@ def make_lockstep(
     features = WorldFeatures(world, fs, simtime, tracked=tracked, cfg=cfg)
     smoother = getattr(getattr(cfg, "servo", None), "smoother", SmootherConfig())
     servo = LocalServo(world, smoother, cfg.world.control_period_s, simtime)
+    # Stage timing on the sim clock (which does not move within a tick): no deadline
+    # fallback can fire because the machine was busy, so the same seed gives the same
+    # trajectory. Real timing is what the daemon and tools/bench_loop.py measure.
     loop = ControllerLoop(
-        cfg, controller, features, servo, telemetry=telemetry, now_ns=simtime.now_ns
+        cfg,
+        controller,
+        features,
+        servo,
+        telemetry=telemetry,
+        now_ns=simtime.now_ns,
+        perf_ns=simtime.now_ns,
     )
 
     def pace() -> None:

@@ -120,6 +120,9 @@ class FeatureSource(Protocol):
     def latest(self) -> FeatureSample | None:
         """The newest sample, or None if nothing ever arrived. Never blocks, never raises."""
 
+    def wait_newer(self, seq: int, timeout_ns: int) -> FeatureSample | None:
+        """Like :meth:`latest`, but wait up to ``timeout_ns`` for a sample newer than ``seq``."""
+
 
 class ServoLink(Protocol):
     """The loop's side of the servo: measured joints up, joint targets down."""
@@ -169,6 +172,8 @@ class ControllerLoop:
         telemetry: optional per-tick recorder (flushed in the slack).
         now_ns: monotonic clock for staleness and goal timeouts [ns].
         perf_ns: clock for stage timing [ns].
+        wait_for_features: let the read stage wait ``loop.feature_wait_ms`` for a due frame
+            (the daemon, whose ticks are phase-locked to the camera; not lockstep).
     """
 
     def __init__(
@@ -183,6 +188,7 @@ class ControllerLoop:
         kinematics: YumiKinematics | None = None,
         now_ns: Callable[[], int] = time.monotonic_ns,
         perf_ns: Callable[[], int] = time.perf_counter_ns,
+        wait_for_features: bool = False,
     ) -> None:
         if controller.action_dim != 6:
             raise ValueError(
@@ -202,6 +208,7 @@ class ControllerLoop:
         self._now_ns = now_ns
         self._perf_ns = perf_ns
         self.max_feature_age_ns = round(cfg.loop.feature_max_age_s * 1e9)
+        self.feature_wait_ns = round(cfg.loop.feature_wait_ms * 1e6) if wait_for_features else 0
         # Preallocated state.
         self.q_meas = np.zeros((2, 7))
         self.q_target = np.zeros((2, 7))
@@ -307,6 +314,16 @@ class ControllerLoop:
         if servo_ok:
             self._record_tcp(self.link.stamp_ns)
         sample = self.features.latest()
+        if (
+            self.feature_wait_ns > 0
+            and self.started
+            and (sample is None or sample.seq == self._last_seq)
+        ):
+            # The phase lock places the tick just after the frame is due; a frame that is
+            # a little late is waited for (bounded, inside the read budget) rather than
+            # left for the next tick, a whole period later.
+            sample = self.features.wait_newer(self._last_seq, self.feature_wait_ns)
+            now = self._now_ns()
         hold = HoldReason.NONE
         fresh = False
         out.feature_age_ns = -1

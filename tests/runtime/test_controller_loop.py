@@ -22,6 +22,9 @@ class Features:
         self.sample = FeatureSample(values=np.zeros(DIM), valid=True, reason="", seq=0)
         self.frozen = False
 
+    def wait_newer(self, seq: int, timeout_ns: int) -> FeatureSample:
+        return self.latest()
+
     def latest(self) -> FeatureSample:
         if not self.frozen:
             self.sample.seq += 1

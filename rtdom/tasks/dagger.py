@@ -1,0 +1,718 @@
+"""Imitation learning (DAgger) of the random-forest controller on the simulated cloth.
+
+Paper, Algorithm "Training DOM-controller using imitation learning algorithm" and section
+"Random forest-based DOM controller": the robot holds cloth corners v0, v1, the scripted
+human moves v2, v3, and the expert of :mod:`rtdom.tasks.cloth_tasks` knows the hands; the
+robot sees only the rendered camera frame (640 × 480 RGB-D → 768-D HOW feature).
+
+The loop (Ross, Gordon & Bagnell 2011, "DAgger")
+------------------------------------------------
+For iterations ``i = 1 … N``:
+
+1. **Roll out** the mixed policy ``π_i = β_i π* + (1 − β_i) π̂_{i−1}`` for ``samples``
+   samples. Following Ross 2011 (section 3, "β_i = p^{i−1}") the mixing is stochastic and
+   per sample: the executed action is the expert's with probability ``β_i = p^{i−1}``,
+   ``p = 0.8`` (the paper's "fraction term used in IL algorithm"), else the current forest's.
+   So iteration 1 is pure expert (there is no forest yet), iteration 2 executes the expert
+   80 % of the time, iteration 3 64 %.
+2. **Label** every visited frame with the expert's action ``r*`` (whatever was executed).
+3. **Aggregate** the new samples with all earlier ones and **retrain** the forest
+   (:func:`rtdom.control.forest.train_forest`: mean-shift labels, trees, L-BFGS-B leaves).
+
+One sample: render the frame and extract HOW (the state ``s``), read the human's hands and
+compute ``r*`` (the label), choose the executed action, then move: clamp the two TCP
+targets into the reachable region, IK each arm (orientation held at the home TCP
+orientation), interpolate the joint targets linearly over ``move_ticks`` control periods and
+hold them for the rest of ``ticks_per_sample`` periods (default 10 periods = 0.33 s at
+30 Hz) while the human keeps moving. "Settled enough" is this fixed, bounded budget rather
+than a speed threshold: the human never stops for long (dwell ~1 s), so the cloth is never
+at rest; the fastest cloth vertex speed at each capture is measured and logged
+(``vertex_speed_p50_m_s``) so a reader can see how quasi-static the frames were. Episodes
+of ``episode_samples`` samples start from :meth:`World.reset` with a fresh seed (a new human
+trajectory), so the data cover many hand paths.
+
+Geometry and what the robot cannot do
+-------------------------------------
+Actions ``r = [v0; v1]`` are the left and right TCP positions in the **robot base frame**
+[m] (world minus ``T_world_base``'s translation; the scene's base is not rotated). Targets
+outside :data:`REACH_BOX_M` are clamped into it, and each arm is kept on its own side of the
+body (left ``y ≥ +0.02 m``, right ``y ≤ −0.02 m``): the simulated arms are visual only and
+would pass through each other, a real YuMi would collide. The **twisted** task asks for
+exactly that (v0 at the right hand's side, v1 at the left's): its ``r*`` is recorded as the
+label unchanged, but the robot executes the side-clamped configuration, and the count of
+clamped samples and IK failures is logged per iteration. (The crossed targets are also out
+of reach for the arms with the gripper pointing down: IK misses them by ~18 mm.)
+
+Action error
+------------
+``relative_action_error`` [%] = 100 · mean_i ‖π(s_i) − r*_i‖ / ‖r*_i‖, with ``r*`` in the
+robot base frame (the paper's ``err`` divides by ``|r*|``; its 0.4954 % is read here as this
+ratio of norms). Because the ratio depends on the frame origin, two frame-free figures are
+reported beside it: ``mean_action_error_mm`` (mean ‖π(s) − r*‖) and
+``task_scale_error_percent`` = 100 · RMS‖π(s) − r*‖ / RMS‖r* − mean r*‖ (error relative to
+how much the expert's action varies; 100 % = no better than always predicting the mean).
+During training the error of iteration ``i`` is the *on-policy* error of ``π̂_{i−1}`` on the
+frames collected in iteration ``i`` (before retraining; none for iteration 1), plus the fit
+on the aggregated data after retraining.
+
+Evaluation (:func:`evaluate`): ``problems`` held-out runs from seeds that training never
+uses (a different :class:`numpy.random.SeedSequence` key); in each the forest drives the
+robot closed loop (no expert) while the human moves the hands to 10 random targets, and the
+error is taken at every sample of the run.
+
+Runs single-threaded, off-line (not in the control loop). Entry points :func:`main_train`
+(``rtdom train forest``) and :func:`main_eval` (``rtdom eval forest``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import sys
+import time
+import warnings
+from collections.abc import Sequence
+from dataclasses import asdict, dataclass, field, replace
+from typing import Any, TextIO
+
+import numpy as np
+
+from rtdom.config import Config, loads
+from rtdom.config import load as load_config
+from rtdom.control.forest import ForestModel, ForestTrainParams, train_forest
+from rtdom.hal.world import World
+from rtdom.motion.description import ARMS
+from rtdom.motion.kinematics import YumiKinematics
+from rtdom.perception.spec import FeatureSet, build_feature_set
+from rtdom.schema import param
+from rtdom.tasks.cloth_tasks import ClothTask, expert_action, get_task
+
+__all__ = [
+    "CLOTH_CONFIG_TOML",
+    "DAGGER_BANDWIDTH_M",
+    "PAPER_MIXING",
+    "PAPER_SAMPLES_PER_ITERATION",
+    "REACH_BOX_M",
+    "ClothSampler",
+    "DaggerParams",
+    "DaggerResult",
+    "EvalResult",
+    "ExecInfo",
+    "action_errors",
+    "default_config",
+    "evaluate",
+    "main_eval",
+    "main_train",
+    "run_dagger",
+]
+
+#: Paper, Table "Meta-parameters used for training": fraction term of the IL algorithm.
+PAPER_MIXING = 0.8
+#: Paper, same table: training data collected in each IL iteration.
+PAPER_SAMPLES_PER_ITERATION = 500
+#: Reachable TCP box in the robot base frame, rows x, y, z: (low, high) [m]. The y rows are
+#: per arm (left, right) and keep each arm on its own side of the body. Found with
+#: :class:`YumiKinematics` holding the home (pointing-down) orientation: (0.575, 0.15, 0.2)
+#: converges, (0.65, 0.1, 0.4) and the crossed (0.575, −0.15, 0.2) for the left arm do not.
+REACH_BOX_M: dict[str, tuple[tuple[float, float], tuple[float, float], tuple[float, float]]] = {
+    "left": ((0.25, 0.60), (0.02, 0.40), (0.05, 0.35)),
+    "right": ((0.25, 0.60), (-0.40, -0.02), (0.05, 0.35)),
+}
+#: World of the paper's random-forest experiments (the world section of configs/cloth.toml,
+#: embedded so the entry points need no file): 13 × 15 cloth, the human moving v2, v3.
+CLOTH_CONFIG_TOML = """
+[world]
+object = "cloth"
+physics_rate_hz = 480.0
+control_rate_hz = 30.0
+cloth_grid = [13, 15]
+
+[world.human]
+enabled = true
+max_speed_m_s = 0.08
+max_separation_m = 0.3
+"""
+#: Mean-shift bandwidth on the 6-D actions [m]. Not in the paper. The data-estimated
+#: bandwidth (forest default) collapses to a handful of classes here: on 500 expert samples
+#: of "bent" it gave 10 labels and a held-out error of 195 % of the actions' spread (worse
+#: than predicting the mean), and after two DAgger iterations only 2 labels; a fixed 1 cm
+#: gave 226 labels and 77 % (0.5 cm: 79 %, 2 cm: 92 %, 4 cm: 173 %). Measured on held-out
+#: episodes, seed 0.
+DAGGER_BANDWIDTH_M = 0.01
+#: Human moves per evaluation problem (paper: "we move the hands to 10 random targets").
+EVAL_TARGETS = 10
+#: Cap on the samples of one evaluation problem (a human that stalls must not hang it).
+_EVAL_MAX_SAMPLES = 600
+#: SeedSequence keys separating training episodes from evaluation problems.
+_TRAIN_KEY = 0
+_EVAL_KEY = 1
+
+
+def default_config() -> Config:
+    """The cloth world with the scripted human (:data:`CLOTH_CONFIG_TOML`)."""
+    return loads(CLOTH_CONFIG_TOML, source="rtdom.tasks.dagger.CLOTH_CONFIG_TOML")
+
+
+def _world_seed(seed: int, key: int, a: int, b: int) -> int:
+    """A world seed from (run seed, purpose key, index, index); disjoint streams per key."""
+    return int(np.random.SeedSequence([seed, key, a, b]).generate_state(1)[0])
+
+
+@dataclass(frozen=True)
+class DaggerParams:
+    """DAgger and sampling parameters (paper values where the paper gives them)."""
+
+    iterations: int = param(3, "IL iterations (outer loop)", ge=1, le=1000)
+    samples: int = param(PAPER_SAMPLES_PER_ITERATION, "samples collected per iteration", ge=2)
+    mixing: float = param(
+        PAPER_MIXING, "p of β_i = p^(i-1): probability of executing the expert", ge=0.0, le=1.0
+    )
+    ticks_per_sample: int = param(10, "control periods stepped per sample (30 Hz)", ge=1)
+    move_ticks: int = param(6, "periods over which the joint targets are interpolated", ge=1)
+    episode_samples: int = param(100, "samples per episode (world reset, new seed)", ge=1)
+    seed: int = param(0, "run seed: episodes, mixing draws and the forest", ge=0)
+    #: The forest's parameters; the mean-shift bandwidth is fixed at 1 cm (:data:`DAGGER_BANDWIDTH_M`).
+    forest: ForestTrainParams = field(
+        default_factory=lambda: ForestTrainParams(bandwidth=DAGGER_BANDWIDTH_M)
+    )
+
+    def validate(self) -> None:
+        """Raise ``ValueError("field: message")`` for a value outside its documented range
+        (direct construction bypasses :func:`rtdom.schema.build`'s range checks)."""
+        for name, lo in (
+            ("iterations", 1),
+            ("samples", 2),
+            ("ticks_per_sample", 1),
+            ("move_ticks", 1),
+            ("episode_samples", 1),
+            ("seed", 0),
+        ):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, int) or v < lo:
+                raise ValueError(f"{name}: must be an integer >= {lo} (got {v!r})")
+        if not 0.0 <= self.mixing <= 1.0:
+            raise ValueError(f"mixing: must be in [0, 1] (got {self.mixing})")
+        if self.move_ticks > self.ticks_per_sample:
+            raise ValueError("move_ticks: must be <= ticks_per_sample")
+
+
+@dataclass
+class ExecInfo:
+    """What happened to one executed action: clamped (any coordinate moved into
+    :data:`REACH_BOX_M`), crossed (an arm asked for the other arm's side), and IK converged
+    for both arms."""
+
+    clamped: bool
+    crossed: bool
+    ik_ok: bool
+
+
+class ClothSampler:
+    """The cloth world as a DAgger environment: observe (HOW of the rendered frame), the
+    expert's label, execute an action (clamp → IK → interpolated joint targets → step).
+
+    ``cfg``: the config (world section: the cloth with the human). Actions and labels are in
+    the robot base frame [m], ``[v0 (left TCP); v1 (right TCP)]``. Single-threaded.
+    """
+
+    def __init__(
+        self, cfg: Config, task: ClothTask, *, ticks_per_sample: int = 10, move_ticks: int = 6
+    ) -> None:
+        if cfg.world.object != "cloth" or not cfg.world.human.enabled:
+            raise ValueError(
+                "cfg: the cloth tasks need world.object = 'cloth' with world.human.enabled"
+            )
+        if not 1 <= move_ticks <= ticks_per_sample:
+            raise ValueError("move_ticks: must be in [1, ticks_per_sample]")
+        self.cfg = cfg
+        self.task = task
+        self.ticks_per_sample = int(ticks_per_sample)
+        self.move_ticks = int(move_ticks)
+        self.world = World(cfg.world)
+        self.kin = YumiKinematics(cfg.ik)
+        self.features: FeatureSet = build_feature_set(cfg.perception, specs=["how"])
+        self.t_base = self.world.T_world_base[:3, 3].copy()
+        if not np.allclose(self.world.T_world_base[:3, :3], np.eye(3)):
+            raise ValueError("cfg: the robot base must not be rotated in the world")
+        self._R_home = {arm: self.world.tcp_pose(arm)[:3, :3].copy() for arm in ARMS}
+        w, h = self.world.camera_resolution
+        self._rgb = np.empty((h, w, 3), dtype=np.uint8)
+        self._depth = np.empty((h, w), dtype=np.float32)
+        self._lo = {a: np.array([r[0] for r in REACH_BOX_M[a]]) for a in ARMS}
+        self._hi = {a: np.array([r[1] for r in REACH_BOX_M[a]]) for a in ARMS}
+        self._prev_vertices = self.world.vertex_positions()
+
+    def close(self) -> None:
+        self.world.close()
+
+    def reset(self, seed: int) -> None:
+        """New episode: arms home, cloth settled, human at rest with a new trajectory."""
+        self.world.reset(seed)
+        self._prev_vertices = self.world.vertex_positions()
+
+    def observe(self) -> np.ndarray | None:
+        """The HOW feature of the current frame (D,), or None when perception refused it."""
+        rgb, depth = self.world.render_rgbd(self._rgb, self._depth)
+        r = self.features.extract(rgb=rgb, depth=depth)
+        return r.values if r.valid else None
+
+    def hands_base(self) -> np.ndarray:
+        """The human's hands (rows v2, v3), robot base frame [m]."""
+        hp = self.world.human_positions()
+        if hp is None:
+            raise RuntimeError("the world has no human")
+        return hp - self.t_base
+
+    def expert(self) -> np.ndarray:
+        """The expert's ``r*`` (6,) for the current hands, robot base frame [m]."""
+        v = self.hands_base()
+        return expert_action(self.task, v[0], v[1])
+
+    def robot_r(self) -> np.ndarray:
+        """Current ``r = [left TCP; right TCP]`` (6,), robot base frame [m]."""
+        return np.concatenate([self.world.tcp_pose(a)[:3, 3] - self.t_base for a in ARMS])
+
+    def vertex_speed_m_s(self) -> float:
+        """Fastest cloth vertex over the last sample [m/s] (displacement / sample time)."""
+        v = self.world.vertex_positions()
+        dt = self.ticks_per_sample / self.cfg.world.control_rate_hz
+        speed = float(np.max(np.linalg.norm(v - self._prev_vertices, axis=1))) / dt
+        self._prev_vertices = v
+        return speed
+
+    def execute(self, r_base: np.ndarray) -> ExecInfo:
+        """Move the TCPs toward ``r_base`` (6,) [m] and step ``ticks_per_sample`` periods."""
+        r = np.asarray(r_base, dtype=np.float64)
+        if r.shape != (6,) or not np.all(np.isfinite(r)):
+            raise ValueError(f"r_base: expected 6 finite numbers [m], got {r!r}")
+        clamped = crossed = False
+        ik_ok = True
+        q_from: dict[str, np.ndarray] = {}
+        q_to: dict[str, np.ndarray] = {}
+        for i, arm in enumerate(ARMS):
+            p = r[3 * i : 3 * i + 3]
+            side = 1.0 if arm == "left" else -1.0
+            crossed |= bool(side * p[1] < 0.0)
+            pc = np.clip(p, self._lo[arm], self._hi[arm])
+            clamped |= bool(np.any(pc != p))
+            q_from[arm] = self.world.joint_targets(arm)
+            res = self.kin.ik(arm, pc, self.world.joint_state(arm)[0], self._R_home[arm])
+            ik_ok &= res.converged
+            q_to[arm] = res.q_rad
+        for k in range(self.ticks_per_sample):
+            s = min(1.0, (k + 1) / self.move_ticks)
+            for arm in ARMS:
+                self.world.set_joint_targets(arm, q_from[arm] + s * (q_to[arm] - q_from[arm]))
+            self.world.step()
+        return ExecInfo(clamped=clamped, crossed=crossed, ik_ok=ik_ok)
+
+
+def action_errors(pred: np.ndarray, expert: np.ndarray) -> dict[str, float]:
+    """The error figures of predictions ``pred`` against ``expert`` (both (N, 6) [m], base
+    frame): ``relative_action_error`` [%], ``mean_action_error_mm``,
+    ``task_scale_error_percent`` (definitions in the module docstring)."""
+    P = np.asarray(pred, dtype=np.float64)
+    Y = np.asarray(expert, dtype=np.float64)
+    if P.shape != Y.shape or P.ndim != 2 or P.shape[0] < 1:
+        raise ValueError(f"pred, expert: need equal (N, A) shapes, got {P.shape}, {Y.shape}")
+    e = np.linalg.norm(P - Y, axis=1)
+    spread = float(np.sqrt(np.mean(np.sum((Y - Y.mean(axis=0)) ** 2, axis=1))))
+    rms = float(np.sqrt(np.mean(e**2)))
+    return {
+        "relative_action_error": 100.0 * float(np.mean(e / np.linalg.norm(Y, axis=1))),
+        "mean_action_error_mm": 1000.0 * float(np.mean(e)),
+        "task_scale_error_percent": 100.0 * rms / spread if spread > 0.0 else math.inf,
+    }
+
+
+class _Progress:
+    """One stderr line per iteration, rewritten in place: ``label [####....] k/n t s``."""
+
+    def __init__(self, label: str, total: int, stream: TextIO | None) -> None:
+        self.label, self.total, self.stream = label, total, stream
+        self.t0 = time.perf_counter()
+        self.every = max(1, total // 50)
+
+    def update(self, k: int) -> None:
+        if self.stream is None or (k % self.every and k != self.total):
+            return
+        n = 30
+        done = int(n * k / self.total)
+        dt = time.perf_counter() - self.t0
+        self.stream.write(
+            f"\r{self.label} [{'#' * done}{'.' * (n - done)}] {k}/{self.total} {dt:.1f} s"
+        )
+        if k == self.total:
+            self.stream.write("\n")
+        self.stream.flush()
+
+
+@dataclass
+class _Batch:
+    S: list[np.ndarray] = field(default_factory=list)
+    Y: list[np.ndarray] = field(default_factory=list)
+    P: list[np.ndarray] = field(default_factory=list)  # π̂(s) when a forest exists
+    expert_steps: int = 0
+    clamped: int = 0
+    crossed: int = 0
+    ik_failed: int = 0
+    invalid: int = 0
+    resets: int = 0
+    speeds: list[float] = field(default_factory=list)
+    sample_s: list[float] = field(default_factory=list)
+
+
+def _collect(
+    sampler: ClothSampler,
+    model: ForestModel | None,
+    beta: float,
+    n: int,
+    rng: np.random.Generator,
+    seeds: Sequence[int],
+    episode_samples: int,
+    progress: _Progress,
+) -> _Batch:
+    """Roll out the β-mixed policy for ``n`` valid samples; episodes from ``seeds``."""
+    b = _Batch()
+    episode = 0
+    in_episode = episode_samples  # forces a reset first
+    attempts = 0
+    while len(b.S) < n:
+        attempts += 1
+        if attempts > 4 * n + 10:
+            raise RuntimeError(
+                f"perception refused {b.invalid} frames; collected {len(b.S)} of {n} samples"
+            )
+        if in_episode >= episode_samples or not sampler.world.is_finite():
+            if episode >= len(seeds):
+                raise RuntimeError("ran out of episode seeds")
+            sampler.reset(seeds[episode])
+            b.resets += 1
+            episode += 1
+            in_episode = 0
+        t0 = time.perf_counter()
+        s = sampler.observe()
+        r_star = sampler.expert()
+        in_episode += 1
+        if s is None:
+            # No state to label or to act on: let the expert move (keeps the episode going)
+            # and count the frame; it is not a sample.
+            b.invalid += 1
+            sampler.execute(r_star)
+            continue
+        pred = model.predict(s) if model is not None else None
+        use_expert = pred is None or bool(rng.random() < beta)
+        action = r_star if use_expert or pred is None else pred
+        info = sampler.execute(action)
+        b.S.append(s.copy())
+        b.Y.append(r_star)
+        if pred is not None:
+            b.P.append(pred.copy())
+        b.expert_steps += int(use_expert)
+        b.clamped += int(info.clamped)
+        b.crossed += int(info.crossed)
+        b.ik_failed += int(not info.ik_ok)
+        b.speeds.append(sampler.vertex_speed_m_s())
+        b.sample_s.append(time.perf_counter() - t0)
+        progress.update(len(b.S))
+    return b
+
+
+@dataclass
+class DaggerResult:
+    """The trained model and one metrics dict per iteration (also in ``model.meta``)."""
+
+    model: ForestModel
+    iterations: list[dict[str, Any]]
+
+
+def run_dagger(
+    cfg: Config,
+    task: ClothTask | str,
+    params: DaggerParams,
+    *,
+    progress: TextIO | None = sys.stderr,
+) -> DaggerResult:
+    """Train the forest for ``task`` by DAgger (module docstring); returns the last model.
+
+    The model's ``meta`` holds the task, the features (``"how"``), the seed, the camera
+    resolution, the DAgger parameters and ``dagger_iterations`` (per-iteration metrics).
+    """
+    t = get_task(task) if isinstance(task, str) else task
+    params.validate()
+    sampler = ClothSampler(
+        cfg, t, ticks_per_sample=params.ticks_per_sample, move_ticks=params.move_ticks
+    )
+    rng = np.random.default_rng(np.random.SeedSequence([params.seed, _TRAIN_KEY, 99]))
+    S_all: list[np.ndarray] = []
+    Y_all: list[np.ndarray] = []
+    history: list[dict[str, Any]] = []
+    model: ForestModel | None = None
+    w, h = sampler.world.camera_resolution
+    try:
+        n_episodes = 4 * math.ceil(params.samples / params.episode_samples) + 4
+        for i in range(params.iterations):
+            beta = params.mixing**i
+            seeds = [_world_seed(params.seed, _TRAIN_KEY, i, e) for e in range(n_episodes)]
+            bar = _Progress(f"iteration {i + 1}/{params.iterations}", params.samples, progress)
+            b = _collect(
+                sampler, model, beta, params.samples, rng, seeds, params.episode_samples, bar
+            )
+            row: dict[str, Any] = {
+                "iteration": i + 1,
+                "beta": beta,
+                "samples": len(b.S),
+                "expert_fraction": b.expert_steps / len(b.S),
+                "clamped": b.clamped,
+                "crossed": b.crossed,
+                "ik_failed": b.ik_failed,
+                "invalid_frames": b.invalid,
+                "episodes": b.resets,
+                "sample_ms_p50": 1000.0 * float(np.median(b.sample_s)),
+                "vertex_speed_p50_m_s": float(np.median(b.speeds)),
+            }
+            if model is not None and b.P:
+                on = action_errors(np.array(b.P), np.array(b.Y))
+                row.update({f"on_policy_{k}": v for k, v in on.items()})
+            S_all.extend(b.S)
+            Y_all.extend(b.Y)
+            t0 = time.perf_counter()
+            fp = replace(params.forest, seed=params.forest.seed + params.seed)
+            with warnings.catch_warnings():
+                # Mean shift on continuous actions gives many classes by design; scikit-learn
+                # warns once per tree that "y could represent a regression problem".
+                warnings.filterwarnings("ignore", message="The number of unique classes")
+                model = train_forest(
+                    np.array(S_all),
+                    np.array(Y_all),
+                    params=fp,
+                    tasks=(t.name,),
+                    target="absolute",
+                    features="how",
+                )
+            row["train_s"] = time.perf_counter() - t0
+            fit = action_errors(model.predict_batch(np.array(S_all)), np.array(Y_all))
+            row.update({f"train_{k}": v for k, v in fit.items()})
+            row["n_leaves"] = model.n_leaves
+            row["dataset"] = len(S_all)
+            history.append(row)
+    finally:
+        sampler.close()
+    assert model is not None  # iterations >= 1
+    model.meta.update(
+        {
+            "task": t.name,
+            "frame": "robot base (yumi_base_link) [m]; action = [left TCP; right TCP]",
+            "seed": params.seed,
+            "resolution_px": [w, h],
+            "dagger": {k: v for k, v in asdict(params).items() if k != "forest"},
+            "dagger_iterations": history,
+        }
+    )
+    return DaggerResult(model=model, iterations=history)
+
+
+@dataclass
+class EvalResult:
+    """Evaluation figures over all problems, and per problem."""
+
+    metrics: dict[str, float]
+    per_problem: list[dict[str, float]]
+    samples: int
+    clamped: int
+    ik_failed: int
+
+
+def evaluate(
+    cfg: Config,
+    model: ForestModel,
+    task: ClothTask | str,
+    problems: int,
+    seed: int,
+    *,
+    ticks_per_sample: int = 10,
+    move_ticks: int = 6,
+    targets: int = EVAL_TARGETS,
+    progress: TextIO | None = sys.stderr,
+) -> EvalResult:
+    """Run the forest closed loop on ``problems`` held-out problems (module docstring)."""
+    t = get_task(task) if isinstance(task, str) else task
+    if problems < 1:
+        raise ValueError(f"problems: must be >= 1 (got {problems})")
+    if targets < 1:
+        raise ValueError(f"targets: must be >= 1 (got {targets})")
+    ti = model.task_index(t.name)  # ValueError listing the model's tasks if it lacks it
+    sampler = ClothSampler(cfg, t, ticks_per_sample=ticks_per_sample, move_ticks=move_ticks)
+    if model.feature_dim != sampler.features.dim:
+        sampler.close()
+        raise ValueError(
+            f"model: feature_dim {model.feature_dim} != this world's HOW dim "
+            f"{sampler.features.dim} (trained at another resolution?)"
+        )
+    P_all: list[np.ndarray] = []
+    Y_all: list[np.ndarray] = []
+    per: list[dict[str, float]] = []
+    clamped = ik_failed = 0
+    bar = _Progress("evaluation", problems, progress)
+    try:
+        for k in range(problems):
+            sampler.reset(_world_seed(seed, _EVAL_KEY, k, 0))
+            human = sampler.world.human
+            assert human is not None
+            P: list[np.ndarray] = []
+            Y: list[np.ndarray] = []
+            reached = 0
+            was_moving = human.moving
+            hold = sampler.robot_r()
+            for _ in range(_EVAL_MAX_SAMPLES):
+                s = sampler.observe()
+                r_star = sampler.expert()
+                if s is not None:
+                    pred = model.predict(s, task=ti).copy()
+                    P.append(pred)
+                    Y.append(r_star)
+                    hold = pred
+                info = sampler.execute(hold)
+                clamped += int(info.clamped)
+                ik_failed += int(not info.ik_ok)
+                if was_moving and not human.moving:
+                    reached += 1
+                was_moving = human.moving
+                if reached >= targets:
+                    break
+            if not P:
+                raise RuntimeError(f"problem {k}: perception refused every frame")
+            e = action_errors(np.array(P), np.array(Y))
+            e["samples"] = float(len(P))
+            e["targets_reached"] = float(reached)
+            per.append(e)
+            P_all.extend(P)
+            Y_all.extend(Y)
+            bar.update(k + 1)
+    finally:
+        sampler.close()
+    return EvalResult(
+        metrics=action_errors(np.array(P_all), np.array(Y_all)),
+        per_problem=per,
+        samples=len(P_all),
+        clamped=clamped,
+        ik_failed=ik_failed,
+    )
+
+
+# ---------------------------------------------------------------------- command line
+def _load_cfg(path: str | None) -> Config:
+    return default_config() if path is None else load_config(path)
+
+
+def _with_resolution(cfg: Config, width: int | None, height: int | None) -> Config:
+    if width is None and height is None:
+        return cfg
+    cam = cfg.world.camera
+    cam = replace(
+        cam,
+        width_px=width if width is not None else cam.width_px,
+        height_px=height if height is not None else cam.height_px,
+    )
+    return replace(cfg, world=replace(cfg.world, camera=cam))
+
+
+def _print_table(rows: Sequence[dict[str, Any]], file: TextIO) -> None:
+    head = (
+        f"{'iter':>4} {'beta':>5} {'samples':>7} {'expert':>6} {'clamp':>5} {'ik_fail':>7} "
+        f"{'on-policy %':>11} {'on-pol mm':>9} {'train %':>8} {'train mm':>8} {'leaves':>6} "
+        f"{'ms/sample':>9} {'train s':>7}"
+    )
+    print(head, file=file)
+    for r in rows:
+        on = r.get("on_policy_relative_action_error")
+        on_mm = r.get("on_policy_mean_action_error_mm")
+        print(
+            f"{r['iteration']:>4} {r['beta']:>5.3f} {r['samples']:>7} "
+            f"{r['expert_fraction']:>6.2f} {r['clamped']:>5} {r['ik_failed']:>7} "
+            f"{'-' if on is None else f'{on:.4f}':>11} {'-' if on_mm is None else f'{on_mm:.2f}':>9} "
+            f"{r['train_relative_action_error']:>8.4f} {r['train_mean_action_error_mm']:>8.2f} "
+            f"{r['n_leaves']:>6} {r['sample_ms_p50']:>9.1f} {r['train_s']:>7.2f}",
+            file=file,
+        )
+
+
+def _common_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--task", required=True, help="straight, bent or twisted")
+    p.add_argument("--seed", type=int, default=0, help="run seed (default 0)")
+    p.add_argument("--config", default=None, help="TOML config (default: the cloth world)")
+    p.add_argument("--width", type=int, default=None, help="camera width [px] (default 640)")
+    p.add_argument("--height", type=int, default=None, help="camera height [px] (default 480)")
+
+
+def main_train(argv: list[str]) -> int:
+    """``rtdom train forest --task T --seed S -o MODEL [--iterations N] [--samples N]``."""
+    p = argparse.ArgumentParser(
+        prog="rtdom train forest", description="Train the random-forest controller by DAgger."
+    )
+    _common_args(p)
+    p.add_argument("-o", "--output", required=True, help="model file to write")
+    p.add_argument("--iterations", type=int, default=3, help="DAgger iterations (default 3)")
+    p.add_argument(
+        "--samples", type=int, default=PAPER_SAMPLES_PER_ITERATION, help="samples per iteration"
+    )
+    p.add_argument("--trees", type=int, default=None, help="trees in the forest (default 10)")
+    a = p.parse_args(argv)
+    try:
+        task = get_task(a.task)
+        cfg = _with_resolution(_load_cfg(a.config), a.width, a.height)
+        forest = DaggerParams().forest
+        if a.trees is not None:
+            forest = replace(forest, n_trees=a.trees)
+        params = DaggerParams(
+            iterations=a.iterations, samples=a.samples, seed=a.seed, forest=forest
+        )
+        params.validate()
+    except ValueError as exc:
+        print(f"rtdom train forest: {exc}", file=sys.stderr)
+        return 2
+    t0 = time.perf_counter()
+    res = run_dagger(cfg, task, params)
+    path = res.model.save(a.output)
+    _print_table(res.iterations, sys.stdout)
+    print(f"wrote {path} ({time.perf_counter() - t0:.1f} s)")
+    return 0
+
+
+def main_eval(argv: list[str]) -> int:
+    """``rtdom eval forest MODEL --task T --problems N --seed S --json OUT``."""
+    from rtdom.benchmarks.common import Report
+
+    p = argparse.ArgumentParser(
+        prog="rtdom eval forest", description="Evaluate a forest on held-out cloth problems."
+    )
+    p.add_argument("model", help="model file written by rtdom train forest")
+    _common_args(p)
+    p.add_argument("--problems", type=int, default=10, help="held-out problems (default 10)")
+    p.add_argument("--targets", type=int, default=EVAL_TARGETS, help="hand targets per problem")
+    p.add_argument("--json", default=None, help="write the figures as JSON")
+    a = p.parse_args(argv)
+    try:
+        task = get_task(a.task)
+        cfg = _with_resolution(_load_cfg(a.config), a.width, a.height)
+        model = ForestModel.load(a.model)
+        res = evaluate(cfg, model, task, a.problems, a.seed, targets=a.targets)
+    except ValueError as exc:  # ModelFileError is a ValueError
+        print(f"rtdom eval forest: {exc}", file=sys.stderr)
+        return 2
+    rep = Report(
+        f"forest evaluation ({task.name})",
+        {"model": a.model, "problems": a.problems, "seed": a.seed, "samples": res.samples},
+    )
+    rep.value("relative_action_error", res.metrics["relative_action_error"], "percent")
+    rep.value("mean_action_error", res.metrics["mean_action_error_mm"], "mm")
+    rep.value("task_scale_error", res.metrics["task_scale_error_percent"], "percent")
+    rep.value("clamped_samples", res.clamped, "count")
+    rep.value("ik_failed_samples", res.ik_failed, "count")
+    for k, e in enumerate(res.per_problem):
+        print(
+            f"problem {k}: relative_action_error {e['relative_action_error']:.4f} % "
+            f"({e['mean_action_error_mm']:.2f} mm, {int(e['samples'])} samples, "
+            f"{int(e['targets_reached'])} targets)"
+        )
+    return rep.finish(a.json)

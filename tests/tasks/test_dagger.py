@@ -1,0 +1,156 @@
+"""DAgger on the simulated cloth: a tiny run, the model file, the evaluation JSON, the CLI."""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from rtdom.control.forest import ForestModel, ForestTrainParams
+from rtdom.tasks.cloth_tasks import get_task
+from rtdom.tasks.dagger import (
+    DAGGER_BANDWIDTH_M,
+    ClothSampler,
+    DaggerParams,
+    DaggerResult,
+    action_errors,
+    default_config,
+    main_eval,
+    main_train,
+    run_dagger,
+)
+
+# Tiny sizes: 2 iterations x 20 samples, 4 trees (full 640x480 frames: the physics, not the
+# render, dominates a sample).
+TINY = DaggerParams(
+    iterations=2,
+    samples=20,
+    episode_samples=10,
+    seed=3,
+    forest=ForestTrainParams(n_trees=4, max_depth=8, bandwidth=0.01),
+)
+
+
+@pytest.fixture(scope="module")
+def tiny_run(tmp_path_factory: pytest.TempPathFactory) -> tuple[DaggerResult, Path]:
+    res = run_dagger(default_config(), "bent", TINY, progress=None)
+    path = tmp_path_factory.mktemp("dagger") / "bent.rtdom"
+    res.model.save(path)
+    return res, path
+
+
+def test_tiny_dagger_run_writes_a_model_with_per_iteration_metrics(
+    tiny_run: tuple[DaggerResult, Path],
+) -> None:
+    res, path = tiny_run
+    m = ForestModel.load(path)
+    assert m.tasks == ("bent",) and m.target == "absolute" and m.features == "how"
+    assert m.feature_dim == 768  # HOW at 640x480
+    assert m.action_dim == 6
+    assert m.meta["task"] == "bent" and m.meta["seed"] == 3
+    assert m.meta["resolution_px"] == [640, 480]
+    rows = m.meta["dagger_iterations"]
+    assert [r["iteration"] for r in rows] == [1, 2]
+    assert [r["beta"] for r in rows] == [1.0, pytest.approx(0.8)]
+    assert rows[0]["expert_fraction"] == 1.0  # no forest yet: pure expert
+    assert [r["dataset"] for r in rows] == [20, 40]  # aggregated
+    assert "on_policy_relative_action_error" not in rows[0]
+    assert math.isfinite(rows[1]["on_policy_relative_action_error"])
+    assert rows[-1]["n_leaves"] == m.n_leaves
+    for r in rows:
+        assert r["samples"] == 20 and r["n_leaves"] > 0
+        assert r["train_relative_action_error"] >= 0.0
+    # The saved model predicts what the in-memory one does.
+    x = np.random.default_rng(0).random(768)
+    np.testing.assert_array_equal(m.predict(x), res.model.predict(x))
+
+
+def test_bent_expert_is_executed_without_clamping(tiny_run: tuple[DaggerResult, Path]) -> None:
+    rows = tiny_run[0].iterations
+    assert rows[0]["crossed"] == 0 and rows[0]["clamped"] == 0
+
+
+def test_twisted_targets_are_clamped_to_each_arms_side() -> None:
+    sampler = ClothSampler(default_config(), get_task("twisted"), ticks_per_sample=6)
+    try:
+        r_star = sampler.expert()
+        assert r_star[1] < 0.0 < r_star[4]  # the expert crosses the arms
+        info = sampler.execute(r_star)
+        assert info.crossed and info.clamped
+        r = sampler.robot_r()
+        assert r[1] > 0.0 > r[4]  # the left TCP stays left, the right stays right
+    finally:
+        sampler.close()
+
+
+def test_action_errors_definitions() -> None:
+    Y = np.array([[3.0, 4.0, 0.0, 0.0, 0.0, 0.0], [0.0, 0.0, 0.0, 0.0, 0.0, 10.0]])
+    P = Y.copy()
+    P[0, 0] += 0.05  # 5 cm off on ||r*|| = 5 m -> 1 %
+    P[1, 5] -= 0.3  # 30 cm off on 10 m -> 3 %
+    e = action_errors(P, Y)
+    assert e["relative_action_error"] == pytest.approx(2.0)
+    assert e["mean_action_error_mm"] == pytest.approx(175.0)
+    spread = math.sqrt(np.mean(np.sum((Y - Y.mean(axis=0)) ** 2, axis=1)))
+    assert e["task_scale_error_percent"] == pytest.approx(
+        100 * math.sqrt((0.05**2 + 0.3**2) / 2) / spread
+    )
+    with pytest.raises(ValueError, match="pred, expert"):
+        action_errors(P[:, :3], Y)
+
+
+def test_eval_writes_the_relative_action_error_json(
+    tiny_run: tuple[DaggerResult, Path], tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    out = tmp_path / "eval.json"
+    argv = [str(tiny_run[1]), "--task", "bent", "--problems", "1", "--targets", "1"]
+    assert main_eval([*argv, "--seed", "5", "--json", str(out)]) == 0
+    data = json.loads(out.read_text())
+    assert "machine" in data
+    metric = data["metrics"]["relative_action_error"]
+    assert metric["unit"] == "percent"
+    assert math.isfinite(metric["value"]) and metric["value"] > 0.0
+    assert "problem 0: relative_action_error" in capsys.readouterr().out
+
+
+def test_train_cli_writes_a_loadable_model(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    out = tmp_path / "m.rtdom"
+    argv = ["--task", "straight", "--seed", "1", "-o", str(out), "--iterations", "1"]
+    assert main_train([*argv, "--samples", "8", "--trees", "2"]) == 0
+    m = ForestModel.load(out)
+    assert m.meta["task"] == "straight" and len(m.meta["dagger_iterations"]) == 1
+    assert m.meta["params"]["n_trees"] == 2
+    assert m.meta["params"]["bandwidth"] == DAGGER_BANDWIDTH_M  # the DAgger default kept
+    printed = capsys.readouterr().out
+    assert "leaves" in printed and f"wrote {out}" in printed
+
+
+def test_cli_refuses_a_bad_task_listing_the_valid_names(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    assert main_train(["--task", "folded", "-o", str(tmp_path / "m.rtdom")]) == 2
+    assert "straight, bent, twisted" in capsys.readouterr().err
+    assert not (tmp_path / "m.rtdom").exists()
+    assert main_eval([str(tmp_path / "m.rtdom"), "--task", "nope"]) == 2
+    assert "straight, bent, twisted" in capsys.readouterr().err
+
+
+def test_dagger_params_are_validated() -> None:
+    with pytest.raises(ValueError, match="move_ticks"):
+        DaggerParams(ticks_per_sample=4, move_ticks=6).validate()
+    with pytest.raises(ValueError, match="mixing"):
+        DaggerParams(mixing=1.5).validate()
+    with pytest.raises(ValueError, match="samples"):
+        DaggerParams(samples=1).validate()
+
+
+def test_eval_refuses_a_model_trained_for_another_task(
+    tiny_run: tuple[DaggerResult, Path], capsys: pytest.CaptureFixture[str]
+) -> None:
+    assert main_eval([str(tiny_run[1]), "--task", "straight", "--problems", "1"]) == 2
+    assert "model tasks: bent" in capsys.readouterr().err
