@@ -193,6 +193,18 @@ def _cmd_command(args: argparse.Namespace) -> int:
     return send_command(cfg, args.name, request_timeout_s=args.request_timeout)
 
 
+def _cmd_train(args: argparse.Namespace) -> int:
+    from rtdom.tasks.dagger import main_train
+
+    return main_train(list(args.rest))
+
+
+def _cmd_eval(args: argparse.Namespace) -> int:
+    from rtdom.tasks.dagger import main_eval
+
+    return main_eval(list(args.rest))
+
+
 def _cmd_bench(args: argparse.Namespace) -> int:
     module = importlib.import_module(BENCHMARKS[args.name])
     rc: int = module.main(list(args.rest))
@@ -313,6 +325,15 @@ def build_parser() -> argparse.ArgumentParser:
     lat.add_argument("run", help="run folder (holds telemetry.json and telemetry.bin)")
     lat.add_argument("--out", help="output folder (default: the run folder)")
     lat.set_defaults(func=_cmd_report_latency)
+
+    train = sub.add_parser("train", help="train an offline controller (forest: DAgger in the sim)")
+    train.add_argument("kind", choices=("forest",))
+    train.add_argument("rest", nargs=argparse.REMAINDER, help="--task T --seed S -o MODEL ...")
+    train.set_defaults(func=_cmd_train)
+    evaluate = sub.add_parser("eval", help="evaluate a saved offline controller on fresh problems")
+    evaluate.add_argument("kind", choices=("forest",))
+    evaluate.add_argument("rest", nargs=argparse.REMAINDER, help="MODEL --task T --problems N ...")
+    evaluate.set_defaults(func=_cmd_eval)
 
     bench = sub.add_parser("bench", help="run a benchmark (same as tools/bench_NAME.py)")
     bench.add_argument("name", choices=sorted(BENCHMARKS))

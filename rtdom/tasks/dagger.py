@@ -60,6 +60,16 @@ uses (a different :class:`numpy.random.SeedSequence` key); in each the forest dr
 robot closed loop (no expert) while the human moves the hands to 10 random targets, and the
 error is taken at every sample of the run.
 
+Measured (2-core machine, software GL, task "bent", seed 0, 3 iterations × 500 samples,
+640 × 480): 49–54 ms per sample (≈ 35 ms physics for 10 periods, 5 ms render, 4 ms HOW,
+IK), 94 s for the whole training run; 49 s to evaluate 10 problems (933 samples). The
+held-out relative action error is 4.50 % (38 mm mean, 66 % of the actions' spread), far
+from the paper's 0.4954 %. The limit is generalisation across hand trajectories, not the
+forest: on the same frames scikit-learn's ``RandomForestRegressor`` (100 trees) and a
+nearest-neighbour regressor do no better on held-out episodes (75 % and 77 % of the
+spread), while a random split of the same episodes gives 23 % (1.4 %): 500 samples cover
+only ~170 s of simulated time, about 55 hand targets.
+
 Runs single-threaded, off-line (not in the control loop). Entry points :func:`main_train`
 (``rtdom train forest``) and :func:`main_eval` (``rtdom eval forest``).
 """
