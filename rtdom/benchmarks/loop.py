@@ -4,7 +4,8 @@ Starts the four processes (:class:`~rtdom.runtime.supervisor.Deployment`) on the
 default task, sends a goal that is never reached (tolerance 1e-9) so the controller works
 every tick, runs for ``--seconds`` and reads the daemon's telemetry. Metrics (DESIGN.md
 conventions): ``tick_jitter`` (|tick start − scheduled start|), ``tick_compute`` (tick
-start → publish done), ``feature_to_command`` (feature message received → joint targets
+start → publish done, minus ``frame_wait``, the read stage's bounded wait for a due frame,
+which is reported on its own), ``feature_to_command`` (feature message received → joint targets
 written, ticks that commanded motion) in ms, ``deadline_misses`` (ticks with a stage over
 budget) and ``overruns`` (ticks that skipped cycles) as counts. The first ``--warmup`` seconds
 after the goal (phase lock settling) are left out and reported separately as a count.
@@ -94,7 +95,7 @@ def main(argv: list[str] | None = None) -> int:
         _, rows = read_run(out / "daemon")
         measured = rows[rows["start_ns"] >= t_goal + round(args.warmup * 1e9)]
         m = latency_metrics(measured)
-        for name in ("tick_jitter", "tick_compute", "feature_to_command"):
+        for name in ("tick_jitter", "tick_compute", "feature_to_command", "frame_wait"):
             report.metrics[name] = m[name]
         report.value("deadline_misses", m["deadline_misses"]["value"], "count")
         report.value("overruns", m["overruns"]["value"], "count")

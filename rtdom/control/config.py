@@ -76,8 +76,16 @@ class FOGPRConfig:
     mean_rate: float = param(
         0.5, "normalised LMS step of the linear mean's W (stable in (0, 2))", gt=0.0, lt=2.0
     )
+    zero_anchor: bool = param(
+        True,
+        "command mu(q) - mu(0): no feature change needs no motion (H(0) = 0), so the GP's "
+        "residual at 0 is not commanded at the goal",
+    )
+    #: 0.5 mm: measured in the real-time deployment (towel), 2 mm made the early random walk
+    #: carry the towel to the workspace limits in about 1 run in 6 (FO-GPR then recovered
+    #: rarely); 0.5 mm reached the goal 6 of 6 times in real time and 8 of 8 in lockstep.
     exploration_scale_m: float = param(
-        0.002,
+        0.0005,
         "exploration: δr = μ + scale·σ·ξ, ξ ~ N(0, I), σ the dimensionless predictive std; "
         "0 = deterministic mean [m]",
         ge=0.0,

@@ -628,6 +628,13 @@ class FOGPRController(Controller):
     ``σ`` is the dimensionless predictive standard deviation (unit kernel amplitude), so the
     scale says how many metres one prior standard deviation is worth. With scale 0 the action
     is the deterministic mean.
+
+    ``zero_anchor``: command ``μ(q) − μ(0)`` instead of ``μ(q)``. For a quasi-static object
+    no feature change needs no motion, H(0) = 0; the GP's mean at 0 is not exactly zero once
+    it has data (a residual of the fit), and without the anchor that bias is commanded every
+    tick at the goal, where the query vanishes: measured on the towel in the real-time
+    deployment, the grippers crept away from a reached goal at ~1 mm/s. The variance (and so
+    the exploration) is the one at ``q``.
     """
 
     name = "fogpr"
@@ -642,6 +649,7 @@ class FOGPRController(Controller):
         exploration_scale_m: float = 0.0,
         seed: int = 0,
         gp: FOGPR | None = None,
+        zero_anchor: bool = False,
     ) -> None:
         super().__init__(feature_dim, action_dim, max_step_m=max_step_m)
         if not (eta > 0.0 and math.isfinite(eta)):
@@ -662,6 +670,9 @@ class FOGPRController(Controller):
         self._rng = np.random.default_rng(self.seed)
         self._query = np.zeros(feature_dim)
         self._noise = np.zeros(action_dim)
+        self.zero_anchor = bool(zero_anchor)
+        self._zero = np.zeros(feature_dim)
+        self._mu0 = np.zeros(action_dim)
 
     def clear(self) -> None:
         """Discard the GP's data and restart the exploration generator from ``seed``."""
@@ -673,6 +684,9 @@ class FOGPRController(Controller):
         np.subtract(goal, s, out=q)
         q *= self.eta
         _, var = self.gp.predict(q, out=out)
+        if self.zero_anchor:
+            self.gp.predict(self._zero, out=self._mu0)
+            out -= self._mu0
         if self.exploration_scale_m == 0.0:
             return var, ActionSource.MEAN
         self._rng.standard_normal(out=self._noise)

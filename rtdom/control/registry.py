@@ -53,6 +53,7 @@ def _make_fogpr(cfg: ControllerConfig, feature_dim: int, action_dim: int) -> Con
         exploration_scale_m=c.exploration_scale_m,
         seed=c.seed,
         gp=gp,
+        zero_anchor=c.zero_anchor,
     )
 
 

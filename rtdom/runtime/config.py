@@ -29,7 +29,7 @@ class BudgetsConfig:
     """
 
     read_ms: float = param(
-        3.0,
+        6.0,
         "read features, goal and robot state [ms] (includes the bounded wait for a due frame)",
         gt=0.0,
         le=1000.0,
@@ -105,7 +105,7 @@ class LoopConfig:
         le=20.0,
     )
     feature_wait_ms: float = param(
-        2.0,
+        5.0,
         "when the phase-locked frame is not in yet at tick start, wait this long for it [ms] "
         "(0: never wait); must fit in the read budget",
         ge=0.0,

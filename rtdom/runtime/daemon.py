@@ -216,6 +216,7 @@ class Daemon:
             self.link,
             publish=self._publish,
             telemetry=self.telemetry,
+            wait_for_features=True,
         )
         self.clock = LoopClock.from_config(cfg.loop)
         self._state_seq = 0

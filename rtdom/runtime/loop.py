@@ -158,6 +158,7 @@ class TickOutput:
     variance: float = math.nan
     envelope_flags: int = 0
     ik_converged: bool = True
+    wait_ns: int = 0  # time the read stage waited for a due frame [ns] (not work)
 
 
 class ControllerLoop:
@@ -322,8 +323,12 @@ class ControllerLoop:
             # The phase lock places the tick just after the frame is due; a frame that is
             # a little late is waited for (bounded, inside the read budget) rather than
             # left for the next tick, a whole period later.
+            t_wait = self._now_ns()
             sample = self.features.wait_newer(self._last_seq, self.feature_wait_ns)
             now = self._now_ns()
+            out.wait_ns = now - t_wait
+        else:
+            out.wait_ns = 0
         hold = HoldReason.NONE
         fresh = False
         out.feature_age_ns = -1
@@ -588,7 +593,8 @@ class ControllerLoop:
         row["start_ns"] = info.start_ns
         row["jitter_ns"] = info.jitter_ns
         row["missed"] = info.missed
-        row["compute_ns"] = compute_ns
+        row["compute_ns"] = compute_ns - self.out.wait_ns  # work only; the wait is below
+        row["wait_ns"] = self.out.wait_ns
         for s in Stage:
             row["stage_ns"][s] = mon.last_ns(s)
         mask = 0

@@ -26,6 +26,7 @@ def latency_metrics(rows: np.ndarray) -> dict[str, dict[str, Any]]:
         return metrics
     metrics["tick_jitter"] = latency_stats(np.abs(rows["jitter_ns"]) / 1e6, "ms")
     metrics["tick_compute"] = latency_stats(rows["compute_ns"] / 1e6, "ms")
+    metrics["frame_wait"] = latency_stats(rows["wait_ns"] / 1e6, "ms")
     f2c = rows["feature_to_command_ns"]
     metrics["feature_to_command"] = latency_stats(f2c[f2c >= 0] / 1e6, "ms")
     for i, name in enumerate(STAGE_NAMES):

@@ -30,7 +30,8 @@ TICK_DTYPE = np.dtype(
         ("start_ns", "<i8"),  # actual start
         ("jitter_ns", "<i8"),  # start - scheduled
         ("missed", "<i4"),  # cycles skipped before this tick (overrun)
-        ("compute_ns", "<i8"),  # start → end of publish
+        ("compute_ns", "<i8"),  # start → end of publish, minus the wait for a due frame
+        ("wait_ns", "<i8"),  # read stage waiting for a due frame (phase-locked input)
         ("stage_ns", "<i8", (N_STAGES,)),  # per stage, order of Stage; -1 = did not run
         ("miss_mask", "<u2"),  # bit i = stage i missed its budget
         ("feature_age_ns", "<i8"),  # capture stamp → tick start; -1 = no features
@@ -55,7 +56,7 @@ class TelemetryRecorder:
         self.run_dir.mkdir(parents=True, exist_ok=True)
         header = {
             "format": "rtdom-telemetry",
-            "version": 1,
+            "version": 2,
             "dtype": [list(d) for d in _dtype_descr()],
             "stages": STAGE_NAMES,
             "started_unix_s": time.time(),  # wall clock for humans only, never for control
@@ -129,8 +130,8 @@ def read_run(run_dir: Path | str) -> tuple[dict[str, Any], np.ndarray]:
     if not header_path.exists():
         raise FileNotFoundError(f"{run}: no telemetry.json (is this an rtdom run folder?)")
     header = json.loads(header_path.read_text(encoding="utf-8"))
-    if header.get("format") != "rtdom-telemetry" or header.get("version") != 1:
-        raise ValueError(f"{header_path}: not an rtdom telemetry v1 header")
+    if header.get("format") != "rtdom-telemetry" or header.get("version") != 2:
+        raise ValueError(f"{header_path}: not an rtdom telemetry v2 header")
     raw = (run / "telemetry.bin").read_bytes() if (run / "telemetry.bin").exists() else b""
     n = len(raw) // TICK_DTYPE.itemsize
     rows = np.frombuffer(raw[: n * TICK_DTYPE.itemsize], dtype=TICK_DTYPE)

@@ -56,7 +56,7 @@ def test_every_mode_name_is_a_clock_mode() -> None:
 @pytest.mark.parametrize(
     ("data", "field", "text"),
     [
-        ({"rate_hz": 100.0}, "loop.budgets", "sum to 23 ms, which must be < the period (10.000 ms"),
+        ({"rate_hz": 100.0}, "loop.budgets", "sum to 26 ms, which must be < the period (10.000 ms"),
         ({"mode": "fast"}, "loop.mode", "must be one of"),
         ({"budgets": {"act_ms": 0}}, "loop.budgets.act_ms", "must be > 0"),
         ({"budgets": {"plan_ms": 1}}, "loop.budgets.plan_ms", "unknown key"),
@@ -82,7 +82,7 @@ def test_invalid_loop_configs_name_the_field(
 
 
 def test_budget_total() -> None:
-    assert BudgetsConfig().total_ms() == pytest.approx(23.0)
+    assert BudgetsConfig().total_ms() == pytest.approx(26.0)
 
 
 def test_envelope_config_build_and_invariants() -> None:
