@@ -34,7 +34,7 @@ from rtdom.config import Config
 from rtdom.control.registry import make_controller
 from rtdom.perception.spec import build_feature_set
 from rtdom.runtime.clock import LoopClock
-from rtdom.runtime.deadline import Stage
+from rtdom.runtime.deadline import DeadlineMonitor, Stage
 from rtdom.runtime.goals import Goal
 from rtdom.runtime.goals import GoalMode as LoopGoalMode
 from rtdom.runtime.loop import ControllerLoop, FeatureSample, Mode
@@ -257,7 +257,7 @@ class Daemon:
                 k: mon.misses(s) for k, s in zip(self._deadline_keys, Stage, strict=True)
             },
             last_compute_ms=mon.last_compute_ns / 1e6,
-            prev_tick_latency_ms=mon.last_compute_ns / 1e6,
+            prev_tick_latency_ms=self._start_to_write_ms(mon),
         )
         err = loop.out.feature_error
         msg = StateMsg(
@@ -284,6 +284,14 @@ class Daemon:
                 EventMsg(kind=kind, text=ev.text, stamp_ns=ev.stamp_ns, data=ev.data)
             )
             log.info("event %s: %s", ev.kind, ev.text)
+
+    @staticmethod
+    def _start_to_write_ms(mon: DeadlineMonitor) -> float:
+        """Tick start → joint targets written [ms]: the stages up to and including write."""
+        total = 0
+        for stage in (Stage.READ, Stage.ACT, Stage.ENVELOPE, Stage.IK, Stage.WRITE):
+            total += max(mon.last_ns(stage), 0)
+        return total / 1e6
 
     def handle_goal(self, req: GoalRequest) -> GoalReply:
         if req.feature != self.cfg.perception.name:
