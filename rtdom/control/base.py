@@ -14,6 +14,15 @@ Lifecycle and threads (all calls from the daemon's control thread, never concurr
 - :meth:`Controller.learn` runs after the write, in the slack of the same tick, with the pair
   ``(δs, δr)``: ``δs = s_t − s_{t−1}`` the measured feature change and ``δr`` the displacement
   that was commanded between the two measurements.
+- :meth:`Controller.set_state` runs every tick just before ``act`` with the end-effector
+  configuration ``r`` (``action_dim`` entries, [m], same frame as ``δr``): the daemon's
+  commanded TCP positions. Controllers whose law does not depend on ``r`` ignore it (the
+  base class); the forest's absolute-target policy needs it (``δr = gain·(r* − r)``).
+
+Goal-free controllers (:attr:`Controller.goal_free`, the random-forest policy): the trained
+policy carries the task's target itself, so ``act`` runs without a feature-space goal; the
+daemon runs such a controller between its ``start`` and ``stop`` commands and refuses goals
+for it. Every other controller holds without a goal.
 
 Inputs are validated at this boundary (shape, finiteness); a rejected call raises
 :class:`ControllerInputError` naming the argument and leaves the controller unchanged.
@@ -29,6 +38,7 @@ import enum
 import math
 from abc import ABC, abstractmethod
 from dataclasses import dataclass
+from typing import ClassVar
 
 import numpy as np
 
@@ -50,7 +60,8 @@ class ControllerInputError(ValueError):
 class ActionSource(enum.Enum):
     """Which path of a controller produced an action.
 
-    - ``HOLD``: no goal is set; ``δr`` is zero.
+    - ``HOLD``: no goal is set (or a goal-free policy lacks what it needs, such as the
+      state ``r``); ``δr`` is zero.
     - ``MEAN``: the deterministic law (the GP predictive mean, the Jacobian or linear law).
     - ``SAMPLE``: an exploration sample drawn around the GP mean, ``N(μ, (scale·σ)²)``.
     - ``SATURATED``: the law's output was longer than the step limit and was scaled back
@@ -129,6 +140,10 @@ class Controller(ABC):
 
     #: Registry name of the controller (``ControllerConfig.name``).
     name: str = ""
+    #: True for a policy that needs no feature-space goal (:class:`ForestController`): its
+    #: ``act`` runs without one, and the daemon drives it by ``start`` / ``stop`` commands
+    #: and refuses goals for it. False (every feature-servo law): no goal → ``HOLD``.
+    goal_free: ClassVar[bool] = False
 
     def __init__(self, feature_dim: int, action_dim: int, *, max_step_m: float) -> None:
         if feature_dim < 1:
@@ -150,22 +165,36 @@ class Controller(ABC):
     def reset(self, goal: np.ndarray | None) -> None:
         """Start an episode toward ``goal``, the feature-space target ``s*`` (or None).
 
-        With ``goal=None``, :meth:`act` holds (zero ``δr``) unless a goal is passed to it.
-        Learned models are kept; call :meth:`clear` to discard them.
+        With ``goal=None``, :meth:`act` holds (zero ``δr``) unless a goal is passed to it or
+        the controller is :attr:`goal_free`. Learned models are kept; call :meth:`clear` to
+        discard them.
         """
         g = None if goal is None else check_vector("goal", goal, self.feature_dim).copy()
         self._goal = g
+
+    def set_state(self, r: np.ndarray | None) -> None:
+        """The current end-effector configuration ``r`` (``action_dim``,) [m] (or None).
+
+        Called by the daemon's loop every tick just before :meth:`act`. The base class
+        ignores it: the feature-servo laws map a feature error to ``δr`` without it.
+        Subclasses that use it validate it (:func:`check_vector`) and copy it.
+        """
+        del r  # deliberately unused here (a concrete no-op, not an abstract hook)
 
     def act(self, s: np.ndarray, s_goal: np.ndarray | None = None) -> Action:
         """The displacement for this tick from features ``s`` toward ``s_goal``.
 
         ``s_goal`` defaults to the goal given to :meth:`reset`; with neither, the action is
-        ``HOLD`` (zero). Runs at the control rate inside the act budget.
+        ``HOLD`` (zero), except for a :attr:`goal_free` controller, which acts on ``s``
+        alone (its :meth:`_act` is then handed ``s`` in place of the goal and must not read
+        it). Runs at the control rate inside the act budget.
         """
         s_arr = check_vector("s", s, self.feature_dim)
         goal = self._goal if s_goal is None else check_vector("s_goal", s_goal, self.feature_dim)
         if goal is None:
-            return Action(np.zeros(self.action_dim), 0.0, ActionSource.HOLD)
+            if not self.goal_free:
+                return Action(np.zeros(self.action_dim), 0.0, ActionSource.HOLD)
+            goal = s_arr
         dr = np.empty(self.action_dim)
         variance, source = self._act(s_arr, goal, dr)
         if saturate(dr, self.max_step_m):

@@ -149,7 +149,10 @@ class ForestConfig:
     """Random-forest controller: a trained model file and how its action becomes ``δr``."""
 
     model_path: str = param(
-        "", "forest model file (rtdom-model, kind 'forest'); required when name = 'forest'"
+        "",
+        "forest model file (rtdom-model, kind 'forest'); required when name = 'forest'; a "
+        "relative path is resolved against the daemon's working directory, and the file is "
+        "checked when the daemon starts (not by config check)",
     )
     task: str = param("", "task of a multi-task model to run; '' = the model's first task")
     gain: float = param(

@@ -75,9 +75,12 @@ for a per-tick displacement ``δr``, so:
   :meth:`ForestController.set_state` before ``act`` (without a state the action is ``HOLD``);
 - displacement: ``δr = gain · π(s)``;
 
-and the base class saturates ``‖δr‖`` to ``max_step_m``. The goal passed to ``reset``/``act``
-only enables the controller (no goal → ``HOLD``, as for every controller): the task's target
-is implicit in the trained policy. ``learn`` does nothing (offline model; DAgger retrains).
+and the base class saturates ``‖δr‖`` to ``max_step_m``. The controller is *goal-free*
+(``goal_free = True``): the task's target is implicit in the trained policy, so ``act`` runs
+without a feature-space goal (a goal passed to ``reset``/``act`` is ignored), and the daemon
+runs it between its ``start`` and ``stop`` commands (:mod:`rtdom.runtime.loop`), giving it
+the commanded TCP positions as ``r`` each tick. ``learn`` does nothing (offline model; DAgger
+retrains).
 """
 
 from __future__ import annotations
@@ -876,6 +879,7 @@ class ForestController(Controller):
     """
 
     name = "forest"
+    goal_free = True
 
     def __init__(
         self,
@@ -907,7 +911,9 @@ class ForestController(Controller):
         """The current end-effector configuration ``r`` (A,) [m], in the model's frame.
 
         Needed before :meth:`act` by models trained on absolute targets; ``None`` forgets
-        it (the controller then holds). Called by the daemon each tick before ``act``.
+        it (the controller then holds). Called by the daemon's loop each tick before ``act``
+        with the commanded TCP positions ``[left xyz; right xyz]``, robot base frame (see
+        :mod:`rtdom.runtime.loop` for why commanded rather than measured). Copies ``r``.
         """
         if r is None:
             self._has_state = False

@@ -14,6 +14,17 @@ endpoints in ``[zenoh]`` (a router, TLS) are added on top.
 Stopping: SIGTERM or SIGINT cancels the goal and commands the servo's Ruckig stop (velocity
 interface, zero target); the daemon keeps ticking until the servo reports rest or
 ``daemon.stop_timeout_s`` passes (within 1 s), sends ``STOPPING`` to systemd and exits 0.
+
+Refusing to start: the controller is built before anything is opened; a controller that
+cannot be built (an offline model file that is missing or unreadable, or whose dimensions
+differ from the configured features, e.g. a forest not trained on the 768-D HOW feature)
+is logged as one line naming the file and the config field, and ``rtdom run`` exits 2
+without opening Zenoh or the servo channels. A relative ``model_path`` is resolved against
+the daemon's working directory (systemd: ``WorkingDirectory``).
+
+Goal-free controllers (the forest policy, see :mod:`rtdom.runtime.loop`): ``rtdom cmd
+start`` starts the policy, goals are refused with the reason, and the status says
+``drive = policy``.
 """
 
 from __future__ import annotations
@@ -21,6 +32,7 @@ from __future__ import annotations
 import gc
 import logging
 import math
+import os
 import signal
 import threading
 import time
@@ -31,13 +43,14 @@ from types import FrameType
 import numpy as np
 
 from rtdom.config import Config
+from rtdom.control.base import Controller
 from rtdom.control.registry import make_controller
 from rtdom.perception.spec import build_feature_set
 from rtdom.runtime.clock import LoopClock
 from rtdom.runtime.deadline import DeadlineMonitor, Stage
 from rtdom.runtime.goals import Goal
 from rtdom.runtime.goals import GoalMode as LoopGoalMode
-from rtdom.runtime.loop import ControllerLoop, FeatureSample, Mode
+from rtdom.runtime.loop import ControllerLoop, FeatureSample, Mode, goal_free_reason
 from rtdom.runtime.rt import apply_realtime, collect_in_slack, restore_gc
 from rtdom.runtime.sdnotify import SdNotify
 from rtdom.runtime.telemetry import TelemetryRecorder
@@ -75,6 +88,34 @@ _GOAL_MODE = {
 }
 #: The servo's joint state is stale after this long [ns] (it writes at 250 Hz).
 SERVO_STALE_NS = 100_000_000
+#: Exit status of ``rtdom run`` when the config cannot be run (as for a bad config file).
+EXIT_CANNOT_START = 2
+
+
+class DaemonStartError(RuntimeError):
+    """The daemon cannot start with this config; the message is for the operator."""
+
+
+def build_controller(cfg: Config, feature_dim: int) -> Controller:
+    """The configured controller for ``feature_dim`` features and 6 outputs (start-up only).
+
+    Raises :class:`DaemonStartError` with one readable line when the registry refuses
+    (unknown name, model file missing or unusable, model dimensions that differ from the
+    daemon's features); the line names the controller, the file and the config field.
+    """
+    c = cfg.controller
+    try:
+        return make_controller(c, feature_dim, 6)
+    except ValueError as exc:  # ModelFileError is a ValueError
+        sub = getattr(c, c.name, None)
+        path = getattr(sub, "model_path", "") if sub is not None else ""
+        where = ""
+        if path:
+            where = f" (controller.{c.name}.model_path = {path!r}"
+            if not os.path.isabs(path):
+                where += f", resolved against the working directory {os.getcwd()}"
+            where += f"; perception.features = {list(cfg.perception.features)} gives {feature_dim} values)"
+        raise DaemonStartError(f"cannot build the {c.name!r} controller: {exc}{where}") from None
 
 
 class ZenohFeatures:
@@ -185,6 +226,9 @@ class Daemon:
         self.stop_requested = threading.Event()
         n_markers = len(cfg.perception.markers.colours_rgb)
         self.feature_dim = build_feature_set(cfg.perception, n_points=n_markers).dim
+        # First, before any session or channel exists: a controller that cannot be built
+        # (a missing model file) must stop the start-up with nothing to clean up.
+        controller = build_controller(cfg, self.feature_dim)
         self.session = open_session(cfg.zenoh.as_hub())
         robot = cfg.robot
         self.feature_sub: LatestValue[FeatureMsg] = LatestValue(
@@ -208,7 +252,6 @@ class Daemon:
             if run_dir is not None
             else None
         )
-        controller = make_controller(cfg.controller, self.feature_dim, 6)
         self.loop = ControllerLoop(
             cfg,
             controller,
@@ -294,6 +337,8 @@ class Daemon:
         return total / 1e6
 
     def handle_goal(self, req: GoalRequest) -> GoalReply:
+        if self.loop.goal_free:  # first: whatever the goal, this controller takes none
+            return GoalReply.rejected(goal_free_reason(self.loop.controller.name))
         if req.feature != self.cfg.perception.name:
             return GoalReply.rejected(
                 f"goal is for feature {req.feature!r}; this daemon controls {self.cfg.perception.name!r}"
@@ -317,17 +362,21 @@ class Daemon:
     def status_map(self) -> Mapping[str, str | int | float | bool]:
         loop = self.loop
         err = loop.out.feature_error
+        step = loop.out.action_m
         return {
             "mode": _MODE_MSG[loop.out.mode].value,
+            "drive": loop.drive,
             "hold": loop.out.hold.name.lower(),
             "goal_id": loop.goal_id,
             "goal_status": loop.goals.status.value,
             "feature_error": float(err) if math.isfinite(err) else -1.0,
+            "action_m": float(step) if math.isfinite(step) else -1.0,
             "ticks": loop.ticks,
             "overruns": self.clock.overruns,
             "deadline_misses": int(loop.monitor.ticks_with_miss),
             "learned": loop.learned,
             "controller": loop.controller.name,
+            "goal_free": loop.goal_free,
             "feature": self.cfg.perception.name,
             "feature_dim": self.feature_dim,
         }
@@ -335,7 +384,7 @@ class Daemon:
     def handle_cmd(self, req: CmdRequest) -> CmdReply:
         loop = self.loop
         if req.command is Command.START:
-            loop.resume()
+            loop.start_command()  # lifts a hold; starts a goal-free policy
         elif req.command is Command.HOLD:
             loop.hold()
         elif req.command is Command.STOP:
@@ -407,9 +456,17 @@ class Daemon:
 
 
 def run_daemon(cfg: Config, *, seconds: float | None = None, run_dir: Path | None = None) -> int:
-    """Run the daemon until SIGTERM/SIGINT (or ``seconds``); returns the exit status."""
+    """Run the daemon until SIGTERM/SIGINT (or ``seconds``); returns the exit status.
+
+    0 after a stop; :data:`EXIT_CANNOT_START` (logged, one line) when the controller cannot
+    be built from the config (see :func:`build_controller`).
+    """
     notify = SdNotify()
-    daemon = Daemon(cfg, run_dir)
+    try:
+        daemon = Daemon(cfg, run_dir)
+    except DaemonStartError as exc:
+        log.error("rtdom run: %s", exc)
+        return EXIT_CANNOT_START
 
     def on_signal(signum: int, _frame: FrameType | None) -> None:
         daemon.stop_requested.set()

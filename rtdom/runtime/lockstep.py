@@ -5,9 +5,15 @@ the same :class:`~rtdom.runtime.loop.ControllerLoop` the daemon runs; only the c
 sim-stepped :class:`~rtdom.runtime.clock.LoopClock`, paced by ``World.step``) and the two
 seams differ:
 
-- :class:`WorldFeatures` computes the configured point features from the world's marked
-  feedback points, in the robot base frame: ground truth by default, or tracked from the
-  rendered RGB-D frame (``tracked=True``, the perception path).
+- :class:`WorldFeatures` computes the configured features once per world step. Point
+  features come from the world's marked feedback points, in the robot base frame: ground
+  truth by default, or tracked from the rendered RGB-D frame (``tracked=True``, the
+  perception path). Image features (HOW, HOG, colour histogram) are computed from the
+  world's rendered camera frame by the same :class:`~rtdom.perception.spec.FeatureSet` the
+  perception process builds (``build_feature_set(cfg.perception)``, called with the frame's
+  ``rgb`` and ``depth`` as :class:`~rtdom.runtime.perception_process.FramePipeline` calls it),
+  so a policy trained on HOW features sees the same vector in lockstep as in the daemon.
+  The frame is rendered once per step and shared by the tracker and the image features.
 - :class:`LocalServo` plays the servo: one Ruckig smoother per arm stepped once per tick
   (the servo process steps it at 250 Hz), its setpoint sent to the world's position
   actuators.
@@ -44,7 +50,19 @@ class SimTime:
 
 
 class WorldFeatures:
-    """Point features of the world's markers, base frame (ground truth or tracked)."""
+    """The configured features of the world, once per world step (see the module docstring).
+
+    Args:
+        world: the simulated world (its camera renders the frames).
+        features: the feature set (point and/or image features).
+        clock: the lockstep clock (feature stamps).
+        tracked: point features from markers tracked in the rendered frame (needs ``cfg``)
+            rather than the ground-truth marker positions.
+        cfg: the config (markers section for tracking).
+
+    Raises ValueError when image features are configured for a camera size other than the
+    world's (every frame would be refused) or tracking lacks the config.
+    """
 
     def __init__(
         self,
@@ -63,6 +81,20 @@ class WorldFeatures:
         self._points = np.zeros((len(world.marker_names), 3))
         self._seq = 0
         self._tracker = None
+        self._rgb: np.ndarray | None = None
+        self._depth: np.ndarray | None = None
+        if features.needs_image or tracked:
+            w, h = world.camera_resolution
+            prep = features.preparer
+            if prep is not None and (prep.width_px, prep.height_px) != (w, h):
+                raise ValueError(
+                    f"perception.width_px, perception.height_px: the image features expect "
+                    f"{prep.width_px}x{prep.height_px} frames, the world's camera renders "
+                    f"{w}x{h} (world.camera)"
+                )
+            # Rendered into in place every step (no per-frame allocation).
+            self._rgb = np.empty((h, w, 3), dtype=np.uint8)
+            self._depth = np.empty((h, w), dtype=np.float32)
         if tracked:
             from rtdom.perception.markers import CameraIntrinsics
             from rtdom.runtime.perception_process import MarkerLocator, marker_radius_m
@@ -93,14 +125,28 @@ class WorldFeatures:
         """Compute the features of the current world state: the camera's shutter, once per
         world step, outside the controller's tick (as the perception process is)."""
         now = self.clock.now_ns()
-        if self._tracker is not None:
-            rgb, depth = self.world.render_rgbd()
-            obs = self._tracker.locate(rgb, depth)
-            result = self.features.extract(points=np.nan_to_num(obs.points_base_m), valid=obs.valid)
-        else:
-            world_pts = self.world.marker_positions()
-            self._points[:] = world_pts @ self._T_base_world[:3, :3].T + self._T_base_world[:3, 3]
-            result = self.features.extract(points=self._points)
+        fs = self.features
+        rgb = depth = None
+        if self._rgb is not None and self._depth is not None:
+            rgb, depth = self.world.render_rgbd(self._rgb, self._depth)
+        points = valid = None
+        if fs.needs_points:
+            if self._tracker is not None:
+                assert rgb is not None and depth is not None  # rendered when tracked
+                obs = self._tracker.locate(rgb, depth)
+                points, valid = np.nan_to_num(obs.points_base_m), obs.valid
+            else:
+                world_pts = self.world.marker_positions()
+                self._points[:] = (
+                    world_pts @ self._T_base_world[:3, :3].T + self._T_base_world[:3, 3]
+                )
+                points = self._points
+        result = fs.extract(
+            points=points,
+            valid=valid,
+            rgb=rgb if fs.needs_image else None,
+            depth=depth if fs.needs_image else None,
+        )
         s = self.sample
         s.valid = bool(result.valid and result.values is not None)
         s.reason = result.reason
@@ -186,7 +232,13 @@ def make_lockstep(
     telemetry: TelemetryRecorder | None = None,
     seed: int | None = None,
 ) -> LockstepRun:
-    """Build the lockstep pipeline from a config (world reset with ``seed``)."""
+    """Build the lockstep pipeline from a config (world reset with ``seed``).
+
+    ``controller`` defaults to the configured one (:func:`make_controller`, which loads an
+    offline model file). A goal-free controller (the forest policy) starts acting after
+    ``run.loop.start_command()``, as after ``rtdom cmd start`` in the daemon; other
+    controllers after ``run.loop.set_goal(...)``.
+    """
     world = World(cfg.world)
     world.reset(cfg.world.seed if seed is None else seed)
     simtime = SimTime(world)

@@ -5,11 +5,13 @@ Per tick (30 Hz, the loop thread), in order, each stage timed by the
 
 1. **read** — newest feature sample (:class:`FeatureSource`) and measured joints
    (:class:`ServoLink`); the watchdogs decide whether this tick may move: features missing,
-   invalid or older than ``loop.feature_max_age_s`` → hold; no active goal → hold; servo
-   state invalid → hold (and the mode turns ``fault``).
-2. **act** — the goal manager picks the active target ``s*`` and the controller computes
-   ``δr = H(η·(s* − s))``. If ``act`` raised or exceeded its budget, the late result is
-   discarded and the tick commands the fallback, zero ``δr`` (hold).
+   invalid or older than ``loop.feature_max_age_s`` → hold; no active goal (a goal-free
+   controller: not started) → hold; servo state invalid → hold (and the mode turns ``fault``).
+2. **act** — the goal manager picks the active target ``s*``, the controller is given the
+   state ``r`` (the commanded TCP positions, :meth:`Controller.set_state`) and computes
+   ``δr = H(η·(s* − s))`` (a goal-free policy: ``δr`` from ``s`` and ``r`` alone). If
+   ``act`` raised or exceeded its budget, the late result is discarded and the tick
+   commands the fallback, zero ``δr`` (hold).
 3. **envelope** — :class:`~rtdom.motion.envelope.SafetyEnvelope` limits ``δr`` (workspace
    box per TCP, max step per tick, gripper separation band), whatever the controller said.
 4. **ik** — the commanded TCP positions ``r_cmd += δr`` go through the IK (orientation held
@@ -35,6 +37,22 @@ Modes: ``idle`` (no goal, or after ``stop``), ``running`` (a goal is active and 
 enabled), ``holding`` (enabled but a watchdog or ``hold`` command holds), ``fault`` (the
 servo link is down). Accepting a goal enables motion unless a ``hold`` command is in force;
 ``start`` lifts a ``hold``; ``stop`` cancels the goal and brakes the arms through Ruckig.
+
+Goal-free controllers (``controller.goal_free``, the random-forest policy) have no target in
+feature space: the trained policy maps the frame's features to where the grippers should be.
+The loop then runs in *policy* mode (:attr:`ControllerLoop.drive` is ``"policy"``):
+
+- ``start`` (:meth:`ControllerLoop.start_command`) starts the policy (mode ``running``),
+  re-anchoring the commanded TCPs at the measured pose on the next tick; before it, and
+  after ``stop`` or ``reset``, the loop holds with :attr:`HoldReason.NOT_STARTED` (mode
+  ``idle``). ``hold`` / ``start`` hold and resume it as for a goal.
+- A goal is refused with the reason :func:`goal_free_reason` ("controller 'forest' is
+  goal-free: send `rtdom cmd start`"): a feature-space target means nothing to the policy,
+  and silently accepting one would report progress toward a goal nobody pursues.
+- ``feature_error`` is NaN (the state message's ``None``): it is the distance to a
+  feature-space goal, and there is none. The size of the policy's step is in
+  :attr:`TickOutput.action_m` (``action_m`` in the status).
+- Every watchdog, the envelope, the leash and the IK apply unchanged.
 """
 
 from __future__ import annotations
@@ -91,6 +109,12 @@ class HoldReason(enum.IntEnum):
     ACT_ERROR = 7
     ENVELOPE = 8
     COMMANDED = 9
+    NOT_STARTED = 10  # a goal-free controller before ``start`` (or after ``stop``/``reset``)
+
+
+def goal_free_reason(controller: str) -> str:
+    """Why a goal is refused while the goal-free controller ``controller`` runs."""
+    return f"controller {controller!r} is goal-free: send `rtdom cmd start`"
 
 
 @dataclass
@@ -156,6 +180,7 @@ class TickOutput:
     feature_age_ns: int = -1
     feature_to_command_ns: int = -1
     variance: float = math.nan
+    action_m: float = math.nan  # ‖δr‖ the controller asked for [m]; NaN when it did not act
     envelope_flags: int = 0
     ik_converged: bool = True
     wait_ns: int = 0  # time the read stage waited for a due frame [ns] (not work)
@@ -214,6 +239,8 @@ class ControllerLoop:
         self.q_meas = np.zeros((2, 7))
         self.q_target = np.zeros((2, 7))
         self.r_cmd = np.zeros((2, 3))  # commanded TCP positions, base frame [m]
+        # The controller's state r: a flat view of r_cmd (every write to r_cmd is in place).
+        self._r_state = self.r_cmd.reshape(-1)
         self.R_hold = np.tile(np.eye(3), (2, 1, 1))
         self._dr = np.zeros(6)
         self._s = np.zeros(self.feature_dim)
@@ -234,6 +261,8 @@ class ControllerLoop:
         self.started = False
         self.hold_commanded = False
         self.stopped = True
+        #: A goal-free controller runs between ``start`` and ``stop`` without a goal.
+        self.goal_free = bool(controller.goal_free)
         self.command = ServoCommand.TRACK
         self.goal_id = 0
         self.ticks = 0
@@ -260,8 +289,24 @@ class ControllerLoop:
         self.started = True
         return True
 
+    @property
+    def drive(self) -> str:
+        """What moves the arms: ``"policy"`` (a started goal-free controller), ``"goal"`` (an
+        active goal) or ``"none"``. Watchdogs and ``hold`` may still hold a tick."""
+        if self.stopped:
+            return "none"
+        if self.goal_free:
+            return "policy"
+        return "goal" if self.goals.status is GoalStatus.ACTIVE else "none"
+
     def set_goal(self, goal: Goal, now_ns: int | None = None) -> str | None:
-        """Accept or reject a goal (None = accepted). Accepting enables motion."""
+        """Accept or reject a goal (None = accepted). Accepting enables motion.
+
+        A goal-free controller refuses every goal (:func:`goal_free_reason`); the policy, if
+        running, keeps running.
+        """
+        if self.goal_free:
+            return goal_free_reason(self.controller.name)
         now = self._now_ns() if now_ns is None else now_ns
         reason = self.goals.set_goal(goal, now)
         if reason is not None:
@@ -281,6 +326,22 @@ class ControllerLoop:
 
     def resume(self) -> None:
         self.hold_commanded = False
+
+    def start_command(self) -> None:
+        """The daemon's ``start`` command: lift a ``hold``; start a goal-free controller.
+
+        For a goal-driven controller that is all (a goal starts the motion). A goal-free
+        controller that was not running starts acting from the next tick, after the read
+        stage re-anchors the commanded TCPs at the measured pose: after a ``stop`` the servo
+        braked the arms short of the last command, and tracking that stale command again
+        would jump toward it before the policy had any say. Idempotent while running.
+        """
+        self.hold_commanded = False
+        if not self.goal_free or not self.stopped:
+            return
+        self.started = False  # the next tick with servo state anchors (read stage)
+        self.stopped = False
+        self.command = ServoCommand.TRACK
 
     def stop(self) -> None:
         """Cancel the goal and brake the arms to rest through the servo's Ruckig."""
@@ -354,18 +415,34 @@ class ControllerLoop:
         mon.begin(Stage.ACT)
         self._dr[:] = 0.0
         out.variance = math.nan
+        out.action_m = math.nan
         target = None
-        if hold is HoldReason.NONE or hold is HoldReason.COMMANDED:
+        if self.goal_free:
+            out.feature_error = math.nan  # no feature-space goal (module docstring)
+        elif hold is HoldReason.NONE or hold is HoldReason.COMMANDED:
             target = self.goals.active_target(self._s, now)
             out.feature_error = self.goals.distance
         if hold is HoldReason.NONE:
-            if target is None or self.stopped:
+            if self.stopped:
+                hold = HoldReason.NOT_STARTED if self.goal_free else HoldReason.NO_GOAL
+            elif target is None and not self.goal_free:
                 hold = HoldReason.NO_GOAL
             else:
                 try:
+                    # The state is the *commanded* TCP positions, not the measured ones. With
+                    # an absolute-target policy (δr = gain·(r* − r)) the command then follows
+                    # r_cmd ← r_cmd + gain·(r* − r_cmd): a first-order filter that settles on
+                    # r*, while the servo's Ruckig brings the arm after it. With the measured
+                    # r, δr = gain·(r* − r_meas) would be integrated into r_cmd every tick
+                    # while the arm lags the command by several ticks (Ruckig, the frame's
+                    # age): the command winds up past r* and overshoots (bounded only by
+                    # the leash), an integral controller with delay. Controllers whose law
+                    # does not use r ignore the call.
+                    self.controller.set_state(self._r_state)
                     action = self.controller.act(self._s, target)
                     self._dr[:] = action.dr
                     out.variance = action.variance
+                    out.action_m = math.sqrt(float(np.dot(self._dr, self._dr)))
                 except ControllerInputError as exc:
                     self.act_errors += 1
                     hold = HoldReason.ACT_ERROR
@@ -551,7 +628,7 @@ class ControllerLoop:
     def _mode(self, hold: HoldReason) -> Mode:
         if hold is HoldReason.SERVO_DOWN:
             return Mode.FAULT
-        if self.stopped or self.goals.status is not GoalStatus.ACTIVE:
+        if self.stopped or (not self.goal_free and self.goals.status is not GoalStatus.ACTIVE):
             return Mode.IDLE
         return Mode.RUNNING if hold is HoldReason.NONE else Mode.HOLDING
 
@@ -568,8 +645,11 @@ class ControllerLoop:
                 )
             self._last_goal_status = status
         if mode is not self._last_mode:
+            by = (
+                f" (policy {self.controller.name!r})" if self.goal_free and not self.stopped else ""
+            )
             self._event(
-                "mode_change", f"mode {self._last_mode.name.lower()} -> {mode.name.lower()}"
+                "mode_change", f"mode {self._last_mode.name.lower()} -> {mode.name.lower()}{by}"
             )
             self._last_mode = mode
         if hold is not self._last_hold:

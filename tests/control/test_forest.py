@@ -379,9 +379,10 @@ def test_controller_absolute_target_needs_the_state(trained) -> None:
     model, X, Y = trained
     c = ForestController(model, max_step_m=0.005)
     assert (c.feature_dim, c.action_dim, c.name) == (D, A, "forest")
-    c.reset(np.zeros(D))  # the goal only enables the controller
+    assert c.goal_free
+    c.reset(np.zeros(D))  # goal-free: a goal is ignored
     a = c.act(X[0])
-    assert a.source is ActionSource.HOLD and np.all(a.dr == 0.0)
+    assert a.source is ActionSource.HOLD and np.all(a.dr == 0.0)  # no state yet
     r = Y[0] - np.array([0.001, 0.0, 0.0, 0.0, 0.0, 0.002])  # near the expert's target
     c.set_state(r)
     a = c.act(X[0])
@@ -392,7 +393,9 @@ def test_controller_absolute_target_needs_the_state(trained) -> None:
     assert a.source is ActionSource.SATURATED
     assert np.linalg.norm(a.dr) == pytest.approx(0.005)
     np.testing.assert_allclose(a.dr / np.linalg.norm(a.dr), np.ones(A) / np.sqrt(A), atol=1e-6)
-    c.reset(None)
+    c.reset(None)  # goal-free: it acts without a goal ...
+    assert c.act(X[0]).source is ActionSource.SATURATED
+    c.set_state(None)  # ... but not without the state
     assert c.act(X[0]).source is ActionSource.HOLD
 
 

@@ -1,0 +1,401 @@
+"""The random-forest policy in the controller loop: goal-free mode, commands, watchdogs,
+lockstep HOW features, and the closed loop on the cloth with the scripted human."""
+
+from __future__ import annotations
+
+import collections
+import dataclasses
+import logging
+import math
+import warnings
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from rtdom.config import Config, load
+from rtdom.control.config import ControllerConfig, ForestConfig
+from rtdom.control.forest import ForestController, ForestModel, train_forest
+from rtdom.control.linear import LinearServoController
+from rtdom.hal.scene import HOME_Q_RAD
+from rtdom.motion.description import ARMS
+from rtdom.motion.kinematics import YumiKinematics
+from rtdom.runtime.clock import ClockMode, FakeTime, LoopClock
+from rtdom.runtime.daemon import EXIT_CANNOT_START, DaemonStartError, build_controller, run_daemon
+from rtdom.runtime.goals import Goal, GoalStatus
+from rtdom.runtime.lockstep import make_lockstep
+from rtdom.runtime.loop import ControllerLoop, FeatureSample, HoldReason, Mode, goal_free_reason
+from rtdom.runtime.perception_process import Frame, FramePipeline, T_world_base_from_config
+from rtdom.tasks.cloth_tasks import expert_action, get_task
+from rtdom.tasks.dagger import DaggerParams, default_config, run_dagger
+from rtdom.transport.channels import ServoCommand
+
+CONFIG = Path(__file__).resolve().parents[2] / "configs" / "forest_bent.toml"
+D = 8  # synthetic feature dimension of the pure-loop tests
+GAIN = 0.3
+#: Offsets of the synthetic policy's targets from the home TCPs [m]: inside the envelope,
+#: and each longer than one 5 mm step so the first ticks saturate.
+OFFSETS_M = np.array([[0.02, 0.01, -0.015], [0.025, -0.01, 0.01]])
+PERIOD_NS = 33_333_333
+
+
+# --- shipped-fake style doubles for the pure-loop tests --------------------------------------
+
+
+class Features:
+    """A camera that produces a new sample of fixed values each tick (or freezes)."""
+
+    def __init__(self, now: FakeTime, values: np.ndarray) -> None:
+        self.now = now
+        self.sample = FeatureSample(values=values.copy(), valid=True, reason="", seq=0)
+        self.frozen = False
+
+    def wait_newer(self, seq: int, timeout_ns: int) -> FeatureSample:
+        return self.latest()
+
+    def latest(self) -> FeatureSample:
+        if not self.frozen:
+            self.sample.seq += 1
+            self.sample.stamp_ns = self.sample.recv_ns = self.now.now_ns()
+        return self.sample
+
+
+class LaggingServo:
+    """A servo whose measured joints are the targets written ``lag`` ticks ago (home first),
+    so the measured TCPs trail the commanded ones as a real arm does through Ruckig; a
+    ``STOP`` brakes the arm where it is, short of the last target."""
+
+    def __init__(self, now: FakeTime, lag: int) -> None:
+        self.now = now
+        home = np.stack([HOME_Q_RAD["left"], HOME_Q_RAD["right"]])
+        self.pipe: collections.deque[np.ndarray] = collections.deque(
+            [home.copy() for _ in range(lag + 1)], maxlen=lag + 1
+        )
+        self.writes: list[tuple[np.ndarray, ServoCommand]] = []
+        self.stamp_ns = 0
+
+    def read(self, q_out: np.ndarray) -> bool:
+        q_out[:] = self.pipe[0]
+        self.stamp_ns = self.now.now_ns()
+        return True
+
+    def write(self, q_target: np.ndarray, command: ServoCommand) -> bool:
+        self.writes.append((q_target.copy(), command))
+        self.pipe.append(self.pipe[0].copy() if command is ServoCommand.STOP else q_target.copy())
+        if command is ServoCommand.STOP:
+            for q in self.pipe:
+                q[:] = self.pipe[0]
+        return True
+
+
+class SpyForest(ForestController):
+    """The real forest controller, recording every state the loop gives it."""
+
+    def __init__(self, model: ForestModel) -> None:
+        super().__init__(model, max_step_m=0.005, gain=GAIN)
+        self.states: list[np.ndarray] = []
+
+    def set_state(self, r: np.ndarray | None) -> None:
+        assert r is not None
+        self.states.append(np.array(r, copy=True))
+        super().set_state(r)
+
+
+def home_tcps() -> np.ndarray:
+    kin = YumiKinematics(Config().ik)
+    return np.stack([kin.fk(a, np.array(HOME_Q_RAD[a]))[:3, 3] for a in ARMS])
+
+
+@pytest.fixture(scope="module")
+def synthetic_forest() -> tuple[ForestModel, np.ndarray, np.ndarray]:
+    """A forest on synthetic features: three clusters, each with its own absolute target.
+
+    Returns (model, s0, π(s0)) with s0 a feature vector of the first cluster.
+    """
+    rng = np.random.default_rng(7)
+    centres = rng.normal(size=(3, D)) * 3.0
+    home = home_tcps().reshape(-1)
+    targets = np.stack([home + k * OFFSETS_M.reshape(-1) for k in (1.0, -0.5, 0.5)])
+    labels = rng.integers(0, 3, 300)
+    X = centres[labels] + 0.1 * rng.normal(size=(300, D))
+    with warnings.catch_warnings():
+        warnings.filterwarnings("ignore", message="The number of unique classes")
+        model = train_forest(X, targets[labels], target="absolute")
+    s0 = centres[0].copy()
+    return model, s0, model.predict(s0).copy()
+
+
+def build(
+    model: ForestModel, s0: np.ndarray, lag: int = 0
+) -> tuple[ControllerLoop, LoopClock, Features, LaggingServo, SpyForest]:
+    now, perf = FakeTime(), FakeTime()
+    features, link = Features(now, s0), LaggingServo(now, lag)
+    ctrl = SpyForest(model)
+    loop = ControllerLoop(Config(), ctrl, features, link, now_ns=now.now_ns, perf_ns=perf.now_ns)
+    clock = LoopClock(ClockMode.SIM_STEPPED, 1 / 30, pace=lambda: now.advance(PERIOD_NS))
+    return loop, clock, features, link, ctrl
+
+
+# --- (a) the loop with a goal-free controller ------------------------------------------------
+
+
+def test_forest_is_goal_free_and_the_linear_servo_is_not(synthetic_forest) -> None:
+    model = synthetic_forest[0]
+    assert ForestController(model, max_step_m=0.005).goal_free
+    assert not LinearServoController(D, 6, eta=0.1, max_step_m=0.005, gain=-1.0).goal_free
+
+
+def test_nothing_moves_before_start_then_the_command_settles_on_the_policy(
+    synthetic_forest,
+) -> None:
+    model, s0, r_star = synthetic_forest
+    loop, clock, _, link, ctrl = build(model, s0)
+    for _ in range(5):
+        out = loop.tick(clock.tick())
+        assert out.hold is HoldReason.NOT_STARTED and out.mode is Mode.IDLE
+    assert loop.drive == "none"
+    assert all(np.array_equal(q, link.writes[0][0]) for q, _ in link.writes)
+    assert ctrl.states == []  # not acting: no state handed over
+
+    loop.start_command()
+    errors = []
+    for _ in range(40):
+        out = loop.tick(clock.tick())
+        assert out.hold is HoldReason.NONE and out.mode is Mode.RUNNING
+        assert math.isnan(out.feature_error)  # no feature-space goal
+        assert out.action_m <= 0.005 + 1e-12
+        errors.append(loop.r_cmd.reshape(-1) - r_star)
+    assert loop.drive == "policy"
+    assert any(
+        "running (policy 'forest')" in e.text for e in loop.events if e.kind == "mode_change"
+    )
+    # Saturated steps first, then the first-order filter r_cmd ← r_cmd + g (r* − r_cmd):
+    # each tick's error is (1 − g) times the last one, exactly (IK reaches every target).
+    assert np.linalg.norm(errors[0]) > 0.02
+    for e0, e1 in zip(errors[-10:-1], errors[-9:], strict=True):
+        np.testing.assert_allclose(e1, (1.0 - GAIN) * e0, atol=1e-9)
+    assert np.linalg.norm(errors[-1]) < 1e-5
+    assert link.writes[-1][1] is ServoCommand.TRACK
+
+
+def test_set_state_gets_the_commanded_not_the_measured_tcps(synthetic_forest) -> None:
+    model, s0, _ = synthetic_forest
+    loop, clock, _, _, ctrl = build(model, s0, lag=3)
+    loop.tick(clock.tick())
+    loop.start_command()
+    loop.tick(clock.tick())  # re-anchors and takes the first step
+    gaps = []
+    for _ in range(15):
+        r_before = loop.r_cmd.reshape(-1).copy()
+        n = len(ctrl.states)
+        loop.tick(clock.tick())
+        assert len(ctrl.states) == n + 1  # once per tick, before act
+        np.testing.assert_array_equal(ctrl.states[-1], r_before)
+        r_meas = np.concatenate([loop.kin.fk(a, loop.q_meas[i])[:3, 3] for i, a in enumerate(ARMS)])
+        gaps.append(float(np.linalg.norm(r_before - r_meas)))
+    assert max(gaps) > 0.005  # the measured TCPs lag: the two really differ
+
+
+def test_stale_features_hold_the_policy_and_it_resumes(synthetic_forest) -> None:
+    model, s0, _ = synthetic_forest
+    loop, clock, features, link, ctrl = build(model, s0)
+    loop.tick(clock.tick())
+    loop.start_command()
+    for _ in range(3):
+        loop.tick(clock.tick())
+    features.frozen = True
+    holds = [loop.tick(clock.tick()).hold for _ in range(6)]
+    assert holds[-1] is HoldReason.STALE_FEATURES and loop.out.mode is Mode.HOLDING
+    n_states, q_held = len(ctrl.states), link.writes[-1][0].copy()
+    for _ in range(3):
+        loop.tick(clock.tick())
+        assert np.array_equal(link.writes[-1][0], q_held)
+    assert len(ctrl.states) == n_states  # the controller did not act on stale input
+    assert any(e.kind == "stale_features" for e in loop.events)
+    features.frozen = False
+    assert loop.tick(clock.tick()).hold is HoldReason.NONE
+    assert not np.array_equal(link.writes[-1][0], q_held)
+
+
+def test_a_goal_is_refused_with_the_reason(synthetic_forest) -> None:
+    model, s0, _ = synthetic_forest
+    loop, clock, _, _, _ = build(model, s0)
+    loop.tick(clock.tick())
+    reason = loop.set_goal(Goal.single(np.zeros(D), 0.01))
+    assert reason == "controller 'forest' is goal-free: send `rtdom cmd start`"
+    assert reason == goal_free_reason("forest")
+    assert loop.goal_id == 0 and loop.goals.status is GoalStatus.NONE
+    assert loop.tick(clock.tick()).hold is HoldReason.NOT_STARTED  # a goal did not start it
+    loop.start_command()
+    loop.tick(clock.tick())
+    assert loop.set_goal(Goal.single(np.zeros(D), 0.01)) == reason
+    assert loop.tick(clock.tick()).mode is Mode.RUNNING  # the policy keeps running
+
+
+def test_hold_stop_start_and_reset_commands(synthetic_forest) -> None:
+    model, s0, _ = synthetic_forest
+    loop, clock, _, link, _ = build(model, s0, lag=3)
+    loop.tick(clock.tick())
+    loop.start_command()
+    for _ in range(3):
+        loop.tick(clock.tick())
+    loop.hold()
+    q_held = link.writes[-1][0].copy()
+    out = loop.tick(clock.tick())
+    assert out.hold is HoldReason.COMMANDED and out.mode is Mode.HOLDING
+    assert np.array_equal(link.writes[-1][0], q_held)
+    loop.start_command()  # lifts the hold
+    assert loop.tick(clock.tick()).mode is Mode.RUNNING
+
+    loop.stop()
+    out = loop.tick(clock.tick())
+    assert out.mode is Mode.IDLE and out.hold is HoldReason.NOT_STARTED
+    assert link.writes[-1][1] is ServoCommand.STOP and loop.drive == "none"
+    for _ in range(4):  # the lagging arm comes to rest short of the last command
+        loop.tick(clock.tick())
+    loop.start_command()
+    loop.tick(clock.tick())
+    # Re-anchored at the measured pose before its first step: one step from it at most.
+    r_meas = np.stack([loop.kin.fk(a, loop.q_meas[i])[:3, 3] for i, a in enumerate(ARMS)])
+    assert np.all(np.linalg.norm(loop.r_cmd - r_meas, axis=1) <= 0.005 + 1e-9)
+    assert link.writes[-1][1] is ServoCommand.TRACK and loop.out.mode is Mode.RUNNING
+
+    loop.reset_model()
+    out = loop.tick(clock.tick())
+    assert out.hold is HoldReason.NOT_STARTED and out.mode is Mode.IDLE
+
+
+def test_start_does_not_start_a_goal_driven_controller() -> None:
+    now, perf = FakeTime(), FakeTime()
+    features, link = Features(now, np.zeros(D)), LaggingServo(now, 0)
+    ctrl = LinearServoController(D, 6, eta=0.1, max_step_m=0.005, gain=-1.0)
+    loop = ControllerLoop(Config(), ctrl, features, link, now_ns=now.now_ns, perf_ns=perf.now_ns)
+    clock = LoopClock(ClockMode.SIM_STEPPED, 1 / 30, pace=lambda: now.advance(PERIOD_NS))
+    loop.tick(clock.tick())
+    loop.start_command()
+    out = loop.tick(clock.tick())
+    assert out.hold is HoldReason.NO_GOAL and out.mode is Mode.IDLE and loop.drive == "none"
+    assert loop.set_goal(Goal.single(np.full(D, 0.01), 1e-4)) is None
+    out = loop.tick(clock.tick())
+    assert out.mode is Mode.RUNNING and loop.drive == "goal"
+    assert math.isfinite(out.feature_error) and out.feature_error > 0.0
+
+
+# --- the daemon's start-up checks ------------------------------------------------------------
+
+
+def forest_config(model_path: str) -> Config:
+    cfg = load(CONFIG)
+    forest = dataclasses.replace(cfg.controller.forest, model_path=model_path)
+    return dataclasses.replace(cfg, controller=dataclasses.replace(cfg.controller, forest=forest))
+
+
+def test_daemon_refuses_a_missing_model_file(caplog: pytest.LogCaptureFixture) -> None:
+    cfg = forest_config("no/such/model.rtdom")
+    with pytest.raises(DaemonStartError) as info:
+        build_controller(cfg, 768)
+    text = str(info.value)
+    assert "no/such/model.rtdom: no such file" in text
+    assert "controller.forest.model_path" in text and "working directory" in text
+    with caplog.at_level(logging.ERROR, logger="rtdom.daemon"):
+        assert run_daemon(cfg, seconds=0.1) == EXIT_CANNOT_START
+    assert "no such file" in caplog.text
+
+
+def test_daemon_refuses_a_model_of_another_feature_dimension(
+    tmp_path: Path, synthetic_forest, caplog: pytest.LogCaptureFixture
+) -> None:
+    path = synthetic_forest[0].save(tmp_path / "small.rtdom")
+    cfg = forest_config(str(path))
+    with caplog.at_level(logging.ERROR, logger="rtdom.daemon"):
+        assert run_daemon(cfg, seconds=0.1) == EXIT_CANNOT_START
+    assert f"takes {D} features, the daemon provides 768" in caplog.text
+    assert "perception.features = ['how']" in caplog.text
+
+
+def test_shipped_config_is_the_dagger_world_with_how_features() -> None:
+    cfg = load(CONFIG)
+    assert cfg.world == default_config().world  # the world the forest was trained in
+    assert cfg.perception.features == ("how",)
+    assert cfg.controller == ControllerConfig(
+        name="forest",
+        forest=ForestConfig(model_path="models/bent.rtdom", task="bent", gain=GAIN),
+    )
+    # The bent pose at the human's rest pose (x = 0.575 m) lies inside the envelope.
+    assert cfg.envelope.left_box_max_m[0] >= 0.575 and cfg.envelope.right_box_max_m[0] >= 0.575
+
+
+# --- (b) lockstep on the cloth with HOW features and the scripted human ----------------------
+
+#: World seed of the closed-loop runs (the human's trajectory); DAgger's episode seeds are
+#: drawn from a SeedSequence and do not include it.
+RUN_SEED = 12345
+RUN_TICKS = 300  # 10 s at 30 Hz: the human visits several targets
+
+
+@pytest.fixture(scope="module")
+def bent_config(tmp_path_factory: pytest.TempPathFactory) -> Config:
+    """The shipped config with a small forest trained by DAgger (1 iteration, 100 samples:
+    about 10 s) at the daemon's 640x480, i.e. on the 768-D HOW feature."""
+    cfg = load(CONFIG)
+    params = DaggerParams(iterations=1, samples=100, episode_samples=20)
+    res = run_dagger(cfg, "bent", params, progress=None)
+    path = res.model.save(tmp_path_factory.mktemp("forest") / "bent.rtdom")
+    return forest_config(str(path))
+
+
+def test_lockstep_how_features_are_the_perception_process_features(bent_config) -> None:
+    cfg = bent_config
+    with make_lockstep(cfg, seed=RUN_SEED) as run:
+        assert isinstance(run.loop.controller, ForestController)  # built from the file
+        for _ in range(3):
+            run.step()
+        sample = run.features.latest()
+        assert sample.valid and sample.values.shape == (768,)
+        rgb, depth = run.world.render_rgbd()  # the same world state, rendered again
+        pipeline = FramePipeline(cfg.perception, T_world_base_from_config(cfg))
+        frame = Frame(rgb, depth, run.world.camera_intrinsics, run.world.T_world_camera, 0, 0)
+        result = pipeline.process(frame)
+        assert result.valid and result.values is not None
+        np.testing.assert_array_equal(sample.values, result.values)
+
+
+def closed_loop_errors(cfg: Config, start: bool) -> tuple[np.ndarray, np.ndarray, int]:
+    """Run ``RUN_TICKS`` ticks; per tick the distance ‖r_TCP − r*‖ [m] (6-D, measured TCPs
+    against the expert's action for the human's hands, robot base frame), the r* sequence,
+    and the number of ticks the loop ran unheld."""
+    task = get_task("bent")
+    errors, stars = [], []
+    unheld = 0
+    with make_lockstep(cfg, seed=RUN_SEED) as run:
+        t_base = run.world.T_world_base[:3, 3]
+        run.step()
+        if start:
+            run.loop.start_command()
+        for _ in range(RUN_TICKS):
+            run.step()
+            hands = run.world.human_positions() - t_base
+            r_star = expert_action(task, hands[0], hands[1])
+            r = np.concatenate([run.world.tcp_pose(a)[:3, 3] - t_base for a in ARMS])
+            errors.append(float(np.linalg.norm(r - r_star)))
+            stars.append(r_star)
+            unheld += int(run.loop.out.hold is HoldReason.NONE)
+        assert run.loop.act_errors == 0 and run.loop.ik_failures == 0
+    return np.array(errors), np.array(stars), unheld
+
+
+def test_forest_keeps_the_cloth_bent_while_the_human_moves(bent_config: Config) -> None:
+    """The closed loop: the forest, fed HOW features of the rendered frame, keeps the TCPs
+    near the expert's bent configuration while the human moves; holding still does not."""
+    held, stars_held, unheld_held = closed_loop_errors(bent_config, start=False)
+    driven, stars, unheld = closed_loop_errors(bent_config, start=True)
+    np.testing.assert_array_equal(stars, stars_held)  # same seed: the same human motion
+    assert np.ptp(stars, axis=0).max() > 0.05  # the human really moved the target
+    assert unheld_held == 0 and unheld == RUN_TICKS
+    print(
+        f"\nmean ‖r_TCP − r*‖ over {RUN_TICKS} ticks: holding still {1e3 * held.mean():.1f} mm, "
+        f"forest {1e3 * driven.mean():.1f} mm (last 200 ticks: {1e3 * held[100:].mean():.1f} / "
+        f"{1e3 * driven[100:].mean():.1f} mm)"
+    )
+    assert driven.mean() < 0.5 * held.mean()
+    assert driven[100:].mean() < 0.5 * held[100:].mean()  # after the first transit too
