@@ -46,11 +46,17 @@ of reach for the arms with the gripper pointing down: IK misses them by ~18 mm.)
 Action error
 ------------
 ``relative_action_error`` [%] = 100 · mean_i ‖π(s_i) − r*_i‖ / ‖r*_i‖, with ``r*`` in the
-robot base frame (the paper's ``err`` divides by ``|r*|``; its 0.4954 % is read here as this
-ratio of norms). Because the ratio depends on the frame origin, two frame-free figures are
-reported beside it: ``mean_action_error_mm`` (mean ‖π(s) − r*‖) and
-``task_scale_error_percent`` = 100 · RMS‖π(s) − r*‖ / RMS‖r* − mean r*‖ (error relative to
-how much the expert's action varies; 100 % = no better than always predicting the mean).
+robot base frame: how far the action is off, relative to its size. The paper's Eq. ``err``
+is ``Σ ‖r* − π(s)‖² / (|r*| |D|)``, which does not say whether ``|r*|`` is the dimension
+(then ``err`` is a mean square in m², not a percentage) or a norm; its "relative action error
+of 0.4954 %" is read here as the ratio of norms above. The squared reading,
+``squared_relative_action_error`` = 100 · Σ‖π(s) − r*‖² / Σ‖r*‖², is printed too but is not
+the target figure: it is so forgiving that always predicting the mean action scores 0.54 %
+on held-out "bent" frames (measured, 200 frames). Because both ratios depend on the frame
+origin, two frame-free figures are reported beside them: ``mean_action_error_mm`` (mean
+‖π(s) − r*‖) and ``task_scale_error_percent`` = 100 · RMS‖π(s) − r*‖ / RMS‖r* − mean r*‖
+(error relative to how much the expert's action varies; 100 % = no better than always
+predicting the mean).
 During training the error of iteration ``i`` is the *on-policy* error of ``π̂_{i−1}`` on the
 frames collected in iteration ``i`` (before retraining; none for iteration 1), plus the fit
 on the aggregated data after retraining.
@@ -95,7 +101,7 @@ from rtdom.motion.description import ARMS
 from rtdom.motion.kinematics import YumiKinematics
 from rtdom.perception.spec import FeatureSet, build_feature_set
 from rtdom.schema import param
-from rtdom.tasks.cloth_tasks import ClothTask, expert_action, get_task
+from rtdom.tasks.cloth_tasks import ClothTask, expert_action, get_task, task_names
 
 __all__ = [
     "CLOTH_CONFIG_TOML",
@@ -278,6 +284,12 @@ class ClothSampler:
         v = self.hands_base()
         return expert_action(self.task, v[0], v[1])
 
+    def experts(self, tasks: Sequence[ClothTask]) -> np.ndarray:
+        """Every task's ``r*`` for the current hands, ``(len(tasks), 6)``, base frame [m]
+        (the multi-task labels: the expert depends only on the hands)."""
+        v = self.hands_base()
+        return np.stack([expert_action(t, v[0], v[1]) for t in tasks])
+
     def robot_r(self) -> np.ndarray:
         """Current ``r = [left TCP; right TCP]`` (6,), robot base frame [m]."""
         return np.concatenate([self.world.tcp_pose(a)[:3, 3] - self.t_base for a in ARMS])
@@ -319,8 +331,9 @@ class ClothSampler:
 
 def action_errors(pred: np.ndarray, expert: np.ndarray) -> dict[str, float]:
     """The error figures of predictions ``pred`` against ``expert`` (both (N, 6) [m], base
-    frame): ``relative_action_error`` [%], ``mean_action_error_mm``,
-    ``task_scale_error_percent`` (definitions in the module docstring)."""
+    frame): ``relative_action_error`` [%], ``squared_relative_action_error`` [%],
+    ``mean_action_error_mm``, ``task_scale_error_percent`` (definitions in the module
+    docstring)."""
     P = np.asarray(pred, dtype=np.float64)
     Y = np.asarray(expert, dtype=np.float64)
     if P.shape != Y.shape or P.ndim != 2 or P.shape[0] < 1:
@@ -328,8 +341,10 @@ def action_errors(pred: np.ndarray, expert: np.ndarray) -> dict[str, float]:
     e = np.linalg.norm(P - Y, axis=1)
     spread = float(np.sqrt(np.mean(np.sum((Y - Y.mean(axis=0)) ** 2, axis=1))))
     rms = float(np.sqrt(np.mean(e**2)))
+    norms = np.linalg.norm(Y, axis=1)
     return {
-        "relative_action_error": 100.0 * float(np.mean(e / np.linalg.norm(Y, axis=1))),
+        "relative_action_error": 100.0 * float(np.mean(e / norms)),
+        "squared_relative_action_error": 100.0 * float(np.sum(e**2) / np.sum(norms**2)),
         "mean_action_error_mm": 1000.0 * float(np.mean(e)),
         "task_scale_error_percent": 100.0 * rms / spread if spread > 0.0 else math.inf,
     }
@@ -360,8 +375,9 @@ class _Progress:
 @dataclass
 class _Batch:
     S: list[np.ndarray] = field(default_factory=list)
-    Y: list[np.ndarray] = field(default_factory=list)
-    P: list[np.ndarray] = field(default_factory=list)  # π̂(s) when a forest exists
+    Y: list[np.ndarray] = field(default_factory=list)  # (T, 6): every task's r*
+    P: list[np.ndarray] = field(default_factory=list)  # π̂(s) for the episode's task
+    Y_exec: list[np.ndarray] = field(default_factory=list)  # r* of the episode's task, with P
     expert_steps: int = 0
     clamped: int = 0
     crossed: int = 0
@@ -381,8 +397,17 @@ def _collect(
     seeds: Sequence[int],
     episode_samples: int,
     progress: _Progress,
+    tasks: Sequence[ClothTask] | None = None,
+    task_offset: int = 0,
 ) -> _Batch:
-    """Roll out the β-mixed policy for ``n`` valid samples; episodes from ``seeds``."""
+    """Roll out the β-mixed policy for ``n`` valid samples; episodes from ``seeds``.
+
+    ``tasks`` (default: the sampler's task): episode ``e`` runs task
+    ``(e + task_offset) mod T`` (expert and forest of that task); every sample is labelled
+    with all ``T`` experts.
+    """
+    ts = tuple(tasks) if tasks is not None else (sampler.task,)
+    ti = 0
     b = _Batch()
     episode = 0
     in_episode = episode_samples  # forces a reset first
@@ -397,12 +422,14 @@ def _collect(
             if episode >= len(seeds):
                 raise RuntimeError("ran out of episode seeds")
             sampler.reset(seeds[episode])
+            ti = (episode + task_offset) % len(ts)
             b.resets += 1
             episode += 1
             in_episode = 0
         t0 = time.perf_counter()
         s = sampler.observe()
-        r_star = sampler.expert()
+        labels = sampler.experts(ts)
+        r_star = labels[ti]
         in_episode += 1
         if s is None:
             # No state to label or to act on: let the expert move (keeps the episode going)
@@ -410,14 +437,15 @@ def _collect(
             b.invalid += 1
             sampler.execute(r_star)
             continue
-        pred = model.predict(s) if model is not None else None
+        pred = model.predict(s, task=ti) if model is not None else None
         use_expert = pred is None or bool(rng.random() < beta)
         action = r_star if use_expert or pred is None else pred
         info = sampler.execute(action)
         b.S.append(s.copy())
-        b.Y.append(r_star)
+        b.Y.append(labels)
         if pred is not None:
             b.P.append(pred.copy())
+            b.Y_exec.append(r_star)
         b.expert_steps += int(use_expert)
         b.clamped += int(info.clamped)
         b.crossed += int(info.crossed)
@@ -436,19 +464,35 @@ class DaggerResult:
     iterations: list[dict[str, Any]]
 
 
+def _as_tasks(task: ClothTask | str | Sequence[ClothTask | str]) -> tuple[ClothTask, ...]:
+    items = [task] if isinstance(task, str | ClothTask) else list(task)
+    ts = tuple(get_task(t) if isinstance(t, str) else t for t in items)
+    if not ts or len({t.name for t in ts}) != len(ts):
+        raise ValueError(f"task: need one or more distinct tasks (got {[t.name for t in ts]})")
+    return ts
+
+
 def run_dagger(
     cfg: Config,
-    task: ClothTask | str,
+    task: ClothTask | str | Sequence[ClothTask | str],
     params: DaggerParams,
     *,
     progress: TextIO | None = sys.stderr,
 ) -> DaggerResult:
     """Train the forest for ``task`` by DAgger (module docstring); returns the last model.
 
-    The model's ``meta`` holds the task, the features (``"how"``), the seed, the camera
+    ``task`` may be several tasks: the paper's joint multi-task controller, one forest with
+    an action per task on every leaf. Episodes then rotate through the tasks (episode ``e``
+    of iteration ``i`` runs task ``(e + i·E) mod T``, ``E`` episodes per iteration, so
+    each task gets about ``1/T`` of the samples), every frame is labelled with all ``T``
+    experts (they depend only on the hands), and the per-iteration errors are the mean over
+    the tasks (on-policy: of the task each episode ran).
+
+    The model's ``meta`` holds the task(s), the features (``"how"``), the seed, the camera
     resolution, the DAgger parameters and ``dagger_iterations`` (per-iteration metrics).
     """
-    t = get_task(task) if isinstance(task, str) else task
+    ts = _as_tasks(task)
+    t = ts[0]
     params.validate()
     sampler = ClothSampler(
         cfg, t, ticks_per_sample=params.ticks_per_sample, move_ticks=params.move_ticks
@@ -466,7 +510,16 @@ def run_dagger(
             seeds = [_world_seed(params.seed, _TRAIN_KEY, i, e) for e in range(n_episodes)]
             bar = _Progress(f"iteration {i + 1}/{params.iterations}", params.samples, progress)
             b = _collect(
-                sampler, model, beta, params.samples, rng, seeds, params.episode_samples, bar
+                sampler,
+                model,
+                beta,
+                params.samples,
+                rng,
+                seeds,
+                params.episode_samples,
+                bar,
+                tasks=ts,
+                task_offset=i * math.ceil(params.samples / params.episode_samples),
             )
             row: dict[str, Any] = {
                 "iteration": i + 1,
@@ -482,7 +535,7 @@ def run_dagger(
                 "vertex_speed_p50_m_s": float(np.median(b.speeds)),
             }
             if model is not None and b.P:
-                on = action_errors(np.array(b.P), np.array(b.Y))
+                on = action_errors(np.array(b.P), np.array(b.Y_exec))
                 row.update({f"on_policy_{k}": v for k, v in on.items()})
             S_all.extend(b.S)
             Y_all.extend(b.Y)
@@ -494,15 +547,19 @@ def run_dagger(
                 warnings.filterwarnings("ignore", message="The number of unique classes")
                 model = train_forest(
                     np.array(S_all),
-                    np.array(Y_all),
+                    np.array(Y_all).transpose(1, 0, 2),  # (T, N, 6)
                     params=fp,
-                    tasks=(t.name,),
+                    tasks=tuple(x.name for x in ts),
                     target="absolute",
                     features="how",
                 )
             row["train_s"] = time.perf_counter() - t0
-            fit = action_errors(model.predict_batch(np.array(S_all)), np.array(Y_all))
-            row.update({f"train_{k}": v for k, v in fit.items()})
+            S_arr, Y_arr = np.array(S_all), np.array(Y_all)
+            fits = [
+                action_errors(model.predict_batch(S_arr, task=k), Y_arr[:, k])
+                for k in range(len(ts))
+            ]
+            row.update({f"train_{k}": float(np.mean([f[k] for f in fits])) for k in fits[0]})
             row["n_leaves"] = model.n_leaves
             row["dataset"] = len(S_all)
             history.append(row)
@@ -511,7 +568,7 @@ def run_dagger(
     assert model is not None  # iterations >= 1
     model.meta.update(
         {
-            "task": t.name,
+            "task": ",".join(x.name for x in ts),
             "frame": "robot base (yumi_base_link) [m]; action = [left TCP; right TCP]",
             "seed": params.seed,
             "resolution_px": [w, h],
@@ -648,7 +705,12 @@ def _print_table(rows: Sequence[dict[str, Any]], file: TextIO) -> None:
 
 
 def _common_args(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--task", required=True, help="straight, bent or twisted")
+    p.add_argument(
+        "--task",
+        required=True,
+        help="straight, bent or twisted; for training also a comma list or 'all' (one "
+        "multi-task forest)",
+    )
     p.add_argument("--seed", type=int, default=0, help="run seed (default 0)")
     p.add_argument("--config", default=None, help="TOML config (default: the cloth world)")
     p.add_argument("--width", type=int, default=None, help="camera width [px] (default 640)")
@@ -669,7 +731,8 @@ def main_train(argv: list[str]) -> int:
     p.add_argument("--trees", type=int, default=None, help="trees in the forest (default 10)")
     a = p.parse_args(argv)
     try:
-        task = get_task(a.task)
+        names = task_names() if a.task == "all" else tuple(a.task.split(","))
+        tasks = _as_tasks(names)
         cfg = _with_resolution(_load_cfg(a.config), a.width, a.height)
         forest = DaggerParams().forest
         if a.trees is not None:
@@ -682,7 +745,7 @@ def main_train(argv: list[str]) -> int:
         print(f"rtdom train forest: {exc}", file=sys.stderr)
         return 2
     t0 = time.perf_counter()
-    res = run_dagger(cfg, task, params)
+    res = run_dagger(cfg, tasks, params)
     path = res.model.save(a.output)
     _print_table(res.iterations, sys.stdout)
     print(f"wrote {path} ({time.perf_counter() - t0:.1f} s)")
@@ -715,6 +778,9 @@ def main_eval(argv: list[str]) -> int:
         {"model": a.model, "problems": a.problems, "seed": a.seed, "samples": res.samples},
     )
     rep.value("relative_action_error", res.metrics["relative_action_error"], "percent")
+    rep.value(
+        "squared_relative_action_error", res.metrics["squared_relative_action_error"], "percent"
+    )
     rep.value("mean_action_error", res.metrics["mean_action_error_mm"], "mm")
     rep.value("task_scale_error", res.metrics["task_scale_error_percent"], "percent")
     rep.value("clamped_samples", res.clamped, "count")

@@ -93,6 +93,9 @@ def test_action_errors_definitions() -> None:
     P[1, 5] -= 0.3  # 30 cm off on 10 m -> 3 %
     e = action_errors(P, Y)
     assert e["relative_action_error"] == pytest.approx(2.0)
+    assert e["squared_relative_action_error"] == pytest.approx(
+        100 * (0.05**2 + 0.3**2) / (5.0**2 + 10.0**2)
+    )
     assert e["mean_action_error_mm"] == pytest.approx(175.0)
     spread = math.sqrt(np.mean(np.sum((Y - Y.mean(axis=0)) ** 2, axis=1)))
     assert e["task_scale_error_percent"] == pytest.approx(
@@ -154,3 +157,42 @@ def test_eval_refuses_a_model_trained_for_another_task(
 ) -> None:
     assert main_eval([str(tiny_run[1]), "--task", "straight", "--problems", "1"]) == 2
     assert "model tasks: bent" in capsys.readouterr().err
+
+
+def test_multi_task_dagger_trains_one_forest_with_an_action_per_task() -> None:
+    """The paper's joint controller: one forest, every leaf an action per task; each task's
+    predictions fit that task's expert (labels of all tasks on every frame)."""
+    params = DaggerParams(
+        iterations=1,
+        samples=24,
+        episode_samples=8,
+        seed=4,
+        forest=ForestTrainParams(n_trees=3, max_depth=8, bandwidth=0.01),
+    )
+    res = run_dagger(default_config(), ["straight", "bent", "twisted"], params, progress=None)
+    m = res.model
+    assert m.tasks == ("straight", "bent", "twisted")
+    assert m.meta["task"] == "straight,bent,twisted"
+    sampler = ClothSampler(default_config(), get_task("straight"))
+    try:
+        sampler.reset(11)
+        s = sampler.observe()
+        assert s is not None
+        labels = sampler.experts([get_task(n) for n in m.tasks])
+    finally:
+        sampler.close()
+    preds = np.stack([m.predict(s, task=k) for k in range(3)])
+    # The three tasks' actions differ by tens of centimetres (0.35 m vs 0.175 m offsets, the
+    # twisted corners swapped); a forest that ignored the per-task leaf actions could not
+    # land each prediction nearest its own task's expert.
+    for k in range(3):
+        d = np.linalg.norm(labels - preds[k], axis=1)
+        assert int(np.argmin(d)) == k, (k, d)
+    assert res.iterations[0]["train_relative_action_error"] < 5.0
+
+
+def test_train_cli_accepts_all_tasks(tmp_path: Path) -> None:
+    out = tmp_path / "all.rtdom"
+    argv = ["--task", "all", "--seed", "2", "-o", str(out), "--iterations", "1"]
+    assert main_train([*argv, "--samples", "9", "--trees", "2"]) == 0
+    assert ForestModel.load(out).tasks == ("straight", "bent", "twisted")
