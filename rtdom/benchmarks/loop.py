@@ -11,6 +11,10 @@ budget) and ``overruns`` (ticks that skipped cycles) as counts. The first ``--wa
 after the goal (phase lock settling) are left out and reported separately as a count.
 
     .venv/bin/python tools/bench_loop.py --seconds 600 --json out/bench_loop.json
+
+``--config FILE`` runs another task; a goal-free policy (the random forest,
+``configs/forest_bent.toml``) is started with the daemon's ``start`` command instead of a goal,
+and ``feature_to_command`` then counts every tick the policy moved the arms.
 """
 
 from __future__ import annotations
@@ -24,16 +28,19 @@ import numpy as np
 
 from rtdom.benchmarks.common import Report, parser
 from rtdom.config import Config
+from rtdom.config import load as load_config
 from rtdom.runtime.report import latency_metrics
 from rtdom.runtime.supervisor import Deployment
 from rtdom.runtime.telemetry import read_run
 from rtdom.tasks.shapes import DEFAULT_OFFSETS_M, goal_from_offsets
+from rtdom.transport.messages import Command
 from rtdom.transport.session import free_tcp_port
 
 
-def bench_config(rt_priority: int) -> Config:
-    """The embedded default with a free hub port and, optionally, SCHED_FIFO."""
-    cfg = Config()
+def bench_config(rt_priority: int, base: Config | None = None) -> Config:
+    """``base`` (default: the embedded default) with a free hub port and, optionally,
+    SCHED_FIFO."""
+    cfg = Config() if base is None else base
     zenoh = cfg.zenoh.replace(hub_port=free_tcp_port())
     loop = cfg.loop
     servo = cfg.servo
@@ -56,10 +63,10 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--rt-priority", type=int, default=0, help="SCHED_FIFO priority (0: off)")
     p.add_argument("--smoke", action="store_true", help="CI size: 20 s")
     p.add_argument("--out", default=None, help="keep the run folder here (default: temporary)")
+    p.add_argument("--config", default=None, help="TOML config (default: the embedded default)")
     args = p.parse_args(argv)
     seconds = 20.0 if args.smoke else args.seconds
-    cfg = bench_config(args.rt_priority)
-    goal = goal_from_offsets(cfg, DEFAULT_OFFSETS_M, tracked=True)
+    cfg = bench_config(args.rt_priority, None if args.config is None else load_config(args.config))
     with tempfile.TemporaryDirectory(prefix="rtdom-bench-loop-") as tmp:
         out = Path(args.out) if args.out else Path(tmp)
         report = Report(
@@ -81,7 +88,11 @@ def main(argv: list[str] | None = None) -> int:
                 print(f"bench loop: deployment did not come up: {why}")
                 dep.stop()
                 return 0
-            reply = dep.send_goal(goal, tolerance=1e-9, timeout_s=0.0)
+            if dep.goal_free():
+                accepted = dep.command(Command.START).ok
+            else:
+                goal = goal_from_offsets(cfg, DEFAULT_OFFSETS_M, tracked=True)
+                accepted = dep.send_goal(goal, tolerance=1e-9, timeout_s=0.0).accepted
             t_goal = time.monotonic_ns()
             deadline = time.monotonic() + seconds + args.warmup
             last_print = 0.0
@@ -108,7 +119,7 @@ def main(argv: list[str] | None = None) -> int:
             float(dt.mean()) if dt.size else float("nan"),
             f"ms (nominal {period_ms:.3f})",
         )
-        report.value("goal_accepted", int(reply.accepted), "bool")
+        report.value("goal_accepted", int(accepted), "bool")
         report.value("processes_exit_nonzero", sum(1 for c in codes.values() if c != 0), "count")
     return report.finish(args.json)
 

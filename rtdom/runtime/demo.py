@@ -25,11 +25,15 @@ import math
 import sys
 import time
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from rtdom.config import Config
 from rtdom.motion.description import ARMS
+
+if TYPE_CHECKING:
+    from rtdom.runtime.supervisor import Deployment
 
 #: Goal tolerance of the closed-loop demo (feature units: m for the centroid, m² distance).
 DEMO_TOLERANCE = 0.003
@@ -170,9 +174,6 @@ def run_closed_loop_demo(cfg: Config, *, seconds: float, out_dir: Path) -> int:
         f"rtdom demo: YuMi holding the {cfg.world.object}; controller {cfg.controller.name}; "
         f"feature {list(cfg.perception.features)}"
     )
-    print("  making the goal shape (open-loop gripper move in lockstep) ...")
-    goal = goal_from_offsets(cfg, DEFAULT_OFFSETS_M, tracked=True)
-    print(f"  goal s* = [{', '.join(f'{v:.4f}' for v in goal)}], tolerance {tolerance}")
     t_start = time.monotonic()
     reached_at: float | None = None
     final_error = math.nan
@@ -184,6 +185,11 @@ def run_closed_loop_demo(cfg: Config, *, seconds: float, out_dir: Path) -> int:
             print(f"rtdom demo: the deployment did not come up: {why}", file=sys.stderr)
             dep.stop()
             return 1
+        if dep.goal_free():
+            return _run_policy(dep, cfg, seconds=seconds, out_dir=out_dir)
+        print("  making the goal shape (open-loop gripper move in lockstep) ...")
+        goal = goal_from_offsets(cfg, DEFAULT_OFFSETS_M, tracked=True)
+        print(f"  goal s* = [{', '.join(f'{v:.4f}' for v in goal)}], tolerance {tolerance}")
         reply = dep.send_goal(goal, tolerance, timeout_s=seconds)
         if not reply.accepted:
             print(f"rtdom demo: goal rejected: {reply.reason}", file=sys.stderr)
@@ -272,3 +278,60 @@ def run_closed_loop_demo(cfg: Config, *, seconds: float, out_dir: Path) -> int:
     print(f"  summary                {out_dir / 'summary.json'}")
     clean = all(c == 0 for c in codes.values())
     return 0 if reached_at is not None and clean else 1
+
+
+def _run_policy(dep: Deployment, cfg: Config, *, seconds: float, out_dir: Path) -> int:
+    """Goal-free policy (the random forest): ``start``, run ``seconds`` while the scripted
+    human moves, ``stop``; exit 0 when it ran without a hold or a deadline miss and every
+    process exited 0. Stops the deployment."""
+    from rtdom.transport.messages import Command
+
+    reply = dep.command(Command.START)
+    if not reply.ok:
+        print(f"rtdom demo: start refused: {reply.reason}", file=sys.stderr)
+        dep.stop()
+        return 1
+    print(f"  policy {cfg.controller.name!r} started (goal-free); running {seconds:g} s")
+    t0 = time.monotonic()
+    misses = 0
+    modes: set[str] = set()
+    while time.monotonic() < t0 + seconds and not dep.dead():
+        time.sleep(0.25)
+        st = dep.poll_state()
+        status = dep.status()
+        step = status.get("action_m")
+        step_mm = 1e3 * float(step) if isinstance(step, int | float) else math.nan
+        if st is not None:
+            misses = sum(st.loop.deadline_misses.values())
+            modes.add(st.mode.value)
+            _status_line(
+                f"  t={time.monotonic() - t0:5.1f} s  mode {st.mode.value:<8} hold "
+                f"{status.get('hold')!s:<14} step {step_mm:6.2f} mm"
+                f"  misses {misses}  overruns {st.loop.overruns}"
+            )
+    if sys.stdout.isatty():
+        print()
+    dead = dep.dead()
+    dep.command(Command.STOP)
+    frame = dep.latest_frame()
+    codes = dep.stop()
+    if frame is not None:
+        _save_picture(out_dir / "final_frame.png", frame.rgb, frame.depth_m)
+    summary = {
+        "object": cfg.world.object,
+        "controller": cfg.controller.name,
+        "policy_seconds": seconds,
+        "modes_seen": sorted(modes),
+        "deadline_misses": misses,
+        "exit_codes": codes,
+    }
+    (out_dir / "summary.json").write_text(json.dumps(summary, indent=2) + "\n", encoding="utf-8")
+    print("\nSummary")
+    print(f"  modes seen             {', '.join(sorted(modes))}")
+    print(f"  deadline misses        {misses}")
+    print(f"  process exit codes     {', '.join(f'{k} {v}' for k, v in codes.items())}")
+    print(f"  summary                {out_dir / 'summary.json'}")
+    # "idle" can show in the first state after start (the mode changes on the next tick).
+    ok = not dead and "running" in modes and modes <= {"running", "idle"}
+    ok = ok and all(c == 0 for c in codes.values())
+    return 0 if ok else 1

@@ -9,6 +9,11 @@ the 30 Hz state messages and sends goals like ``rtdom goal`` does.
 Stopping order: daemon first (SIGTERM: it brakes the arms through the servo and exits 0),
 then perception, servo and sim; anything still running after its grace period is killed
 and reported.
+
+``stats=True`` (benchmarks): the servo and the world process record statistics windows —
+:meth:`Deployment.mark` sends both SIGUSR1, each takes a snapshot of its counters on its own
+loop thread, and at exit they write ``<out>/servo_stats.npz`` and ``<out>/sim_stats.json``
+(:func:`rtdom.runtime.servo.read_servo_stats`; the sim's file is JSON).
 """
 
 from __future__ import annotations
@@ -28,6 +33,7 @@ from rtdom.schema import to_dict
 from rtdom.transport import keys
 from rtdom.transport.base import RequestTimeout, TransportError
 from rtdom.transport.messages import (
+    CmdReply,
     CmdRequest,
     Command,
     GoalMode,
@@ -56,7 +62,12 @@ class Deployment:
     """The four rtdom processes on one host, supervised (see the module docstring)."""
 
     def __init__(
-        self, cfg: Config, out_dir: Path, *, processes: tuple[str, ...] = PROCESSES
+        self,
+        cfg: Config,
+        out_dir: Path,
+        *,
+        processes: tuple[str, ...] = PROCESSES,
+        stats: bool = False,
     ) -> None:
         import tomli_w
 
@@ -68,6 +79,9 @@ class Deployment:
         self.config_path.write_text(tomli_w.dumps(to_dict(cfg)), encoding="utf-8")
         self.run_dir = self.out_dir / "daemon"
         self.processes = processes
+        self.stats = stats
+        self.servo_stats_path = self.out_dir / "servo_stats.npz"
+        self.sim_stats_path = self.out_dir / "sim_stats.json"
         self.children: dict[str, Child] = {}
         self.session = open_session(cfg.zenoh.as_client())
         self.state: LatestValue[StateMsg] = LatestValue(
@@ -85,9 +99,15 @@ class Deployment:
         cfg = ["--config", str(self.config_path)]
         if name == "daemon":
             return [*base, "run", *cfg, "--run-dir", str(self.run_dir)]
+        extra: list[str] = []
+        if self.stats and name == "servo":
+            extra = ["--stats", str(self.servo_stats_path)]
+        elif self.stats and name == "sim":
+            extra = ["--stats", str(self.sim_stats_path)]
         if name == "sim" and self.cfg.servo.backend == "egm":
-            return [*base, "sim", "--egm", *cfg]  # the world behind the EGM emulator (HIL)
-        return [*base, name, *cfg]
+            # The world behind the EGM emulator (hardware-in-the-loop).
+            return [*base, "sim", "--egm", *cfg, *extra]
+        return [*base, name, *cfg, *extra]
 
     def start(self) -> None:
         env = dict(os.environ)
@@ -110,6 +130,19 @@ class Deployment:
                 c.exit_code = code
                 out.append(c.name)
         return out
+
+    def pid(self, name: str) -> int:
+        """Process id of child ``name`` (KeyError if it was not started)."""
+        return self.children[name].proc.pid
+
+    def mark(self) -> None:
+        """Ask the servo and the world process for a statistics mark (``stats=True``)."""
+        if not self.stats:
+            raise RuntimeError("mark: the deployment was started without stats=True")
+        for name in ("servo", "sim"):
+            c = self.children.get(name)
+            if c is not None and c.proc.poll() is None:
+                c.proc.send_signal(signal.SIGUSR1)
 
     def stop(self) -> dict[str, int | None]:
         """SIGTERM in order (daemon first), kill after the grace period; exit codes."""
@@ -172,11 +205,23 @@ class Deployment:
                 time.sleep(0.2)
                 continue
             hold = str(st.get("hold"))
-            if hold in ("no_goal", "none"):
+            # Ready: waiting for a goal, or (goal-free policy) for `start`, or already running.
+            if hold in ("no_goal", "not_started", "none"):
                 return None
             why = f"daemon holds: {hold.replace('_', ' ')}"
             time.sleep(0.2)
         return f"not ready after {timeout_s:g} s: {why}"
+
+    def command(self, command: Command, timeout_s: float = 3.0) -> CmdReply:
+        """Send a daemon command (``rtdom cmd``); the reply carries the status map."""
+        return request(
+            self.session, keys.cmd(self.cfg.robot), CmdRequest(command=command), timeout_s
+        )
+
+    def goal_free(self) -> bool:
+        """Whether the daemon runs a goal-free policy (the forest): it starts on
+        :meth:`command` ``START`` and refuses goals."""
+        return bool(self.status().get("goal_free", False))
 
     def send_goal(self, target: np.ndarray, tolerance: float, timeout_s: float) -> GoalReply:
         msg = GoalRequest(

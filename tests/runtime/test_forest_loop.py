@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import collections
 import dataclasses
+import json
 import logging
 import math
 import warnings
@@ -399,3 +400,21 @@ def test_forest_keeps_the_cloth_bent_while_the_human_moves(bent_config: Config) 
     )
     assert driven.mean() < 0.5 * held.mean()
     assert driven[100:].mean() < 0.5 * held[100:].mean()  # after the first transit too
+
+
+def test_policy_demo_starts_the_forest_in_the_real_deployment(
+    bent_config: Config, tmp_path: Path
+) -> None:
+    """``rtdom demo`` with a goal-free controller: the four real processes, ``start`` instead
+    of a goal, the daemon running the policy, every process exiting 0."""
+    from rtdom.runtime.demo import run_closed_loop_demo
+    from rtdom.transport.session import free_tcp_port
+
+    cfg = dataclasses.replace(
+        bent_config, zenoh=bent_config.zenoh.replace(hub_port=free_tcp_port()), robot="fdemo"
+    )
+    run_closed_loop_demo(cfg, seconds=4.0, out_dir=tmp_path)
+    summary = json.loads((tmp_path / "summary.json").read_text())
+    assert summary["controller"] == "forest"
+    assert "running" in summary["modes_seen"]
+    assert all(code == 0 for code in summary["exit_codes"].values())
