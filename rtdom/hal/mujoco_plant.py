@@ -7,11 +7,14 @@ advances by its EGM cycle (4 ms), which is not a multiple of the physics step (1
 the plant keeps the elapsed time in integer nanoseconds and runs the whole physics steps that
 are due: 1 or 2 per 4 ms cycle at 480 Hz, exactly 480 per simulated second, with no drift.
 
-Threads: MuJoCo's GL context (the camera) belongs to the thread that created it, and MjData is
-not safe to step and render concurrently, so every call must come from one thread (the
-emulator's loop). ``after_advance`` runs on that thread after each advance: the world process
-renders and publishes camera frames there when one is due. The first :meth:`advance` binds the
-plant to its thread; a call from another thread raises RuntimeError.
+Threads: the world's MjData is not safe to step from two threads, nor to step and render
+concurrently, so every call must come from one thread (the emulator's loop). ``after_advance``
+runs on that thread after each advance: there the world process snapshots the physics state
+for its render thread when a camera frame is due (``[sim].render_thread``, the default: the
+render itself, ≈ 4 ms, happens off this thread), or renders the frame right there without it
+(the GL context then belongs to this thread too, and the frame delays the next EGM message).
+The first :meth:`advance` binds the plant to its thread; a call from another thread raises
+RuntimeError.
 """
 
 from __future__ import annotations

@@ -23,7 +23,9 @@ Timing and threads
 Single-threaded: call everything from one thread (the simulation / lockstep thread). ``step``
 advances one control period (``cfg.substeps`` physics steps of ``cfg.physics_dt_s``); the
 human moves every physics step. Lockstep runs are deterministic: the same config and seed give
-bit-identical trajectories.
+bit-identical trajectories. The one exception is rendering on another thread: the world's
+thread copies its state with :meth:`World.snapshot_into`, and a renderer thread renders that
+copy with its own :meth:`World.new_camera_renderer` (the world process's render thread).
 """
 
 from __future__ import annotations
@@ -408,6 +410,48 @@ class World:
         rgb, depth = self._renderer.render(self.data, rgb_out, depth_out)
         depth[~(depth <= self.cfg.camera.depth_max_m)] = 0.0
         return rgb, depth
+
+    # ------------------------------------------------------------------ camera on another thread
+    def new_snapshot_data(self) -> mujoco.MjData:
+        """A new ``MjData`` of this world's model, for :meth:`snapshot_into` (allocate once)."""
+        return mujoco.MjData(self.model)
+
+    def snapshot_into(self, data: mujoco.MjData) -> None:
+        """Copy the whole physics state into ``data`` (from :meth:`new_snapshot_data`).
+
+        ``mujoco.mj_copyData``: state, controls and every derived quantity (body, geom, site
+        and flex-vertex poses, contacts), so a render of ``data`` is exactly what
+        :meth:`render_rgbd` would show now. About 13 us for the 13×15 cloth (3 us for the
+        towel). World thread; another thread may read ``data`` once this returns, while the
+        world keeps stepping its own ``data``.
+        """
+        mujoco.mj_copyData(data, self.model, self.data)
+
+    def new_camera_renderer(self) -> RgbdRenderer:
+        """A new renderer of the world's camera (resolution, scene options as :meth:`render_rgbd`).
+
+        For a thread other than the world's: create it, render with it and close it on that
+        one thread (the GL context is current only where it is used). Its ``render(data, …)``
+        takes a snapshot from :meth:`snapshot_into`; apply :meth:`clip_depth` to its depth for
+        :meth:`render_rgbd`'s result. Creating it makes the GL context (the first failure
+        point of a missing GL backend). The world does not own it: the caller closes it.
+        """
+        return RgbdRenderer(self.model, self._width, self._height, self._cam_id, self._scene_option)
+
+    def clip_depth(self, depth_m: np.ndarray, invalid_out: np.ndarray | None = None) -> None:
+        """Zero the pixels of ``depth_m`` [m] beyond ``cfg.camera.depth_max_m`` or NaN, in place.
+
+        The same invalid-pixel rule as :meth:`render_rgbd`. ``invalid_out`` (bool, the shape
+        of ``depth_m``) is a scratch buffer, so a render loop allocates nothing; with it every
+        step is a numpy ufunc, which releases the GIL on large arrays. Any thread (touches only
+        its arguments).
+        """
+        if invalid_out is None:
+            depth_m[~(depth_m <= self.cfg.camera.depth_max_m)] = 0.0
+            return
+        np.less_equal(depth_m, self.cfg.camera.depth_max_m, out=invalid_out)
+        np.logical_not(invalid_out, out=invalid_out)
+        np.copyto(depth_m, 0.0, where=invalid_out)
 
 
 class RgbdRenderer:

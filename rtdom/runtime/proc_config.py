@@ -113,6 +113,13 @@ class SimConfig:
     publish_frames: bool = param(
         True, "render the camera and publish RGB-D frames on rtdom/{robot}/camera/rgbd"
     )
+    render_thread: bool = param(
+        True,
+        "render the camera on its own thread from a snapshot of the physics state, so a "
+        "render (about 4 ms at 640x480) does not delay the physics or the EGM emulator; a "
+        "frame due while the previous one still renders is dropped and counted; false "
+        "renders on the physics thread",
+    )
     publish_ground_truth: bool = param(
         True,
         "publish the marker positions in the robot base frame (3N values [m]) as the feature "

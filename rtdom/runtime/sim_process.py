@@ -6,9 +6,9 @@ Two ways to drive the world:
   time on an absolute monotonic schedule, in chunks of ``[sim].chunk_steps`` physics steps.
   Before each chunk the newest servo reference (``sim_reference``) goes to the arms' position
   actuators (none yet: the arms hold the home pose); after it the measured joints and the sim
-  time go to ``sim_feedback``. When a chunk is late (a camera render, a busy CPU) the next
-  chunks catch up; when the physics falls behind by more than ``max_lag_s`` the backlog is
-  dropped (no catch-up burst) and a throttled warning says so.
+  time go to ``sim_feedback``. When a chunk is late (a busy CPU, a camera render without the
+  render thread) the next chunks catch up; when the physics falls behind by more than
+  ``max_lag_s`` the backlog is dropped (no catch-up burst) and a throttled warning says so.
 - **EGM** (``egm=True``, hardware-in-the-loop, the servo's ``egm`` backend): the
   :class:`~rtdom.hal.egm_emulator.EgmEmulator` plays the YuMi controller over UDP and drives
   the world through :class:`~rtdom.hal.mujoco_plant.MuJoCoPlant`, 4 ms per EGM cycle; the
@@ -19,26 +19,49 @@ Both publish over Zenoh at ``camera_rate_hz`` of simulated time: RGB-D frames
 in the world frame) and the ground-truth marker positions in the **robot base frame**
 (:class:`~rtdom.transport.messages.FeatureMsg` ``gt_markers``: N markers → 3N values [m],
 rows in the world's marker order), both stamped with the ``time.monotonic_ns()`` of the
-physics state they show. MuJoCo's GL context and MjData stay on the one thread that runs
-:func:`run_sim` (rendering happens between physics chunks, or inside the plant's advance).
+physics state they show.
+
+Threads: the physics (the shared-memory loop, or the emulator's loop and its plant) runs on
+the thread that calls :func:`run_sim`. With ``[sim].render_thread`` (default) the camera
+renders on one worker thread of its own: when a frame is due the physics thread copies the
+physics state into a second ``MjData`` (``mj_copyData``, ≈ 13 us for the cloth) and hands it
+over; the worker, which owns its own GL context, renders that snapshot (≈ 4 ms, with the GIL
+released inside MuJoCo's render and read-back calls), so the physics keeps its schedule. A
+frame due while the worker still renders the previous one is dropped and counted
+(``frames_dropped``); nothing queues and the physics never waits. Ground truth is published
+from the physics thread (cheap). With ``render_thread = false`` the camera renders on the
+physics thread between chunks, or inside the plant's advance, as before (≈ 4 ms of delay per
+frame: in EGM mode about 30 robot messages a second go out late).
+
+Statistics windows (``stats_path``, ``rtdom sim --stats FILE``): each SIGUSR1 asks for a mark
+(a snapshot of the counters on the loop thread); at exit the marks and a final block go to
+the file as JSON (see :class:`SimStats`).
 """
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
+import enum
+import json
 import logging
 import math
+import os
+import signal
 import threading
 import time
-from typing import TYPE_CHECKING
+from collections.abc import Callable, Iterator
+from pathlib import Path
+from types import FrameType
+from typing import TYPE_CHECKING, Literal
 
 import numpy as np
 
 from rtdom.hal.egm_config import EgmEmulatorConfig
-from rtdom.hal.egm_emulator import EgmEmulator
+from rtdom.hal.egm_emulator import EgmEmulator, EmulatorArmStats
 from rtdom.hal.mujoco_plant import MuJoCoPlant
 from rtdom.hal.sim_backend import ChannelFollower
-from rtdom.hal.world import World
+from rtdom.hal.world import RgbdRenderer, World
 from rtdom.motion.description import ARMS, N_ARM_JOINTS
 from rtdom.runtime.proc_config import SimConfig
 from rtdom.runtime.servo import EXIT_FAILURE, EXIT_OK, StopFlag, install_stop_signals
@@ -60,14 +83,27 @@ if TYPE_CHECKING:
 
     from rtdom.config import Config
 
-__all__ = ["GT_MARKERS_FEATURE", "SimOutputs", "run_sim", "run_sim_process", "sim_config_of"]
+__all__ = [
+    "GT_MARKERS_FEATURE",
+    "SimOutputs",
+    "SimStats",
+    "run_sim",
+    "run_sim_process",
+    "sim_config_of",
+]
 
 log = logging.getLogger("rtdom.sim")
 
 #: Feature name of the ground-truth marker positions (base frame, 3N values [m]).
 GT_MARKERS_FEATURE = "gt_markers"
-#: EGM mode: emulator run slices between stop checks, in EGM cycles (25 × 4 ms = 0.1 s).
+#: EGM mode: emulator run slices between stop checks (and stats marks), in EGM cycles
+#: (25 × 4 ms = 0.1 s).
 _EGM_SLICE_CYCLES = 25
+#: The render thread's first render (GL context, shader compilation) must end within this [s]
+#: (generous: a loaded 2-core machine with software GL).
+_RENDER_START_TIMEOUT_S = 30.0
+#: At shutdown, wait this long for the render thread to finish its frame and exit [s].
+_RENDER_JOIN_TIMEOUT_S = 5.0
 #: Longest single sleep of the shared-memory loop [s], so a stop request is seen quickly.
 _MAX_SLEEP_S = 0.05
 #: A servo reference older than this [s] is not applied: it is left over from a servo that is
@@ -101,14 +137,172 @@ class _Throttle:
         return True
 
 
+class _RenderWorker:
+    """The render thread of :class:`SimOutputs` (``[sim].render_thread``).
+
+    One snapshot slot, handed over between two threads:
+
+    - the physics thread calls :meth:`submit` when a frame is due: if the worker is idle it
+      copies the world's state into the slot (:meth:`World.snapshot_into`) and wakes the
+      worker, else it returns False at once (the caller counts a dropped frame);
+    - the worker renders the slot with its own :class:`~rtdom.hal.world.RgbdRenderer` (GL
+      context created, used and freed on this thread only), marks the slot free again, clips
+      the depth and hands the frame to ``publish`` (on the worker thread).
+
+    The slot is written only while the worker is idle and read only while it is busy, so
+    the two threads never touch it at the same time; the ``threading.Event`` hand-over
+    orders the accesses. Render buffers are preallocated. A render that raises (a GL failure
+    mid-run) goes to ``on_error`` and the worker keeps serving.
+    """
+
+    def __init__(
+        self,
+        world: World,
+        publish: Callable[[int, int, np.ndarray, np.ndarray], None],
+        on_error: Callable[[BaseException], None],
+    ) -> None:
+        self._world = world
+        self._publish = publish
+        self._on_error = on_error
+        self._snapshot = world.new_snapshot_data()
+        width, height = world.camera_resolution
+        self._rgb = np.zeros((height, width, 3), dtype=np.uint8)
+        self._depth = np.zeros((height, width), dtype=np.float32)
+        self._invalid = np.zeros((height, width), dtype=bool)
+        self._seq = 0
+        self._stamp_ns = 0
+        self._idle = threading.Event()  # set: the slot is free for the physics thread
+        self._go = threading.Event()  # set: a snapshot (or the close request) is waiting
+        self._ready = threading.Event()  # set once the first render ended (or failed)
+        self._closing = False
+        self._start_error: BaseException | None = None
+        self._thread: threading.Thread | None = None
+        #: ``threading.get_ident()`` of the render thread once started (tests, diagnostics).
+        self.ident: int | None = None
+        #: Snapshots rendered (the warm-up render not counted); slowest render [ns].
+        self.renders = 0
+        self.render_ns_max = 0
+
+    def start(self, timeout_s: float) -> None:
+        """Start the thread and wait for its first render (the GL context), caller's thread.
+
+        Re-raises the worker's exception if the renderer could not be made or the first render
+        failed (the same error an on-thread first render gives), RuntimeError if it took
+        longer than ``timeout_s`` [s].
+        """
+        if self._thread is not None:
+            return
+        self._world.snapshot_into(self._snapshot)  # the warm-up render draws the real scene
+        thread = threading.Thread(target=self._run, name="sim-render", daemon=True)
+        self._thread = thread
+        thread.start()
+        if not self._ready.wait(timeout_s):
+            raise RuntimeError(f"the render thread made no first frame within {timeout_s:g} s")
+        if self._start_error is not None:
+            thread.join(_RENDER_JOIN_TIMEOUT_S)
+            self._thread = None
+            raise self._start_error
+
+    def submit(self, seq: int, stamp_ns: int) -> bool:
+        """Physics thread, when a frame is due: snapshot the world for the worker if it is
+        idle (True), else do nothing (False: the previous frame still renders). Never waits."""
+        if not self._idle.is_set():
+            return False
+        self._idle.clear()
+        self._world.snapshot_into(self._snapshot)
+        self._seq = seq
+        self._stamp_ns = stamp_ns
+        self._go.set()
+        return True
+
+    def close(self, timeout_s: float = _RENDER_JOIN_TIMEOUT_S) -> bool:
+        """Let the frame in flight finish, stop the thread (which frees its GL context) and
+        join it within ``timeout_s`` [s]. False (logged) if the thread is still alive then.
+        Idempotent; caller's thread."""
+        thread = self._thread
+        if thread is None:
+            return True
+        self._closing = True
+        self._go.set()
+        thread.join(timeout_s)
+        self._thread = None
+        if thread.is_alive():
+            log.error("sim: the render thread did not stop within %g s", timeout_s)
+            return False
+        return True
+
+    def _run(self) -> None:
+        """The render thread: make the renderer, warm up, then serve snapshots until closed."""
+        self.ident = threading.get_ident()
+        renderer: RgbdRenderer | None = None
+        try:
+            try:
+                renderer = self._world.new_camera_renderer()
+                renderer.render(self._snapshot, self._rgb, self._depth)
+                self._idle.set()
+            except Exception as exc:  # GL backends raise several types (mujoco.FatalError …)
+                self._start_error = exc
+                return
+            finally:
+                self._ready.set()
+            self._serve(renderer)
+        except BaseException:
+            log.exception("sim: the render thread failed; no more camera frames")
+            raise
+        finally:
+            self._idle.clear()  # a dead worker takes no snapshot: later frames count as dropped
+            if renderer is not None:
+                renderer.close()  # on this thread, where its GL context is current
+
+    def _serve(self, renderer: RgbdRenderer) -> None:
+        world = self._world
+        while True:
+            self._go.wait()
+            self._go.clear()
+            if self._idle.is_set():  # woken with no snapshot waiting: the close request
+                if self._closing:
+                    return
+                continue
+            # A snapshot is waiting (submit cleared idle); it is rendered and published even
+            # when the close request came right after it, so the final counters add up.
+            seq, stamp_ns = self._seq, self._stamp_ns
+            t0 = time.monotonic_ns()
+            error: BaseException | None = None
+            try:
+                renderer.render(self._snapshot, self._rgb, self._depth)
+            except Exception as exc:  # a GL failure mid-run: report it, keep serving
+                error = exc
+            # The snapshot is rendered: the physics thread may write the next one while this
+            # frame is clipped and published (the next render starts after, on this thread).
+            self._idle.set()
+            if error is not None:
+                self._on_error(error)
+            else:
+                self.renders += 1
+                self.render_ns_max = max(self.render_ns_max, time.monotonic_ns() - t0)
+                world.clip_depth(self._depth, self._invalid)
+                self._publish(seq, stamp_ns, self._rgb, self._depth)
+            # Closing, and no snapshot came in while this frame was published (its go would
+            # have merged with the close request's): done.
+            if self._closing and self._idle.is_set():
+                return
+
+
 class SimOutputs:
     """Camera frames and ground-truth markers of ``world`` over Zenoh, on simulated time.
 
-    :meth:`maybe_publish` (the physics thread, after each chunk of physics) renders and
-    publishes when the world's time reached the next frame time (frame k at k /
-    ``camera_rate_hz`` [s] of sim time; frames that a jump in sim time skipped are not made up).
-    Render buffers and the marker buffers are preallocated. Publication failures are counted
-    (``frame_errors``, ``gt_errors``) and the first of each kind is logged; nothing raises.
+    :meth:`maybe_publish` (the physics thread, after each chunk of physics) publishes when the
+    world's time reached the next frame time (frame k at k / ``camera_rate_hz`` [s] of sim
+    time; frames that a jump in sim time skipped are not made up). The frame and the ground
+    truth of one slot share its sequence number and its stamp (the ``time.monotonic_ns()``
+    of the physics state). With ``sim_cfg.render_thread`` the frame renders on the render
+    thread from a snapshot (see the module docstring; :meth:`warm_up` starts it), else on
+    the physics thread inside :meth:`maybe_publish`.
+
+    Counters (ints; read them from any thread): ``frames`` published, ``frames_dropped``
+    (due while the render thread was busy; physics thread), ``frame_errors`` (render or
+    publication failures; the thread that publishes frames), ``gt_errors``. The first error
+    of each kind is logged; nothing raises. Buffers are preallocated.
     """
 
     def __init__(
@@ -124,9 +318,13 @@ class SimOutputs:
             self._frames = FramePublisher(session, keys.camera_rgbd(robot))
         if session is not None and sim_cfg.publish_ground_truth:
             self._gt = MsgPublisher(session, keys.features(GT_MARKERS_FEATURE, robot))
+        self._worker: _RenderWorker | None = None
+        if self._frames is not None and sim_cfg.render_thread:
+            self._worker = _RenderWorker(world, self._publish_frame, self._render_failed)
         width, height = world.camera_resolution
-        self._rgb = np.zeros((height, width, 3), dtype=np.uint8)
-        self._depth = np.zeros((height, width), dtype=np.float32)
+        if self._worker is None:
+            self._rgb = np.zeros((height, width, 3), dtype=np.uint8)
+            self._depth = np.zeros((height, width), dtype=np.float32)
         self._intrinsics = world.camera_intrinsics
         self._T_world_camera = world.T_world_camera
         n = len(world.marker_names)
@@ -136,22 +334,45 @@ class SimOutputs:
         self._R_world_base = T[:3, :3].copy()
         self._t_world_base = T[:3, 3].copy()
         self.frames = 0
+        self.frames_dropped = 0
         self.frame_errors = 0
         self.gt_errors = 0
-        self.render_ns_max = 0
+        self._render_ns_max = 0
 
     @property
     def enabled(self) -> bool:
         return self._frames is not None or self._gt is not None
 
+    @property
+    def render_thread(self) -> bool:
+        """Whether frames render on the render thread (frames on and ``render_thread``)."""
+        return self._worker is not None
+
+    @property
+    def render_thread_ident(self) -> int | None:
+        """``threading.get_ident()`` of the render thread, None before :meth:`warm_up` or
+        when frames render on the physics thread."""
+        return None if self._worker is None else self._worker.ident
+
+    @property
+    def render_ns_max(self) -> int:
+        """Slowest render so far [ns] (the render thread's, or the physics thread's)."""
+        return self._worker.render_ns_max if self._worker is not None else self._render_ns_max
+
     def warm_up(self) -> None:
-        """Create the GL context on this thread now (the first render), so a missing GL
-        backend fails at start with a clear error instead of at the first frame."""
-        if self._frames is not None:
+        """Create the GL context now (the first render), so a missing GL backend fails at
+        start with a clear error instead of at the first frame. With the render thread, start
+        it and wait for its first render (its exception is re-raised here; RuntimeError if it
+        takes over 30 s); else render once on this thread."""
+        if self._frames is None:
+            return
+        if self._worker is not None:
+            self._worker.start(_RENDER_START_TIMEOUT_S)
+        else:
             self.world.render_rgbd(self._rgb, self._depth)
 
     def maybe_publish(self) -> None:
-        """Render and publish if a frame is due at the world's current sim time."""
+        """Publish if a frame is due at the world's current sim time (physics thread)."""
         if not self.enabled:
             return
         t = self.world.time_s
@@ -164,22 +385,13 @@ class SimOutputs:
         seq = self.seq
         self.seq += 1
         if self._frames is not None:
-            self.world.render_rgbd(self._rgb, self._depth)
-            self.render_ns_max = max(self.render_ns_max, time.monotonic_ns() - stamp)
-            frame = RgbdFrameMsg(
-                seq=seq,
-                stamp_ns=stamp,
-                rgb=self._rgb,
-                depth_m=self._depth,
-                intrinsics=self._intrinsics,
-                T_world_camera=self._T_world_camera,
-            )
-            if self._frames.put(frame):
-                self.frames += 1
+            if self._worker is not None:
+                if not self._worker.submit(seq, stamp):
+                    self.frames_dropped += 1
             else:
-                self.frame_errors += 1
-                if self.frame_errors == 1:
-                    log.warning("sim: frame not published: %s", self._frames.last_error)
+                self.world.render_rgbd(self._rgb, self._depth)
+                self._render_ns_max = max(self._render_ns_max, time.monotonic_ns() - stamp)
+                self._publish_frame(seq, stamp, self._rgb, self._depth)
         if self._gt is not None:
             self.world.marker_positions(out=self._p_world)
             # p_base = R_world_base^T (p_world - t_world_base), row-wise.
@@ -191,12 +403,148 @@ class SimOutputs:
                 if self.gt_errors == 1:
                     log.warning("sim: ground truth not published: %s", self._gt.last_error)
 
+    def _publish_frame(self, seq: int, stamp_ns: int, rgb: np.ndarray, depth: np.ndarray) -> None:
+        """Put one frame (the render thread, or the physics thread without it)."""
+        pub = self._frames
+        if pub is None:  # closed while a render thread that would not stop was still busy
+            return
+        frame = RgbdFrameMsg(
+            seq=seq,
+            stamp_ns=stamp_ns,
+            rgb=rgb,
+            depth_m=depth,
+            intrinsics=self._intrinsics,
+            T_world_camera=self._T_world_camera,
+        )
+        if pub.put(frame):
+            self.frames += 1
+        else:
+            self.frame_errors += 1
+            if self.frame_errors == 1:
+                log.warning("sim: frame not published: %s", pub.last_error)
+
+    def _render_failed(self, exc: BaseException) -> None:
+        """A render on the render thread raised (render thread)."""
+        self.frame_errors += 1
+        if self.frame_errors == 1:
+            log.warning("sim: frame not rendered: %s: %s", type(exc).__name__, exc)
+
+    def finish(self) -> None:
+        """Stop the render thread, after the frame in flight (idempotent; loop thread). The
+        counters are final once this returns."""
+        if self._worker is not None:
+            self._worker.close()
+
     def close(self) -> None:
+        """:meth:`finish`, then undeclare the publishers (idempotent)."""
+        self.finish()
         for pub in (self._frames, self._gt):
             if pub is not None:
                 pub.close()
         self._frames = None
         self._gt = None
+
+
+class SimStats:
+    """Statistics windows for benchmarks (``run_sim(stats_path=…)``, ``rtdom sim --stats``).
+
+    :meth:`request_mark` (the SIGUSR1 handler; any thread) only counts a request. The loop
+    thread calls :meth:`poll` between its chunks (shared memory: at most one 50 ms sleep
+    late) or between the emulator's 0.1 s run slices (EGM: a mark is taken at the end of the
+    current slice, up to 0.1 s after the signal; its ``t_ns`` is when it was taken, so the
+    counters and the time of a mark agree). A mark is the ``take`` snapshot: ``t_ns``
+    (``time.monotonic_ns()``), ``sim_time_s``, ``frames``, ``frames_dropped``,
+    ``frame_errors``, and in EGM mode ``cycles``, ``overruns`` and ``emulator`` (per arm the
+    emulator's :class:`~rtdom.hal.egm_emulator.EmulatorArmStats`: ints, and ``state`` /
+    ``stop_reason`` as their string values). Nothing touches the file until :meth:`write`
+    at exit: ``{"mode": "egm" | "shm", "marks": [...], "final": {...}}``, written to a
+    temporary file beside it and renamed over it (atomic).
+    """
+
+    def __init__(self, path: Path, mode: Literal["egm", "shm"]) -> None:
+        self.path = path
+        self.mode = mode
+        self.marks: list[dict[str, object]] = []
+        self._requested = 0
+        self._taken = 0
+
+    def request_mark(self) -> None:
+        """Ask for one mark at the loop's next :meth:`poll` (signal handler: only counts)."""
+        self._requested += 1
+
+    def poll(self, take: Callable[[], dict[str, object]]) -> None:
+        """Loop thread: take the marks requested since the last call (one per request)."""
+        while self._taken < self._requested:
+            self.marks.append(take())
+            self._taken += 1
+
+    def write(self, final: dict[str, object]) -> bool:
+        """Write the marks and ``final`` as JSON, atomically (exit). False (logged) on an
+        OS error; the file is then left as it was."""
+        doc = {"mode": self.mode, "marks": self.marks, "final": final}
+        tmp = self.path.with_name(f".{self.path.name}.{os.getpid()}.tmp")
+        try:
+            with tmp.open("w", encoding="utf-8") as f:
+                json.dump(doc, f, indent=1)
+                f.write("\n")
+            os.replace(tmp, self.path)
+        except OSError as exc:
+            log.error("sim: cannot write the stats file %s: %s", self.path, exc)
+            with contextlib.suppress(OSError):
+                tmp.unlink()
+            return False
+        log.info("sim: wrote %d marks and the final counters to %s", len(self.marks), self.path)
+        return True
+
+
+def _counters(
+    world: World, outputs: SimOutputs, emulator: EgmEmulator | None = None
+) -> dict[str, object]:
+    """The counters of one stats mark (see :class:`SimStats`); loop thread."""
+    snap: dict[str, object] = {
+        "t_ns": time.monotonic_ns(),
+        "sim_time_s": world.time_s,
+        "frames": outputs.frames,
+        "frames_dropped": outputs.frames_dropped,
+        "frame_errors": outputs.frame_errors,
+    }
+    if emulator is not None:
+        snap["cycles"] = emulator.cycles
+        snap["overruns"] = emulator.overruns
+        snap["emulator"] = {arm: _arm_stats(emulator.stats(arm)) for arm in emulator.cfg.arms}
+    return snap
+
+
+def _arm_stats(stats: EmulatorArmStats) -> dict[str, object]:
+    """An :class:`EmulatorArmStats` as JSON values (ints; enums by value)."""
+    out: dict[str, object] = {}
+    for field in dataclasses.fields(stats):
+        value = getattr(stats, field.name)
+        out[field.name] = value.value if isinstance(value, enum.Enum) else int(value)
+    return out
+
+
+@contextlib.contextmanager
+def _install_mark_signal(stats: SimStats | None) -> Iterator[None]:
+    """Within the block SIGUSR1 asks ``stats`` for a mark (the previous handler comes back
+    after). Only the main thread may install handlers; elsewhere this logs that marks are
+    off and the file gets the final block only."""
+    if stats is None:
+        yield
+        return
+    if threading.current_thread() is not threading.main_thread():
+        log.warning("sim: not on the main thread: SIGUSR1 takes no stats marks")
+        yield
+        return
+
+    def handler(signum: int, frame: FrameType | None) -> None:
+        stats.request_mark()  # only a count: the loop takes the snapshot
+
+    previous = signal.signal(signal.SIGUSR1, handler)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGUSR1, previous if previous is not None else signal.SIG_DFL)
 
 
 def run_sim(
@@ -209,6 +557,7 @@ def run_sim(
     left_port: int | None = None,
     right_port: int | None = None,
     sim_cfg: SimConfig | None = None,
+    stats_path: str | Path | None = None,
 ) -> int:
     """Run the world process until SIGTERM/SIGINT, ``stop_event``, or ``seconds`` [s] of wall time.
 
@@ -216,16 +565,27 @@ def run_sim(
     channels; ``sensor_host`` / ``left_port`` / ``right_port`` override
     ``cfg.egm_emulator``'s address of the sensor (the servo). ``sim_cfg`` defaults to
     ``cfg.sim`` or :class:`SimConfig`'s defaults. The Zenoh session (``cfg.zenoh``) opens only
-    when frames or ground truth are published.
+    when frames or ground truth are published. ``stats_path``: record statistics windows
+    (:class:`SimStats`): while running, each SIGUSR1 takes a mark (handler installed only when
+    called from the main thread); at exit the file gets the marks and the final counters.
 
     Returns 0 after a requested stop (or the end of ``seconds``), 1 when something needed
-    could not start (GL context, Zenoh session, the channels, the emulator's sockets); the
-    reason is logged. Everything MuJoCo runs on the calling thread. Raises ValueError for bad
-    arguments (before anything starts).
+    could not start (GL context, Zenoh session, the channels, the emulator's sockets) or the
+    stats file could not be written; the reason is logged. The physics runs on the calling
+    thread, the camera on a render thread of its own (``sim_cfg.render_thread``) or on the
+    calling thread. Raises ValueError for bad arguments (before anything starts).
     """
     sim_cfg = sim_config_of(cfg, sim_cfg)
     if seconds is not None and not (math.isfinite(seconds) and seconds > 0.0):
         raise ValueError(f"seconds: must be a finite number > 0 (got {seconds!r})")
+    stats: SimStats | None = None
+    if stats_path is not None:
+        path = Path(stats_path)
+        if path.is_dir() or not path.parent.is_dir():
+            raise ValueError(
+                f"stats_path: must name a file in an existing folder (got {str(stats_path)!r})"
+            )
+        stats = SimStats(path, "egm" if egm else "shm")
     emu_cfg = cfg.egm_emulator
     overrides: dict[str, object] = {}
     if sensor_host is not None:
@@ -239,8 +599,8 @@ def run_sim(
         emu_cfg = dataclasses.replace(emu_cfg, **overrides)  # type: ignore[arg-type]
         emu_cfg.validate()
     stop: StopFlag = stop_event if stop_event is not None else threading.Event()
-    with install_stop_signals(stop, "sim"):
-        return _run(cfg, sim_cfg, emu_cfg if egm else None, stop, seconds)
+    with install_stop_signals(stop, "sim"), _install_mark_signal(stats):
+        return _run(cfg, sim_cfg, emu_cfg if egm else None, stop, seconds, stats)
 
 
 def _run(
@@ -249,6 +609,7 @@ def _run(
     emu_cfg: EgmEmulatorConfig | None,
     stop: StopFlag,
     seconds: float | None,
+    stats: SimStats | None,
 ) -> int:
     world = World(cfg.world)
     session: zenoh.Session | None = None
@@ -277,11 +638,16 @@ def _run(
             cfg.robot,
             cfg.world.physics_rate_hz,
             ", EGM emulator" if emu_cfg is not None else ", shared memory",
-            f"; publishing at {sim_cfg.camera_rate_hz:g} Hz" if outputs.enabled else "",
+            (
+                f"; publishing at {sim_cfg.camera_rate_hz:g} Hz"
+                + (" (camera on its render thread)" if outputs.render_thread else "")
+            )
+            if outputs.enabled
+            else "",
         )
         if emu_cfg is not None:
-            return _run_egm(world, outputs, emu_cfg, sim_cfg, stop, seconds)
-        return _run_shm(world, outputs, cfg.robot, sim_cfg, stop, seconds)
+            return _run_egm(world, outputs, emu_cfg, sim_cfg, stop, seconds, stats)
+        return _run_shm(world, outputs, cfg.robot, sim_cfg, stop, seconds, stats)
     finally:
         if outputs is not None:
             outputs.close()
@@ -297,6 +663,7 @@ def _run_shm(
     sim_cfg: SimConfig,
     stop: StopFlag,
     seconds: float | None,
+    stats: SimStats | None,
 ) -> int:
     """The real-time loop of the shared-memory mode (see the module docstring)."""
     try:
@@ -307,11 +674,18 @@ def _run_shm(
     reference = ChannelFollower(
         sim_reference(robot), SIM_REFERENCE_LEN, stale_after_s=_REFERENCE_MAX_AGE_S
     )
+
+    def take() -> dict[str, object]:
+        return _counters(world, outputs)
+
     try:
-        _shm_loop(world, outputs, feedback_writer, reference, sim_cfg, stop, seconds)
+        _shm_loop(world, outputs, feedback_writer, reference, sim_cfg, stop, seconds, stats, take)
     finally:
         reference.close()
         feedback_writer.close()
+        outputs.finish()  # the frame in flight is counted in the final block
+    if stats is not None and not stats.write(take()):
+        return EXIT_FAILURE
     return EXIT_OK
 
 
@@ -323,6 +697,8 @@ def _shm_loop(
     sim_cfg: SimConfig,
     stop: StopFlag,
     seconds: float | None,
+    stats: SimStats | None,
+    take: Callable[[], dict[str, object]],
 ) -> None:
     rate_hz = world.cfg.physics_rate_hz
     step_ns = 1e9 / rate_hz
@@ -352,6 +728,8 @@ def _shm_loop(
     end_ns = None if seconds is None else start_ns + round(seconds * 1e9)
     steps_done = 0
     while not stop.is_set():
+        if stats is not None:
+            stats.poll(take)
         now = time.monotonic_ns()
         if end_ns is not None and now >= end_ns:
             break
@@ -393,11 +771,12 @@ def _shm_loop(
         outputs.maybe_publish()
     wall_s = (time.monotonic_ns() - start_ns) * 1e-9
     log.info(
-        "sim: stopped after %.2f s wall, %.2f s sim (%d frames, %d backlog drops, "
-        "%d chunks with a servo reference, slowest render %.1f ms)",
+        "sim: stopped after %.2f s wall, %.2f s sim (%d frames, %d dropped, %d backlog "
+        "drops, %d chunks with a servo reference, slowest render %.1f ms)",
         wall_s,
         world.time_s,
         outputs.frames,
+        outputs.frames_dropped,
         behind_events,
         references_applied,
         outputs.render_ns_max * 1e-6,
@@ -411,8 +790,10 @@ def _run_egm(
     sim_cfg: SimConfig,
     stop: StopFlag,
     seconds: float | None,
+    stats: SimStats | None,
 ) -> int:
-    """EGM mode: the emulator's loop runs on this thread in slices, checking ``stop`` between."""
+    """EGM mode: the emulator's loop runs on this thread in slices, checking ``stop`` (and
+    taking the stats marks asked for) between."""
     plant = MuJoCoPlant(world, after_advance=outputs.maybe_publish, arms=emu_cfg.arms)
     emulator = EgmEmulator(emu_cfg, plant)
     try:
@@ -420,6 +801,10 @@ def _run_egm(
     except OSError as exc:
         log.error("sim: the EGM emulator cannot open its sockets: %s", exc)
         return EXIT_FAILURE
+
+    def take() -> dict[str, object]:
+        return _counters(world, outputs, emulator)
+
     throttle = _Throttle(sim_cfg.warn_interval_s)
     slice_s = _EGM_SLICE_CYCLES * emu_cfg.cycle_s
     start_ns = time.monotonic_ns()
@@ -441,6 +826,8 @@ def _run_egm(
             run_s = slice_s if end_ns is None else min(slice_s, (end_ns - now) * 1e-9)
             emulator.run_for(run_s, start_sessions=first)
             first = False
+            if stats is not None:
+                stats.poll(take)
             if emulator.overruns > reported_overruns and throttle.ready(time.monotonic_ns()):
                 log.warning(
                     "sim: the EGM emulator skipped %d cycles so far (physics or rendering "
@@ -452,20 +839,25 @@ def _run_egm(
                 reported_overruns = emulator.overruns
     finally:
         emulator.close()
+        outputs.finish()  # the frame in flight is counted in the final block
     wall_s = (time.monotonic_ns() - start_ns) * 1e-9
-    stats = {arm: emulator.stats(arm) for arm in emu_cfg.arms}
+    arm_stats = {arm: emulator.stats(arm) for arm in emu_cfg.arms}
     log.info(
-        "sim: EGM stopped after %.2f s wall, %.2f s sim, %d cycles (%d skipped), %d frames; %s",
+        "sim: EGM stopped after %.2f s wall, %.2f s sim, %d cycles (%d skipped), %d frames "
+        "(%d dropped); %s",
         wall_s,
         world.time_s,
         emulator.cycles,
         emulator.overruns,
         outputs.frames,
+        outputs.frames_dropped,
         ", ".join(
             f"{arm}: {st.state.value} ({st.stop_reason.value}), {st.references} references"
-            for arm, st in stats.items()
+            for arm, st in arm_stats.items()
         ),
     )
+    if stats is not None and not stats.write(take()):
+        return EXIT_FAILURE
     return EXIT_OK
 
 
@@ -478,6 +870,7 @@ def run_sim_process(
     left_port: int | None = None,
     right_port: int | None = None,
     sim_cfg: SimConfig | None = None,
+    stats_path: str | Path | None = None,
 ) -> None:
     """Process entry point (``multiprocessing`` target, the CLI): log to stderr at INFO unless
     logging is configured, run :func:`run_sim`, exit with its status."""
@@ -494,5 +887,6 @@ def run_sim_process(
             left_port=left_port,
             right_port=right_port,
             sim_cfg=sim_cfg,
+            stats_path=stats_path,
         )
     )
