@@ -132,7 +132,7 @@ def _cmd_servo(args: argparse.Namespace) -> int:
     _setup_logging(args.verbose)
     from rtdom.runtime.servo import run_servo
 
-    return run_servo(cfg, seconds=args.seconds)
+    return run_servo(cfg, seconds=args.seconds, stats_path=args.stats)
 
 
 def _cmd_sim(args: argparse.Namespace) -> int:
@@ -147,6 +147,7 @@ def _cmd_sim(args: argparse.Namespace) -> int:
         sensor_host=args.sensor_host,
         left_port=args.left_port,
         right_port=args.right_port,
+        stats_path=args.stats,
     )
 
 
@@ -246,6 +247,13 @@ def build_parser() -> argparse.ArgumentParser:
     servo = sub.add_parser("servo", help="the servo process: Ruckig at the backend's rate")
     servo.add_argument("--config", help="TOML config")
     servo.add_argument("--seconds", type=float, default=None)
+    servo.add_argument(
+        "--stats",
+        metavar="FILE",
+        default=None,
+        help="EGM backend: record a mark on each SIGUSR1, write reply latencies and counters "
+        "to FILE (npz) at exit",
+    )
     servo.add_argument("-v", "--verbose", action="store_true")
     servo.set_defaults(func=_cmd_servo)
 
@@ -260,6 +268,13 @@ def build_parser() -> argparse.ArgumentParser:
         "--right-port", type=int, default=None, help="EGM right-arm port (overrides config)"
     )
     sim.add_argument("--seconds", type=float, default=None)
+    sim.add_argument(
+        "--stats",
+        metavar="FILE",
+        default=None,
+        help="record statistics windows: each SIGUSR1 takes a mark of the counters; at exit "
+        "the marks and the final counters are written to FILE as JSON",
+    )
     sim.add_argument("-v", "--verbose", action="store_true")
     sim.set_defaults(func=_cmd_sim)
 

@@ -1,6 +1,21 @@
-"""EGM reply latency: rtdom's EGM backend (one process) answering the emulator (another).
+"""EGM reply latency of the servo, with the daemon running FO-GPR in the other process.
 
-The backend process runs the hardware-clocked servo loop (``serve_once``, Ruckig step,
+Default (``--deployment``, what the issue's targets are about): the real hardware-in-the-loop
+deployment of :class:`~rtdom.runtime.supervisor.Deployment` with ``[servo].backend = "egm"``
+on the embedded default task (rolled towel, FO-GPR): ``rtdom sim --egm`` (the EGM emulator
+playing the YuMi controller at 250 Hz per arm, driving the MuJoCo world, rendering the
+camera), ``rtdom servo`` (the EGM backend: Ruckig, one reply per robot message), ``rtdom
+perception`` and ``rtdom run`` (the 30 Hz daemon, FO-GPR learning and acting every tick
+toward a goal that is never reached). All on loopback, same bytes as with the robot. The
+servo and the world process record statistics windows (:meth:`Deployment.mark`, SIGUSR1);
+the figures are taken between a mark after ``--warmup`` seconds and a mark ``--seconds``
+later, so start-up and shut-down are left out. ``--rt-priority N`` runs the servo at
+SCHED_FIFO N + 1, the daemon at N and the world process's emulator thread at N + 2 (the
+robot controller is its own computer on a real cell; here it must not be starved by the
+other processes).
+
+``--isolated``: the backend alone (one process) answering the emulator (another), no daemon:
+the backend process runs the hardware-clocked servo loop (``serve_once``, Ruckig step,
 reply) for both arms while a 30 Hz "controller" in the same loop writes a slow sinusoidal
 joint target. The emulator plays the YuMi controller at
 250 Hz per arm with a :class:`~rtdom.hal.egm_emulator.KinematicPlant`, in this process's
@@ -15,17 +30,24 @@ figures are taken over ``--seconds``:
   sensor → robot (counted by the emulator).
 - ``egm_round_trip`` [ms]: robot send → reply received (robot side, both kernels' UDP paths).
 
+In deployment mode the daemon's figures over the same run are printed beside them
+(``loop_tick_compute``, ``loop_deadline_misses``) to show the controller was working, and
+``egm_emulator_overruns`` counts robot cycles the emulator itself sent late.
+
 Issue targets: reply p99 ≤ 0.5 ms, max ≤ 2 ms, zero missed replies without faults.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import json
 import math
 import multiprocessing as mp
 import os
+import tempfile
 import time
 from multiprocessing.connection import Connection
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -209,10 +231,189 @@ def run(
     return report
 
 
+def deployment_config(seconds: float, rt_priority: int) -> Any:
+    """The embedded default over EGM on loopback: free ports, a unique robot name, a reply
+    latency ring that holds the whole run, optional SCHED_FIFO for servo and daemon."""
+    from rtdom.config import Config
+    from rtdom.transport.session import free_tcp_port
+
+    cfg = Config()
+    left, right = _free_udp_ports(2)
+    capacity = int((seconds + 120.0) * 250.0)  # whole run per arm, with start-up margin
+    egm = dataclasses.replace(
+        cfg.egm, bind_host="127.0.0.1", left_port=left, right_port=right, latency_capacity=capacity
+    )
+    emu = dataclasses.replace(
+        cfg.egm_emulator, sensor_host="127.0.0.1", left_port=left, right_port=right
+    )
+    servo = dataclasses.replace(cfg.servo, backend="egm")
+    loop = cfg.loop
+    if rt_priority > 0:
+        loop = dataclasses.replace(
+            loop, realtime=dataclasses.replace(loop.realtime, sched_fifo_priority=rt_priority)
+        )
+        servo = dataclasses.replace(
+            servo, realtime=dataclasses.replace(servo.realtime, sched_fifo_priority=rt_priority + 1)
+        )
+    return dataclasses.replace(
+        cfg,
+        zenoh=cfg.zenoh.replace(hub_port=free_tcp_port()),
+        egm=egm,
+        egm_emulator=emu,
+        servo=servo,
+        loop=loop,
+        robot=f"benchegm{os.getpid() % 100000}",
+    )
+
+
+def _free_udp_ports(n: int) -> list[int]:
+    import socket
+
+    socks = [socket.socket(socket.AF_INET, socket.SOCK_DGRAM) for _ in range(n)]
+    try:
+        for s in socks:
+            s.bind(("127.0.0.1", 0))
+        return [int(s.getsockname()[1]) for s in socks]
+    finally:
+        for s in socks:
+            s.close()
+
+
+def _sim_arm_counts(mark: dict[str, Any], arm: str) -> dict[str, int]:
+    """Per-arm emulator counters of one sim stats mark."""
+    return {k: int(v) for k, v in mark["emulator"][arm].items() if isinstance(v, int | float)}
+
+
+def run_deployment(
+    seconds: float, *, warmup_s: float = 5.0, rt_priority: int = 0, out: Path | None = None
+) -> Report:
+    """The HIL deployment with FO-GPR in the daemon (module docstring)."""
+    from rtdom.runtime.report import latency_metrics
+    from rtdom.runtime.servo import read_servo_stats
+    from rtdom.runtime.supervisor import Deployment
+    from rtdom.runtime.telemetry import read_run
+    from rtdom.tasks.shapes import DEFAULT_OFFSETS_M, goal_from_offsets
+
+    cfg = deployment_config(seconds + warmup_s, rt_priority)
+    goal = goal_from_offsets(cfg, DEFAULT_OFFSETS_M, tracked=True)
+    report = Report(
+        "EGM servo in the HIL deployment (daemon running FO-GPR in another process)",
+        {
+            "seconds": seconds,
+            "warmup_s": warmup_s,
+            "controller": cfg.controller.name,
+            "object": cfg.world.object,
+            "sched_fifo": f"servo {rt_priority + 1}, daemon {rt_priority}, emulator "
+            f"{rt_priority + 2}"
+            if rt_priority > 0
+            else "off",
+        },
+    )
+    with tempfile.TemporaryDirectory(prefix="rtdom-bench-egm-") as tmp:
+        run_dir = out if out is not None else Path(tmp)
+        with Deployment(cfg, run_dir, stats=True) as dep:
+            dep.start()
+            why = dep.wait_ready(timeout_s=90.0)
+            if why is not None:
+                dep.stop()
+                raise RuntimeError(f"the deployment did not come up: {why}")
+            emulator_rt = False
+            if rt_priority > 0:
+                try:
+                    os.sched_setscheduler(
+                        dep.pid("sim"), os.SCHED_FIFO, os.sched_param(rt_priority + 2)
+                    )
+                    emulator_rt = True
+                except (PermissionError, OSError):
+                    emulator_rt = False
+            reply = dep.send_goal(goal, tolerance=1e-9, timeout_s=0.0)
+            if not reply.accepted:
+                dep.stop()
+                raise RuntimeError(f"the daemon refused the goal: {reply.reason}")
+            t_goal = time.monotonic_ns()
+            time.sleep(warmup_s)
+            dep.mark()
+            t0 = time.monotonic_ns()
+            deadline = time.monotonic() + seconds
+            last_print = time.monotonic()
+            while time.monotonic() < deadline and not dep.dead():
+                time.sleep(min(0.5, max(0.0, deadline - time.monotonic())))
+                if seconds >= 60 and time.monotonic() - last_print > 30:
+                    last_print = time.monotonic()
+                    print(f"  bench egm: {deadline - time.monotonic():5.0f} s left", flush=True)
+            dead = dep.dead()
+            dep.mark()
+            t1 = time.monotonic_ns()
+            time.sleep(0.3)  # both loops take the mark within a cycle / an emulator slice
+            codes = dep.stop()
+        if dead:
+            raise RuntimeError(f"processes exited during the run: {dead} (logs in {run_dir})")
+        doc, lat = read_servo_stats(run_dir / "servo_stats.npz")
+        sim_doc = json.loads((run_dir / "sim_stats.json").read_text(encoding="utf-8"))
+        _, rows = read_run(run_dir / "daemon")
+    if len(doc["marks"]) != 2 or len(sim_doc["marks"]) != 2:
+        raise RuntimeError(
+            f"expected 2 marks from servo and sim, got {len(doc['marks'])} and "
+            f"{len(sim_doc['marks'])}"
+        )
+    m0, m1 = doc["marks"]
+    final_count = doc["final"]["latency_count"]
+    windows = []
+    for arm, samples in lat.items():
+        first = final_count[arm] - samples.size  # recording number of samples[0]
+        a, b = m0["latency_count"][arm] - first, m1["latency_count"][arm] - first
+        if a < 0:
+            raise RuntimeError(f"latency ring too small for the run ({arm}: {a})")
+        windows.append(samples[a:b])
+    lost_up = sum(
+        m1["counters"][a]["lost_packets"] - m0["counters"][a]["lost_packets"] for a in lat
+    )
+    s0, s1 = sim_doc["marks"]
+    arms = list(s1["emulator"])
+    robot = {
+        a: {k: v - _sim_arm_counts(s0, a).get(k, 0) for k, v in _sim_arm_counts(s1, a).items()}
+        for a in arms
+    }
+    report.latency("egm_reply", np.concatenate(windows).astype(float) * 1e-6, "ms")
+    missed = sum(r["missed_replies"] for r in robot.values())
+    lost_down = sum(r["sensor_seq_gaps"] for r in robot.values())
+    report.value("egm_missed_replies", missed, "count")
+    report.value("egm_lost_packets", lost_up + lost_down, "count")
+    report.value("egm_lost_robot_to_sensor", lost_up, "count")
+    report.value("egm_lost_sensor_to_robot", lost_down, "count")
+    report.value("egm_robot_messages", sum(r["sent"] for r in robot.values()), "count")
+    report.value(
+        "egm_replies",
+        sum(m1["counters"][a]["replies"] - m0["counters"][a]["replies"] for a in lat),
+        "count",
+    )
+    report.value("egm_emulator_overruns", int(s1["overruns"]) - int(s0["overruns"]), "cycles")
+    report.value("emulator_sched_fifo", int(emulator_rt), "bool")
+    measured = rows[(rows["start_ns"] >= t0) & (rows["start_ns"] < t1)]
+    lm = latency_metrics(measured)
+    report.metrics["loop_tick_compute"] = lm["tick_compute"]
+    report.value("loop_deadline_misses", lm["deadline_misses"]["value"], "count")
+    report.value("loop_ticks", int(measured.size), "count")
+    report.value("loop_ticks_since_goal", int((rows["start_ns"] >= t_goal).sum()), "count")
+    report.value("processes_exit_nonzero", sum(1 for c in codes.values() if c != 0), "count")
+    return report
+
+
 def main(argv: list[str] | None = None) -> int:
     p = parser(__doc__.splitlines()[0] if __doc__ else "EGM benchmark")
-    p.add_argument("--seconds", type=float, default=10.0, help="measured duration [s]")
-    p.add_argument("--smoke", action="store_true", help="tiny run for CI (1 s)")
+    p.add_argument("--seconds", type=float, default=60.0, help="measured duration [s]")
+    p.add_argument(
+        "--smoke", action="store_true", help="CI size: 20 s (deployment) or 1 s (--isolated)"
+    )
+    p.add_argument(
+        "--isolated",
+        action="store_true",
+        help="the backend alone against the emulator (no daemon, no world); faults allowed",
+    )
+    p.add_argument(
+        "--warmup", type=float, default=5.0, help="deployment: left out after the goal [s]"
+    )
+    p.add_argument("--out", default=None, help="deployment: keep the run folder here")
     p.add_argument("--loss", type=float, default=0.0, help="injected loss rate per direction")
     p.add_argument("--jitter-ms", type=float, default=0.0, help="injected jitter [ms]")
     p.add_argument("--delay-ms", type=float, default=0.0, help="injected delay [ms]")
@@ -224,6 +425,19 @@ def main(argv: list[str] | None = None) -> int:
         help="run both sides under SCHED_FIFO at this priority (1-99; needs CAP_SYS_NICE)",
     )
     args = p.parse_args(argv)
+    if not args.isolated:
+        if args.loss or args.jitter_ms or args.delay_ms or args.duplicate:
+            p.error("fault injection needs --isolated (the deployment runs without faults)")
+        seconds = 20.0 if args.smoke else args.seconds
+        if seconds <= 0.0:
+            p.error("--seconds: must be > 0")
+        report = run_deployment(
+            seconds,
+            warmup_s=args.warmup,
+            rt_priority=args.rt_priority,
+            out=Path(args.out) if args.out else None,
+        )
+        return report.finish(args.json)
     seconds = 1.0 if args.smoke else args.seconds
     if seconds <= 0.0:
         p.error("--seconds: must be > 0")

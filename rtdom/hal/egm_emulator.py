@@ -456,6 +456,12 @@ class EgmEmulator:
                     next_ns += missed * period
 
     def _cycle(self, now: int) -> None:
+        # Replies already in the sockets count as received before this cycle: when the loop
+        # comes back late (physics or the OS delayed this thread), it has not been in
+        # select() since the last send, and a reply the sensor sent in time must not be
+        # counted as missed for it.
+        for arm in self._arms:
+            self._drain(arm, now)
         if self._requests:
             with self._lock:
                 requests, self._requests = self._requests, []

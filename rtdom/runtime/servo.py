@@ -21,6 +21,13 @@ older than ``target_timeout_s`` (the daemon stopped writing) stop the arms the s
 logged once, until fresh targets arrive. SIGTERM/SIGINT: brake to rest (at most
 ``stop_timeout_s``), release the channels and return 0. The loop never raises: backends
 report :class:`~rtdom.hal.base.Status` values, which go into ``joint_state`` per arm.
+
+Statistics for benchmarks (``rtdom servo --stats FILE``, EGM backend): each SIGUSR1 records a
+*mark* on the loop thread after the current cycle (the time, and per arm the backend's
+counters and how many reply latencies were recorded so far); at exit the process writes
+``FILE`` (npz: the reply-latency samples per arm and the marks as JSON), so a benchmark can
+cut out the window between two marks (:func:`read_servo_stats`). The handler only counts the
+request; nothing is written during the loop.
 """
 
 from __future__ import annotations
@@ -28,15 +35,18 @@ from __future__ import annotations
 import contextlib
 import dataclasses
 import enum
+import json
 import logging
 import math
+import os
 import signal
 import threading
 import time
 from abc import ABC, abstractmethod
 from collections.abc import Callable, Iterator
+from pathlib import Path
 from types import FrameType
-from typing import TYPE_CHECKING, Protocol
+from typing import TYPE_CHECKING, Any, Protocol
 
 import numpy as np
 
@@ -73,6 +83,7 @@ __all__ = [
     "ServoMode",
     "StopFlag",
     "install_stop_signals",
+    "read_servo_stats",
     "run_servo",
     "run_servo_process",
     "servo_config_of",
@@ -128,6 +139,76 @@ def install_stop_signals(stop: StopFlag, what: str) -> Iterator[None]:
     finally:
         for sig, old in previous.items():
             signal.signal(sig, old)
+
+
+class ServoStats:
+    """Marks on SIGUSR1 and, at exit, a stats file (module docstring); loop thread.
+
+    ``request()`` is what the signal handler calls (it only counts); :meth:`poll` runs on the
+    loop thread after each cycle and takes the pending marks; :meth:`write` saves the file
+    atomically (temporary file + rename) after the loop.
+    """
+
+    def __init__(self, path: str | Path) -> None:
+        self.path = Path(path)
+        self._requested = 0
+        self._taken = 0
+        self.marks: list[dict[str, Any]] = []
+
+    def request(self) -> None:
+        self._requested += 1
+
+    def poll(self, backend: ArmBackend) -> None:
+        while self._taken < self._requested:
+            self._taken += 1
+            self.marks.append(self._snapshot(backend))
+
+    @staticmethod
+    def _snapshot(backend: ArmBackend) -> dict[str, Any]:
+        mark: dict[str, Any] = {"t_ns": time.monotonic_ns()}
+        if isinstance(backend, EgmBackend):
+            mark["counters"] = backend.counters_dict()
+            mark["latency_count"] = {a: backend.channel(a).latency.count for a in backend.arms}
+        return mark
+
+    def write(self, backend: ArmBackend) -> None:
+        final = self._snapshot(backend)
+        arrays: dict[str, np.ndarray] = {}
+        if isinstance(backend, EgmBackend):
+            for arm in backend.arms:
+                arrays[f"latency_ns_{arm}"] = backend.channel(arm).latency.samples_ns()
+        doc = {"marks": self.marks, "final": final}
+        arrays["meta"] = np.frombuffer(json.dumps(doc).encode("utf-8"), dtype=np.uint8)
+        tmp = self.path.with_name(self.path.name + ".tmp")
+        with open(tmp, "wb") as f:
+            # numpy's stub types **kwds as the keyword-only allow_pickle's bool.
+            np.savez(f, **arrays)  # type: ignore[arg-type]
+        os.replace(tmp, self.path)
+
+
+def read_servo_stats(path: str | Path) -> tuple[dict[str, Any], dict[str, np.ndarray]]:
+    """The marks document and the latency samples per arm [ns] of a ``--stats`` file.
+
+    Latency samples are the newest ``len`` of ``final["latency_count"][arm]`` recorded, oldest
+    first: sample ``i`` of the array is recording number ``count − len + i``.
+    """
+    with np.load(path, allow_pickle=False) as z:
+        doc = json.loads(bytes(z["meta"]).decode("utf-8"))
+        arrays = {k[len("latency_ns_") :]: z[k] for k in z.files if k.startswith("latency_ns_")}
+    return doc, arrays
+
+
+@contextlib.contextmanager
+def _mark_signal(stats: ServoStats | None) -> Iterator[None]:
+    """SIGUSR1 → ``stats.request()`` within the block (main thread only)."""
+    if stats is None or threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    previous = signal.signal(signal.SIGUSR1, lambda signum, frame: stats.request())
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGUSR1, previous)
 
 
 def servo_config_of(cfg: Config, servo_cfg: ServoConfig | None = None) -> ServoConfig:
@@ -384,8 +465,12 @@ def run_servo(
     *,
     stop_event: StopFlag | None = None,
     seconds: float | None = None,
+    stats_path: str | Path | None = None,
 ) -> int:
     """Run the servo process until SIGTERM/SIGINT, ``stop_event`` or ``seconds`` [s] of running.
+
+    ``stats_path``: record SIGUSR1 marks and write this statistics file at exit (module
+    docstring; :func:`read_servo_stats` reads it).
 
     ``servo_cfg`` defaults to ``cfg.servo`` (once the top-level Config has it) or
     :class:`ServoConfig`'s defaults. Creates the ``joint_state`` writer (replacing a stale
@@ -403,11 +488,18 @@ def run_servo(
     if seconds is not None and not (math.isfinite(seconds) and seconds > 0.0):
         raise ValueError(f"seconds: must be a finite number > 0 (got {seconds!r})")
     stop: StopFlag = stop_event if stop_event is not None else threading.Event()
-    with install_stop_signals(stop, "servo"):
-        return _run_servo(cfg, servo_cfg, stop, seconds)
+    stats = None if stats_path is None else ServoStats(stats_path)
+    with install_stop_signals(stop, "servo"), _mark_signal(stats):
+        return _run_servo(cfg, servo_cfg, stop, seconds, stats)
 
 
-def _run_servo(cfg: Config, servo_cfg: ServoConfig, stop: StopFlag, seconds: float | None) -> int:
+def _run_servo(
+    cfg: Config,
+    servo_cfg: ServoConfig,
+    stop: StopFlag,
+    seconds: float | None,
+    stats: ServoStats | None = None,
+) -> int:
     robot = cfg.robot
     try:
         state_writer = ShmChannelWriter(joint_state(robot), STATE_LEN, replace=True)
@@ -434,7 +526,14 @@ def _run_servo(cfg: Config, servo_cfg: ServoConfig, stop: StopFlag, seconds: flo
                     else f"hardware-clocked, {adapter.period_s * 1e3:g} ms EGM cycle",
                 )
                 apply_realtime(servo_cfg.realtime, logger=log, state=rt_state)
-                _loop(core, servo_cfg, stop, seconds, gc_frozen=rt_state.gc_frozen)
+                try:
+                    _loop(core, servo_cfg, stop, seconds, gc_frozen=rt_state.gc_frozen, stats=stats)
+                finally:
+                    if stats is not None:
+                        try:
+                            stats.write(adapter.backend)
+                        except OSError as exc:
+                            log.error("servo: cannot write the stats file %s: %s", stats.path, exc)
                 log.info(
                     "servo: stopped after %d cycles (stale-target stops %d, backend errors %d)",
                     core.cycles,
@@ -460,6 +559,7 @@ def _loop(
     seconds: float | None,
     *,
     gc_frozen: bool,
+    stats: ServoStats | None = None,
 ) -> None:
     """The servo loop, then braking to rest; returns when the arms are at rest (or after
     ``stop_timeout_s`` of braking)."""
@@ -495,6 +595,8 @@ def _loop(
         if cycle_status is Status.ERROR:
             core.backend_errors += 1
         core.publish_state(now)
+        if stats is not None:
+            stats.poll(backend)
         if brake_deadline_ns is not None:
             if adapter.at_rest():
                 return
@@ -519,7 +621,11 @@ def _egm_pace(egm: EgmBackend) -> Callable[[], object]:
 
 
 def run_servo_process(
-    cfg: Config, servo_cfg: ServoConfig | None = None, *, seconds: float | None = None
+    cfg: Config,
+    servo_cfg: ServoConfig | None = None,
+    *,
+    seconds: float | None = None,
+    stats_path: str | Path | None = None,
 ) -> None:
     """Process entry point (``multiprocessing`` target, the CLI): log to stderr at INFO unless
     logging is configured, run :func:`run_servo`, exit with its status."""
@@ -527,4 +633,4 @@ def run_servo_process(
         logging.basicConfig(
             level=logging.INFO, format="%(asctime)s %(name)s %(levelname)s: %(message)s"
         )
-    raise SystemExit(run_servo(cfg, servo_cfg, seconds=seconds))
+    raise SystemExit(run_servo(cfg, servo_cfg, seconds=seconds, stats_path=stats_path))

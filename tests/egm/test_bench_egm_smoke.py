@@ -1,21 +1,44 @@
-"""Smoke run of the EGM benchmark (tiny size): it runs and reports the required metrics."""
+"""Smoke runs of the EGM benchmark: both modes run and report the required metrics."""
 
 from __future__ import annotations
 
 import json
 from pathlib import Path
 
+import pytest
+
 from rtdom.benchmarks.egm import main
 
 
-def test_bench_egm_smoke_writes_the_required_metrics(tmp_path: Path) -> None:
-    out = tmp_path / "egm.json"
-    assert main(["--smoke", "--json", str(out)]) == 0
-    data = json.loads(out.read_text())
-    metrics = data["metrics"]
+def _check_required(metrics: dict[str, dict[str, object]]) -> None:
     for name in ("egm_reply", "egm_missed_replies", "egm_lost_packets"):
         assert name in metrics
-    assert metrics["egm_reply"]["unit"] == "ms" and metrics["egm_reply"]["n"] > 100
+    assert metrics["egm_reply"]["unit"] == "ms"
     assert metrics["egm_missed_replies"]["unit"] == "count"
     assert metrics["egm_lost_packets"]["unit"] == "count"
+
+
+def test_bench_egm_isolated_smoke_writes_the_required_metrics(tmp_path: Path) -> None:
+    out = tmp_path / "egm.json"
+    assert main(["--isolated", "--smoke", "--json", str(out)]) == 0
+    data = json.loads(out.read_text())
+    _check_required(data["metrics"])
+    assert data["metrics"]["egm_reply"]["n"] > 100
     assert "machine" in data
+
+
+@pytest.mark.timeout(240)
+def test_bench_egm_deployment_smoke_measures_replies_while_the_daemon_works(
+    tmp_path: Path,
+) -> None:
+    """The CI smoke size (20 s) of the real HIL deployment with FO-GPR in the daemon."""
+    out = tmp_path / "egm.json"
+    assert main(["--smoke", "--warmup", "2", "--json", str(out)]) == 0
+    metrics = json.loads(out.read_text())["metrics"]
+    _check_required(metrics)
+    # 20 s at 250 Hz per arm: the window holds ~10,000 replies (both arms).
+    assert 8000 < metrics["egm_reply"]["n"] < 12000
+    assert metrics["egm_replies"]["value"] >= metrics["egm_reply"]["n"] - 10
+    # The daemon ran its 30 Hz loop over the same window, all processes exited cleanly.
+    assert metrics["loop_ticks"]["value"] > 500
+    assert metrics["processes_exit_nonzero"]["value"] == 0
