@@ -21,6 +21,11 @@ JSON shape):
   goal (warm-started sparse solves) with an N-word dictionary of 768-D words [ms], and
   ``dictionary_iterations_N{N}`` (active-set iterations per act).
 
+- ``forest_inference_model`` (``--model FILE``): :meth:`ForestModel.predict` of a trained
+  model (e.g. from ``rtdom train forest``) on the synthetic query vectors [ms], with its
+  ``model_leaves`` and ``model_depth``; the walk's cost is set by the trees' depth, which is
+  the model's own.
+
 Usage: ``python -m rtdom.benchmarks.forest --iterations 5000 --json out.json`` (about
 30 s); ``--smoke`` for CI (a few seconds).
 """
@@ -106,6 +111,7 @@ def main(argv: list[str] | None = None) -> int:
     p = parser("Random-forest controller inference/training and dictionary act latency.")
     p.add_argument("--iterations", type=int, default=5000, help="timed calls per metric")
     p.add_argument("--smoke", action="store_true", help="tiny run for CI")
+    p.add_argument("--model", default=None, help="also time this trained model file")
     args = p.parse_args(argv)
     n_iter = SMOKE_ITERATIONS if args.smoke else max(1, args.iterations)
     trees = (DEFAULT_N_TREES,) if args.smoke else TREE_COUNTS
@@ -183,6 +189,19 @@ def main(argv: list[str] | None = None) -> int:
         step = _dictionary_path(ctrl_d, start, goal, n_iter, iters)
         report.latency(f"dictionary_act_N{n_dic}", _time(step, n_iter), "ms")
         report.latency(f"dictionary_iterations_N{n_dic}", iters, "iterations")
+    if args.model is not None:
+        from rtdom.control.forest import ForestModel
+
+        trained = ForestModel.load(args.model)
+        if trained.feature_dim != FEATURE_DIM:
+            p.error(
+                f"--model: takes {trained.feature_dim} features, the benchmark has {FEATURE_DIM}"
+            )
+        out_m = np.empty(trained.action_dim)
+        lat = _time_queries(partial(trained.predict, task=0, out=out_m), Sq, n_iter)
+        report.latency("forest_inference_model", lat, "ms")
+        report.value("model_leaves", int(trained.n_leaves), "count")
+        report.value("model_depth", int(trained.depth), "levels")
     return report.finish(args.json)
 
 

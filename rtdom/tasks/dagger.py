@@ -66,15 +66,19 @@ uses (a different :class:`numpy.random.SeedSequence` key); in each the forest dr
 robot closed loop (no expert) while the human moves the hands to 10 random targets, and the
 error is taken at every sample of the run.
 
-Measured (2-core machine, software GL, task "bent", seed 0, 3 iterations × 500 samples,
-640 × 480): 49–54 ms per sample (≈ 35 ms physics for 10 periods, 5 ms render, 4 ms HOW,
-IK), 94 s for the whole training run; 49 s to evaluate 10 problems (933 samples). The
-held-out relative action error is 4.50 % (38 mm mean, 66 % of the actions' spread), far
-from the paper's 0.4954 %. The limit is generalisation across hand trajectories, not the
-forest: on the same frames scikit-learn's ``RandomForestRegressor`` (100 trees) and a
-nearest-neighbour regressor do no better on held-out episodes (75 % and 77 % of the
-spread), while a random split of the same episodes gives 23 % (1.4 %): 500 samples cover
-only ~170 s of simulated time, about 55 hand targets.
+Measured (2-core machine, software GL, seed 0, 640 × 480, 10 held-out problems, 933
+frames): 49–54 ms per sample (≈ 35 ms physics for 10 periods, 5 ms render, 4 ms HOW, IK).
+"bent": 3 iterations × 500 samples 4.50 % (94 s of training), 5 iterations 4.32 % (36.6 mm,
+215 s), 20 iterations 3.86 % (32.7 mm, 58 % of the actions' spread; 41 min, the forest
+retraining dominates late iterations). The paper reports 0.4954 %. Over the 20 iterations
+the on-policy error falls from 5.04 % to ~4.1 % and flattens while the leaf count grows
+linearly (3,321 → 32,156) and the training-frame fit is 0.013 %: the forest memorises and
+the rest is not in the feature. HOW is invariant to shifts within a grid cell (finest 80 px,
+~10 cm on the cloth here) and the expert's action moves by 1.7–3.2 cm (std per coordinate),
+so the floor is the feature's resolution at this scale: scikit-learn's
+``RandomForestRegressor`` (100 trees) and nearest neighbours do no better on held-out
+episodes. The 3-task forest (``--task all``, 5 iterations × 1500 samples) is within
+0.95–1.05× of the single-task errors.
 
 Runs single-threaded, off-line (not in the control loop). Entry points :func:`main_train`
 (``rtdom train forest``) and :func:`main_eval` (``rtdom eval forest``).

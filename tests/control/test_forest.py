@@ -470,3 +470,18 @@ def test_forest_benchmark_smoke(tmp_path: Path) -> None:
     assert m["forest_leaves_K10"]["value"] > 10
     assert m["dictionary_act_N50"]["p50"] > 0.0
     assert m["speedup_vs_sklearn_K10"]["value"] > 0.0
+
+
+def test_forest_benchmark_times_a_trained_model_file(tmp_path: Path) -> None:
+    from rtdom.benchmarks.forest import main
+
+    rng = np.random.default_rng(0)
+    S = rng.random((40, 768))
+    Y = rng.normal(size=(40, 6)) * 0.05
+    model = train_forest(S, Y, params=ForestTrainParams(n_trees=2, bandwidth=0.02))
+    path = model.save(tmp_path / "m.rtdom")
+    out = tmp_path / "bench.json"
+    assert main(["--smoke", "--model", str(path), "--json", str(out)]) == 0
+    m = json.loads(out.read_text(encoding="utf-8"))["metrics"]
+    assert m["forest_inference_model"]["unit"] == "ms" and m["forest_inference_model"]["n"] > 0
+    assert m["model_leaves"]["value"] == model.n_leaves
