@@ -127,6 +127,21 @@ def _backend_process(conn: Connection, latency_capacity: int, rt_priority: int) 
     backend.cleanup()
 
 
+def _report_counts(
+    report: Report, robot: dict[str, dict[str, int]], lost_up: int, replies: int
+) -> None:
+    """The count metrics shared by both modes: ``robot`` holds the emulator's per-arm counter
+    deltas, ``lost_up`` the backend's robot → sensor sequence gaps."""
+    missed = sum(r["missed_replies"] for r in robot.values())
+    lost_down = sum(r["sensor_seq_gaps"] for r in robot.values())
+    report.value("egm_missed_replies", missed, "count")
+    report.value("egm_lost_packets", lost_up + lost_down, "count")
+    report.value("egm_lost_robot_to_sensor", lost_up, "count")
+    report.value("egm_lost_sensor_to_robot", lost_down, "count")
+    report.value("egm_robot_messages", sum(r["sent"] for r in robot.values()), "count")
+    report.value("egm_replies", replies, "count")
+
+
 def _stats_delta(after: Any, before: Any) -> dict[str, int]:
     return {
         f.name: getattr(after, f.name) - getattr(before, f.name)
@@ -217,15 +232,12 @@ def run(
     )
     report.latency("egm_reply", np.asarray(result["latency_ns"], dtype=float) * 1e-6, "ms")
     report.latency("egm_round_trip", np.concatenate(rtt).astype(float) * 1e-6, "ms")
-    missed = sum(r["missed_replies"] for r in robot.values())
-    lost_up = sum(c["lost_packets"] for c in sensor.values())
-    lost_down = sum(r["sensor_seq_gaps"] for r in robot.values())
-    report.value("egm_missed_replies", missed, "count")
-    report.value("egm_lost_packets", lost_up + lost_down, "count")
-    report.value("egm_lost_robot_to_sensor", lost_up, "count")
-    report.value("egm_lost_sensor_to_robot", lost_down, "count")
-    report.value("egm_robot_messages", sum(r["sent"] for r in robot.values()), "count")
-    report.value("egm_replies", sum(c["replies"] for c in sensor.values()), "count")
+    _report_counts(
+        report,
+        robot,
+        sum(c["lost_packets"] for c in sensor.values()),
+        sum(c["replies"] for c in sensor.values()),
+    )
     report.value("egm_guard_clamps", sum(c["guard_clamps"] for c in sensor.values()), "count")
     report.value("egm_emulator_overruns", overruns, "cycles")
     return report
@@ -233,11 +245,11 @@ def run(
 
 def deployment_config(seconds: float, rt_priority: int) -> Any:
     """The embedded default over EGM on loopback: free ports, a unique robot name, a reply
-    latency ring that holds the whole run, optional SCHED_FIFO for servo and daemon."""
-    from rtdom.config import Config
-    from rtdom.transport.session import free_tcp_port
+    latency ring that holds the whole run, optional SCHED_FIFO for servo and daemon (as
+    :func:`rtdom.benchmarks.loop.bench_config`)."""
+    from rtdom.benchmarks.loop import bench_config
 
-    cfg = Config()
+    cfg = bench_config(rt_priority)
     left, right = _free_udp_ports(2)
     capacity = int((seconds + 120.0) * 250.0)  # whole run per arm, with start-up margin
     egm = dataclasses.replace(
@@ -246,22 +258,11 @@ def deployment_config(seconds: float, rt_priority: int) -> Any:
     emu = dataclasses.replace(
         cfg.egm_emulator, sensor_host="127.0.0.1", left_port=left, right_port=right
     )
-    servo = dataclasses.replace(cfg.servo, backend="egm")
-    loop = cfg.loop
-    if rt_priority > 0:
-        loop = dataclasses.replace(
-            loop, realtime=dataclasses.replace(loop.realtime, sched_fifo_priority=rt_priority)
-        )
-        servo = dataclasses.replace(
-            servo, realtime=dataclasses.replace(servo.realtime, sched_fifo_priority=rt_priority + 1)
-        )
     return dataclasses.replace(
         cfg,
-        zenoh=cfg.zenoh.replace(hub_port=free_tcp_port()),
         egm=egm,
         egm_emulator=emu,
-        servo=servo,
-        loop=loop,
+        servo=dataclasses.replace(cfg.servo, backend="egm"),
         robot=f"benchegm{os.getpid() % 100000}",
     )
 
@@ -375,17 +376,11 @@ def run_deployment(
         for a in arms
     }
     report.latency("egm_reply", np.concatenate(windows).astype(float) * 1e-6, "ms")
-    missed = sum(r["missed_replies"] for r in robot.values())
-    lost_down = sum(r["sensor_seq_gaps"] for r in robot.values())
-    report.value("egm_missed_replies", missed, "count")
-    report.value("egm_lost_packets", lost_up + lost_down, "count")
-    report.value("egm_lost_robot_to_sensor", lost_up, "count")
-    report.value("egm_lost_sensor_to_robot", lost_down, "count")
-    report.value("egm_robot_messages", sum(r["sent"] for r in robot.values()), "count")
-    report.value(
-        "egm_replies",
+    _report_counts(
+        report,
+        robot,
+        lost_up,
         sum(m1["counters"][a]["replies"] - m0["counters"][a]["replies"] for a in lat),
-        "count",
     )
     report.value("egm_emulator_overruns", int(s1["overruns"]) - int(s0["overruns"]), "cycles")
     report.value("emulator_sched_fifo", int(emulator_rt), "bool")

@@ -72,13 +72,14 @@ frames): 49–54 ms per sample (≈ 35 ms physics for 10 periods, 5 ms render, 4
 215 s), 20 iterations 3.86 % (32.7 mm, 58 % of the actions' spread; 41 min, the forest
 retraining dominates late iterations). The paper reports 0.4954 %. Over the 20 iterations
 the on-policy error falls from 5.04 % to ~4.1 % and flattens while the leaf count grows
-linearly (3,321 → 32,156) and the training-frame fit is 0.013 %: the forest memorises and
-the rest is not in the feature. HOW is invariant to shifts within a grid cell (finest 80 px,
-~10 cm on the cloth here) and the expert's action moves by 1.7–3.2 cm (std per coordinate),
-so the floor is the feature's resolution at this scale: scikit-learn's
-``RandomForestRegressor`` (100 trees) and nearest neighbours do no better on held-out
-episodes. The 3-task forest (``--task all``, 5 iterations × 1500 samples) is within
-0.95–1.05× of the single-task errors.
+linearly (3,321 → 32,156) and the training-frame fit is 0.013 %: the forest memorises the
+visited states. The feature is not the limit: on 600 pure-expert frames (4 training, 2 test
+episodes) scikit-learn's ``RandomForestRegressor`` is off by 39–40 mm with HOW or a 32 × 24
+grey image, 33 mm with a depth image, and 34 mm given the hands' exact positions;
+``tools/forest_oracle.py`` (that oracle state, more episodes) reaches 21 mm (2.5 %) with 36
+training episodes: a piecewise-constant predictor of the expert needs much denser coverage
+of the 6-D hand space than DAgger's budget gives. The 3-task forest (``--task all``, 5
+iterations × 1500 samples) is within 0.95–1.05× of the single-task errors.
 
 Runs single-threaded, off-line (not in the control loop). Entry points :func:`main_train`
 (``rtdom train forest``) and :func:`main_eval` (``rtdom eval forest``).
