@@ -195,9 +195,19 @@ def _cmd_command(args: argparse.Namespace) -> int:
 
 
 def _cmd_train(args: argparse.Namespace) -> int:
+    if args.kind == "dictionary":
+        from rtdom.tasks.recorder import main_build_dictionary
+
+        return main_build_dictionary(list(args.rest))
     from rtdom.tasks.dagger import main_train
 
     return main_train(list(args.rest))
+
+
+def _cmd_record(args: argparse.Namespace) -> int:
+    from rtdom.tasks.recorder import run_record
+
+    return run_record(args)
 
 
 def _cmd_eval(args: argparse.Namespace) -> int:
@@ -341,10 +351,27 @@ def build_parser() -> argparse.ArgumentParser:
     lat.add_argument("--out", help="output folder (default: the run folder)")
     lat.set_defaults(func=_cmd_report_latency)
 
-    train = sub.add_parser("train", help="train an offline controller (forest: DAgger in the sim)")
-    train.add_argument("kind", choices=("forest",))
-    train.add_argument("rest", nargs=argparse.REMAINDER, help="--task T --seed S -o MODEL ...")
+    train = sub.add_parser(
+        "train",
+        help="train an offline controller (forest: DAgger in the sim; dictionary: from a "
+        "recording)",
+    )
+    train.add_argument("kind", choices=("forest", "dictionary"))
+    train.add_argument(
+        "rest",
+        nargs=argparse.REMAINDER,
+        help="forest: --task T --seed S -o MODEL ...; dictionary: RECORDING -o MODEL ...",
+    )
     train.set_defaults(func=_cmd_train)
+    from rtdom.tasks.recorder import RECORD_DESCRIPTION, add_record_arguments
+
+    record = sub.add_parser(
+        "record",
+        help="record random end-effector motion in the sim (for the dictionary)",
+        description=RECORD_DESCRIPTION,
+    )
+    add_record_arguments(record)
+    record.set_defaults(func=_cmd_record)
     evaluate = sub.add_parser("eval", help="evaluate a saved offline controller on fresh problems")
     evaluate.add_argument("kind", choices=("forest",))
     evaluate.add_argument("rest", nargs=argparse.REMAINDER, help="MODEL --task T --problems N ...")

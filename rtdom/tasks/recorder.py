@@ -1,0 +1,338 @@
+"""Recording for the visual feedback dictionary: random end-effector motion in the simulated world.
+
+Paper, section "Manipulation using the visual feedback dictionary": the dictionary is built
+from a recorded stream of frame features ``s⁽ᵗ⁾`` and end-effector configurations ``r⁽ᵗ⁾``
+made while the robot moves the object, "teleoperated or by random motion". Here the motion
+is random and runs through the daemon's own pipeline in lockstep
+(:func:`rtdom.runtime.lockstep.make_lockstep`): a goal-free
+:class:`RandomMotionController` picks a target for each TCP uniformly inside the safety
+envelope's box (shrunk by :data:`BOX_MARGIN_M`), with the two TCPs' distance inside the
+envelope's separation band (the object is neither torn nor the grippers collided), and moves
+the command toward it at most ``step_m`` per tick; a new target is drawn when both are
+reached or after :data:`STALL_TICKS` ticks without getting 0.5 mm closer (IK or the
+envelope can stop a move short). The envelope, the leash, the IK and Ruckig apply as in the daemon, so every
+recorded configuration is one the robot can be commanded to.
+
+Each tick records, after the world step: the configured features ``s`` (ground truth of the
+marked points, or tracked from the rendered frame with ``tracked=True``, or image features),
+``r`` = the measured TCP positions [left xyz, right xyz] in the robot base frame [m], and the
+sim time [s]. Ticks whose features are invalid are skipped (counted).
+
+File: :func:`rtdom.control.modelfile.write_recording` (kind ``"recording"``: arrays ``S``,
+``R``, ``stamps``; metadata: features, frame, task, seed, config). The file is rewritten
+atomically (temporary file, fsync, rename) every ``checkpoint_every`` recorded frames and at
+the end, so a recorder that is killed leaves the last complete checkpoint, never a torn
+file. A checkpoint rewrites the whole file (simple, and the file is always one valid
+``.rtdom``); with 768-D image features that is ~6 kB per frame, so long HOW recordings
+should use a larger ``checkpoint_every``. Entry point :func:`main_record` (``rtdom record``); the dictionary is built from the
+file by :func:`main_build_dictionary` (``rtdom train dictionary``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import sys
+import time
+from collections.abc import Sequence
+from pathlib import Path
+from typing import ClassVar
+
+import numpy as np
+
+from rtdom.config import Config
+from rtdom.config import load as load_config
+from rtdom.control.base import ActionSource, Controller, check_vector
+from rtdom.control.modelfile import ModelFileError, read_recording, write_recording
+
+__all__ = [
+    "BOX_MARGIN_M",
+    "STALL_TICKS",
+    "RandomMotionController",
+    "RecordResult",
+    "main_build_dictionary",
+    "add_record_arguments",
+    "main_record",
+    "run_record",
+    "record_random_motion",
+]
+
+#: Targets are drawn this far inside the envelope's box [m] (the leash and the box clamp
+#: would otherwise stop the command on the boundary).
+BOX_MARGIN_M = 0.01
+#: Ticks without getting 0.5 mm closer to the target before a new one is drawn.
+STALL_TICKS = 15
+#: Progress that resets the stall count [m].
+_PROGRESS_M = 5e-4
+
+
+class RandomMotionController(Controller):
+    """Goal-free random motion of both TCPs between uniformly drawn targets (module doc).
+
+    Args:
+        feature_dim: dimension of the features the loop hands to :meth:`act` (unused).
+        box_lo, box_hi: per-arm target boxes, ``(2, 3)`` [m], base frame, rows left, right.
+        step_m: largest command step per tick (norm over both TCPs) [m].
+        seed: seed of the target draws.
+        separation_m: ``(min, max)`` distance between the two target TCPs [m].
+    """
+
+    name = "random_motion"
+    goal_free: ClassVar[bool] = True
+
+    def __init__(
+        self,
+        feature_dim: int,
+        box_lo: np.ndarray,
+        box_hi: np.ndarray,
+        *,
+        step_m: float,
+        seed: int,
+        separation_m: tuple[float, float] = (0.0, math.inf),
+    ) -> None:
+        super().__init__(feature_dim, 6, max_step_m=step_m)
+        if not 0.0 <= separation_m[0] < separation_m[1]:
+            raise ValueError(f"separation_m: need 0 <= min < max (got {separation_m})")
+        self._sep = (float(separation_m[0]), float(separation_m[1]))
+        lo = np.asarray(box_lo, dtype=np.float64).reshape(2, 3)
+        hi = np.asarray(box_hi, dtype=np.float64).reshape(2, 3)
+        if not np.all(hi > lo):
+            raise ValueError(f"box_lo, box_hi: need lo < hi on every axis (got {lo}, {hi})")
+        self._lo, self._hi = lo, hi
+        self._rng = np.random.default_rng(seed)
+        self._state = np.zeros(6)
+        self._has_state = False
+        self._target = self._draw()
+        self._best = math.inf
+        self._still = 0
+        #: Targets drawn so far (the first included).
+        self.targets_drawn = 1
+
+    def _draw(self) -> np.ndarray:
+        for _ in range(1000):
+            t = self._rng.uniform(self._lo, self._hi)
+            if self._sep[0] <= float(np.linalg.norm(t[0] - t[1])) <= self._sep[1]:
+                return t.reshape(6)
+        raise ValueError("box_lo, box_hi, separation_m: no target pair fits the band")
+
+    def set_state(self, r: np.ndarray | None) -> None:
+        if r is None:
+            self._has_state = False
+            return
+        np.copyto(self._state, check_vector("r", r, 6))
+        self._has_state = True
+
+    def _act(self, s: np.ndarray, goal: np.ndarray, out: np.ndarray) -> tuple[float, ActionSource]:
+        if not self._has_state:
+            out[:] = 0.0
+            return 0.0, ActionSource.HOLD
+        np.subtract(self._target, self._state, out=out)
+        dist = float(np.linalg.norm(out))
+        if dist < self._best - _PROGRESS_M:
+            self._best, self._still = dist, 0
+        else:
+            self._still += 1
+        if dist < 0.5 * self.max_step_m or self._still >= STALL_TICKS:
+            self._target = self._draw()
+            self.targets_drawn += 1
+            self._best, self._still = math.inf, 0
+            np.subtract(self._target, self._state, out=out)
+        return 0.0, ActionSource.MEAN  # the base class saturates to step_m
+
+    def clear(self) -> None:
+        """Nothing learned."""
+
+    def _learn(self, ds: np.ndarray, dr: np.ndarray) -> None:
+        """Nothing to learn: the motion is random by design."""
+
+
+class RecordResult:
+    """What a recording run produced."""
+
+    def __init__(self, path: Path, frames: int, invalid: int, targets: int) -> None:
+        self.path = path
+        self.frames = frames
+        self.invalid = invalid
+        self.targets = targets
+
+
+def _target_boxes(cfg: Config) -> tuple[np.ndarray, np.ndarray]:
+    env = cfg.envelope
+    lo = np.array([env.left_box_min_m, env.right_box_min_m], dtype=np.float64) + BOX_MARGIN_M
+    hi = np.array([env.left_box_max_m, env.right_box_max_m], dtype=np.float64) - BOX_MARGIN_M
+    return lo, hi
+
+
+def record_random_motion(
+    cfg: Config,
+    path: str | Path,
+    frames: int,
+    *,
+    seed: int = 0,
+    step_m: float = 0.003,
+    tracked: bool = False,
+    checkpoint_every: int = 200,
+    progress: bool = False,
+) -> RecordResult:
+    """Record ``frames`` valid frames of random motion (module docstring) to ``path``.
+
+    ``cfg``: world, perception (the features), envelope (the target boxes), loop and servo
+    sections as the daemon uses them. Raises ValueError for bad arguments before anything
+    runs; the file is rewritten atomically every ``checkpoint_every`` frames and at the end.
+    """
+    from rtdom.runtime.lockstep import make_lockstep
+    from rtdom.schema import to_dict
+
+    if isinstance(frames, bool) or not isinstance(frames, int) or frames < 2:
+        raise ValueError(f"frames: must be an integer >= 2 (got {frames!r})")
+    if not (step_m > 0.0 and math.isfinite(step_m)):
+        raise ValueError(f"step_m: must be a positive number [m] (got {step_m!r})")
+    if checkpoint_every < 1:
+        raise ValueError(f"checkpoint_every: must be >= 1 (got {checkpoint_every})")
+    out = Path(path)
+    if not out.parent.is_dir():
+        raise ValueError(f"path: folder {out.parent} does not exist")
+    from rtdom.hal.world import World
+    from rtdom.perception.spec import build_feature_set
+
+    # The feature dimension of this config (points need the world's marker count).
+    probe = World(cfg.world)
+    try:
+        dim = build_feature_set(cfg.perception, n_points=len(probe.marker_names)).dim
+    finally:
+        probe.close()
+    lo, hi = _target_boxes(cfg)
+    env = cfg.envelope
+    band = (env.min_separation_m + BOX_MARGIN_M, env.max_separation_m - BOX_MARGIN_M)
+    ctrl = RandomMotionController(dim, lo, hi, step_m=step_m, seed=seed, separation_m=band)
+    meta = {
+        "features": list(cfg.perception.features),
+        "frame": "robot base (yumi_base_link) [m]; R = [left TCP; right TCP] measured",
+        "object": cfg.world.object,
+        "seed": seed,
+        "step_m": step_m,
+        "tracked": tracked,
+        "motion": "random targets in the envelope box",
+        "config": to_dict(cfg),
+    }
+    S: list[np.ndarray] = []
+    R: list[np.ndarray] = []
+    T: list[float] = []
+    invalid = 0
+    run = make_lockstep(cfg, controller=ctrl, tracked=tracked, seed=seed)
+    T_base_world = np.linalg.inv(run.world.T_world_base)
+    r = np.zeros(6)
+    t_print = time.monotonic()
+    try:
+        run.loop.start_command()
+        max_ticks = 4 * frames + 100
+        for _ in range(max_ticks):
+            if len(S) >= frames:
+                break
+            run.step()
+            sample = run.features.latest()
+            if not sample.valid:
+                invalid += 1
+                continue
+            for i, arm in enumerate(("left", "right")):
+                p = run.world.tcp_pose(arm)[:3, 3]
+                r[3 * i : 3 * i + 3] = T_base_world[:3, :3] @ p + T_base_world[:3, 3]
+            S.append(sample.values.copy())
+            R.append(r.copy())
+            T.append(run.world.time_s)
+            if len(S) % checkpoint_every == 0:
+                write_recording(out, np.array(S), np.array(R), np.array(T), meta)
+            if progress and time.monotonic() - t_print > 2.0:
+                t_print = time.monotonic()
+                print(f"\r  recorded {len(S)}/{frames}", end="", file=sys.stderr, flush=True)
+    finally:
+        run.close()
+    if len(S) < 2:
+        raise RuntimeError(f"recorded {len(S)} valid frames ({invalid} invalid)")
+    write_recording(out, np.array(S), np.array(R), np.array(T), meta)
+    if progress:
+        print(file=sys.stderr)
+    return RecordResult(out, len(S), invalid, ctrl.targets_drawn)
+
+
+#: ``rtdom record``'s description (the CLI's subparser and :func:`main_record`).
+RECORD_DESCRIPTION = (
+    "Record random end-effector motion in the simulated world (features s, TCP positions r) "
+    "for the visual feedback dictionary."
+)
+
+
+def add_record_arguments(p: argparse.ArgumentParser) -> None:
+    """``rtdom record``'s flags (shared by the CLI's subparser and :func:`main_record`)."""
+    p.add_argument("-o", "--output", required=True, help="recording file to write")
+    p.add_argument("--config", default=None, help="TOML config (default: the embedded default)")
+    p.add_argument("--frames", type=int, default=2000, help="valid frames to record")
+    p.add_argument("--seed", type=int, default=0, help="world and motion seed")
+    p.add_argument("--step-mm", type=float, default=3.0, help="largest TCP step per tick [mm]")
+    p.add_argument("--tracked", action="store_true", help="features from the rendered frame")
+    p.add_argument("--checkpoint-every", type=int, default=200, help="frames per checkpoint")
+
+
+def main_record(argv: Sequence[str]) -> int:
+    """``rtdom record -o FILE [--config FILE] [--frames N] [--seed S] [--step-mm X] [--tracked]``."""
+    p = argparse.ArgumentParser(prog="rtdom record", description=RECORD_DESCRIPTION)
+    add_record_arguments(p)
+    return run_record(p.parse_args(list(argv)))
+
+
+def run_record(a: argparse.Namespace) -> int:
+    """Run ``rtdom record`` with parsed arguments; the exit status."""
+    try:
+        cfg = Config() if a.config is None else load_config(a.config)
+        res = record_random_motion(
+            cfg,
+            a.output,
+            a.frames,
+            seed=a.seed,
+            step_m=a.step_mm * 1e-3,
+            tracked=a.tracked,
+            checkpoint_every=a.checkpoint_every,
+            progress=True,
+        )
+    except ValueError as exc:
+        print(f"rtdom record: {exc}", file=sys.stderr)
+        return 2
+    print(
+        f"wrote {res.path}: {res.frames} frames ({res.invalid} invalid skipped), "
+        f"{res.targets} random targets"
+    )
+    return 0
+
+
+def main_build_dictionary(argv: Sequence[str]) -> int:
+    """``rtdom train dictionary RECORDING -o MODEL [--size N] [--pairs M] [--seed S]``."""
+    from rtdom.control.dictionary import VisualFeedbackDictionary
+
+    p = argparse.ArgumentParser(
+        prog="rtdom train dictionary",
+        description="Build the visual feedback dictionary from a recording (paper, Algorithm "
+        "'Building the visual feedback dictionary').",
+    )
+    p.add_argument("recording", help="file written by rtdom record")
+    p.add_argument("-o", "--output", required=True, help="dictionary model file to write")
+    p.add_argument("--size", type=int, default=100, help="N_dic: dictionary words")
+    p.add_argument("--pairs", type=int, default=5000, help="random index pairs sampled")
+    p.add_argument("--seed", type=int, default=0)
+    a = p.parse_args(list(argv))
+    try:
+        rec = read_recording(a.recording)
+        d = VisualFeedbackDictionary.build(
+            rec.S,
+            rec.R,
+            n_dic=a.size,
+            n_pairs=a.pairs,
+            seed=a.seed,
+            features=",".join(str(f) for f in rec.meta.get("features", [])),
+            meta={"recording": str(a.recording), "object": rec.meta.get("object")},
+        )
+        path = d.save(a.output)
+    except (ValueError, ModelFileError) as exc:
+        print(f"rtdom train dictionary: {exc}", file=sys.stderr)
+        return 2
+    print(f"wrote {path}: {d.size} words of {d.feature_dim}-D Δs → {d.action_dim}-D Δr")
+    return 0
