@@ -55,6 +55,7 @@ from rtdom.hal.egm import EgmBackend, MciState, MotorState, RapidState
 from rtdom.hal.sim_backend import ChannelFollower, SimShmBackend
 from rtdom.motion.description import ARMS, N_ARM_JOINTS
 from rtdom.runtime.clock import ClockMode, LoopClock
+from rtdom.runtime.marks import Marks, mark_signal
 from rtdom.runtime.proc_config import ServoConfig
 from rtdom.runtime.rt import RealtimeState, apply_realtime, collect_in_slack, restore_gc
 from rtdom.transport.base import ChannelError
@@ -141,30 +142,19 @@ def install_stop_signals(stop: StopFlag, what: str) -> Iterator[None]:
             signal.signal(sig, old)
 
 
-class ServoStats:
-    """Marks on SIGUSR1 and, at exit, a stats file (module docstring); loop thread.
-
-    ``request()`` is what the signal handler calls (it only counts); :meth:`poll` runs on the
-    loop thread after each cycle and takes the pending marks; :meth:`write` saves the file
-    atomically (temporary file + rename) after the loop.
-    """
+class ServoStats(Marks):
+    """SIGUSR1 marks (:class:`~rtdom.runtime.marks.Marks`) and, at exit, the stats file
+    (module docstring). The loop polls with :meth:`snapshot` of its backend after each cycle;
+    :meth:`write` saves the file atomically (temporary file + rename) after the loop."""
 
     def __init__(self, path: str | Path) -> None:
+        super().__init__()
         self.path = Path(path)
-        self._requested = 0
-        self._taken = 0
-        self.marks: list[dict[str, Any]] = []
-
-    def request(self) -> None:
-        self._requested += 1
-
-    def poll(self, backend: ArmBackend) -> None:
-        while self._taken < self._requested:
-            self._taken += 1
-            self.marks.append(self._snapshot(backend))
 
     @staticmethod
-    def _snapshot(backend: ArmBackend) -> dict[str, Any]:
+    def snapshot(backend: ArmBackend) -> dict[str, Any]:
+        """One mark: the time, and for the EGM backend its counters and how many reply
+        latencies each arm has recorded."""
         mark: dict[str, Any] = {"t_ns": time.monotonic_ns()}
         if isinstance(backend, EgmBackend):
             mark["counters"] = backend.counters_dict()
@@ -172,7 +162,7 @@ class ServoStats:
         return mark
 
     def write(self, backend: ArmBackend) -> None:
-        final = self._snapshot(backend)
+        final = self.snapshot(backend)
         arrays: dict[str, np.ndarray] = {}
         if isinstance(backend, EgmBackend):
             for arm in backend.arms:
@@ -196,19 +186,6 @@ def read_servo_stats(path: str | Path) -> tuple[dict[str, Any], dict[str, np.nda
         doc = json.loads(bytes(z["meta"]).decode("utf-8"))
         arrays = {k[len("latency_ns_") :]: z[k] for k in z.files if k.startswith("latency_ns_")}
     return doc, arrays
-
-
-@contextlib.contextmanager
-def _mark_signal(stats: ServoStats | None) -> Iterator[None]:
-    """SIGUSR1 → ``stats.request()`` within the block (main thread only)."""
-    if stats is None or threading.current_thread() is not threading.main_thread():
-        yield
-        return
-    previous = signal.signal(signal.SIGUSR1, lambda signum, frame: stats.request())
-    try:
-        yield
-    finally:
-        signal.signal(signal.SIGUSR1, previous)
 
 
 def servo_config_of(cfg: Config, servo_cfg: ServoConfig | None = None) -> ServoConfig:
@@ -489,7 +466,7 @@ def run_servo(
         raise ValueError(f"seconds: must be a finite number > 0 (got {seconds!r})")
     stop: StopFlag = stop_event if stop_event is not None else threading.Event()
     stats = None if stats_path is None else ServoStats(stats_path)
-    with install_stop_signals(stop, "servo"), _mark_signal(stats):
+    with install_stop_signals(stop, "servo"), mark_signal(stats, log):
         return _run_servo(cfg, servo_cfg, stop, seconds, stats)
 
 
@@ -580,6 +557,10 @@ def _loop(
     gc_slack_ns = round(servo_cfg.realtime.gc_slack_ms * 1e6)
     end_ns = None if seconds is None else time.monotonic_ns() + round(seconds * 1e9)
     brake_deadline_ns: int | None = None
+
+    def take() -> dict[str, Any]:
+        return ServoStats.snapshot(backend)
+
     while True:
         info = clock.tick()
         if info.result is Status.TIMEOUT:
@@ -596,7 +577,7 @@ def _loop(
             core.backend_errors += 1
         core.publish_state(now)
         if stats is not None:
-            stats.poll(backend)
+            stats.poll(take)
         if brake_deadline_ns is not None:
             if adapter.at_rest():
                 return

@@ -47,12 +47,10 @@ import json
 import logging
 import math
 import os
-import signal
 import threading
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Callable
 from pathlib import Path
-from types import FrameType
 from typing import TYPE_CHECKING, Literal
 
 import numpy as np
@@ -63,6 +61,7 @@ from rtdom.hal.mujoco_plant import MuJoCoPlant
 from rtdom.hal.sim_backend import ChannelFollower
 from rtdom.hal.world import RgbdRenderer, World
 from rtdom.motion.description import ARMS, N_ARM_JOINTS
+from rtdom.runtime.marks import Marks, mark_signal
 from rtdom.runtime.proc_config import SimConfig
 from rtdom.runtime.servo import EXIT_FAILURE, EXIT_OK, StopFlag, install_stop_signals
 from rtdom.transport import keys
@@ -445,11 +444,11 @@ class SimOutputs:
         self._gt = None
 
 
-class SimStats:
+class SimStats(Marks):
     """Statistics windows for benchmarks (``run_sim(stats_path=…)``, ``rtdom sim --stats``).
 
-    :meth:`request_mark` (the SIGUSR1 handler; any thread) only counts a request. The loop
-    thread calls :meth:`poll` between its chunks (shared memory: at most one 50 ms sleep
+    The SIGUSR1 handler only counts a request (:class:`~rtdom.runtime.marks.Marks`). The
+    loop thread calls :meth:`poll` between its chunks (shared memory: at most one 50 ms sleep
     late) or between the emulator's 0.1 s run slices (EGM: a mark is taken at the end of the
     current slice, up to 0.1 s after the signal; its ``t_ns`` is when it was taken, so the
     counters and the time of a mark agree). A mark is the ``take`` snapshot: ``t_ns``
@@ -462,21 +461,9 @@ class SimStats:
     """
 
     def __init__(self, path: Path, mode: Literal["egm", "shm"]) -> None:
+        super().__init__()
         self.path = path
         self.mode = mode
-        self.marks: list[dict[str, object]] = []
-        self._requested = 0
-        self._taken = 0
-
-    def request_mark(self) -> None:
-        """Ask for one mark at the loop's next :meth:`poll` (signal handler: only counts)."""
-        self._requested += 1
-
-    def poll(self, take: Callable[[], dict[str, object]]) -> None:
-        """Loop thread: take the marks requested since the last call (one per request)."""
-        while self._taken < self._requested:
-            self.marks.append(take())
-            self._taken += 1
 
     def write(self, final: dict[str, object]) -> bool:
         """Write the marks and ``final`` as JSON, atomically (exit). False (logged) on an
@@ -522,29 +509,6 @@ def _arm_stats(stats: EmulatorArmStats) -> dict[str, object]:
         value = getattr(stats, field.name)
         out[field.name] = value.value if isinstance(value, enum.Enum) else int(value)
     return out
-
-
-@contextlib.contextmanager
-def _install_mark_signal(stats: SimStats | None) -> Iterator[None]:
-    """Within the block SIGUSR1 asks ``stats`` for a mark (the previous handler comes back
-    after). Only the main thread may install handlers; elsewhere this logs that marks are
-    off and the file gets the final block only."""
-    if stats is None:
-        yield
-        return
-    if threading.current_thread() is not threading.main_thread():
-        log.warning("sim: not on the main thread: SIGUSR1 takes no stats marks")
-        yield
-        return
-
-    def handler(signum: int, frame: FrameType | None) -> None:
-        stats.request_mark()  # only a count: the loop takes the snapshot
-
-    previous = signal.signal(signal.SIGUSR1, handler)
-    try:
-        yield
-    finally:
-        signal.signal(signal.SIGUSR1, previous if previous is not None else signal.SIG_DFL)
 
 
 def run_sim(
@@ -599,7 +563,7 @@ def run_sim(
         emu_cfg = dataclasses.replace(emu_cfg, **overrides)  # type: ignore[arg-type]
         emu_cfg.validate()
     stop: StopFlag = stop_event if stop_event is not None else threading.Event()
-    with install_stop_signals(stop, "sim"), _install_mark_signal(stats):
+    with install_stop_signals(stop, "sim"), mark_signal(stats, log):
         return _run(cfg, sim_cfg, emu_cfg if egm else None, stop, seconds, stats)
 
 
