@@ -97,6 +97,13 @@ class Action:
 MAX_ABS_INPUT = 1e150
 
 
+def check_positive(name: str, value: float) -> None:
+    """Raise ``ValueError("name: must be a positive number (got …)")`` unless ``value`` is a
+    finite number > 0 (constructor parameters: gains, rates, step limits)."""
+    if not (value > 0.0 and math.isfinite(value)):
+        raise ValueError(f"{name}: must be a positive number (got {value})")
+
+
 def check_vector(name: str, x: object, dim: int) -> np.ndarray:
     """``x`` as a float64 vector of shape ``(dim,)``, or :class:`ControllerInputError`.
 
@@ -150,8 +157,7 @@ class Controller(ABC):
             raise ValueError(f"feature_dim: must be >= 1 (got {feature_dim})")
         if action_dim < 1:
             raise ValueError(f"action_dim: must be >= 1 (got {action_dim})")
-        if not (max_step_m > 0.0 and math.isfinite(max_step_m)):
-            raise ValueError(f"max_step_m: must be a positive number (got {max_step_m})")
+        check_positive("max_step_m", max_step_m)
         self.feature_dim = int(feature_dim)
         self.action_dim = int(action_dim)
         self.max_step_m = float(max_step_m)

@@ -52,7 +52,7 @@ from typing import Any
 import numpy as np
 from scipy.linalg import lapack
 
-from rtdom.control.base import Action, ActionSource, Controller, check_vector
+from rtdom.control.base import Action, ActionSource, Controller, check_positive, check_vector
 from rtdom.control.modelfile import ModelFileError, ShapeSpec, read_model_file, write_model_file
 
 __all__ = [
@@ -264,8 +264,7 @@ class SparseCoder:
             raise ValueError(f"sparsity: must lie in (0, 1) (got {sparsity})")
         if max_iter < 1:
             raise ValueError(f"max_iter: must be >= 1 (got {max_iter})")
-        if not (tol > 0.0 and math.isfinite(tol)):
-            raise ValueError(f"tol: must be a positive number (got {tol})")
+        check_positive("tol", tol)
         self.Ds = np.ascontiguousarray(Ds, dtype=np.float64)
         self.sparsity = float(sparsity)
         self.max_iter = int(max_iter)
@@ -492,8 +491,7 @@ class DictionaryController(Controller):
         tol: float = DEFAULT_TOL,
     ) -> None:
         super().__init__(dictionary.feature_dim, dictionary.action_dim, max_step_m=max_step_m)
-        if not (eta > 0.0 and math.isfinite(eta)):
-            raise ValueError(f"eta: must be a positive number (got {eta})")
+        check_positive("eta", eta)
         self.dictionary = dictionary
         self.eta = float(eta)
         self.coder = SparseCoder(dictionary.Ds, sparsity=sparsity, max_iter=max_iter, tol=tol)

@@ -64,6 +64,7 @@ from rtdom.control.base import (
     ActionSource,
     Controller,
     ControllerInputError,
+    check_positive,
     check_vector,
 )
 
@@ -191,8 +192,7 @@ class FOGPR:
             raise ValueError(f"output_dim: must be >= 1 (got {output_dim})")
         if max_size < 2:
             raise ValueError(f"max_size: must be >= 2 (got {max_size})")
-        if not (sigma_rbf > 0.0 and math.isfinite(sigma_rbf)):
-            raise ValueError(f"sigma_rbf: must be a positive number (got {sigma_rbf})")
+        check_positive("sigma_rbf", sigma_rbf)
         if not (sigma_n >= MIN_SIGMA_N and math.isfinite(sigma_n)):
             raise ValueError(f"sigma_n: must be >= {MIN_SIGMA_N} (got {sigma_n})")
         if mean not in ("zero", "linear"):
@@ -652,8 +652,7 @@ class FOGPRController(Controller):
         zero_anchor: bool = False,
     ) -> None:
         super().__init__(feature_dim, action_dim, max_step_m=max_step_m)
-        if not (eta > 0.0 and math.isfinite(eta)):
-            raise ValueError(f"eta: must be a positive number (got {eta})")
+        check_positive("eta", eta)
         if not (exploration_scale_m >= 0.0 and math.isfinite(exploration_scale_m)):
             raise ValueError(f"exploration_scale_m: must be >= 0 (got {exploration_scale_m})")
         if gp is None:

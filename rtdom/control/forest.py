@@ -96,7 +96,7 @@ import scipy.sparse
 from scipy.optimize import Bounds, minimize
 from scipy.sparse.linalg import lsqr
 
-from rtdom.control.base import ActionSource, Controller, check_vector
+from rtdom.control.base import ActionSource, Controller, check_positive, check_vector
 from rtdom.control.modelfile import (
     ModelFileError,
     ShapeSpec,
@@ -890,8 +890,7 @@ class ForestController(Controller):
         gain: float = 1.0,
     ) -> None:
         super().__init__(model.feature_dim, model.action_dim, max_step_m=max_step_m)
-        if not (gain > 0.0 and math.isfinite(gain)):
-            raise ValueError(f"gain: must be a positive number (got {gain})")
+        check_positive("gain", gain)
         self.model = model
         self.gain = float(gain)
         self._task = model.task_index(task)

@@ -22,7 +22,7 @@ import math
 
 import numpy as np
 
-from rtdom.control.base import ActionSource, Controller
+from rtdom.control.base import ActionSource, Controller, check_positive
 from rtdom.control.linear import selection_matrix
 
 __all__ = ["AdaptiveJacobianController"]
@@ -60,8 +60,7 @@ class AdaptiveJacobianController(Controller):
         initial_jacobian: np.ndarray | None = None,
     ) -> None:
         super().__init__(feature_dim, action_dim, max_step_m=max_step_m)
-        if not (eta > 0.0 and math.isfinite(eta)):
-            raise ValueError(f"eta: must be a positive number (got {eta})")
+        check_positive("eta", eta)
         if not 0.0 < gain < 2.0:
             raise ValueError(f"gain: must be in (0, 2) (got {gain})")
         if not (damping >= 0.0 and math.isfinite(damping)):

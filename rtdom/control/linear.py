@@ -16,7 +16,7 @@ import math
 
 import numpy as np
 
-from rtdom.control.base import ActionSource, Controller
+from rtdom.control.base import ActionSource, Controller, check_positive
 
 __all__ = ["LinearServoController", "selection_matrix"]
 
@@ -51,8 +51,7 @@ class LinearServoController(Controller):
         gain_matrix: np.ndarray | None = None,
     ) -> None:
         super().__init__(feature_dim, action_dim, max_step_m=max_step_m)
-        if not (eta > 0.0 and math.isfinite(eta)):
-            raise ValueError(f"eta: must be a positive number (got {eta})")
+        check_positive("eta", eta)
         if gain_matrix is None:
             if not math.isfinite(gain):
                 raise ValueError(f"gain: must be finite (got {gain})")

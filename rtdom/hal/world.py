@@ -408,7 +408,7 @@ class World:
                 self.model, self._width, self._height, self._cam_id, self._scene_option
             )
         rgb, depth = self._renderer.render(self.data, rgb_out, depth_out)
-        depth[~(depth <= self.cfg.camera.depth_max_m)] = 0.0
+        self.clip_depth(depth)
         return rgb, depth
 
     # ------------------------------------------------------------------ camera on another thread

@@ -192,15 +192,11 @@ def record_random_motion(
     out = Path(path)
     if not out.parent.is_dir():
         raise ValueError(f"path: folder {out.parent} does not exist")
-    from rtdom.hal.world import World
     from rtdom.perception.spec import build_feature_set
 
-    # The feature dimension of this config (points need the world's marker count).
-    probe = World(cfg.world)
-    try:
-        dim = build_feature_set(cfg.perception, n_points=len(probe.marker_names)).dim
-    finally:
-        probe.close()
+    # The feature dimension as the daemon computes it (points: one per configured marker).
+    n_markers = len(cfg.perception.markers.colours_rgb)
+    dim = build_feature_set(cfg.perception, n_points=n_markers).dim
     lo, hi = _target_boxes(cfg)
     env = cfg.envelope
     band = (env.min_separation_m + BOX_MARGIN_M, env.max_separation_m - BOX_MARGIN_M)
