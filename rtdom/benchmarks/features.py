@@ -212,23 +212,12 @@ def parse_summary(log_text: str) -> dict[str, str]:
 def bench_frame_to_feature(seconds: float) -> dict[str, Any]:
     """End-to-end latencies [ms] frame published → feature received (see the module doc)."""
     from rtdom.transport import keys
-    from rtdom.transport.base import TransportError
-    from rtdom.transport.config import ZenohConfig
     from rtdom.transport.messages import FeatureMsg, RgbdFrameMsg
-    from rtdom.transport.session import FramePublisher, free_tcp_port, open_session
-    from rtdom.transport.testing import wait_until
+    from rtdom.transport.session import FramePublisher
+    from rtdom.transport.testing import open_loopback_hub, wait_until
 
     frames = world_frames(E2E_DISTINCT_FRAMES)
-    hub = None
-    for _ in range(5):
-        port = free_tcp_port()
-        try:
-            hub = open_session(ZenohConfig.listening_on(port))
-            break
-        except TransportError:
-            continue
-    if hub is None:
-        raise RuntimeError("no free loopback port for the Zenoh hub")
+    hub, port = open_loopback_hub()
     arrivals: list[tuple[int, bytes]] = []
     lock = threading.Lock()
 

@@ -35,7 +35,25 @@ from rtdom.transport.messages import (
 )
 from rtdom.transport.session import free_tcp_port, open_session
 
-__all__ = ["loopback_sessions", "wait_until", "sample_messages", "sample_frame"]
+__all__ = [
+    "loopback_sessions",
+    "open_loopback_hub",
+    "wait_until",
+    "sample_messages",
+    "sample_frame",
+]
+
+
+def open_loopback_hub(attempts: int = 5) -> tuple[zenoh.Session, int]:
+    """A session listening on a free loopback port, and the port. Retries with a new port if
+    another process grabbed the chosen one first; TransportError after ``attempts``."""
+    for _ in range(attempts):
+        port = free_tcp_port()
+        try:
+            return open_session(ZenohConfig.listening_on(port)), port
+        except TransportError:
+            continue
+    raise TransportError(f"no free loopback port after {attempts} attempts")
 
 
 @contextlib.contextmanager
@@ -48,17 +66,7 @@ def loopback_sessions(n: int = 2, *, attempts: int = 5) -> Iterator[list[zenoh.S
     """
     if n < 1:
         raise ValueError(f"n: must be >= 1 (got {n})")
-    hub: zenoh.Session | None = None
-    port = 0
-    for _ in range(attempts):
-        port = free_tcp_port()
-        try:
-            hub = open_session(ZenohConfig.listening_on(port))
-            break
-        except TransportError:
-            continue
-    if hub is None:
-        raise TransportError(f"no free loopback port after {attempts} attempts")
+    hub, port = open_loopback_hub(attempts)
     sessions = [hub]
     try:
         for _ in range(n - 1):
