@@ -73,12 +73,21 @@ frames): 49–54 ms per sample (≈ 35 ms physics for 10 periods, 5 ms render, 4
 retraining dominates late iterations). The paper reports 0.4954 %. Over the 20 iterations
 the on-policy error falls from 5.04 % to ~4.1 % and flattens while the leaf count grows
 linearly (3,321 → 32,156) and the training-frame fit is 0.013 %: the forest memorises the
-visited states. The feature is not the limit: on 600 pure-expert frames (4 training, 2 test
-episodes) scikit-learn's ``RandomForestRegressor`` is off by 39–40 mm with HOW or a 32 × 24
-grey image, 33 mm with a depth image, and 34 mm given the hands' exact positions;
-``tools/forest_oracle.py`` (that oracle state, more episodes) reaches 21 mm (2.5 %) with 36
-training episodes: a piecewise-constant predictor of the expert needs much denser coverage
-of the 6-D hand space than DAgger's budget gives. The 3-task forest (``--task all``, 5
+visited states. What limits it is the forest's piecewise-constant partition, not the
+feature: ``tools/forest_oracle.py --task bent --episodes 16 --test-episodes 4 --how`` (pure
+expert, 1,600 training and 400 test frames) printed 30.2 mm (3.59 %) for this forest on HOW
+and 10.2 mm (1.21 %) for a *linear* least-squares map from the same standardised HOW, so the
+feature carries the hands' positions to about a centimetre; a 100-tree regressor given the
+hands' exact positions instead of any image is still 22.9 mm off (2.73 %; 21 mm with 36
+training episodes). A piecewise-constant predictor of the expert, a smooth function of the
+6-D hand state, needs far denser coverage than DAgger's budget gives. For scale, the expert's
+own action moves 9.3 mm (1.10 %) from one sample to the next on those test episodes and 9.8 mm
+(1.15 %) on the evaluation problems (``expert_lag`` of :class:`EvalResult`): 0.5 % asks for
+the configuration to about 4 mm, less than half of that. A variant that predicted the
+displacement ``r* − r`` (added to the robot's configuration) was tried and not kept: open
+loop on expert frames it was 9.9 mm off, but in DAgger its on-policy error grew from 1.56 % to
+3.83 % over 5 iterations as it acted more often (an integrator with no absolute anchor
+drifts), 8.94 % held out. The 3-task forest (``--task all``, 5
 iterations × 1500 samples) is within 0.95–1.05× of the single-task errors.
 
 Runs single-threaded, off-line (not in the control loop). Entry points :func:`main_train`
@@ -593,6 +602,12 @@ class EvalResult:
     samples: int
     clamped: int
     ik_failed: int
+    #: The same figures (:func:`action_errors`) for the *one-sample-late expert*: ``r*`` of
+    #: the previous sample against ``r*`` now, over the same runs (empty if no run had two
+    #: samples). How far the expert's action moves in one sample period, i.e. the score of
+    #: a controller that reproduced the expert exactly but one sample late: a yardstick for
+    #: the forest's figure, which is taken against ``r*`` at its frame's own instant.
+    expert_lag: dict[str, float] = field(default_factory=dict)
 
 
 def evaluate(
@@ -623,6 +638,8 @@ def evaluate(
         )
     P_all: list[np.ndarray] = []
     Y_all: list[np.ndarray] = []
+    lag_prev: list[np.ndarray] = []
+    lag_now: list[np.ndarray] = []
     per: list[dict[str, float]] = []
     clamped = ik_failed = 0
     bar = _Progress("evaluation", problems, progress)
@@ -636,9 +653,14 @@ def evaluate(
             reached = 0
             was_moving = human.moving
             hold = sampler.robot_r()
+            prev_star: np.ndarray | None = None
             for _ in range(_EVAL_MAX_SAMPLES):
                 s = sampler.observe()
                 r_star = sampler.expert()
+                if prev_star is not None:
+                    lag_prev.append(prev_star)
+                    lag_now.append(r_star)
+                prev_star = r_star
                 if s is not None:
                     pred = model.predict(s, task=ti).copy()
                     P.append(pred)
@@ -669,6 +691,7 @@ def evaluate(
         samples=len(P_all),
         clamped=clamped,
         ik_failed=ik_failed,
+        expert_lag=action_errors(np.array(lag_prev), np.array(lag_now)) if lag_now else {},
     )
 
 
@@ -788,6 +811,10 @@ def main_eval(argv: list[str]) -> int:
     )
     rep.value("mean_action_error", res.metrics["mean_action_error_mm"], "mm")
     rep.value("task_scale_error", res.metrics["task_scale_error_percent"], "percent")
+    for key, unit in (("relative_action_error", "percent"), ("mean_action_error_mm", "mm")):
+        if key in res.expert_lag:
+            name = "expert_lag_" + key.removesuffix("_mm")
+            rep.value(name, res.expert_lag[key], unit)
     rep.value("clamped_samples", res.clamped, "count")
     rep.value("ik_failed_samples", res.ik_failed, "count")
     for k, e in enumerate(res.per_problem):

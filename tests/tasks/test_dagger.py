@@ -9,7 +9,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from rtdom.control.forest import ForestModel, ForestTrainParams
+from rtdom.control.forest import ForestModel, ForestTrainParams, train_forest
 from rtdom.tasks.cloth_tasks import get_task
 from rtdom.tasks.dagger import (
     DAGGER_BANDWIDTH_M,
@@ -18,6 +18,7 @@ from rtdom.tasks.dagger import (
     DaggerResult,
     action_errors,
     default_config,
+    evaluate,
     main_eval,
     main_train,
     run_dagger,
@@ -116,6 +117,10 @@ def test_eval_writes_the_relative_action_error_json(
     metric = data["metrics"]["relative_action_error"]
     assert metric["unit"] == "percent"
     assert math.isfinite(metric["value"]) and metric["value"] > 0.0
+    # The one-sample-late expert is reported beside it (the human moves, so it is > 0).
+    lag = data["metrics"]["expert_lag_relative_action_error"]
+    assert lag["unit"] == "percent" and lag["value"] > 0.0
+    assert data["metrics"]["expert_lag_mean_action_error"]["unit"] == "mm"
     assert "problem 0: relative_action_error" in capsys.readouterr().out
 
 
@@ -196,3 +201,23 @@ def test_train_cli_accepts_all_tasks(tmp_path: Path) -> None:
     argv = ["--task", "all", "--seed", "2", "-o", str(out), "--iterations", "1"]
     assert main_train([*argv, "--samples", "9", "--trees", "2"]) == 0
     assert ForestModel.load(out).tasks == ("straight", "bent", "twisted")
+
+
+def test_expert_lag_is_a_property_of_the_problems_not_of_the_model(
+    tiny_run: tuple[DaggerResult, Path],
+) -> None:
+    """The yardstick moves with the human only: a forest that predicts nonsense (random
+    features → random actions) drives the robot elsewhere, yet the one-sample-late expert of
+    the same problems scores the same; and it is the mean per-sample motion of r*."""
+    rng = np.random.default_rng(7)
+    junk = train_forest(
+        rng.random((40, 768)),
+        np.array([0.45, 0.15, 0.2, 0.45, -0.15, 0.2]) + 0.05 * rng.standard_normal((40, 6)),
+        params=ForestTrainParams(n_trees=2, max_depth=4, bandwidth=0.01),
+        tasks=("bent",),
+    )
+    a = evaluate(default_config(), tiny_run[0].model, "bent", 1, 9, targets=2, progress=None)
+    b = evaluate(default_config(), junk, "bent", 1, 9, targets=2, progress=None)
+    assert a.metrics["mean_action_error_mm"] != b.metrics["mean_action_error_mm"]
+    assert a.expert_lag == b.expert_lag
+    assert 0.0 < a.expert_lag["mean_action_error_mm"] < 50.0  # ≤ 0.08 m/s per hand, 0.33 s
