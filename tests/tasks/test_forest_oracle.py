@@ -4,22 +4,48 @@ from __future__ import annotations
 
 import importlib.util
 from pathlib import Path
+from types import ModuleType
 
 import pytest
 
 TOOL = Path(__file__).resolve().parents[2] / "tools" / "forest_oracle.py"
 
 
-def test_oracle_study_prints_errors_for_each_training_size(
-    capsys: pytest.CaptureFixture[str],
-) -> None:
+def _tool() -> ModuleType:
     spec = importlib.util.spec_from_file_location("forest_oracle", TOOL)
     assert spec is not None and spec.loader is not None
     mod = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(mod)
-    assert mod.main(["--episodes", "2", "--test-episodes", "1", "--samples", "8"]) == 0
-    rows = [line.split() for line in capsys.readouterr().out.splitlines()]
-    table = [r for r in rows if len(r) == 4 and r[0] == "2"]
-    assert {r[1] for r in table} == {"forest", "knn5"}
-    for r in table:
-        assert 0.0 < float(r[2]) < 1000.0  # mean error [mm], finite and positive
+    return mod
+
+
+def _table(out: str) -> list[list[str]]:
+    return [r for r in (line.split() for line in out.splitlines()) if len(r) == 5]
+
+
+def test_oracle_study_prints_errors_for_each_training_size(
+    capsys: pytest.CaptureFixture[str],
+) -> None:
+    assert _tool().main(["--episodes", "2", "--test-episodes", "1", "--samples", "8"]) == 0
+    table = _table(capsys.readouterr().out)
+    fitted = [r for r in table if r[0] == "2"]
+    assert {(r[1], r[2]) for r in fitted} == {("forest", "hands"), ("knn5", "hands")}
+    for r in fitted:
+        assert 0.0 < float(r[3]) < 1000.0  # mean error [mm], finite and positive
+    lag = [r for r in table if r[1] == "lag"]
+    assert len(lag) == 1 and float(lag[0][3]) >= 0.0
+
+
+def test_how_study_adds_the_paper_forest_and_the_linear_fit_on_the_feature(
+    capsys: pytest.CaptureFixture[str],
+) -> None:
+    argv = ["--episodes", "2", "--test-episodes", "1", "--samples", "6", "--how"]
+    assert _tool().main(argv) == 0
+    fitted = {(r[1], r[2]): float(r[3]) for r in _table(capsys.readouterr().out) if r[0] == "2"}
+    assert set(fitted) == {
+        ("forest", "hands"),
+        ("knn5", "hands"),
+        ("rtdom", "how"),
+        ("ridge", "how"),
+    }
+    assert all(0.0 < v < 1000.0 for v in fitted.values())
