@@ -8,9 +8,9 @@ for growing N, a 100-tree ``RandomForestRegressor`` and a 5-nearest-neighbour re
 the hands, evaluating on the last ``--test-episodes`` episodes. With ``--how`` every sample
 also renders the 640 × 480 frame and extracts the 768-D HOW feature, and two more models are
 fitted on it: ``rtdom`` (:func:`rtdom.control.forest.train_forest` with DAgger's parameters:
-the paper's forest) and ``ridge`` (linear least squares on the standardised feature, α = 10:
-bins standardised: how much of r* the feature carries linearly). ``lag`` is the one-sample-late expert on the
-test episodes (r* of the previous sample against r* now; see
+the paper's forest; ``--trees`` sets K) and ``ridge`` (linear least squares on the
+standardised feature, α = 10: how much of r* the feature carries linearly). ``lag`` is the
+one-sample-late expert on the test episodes (r* of the previous sample against r* now; see
 :class:`rtdom.tasks.dagger.EvalResult`). Prints the mean error [mm] and the
 ``relative_action_error`` of :mod:`rtdom.tasks.dagger` [%]. This is the study behind the
 README's random-forest section (issue 7).
@@ -24,6 +24,7 @@ from __future__ import annotations
 import argparse
 import time
 import warnings
+from dataclasses import replace
 from typing import Any
 
 import numpy as np
@@ -51,9 +52,15 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--samples", type=int, default=100, help="samples per episode")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--how", action="store_true", help="also fit models on the HOW feature")
+    p.add_argument("--trees", type=int, default=None, help="trees of the rtdom forest (default 10)")
     a = p.parse_args(argv)
     if a.episodes < 1 or a.test_episodes < 1 or a.samples < 2:
         p.error("--episodes, --test-episodes >= 1 and --samples >= 2")
+    forest_params = DaggerParams().forest
+    if a.trees is not None:
+        if a.trees < 1:
+            p.error("--trees >= 1")
+        forest_params = replace(forest_params, n_trees=a.trees)
     sampler = ClothSampler(default_config(), get_task(a.task))
     H: list[np.ndarray] = []
     S: list[np.ndarray] = []
@@ -111,7 +118,7 @@ def main(argv: list[str] | None = None) -> int:
             continue
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")  # mean shift: "number of unique classes" per tree
-            forest = train_forest(Sa[train], Ya[train], params=DaggerParams().forest)
+            forest = train_forest(Sa[train], Ya[train], params=forest_params)
         row(n, "rtdom", "how", forest.predict_batch(Sa[test]), Ya[test])
         # Standardised, with the scale of near-constant bins floored at a tenth of the median
         # (a bin that never varied in training would otherwise blow up on a test frame).

@@ -87,7 +87,12 @@ the configuration to about 4 mm, less than half of that. A variant that predicte
 displacement ``r* − r`` (added to the robot's configuration) was tried and not kept: open
 loop on expert frames it was 9.9 mm off, but in DAgger its on-policy error grew from 1.56 % to
 3.83 % over 5 iterations as it acted more often (an integrator with no absolute anchor
-drifts), 8.94 % held out. The 3-task forest (``--task all``, 5
+drifts), 8.94 % held out. The leaf count settles only when the mean-shift labels stop
+multiplying (``labels`` in the table): with ``--bandwidth 0.03`` the labels hold at 51–64 but
+the leaves still grow (688 → 9,787 over 10 iterations, 4.90 % held out); with 0.05 mean shift
+merges everything into one class from iteration 4 and the forest is 10 one-leaf trees (7.22 %,
+the mean action). 100 trees instead of 10: 28.2 mm instead of 30.2 mm on the frames above.
+The 3-task forest (``--task all``, 5
 iterations × 1500 samples) is within 0.95–1.05× of the single-task errors.
 
 Runs single-threaded, off-line (not in the control loop). Entry points :func:`main_train`
@@ -575,6 +580,7 @@ def run_dagger(
             ]
             row.update({f"train_{k}": float(np.mean([f[k] for f in fits])) for k in fits[0]})
             row["n_leaves"] = model.n_leaves
+            row["n_labels"] = int(model.meta["metrics"]["n_labels"])  # mean-shift classes
             row["dataset"] = len(S_all)
             history.append(row)
     finally:
@@ -715,8 +721,8 @@ def _with_resolution(cfg: Config, width: int | None, height: int | None) -> Conf
 def _print_table(rows: Sequence[dict[str, Any]], file: TextIO) -> None:
     head = (
         f"{'iter':>4} {'beta':>5} {'samples':>7} {'expert':>6} {'clamp':>5} {'ik_fail':>7} "
-        f"{'on-policy %':>11} {'on-pol mm':>9} {'train %':>8} {'train mm':>8} {'leaves':>6} "
-        f"{'ms/sample':>9} {'train s':>7}"
+        f"{'on-policy %':>11} {'on-pol mm':>9} {'train %':>8} {'train mm':>8} {'labels':>6} "
+        f"{'leaves':>6} {'ms/sample':>9} {'train s':>7}"
     )
     print(head, file=file)
     for r in rows:
@@ -727,7 +733,8 @@ def _print_table(rows: Sequence[dict[str, Any]], file: TextIO) -> None:
             f"{r['expert_fraction']:>6.2f} {r['clamped']:>5} {r['ik_failed']:>7} "
             f"{'-' if on is None else f'{on:.4f}':>11} {'-' if on_mm is None else f'{on_mm:.2f}':>9} "
             f"{r['train_relative_action_error']:>8.4f} {r['train_mean_action_error_mm']:>8.2f} "
-            f"{r['n_leaves']:>6} {r['sample_ms_p50']:>9.1f} {r['train_s']:>7.2f}",
+            f"{r.get('n_labels', '-'):>6} {r['n_leaves']:>6} {r['sample_ms_p50']:>9.1f} "
+            f"{r['train_s']:>7.2f}",
             file=file,
         )
 
@@ -746,7 +753,8 @@ def _common_args(p: argparse.ArgumentParser) -> None:
 
 
 def main_train(argv: list[str]) -> int:
-    """``rtdom train forest --task T --seed S -o MODEL [--iterations N] [--samples N]``."""
+    """``rtdom train forest --task T --seed S -o MODEL [--iterations N] [--samples N] [--trees K]
+    [--bandwidth M]``."""
     p = argparse.ArgumentParser(
         prog="rtdom train forest", description="Train the random-forest controller by DAgger."
     )
@@ -757,12 +765,20 @@ def main_train(argv: list[str]) -> int:
         "--samples", type=int, default=PAPER_SAMPLES_PER_ITERATION, help="samples per iteration"
     )
     p.add_argument("--trees", type=int, default=None, help="trees in the forest (default 10)")
+    p.add_argument(
+        "--bandwidth",
+        type=float,
+        default=DAGGER_BANDWIDTH_M,
+        help=f"mean-shift bandwidth on the actions [m] (default {DAGGER_BANDWIDTH_M})",
+    )
     a = p.parse_args(argv)
     try:
         names = task_names() if a.task == "all" else tuple(a.task.split(","))
         tasks = _as_tasks(names)
         cfg = _with_resolution(_load_cfg(a.config), a.width, a.height)
-        forest = DaggerParams().forest
+        if not (math.isfinite(a.bandwidth) and a.bandwidth > 0.0):
+            raise ValueError(f"--bandwidth: must be a positive length [m] (got {a.bandwidth})")
+        forest = replace(DaggerParams().forest, bandwidth=a.bandwidth)
         if a.trees is not None:
             forest = replace(forest, n_trees=a.trees)
         params = DaggerParams(

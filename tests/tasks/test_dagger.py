@@ -63,6 +63,7 @@ def test_tiny_dagger_run_writes_a_model_with_per_iteration_metrics(
     assert rows[-1]["n_leaves"] == m.n_leaves
     for r in rows:
         assert r["samples"] == 20 and r["n_leaves"] > 0
+        assert 1 <= r["n_labels"] <= r["dataset"]  # mean-shift classes of the aggregate
         assert r["train_relative_action_error"] >= 0.0
     # The saved model predicts what the in-memory one does.
     x = np.random.default_rng(0).random(768)
@@ -136,6 +137,19 @@ def test_train_cli_writes_a_loadable_model(
     assert m.meta["params"]["bandwidth"] == DAGGER_BANDWIDTH_M  # the DAgger default kept
     printed = capsys.readouterr().out
     assert "leaves" in printed and f"wrote {out}" in printed
+
+
+def test_train_cli_takes_the_bandwidth_and_refuses_a_bad_one(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    out = tmp_path / "m.rtdom"
+    argv = ["--task", "bent", "-o", str(out), "--iterations", "1", "--samples", "8"]
+    assert main_train([*argv, "--trees", "2", "--bandwidth", "0.03"]) == 0
+    assert ForestModel.load(out).meta["params"]["bandwidth"] == 0.03
+    out.unlink()
+    assert main_train([*argv, "--bandwidth", "0"]) == 2
+    assert "--bandwidth: must be a positive length" in capsys.readouterr().err
+    assert not out.exists()
 
 
 def test_cli_refuses_a_bad_task_listing_the_valid_names(
