@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import collections
 import dataclasses
+import importlib.util
 import json
 import logging
 import math
@@ -27,11 +28,12 @@ from rtdom.runtime.goals import Goal, GoalStatus
 from rtdom.runtime.lockstep import make_lockstep
 from rtdom.runtime.loop import ControllerLoop, FeatureSample, HoldReason, Mode, goal_free_reason
 from rtdom.runtime.perception_process import Frame, FramePipeline, T_world_base_from_config
-from rtdom.tasks.cloth_tasks import expert_action, get_task
 from rtdom.tasks.dagger import DaggerParams, default_config, run_dagger
+from rtdom.tasks.tracking import track_expert
 from rtdom.transport.channels import ServoCommand
 
 CONFIG = Path(__file__).resolve().parents[2] / "configs" / "forest_bent.toml"
+TRACKING_TOOL = Path(__file__).resolve().parents[2] / "tools" / "forest_tracking.py"
 D = 8  # synthetic feature dimension of the pure-loop tests
 GAIN = 0.3
 #: Offsets of the synthetic policy's targets from the home TCPs [m]: inside the envelope,
@@ -361,45 +363,42 @@ def test_lockstep_how_features_are_the_perception_process_features(bent_config) 
         np.testing.assert_array_equal(sample.values, result.values)
 
 
-def closed_loop_errors(cfg: Config, start: bool) -> tuple[np.ndarray, np.ndarray, int]:
-    """Run ``RUN_TICKS`` ticks; per tick the distance ‖r_TCP − r*‖ [m] (6-D, measured TCPs
-    against the expert's action for the human's hands, robot base frame), the r* sequence,
-    and the number of ticks the loop ran unheld."""
-    task = get_task("bent")
-    errors, stars = [], []
-    unheld = 0
-    with make_lockstep(cfg, seed=RUN_SEED) as run:
-        t_base = run.world.T_world_base[:3, 3]
-        run.step()
-        if start:
-            run.loop.start_command()
-        for _ in range(RUN_TICKS):
-            run.step()
-            hands = run.world.human_positions() - t_base
-            r_star = expert_action(task, hands[0], hands[1])
-            r = np.concatenate([run.world.tcp_pose(a)[:3, 3] - t_base for a in ARMS])
-            errors.append(float(np.linalg.norm(r - r_star)))
-            stars.append(r_star)
-            unheld += int(run.loop.out.hold is HoldReason.NONE)
-        assert run.loop.act_errors == 0 and run.loop.ik_failures == 0
-    return np.array(errors), np.array(stars), unheld
-
-
 def test_forest_keeps_the_cloth_bent_while_the_human_moves(bent_config: Config) -> None:
     """The closed loop: the forest, fed HOW features of the rendered frame, keeps the TCPs
     near the expert's bent configuration while the human moves; holding still does not."""
-    held, stars_held, unheld_held = closed_loop_errors(bent_config, start=False)
-    driven, stars, unheld = closed_loop_errors(bent_config, start=True)
-    np.testing.assert_array_equal(stars, stars_held)  # same seed: the same human motion
-    assert np.ptp(stars, axis=0).max() > 0.05  # the human really moved the target
-    assert unheld_held == 0 and unheld == RUN_TICKS
+    held = track_expert(bent_config, "bent", RUN_TICKS, RUN_SEED, start=False)
+    driven = track_expert(bent_config, "bent", RUN_TICKS, RUN_SEED, start=True)
+    # Same seed: the same human motion, and the human really moved the target.
+    np.testing.assert_array_equal(driven.r_star_m, held.r_star_m)
+    assert np.ptp(driven.r_star_m, axis=0).max() > 0.05
+    assert held.unheld_ticks == 0 and driven.unheld_ticks == RUN_TICKS
+    assert driven.act_errors == 0 and driven.ik_failures == 0
+    h, d = held.errors_m, driven.errors_m
     print(
-        f"\nmean ‖r_TCP − r*‖ over {RUN_TICKS} ticks: holding still {1e3 * held.mean():.1f} mm, "
-        f"forest {1e3 * driven.mean():.1f} mm (last 200 ticks: {1e3 * held[100:].mean():.1f} / "
-        f"{1e3 * driven[100:].mean():.1f} mm)"
+        f"\nmean ‖r_TCP − r*‖ over {RUN_TICKS} ticks: holding still {1e3 * h.mean():.1f} mm, "
+        f"forest {1e3 * d.mean():.1f} mm (last 200 ticks: {1e3 * h[100:].mean():.1f} / "
+        f"{1e3 * d[100:].mean():.1f} mm)"
     )
-    assert driven.mean() < 0.5 * held.mean()
-    assert driven[100:].mean() < 0.5 * held[100:].mean()  # after the first transit too
+    assert d.mean() < 0.5 * h.mean()
+    assert d[100:].mean() < 0.5 * h[100:].mean()  # after the first transit too
+
+
+def test_forest_tracking_tool_reports_the_policy_against_holding(
+    bent_config: Config, tmp_path: Path
+) -> None:
+    spec = importlib.util.spec_from_file_location("forest_tracking", TRACKING_TOOL)
+    assert spec is not None and spec.loader is not None
+    tool = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(tool)
+    out = tmp_path / "tracking.json"
+    model = bent_config.controller.forest.model_path
+    argv = [model, "--ticks", "30", "--transit", "5", "--json", str(out)]
+    assert tool.main(argv) == 0
+    m = json.loads(out.read_text())["metrics"]
+    assert m["forest_unheld_ticks"]["value"] == 30 and m["forest_ik_failures"]["value"] == 0
+    for who in ("forest", "hold"):
+        assert m[f"{who}_mean_error"]["unit"] == "mm"
+        assert 0.0 < m[f"{who}_mean_error_after_transit"]["value"] < 500.0
 
 
 def test_policy_demo_starts_the_forest_in_the_real_deployment(

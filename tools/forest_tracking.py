@@ -1,0 +1,61 @@
+"""The trained forest in the daemon's loop: how close the robot keeps the cloth task while the
+human moves, against holding still (:mod:`rtdom.tasks.tracking`).
+
+    .venv/bin/python tools/forest_tracking.py models/bent.rtdom --json out/tracking.json
+
+Runs the shipped ``configs/forest_bent.toml`` (or ``--config``) with ``model_path`` replaced
+by MODEL, twice on the same world seed: policy started, then never started. Prints the mean
+and p95 of ``‖r_TCP − r*‖`` [mm] over all ticks and after the first ``--transit`` ticks (the
+robot's first move from its home pose to the task's configuration).
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+from pathlib import Path
+
+import numpy as np
+
+CONFIG = Path(__file__).resolve().parents[1] / "configs" / "forest_bent.toml"
+
+
+def main(argv: list[str] | None = None) -> int:
+    from rtdom.benchmarks.common import Report
+    from rtdom.config import load
+    from rtdom.tasks.tracking import track_expert
+
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0] if __doc__ else None)
+    p.add_argument("model", help="forest model file (rtdom train forest)")
+    p.add_argument("--config", default=str(CONFIG), help="config (default: forest_bent.toml)")
+    p.add_argument("--task", default=None, help="task (default: the config's forest task)")
+    p.add_argument("--ticks", type=int, default=300, help="control ticks (default 300: 10 s)")
+    p.add_argument("--transit", type=int, default=100, help="ticks left out of 'after transit'")
+    p.add_argument("--seed", type=int, default=12345, help="world seed (the human's motion)")
+    p.add_argument("--json", default=None, help="write the figures as JSON")
+    a = p.parse_args(argv)
+    if a.ticks < 1 or not 0 <= a.transit < a.ticks:
+        p.error("--ticks >= 1 and 0 <= --transit < --ticks")
+    cfg = load(a.config)
+    forest = dataclasses.replace(cfg.controller.forest, model_path=a.model)
+    cfg = dataclasses.replace(cfg, controller=dataclasses.replace(cfg.controller, forest=forest))
+    task = a.task or cfg.controller.forest.task
+    rep = Report(
+        f"forest tracking ({task})",
+        {"model": a.model, "ticks": a.ticks, "seed": a.seed, "transit": a.transit},
+    )
+    for name, start in (("forest", True), ("hold", False)):
+        res = track_expert(cfg, task, a.ticks, a.seed, start=start)
+        e = 1e3 * res.errors_m
+        rep.value(f"{name}_mean_error", float(e.mean()), "mm")
+        rep.value(f"{name}_mean_error_after_transit", float(e[a.transit :].mean()), "mm")
+        rep.value(f"{name}_p95_error_after_transit", float(np.percentile(e[a.transit :], 95)), "mm")
+        if start:
+            rep.value("forest_unheld_ticks", res.unheld_ticks, "count")
+            rep.value("forest_ik_failures", res.ik_failures, "count")
+            rep.value("forest_act_errors", res.act_errors, "count")
+    return rep.finish(a.json)
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
