@@ -83,7 +83,9 @@ training episodes). A piecewise-constant predictor of the expert, a smooth funct
 6-D hand state, needs far denser coverage than DAgger's budget gives. For scale, the expert's
 own action moves 9.3 mm (1.10 %) from one sample to the next on those test episodes and 9.8 mm
 (1.15 %) on the evaluation problems (``expert_lag`` of :class:`EvalResult`): 0.5 % asks for
-the configuration to about 4 mm, less than half of that. A variant that predicted the
+the configuration to about 4 mm, less than half of that. Nor is the error a matter of
+the hands moving: over the samples at rest (``at_rest`` of :class:`EvalResult`, 218 of the 933)
+the 20-iteration forest is 3.90 % (33.1 mm) off, as over all. A variant that predicted the
 displacement ``r* − r`` (added to the robot's configuration) was tried and not kept: open
 loop on expert frames it was 9.9 mm off, but in DAgger its on-policy error grew from 1.56 % to
 3.83 % over 5 iterations as it acted more often (an integrator with no absolute anchor
@@ -614,6 +616,12 @@ class EvalResult:
     #: a controller that reproduced the expert exactly but one sample late: a yardstick for
     #: the forest's figure, which is taken against ``r*`` at its frame's own instant.
     expert_lag: dict[str, float] = field(default_factory=dict)
+    #: The forest's figures over the samples *at rest* only: those whose ``r*`` had not
+    #: changed since the previous sample (the hands resting for a whole sample period; the
+    #: quasi-static reading of the paper's "move the hands to 10 random targets"). Empty if
+    #: there were none; ``at_rest_samples`` counts them.
+    at_rest: dict[str, float] = field(default_factory=dict)
+    at_rest_samples: int = 0
 
 
 def evaluate(
@@ -646,6 +654,7 @@ def evaluate(
     Y_all: list[np.ndarray] = []
     lag_prev: list[np.ndarray] = []
     lag_now: list[np.ndarray] = []
+    rest_all: list[bool] = []
     per: list[dict[str, float]] = []
     clamped = ik_failed = 0
     bar = _Progress("evaluation", problems, progress)
@@ -663,6 +672,7 @@ def evaluate(
             for _ in range(_EVAL_MAX_SAMPLES):
                 s = sampler.observe()
                 r_star = sampler.expert()
+                at_rest = prev_star is not None and bool(np.array_equal(prev_star, r_star))
                 if prev_star is not None:
                     lag_prev.append(prev_star)
                     lag_now.append(r_star)
@@ -671,6 +681,7 @@ def evaluate(
                     pred = model.predict(s, task=ti).copy()
                     P.append(pred)
                     Y.append(r_star)
+                    rest_all.append(at_rest)
                     hold = pred
                 info = sampler.execute(hold)
                 clamped += int(info.clamped)
@@ -691,13 +702,17 @@ def evaluate(
             bar.update(k + 1)
     finally:
         sampler.close()
+    rest = np.array(rest_all, dtype=bool)
+    P_arr, Y_arr = np.array(P_all), np.array(Y_all)
     return EvalResult(
-        metrics=action_errors(np.array(P_all), np.array(Y_all)),
+        metrics=action_errors(P_arr, Y_arr),
         per_problem=per,
         samples=len(P_all),
         clamped=clamped,
         ik_failed=ik_failed,
         expert_lag=action_errors(np.array(lag_prev), np.array(lag_now)) if lag_now else {},
+        at_rest=action_errors(P_arr[rest], Y_arr[rest]) if rest.any() else {},
+        at_rest_samples=int(rest.sum()),
     )
 
 
@@ -831,6 +846,10 @@ def main_eval(argv: list[str]) -> int:
         if key in res.expert_lag:
             name = "expert_lag_" + key.removesuffix("_mm")
             rep.value(name, res.expert_lag[key], unit)
+    if res.at_rest:
+        rep.value("relative_action_error_at_rest", res.at_rest["relative_action_error"], "percent")
+        rep.value("mean_action_error_at_rest", res.at_rest["mean_action_error_mm"], "mm")
+    rep.value("at_rest_samples", res.at_rest_samples, "count")
     rep.value("clamped_samples", res.clamped, "count")
     rep.value("ik_failed_samples", res.ik_failed, "count")
     for k, e in enumerate(res.per_problem):

@@ -122,6 +122,7 @@ def test_eval_writes_the_relative_action_error_json(
     lag = data["metrics"]["expert_lag_relative_action_error"]
     assert lag["unit"] == "percent" and lag["value"] > 0.0
     assert data["metrics"]["expert_lag_mean_action_error"]["unit"] == "mm"
+    assert data["metrics"]["at_rest_samples"]["unit"] == "count"
     assert "problem 0: relative_action_error" in capsys.readouterr().out
 
 
@@ -235,3 +236,7 @@ def test_expert_lag_is_a_property_of_the_problems_not_of_the_model(
     assert a.metrics["mean_action_error_mm"] != b.metrics["mean_action_error_mm"]
     assert a.expert_lag == b.expert_lag
     assert 0.0 < a.expert_lag["mean_action_error_mm"] < 50.0  # ≤ 0.08 m/s per hand, 0.33 s
+    # The human rests between its two targets: some samples, not all, are at rest, the same
+    # ones whatever the model; their figures differ with the model.
+    assert 0 < a.at_rest_samples < a.samples and a.at_rest_samples == b.at_rest_samples
+    assert a.at_rest["mean_action_error_mm"] != b.at_rest["mean_action_error_mm"]
