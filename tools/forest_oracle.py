@@ -116,9 +116,7 @@ def main(argv: list[str] | None = None) -> int:
             row(n, name, "hands", P, Ya[test])
         if not a.how:
             continue
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore")  # mean shift: "number of unique classes" per tree
-            forest = train_forest(Sa[train], Ya[train], params=forest_params)
+        forest = train_forest(Sa[train], Ya[train], params=forest_params)
         row(n, "rtdom", "how", forest.predict_batch(Sa[test]), Ya[test])
         # Standardised, with the scale of near-constant bins floored at a tenth of the median
         # (a bin that never varied in training would otherwise blow up on a test frame).

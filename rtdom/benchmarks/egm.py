@@ -53,6 +53,7 @@ from typing import Any
 import numpy as np
 
 from rtdom.benchmarks.common import Report, parser
+from rtdom.transport.session import free_udp_ports
 
 _CONTROL_PERIOD_NS = round(1e9 / 30.0)
 _AMPLITUDE_RAD = 0.2
@@ -250,7 +251,7 @@ def deployment_config(seconds: float, rt_priority: int) -> Any:
     from rtdom.benchmarks.loop import bench_config
 
     cfg = bench_config(rt_priority)
-    left, right = _free_udp_ports(2)
+    left, right = free_udp_ports(2)
     capacity = int((seconds + 120.0) * 250.0)  # whole run per arm, with start-up margin
     egm = dataclasses.replace(
         cfg.egm, bind_host="127.0.0.1", left_port=left, right_port=right, latency_capacity=capacity
@@ -265,19 +266,6 @@ def deployment_config(seconds: float, rt_priority: int) -> Any:
         servo=dataclasses.replace(cfg.servo, backend="egm"),
         robot=f"benchegm{os.getpid() % 100000}",
     )
-
-
-def _free_udp_ports(n: int) -> list[int]:
-    import socket
-
-    socks = [socket.socket(socket.AF_INET, socket.SOCK_DGRAM) for _ in range(n)]
-    try:
-        for s in socks:
-            s.bind(("127.0.0.1", 0))
-        return [int(s.getsockname()[1]) for s in socks]
-    finally:
-        for s in socks:
-            s.close()
 
 
 def _sim_arm_counts(mark: dict[str, Any], arm: str) -> dict[str, int]:
@@ -315,8 +303,7 @@ def run_deployment(
         with Deployment(cfg, run_dir, stats=True) as dep:
             dep.start()
             why = dep.wait_ready(timeout_s=90.0)
-            if why is not None:
-                dep.stop()
+            if why is not None:  # leaving the with block stops the deployment
                 raise RuntimeError(f"the deployment did not come up: {why}")
             emulator_rt = False
             if rt_priority > 0:
@@ -325,11 +312,10 @@ def run_deployment(
                         dep.pid("sim"), os.SCHED_FIFO, os.sched_param(rt_priority + 2)
                     )
                     emulator_rt = True
-                except (PermissionError, OSError):
-                    emulator_rt = False
+                except OSError:  # no permission (not root, no LimitRTPRIO): run without
+                    pass
             reply = dep.send_goal(goal, tolerance=1e-9, timeout_s=0.0)
             if not reply.accepted:
-                dep.stop()
                 raise RuntimeError(f"the daemon refused the goal: {reply.reason}")
             t_goal = time.monotonic_ns()
             time.sleep(warmup_s)
@@ -371,10 +357,10 @@ def run_deployment(
     )
     s0, s1 = sim_doc["marks"]
     arms = list(s1["emulator"])
-    robot = {
-        a: {k: v - _sim_arm_counts(s0, a).get(k, 0) for k, v in _sim_arm_counts(s1, a).items()}
-        for a in arms
-    }
+    robot = {}
+    for a in arms:
+        before = _sim_arm_counts(s0, a)
+        robot[a] = {k: v - before.get(k, 0) for k, v in _sim_arm_counts(s1, a).items()}
     report.latency("egm_reply", np.concatenate(windows).astype(float) * 1e-6, "ms")
     _report_counts(
         report,

@@ -634,7 +634,9 @@ class FOGPRController(Controller):
     it has data (a residual of the fit), and without the anchor that bias is commanded every
     tick at the goal, where the query vanishes: measured on the towel in the real-time
     deployment, the grippers crept away from a reached goal at ~1 mm/s. The variance (and so
-    the exploration) is the one at ``q``.
+    the exploration) is the one at ``q``. μ(0) changes only when the GP does, so it is
+    computed when the GP changes (construction, :meth:`learn`, :meth:`clear`), not in ``act``;
+    update the GP through :meth:`learn`, not by calling ``gp.update`` directly.
     """
 
     name = "fogpr"
@@ -672,10 +674,17 @@ class FOGPRController(Controller):
         self.zero_anchor = bool(zero_anchor)
         self._zero = np.zeros(feature_dim)
         self._mu0 = np.zeros(action_dim)
+        self._refresh_anchor()
+
+    def _refresh_anchor(self) -> None:
+        """μ(0) of the current GP, for the zero anchor (kept at 0 without it)."""
+        if self.zero_anchor:
+            self.gp.predict(self._zero, out=self._mu0)
 
     def clear(self) -> None:
         """Discard the GP's data and restart the exploration generator from ``seed``."""
         self.gp.reset()
+        self._refresh_anchor()
         self._rng = np.random.default_rng(self.seed)
 
     def _act(self, s: np.ndarray, goal: np.ndarray, out: np.ndarray) -> tuple[float, ActionSource]:
@@ -684,7 +693,6 @@ class FOGPRController(Controller):
         q *= self.eta
         _, var = self.gp.predict(q, out=out)
         if self.zero_anchor:
-            self.gp.predict(self._zero, out=self._mu0)
             out -= self._mu0
         if self.exploration_scale_m == 0.0:
             return var, ActionSource.MEAN
@@ -695,3 +703,4 @@ class FOGPRController(Controller):
 
     def _learn(self, ds: np.ndarray, dr: np.ndarray) -> None:
         self.gp.update(ds, dr)
+        self._refresh_anchor()

@@ -86,6 +86,7 @@ retrains).
 from __future__ import annotations
 
 import math
+import warnings
 from collections.abc import Mapping, Sequence
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -263,12 +264,15 @@ def mean_shift_labels(
     return unique_labels[inverse]
 
 
-def _indicator(leaves: np.ndarray, n_leaves: int, value: float) -> scipy.sparse.csr_matrix:
-    """CSR ``N × L`` with ``value`` at (i, leaves[i, k]); one entry per (sample, tree)."""
+def _indicator(
+    leaves: np.ndarray, n_leaves: int, value: float | np.ndarray
+) -> scipy.sparse.csr_matrix:
+    """CSR ``N × L`` with ``value`` (a scalar, or ``(N, K)`` per entry) at (i, leaves[i, k]);
+    one entry per (sample, tree)."""
     N, K = leaves.shape
+    data = np.broadcast_to(np.asarray(value, dtype=np.float64), (N, K)).ravel().copy()
     return scipy.sparse.csr_matrix(
-        (np.full(N * K, value), leaves.ravel().copy(), np.arange(0, N * K + 1, K)),
-        shape=(N, n_leaves),
+        (data, leaves.ravel().copy(), np.arange(0, N * K + 1, K)), shape=(N, n_leaves)
     )
 
 
@@ -319,11 +323,7 @@ def _least_squares_closest(
     fixed confidences). Solved as ``start + Δ`` with ``Δ`` the minimum-norm least-squares
     correction, which LSQR from zero converges to.
     """
-    N, K = J.shape
-    B = scipy.sparse.csr_matrix(
-        (weights.ravel().copy(), J.ravel().copy(), np.arange(0, N * K + 1, K)),
-        shape=(N, n_leaves),
-    )
+    B = _indicator(J, n_leaves, weights)
     resid = Y - np.asarray(B @ start)
     scale = float(np.abs(Y).max()) if Y.size else 0.0
     if scale == 0.0 or float(np.abs(resid).max()) <= 1e-14 * scale:
@@ -428,6 +428,8 @@ def optimise_leaves(
     fp, _ = leaf_objective(zp, J, Y, L, theta)
     if fp <= f:
         z, f = zp, fp
+    if not (f <= f0 and np.all(np.isfinite(z))):
+        z, f = z0, f0  # never return something worse than the closed form
     return LeafFit(
         actions=z[: L * C].reshape(L, C).copy(),
         gamma=z[L * C :].copy(),
@@ -819,7 +821,11 @@ def train_forest(
         random_state=p.seed,
         n_jobs=1,
     )
-    rf.fit(X, labels)
+    with warnings.catch_warnings():
+        # Mean shift on continuous actions gives many classes by design; scikit-learn warns
+        # once per tree that "y could represent a regression problem".
+        warnings.filterwarnings("ignore", message="The number of unique classes")
+        rf.fit(X, labels)
     nodes_arrays, offsets = flatten_sklearn_trees(rf.estimators_)
     # Leaves of the training samples from scikit-learn's own apply (the reference walk).
     nodes = rf.apply(X).astype(np.int64) + offsets[None, :]
@@ -893,6 +899,7 @@ class ForestController(Controller):
         check_positive("gain", gain)
         self.model = model
         self.gain = float(gain)
+        self._absolute = model.target == "absolute"  # δr = gain·(π(s) − r)
         self._task = model.task_index(task)
         self._state: np.ndarray = np.zeros(model.action_dim)
         self._has_state = False
@@ -922,11 +929,11 @@ class ForestController(Controller):
         self._has_state = True
 
     def _act(self, s: np.ndarray, goal: np.ndarray, out: np.ndarray) -> tuple[float, ActionSource]:
-        if self.model.target == "absolute" and not self._has_state:
+        if self._absolute and not self._has_state:
             out[:] = 0.0
             return 0.0, ActionSource.HOLD
         self.model.predict(s, self._task, out=out)
-        if self.model.target == "absolute":
+        if self._absolute:
             out -= self._state
         out *= self.gain
         return 0.0, ActionSource.MEAN

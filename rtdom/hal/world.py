@@ -281,6 +281,18 @@ class World:
         T[:3, 3] = self.data.site_xpos[sid]
         return T
 
+    def to_base(self, p_world: np.ndarray) -> np.ndarray:
+        """Points ``(..., 3)`` from the world frame into the robot base frame [m] (a new array)."""
+        T = self.layout.T_world_base
+        return (np.asarray(p_world, dtype=np.float64) - T[:3, 3]) @ T[:3, :3]
+
+    def tcp_positions_base(self) -> np.ndarray:
+        """``r = [left TCP; right TCP]`` (6,), robot base frame [m]: the controllers' action
+        space (a new array)."""
+        return self.to_base(
+            np.stack([self.data.site_xpos[self._tcp_site[a]] for a in ARMS])
+        ).ravel()
+
     def home_q(self, arm: str) -> np.ndarray:
         """The home configuration of ``arm``, ABB order [rad]: TCPs on the object's grasp points."""
         self._check_arm(arm)
@@ -404,9 +416,7 @@ class World:
         and reused; :meth:`close` frees it.
         """
         if self._renderer is None:
-            self._renderer = RgbdRenderer(
-                self.model, self._width, self._height, self._cam_id, self._scene_option
-            )
+            self._renderer = self.new_camera_renderer()
         rgb, depth = self._renderer.render(self.data, rgb_out, depth_out)
         self.clip_depth(depth)
         return rgb, depth

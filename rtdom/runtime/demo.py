@@ -183,8 +183,7 @@ def run_closed_loop_demo(cfg: Config, *, seconds: float, out_dir: Path) -> int:
         why = dep.wait_ready(timeout_s=90.0)
         if why is not None:
             print(f"rtdom demo: the deployment did not come up: {why}", file=sys.stderr)
-            dep.stop()
-            return 1
+            return 1  # leaving the with block stops the deployment
         if dep.goal_free():
             return _run_policy(dep, cfg, seconds=seconds, out_dir=out_dir)
         print("  making the goal shape (open-loop gripper move in lockstep) ...")
@@ -193,7 +192,6 @@ def run_closed_loop_demo(cfg: Config, *, seconds: float, out_dir: Path) -> int:
         reply = dep.send_goal(goal, tolerance, timeout_s=seconds)
         if not reply.accepted:
             print(f"rtdom demo: goal rejected: {reply.reason}", file=sys.stderr)
-            dep.stop()
             return 1
         print(f"  goal {reply.goal_id} accepted; servoing (up to {seconds:g} s)")
         t_goal = time.monotonic()
@@ -282,15 +280,16 @@ def run_closed_loop_demo(cfg: Config, *, seconds: float, out_dir: Path) -> int:
 
 def _run_policy(dep: Deployment, cfg: Config, *, seconds: float, out_dir: Path) -> int:
     """Goal-free policy (the random forest): ``start``, run ``seconds`` while the scripted
-    human moves, ``stop``; exit 0 when it ran without a hold or a deadline miss and every
-    process exited 0. Stops the deployment."""
+    human moves, ``stop``; exit 0 when it ran without a hold (modes only running/idle) and
+    every process exited 0. Deadline misses are reported, not failed on, as in the goal demo
+    (a shared machine can miss one). Stops the deployment (when it returns early, the
+    caller's ``with Deployment`` block does)."""
     from rtdom.transport.messages import Command
 
     reply = dep.command(Command.START)
     if not reply.ok:
         print(f"rtdom demo: start refused: {reply.reason}", file=sys.stderr)
-        dep.stop()
-        return 1
+        return 1  # the caller's with block stops the deployment
     print(f"  policy {cfg.controller.name!r} started (goal-free); running {seconds:g} s")
     t0 = time.monotonic()
     misses = 0

@@ -5,20 +5,36 @@
 handler only counts a request (:meth:`Marks.request`); the process's own loop thread calls
 :meth:`Marks.poll` between cycles and takes one snapshot of its counters per request, so no
 counter is read while the loop updates it and nothing is written during the loop; each
-process writes its file at exit in its own format.
+process writes its file at exit in its own format, atomically (:func:`write_atomic`).
 """
 
 from __future__ import annotations
 
 import contextlib
 import logging
+import os
 import signal
 import threading
 from collections.abc import Callable, Iterator
+from pathlib import Path
 from types import FrameType
 from typing import Any
 
-__all__ = ["Marks", "mark_signal"]
+__all__ = ["Marks", "mark_signal", "write_atomic"]
+
+
+def write_atomic(path: Path, data: bytes) -> None:
+    """Write ``data`` to ``path`` through a temporary file in the same folder renamed over
+    it, so a reader (or a killed writer) never sees a partial file. On an OS error the
+    temporary file is removed, ``path`` is left as it was, and the error propagates."""
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    try:
+        tmp.write_bytes(data)
+        os.replace(tmp, path)
+    except OSError:
+        with contextlib.suppress(OSError):
+            tmp.unlink()
+        raise
 
 
 class Marks:

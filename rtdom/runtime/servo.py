@@ -35,10 +35,10 @@ from __future__ import annotations
 import contextlib
 import dataclasses
 import enum
+import io
 import json
 import logging
 import math
-import os
 import signal
 import threading
 import time
@@ -55,7 +55,7 @@ from rtdom.hal.egm import EgmBackend, MciState, MotorState, RapidState
 from rtdom.hal.sim_backend import ChannelFollower, SimShmBackend
 from rtdom.motion.description import ARMS, N_ARM_JOINTS
 from rtdom.runtime.clock import ClockMode, LoopClock
-from rtdom.runtime.marks import Marks, mark_signal
+from rtdom.runtime.marks import Marks, mark_signal, write_atomic
 from rtdom.runtime.proc_config import ServoConfig
 from rtdom.runtime.rt import RealtimeState, apply_realtime, collect_in_slack, restore_gc
 from rtdom.transport.base import ChannelError
@@ -169,11 +169,10 @@ class ServoStats(Marks):
                 arrays[f"latency_ns_{arm}"] = backend.channel(arm).latency.samples_ns()
         doc = {"marks": self.marks, "final": final}
         arrays["meta"] = np.frombuffer(json.dumps(doc).encode("utf-8"), dtype=np.uint8)
-        tmp = self.path.with_name(self.path.name + ".tmp")
-        with open(tmp, "wb") as f:
-            # numpy's stub types **kwds as the keyword-only allow_pickle's bool.
-            np.savez(f, **arrays)  # type: ignore[arg-type]
-        os.replace(tmp, self.path)
+        buf = io.BytesIO()
+        # numpy's stub types **kwds as the keyword-only allow_pickle's bool.
+        np.savez(buf, **arrays)  # type: ignore[arg-type]
+        write_atomic(self.path, buf.getvalue())
 
 
 def read_servo_stats(path: str | Path) -> tuple[dict[str, Any], dict[str, np.ndarray]]:

@@ -40,13 +40,11 @@ the file as JSON (see :class:`SimStats`).
 
 from __future__ import annotations
 
-import contextlib
 import dataclasses
 import enum
 import json
 import logging
 import math
-import os
 import threading
 import time
 from collections.abc import Callable
@@ -61,7 +59,7 @@ from rtdom.hal.mujoco_plant import MuJoCoPlant
 from rtdom.hal.sim_backend import ChannelFollower
 from rtdom.hal.world import RgbdRenderer, World
 from rtdom.motion.description import ARMS, N_ARM_JOINTS
-from rtdom.runtime.marks import Marks, mark_signal
+from rtdom.runtime.marks import Marks, mark_signal, write_atomic
 from rtdom.runtime.proc_config import SimConfig
 from rtdom.runtime.servo import EXIT_FAILURE, EXIT_OK, StopFlag, install_stop_signals
 from rtdom.transport import keys
@@ -469,16 +467,10 @@ class SimStats(Marks):
         """Write the marks and ``final`` as JSON, atomically (exit). False (logged) on an
         OS error; the file is then left as it was."""
         doc = {"mode": self.mode, "marks": self.marks, "final": final}
-        tmp = self.path.with_name(f".{self.path.name}.{os.getpid()}.tmp")
         try:
-            with tmp.open("w", encoding="utf-8") as f:
-                json.dump(doc, f, indent=1)
-                f.write("\n")
-            os.replace(tmp, self.path)
+            write_atomic(self.path, (json.dumps(doc, indent=1) + "\n").encode("utf-8"))
         except OSError as exc:
             log.error("sim: cannot write the stats file %s: %s", self.path, exc)
-            with contextlib.suppress(OSError):
-                tmp.unlink()
             return False
         log.info("sim: wrote %d marks and the final counters to %s", len(self.marks), self.path)
         return True

@@ -185,10 +185,8 @@ class Deployment:
         return self.last_state
 
     def status(self, timeout_s: float = 2.0) -> dict[str, object]:
-        rep = request(
-            self.session, keys.cmd(self.cfg.robot), CmdRequest(command=Command.STATUS), timeout_s
-        )
-        return dict(rep.status)
+        """The daemon's status map (``rtdom cmd status``)."""
+        return dict(self.command(Command.STATUS, timeout_s).status)
 
     def wait_ready(self, timeout_s: float = 60.0) -> str | None:
         """Wait until the daemon runs with servo state and fresh features; None or why not."""

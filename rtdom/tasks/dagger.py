@@ -107,7 +107,6 @@ import argparse
 import math
 import sys
 import time
-import warnings
 from collections.abc import Sequence
 from dataclasses import asdict, dataclass, field, replace
 from typing import Any, TextIO
@@ -268,7 +267,6 @@ class ClothSampler:
         self.world = World(cfg.world)
         self.kin = YumiKinematics(cfg.ik)
         self.features: FeatureSet = build_feature_set(cfg.perception, specs=["how"])
-        self.t_base = self.world.T_world_base[:3, 3].copy()
         if not np.allclose(self.world.T_world_base[:3, :3], np.eye(3)):
             raise ValueError("cfg: the robot base must not be rotated in the world")
         self._R_home = {arm: self.world.tcp_pose(arm)[:3, :3].copy() for arm in ARMS}
@@ -298,7 +296,7 @@ class ClothSampler:
         hp = self.world.human_positions()
         if hp is None:
             raise RuntimeError("the world has no human")
-        return hp - self.t_base
+        return self.world.to_base(hp)
 
     def expert(self) -> np.ndarray:
         """The expert's ``r*`` (6,) for the current hands, robot base frame [m]."""
@@ -313,7 +311,7 @@ class ClothSampler:
 
     def robot_r(self) -> np.ndarray:
         """Current ``r = [left TCP; right TCP]`` (6,), robot base frame [m]."""
-        return np.concatenate([self.world.tcp_pose(a)[:3, 3] - self.t_base for a in ARMS])
+        return self.world.tcp_positions_base()
 
     def vertex_speed_m_s(self) -> float:
         """Fastest cloth vertex over the last sample [m/s] (displacement / sample time)."""
@@ -560,22 +558,18 @@ def run_dagger(
                 row.update({f"on_policy_{k}": v for k, v in on.items()})
             S_all.extend(b.S)
             Y_all.extend(b.Y)
+            S_arr, Y_arr = np.array(S_all), np.array(Y_all)
             t0 = time.perf_counter()
             fp = replace(params.forest, seed=params.forest.seed + params.seed)
-            with warnings.catch_warnings():
-                # Mean shift on continuous actions gives many classes by design; scikit-learn
-                # warns once per tree that "y could represent a regression problem".
-                warnings.filterwarnings("ignore", message="The number of unique classes")
-                model = train_forest(
-                    np.array(S_all),
-                    np.array(Y_all).transpose(1, 0, 2),  # (T, N, 6)
-                    params=fp,
-                    tasks=tuple(x.name for x in ts),
-                    target="absolute",
-                    features="how",
-                )
+            model = train_forest(
+                S_arr,
+                Y_arr.transpose(1, 0, 2),  # (T, N, 6)
+                params=fp,
+                tasks=tuple(x.name for x in ts),
+                target="absolute",
+                features="how",
+            )
             row["train_s"] = time.perf_counter() - t0
-            S_arr, Y_arr = np.array(S_all), np.array(Y_all)
             fits = [
                 action_errors(model.predict_batch(S_arr, task=k), Y_arr[:, k])
                 for k in range(len(ts))

@@ -216,8 +216,6 @@ def record_random_motion(
     T: list[float] = []
     invalid = 0
     run = make_lockstep(cfg, controller=ctrl, tracked=tracked, seed=seed)
-    T_base_world = np.linalg.inv(run.world.T_world_base)
-    r = np.zeros(6)
     t_print = time.monotonic()
     try:
         run.loop.start_command()
@@ -230,11 +228,8 @@ def record_random_motion(
             if not sample.valid:
                 invalid += 1
                 continue
-            for i, arm in enumerate(("left", "right")):
-                p = run.world.tcp_pose(arm)[:3, 3]
-                r[3 * i : 3 * i + 3] = T_base_world[:3, :3] @ p + T_base_world[:3, 3]
             S.append(sample.values.copy())
-            R.append(r.copy())
+            R.append(run.world.tcp_positions_base())
             T.append(run.world.time_s)
             if len(S) % checkpoint_every == 0:
                 write_recording(out, np.array(S), np.array(R), np.array(T), meta)
@@ -245,7 +240,8 @@ def record_random_motion(
         run.close()
     if len(S) < 2:
         raise RuntimeError(f"recorded {len(S)} valid frames ({invalid} invalid)")
-    write_recording(out, np.array(S), np.array(R), np.array(T), meta)
+    if len(S) % checkpoint_every:  # else the last checkpoint holds exactly these frames
+        write_recording(out, np.array(S), np.array(R), np.array(T), meta)
     if progress:
         print(file=sys.stderr)
     return RecordResult(out, len(S), invalid, ctrl.targets_drawn)

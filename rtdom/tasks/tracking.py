@@ -22,7 +22,6 @@ from dataclasses import dataclass
 import numpy as np
 
 from rtdom.config import Config
-from rtdom.motion.description import ARMS
 from rtdom.runtime.lockstep import make_lockstep
 from rtdom.runtime.loop import HoldReason
 from rtdom.tasks.cloth_tasks import ClothTask, expert_action, get_task
@@ -55,16 +54,16 @@ def track_expert(
     with make_lockstep(cfg, seed=seed) as run:
         if run.world.human_positions() is None:
             raise ValueError("cfg: the cloth tasks need world.human.enabled")
-        t_base = run.world.T_world_base[:3, 3]
         run.step()
         if start:
             run.loop.start_command()
         for k in range(ticks):
             run.step()
-            hands = run.world.human_positions() - t_base
+            hp = run.world.human_positions()
+            assert hp is not None  # checked before the first tick
+            hands = run.world.to_base(hp)
             stars[k] = expert_action(t, hands[0], hands[1])
-            r = np.concatenate([run.world.tcp_pose(a)[:3, 3] - t_base for a in ARMS])
-            errors[k] = float(np.linalg.norm(r - stars[k]))
+            errors[k] = float(np.linalg.norm(run.world.tcp_positions_base() - stars[k]))
             unheld += int(run.loop.out.hold is HoldReason.NONE)
         return Tracking(
             errors_m=errors,

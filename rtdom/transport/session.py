@@ -125,6 +125,19 @@ def free_tcp_port(host: str = "127.0.0.1") -> int:
         return int(s.getsockname()[1])
 
 
+def free_udp_ports(n: int, host: str = "127.0.0.1") -> list[int]:
+    """``n`` distinct UDP ports free on ``host`` right now (EGM tests and benchmarks): all
+    bound at once, so they differ. Same caveat as :func:`free_tcp_port`."""
+    socks = [socket.socket(socket.AF_INET, socket.SOCK_DGRAM) for _ in range(n)]
+    try:
+        for s in socks:
+            s.bind((host, 0))
+        return [int(s.getsockname()[1]) for s in socks]
+    finally:
+        for s in socks:
+            s.close()
+
+
 def _is_matching(status: object) -> bool:
     """Whether a matching status says "matching".
 

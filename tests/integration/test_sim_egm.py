@@ -12,7 +12,6 @@ import contextlib
 import dataclasses
 import multiprocessing as mp
 import os
-import socket
 import threading
 import time
 import uuid
@@ -43,6 +42,7 @@ from rtdom.transport.channels import (
     TARGETS_LEN,
     ServoCommand,
 )
+from rtdom.transport.session import free_udp_ports
 from rtdom.transport.shm_channel import ShmChannelReader, ShmChannelWriter
 
 pytestmark = pytest.mark.slow
@@ -62,12 +62,6 @@ def _world_cfg() -> WorldConfig:
     return WorldConfig(
         human=HumanConfig(enabled=False), camera=CameraConfig(width_px=160, height_px=120)
     )
-
-
-def _free_udp_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
 
 
 def _wait(condition: Callable[[], bool], timeout_s: float, what: str) -> None:
@@ -123,7 +117,7 @@ def test_run_sim_egm_stops_on_its_event_and_rejects_bad_ports() -> None:
         run_sim(cfg, egm=True, left_port=0)
     stop = threading.Event()
     stop.set()  # already requested: returns at once, sockets released
-    port = _free_udp_port()
+    (port,) = free_udp_ports(1)
     assert (
         run_sim(
             cfg,
@@ -142,7 +136,7 @@ def test_run_sim_egm_stops_on_its_event_and_rejects_bad_ports() -> None:
 
 def test_egm_servo_moves_the_simulated_arm_through_the_emulator() -> None:
     robot = f"it{os.getpid()}{uuid.uuid4().hex[:6]}"
-    left_port, right_port = _free_udp_port(), _free_udp_port()
+    left_port, right_port = free_udp_ports(2)
     # The servo's EGM sockets on the test's ports; the emulator reaches them through
     # run_sim's port flags (its own config keeps the defaults 6511/6512).
     cfg = dataclasses.replace(

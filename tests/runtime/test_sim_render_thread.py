@@ -14,7 +14,6 @@ import json
 import logging
 import os
 import signal
-import socket
 import threading
 import time
 import uuid
@@ -36,7 +35,8 @@ from rtdom.runtime.sim_process import GT_MARKERS_FEATURE, run_sim
 from rtdom.transport import keys
 from rtdom.transport.config import ZenohConfig
 from rtdom.transport.messages import FeatureMsg, RgbdFrameMsg
-from rtdom.transport.session import free_tcp_port, open_session
+from rtdom.transport.session import free_udp_ports
+from rtdom.transport.testing import open_loopback_hub
 
 CAMERA = CameraConfig(width_px=160, height_px=120)
 CAMERA_RATE_HZ = 30.0
@@ -57,12 +57,6 @@ def _cfg(zenoh_cfg: ZenohConfig | None = None) -> Config:
         world=world,
         zenoh=zenoh_cfg if zenoh_cfg is not None else ZenohConfig(),
     )
-
-
-def _free_udp_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
 
 
 class _Threads:
@@ -169,8 +163,7 @@ def test_frames_arrive_at_the_camera_rate_stamped_with_their_snapshot(
     render_thread: bool, monkeypatch: pytest.MonkeyPatch, tmp_path: Path
 ) -> None:
     threads = _Threads(monkeypatch)
-    port = free_tcp_port()
-    hub = open_session(ZenohConfig.listening_on(port))
+    hub, port = open_loopback_hub()
     cfg = _cfg(ZenohConfig.connecting_to(port))
     frames: list[RgbdFrameMsg] = []
     truth: dict[int, int] = {}  # seq -> stamp of the ground truth
@@ -236,7 +229,7 @@ def test_a_slow_render_drops_frames_while_the_emulator_keeps_its_schedule(
     stats_path = tmp_path / "stats.json"
     # Nobody answers on the sensor ports: the sessions time out after 1 s, the emulator's
     # cycles (and the physics) go on, which is what this test watches.
-    port = _free_udp_port()
+    (port,) = free_udp_ports(1)
     rc = run_sim(
         cfg,
         egm=True,
