@@ -182,7 +182,7 @@ class DeadlineMonitor:
         self.ticks = 0  #: ticks completed (end_tick calls)
         self.ticks_with_miss = 0  #: ticks in which at least one stage missed its budget
         self.learn_skipped = 0  #: learns skipped for lack of slack or by a fallback
-        self.last_compute_ns = 0  #: previous tick's compute time, begin_tick → end_tick [ns]
+        self.last_compute_ns = 0  #: previous tick's work time, begin_tick → end_tick less idle [ns]
         self.last_slack_ns = 0  #: previous tick's slack at end_tick [ns]
 
     @classmethod
@@ -246,11 +246,17 @@ class DeadlineMonitor:
             return False
         return True
 
-    def end_tick(self) -> int:
-        """Finish the tick: record its compute time and return it [ns]."""
-        compute = self._now_ns() - self._tick_start_ns
+    def end_tick(self, idle_ns: int = 0) -> int:
+        """Finish the tick: record its compute time and return it [ns].
+
+        ``idle_ns``: time within the tick spent waiting rather than working (the read
+        stage's wait for a due frame); it is not compute, but it is used up, so it still
+        counts against the slack.
+        """
+        elapsed = self._now_ns() - self._tick_start_ns
+        compute = elapsed - idle_ns
         self.last_compute_ns = compute
-        self.last_slack_ns = self.period_ns - compute - self._jitter_ns
+        self.last_slack_ns = self.period_ns - elapsed - self._jitter_ns
         if self._col >= 0:
             self._compute_ring[self._col] = compute
         self.ticks += 1

@@ -518,7 +518,7 @@ class ControllerLoop:
         # 7. learn (slack only)
         if fresh and servo_ok and sample is not None:
             self._learn_from(sample.seq, sample.stamp_ns)
-        compute_ns = mon.end_tick()
+        compute_ns = mon.end_tick(idle_ns=self.out.wait_ns)
         if row is not None and self.telemetry is not None:
             self._fill_row(row, info, compute_ns)
             self.telemetry.commit()
@@ -673,7 +673,7 @@ class ControllerLoop:
         row["start_ns"] = info.start_ns
         row["jitter_ns"] = info.jitter_ns
         row["missed"] = info.missed
-        row["compute_ns"] = compute_ns - self.out.wait_ns  # work only; the wait is below
+        row["compute_ns"] = compute_ns  # work only; the wait is below
         row["wait_ns"] = self.out.wait_ns
         for s in Stage:
             row["stage_ns"][s] = mon.last_ns(s)

@@ -163,3 +163,57 @@ def test_stop_command_brakes_through_the_servo() -> None:
     out = loop.tick(clock.tick())
     assert link.writes[-1][1] is ServoCommand.STOP
     assert out.mode is Mode.IDLE
+
+
+class LateFeatures(Features):
+    """Frames on time until ``late`` is set; then the due frame arrives ``late_ns`` into the
+    tick: ``latest`` still has the previous one, ``wait_newer`` (the loop's bounded wait)
+    gets the new one after the delay, on both the wall and the work clock."""
+
+    def __init__(self, now: FakeTime, perf: FakeTime, late_ns: int) -> None:
+        super().__init__(now)
+        self.perf, self.late_ns = perf, late_ns
+        self.late = False
+        self.waits: list[tuple[int, int]] = []
+
+    def latest(self) -> FeatureSample:
+        return self.sample if self.late else super().latest()
+
+    def wait_newer(self, seq: int, timeout_ns: int) -> FeatureSample:
+        self.waits.append((seq, timeout_ns))
+        self.now.advance(self.late_ns)
+        self.perf.advance(self.late_ns)
+        self.sample.seq += 1
+        self.sample.stamp_ns = self.sample.recv_ns = self.now.now_ns()
+        return self.sample
+
+
+def test_a_late_frame_is_waited_for_and_the_wait_is_not_compute() -> None:
+    now, perf = FakeTime(), FakeTime()
+    features, link = LateFeatures(now, perf, late_ns=3_000_000), Link(now)
+    cfg = Config()
+    loop = ControllerLoop(
+        cfg,
+        Scripted(np.full(6, 0.001), perf),
+        features,
+        link,
+        now_ns=now.now_ns,
+        perf_ns=perf.now_ns,
+        wait_for_features=True,
+    )
+    clock = LoopClock(ClockMode.SIM_STEPPED, 1 / 30, pace=lambda: now.advance(33_333_333))
+    loop.tick(clock.tick())
+    assert loop.set_goal(Goal.single(np.ones(DIM), 0.01)) is None
+    loop.tick(clock.tick())  # frames on time: no wait
+    assert features.waits == []
+    features.late = True
+    seq_before = features.sample.seq
+    out = loop.tick(clock.tick())
+    # The loop waited (bounded by loop.feature_wait_ms) for a frame newer than the last one
+    # it used, took it, and acted on it.
+    assert features.waits[-1] == (seq_before, round(cfg.loop.feature_wait_ms * 1e6))
+    assert out.wait_ns == 3_000_000 and features.sample.seq == seq_before + 1
+    assert out.hold is HoldReason.NONE
+    # Only the wait advanced the work clock: the tick's compute is zero, its slack is not.
+    assert loop.monitor.last_compute_ns == 0
+    assert loop.monitor.last_slack_ns <= loop.monitor.period_ns - 3_000_000

@@ -188,3 +188,16 @@ def test_from_config() -> None:
     assert mon.budget_ms(Stage.ACT) == pytest.approx(12.0)
     with pytest.raises(ValueError, match="period_s"):
         DeadlineMonitor(BudgetsConfig(), 0.0)
+
+
+def test_idle_time_is_not_compute_but_uses_up_the_slack() -> None:
+    """The read stage's wait for a due frame (``idle_ns``) is left out of the tick's compute
+    time, which telemetry and the state message report, but not out of its slack."""
+    ft = FakeTime()
+    mon = monitor(ft)
+    mon.begin_tick(jitter_ns=1 * MS)
+    ft.advance(6 * MS)  # 4 ms waiting for the frame, 2 ms of work
+    assert mon.end_tick(idle_ns=4 * MS) == 2 * MS
+    assert mon.last_compute_ns == 2 * MS
+    assert mon.snapshot()["prev_compute_ms"] == pytest.approx(2.0)
+    assert mon.last_slack_ns == PERIOD_NS - 7 * MS
