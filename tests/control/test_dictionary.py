@@ -280,3 +280,21 @@ def test_load_refuses_bad_dictionaries(tmp_path: Path) -> None:
     write_model_file(p, "forest", {"Ds": np.ones((2, 3)), "Dr": np.ones((2, A))}, {})
     with pytest.raises(ModelFileError, match="expected 'dictionary'"):
         VisualFeedbackDictionary.load(p)
+
+
+def test_controller_set_mode_uses_its_own_command_not_the_feature_distance() -> None:
+    """SET mode ranks goals by the command the dictionary would give (‖H(η(s_i − s))‖), not
+    by how far they are in feature space: on a linear plant, a goal along the plant's weak
+    direction is nearer in features but needs the larger motion."""
+    d, J = linear_dictionary()
+    _, sv, Vt = np.linalg.svd(J, full_matrices=False)
+    a, b = 0.02 * Vt[-1], 0.01 * Vt[0]  # a: weakest direction, b: strongest
+    goals = np.stack([J @ a, J @ b])
+    s = np.zeros(J.shape[0])
+    assert np.linalg.norm(goals[0]) < np.linalg.norm(goals[1])  # goal 0 is nearer
+    c = DictionaryController(d, eta=0.5, max_step_m=1.0)
+    c.reset_goals(GoalSet(goals, GoalMode.SET))
+    act = c.act(s)
+    assert c.last_goal_index == 1
+    # …and the command is the one toward goal 1 (about η·b).
+    assert np.linalg.norm(act.dr - 0.5 * b) < 0.5 * np.linalg.norm(0.5 * b)

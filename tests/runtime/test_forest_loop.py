@@ -9,7 +9,6 @@ import importlib.util
 import json
 import logging
 import math
-import warnings
 from pathlib import Path
 
 import numpy as np
@@ -121,9 +120,7 @@ def synthetic_forest() -> tuple[ForestModel, np.ndarray, np.ndarray]:
     targets = np.stack([home + k * OFFSETS_M.reshape(-1) for k in (1.0, -0.5, 0.5)])
     labels = rng.integers(0, 3, 300)
     X = centres[labels] + 0.1 * rng.normal(size=(300, D))
-    with warnings.catch_warnings():
-        warnings.filterwarnings("ignore", message="The number of unique classes")
-        model = train_forest(X, targets[labels], target="absolute")
+    model = train_forest(X, targets[labels], target="absolute")
     s0 = centres[0].copy()
     return model, s0, model.predict(s0).copy()
 
@@ -412,7 +409,7 @@ def test_policy_demo_starts_the_forest_in_the_real_deployment(
     cfg = dataclasses.replace(
         bent_config, zenoh=bent_config.zenoh.replace(hub_port=free_tcp_port()), robot="fdemo"
     )
-    run_closed_loop_demo(cfg, seconds=4.0, out_dir=tmp_path)
+    assert run_closed_loop_demo(cfg, seconds=4.0, out_dir=tmp_path) == 0
     summary = json.loads((tmp_path / "summary.json").read_text())
     assert summary["controller"] == "forest"
     assert "running" in summary["modes_seen"]

@@ -57,6 +57,7 @@ def test_tiny_dagger_run_writes_a_model_with_per_iteration_metrics(
     assert [r["iteration"] for r in rows] == [1, 2]
     assert [r["beta"] for r in rows] == [1.0, pytest.approx(0.8)]
     assert rows[0]["expert_fraction"] == 1.0  # no forest yet: pure expert
+    assert 0.0 < rows[1]["expert_fraction"] < 1.0  # β = 0.8: mostly, not only, the expert
     assert [r["dataset"] for r in rows] == [20, 40]  # aggregated
     assert "on_policy_relative_action_error" not in rows[0]
     assert math.isfinite(rows[1]["on_policy_relative_action_error"])

@@ -33,7 +33,7 @@ def test_oracle_study_prints_errors_for_each_training_size(
     for r in fitted:
         assert 0.0 < float(r[3]) < 1000.0  # mean error [mm], finite and positive
     lag = [r for r in table if r[1] == "lag"]
-    assert len(lag) == 1 and float(lag[0][3]) >= 0.0
+    assert len(lag) == 1 and float(lag[0][3]) > 0.0  # the human moves between samples
 
 
 def test_how_study_adds_the_paper_forest_and_the_linear_fit_on_the_feature(

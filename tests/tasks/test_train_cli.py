@@ -24,7 +24,7 @@ def test_train_and_eval_through_the_cli(tmp_path: Path) -> None:
     )  # fmt: skip
     assert rc == 0
     metric = json.loads(out.read_text())["metrics"]["relative_action_error"]
-    assert metric["unit"] == "percent" and metric["value"] >= 0.0
+    assert metric["unit"] == "percent" and metric["value"] > 0.0
 
 
 def test_unknown_task_exits_2(capsys: pytest.CaptureFixture[str], tmp_path: Path) -> None:
