@@ -92,6 +92,30 @@ def test_cli_exits_2_with_one_line_for_a_bad_config(tmp_path: Path) -> None:
     assert proc.stdout == ""
 
 
+@pytest.mark.parametrize("command", ["run", "config check"])
+def test_cli_exits_2_with_one_line_for_a_config_that_is_not_utf8(
+    tmp_path: Path, command: str
+) -> None:
+    """Issue 15, item 7: a Latin-1 file used to end in a UnicodeDecodeError traceback."""
+    bad = tmp_path / "latin1.toml"
+    bad.write_bytes("# r\xe9glage du robot\n[world]\nobject = 'cloth'\n".encode("latin-1"))
+    args = (
+        ["config", "check", str(bad)]
+        if command == "config check"
+        else ["run", "--config", str(bad)]
+    )
+    proc = subprocess.run(
+        [sys.executable, "-m", "rtdom.cli", *args],
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
+    assert proc.returncode == 2
+    lines = proc.stderr.strip().splitlines()
+    assert len(lines) == 1, proc.stderr
+    assert str(bad) in lines[0] and "not UTF-8" in lines[0] and "0xe9" in lines[0]
+
+
 def test_cli_config_check_accepts_shipped_files() -> None:
     proc = subprocess.run(
         [sys.executable, "-m", "rtdom.cli", "config", "check", *map(str, SHIPPED)],
