@@ -280,10 +280,12 @@ def run_closed_loop_demo(cfg: Config, *, seconds: float, out_dir: Path) -> int:
 
 def _run_policy(dep: Deployment, cfg: Config, *, seconds: float, out_dir: Path) -> int:
     """Goal-free policy (the random forest): ``start``, run ``seconds`` while the scripted
-    human moves, ``stop``; exit 0 when it ran without a hold (modes only running/idle) and
-    every process exited 0. Deadline misses are reported, not failed on, as in the goal demo
-    (a shared machine can miss one). Stops the deployment (when it returns early, the
-    caller's ``with Deployment`` block does)."""
+    human moves, ``stop``; exit 0 when the policy ran (mode ``running`` seen), the daemon never
+    entered ``fault`` and every process exited 0. Holds are reported, not failed on: a tick
+    whose ``act`` overran its budget, or whose frame came late, holds by design (the deadline
+    monitor's fallback), and how often that happens depends on the machine, as in the goal
+    demo. Stops the deployment (when it returns early, the caller's ``with Deployment`` block
+    does)."""
     from rtdom.transport.messages import Command
 
     reply = dep.command(Command.START)
@@ -294,12 +296,15 @@ def _run_policy(dep: Deployment, cfg: Config, *, seconds: float, out_dir: Path) 
     t0 = time.monotonic()
     misses = 0
     modes: set[str] = set()
+    max_step_mm = 0.0
     while time.monotonic() < t0 + seconds and not dep.dead():
         time.sleep(0.25)
         st = dep.poll_state()
         status = dep.status()
         step = status.get("action_m")
         step_mm = 1e3 * float(step) if isinstance(step, int | float) else math.nan
+        if step_mm > max_step_mm:  # NaN (the policy did not act) compares False
+            max_step_mm = step_mm
         if st is not None:
             misses = sum(st.loop.deadline_misses.values())
             modes.add(st.mode.value)
@@ -321,6 +326,7 @@ def _run_policy(dep: Deployment, cfg: Config, *, seconds: float, out_dir: Path) 
         "controller": cfg.controller.name,
         "policy_seconds": seconds,
         "modes_seen": sorted(modes),
+        "max_step_mm": max_step_mm,
         "deadline_misses": misses,
         "exit_codes": codes,
     }
@@ -330,7 +336,6 @@ def _run_policy(dep: Deployment, cfg: Config, *, seconds: float, out_dir: Path) 
     print(f"  deadline misses        {misses}")
     print(f"  process exit codes     {', '.join(f'{k} {v}' for k, v in codes.items())}")
     print(f"  summary                {out_dir / 'summary.json'}")
-    # "idle" can show in the first state after start (the mode changes on the next tick).
-    ok = not dead and "running" in modes and modes <= {"running", "idle"}
+    ok = not dead and "running" in modes and "fault" not in modes
     ok = ok and all(c == 0 for c in codes.values())
     return 0 if ok else 1

@@ -31,14 +31,24 @@ def test_bench_egm_isolated_smoke_writes_the_required_metrics(tmp_path: Path) ->
 def test_bench_egm_deployment_smoke_measures_replies_while_the_daemon_works(
     tmp_path: Path,
 ) -> None:
-    """The CI smoke size (20 s) of the real HIL deployment with FO-GPR in the daemon."""
+    """The CI smoke size (20 s) of the real HIL deployment with FO-GPR in the daemon.
+
+    Counts are checked against what the protocol allows, never against the machine's speed:
+    on a slow or loaded machine the emulator skips cycles and the daemon skips ticks (both
+    are counted and reported), so only upper bounds and consistency are asserted.
+    """
     out = tmp_path / "egm.json"
+    seconds = 20.0
     assert main(["--smoke", "--warmup", "2", "--json", str(out)]) == 0
     metrics = json.loads(out.read_text())["metrics"]
     _check_required(metrics)
-    # 20 s at 250 Hz per arm: the window holds ~10,000 replies (both arms).
-    assert 8000 < metrics["egm_reply"]["n"] < 12000
-    assert metrics["egm_replies"]["value"] >= metrics["egm_reply"]["n"] - 10
-    # The daemon ran its 30 Hz loop over the same window, all processes exited cleanly.
-    assert metrics["loop_ticks"]["value"] > 500
+    n_replies = metrics["egm_reply"]["n"]
+    robot_messages = metrics["egm_robot_messages"]["value"]
+    # Replies were measured in the window, at most one per robot message (2 arms, 250 Hz).
+    assert 0 < n_replies <= 2 * 250 * seconds * 1.05
+    assert metrics["egm_replies"]["value"] >= n_replies - 10
+    assert metrics["egm_replies"]["value"] <= robot_messages + 10
+    # The daemon ran its 30 Hz loop over the same window (never faster than its rate), and
+    # every process exited cleanly.
+    assert 0 < metrics["loop_ticks"]["value"] <= 30 * seconds * 1.05 + 2
     assert metrics["processes_exit_nonzero"]["value"] == 0

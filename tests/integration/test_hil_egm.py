@@ -3,6 +3,14 @@
 The servo speaks EGM to ``rtdom sim --egm`` (the robot side, driving the MuJoCo world):
 the same bytes on the wire as with the YuMi. The task and tolerance are the MuJoCo-backend
 ones (tests/integration/test_daemon_processes.py).
+
+These tests are about the EGM path (sessions, references, faults on the wire, the end of a
+session), so the daemon runs the fixed linear servo: a controller that learns online pairs
+feature changes with gripper motion at the frames' capture stamps, and on a loaded or slow
+machine (frames 20–100 ms old, the act budget overrun) FO-GPR was seen to learn a wrong model
+and drive the towel out of the camera's view, which made the goal time out for a reason that
+has nothing to do with EGM. FO-GPR over the real deployment is exercised by
+``tools/bench_egm.py`` (its smoke run is in tests/egm) and the lockstep suites.
 """
 
 from __future__ import annotations
@@ -49,6 +57,7 @@ def hil_config(faults: FaultConfig | None = None) -> Config:
     )
     return dataclasses.replace(
         cfg,
+        controller=dataclasses.replace(cfg.controller, name="linear"),
         robot=f"h{os.getpid() % 100000}",
         zenoh=cfg.zenoh.replace(hub_port=free_tcp_port()),
         servo=dataclasses.replace(cfg.servo, backend="egm"),

@@ -402,7 +402,9 @@ def test_policy_demo_starts_the_forest_in_the_real_deployment(
     bent_config: Config, tmp_path: Path
 ) -> None:
     """``rtdom demo`` with a goal-free controller: the four real processes, ``start`` instead
-    of a goal, the daemon running the policy, every process exiting 0."""
+    of a goal, the daemon running the policy (it commands motion, never faults), every process
+    exiting 0. Holds from deadline misses are allowed: how many there are depends on the
+    machine (a 3x slower one missed 48 in 4 s), not on the feature under test."""
     from rtdom.runtime.demo import run_closed_loop_demo
     from rtdom.transport.session import free_tcp_port
 
@@ -413,4 +415,6 @@ def test_policy_demo_starts_the_forest_in_the_real_deployment(
     summary = json.loads((tmp_path / "summary.json").read_text())
     assert summary["controller"] == "forest"
     assert "running" in summary["modes_seen"]
+    assert "fault" not in summary["modes_seen"]
+    assert summary["max_step_mm"] > 0.0  # the policy commanded motion
     assert all(code == 0 for code in summary["exit_codes"].values())
