@@ -15,11 +15,19 @@ after the goal (phase lock settling) are left out and reported separately as a c
 ``--config FILE`` runs another task; a goal-free policy (the random forest,
 ``configs/forest_bent.toml``) is started with the daemon's ``start`` command instead of a goal,
 and ``feature_to_command`` then counts every tick the policy moved the arms.
+
+``--cpus N`` is the degraded-machine run: the benchmark restricts itself to the first ``N``
+CPUs before it starts the deployment, so all four processes (and every thread they start)
+inherit that affinity and share ``N`` cores. Besides the loop's figures it reports what
+degrades: ``held_ticks`` (ticks a watchdog or the deadline monitor held), ``feature_age``
+(capture → the tick that read it) and ``stale_holds`` / ``late_holds`` (ticks held for stale
+or invalid features, and for a stage over budget).
 """
 
 from __future__ import annotations
 
 import dataclasses
+import os
 import tempfile
 import time
 from pathlib import Path
@@ -56,6 +64,32 @@ def bench_config(rt_priority: int, base: Config | None = None) -> Config:
     )
 
 
+def _restrict_cpus(n: int) -> set[int]:
+    """Pin this process (and so every process it starts) to the first ``n`` of its CPUs;
+    0 keeps them all. Returns the CPUs in use."""
+    cpus = sorted(os.sched_getaffinity(0))
+    if n < 0 or n > len(cpus):
+        raise SystemExit(f"bench loop: --cpus must be 0..{len(cpus)} (got {n})")
+    if n:
+        cpus = cpus[:n]
+        os.sched_setaffinity(0, cpus)
+    return set(cpus)
+
+
+def _holds(rows: np.ndarray, kind: str) -> int:
+    """Ticks held for stale/invalid features (``stale``) or for a stage over budget
+    (``late``), from the telemetry's hold reason."""
+    from rtdom.runtime.loop import HoldReason
+
+    reasons = {
+        "stale": (HoldReason.STALE_FEATURES, HoldReason.INVALID_FEATURES, HoldReason.NO_FEATURES),
+        "late": (HoldReason.ACT_LATE, HoldReason.ENVELOPE),
+    }[kind]
+    if "hold_reason" not in (rows.dtype.names or ()):
+        return -1
+    return int(np.isin(rows["hold_reason"], [int(r) for r in reasons]).sum())
+
+
 def main(argv: list[str] | None = None) -> int:
     p = parser(__doc__.splitlines()[0])
     p.add_argument("--seconds", type=float, default=60.0, help="measured run length [s]")
@@ -64,7 +98,14 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--smoke", action="store_true", help="CI size: 20 s")
     p.add_argument("--out", default=None, help="keep the run folder here (default: temporary)")
     p.add_argument("--config", default=None, help="TOML config (default: the embedded default)")
+    p.add_argument(
+        "--cpus",
+        type=int,
+        default=0,
+        help="run every process on the first N CPUs only (degraded machine; 0: all)",
+    )
     args = p.parse_args(argv)
+    cpus = _restrict_cpus(args.cpus)
     seconds = 20.0 if args.smoke else args.seconds
     cfg = bench_config(args.rt_priority, None if args.config is None else load_config(args.config))
     with tempfile.TemporaryDirectory(prefix="rtdom-bench-loop-") as tmp:
@@ -79,6 +120,7 @@ def main(argv: list[str] | None = None) -> int:
                 "object": cfg.world.object,
                 "sched_fifo": args.rt_priority or "off",
                 "phase_lock": cfg.loop.phase_lock,
+                "cpus": ",".join(str(c) for c in sorted(cpus)),
             },
         )
         with Deployment(cfg, out) as dep:
@@ -111,6 +153,11 @@ def main(argv: list[str] | None = None) -> int:
         report.value("deadline_misses", m["deadline_misses"]["value"], "count")
         report.value("overruns", m["overruns"]["value"], "count")
         report.value("ticks", int(measured.size), "count")
+        report.value("held_ticks", m["held_ticks"]["value"], "count")
+        age = measured["feature_age_ns"]
+        report.latency("feature_age", age[age >= 0] / 1e6, "ms")
+        report.value("stale_holds", _holds(measured, "stale"), "count")
+        report.value("late_holds", _holds(measured, "late"), "count")
         report.value("warmup_ticks_left_out", int(rows.size - measured.size), "count")
         period_ms = 1e3 / cfg.loop.rate_hz
         dt = np.diff(measured["start_ns"]) / 1e6 if measured.size > 1 else np.zeros(0)

@@ -95,12 +95,20 @@ class LoopConfig:
     )
     phase_lock: bool = param(
         True,
-        "shift the wall-periodic schedule so ticks start just after features arrive "
-        "(cuts feature-to-command latency from up to a period to about phase_lead_ms)",
+        "shift the wall-periodic schedule so ticks start just after features arrive, at a "
+        "learned quantile of their arrival phase (cuts feature-to-command latency from up to a "
+        "period to about the arrival jitter)",
+    )
+    phase_quantile: float = param(
+        0.95,
+        "phase lock: start ticks after this fraction of the recent feature arrivals (the rest "
+        "are waited for up to feature_wait_ms)",
+        gt=0.0,
+        le=1.0,
     )
     phase_lead_ms: float = param(
-        1.0,
-        "phase lock: aim to start the tick this long after a feature arrives [ms]",
+        0.5,
+        "phase lock: start the tick this long after the phase_quantile of the arrivals [ms]",
         ge=0.0,
         le=20.0,
     )
@@ -149,6 +157,11 @@ class LoopConfig:
             raise ValueError(
                 f"feature_wait_ms: {self.feature_wait_ms:g} ms must be < the read budget "
                 f"({self.budgets.read_ms:g} ms)"
+            )
+        if self.phase_lead_ms >= period_ms:
+            raise ValueError(
+                f"phase_lead_ms: {self.phase_lead_ms:g} ms must be < the period "
+                f"({period_ms:.3f} ms)"
             )
         if self.feature_max_age_s < 1.0 / self.rate_hz:
             raise ValueError(

@@ -51,6 +51,7 @@ from rtdom.runtime.deadline import DeadlineMonitor, Stage
 from rtdom.runtime.goals import Goal
 from rtdom.runtime.goals import GoalMode as LoopGoalMode
 from rtdom.runtime.loop import ControllerLoop, FeatureSample, Mode, goal_free_reason
+from rtdom.runtime.phase import ArrivalPhaseLock
 from rtdom.runtime.rt import apply_realtime, collect_in_slack, restore_gc
 from rtdom.runtime.sdnotify import SdNotify
 from rtdom.runtime.telemetry import TelemetryRecorder
@@ -265,26 +266,27 @@ class Daemon:
         self._state_seq = 0
         self._deadline_keys = [s.label for s in Stage]
         self._phase_seq = -1
-        self._phase_err_ns = 0.0
+        self.phase = ArrivalPhaseLock(
+            self.clock.period_ns,
+            quantile=cfg.loop.phase_quantile,
+            margin_ns=round(cfg.loop.phase_lead_ms * 1e6),
+        )
 
-    def lock_phase(self, tick_start_ns: int) -> None:
+    def lock_phase(self) -> None:
         """Phase-lock the schedule to feature arrivals (slack work, once per tick).
 
-        The phase error is how long the newest feature waited before this tick started,
-        minus the configured lead, wrapped to ±half a period; a low-pass of it moves the
-        schedule by at most 0.5 ms per tick, so the loop settles within a few seconds and
-        follows a camera whose clock drifts, without ever bunching ticks together.
+        Each new feature's receive time goes into the :class:`ArrivalPhaseLock`, which moves
+        the schedule (at most 0.5 ms per tick, so ticks never bunch) until ticks start
+        ``loop.phase_lead_ms`` after the ``loop.phase_quantile`` of the recent arrival phases
+        (:mod:`rtdom.runtime.phase`): the loop settles within a few seconds and follows a
+        camera whose clock drifts.
         """
         s = self.features.sample
         if not self.cfg.loop.phase_lock or s.seq == self._phase_seq or s.recv_ns == 0:
             return
         self._phase_seq = s.seq
-        period = self.clock.period_ns
-        lead = self.cfg.loop.phase_lead_ms * 1e6
-        err = (tick_start_ns - s.recv_ns - lead + period / 2) % period - period / 2
-        self._phase_err_ns += 0.3 * (err - self._phase_err_ns)
-        shift = -max(-500_000.0, min(500_000.0, 0.5 * self._phase_err_ns))
-        self.clock.shift_phase(round(shift))
+        self.phase.observe(s.recv_ns)
+        self.clock.shift_phase(self.phase.correction_ns(self.clock.next_slot_ns()))
 
     # -- slack work ------------------------------------------------------------------------
 
@@ -418,7 +420,7 @@ class Daemon:
             info = self.clock.tick()
             self.loop.tick(info)
             self.slack_work()
-            self.lock_phase(info.start_ns)
+            self.lock_phase()
             notify.watchdog_if_due(time.monotonic_ns())
             collect_in_slack(mon.slack_ns())
             if end_ns is not None and time.monotonic_ns() >= end_ns:

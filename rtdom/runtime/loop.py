@@ -688,5 +688,6 @@ class ControllerLoop:
         row["feature_error"] = out.feature_error
         row["mode"] = int(out.mode)
         row["held"] = 0 if out.hold is HoldReason.NONE else 1
+        row["hold_reason"] = int(out.hold)
         row["envelope_flags"] = out.envelope_flags
         row["variance"] = out.variance

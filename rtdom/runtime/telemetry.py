@@ -39,6 +39,7 @@ TICK_DTYPE = np.dtype(
         ("feature_error", "<f8"),  # ‖s* − s‖ of the active target; NaN = no goal/features
         ("mode", "<u1"),  # DaemonMode index
         ("held", "<u1"),  # 1 = this tick commanded hold (zero δr)
+        ("hold_reason", "<u1"),  # rtdom.runtime.loop.HoldReason value (0 = none)
         ("envelope_flags", "<u2"),  # EnvelopeFlag bits
         ("variance", "<f8"),  # controller's predictive variance (NaN if none)
     ]
@@ -56,7 +57,7 @@ class TelemetryRecorder:
         self.run_dir.mkdir(parents=True, exist_ok=True)
         header = {
             "format": "rtdom-telemetry",
-            "version": 2,
+            "version": 3,
             "dtype": [list(d) for d in _dtype_descr()],
             "stages": STAGE_NAMES,
             "started_unix_s": time.time(),  # wall clock for humans only, never for control
@@ -83,6 +84,7 @@ class TelemetryRecorder:
         r["miss_mask"] = 0
         r["envelope_flags"] = 0
         r["held"] = 0
+        r["hold_reason"] = 0
         r["missed"] = 0
         return r  # type: ignore[no-any-return]
 
@@ -130,8 +132,8 @@ def read_run(run_dir: Path | str) -> tuple[dict[str, Any], np.ndarray]:
     if not header_path.exists():
         raise FileNotFoundError(f"{run}: no telemetry.json (is this an rtdom run folder?)")
     header = json.loads(header_path.read_text(encoding="utf-8"))
-    if header.get("format") != "rtdom-telemetry" or header.get("version") != 2:
-        raise ValueError(f"{header_path}: not an rtdom telemetry v2 header")
+    if header.get("format") != "rtdom-telemetry" or header.get("version") != 3:
+        raise ValueError(f"{header_path}: not an rtdom telemetry v3 header")
     raw = (run / "telemetry.bin").read_bytes() if (run / "telemetry.bin").exists() else b""
     n = len(raw) // TICK_DTYPE.itemsize
     rows = np.frombuffer(raw[: n * TICK_DTYPE.itemsize], dtype=TICK_DTYPE)
