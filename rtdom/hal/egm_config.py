@@ -4,6 +4,12 @@ EGM (Externally Guided Motion) in joint mode: the robot controller starts each s
 sends ``EgmRobot`` every 4 ms per mechanical unit; the sensor replies to the sender with
 ``EgmSensor`` carrying joint references in degrees. One UDP channel per arm: by default the
 left arm (mechanical unit ``rob_l``) on port 6511 and the right arm (``rob_r``) on 6512.
+
+Who may talk to the servo: each arm's session is bound to the robot's address and port
+(:mod:`rtdom.hal.egm` says how, and what feedback is refused). ``robot_host`` fixes the
+robot's address; it may stay empty (first sender learned) only while ``bind_host`` is a
+loopback address (the emulator on this machine), so a servo reachable from a network always
+names the controller it obeys. The defaults bind loopback.
 """
 
 from __future__ import annotations
@@ -27,6 +33,9 @@ def _check_ipv4(field: str, host: str, *, allow_empty: bool = False) -> None:
         raise ValueError(f"{field}: must be an IPv4 address (got {host!r})") from None
 
 
+_BROADCAST = ipaddress.IPv4Address("255.255.255.255")
+
+
 def _check_arms(arms: tuple[str, ...]) -> None:
     if not arms or len(set(arms)) != len(arms) or any(a not in ARMS for a in arms):
         raise ValueError(f"arms: must be distinct names among {', '.join(ARMS)} (got {list(arms)})")
@@ -42,8 +51,9 @@ class EgmConfig:
     """rtdom's EGM backend (sensor side): sockets, timeouts, watchdog and smoothing limits."""
 
     bind_host: str = param(
-        "0.0.0.0",
-        "IPv4 address the per-arm sockets bind to (the robot PC's interface toward the controller)",
+        "127.0.0.1",
+        "IPv4 address the per-arm sockets bind to (the robot PC's interface toward the "
+        "controller); not loopback requires robot_host",
     )
     left_port: int = param(
         6511, "UDP port of the left arm (rob_l) channel; 0 = an ephemeral port", ge=0, le=65535
@@ -55,7 +65,9 @@ class EgmConfig:
     right_mech_unit: str = param("rob_r", "RobotWare mechanical unit of the right arm (for logs)")
     arms: tuple[str, ...] = param(ARMS, "arms served, among left and right")
     robot_host: str = param(
-        "", "accept robot messages only from this IPv4 address; empty accepts any sender"
+        "",
+        "the robot controller's IPv4 address: only it may start EGM sessions; empty learns "
+        "the first sender (only with a loopback bind_host)",
     )
     cycle_s: float = param(
         0.004, "the robot's EGM sample time; Ruckig steps this much per message [s]", gt=0.0, le=0.1
@@ -90,6 +102,20 @@ class EgmConfig:
     def validate(self) -> None:
         _check_ipv4("bind_host", self.bind_host)
         _check_ipv4("robot_host", self.robot_host, allow_empty=True)
+        if self.robot_host:
+            robot = ipaddress.IPv4Address(self.robot_host)
+            if robot.is_unspecified or robot.is_multicast or robot == _BROADCAST:
+                raise ValueError(
+                    f"robot_host: must be the robot controller's unicast address "
+                    f"(got {self.robot_host!r})"
+                )
+        elif not ipaddress.IPv4Address(self.bind_host).is_loopback:
+            raise ValueError(
+                f"robot_host: must be set when bind_host is not a loopback address "
+                f"(bind_host = {self.bind_host!r} takes EGM datagrams from the network, and any "
+                "sender could start a session): set robot_host to the robot controller's IPv4 "
+                "address, or bind_host to 127.0.0.1 for the emulator on this machine"
+            )
         _check_arms(self.arms)
         _check_ports(self.arms, self.left_port, self.right_port)
         if self.comm_timeout_s < 2.0 * self.cycle_s:
