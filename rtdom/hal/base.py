@@ -93,6 +93,9 @@ class BackendEvent(enum.IntEnum):
     SMOOTHER_ERROR = 10  # Ruckig returned an error; the arm fell back to a stop
     IO_ERROR = 11  # a socket send/receive failed
     MALFORMED = 12  # a message that could not be parsed or lacked the joints
+    FEEDBACK_REJECTED = 13  # feedback failed the checks (first of a run): not used
+    FEEDBACK_FAULT = 14  # a run of rejected feedback: the arm is latched to ERROR
+    RESTART_REFUSED = 15  # a session start while the session ran (first of a run): dropped
 
 
 class EventRing:

@@ -20,6 +20,52 @@ re-seeded at the robot's feedback and holds there until a target arrives; sequen
 counted as lost packets, duplicates and late (reordered) datagrams are answered without
 stepping; the robot's motor, RAPID and EGM (MCI) states are tracked; silence longer than
 ``comm_timeout_s`` during a session is a communication loss (status ``COMM_LOSS``, event).
+
+Security (what a datagram must be to reach the joint state). EGM itself has no
+authentication, so the servo binds each arm's session to one peer and checks every value:
+
+- **One peer per session.** The session belongs to one robot address *and port*: the first
+  accepted datagram binds both (the host must be ``robot_host`` when that is set; with an
+  empty ``robot_host`` the first sender's host is learned and then fixed for the channel's
+  life). Datagrams from any other address or port are dropped and counted (``foreign``)
+  without being parsed into any state. :meth:`EgmConfig.validate` refuses an empty
+  ``robot_host`` unless ``bind_host`` is loopback (127.0.0.0/8), so on a robot network the
+  host is always fixed by configuration.
+- **A new session only after the old one ended.** A session start (sequence number 0, a jump
+  backwards beyond :data:`REORDER_WINDOW`, or the robot's MCI state going from stopped/error
+  to running) is accepted only from the session's host, and only when a restart is possible:
+  the robot reported the session's end (MCI stopped or error), or nothing came from the
+  session's peer for longer than ``comm_timeout_s`` (a communication loss). Only then may the
+  port change (a restarted controller opens a new socket); a datagram from the host on a new
+  port then starts a session whatever its sequence number, because a restarted controller's
+  first messages may have been lost. A session start while the session's traffic flows is
+  dropped without a reply and counted (``restarts_refused``, event ``RESTART_REFUSED`` once
+  per run); it does not refresh the session's liveness, so a controller that really
+  restarted without reporting it is accepted once ``comm_timeout_s`` has passed.
+- **Feedback is checked at the wire**, before any of it is used, and a message that fails
+  changes neither ``q_fb_rad`` / ``qd_fb_rad_s`` nor the robot states nor the backend state:
+  non-finite joints (``feedback_nonfinite``); joints beyond the limits of
+  :data:`rtdom.motion.description.YUMI` by more than :data:`FEEDBACK_LIMIT_MARGIN_RAD`
+  (``feedback_out_of_range``); and, within a session, a change from the last accepted
+  feedback larger than the joint's velocity limit (the robot description's, the hardware's:
+  between sessions RAPID may move the arm at full speed) × the elapsed cycles (from the
+  sequence numbers) × :data:`FEEDBACK_JUMP_MARGIN` + :data:`FEEDBACK_JUMP_SLACK_RAD`
+  (``feedback_implausible``). A session start is checked for finiteness and range only: the
+  arm may have moved anywhere between sessions.
+- **What a rejected message does.** Within a running session it is answered with the last
+  guarded reference and zero speed (the arm holds for that cycle and EGM stays alive), and
+  Ruckig is *not* stepped: a message that cannot be trusted does not clock the motion. Its
+  sequence number is tracked (it is not a lost packet). A rejected session start is not
+  answered and starts nothing. The first rejection of a run pushes ``FEEDBACK_REJECTED``.
+- **A run of rejections is a fault.** :data:`FEEDBACK_FAULT_RUN` consecutive rejected
+  messages (20 ms at 4 ms) latch a feedback fault on the arm (``feedback_faults``, event
+  ``FEEDBACK_FAULT``): its status is ``ERROR``, its state is not ``valid``, the smoother is
+  braked and no longer stepped, the reference is held and targets are ignored. The latch
+  clears only with a new session (the robot restarted EGM after a session end or a
+  communication loss) or a re-activation of the backend, never by itself.
+
+A party that can forge the robot's source address and port on the robot network is not
+stopped by these checks (EGM has no authentication): keep the robot network separate.
 """
 
 from __future__ import annotations
@@ -30,6 +76,7 @@ import math
 import select
 import socket
 import time
+from collections.abc import Sequence
 from dataclasses import asdict, dataclass
 
 import numpy as np
@@ -42,6 +89,10 @@ from rtdom.motion.description import N_ARM_JOINTS, YUMI
 from rtdom.motion.smoothing import JointSmoother, TargetStatus
 
 __all__ = [
+    "FEEDBACK_FAULT_RUN",
+    "FEEDBACK_JUMP_MARGIN",
+    "FEEDBACK_JUMP_SLACK_RAD",
+    "FEEDBACK_LIMIT_MARGIN_RAD",
     "EgmArmChannel",
     "EgmArmCounters",
     "EgmBackend",
@@ -59,6 +110,20 @@ _HALF32 = 0x80000000
 #: A sequence number this far behind the newest is a restarted robot, not a reordering.
 REORDER_WINDOW = 16
 _WINDOW_MASK = (1 << 64) - 1
+#: Feedback beyond the joint limits by more than this is rejected [rad] (2 deg): room for
+#: calibration offsets and a small overshoot of a real arm at a limit, and for MuJoCo's soft
+#: joint limits in the emulator, while anything wild (1e9 deg, a wrapped angle) is refused.
+FEEDBACK_LIMIT_MARGIN_RAD = math.radians(2.0)
+#: Factor on the hardware velocity limit × elapsed time that a joint may move between two
+#: accepted feedback messages: a real arm never exceeds its limit; 1.5 absorbs the robot's
+#: sampling jitter and the rounding of its degree values.
+FEEDBACK_JUMP_MARGIN = 1.5
+#: Constant allowance on top [rad] (0.05 deg): measurement noise on an arm at rest.
+FEEDBACK_JUMP_SLACK_RAD = math.radians(0.05)
+#: Consecutive rejected messages that latch a feedback fault on the arm (20 ms at 4 ms):
+#: one odd datagram is dropped and survived; a robot that keeps sending feedback the servo
+#: cannot trust must not be commanded on the strength of the last good sample.
+FEEDBACK_FAULT_RUN = 5
 _N_MAIN = 6  # joints 1-6 in ``joints``; joint 7 in ``externalJoints[0]``
 _RAD = math.pi / 180.0
 _DEG = 180.0 / math.pi
@@ -94,7 +159,10 @@ class RxKind(enum.Enum):
     DUPLICATE = "duplicate"  # same sequence number as the newest
     LATE = "late"  # older than the newest (reordered): answered, not used
     MALFORMED = "malformed"  # not an EgmRobot, or without the 6 + 1 joints
-    FOREIGN = "foreign"  # from a host other than ``robot_host``
+    FOREIGN = "foreign"  # not from the session's robot address and port (or robot_host)
+    REFUSED = "refused"  # a session start while the running session's traffic flows: dropped
+    REJECTED = "rejected"  # in-session feedback that fails the checks: held, not used
+    REJECTED_START = "rejected_start"  # a session start whose feedback fails: nothing started
     IO_ERROR = "io_error"
 
 
@@ -102,7 +170,7 @@ class RxKind(enum.Enum):
 class EgmArmCounters:
     """Per-arm event counts since configure (plain ints; :meth:`as_dict` for telemetry)."""
 
-    messages: int = 0  # robot messages accepted (any kind but malformed/foreign)
+    messages: int = 0  # robot messages accepted (not malformed/foreign/refused/rejected)
     replies: int = 0
     steps: int = 0  # Ruckig steps (one per new in-session message while active)
     sessions: int = 0
@@ -110,7 +178,12 @@ class EgmArmCounters:
     duplicates: int = 0
     late: int = 0  # reordered: arrived after a newer one (not counted as lost)
     malformed: int = 0
-    foreign: int = 0
+    foreign: int = 0  # from another address or port than the session's: dropped unparsed
+    restarts_refused: int = 0  # session starts while the session's traffic flowed: dropped
+    feedback_nonfinite: int = 0  # rejected: NaN or inf joints
+    feedback_out_of_range: int = 0  # rejected: beyond the joint limits + the margin
+    feedback_implausible: int = 0  # rejected: a jump no joint can make in the elapsed cycles
+    feedback_faults: int = 0  # runs of FEEDBACK_FAULT_RUN rejections (arm latched to ERROR)
     rx_errors: int = 0
     send_errors: int = 0
     missed_replies: int = 0  # robot messages (while active) that got no reply
@@ -155,12 +228,14 @@ class ReferenceGuard:
 
 
 class EgmArmChannel:
-    """One arm's EGM channel: a UDP socket bound to ``bind_host:port`` that learns the robot's
-    address from its datagrams and replies to the sender of each one.
+    """One arm's EGM channel: a UDP socket bound to ``bind_host:port``, bound in turn to one
+    robot peer (address and port) per session, replying to that peer.
 
-    Preallocates the receive buffer and both protobuf messages. Holds the newest feedback
-    (``q_fb_rad``, ``qd_fb_rad_s``, the robot's own ``q_planned_rad``), the robot's states and
-    the session's sequence tracking. Thread: the servo thread.
+    The peer is learned from the first accepted datagram (its host must be ``robot_host`` when
+    set); see the module docstring for when the port may change and what feedback is refused.
+    Preallocates the receive buffer and both protobuf messages. Holds the newest *accepted*
+    feedback (``q_fb_rad`` [rad], ``qd_fb_rad_s`` [rad/s], the robot's own ``q_planned_rad``),
+    the robot's states and the session's sequence tracking. Thread: the servo thread.
     """
 
     def __init__(
@@ -174,6 +249,7 @@ class EgmArmChannel:
         mech_unit: str = "",
         latency_capacity: int = 8192,
         send_speed_ref: bool = True,
+        comm_timeout_s: float = 0.05,
     ) -> None:
         self.arm = arm
         self.label = f"{arm} ({mech_unit})" if mech_unit else arm
@@ -181,9 +257,13 @@ class EgmArmChannel:
         self.port = port
         self.cycle_s = cycle_s
         self.robot_host = robot_host
+        self.comm_timeout_ns = round(comm_timeout_s * 1e9)
         self.counters = EgmArmCounters()
         self.latency = LatencyRing(latency_capacity)
+        #: The session's peer (host, port); None until the first accepted datagram.
         self.robot_addr: tuple[str, int] | None = None
+        # The robot's host: fixed by configuration, or learned once from the first peer.
+        self._robot_host: str | None = robot_host or None
         self._sock: socket.socket | None = None
         self._buf = bytearray(65536)
         self._view = memoryview(self._buf)
@@ -202,11 +282,19 @@ class EgmArmChannel:
         self._se = self._tx.speedRef.externalJoints.joints
         self._tx_seq = 0
         self._epoch_ns = time.perf_counter_ns()
+        # Feedback checks: the limits widened by the margin, and the largest step per cycle a
+        # joint can make (hardware velocity limit x cycle x margin) [rad].
+        spec = YUMI.arm(arm)
+        self._fb_lower = [float(v) - FEEDBACK_LIMIT_MARGIN_RAD for v in spec.lower_rad]
+        self._fb_upper = [float(v) + FEEDBACK_LIMIT_MARGIN_RAD for v in spec.upper_rad]
+        self._fb_step = [float(v) * cycle_s * FEEDBACK_JUMP_MARGIN for v in spec.velocity_rad_s]
+        self._q_new = np.zeros(N_ARM_JOINTS)  # a datagram's joints [rad] until they pass
         # Feedback and robot state.
         self.q_fb_rad = np.zeros(N_ARM_JOINTS)
         self.qd_fb_rad_s = np.zeros(N_ARM_JOINTS)
         self.q_planned_rad = np.zeros(N_ARM_JOINTS)
         self.has_feedback = False
+        self._fb_seq = 0  # sequence number of the feedback in q_fb_rad
         self.motors = MotorState.UNDEFINED
         self.mci = MciState.UNDEFINED
         self.rapid = RapidState.UNDEFINED
@@ -217,8 +305,14 @@ class EgmArmChannel:
         self.last_seq = 0
         self._have_seq = False
         self._window = 0  # received bitmap of the newest sequence numbers
+        #: Receive time [ns] of the newest datagram from the session's peer that was not
+        #: refused (the session's liveness; a refused restart does not refresh it).
         self.last_rx_ns = 0
         self.session_start_ns = 0
+        #: Consecutive rejected messages (reset by an accepted one), and consecutive refused
+        #: session starts (reset by any accepted message).
+        self.reject_run = 0
+        self.refuse_run = 0
 
     # ------------------------------------------------------------------ socket
     def open(self) -> None:
@@ -255,10 +349,21 @@ class EgmArmChannel:
         return self.local_address[1]
 
     # ------------------------------------------------------------------ receive
-    def receive(self, t_ns: int) -> RxKind:
-        """Read at most one datagram (never blocks) and update feedback and session state.
+    def restart_allowed(self, t_ns: int) -> bool:
+        """Whether a new session may start now: none yet, the robot reported the session's end
+        (MCI stopped or error), or its peer has been silent for longer than the comm timeout."""
+        return (
+            self.robot_addr is None
+            or not self.in_session
+            or t_ns - self.last_rx_ns > self.comm_timeout_ns
+        )
 
-        ``t_ns`` is the ``perf_counter_ns`` time the loop woke for it (the latency origin).
+    def receive(self, t_ns: int) -> RxKind:
+        """Read at most one datagram (never blocks) and update feedback and session state, if
+        the datagram passes the session and feedback checks (module docstring).
+
+        ``t_ns`` is the ``perf_counter_ns`` time the loop woke for it (the latency origin and
+        the liveness clock). Servo thread; allocation-free apart from protobuf's parse.
         """
         sock = self._sock
         if sock is None:
@@ -271,7 +376,14 @@ class EgmArmChannel:
             # e.g. ECONNREFUSED queued by an ICMP error after a reply to a closed port.
             self.counters.rx_errors += 1
             return RxKind.IO_ERROR
-        if self.robot_host and addr[0] != self.robot_host:
+        host = self._robot_host
+        if host is not None and addr[0] != host:
+            self.counters.foreign += 1
+            return RxKind.FOREIGN
+        peer = self.robot_addr
+        new_peer = peer is None or addr[1] != peer[1]
+        if new_peer and peer is not None and not self.restart_allowed(t_ns):
+            # The robot host on another port while the session runs: not the session's peer.
             self.counters.foreign += 1
             return RxKind.FOREIGN
         rx = self._rx
@@ -286,20 +398,41 @@ class EgmArmChannel:
         if len(joints) < _N_MAIN or len(ext) < 1:
             self.counters.malformed += 1
             return RxKind.MALFORMED
-        self.robot_addr = addr
+        seq = rx.header.seqno
+        # A new peer (first datagram, or a restarted controller's new socket) always starts a
+        # session: its first messages may have been lost, so its sequence number says nothing.
+        kind = RxKind.NEW_SESSION if new_peer else self._classify(seq)
+        if kind is RxKind.DUPLICATE or kind is RxKind.LATE:
+            self._commit_seq(kind, seq)
+            self.last_rx_ns = t_ns
+            self.counters.messages += 1
+            if kind is RxKind.DUPLICATE:
+                self.counters.duplicates += 1
+            else:
+                self.counters.late += 1
+            return kind
+        if kind is RxKind.NEW_SESSION and not self.restart_allowed(t_ns):
+            # seqno 0 (or a jump back) while the session's traffic flows: a stranger's or a
+            # confused datagram, not a restart. Not answered; liveness is not refreshed.
+            self.counters.restarts_refused += 1
+            self.refuse_run += 1
+            return RxKind.REFUSED
+        if not self._check_feedback(joints, ext, seq, fresh=kind is RxKind.NEW_SESSION):
+            self.reject_run += 1
+            if kind is RxKind.NEW_SESSION:
+                return RxKind.REJECTED_START
+            self._commit_seq(kind, seq)  # received, so not a lost packet
+            self.last_rx_ns = t_ns
+            return RxKind.REJECTED
+        # Accepted: from here on the datagram is the session's truth.
+        if new_peer:
+            self.robot_addr = addr
+            self._robot_host = addr[0]
+        self._commit_seq(kind, seq)
         self.last_rx_ns = t_ns
         self.counters.messages += 1
-        kind = self._classify(rx.header.seqno)
-        if kind is RxKind.DUPLICATE:
-            self.counters.duplicates += 1
-            return kind
-        if kind is RxKind.LATE:
-            self.counters.late += 1
-            return kind
-        seq = rx.header.seqno
-        seq_step = 1 if kind is RxKind.NEW_SESSION else (seq - self.last_seq) & _MASK32
-        self.last_seq = seq
-        self._have_seq = True
+        self.reject_run = 0
+        self.refuse_run = 0
         ended_before = self.mci is MciState.STOPPED or self.mci is MciState.ERROR
         self._read_states(rx)
         ended = self.mci is MciState.STOPPED or self.mci is MciState.ERROR
@@ -312,50 +445,101 @@ class EgmArmChannel:
         self.in_session = not ended
         q = self.q_fb_rad
         qd = self.qd_fb_rad_s
-        dt = self.cycle_s * seq_step
         fresh = kind is RxKind.NEW_SESSION or not self.has_feedback
-        for i in range(_N_MAIN):
-            value = joints[i] * _RAD
+        # Velocity over the robot cycles since the feedback held (rejected ones in between).
+        dt = self.cycle_s * ((seq - self._fb_seq) & _MASK32 or 1)
+        q_new = self._q_new
+        for i in range(N_ARM_JOINTS):
+            value = float(q_new[i])
             qd[i] = 0.0 if fresh else (value - q[i]) / dt
             q[i] = value
-        value = ext[0] * _RAD
-        qd[_N_MAIN] = 0.0 if fresh else (value - q[_N_MAIN]) / dt
-        q[_N_MAIN] = value
         self.has_feedback = True
+        self._fb_seq = seq
         if rx.HasField("planned"):
             pj = rx.planned.joints.joints
             pe = rx.planned.externalJoints.joints
             if len(pj) >= _N_MAIN and len(pe) >= 1:
+                # The robot's own plan is informative only; a non-finite one is not kept.
+                finite = math.isfinite(pe[0])
                 for i in range(_N_MAIN):
-                    self.q_planned_rad[i] = pj[i] * _RAD
-                self.q_planned_rad[_N_MAIN] = pe[0] * _RAD
+                    finite = finite and math.isfinite(pj[i])
+                if finite:
+                    planned = self.q_planned_rad
+                    for i in range(_N_MAIN):
+                        planned[i] = pj[i] * _RAD
+                    planned[_N_MAIN] = pe[0] * _RAD
         return kind
 
+    def _check_feedback(
+        self, joints: Sequence[float], ext: Sequence[float], seq: int, *, fresh: bool
+    ) -> bool:
+        """Convert a datagram's joints [deg] into :attr:`_q_new` [rad] and check them: finite,
+        within the limits + :data:`FEEDBACK_LIMIT_MARGIN_RAD`, and (unless ``fresh``, a
+        session start) no jump beyond what each joint can move in the cycles elapsed since the
+        held feedback. Counts the reason of a rejection; False if rejected. Allocation-free."""
+        q_new = self._q_new
+        for i in range(_N_MAIN):
+            q_new[i] = joints[i] * _RAD
+        q_new[_N_MAIN] = ext[0] * _RAD
+        counters = self.counters
+        lower = self._fb_lower
+        upper = self._fb_upper
+        for i in range(N_ARM_JOINTS):
+            v = float(q_new[i])
+            if not math.isfinite(v):
+                counters.feedback_nonfinite += 1
+                return False
+            if v < lower[i] or v > upper[i]:
+                counters.feedback_out_of_range += 1
+                return False
+        if fresh or not self.has_feedback:
+            return True
+        cycles = (seq - self._fb_seq) & _MASK32
+        q = self.q_fb_rad
+        step = self._fb_step
+        for i in range(N_ARM_JOINTS):
+            if abs(float(q_new[i]) - float(q[i])) > step[i] * cycles + FEEDBACK_JUMP_SLACK_RAD:
+                counters.feedback_implausible += 1
+                return False
+        return True
+
     def _classify(self, seq: int) -> RxKind:
-        """Sequence tracking with a received-window bitmap (bit k: ``last_seq - k`` arrived),
-        so a reordered datagram first counted as lost is un-counted when it shows up."""
+        """What ``seq`` is relative to the session's sequence (no state changes; see
+        :meth:`_commit_seq`). Tracking uses a received-window bitmap (bit k: ``last_seq - k``
+        arrived), so a reordered datagram first counted as lost is un-counted when it shows
+        up."""
         if not self._have_seq:
-            self._window = 1
             return RxKind.NEW_SESSION
         diff = (seq - self.last_seq) & _MASK32
         if diff == 0:
             return RxKind.DUPLICATE
         if seq == 0 and self.last_seq != _MASK32:
-            self._window = 1
             return RxKind.NEW_SESSION  # the controller numbers every session from 0
         if diff < _HALF32:
-            self.counters.lost_packets += diff - 1
-            self._window = ((self._window << diff) | 1) & _WINDOW_MASK if diff < 64 else 1
             return RxKind.DATA
         back = (self.last_seq - seq) & _MASK32
         if back > REORDER_WINDOW:
-            self._window = 1
             return RxKind.NEW_SESSION  # restarted, and its first messages were lost
         if (self._window >> back) & 1:
             return RxKind.DUPLICATE  # a late copy of one already received
-        self._window |= 1 << back
-        self.counters.lost_packets -= 1  # it was counted as a gap: not lost, only late
         return RxKind.LATE
+
+    def _commit_seq(self, kind: RxKind, seq: int) -> None:
+        """Record ``seq`` (classified as ``kind`` by :meth:`_classify`) as received."""
+        if kind is RxKind.NEW_SESSION:
+            self._window = 1
+        elif kind is RxKind.DATA:
+            diff = (seq - self.last_seq) & _MASK32
+            self.counters.lost_packets += diff - 1
+            self._window = ((self._window << diff) | 1) & _WINDOW_MASK if diff < 64 else 1
+        elif kind is RxKind.LATE:
+            self._window |= 1 << ((self.last_seq - seq) & _MASK32)
+            self.counters.lost_packets -= 1  # it was counted as a gap: not lost, only late
+            return
+        else:
+            return
+        self.last_seq = seq
+        self._have_seq = True
 
     def _read_states(self, rx: egm_pb2.EgmRobot) -> None:
         if rx.HasField("motorState"):
@@ -418,7 +602,8 @@ class EgmBackend(ArmBackend):
                 if new_target: egm.write(q_target_rad)   # (n_arms, 7) [rad]
 
     Before :meth:`activate` (and after :meth:`deactivate`) messages are tracked but not
-    answered. Every reference sent has passed the :class:`ReferenceGuard`.
+    answered. Every reference sent has passed the :class:`ReferenceGuard`. Rejected feedback,
+    refused restarts and the feedback-fault latch are described in the module docstring.
     """
 
     def __init__(self, cfg: EgmConfig | None = None) -> None:
@@ -438,6 +623,9 @@ class EgmBackend(ArmBackend):
         self._needs_reseed = np.ones(n, dtype=bool)
         self._comm_lost = np.zeros(n, dtype=bool)
         self._fault = np.zeros(n, dtype=bool)
+        # Latched by a run of rejected feedback; cleared by a new session or activate().
+        self._feedback_fault = np.zeros(n, dtype=bool)
+        self._zero_qd = np.zeros(N_ARM_JOINTS)  # the speed reference of a held reference
         self._prev_mci = [MciState.UNDEFINED] * n
         self._comm_timeout_ns = round(cfg.comm_timeout_s * 1e9)
         self._target_timeout_ns = round(cfg.target_timeout_s * 1e9)
@@ -451,6 +639,11 @@ class EgmBackend(ArmBackend):
 
     def counters(self, arm: str) -> EgmArmCounters:
         return self.channel(arm).counters
+
+    def feedback_fault(self, arm: str) -> bool:
+        """Whether ``arm`` is latched in a feedback fault (a run of rejected feedback): its
+        status is ``ERROR`` until a new session or :meth:`activate`."""
+        return bool(self._feedback_fault[self.state.index(arm)])
 
     def reply_latency_ns(self) -> np.ndarray:
         """Reply latencies of all arms [ns] (robot message woke the loop → reply sent)."""
@@ -470,6 +663,7 @@ class EgmBackend(ArmBackend):
                 mech_unit=cfg.mech_unit(arm),
                 latency_capacity=cfg.latency_capacity,
                 send_speed_ref=cfg.send_speed_ref,
+                comm_timeout_s=cfg.comm_timeout_s,
             )
             for arm in self.arms
         ]
@@ -501,9 +695,13 @@ class EgmBackend(ArmBackend):
             self._epoll.register(ch.fileno(), select.EPOLLIN)
             self._fd_index[ch.fileno()] = i
         self._needs_reseed[:] = True
+        self._feedback_fault[:] = False
         return Status.OK
 
     def _on_activate(self) -> Status:
+        """Hold each arm where the robot is. Clears a feedback fault: re-activating is the
+        operator's decision to command the arm again from its last accepted feedback."""
+        self._feedback_fault[:] = False
         for i, ch in enumerate(self._channels):
             if ch.has_feedback:
                 self._reseed(i)
@@ -521,7 +719,10 @@ class EgmBackend(ArmBackend):
             moving = [
                 i
                 for i, ch in enumerate(self._channels)
-                if ch.in_session and not self._comm_lost[i] and not self._smoothers[i].at_rest
+                if ch.in_session
+                and not self._comm_lost[i]
+                and not self._feedback_fault[i]  # held, never stepped again
+                and not self._smoothers[i].at_rest
             ]
             if not moving:
                 return Status.OK
@@ -558,8 +759,17 @@ class EgmBackend(ArmBackend):
         received = False
         for fd, _mask in ready:
             i = self._fd_index[fd]
-            kind = self._channels[i].receive(t_wake)
+            ch = self._channels[i]
+            kind = ch.receive(t_wake)
             if kind is RxKind.NONE or kind is RxKind.FOREIGN:
+                continue
+            if kind is RxKind.REFUSED:
+                if ch.refuse_run == 1:  # one event per run: a flood must not fill the ring
+                    self.events.push(t_wake, i, BackendEvent.RESTART_REFUSED)
+                continue
+            if kind is RxKind.REJECTED or kind is RxKind.REJECTED_START:
+                self._on_rejected(i, kind, t_wake)
+                received = kind is RxKind.REJECTED or received
                 continue
             if kind is RxKind.MALFORMED or kind is RxKind.IO_ERROR:
                 self._fault[i] = True
@@ -588,23 +798,54 @@ class EgmBackend(ArmBackend):
         if kind is RxKind.NEW_SESSION:
             self.events.push(t_ns, i, BackendEvent.SESSION_START)
             self._needs_reseed[i] = True
+            self._feedback_fault[i] = False  # the robot restarted EGM: seeded afresh
         running = ch.in_session
         if self._lifecycle is not Lifecycle.ACTIVE:
             self._needs_reseed[i] = True  # track only; seed at activation
             return
         q_ref = self._q_ref[i]
+        moving = running and not self._feedback_fault[i]
         if not running:
             # Hold at the robot's position so a restart never sees a stale reference.
             guard = self._guards[i]
             np.clip(ch.q_fb_rad, guard.lower, guard.upper, out=q_ref)
             self._needs_reseed[i] = True
-        else:
+        elif moving:
             if self._needs_reseed[i]:
                 self._reseed(i)
             if kind is RxKind.DATA or kind is RxKind.NEW_SESSION:
                 self._step(i, t_ns)
-        qd = self._smoothers[i].qd_rad_s if running else None
+        # (A feedback fault holds the last reference: the feedback cannot be trusted.)
+        qd = self._smoothers[i].qd_rad_s if moving else self._zero_qd
         if not ch.send_reference(q_ref, qd, t_ns):
+            self._fault[i] = True
+            self.events.push(t_ns, i, BackendEvent.IO_ERROR)
+
+    def _on_rejected(self, i: int, kind: RxKind, t_ns: int) -> None:
+        """Arm ``i``'s newest datagram carried feedback that failed the checks (module
+        docstring): count the run, latch a fault at :data:`FEEDBACK_FAULT_RUN`, and answer an
+        in-session one with the last guarded reference at zero speed, without a Ruckig step."""
+        ch = self._channels[i]
+        run = ch.reject_run
+        if run == 1:
+            self.events.push(t_ns, i, BackendEvent.FEEDBACK_REJECTED)
+        if run == FEEDBACK_FAULT_RUN and not self._feedback_fault[i]:
+            self._feedback_fault[i] = True
+            ch.counters.feedback_faults += 1
+            self.events.push(t_ns, i, BackendEvent.FEEDBACK_FAULT)
+            # The reference is held from now on; the smoother is braked so that whatever
+            # steps it later (a re-seed replaces it) starts from a stop, not from a motion.
+            self._smoothers[i].stop()
+            self._has_target[i] = False
+            log.error(
+                "EGM %s: %d consecutive messages with feedback that fails the checks; arm "
+                "holds in ERROR until the robot restarts EGM or the backend is re-activated",
+                ch.label,
+                run,
+            )
+        if kind is not RxKind.REJECTED or self._lifecycle is not Lifecycle.ACTIVE:
+            return  # a rejected session start is not answered: no session, no reference
+        if not ch.send_reference(self._q_ref[i], self._zero_qd, t_ns):
             self._fault[i] = True
             self.events.push(t_ns, i, BackendEvent.IO_ERROR)
 
@@ -645,7 +886,7 @@ class EgmBackend(ArmBackend):
         return status
 
     def _arm_status(self, i: int, ch: EgmArmChannel, now_ns: int) -> Status:
-        if self._fault[i]:
+        if self._fault[i] or self._feedback_fault[i]:
             return Status.ERROR
         if ch.in_session:
             if now_ns - ch.last_rx_ns > self._comm_timeout_ns:
@@ -675,7 +916,12 @@ class EgmBackend(ArmBackend):
             st.q_rad[i] = ch.q_fb_rad
             st.qd_rad_s[i] = ch.qd_fb_rad_s
             st.q_ref_rad[i] = self._q_ref[i]
-            st.valid[i] = ch.has_feedback and ch.in_session and not self._comm_lost[i]
+            st.valid[i] = (
+                ch.has_feedback
+                and ch.in_session
+                and not self._comm_lost[i]
+                and not self._feedback_fault[i]
+            )
             stamp = max(stamp, ch.last_rx_ns)
         st.stamp_ns = stamp
         return self._status(time.perf_counter_ns(), True)
@@ -686,7 +932,8 @@ class EgmBackend(ArmBackend):
 
         An arm without a running EGM session ignores targets: when its session starts it
         holds at the robot's position until the next target (targets written before the
-        session would be based on a state the robot may have left).
+        session would be based on a state the robot may have left). So does an arm latched
+        in a feedback fault (it holds until a new session or re-activation).
         """
         if self._lifecycle is not Lifecycle.ACTIVE:
             return Status.ERROR
@@ -702,7 +949,7 @@ class EgmBackend(ArmBackend):
         status = Status.OK
         for i, sm in enumerate(self._smoothers):
             counters = self._channels[i].counters
-            if self._needs_reseed[i]:
+            if self._needs_reseed[i] or self._feedback_fault[i]:
                 # No session yet (or one about to be re-seeded): a target now would be
                 # thrown away by the re-seed, so it is not taken.
                 continue

@@ -265,6 +265,8 @@ class _EgmAdapter(_Adapter):
         ch = egm.channel(egm.arms[index])
         if ch.motors is MotorState.OFF or ch.mci is MciState.ERROR:
             return Status.ERROR
+        if egm.feedback_fault(egm.arms[index]):
+            return Status.ERROR  # a run of feedback the backend rejected: the arm holds
         if ch.rapid is RapidState.STOPPED or ch.mci is MciState.STOPPED:
             return Status.DEACTIVATE
         if not egm.state.valid[index]:

@@ -1,20 +1,20 @@
 """EGM backend (sensor side) against a scripted robot socket on loopback.
 
-Each test plays the robot by hand: it sends ``EgmRobot`` datagrams built with
-``abb_robot_client``'s protobuf definitions, lets the backend serve once, and parses every
-reply with the same definitions. Single-threaded, so sequencing is exact.
+Each test plays the robot by hand (:mod:`scripted_robot`): it sends ``EgmRobot`` datagrams
+built with ``abb_robot_client``'s protobuf definitions, lets the backend serve once, and parses
+every reply with the same definitions. Single-threaded, so sequencing is exact.
 """
 
 from __future__ import annotations
 
 import math
-import socket
 import time
 from collections.abc import Iterator
 
 import numpy as np
 import pytest
 from abb_robot_client._egm_protobuf import egm_pb2
+from scripted_robot import Q_FB_DEG, Robot, exchange, planned_rad, wait_for_comm_loss
 
 from rtdom.hal.base import BackendEvent, Lifecycle, Status
 from rtdom.hal.egm import EgmBackend, MciState, MotorState, RapidState, ReferenceGuard
@@ -25,67 +25,7 @@ from rtdom.schema import ConfigError, build
 
 LEFT = YUMI.arm("left")
 DT_S = 0.004
-#: Distinct per-joint feedback [deg] in ABB order: joint_7 (70) must travel in externalJoints.
-Q_FB_DEG = np.array([10.0, -20.0, 30.0, -40.0, 50.0, -60.0, 70.0])
 V_MAX = np.asarray(SmootherConfig().max_velocity_rad_s)
-
-
-class Robot:
-    """The controller's side of one arm's channel, by hand."""
-
-    def __init__(self, port: int, host: str = "127.0.0.1") -> None:
-        self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-        self.sock.bind((host, 0))
-        self.target = ("127.0.0.1", port)
-        self.replies: list[egm_pb2.EgmSensor] = []
-
-    def send(
-        self,
-        seq: int,
-        q_deg: np.ndarray = Q_FB_DEG,
-        *,
-        mci: int = egm_pb2.EgmMCIState.MCI_RUNNING,
-        motors: int = egm_pb2.EgmMotorState.MOTORS_ON,
-        rapid: int = egm_pb2.EgmRapidCtrlExecState.RAPID_RUNNING,
-    ) -> None:
-        msg = egm_pb2.EgmRobot()
-        msg.header.seqno = seq
-        msg.header.mtype = egm_pb2.EgmHeader.MSGTYPE_DATA
-        msg.feedBack.joints.joints.extend([float(v) for v in q_deg[:6]])
-        msg.feedBack.externalJoints.joints.append(float(q_deg[6]))
-        msg.motorState.state = motors
-        msg.mciState.state = mci
-        msg.rapidExecState.state = rapid
-        self.sock.sendto(msg.SerializeToString(), self.target)
-
-    def recv(self, timeout_s: float = 1.0) -> egm_pb2.EgmSensor | None:
-        self.sock.settimeout(timeout_s)
-        try:
-            data, _ = self.sock.recvfrom(65536)
-        except TimeoutError:
-            return None
-        reply = egm_pb2.EgmSensor()
-        reply.ParseFromString(data)  # every reply must parse with the package's definitions
-        self.replies.append(reply)
-        return reply
-
-    def close(self) -> None:
-        self.sock.close()
-
-
-def exchange(backend: EgmBackend, robot: Robot, seq: int, **kw: object) -> egm_pb2.EgmSensor:
-    robot.send(seq, **kw)  # type: ignore[arg-type]
-    backend.serve_once(1.0)
-    reply = robot.recv()
-    assert reply is not None, f"no reply to seq {seq}"
-    return reply
-
-
-def planned_rad(reply: egm_pb2.EgmSensor) -> np.ndarray:
-    joints = list(reply.planned.joints.joints)
-    ext = list(reply.planned.externalJoints.joints)
-    assert len(joints) == 6 and len(ext) == 1
-    return np.radians(np.array(joints + ext))
 
 
 @pytest.fixture
@@ -166,7 +106,10 @@ def test_sequence_gaps_duplicates_late_and_restart(backend: EgmBackend, robot: R
     np.testing.assert_array_equal(backend.smoother("left").q_rad, q_before)
     exchange(backend, robot, 7)
     assert c.lost_packets == 1
-    # The controller restarts the session at sequence number 0 somewhere else.
+    # The controller goes silent (longer than comm_timeout_s), then restarts the session at
+    # sequence number 0 somewhere else. (A restart while traffic flows is refused:
+    # tests/egm/test_egm_security.py.)
+    wait_for_comm_loss(backend)
     moved = Q_FB_DEG + 5.0
     reply = exchange(backend, robot, 0, q_deg=moved)
     assert c.sessions == 2 and c.lost_packets == 1
@@ -175,6 +118,7 @@ def test_sequence_gaps_duplicates_late_and_restart(backend: EgmBackend, robot: R
     # A restart whose first messages were lost (a big jump backwards) is a new session too.
     for seq in range(1, 40):
         exchange(backend, robot, seq, q_deg=moved)
+    wait_for_comm_loss(backend)
     exchange(backend, robot, 2, q_deg=moved)
     assert c.sessions == 3
     assert c.replies == c.messages
@@ -196,19 +140,22 @@ def test_robot_states_are_tracked_and_mapped_to_status(backend: EgmBackend, robo
     assert backend.read() is Status.DEACTIVATE
     time.sleep(0.07)  # silence after the robot ended its session is not a communication loss
     assert backend.read() is Status.DEACTIVATE
-    # A robot that keeps streaming with EGM stopped (and moves by RAPID meanwhile) is
-    # answered with its own position, and is not a new session on every message.
+    # A robot that keeps streaming with EGM stopped (and moves by RAPID meanwhile, at most
+    # a degree per cycle) is answered with its own position, and is not a new session on
+    # every message.
     for seq in (4, 5):
-        reply = exchange(
-            backend, robot, seq, q_deg=Q_FB_DEG + seq, mci=egm_pb2.EgmMCIState.MCI_STOPPED
-        )
-        np.testing.assert_allclose(planned_rad(reply), np.radians(Q_FB_DEG + seq), atol=1e-12)
+        moved = Q_FB_DEG + 0.5 * (seq - 3)
+        reply = exchange(backend, robot, seq, q_deg=moved, mci=egm_pb2.EgmMCIState.MCI_STOPPED)
+        np.testing.assert_allclose(planned_rad(reply), np.radians(moved), atol=1e-12)
     assert backend.counters("left").sessions == 1
     # EGM restarts on the continuing sequence: a new session, seeded where the robot is.
-    reply = exchange(backend, robot, 6, q_deg=Q_FB_DEG + 6)
+    reply = exchange(backend, robot, 6, q_deg=Q_FB_DEG + 1.5)
     assert backend.counters("left").sessions == 2 and backend.read() is Status.OK
-    np.testing.assert_allclose(planned_rad(reply), np.radians(Q_FB_DEG + 6), atol=1e-12)
-    exchange(backend, robot, 0)  # new session
+    np.testing.assert_allclose(planned_rad(reply), np.radians(Q_FB_DEG + 1.5), atol=1e-12)
+    here = Q_FB_DEG + 1.5
+    exchange(backend, robot, 7, q_deg=here, mci=egm_pb2.EgmMCIState.MCI_STOPPED)  # EGM left
+    exchange(backend, robot, 0)  # and started again: a new session (the arm may have moved)
+    assert backend.counters("left").sessions == 3
     assert backend.read() is Status.OK
     exchange(backend, robot, 1, mci=egm_pb2.EgmMCIState.MCI_ERROR)
     assert backend.read() is Status.ERROR
@@ -325,9 +272,9 @@ def test_watchdog_stops_the_arm_when_targets_go_stale() -> None:
         assert np.all(planned_rad(r.replies[-1]) < target[0] - 0.5)  # stopped short
         kinds = [kind for _, _, kind in b.events.drain()]
         assert kinds.count(BackendEvent.TARGET_STALE) == 1
-        b.write(target)  # a fresh target resumes
         for s in range(seq + 1, seq + 40):
-            exchange(b, r, s)
+            b.write(target)  # fresh targets resume (every cycle: the test must not race
+            exchange(b, r, s)  # target_timeout_s on a slow machine)
         assert not b.smoother("left").stopping and np.all(b.smoother("left").qd_rad_s > 0.0)
     finally:
         r.close()
