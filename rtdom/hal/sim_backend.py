@@ -27,7 +27,7 @@ from collections.abc import Callable
 import numpy as np
 
 from rtdom.hal.base import ArmBackend, BackendEvent, Lifecycle, Status
-from rtdom.hal.egm import ReferenceGuard
+from rtdom.hal.egm import FEEDBACK_LIMIT_MARGIN_RAD, ReferenceGuard
 from rtdom.motion.description import ARMS, N_ARM_JOINTS, YUMI
 from rtdom.motion.smoothing import JointSmoother, SmootherConfig, TargetStatus
 from rtdom.transport.base import ChannelError
@@ -204,6 +204,16 @@ class SimShmBackend(ArmBackend):
         self._seeded = False
         self._comm_lost = True  # no feedback yet
         self._fault = False
+        self._feedback_invalid = False  # the newest world feedback failed the checks
+        # Each feedback sample is checked against these (both arms, channel layout) [rad].
+        self._fb_lower = np.concatenate(
+            [YUMI.arm(a).lower_rad - FEEDBACK_LIMIT_MARGIN_RAD for a in self.arms]
+        )
+        self._fb_upper = np.concatenate(
+            [YUMI.arm(a).upper_rad + FEEDBACK_LIMIT_MARGIN_RAD for a in self.arms]
+        )
+        self._fb_ok = np.zeros(SIM_FEEDBACK_LEN, dtype=bool)  # scratch of the checks
+        self._fb_ok_q = np.zeros(self._fb_lower.shape[0], dtype=bool)
         #: Cycles run, references written, and counts of what went wrong.
         self.cycles = 0
         self.references_written = 0
@@ -212,6 +222,7 @@ class SimShmBackend(ArmBackend):
         self.guard_clamps = 0
         self.targets_clamped = 0
         self.targets_refused = 0
+        self.feedback_rejected = 0
 
     # ------------------------------------------------------------------ accessors
     def smoother(self, arm: str) -> JointSmoother:
@@ -234,7 +245,7 @@ class SimShmBackend(ArmBackend):
         """Status of arm ``index`` now (both arms share the feedback channel)."""
         if self._lifecycle is Lifecycle.UNCONFIGURED:
             return Status.ERROR
-        if self._fault:
+        if self._fault or self._feedback_invalid:
             return Status.ERROR
         return Status.COMM_LOSS if self._comm_lost else Status.OK
 
@@ -310,12 +321,23 @@ class SimShmBackend(ArmBackend):
     # ------------------------------------------------------------------ loop
     def read(self) -> Status:
         """Copy the newest world feedback into :attr:`state`; ``COMM_LOSS`` when it is older
-        than ``feedback_timeout_s`` (or absent). Servo thread, every cycle; no blocking."""
+        than ``feedback_timeout_s`` (or absent). Servo thread, every cycle; no blocking.
+
+        Feedback whose joints are not finite or lie beyond the joint limits by more than
+        :data:`~rtdom.hal.egm.FEEDBACK_LIMIT_MARGIN_RAD`, or whose velocities are not finite
+        (a diverged simulation), never reaches :attr:`state`: the state keeps the last good
+        values with ``valid`` False, the status is ``ERROR`` (also in :meth:`arm_status`)
+        until a good sample arrives, nothing is written meanwhile (the world holds its last
+        reference), and the smoothers are re-seeded at the next good sample. Each rejected
+        sample is counted (:attr:`feedback_rejected`); the first of a run pushes
+        ``FEEDBACK_REJECTED``. There is no jump check here, unlike EGM: the world is a local
+        process, and its restart at the home pose is a legitimate jump.
+        """
         follower = self._follower
         if follower is None:
             return Status.ERROR
         now = self._now_ns()
-        follower.poll(now)
+        new = follower.poll(now)
         st = self.state
         if not follower.has_value or follower.age_ns(now) > self._feedback_timeout_ns:
             if not self._comm_lost:
@@ -330,6 +352,28 @@ class SimShmBackend(ArmBackend):
             st.valid[:] = False
             return Status.ERROR if self._fault else Status.COMM_LOSS
         fb = follower.values
+        q_fb = fb[SIM_FEEDBACK_Q]
+        ok_q = self._fb_ok_q
+        # Into preallocated scratch: the check allocates no array.
+        if not (
+            np.isfinite(fb, out=self._fb_ok).all()
+            and np.greater_equal(q_fb, self._fb_lower, out=ok_q).all()
+            and np.less_equal(q_fb, self._fb_upper, out=ok_q).all()
+        ):
+            if new:
+                self.feedback_rejected += 1
+                if not self._feedback_invalid:
+                    self.events.push(now, 0, BackendEvent.FEEDBACK_REJECTED)
+                    log.error(
+                        "sim backend: feedback on %s is not finite or beyond the joint limits; "
+                        "holding until a good sample",
+                        self.feedback_name,
+                    )
+            self._feedback_invalid = True
+            self._seeded = False  # nothing is written; re-seed at the next good sample
+            st.valid[:] = False
+            return Status.ERROR
+        self._feedback_invalid = False
         st.q_rad.reshape(-1)[:] = fb[SIM_FEEDBACK_Q]
         st.qd_rad_s.reshape(-1)[:] = fb[SIM_FEEDBACK_QD]
         st.q_ref_rad[:] = self._q_ref
