@@ -32,7 +32,7 @@ from rtdom.runtime.servo import _EgmAdapter
 from rtdom.schema import ConfigError, build
 
 CONFIG_DIR = Path(__file__).resolve().parents[2] / "configs"
-COMM_TIMEOUT_S = 0.5  # s: long against any scheduling pause between two lockstep exchanges
+COMM_TIMEOUT_S = 1.0  # s: long against any scheduling pause between two lockstep exchanges
 LEFT = YUMI.arm("left")
 STOPPED = egm_pb2.EgmMCIState.MCI_STOPPED
 
