@@ -52,7 +52,7 @@ import numpy as np
 
 from rtdom.hal.base import ArmBackend, BackendError, Status
 from rtdom.hal.egm import EgmBackend, MciState, MotorState, RapidState
-from rtdom.hal.sim_backend import ChannelFollower, SimShmBackend
+from rtdom.hal.sim_backend import SimShmBackend
 from rtdom.motion.description import ARMS, N_ARM_JOINTS
 from rtdom.runtime.clock import ClockMode, LoopClock
 from rtdom.runtime.marks import Marks, mark_signal, write_atomic
@@ -73,6 +73,7 @@ from rtdom.transport.channels import (
     joint_state,
     joint_targets,
 )
+from rtdom.transport.follower import ChannelFollower
 from rtdom.transport.shm_channel import ShmChannelWriter
 
 if TYPE_CHECKING:

@@ -56,7 +56,6 @@ import numpy as np
 from rtdom.hal.egm_config import EgmEmulatorConfig
 from rtdom.hal.egm_emulator import EgmEmulator, EmulatorArmStats
 from rtdom.hal.mujoco_plant import MuJoCoPlant
-from rtdom.hal.sim_backend import ChannelFollower
 from rtdom.hal.world import RgbdRenderer, World
 from rtdom.motion.description import ARMS, N_ARM_JOINTS
 from rtdom.runtime.marks import Marks, mark_signal, write_atomic
@@ -71,6 +70,7 @@ from rtdom.transport.channels import (
     sim_feedback,
     sim_reference,
 )
+from rtdom.transport.follower import ChannelFollower
 from rtdom.transport.messages import FeatureMsg, RgbdFrameMsg
 from rtdom.transport.session import FramePublisher, MsgPublisher, open_session
 from rtdom.transport.shm_channel import ShmChannelWriter
