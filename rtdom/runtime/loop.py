@@ -35,8 +35,37 @@ Action space: ``δr`` is 6-D, left TCP xyz then right TCP xyz, robot base frame 
 
 Modes: ``idle`` (no goal, or after ``stop``), ``running`` (a goal is active and motion is
 enabled), ``holding`` (enabled but a watchdog or ``hold`` command holds), ``fault`` (the
-servo link is down). Accepting a goal enables motion unless a ``hold`` command is in force;
-``start`` lifts a ``hold``; ``stop`` cancels the goal and brakes the arms through Ruckig.
+servo was lost; latched, see below). Accepting a goal enables motion unless a ``hold``
+command is in force; ``start`` lifts a ``hold``; ``stop`` cancels the goal and brakes the
+arms through Ruckig.
+
+The fault latch (:attr:`ControllerLoop.fault`):
+
+- Before the servo has ever given valid state (start-up order: the daemon may start before
+  the servo and the world) the loop waits, holding with :attr:`HoldReason.SERVO_DOWN` in mode
+  ``idle`` (``holding`` if a goal was accepted meanwhile); nothing is latched.
+- Once it has seen the servo, every tick whose ``read`` fails (no or stale joint state, an
+  arm status other than OK, invalid state) holds at once with ``SERVO_DOWN``. A failure
+  that lasts ``servo_loss_s`` (default :data:`SERVO_LOSS_S`, 0.5 s) is a *servo loss* and
+  latches the fault. The grace period exists because a loaded 2-core machine starves a
+  process for 100 ms now and then (measured here: the daemon saw 100 ms old joint state
+  from a live servo, the servo saw 50 ms gaps in the world's feedback): that must hold a
+  tick, not end the task. A killed servo or world latches ``servo_loss_s`` after the hold.
+- When the fault latches, the mode is ``fault`` from that tick on, the reason is kept (the
+  link's ``down_reason()`` when it has one), a ``fault`` event is queued, the active goal is
+  **cancelled** (status ``cancelled``; a goal-free policy is stopped) and the servo is
+  commanded ``STOP``. The goal is cancelled rather than suspended because after a servo or
+  world restart the arm and the object may be anywhere: the operator decides what to do
+  next, and a goal never resumes by itself. Learning pauses too (a restarted world breaks
+  the pairing of feature change and gripper motion).
+- The latch holds whatever comes back (servo, world, features): the hold reason is
+  :attr:`HoldReason.SERVO_DOWN` while the servo is still down and :attr:`HoldReason.FAULT`
+  once it is back. Goals are refused with the reason; ``start``, ``hold`` and ``stop`` do
+  not leave it.
+- Only ``reset`` (:meth:`ControllerLoop.reset_model`) clears it: back to ``idle``,
+  re-anchored at the measured joints with the ``TRACK`` command, so the arm holds where it
+  is. If the servo is still down (and has been for ``servo_loss_s``), the next tick
+  latches the fault again.
 
 Goal-free controllers (``controller.goal_free``, the random-forest policy) have no target in
 feature space: the trained policy maps the frame's features to where the grippers should be.
@@ -87,6 +116,11 @@ EVENT_QUEUE_LEN = 64
 _SEPARATION = EnvelopeFlag.SEPARATION_MAX | EnvelopeFlag.SEPARATION_MIN
 #: Measured TCP positions kept to pair feature changes with gripper motion (≈ 1 s at 30 Hz).
 TCP_HISTORY_LEN = 32
+#: A latched fault's reason is cut to this many characters (it travels in messages).
+MAX_FAULT_TEXT_LEN = 400
+#: Servo state missing for longer than this is a servo loss: the fault latches [s]
+#: (module docstring, "The fault latch").
+SERVO_LOSS_S = 0.5
 
 
 class Mode(enum.IntEnum):
@@ -110,6 +144,7 @@ class HoldReason(enum.IntEnum):
     ENVELOPE = 8
     COMMANDED = 9
     NOT_STARTED = 10  # a goal-free controller before ``start`` (or after ``stop``/``reset``)
+    FAULT = 11  # the fault latch: the servo was lost and is back; waiting for ``reset``
 
 
 def goal_free_reason(controller: str) -> str:
@@ -149,7 +184,13 @@ class FeatureSource(Protocol):
 
 
 class ServoLink(Protocol):
-    """The loop's side of the servo: measured joints up, joint targets down."""
+    """The loop's side of the servo: measured joints up, joint targets down.
+
+    A link may also offer ``down_reason() -> str``, one line saying why its last
+    :meth:`read` failed; the loop calls it once when it latches a fault (module docstring)
+    and shows the text as :attr:`ControllerLoop.fault`. Without it the reason is
+    ``"servo down"``.
+    """
 
     #: When the joints returned by the last successful :meth:`read` were measured
     #: (``time.monotonic_ns``, or the sim clock in lockstep) [ns].
@@ -200,6 +241,8 @@ class ControllerLoop:
         perf_ns: clock for stage timing [ns].
         wait_for_features: let the read stage wait ``loop.feature_wait_ms`` for a due frame
             (the daemon, whose ticks are phase-locked to the camera; not lockstep).
+        servo_loss_s: how long the servo's state may be missing before the fault latches
+            [s] (module docstring, "The fault latch").
     """
 
     def __init__(
@@ -215,6 +258,7 @@ class ControllerLoop:
         now_ns: Callable[[], int] = time.monotonic_ns,
         perf_ns: Callable[[], int] = time.perf_counter_ns,
         wait_for_features: bool = False,
+        servo_loss_s: float = SERVO_LOSS_S,
     ) -> None:
         if controller.action_dim != 6:
             raise ValueError(
@@ -234,6 +278,9 @@ class ControllerLoop:
         self._now_ns = now_ns
         self._perf_ns = perf_ns
         self.max_feature_age_ns = round(cfg.loop.feature_max_age_s * 1e9)
+        if not (math.isfinite(servo_loss_s) and servo_loss_s >= 0.0):
+            raise ValueError(f"servo_loss_s: must be a finite number >= 0 (got {servo_loss_s!r})")
+        self.servo_loss_ns = round(servo_loss_s * 1e9)
         self.feature_wait_ns = round(cfg.loop.feature_wait_ms * 1e6) if wait_for_features else 0
         # Preallocated state.
         self.q_meas = np.zeros((2, 7))
@@ -259,6 +306,13 @@ class ControllerLoop:
         self.out = TickOutput()
         self.events: collections.deque[LoopEvent] = collections.deque(maxlen=EVENT_QUEUE_LEN)
         self.started = False
+        #: Whether the servo ever gave valid state (before that, no fault is latched).
+        self.servo_seen = False
+        #: The latched fault's reason; "" when there is none (module docstring).
+        self.fault = ""
+        #: Faults latched so far.
+        self.faults = 0
+        self._servo_down_since_ns = -1  # first tick of the current servo outage, -1: none
         self.hold_commanded = False
         self.stopped = True
         #: A goal-free controller runs between ``start`` and ``stop`` without a goal.
@@ -303,10 +357,13 @@ class ControllerLoop:
         """Accept or reject a goal (None = accepted). Accepting enables motion.
 
         A goal-free controller refuses every goal (:func:`goal_free_reason`); the policy, if
-        running, keeps running.
+        running, keeps running. While a fault is latched every goal is refused with the
+        fault's reason (only ``reset`` leaves the fault).
         """
         if self.goal_free:
             return goal_free_reason(self.controller.name)
+        if self.fault:
+            return f"the daemon is in fault ({self.fault}): send `rtdom cmd reset` first"
         now = self._now_ns() if now_ns is None else now_ns
         reason = self.goals.set_goal(goal, now)
         if reason is not None:
@@ -335,27 +392,42 @@ class ControllerLoop:
         stage re-anchors the commanded TCPs at the measured pose: after a ``stop`` the servo
         braked the arms short of the last command, and tracking that stale command again
         would jump toward it before the policy had any say. Idempotent while running.
+        While a fault is latched it does not start anything: only ``reset`` leaves a fault.
         """
         self.hold_commanded = False
-        if not self.goal_free or not self.stopped:
+        if self.fault or not self.goal_free or not self.stopped:
             return
         self.started = False  # the next tick with servo state anchors (read stage)
         self.stopped = False
         self.command = ServoCommand.TRACK
 
     def stop(self) -> None:
-        """Cancel the goal and brake the arms to rest through the servo's Ruckig."""
+        """Cancel the goal and brake the arms to rest through the servo's Ruckig (a latched
+        fault stays latched)."""
         self.goals.cancel()
         self.stopped = True
         self.command = ServoCommand.STOP
 
     def reset_model(self) -> None:
-        """Cancel the goal, forget what the controller learned, re-anchor at the measured pose."""
+        """Cancel the goal, forget what the controller learned, clear a latched fault and
+        re-anchor at the measured pose (``idle``; the servo is told ``TRACK`` of the measured
+        joints, so the arm holds where it is). With the servo still down the next tick
+        latches the fault again. Loop thread (the daemon's slack).
+
+        :attr:`out` shows the new mode at once (``idle``; the hold ``servo_down`` when the
+        servo gave no state), so a status taken right after the reset says what it did."""
         self.goals.cancel()
         self.controller.clear()
         self.stopped = True
         self.command = ServoCommand.TRACK
-        self.start()
+        self.fault = ""  # the next tick's mode_change event says "fault -> idle"
+        anchored = self.start()
+        self.out.mode = Mode.IDLE
+        if not anchored:
+            self.out.hold = HoldReason.SERVO_DOWN
+        else:
+            self._servo_down_since_ns = -1
+            self.out.hold = HoldReason.NOT_STARTED if self.goal_free else HoldReason.NO_GOAL
 
     # -- the tick --------------------------------------------------------------------------
 
@@ -371,6 +443,16 @@ class ControllerLoop:
         # 1. read
         mon.begin(Stage.READ)
         servo_ok = self.link.read(self.q_meas)
+        if servo_ok:
+            self.servo_seen = True
+            self._servo_down_since_ns = -1
+        elif self.servo_seen:
+            # Timed in a fault too, so after a `reset` with the servo still down the next
+            # tick latches again instead of granting a new grace period.
+            if self._servo_down_since_ns < 0:
+                self._servo_down_since_ns = now
+            if not self.fault and now - self._servo_down_since_ns >= self.servo_loss_ns:
+                self._latch_fault()
         if servo_ok and not self.started:
             self.start()
         if servo_ok:
@@ -406,6 +488,8 @@ class ControllerLoop:
             else:
                 self._s[:] = sample.values
                 fresh = sample.seq != self._last_seq
+        if self.fault and hold is not HoldReason.SERVO_DOWN:
+            hold = HoldReason.FAULT  # latched until `reset`, whatever the inputs say now
         if hold is HoldReason.NONE and self.hold_commanded:
             hold = HoldReason.COMMANDED
         if not mon.end(Stage.READ) and hold is HoldReason.NONE:
@@ -515,8 +599,8 @@ class ControllerLoop:
             self.publish_cb(self)
         mon.end(Stage.PUBLISH)
 
-        # 7. learn (slack only)
-        if fresh and servo_ok and sample is not None:
+        # 7. learn (slack only; not in a fault, see the module docstring)
+        if fresh and servo_ok and not self.fault and sample is not None:
             self._learn_from(sample.seq, sample.stamp_ns)
         compute_ns = mon.end_tick(idle_ns=self.out.wait_ns)
         if row is not None and self.telemetry is not None:
@@ -625,8 +709,26 @@ class ControllerLoop:
         self._have_prev = True
         self._last_seq = seq
 
+    def _latch_fault(self) -> None:
+        """Latch a fault (module docstring): cancel the goal (or stop the policy), command the
+        servo ``STOP``, queue the ``fault`` event. Once per fault (builds the reason text)."""
+        describe = getattr(self.link, "down_reason", None)
+        reason = str(describe()) if callable(describe) else ""
+        self.fault = (reason or "servo down")[:MAX_FAULT_TEXT_LEN]
+        self.faults += 1
+        goal = self.goal_id if self.goals.status is GoalStatus.ACTIVE else 0
+        self.goals.cancel()
+        self.stopped = True
+        self.command = ServoCommand.STOP
+        self._have_prev = False
+        cancelled = f"; goal {goal} cancelled" if goal else ""
+        self._event("fault", f"fault: {self.fault}{cancelled}; send `rtdom cmd reset`")
+
     def _mode(self, hold: HoldReason) -> Mode:
-        if hold is HoldReason.SERVO_DOWN:
+        """The mode of this tick: ``fault`` while latched, else from the goal and the hold.
+
+        Before the servo was ever seen a ``SERVO_DOWN`` hold is waiting, not a fault."""
+        if self.fault:
             return Mode.FAULT
         if self.stopped or (not self.goal_free and self.goals.status is not GoalStatus.ACTIVE):
             return Mode.IDLE

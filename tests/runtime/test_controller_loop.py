@@ -89,7 +89,8 @@ def test_nothing_is_written_before_the_servo_reports_joints() -> None:
     for _ in range(5):
         out = loop.tick(clock.tick())
     assert link.writes == []
-    assert out.hold is HoldReason.SERVO_DOWN and out.mode is Mode.FAULT
+    # Start-up order: waiting for the servo is not a fault (tests/runtime/test_fault_latch.py).
+    assert out.hold is HoldReason.SERVO_DOWN and out.mode is Mode.IDLE
     link.up = True
     loop.tick(clock.tick())
     assert len(link.writes) == 1
