@@ -764,6 +764,7 @@ class StateMsg(_MessageBase):
     right_q_target_rad: np.ndarray  # (7,)
     left_q_rad: np.ndarray  # (7,)
     right_q_rad: np.ndarray  # (7,)
+    fault: str = ""  # why the mode is FAULT (one line for a person); "" otherwise
 
     def __post_init__(self) -> None:
         o = type(self).__name__
@@ -789,6 +790,7 @@ class StateMsg(_MessageBase):
                 finite=True,
             )
             _set(self, name, arr)
+        _set(self, "fault", _check_text(o, "fault", self.fault))
 
     def _to_fields(self) -> dict[str, Any]:
         out: dict[str, Any] = {
@@ -799,6 +801,7 @@ class StateMsg(_MessageBase):
             "goal_id": self.goal_id,
             "feature_error": self.feature_error,
             "loop": self.loop.to_map(),
+            "fault": self.fault,
         }
         for name in _JOINT_FIELDS:
             out[name] = _encode_array(getattr(self, name))
@@ -816,6 +819,7 @@ class StateMsg(_MessageBase):
             goal_id=obj["goal_id"],
             feature_error=obj["feature_error"],
             loop=LoopStats.from_map(obj["loop"]),
+            fault=obj["fault"],
             **joints,
         )
 
