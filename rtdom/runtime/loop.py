@@ -45,12 +45,15 @@ The fault latch (:attr:`ControllerLoop.fault`):
   the servo and the world) the loop waits, holding with :attr:`HoldReason.SERVO_DOWN` in mode
   ``idle`` (``holding`` if a goal was accepted meanwhile); nothing is latched.
 - Once it has seen the servo, every tick whose ``read`` fails (no or stale joint state, an
-  arm status other than OK, invalid state) holds at once with ``SERVO_DOWN``. A failure
-  that lasts ``servo_loss_s`` (default :data:`SERVO_LOSS_S`, 0.5 s) is a *servo loss* and
-  latches the fault. The grace period exists because a loaded 2-core machine starves a
-  process for 100 ms now and then (measured here: the daemon saw 100 ms old joint state
-  from a live servo, the servo saw 50 ms gaps in the world's feedback): that must hold a
-  tick, not end the task. A killed servo or world latches ``servo_loss_s`` after the hold.
+  arm status other than OK, invalid state) holds at once with ``SERVO_DOWN``. Failed reads
+  on :data:`SERVO_LOSS_TICKS` consecutive ticks spanning at least ``servo_loss_s`` (default
+  :data:`SERVO_LOSS_S`, 0.5 s) are a *servo loss* and latch the fault. The grace exists
+  because a loaded 2-core machine starves processes now and then (measured here, load 5-10:
+  the daemon saw 100-160 ms old joint state from a live servo, the servo saw 50 ms gaps in
+  the world's feedback, the daemon itself stalled 660 ms between two ticks); that must hold
+  a tick, not end the task. Both conditions are needed: time alone counts one stall of the
+  daemon between two failed reads as an outage, ticks alone are short when ticks are late.
+  A killed servo or world latches ``servo_loss_s`` after the hold.
 - When the fault latches, the mode is ``fault`` from that tick on, the reason is kept (the
   link's ``down_reason()`` when it has one), a ``fault`` event is queued, the active goal is
   **cancelled** (status ``cancelled``; a goal-free policy is stopped) and the servo is
@@ -118,9 +121,10 @@ _SEPARATION = EnvelopeFlag.SEPARATION_MAX | EnvelopeFlag.SEPARATION_MIN
 TCP_HISTORY_LEN = 32
 #: A latched fault's reason is cut to this many characters (it travels in messages).
 MAX_FAULT_TEXT_LEN = 400
-#: Servo state missing for longer than this is a servo loss: the fault latches [s]
-#: (module docstring, "The fault latch").
+#: Servo state missing for this long [s], and on :data:`SERVO_LOSS_TICKS` consecutive
+#: ticks, is a servo loss: the fault latches (module docstring, "The fault latch").
 SERVO_LOSS_S = 0.5
+SERVO_LOSS_TICKS = 5
 
 
 class Mode(enum.IntEnum):
@@ -313,6 +317,7 @@ class ControllerLoop:
         #: Faults latched so far.
         self.faults = 0
         self._servo_down_since_ns = -1  # first tick of the current servo outage, -1: none
+        self._servo_down_ticks = 0  # consecutive ticks of the current outage
         self.hold_commanded = False
         self.stopped = True
         #: A goal-free controller runs between ``start`` and ``stop`` without a goal.
@@ -427,6 +432,7 @@ class ControllerLoop:
             self.out.hold = HoldReason.SERVO_DOWN
         else:
             self._servo_down_since_ns = -1
+            self._servo_down_ticks = 0
             self.out.hold = HoldReason.NOT_STARTED if self.goal_free else HoldReason.NO_GOAL
 
     # -- the tick --------------------------------------------------------------------------
@@ -446,12 +452,18 @@ class ControllerLoop:
         if servo_ok:
             self.servo_seen = True
             self._servo_down_since_ns = -1
+            self._servo_down_ticks = 0
         elif self.servo_seen:
             # Timed in a fault too, so after a `reset` with the servo still down the next
             # tick latches again instead of granting a new grace period.
             if self._servo_down_since_ns < 0:
                 self._servo_down_since_ns = now
-            if not self.fault and now - self._servo_down_since_ns >= self.servo_loss_ns:
+            self._servo_down_ticks += 1
+            if (
+                not self.fault
+                and self._servo_down_ticks >= SERVO_LOSS_TICKS
+                and now - self._servo_down_since_ns >= self.servo_loss_ns
+            ):
                 self._latch_fault()
         if servo_ok and not self.started:
             self.start()

@@ -14,7 +14,7 @@ import subprocess
 import sys
 import threading
 import time
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from pathlib import Path
 
 import numpy as np
@@ -22,11 +22,19 @@ import pytest
 import zenoh
 
 from rtdom.config import Config
-from rtdom.runtime.supervisor import Deployment
+from rtdom.runtime.supervisor import Child, Deployment
 from rtdom.runtime.telemetry import read_run
 from rtdom.tasks.shapes import DEFAULT_OFFSETS_M, goal_from_offsets
-from rtdom.transport import keys
-from rtdom.transport.messages import EventKind, EventMsg, FeatureMsg, GoalMode, GoalRequest
+from rtdom.transport import channels, keys
+from rtdom.transport.base import RequestTimeout, TransportError
+from rtdom.transport.messages import (
+    DaemonMode,
+    EventKind,
+    EventMsg,
+    FeatureMsg,
+    GoalMode,
+    GoalRequest,
+)
 from rtdom.transport.session import free_tcp_port
 
 pytestmark = pytest.mark.slow
@@ -34,6 +42,16 @@ pytestmark = pytest.mark.slow
 GOAL_TOL = 0.003
 #: The daemon must hold this soon after its features stop (issue: 150 ms) [s].
 HOLD_WITHIN_S = 0.150
+#: Generous waits for conditions (a loaded 2-core machine; a restarted world builds its
+#: MuJoCo model and renders its first frame with software GL) [s].
+FAULT_WITHIN_S = 30.0
+RESTART_WITHIN_S = 120.0
+MOVE_WITHIN_S = 60.0
+#: How long the latch is watched after the servo and world are back [s]. Not a speed
+#: assumption: a latch that let go by itself would show within a tick or two.
+WATCH_LATCH_S = 3.0
+#: Joint motion that counts as "servoing" [rad].
+MOVED_RAD = 1e-3
 
 
 def make_cfg(tag: str, rt_priority: int = 0) -> Config:
@@ -198,3 +216,148 @@ def test_goal_flood_and_malformed_features_leave_the_tick_rate_unchanged(
     assert jitter_flood <= jitter_quiet + 2.0, (
         f"jitter p99 {jitter_quiet:.3f} -> {jitter_flood:.3f} ms"
     )
+
+
+# ---------------------------------------------------------------------------- restarts
+
+
+def wait_status(
+    dep: Deployment, what: str, condition: Callable[[dict[str, object]], bool], timeout_s: float
+) -> dict[str, object]:
+    """Poll the daemon's status until ``condition`` holds; the last status on a timeout."""
+    deadline = time.monotonic() + timeout_s
+    st: dict[str, object] = {}
+    while time.monotonic() < deadline:
+        try:
+            st = dep.status(timeout_s=2.0)
+        except (RequestTimeout, TransportError):
+            time.sleep(0.2)
+            continue
+        if condition(st):
+            return st
+        time.sleep(0.1)
+    raise AssertionError(f"timed out after {timeout_s:g} s waiting for {what}; status {st}")
+
+
+def kill_9(dep: Deployment, name: str) -> None:
+    proc = dep.children[name].proc
+    proc.send_signal(signal.SIGKILL)
+    proc.wait(timeout=10.0)
+
+
+def restart(dep: Deployment, name: str) -> None:
+    """Start ``rtdom <name>`` again with the deployment's config (as systemd would)."""
+    log_path = dep.logs / f"{name}-restarted.log"
+    env = dict(os.environ)
+    env.setdefault("MUJOCO_GL", "egl")
+    argv = [sys.executable, "-m", "rtdom.cli", name, "--config", str(dep.config_path)]
+    with open(log_path, "wb") as log:
+        proc = subprocess.Popen(argv, stdout=log, stderr=subprocess.STDOUT, env=env)
+    dep.children[name] = Child(name, proc, log_path)  # dep.close() stops it
+
+
+def start_goal(dep: Deployment, goal: np.ndarray) -> int:
+    reply = dep.send_goal(goal, tolerance=1e-9, timeout_s=0.0)  # keep servoing
+    assert reply.accepted, reply.reason
+    wait_status(dep, "running", lambda st: st["mode"] == "running", MOVE_WITHIN_S)
+    return reply.goal_id
+
+
+def assert_latched(dep: Deployment, goal_id: int) -> None:
+    """Still FAULT with the servo back, for WATCH_LATCH_S of status and state messages."""
+    end = time.monotonic() + WATCH_LATCH_S
+    seen_state = False
+    while time.monotonic() < end:
+        st = dep.status()
+        # (hold "servo_down" may flicker in: a loaded machine starves the servo at times)
+        assert st["mode"] == "fault" and st["hold"] in ("fault", "servo_down"), st
+        assert st["goal_status"] == "cancelled" and st["drive"] == "none", st
+        assert st["goal_id"] == goal_id  # no new goal, the old one not resumed
+        msg = dep.poll_state()
+        if msg is not None and msg.stamp_ns > 0:
+            assert msg.mode is DaemonMode.FAULT and msg.fault == st["fault"], msg
+            seen_state = True
+        time.sleep(0.1)
+    assert seen_state, "no state message while latched"
+
+
+def test_restarted_servo_is_reattached_and_fault_needs_reset(
+    deployment: Deployment, goal: np.ndarray
+) -> None:
+    dep = deployment
+    targets = f"/dev/shm/{channels.joint_targets(dep.cfg.robot)}"
+    targets_inode = os.stat(targets).st_ino
+    goal_id = start_goal(dep, goal)
+
+    kill_9(dep, "servo")
+    st = wait_status(
+        dep, "fault after the servo's kill", lambda s: s["mode"] == "fault", FAULT_WITHIN_S
+    )
+    assert "servo" in str(st["fault"]), st
+    assert st["goal_status"] == "cancelled", st
+
+    restart(dep, "servo")
+    # The link re-attached: the daemon reads valid servo state again (hold "fault", not
+    # "servo_down"), and still is in FAULT.
+    wait_status(
+        dep,
+        "valid servo state from the new servo",
+        lambda s: s["hold"] == "fault",
+        RESTART_WITHIN_S,
+    )
+    assert_latched(dep, goal_id)
+    # The daemon's targets channel is still the daemon's (the new servo attached to it).
+    assert os.stat(targets).st_ino == targets_inode
+    refused = dep.send_goal(goal, tolerance=1e-9, timeout_s=0.0)
+    assert not refused.accepted and "reset" in refused.reason, refused.reason
+
+    out = cli(dep, "cmd", "reset")
+    assert out.returncode == 0, out.stdout + out.stderr
+    assert re.search(r"^mode\s+idle$", out.stdout, re.MULTILINE), out.stdout
+    st = wait_status(dep, "idle with servo state", lambda s: s["hold"] == "no_goal", MOVE_WITHIN_S)
+    assert st["mode"] == "idle" and st["fault"] == "", st
+
+    # A new goal is accepted and servoed: the joints the new servo reports move.
+    msg = dep.poll_state()
+    assert msg is not None
+    q0 = np.concatenate([msg.left_q_rad, msg.right_q_rad])
+    new_id = start_goal(dep, goal)
+    assert new_id > goal_id
+    deadline = time.monotonic() + MOVE_WITHIN_S
+    moved = 0.0
+    while moved < MOVED_RAD:
+        assert time.monotonic() < deadline, f"joints moved only {moved:.2e} rad"
+        time.sleep(0.1)
+        msg = dep.poll_state()
+        assert msg is not None
+        moved = float(np.abs(np.concatenate([msg.left_q_rad, msg.right_q_rad]) - q0).max())
+    assert dep.status()["mode"] in ("running", "holding")
+
+
+def test_restarted_sim_leaves_the_daemon_in_fault_until_reset(
+    deployment: Deployment, goal: np.ndarray
+) -> None:
+    dep = deployment
+    goal_id = start_goal(dep, goal)
+
+    kill_9(dep, "sim")
+    st = wait_status(
+        dep, "fault after the world's kill", lambda s: s["mode"] == "fault", FAULT_WITHIN_S
+    )
+    assert "servo" in str(st["fault"]), st
+
+    restart(dep, "sim")
+    # The servo re-attached to the new world's feedback (the daemon sees valid state again)
+    # and the daemon stays in FAULT: the old goal does not resume.
+    wait_status(
+        dep,
+        "valid servo state from the new world",
+        lambda s: s["hold"] == "fault",
+        RESTART_WITHIN_S,
+    )
+    assert_latched(dep, goal_id)
+
+    out = cli(dep, "cmd", "reset")
+    assert out.returncode == 0, out.stdout + out.stderr
+    st = wait_status(dep, "idle after reset", lambda s: s["hold"] == "no_goal", MOVE_WITHIN_S)
+    assert st["mode"] == "idle" and st["fault"] == "" and st["goal_status"] == "cancelled", st

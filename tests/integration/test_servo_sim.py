@@ -40,6 +40,7 @@ from rtdom.runtime.servo import run_servo, run_servo_process
 from rtdom.runtime.sim_process import GT_MARKERS_FEATURE, run_sim_process
 from rtdom.schema import ConfigError, build
 from rtdom.transport import channels, keys
+from rtdom.transport.base import ChannelError
 from rtdom.transport.channels import (
     NQ,
     SIM_FEEDBACK_LEN,
@@ -167,14 +168,23 @@ class StateView:
     """The test's reader of ``joint_state`` (servo → daemon) and ``sim_feedback`` (world)."""
 
     def __init__(self, robot: str) -> None:
-        self.state = ShmChannelReader(
-            channels.joint_state(robot), STATE_LEN, timeout_s=START_TIMEOUT_S
-        )
-        self.feedback = ShmChannelReader(
-            channels.sim_feedback(robot), SIM_FEEDBACK_LEN, timeout_s=START_TIMEOUT_S
-        )
+        self.robot = robot
+        self._open()
         self._s = np.zeros(STATE_LEN)
         self._f = np.zeros(SIM_FEEDBACK_LEN)
+
+    def _open(self) -> None:
+        self.state = ShmChannelReader(
+            channels.joint_state(self.robot), STATE_LEN, timeout_s=START_TIMEOUT_S
+        )
+        self.feedback = ShmChannelReader(
+            channels.sim_feedback(self.robot), SIM_FEEDBACK_LEN, timeout_s=START_TIMEOUT_S
+        )
+
+    def reopen(self) -> None:
+        """Map the channels again (a restarted servo or world made new segments)."""
+        self.close()
+        self._open()
 
     def read_state(self) -> np.ndarray:
         assert self.state.read(self._s) > 0
@@ -266,6 +276,42 @@ def deployment(*, frames: bool) -> Iterator[Deployment]:
             daemon.close()
         for name in names:
             _unlink(name)
+
+
+def _start_servo(cfg: Config) -> BaseProcess:
+    servo = SPAWN.Process(target=run_servo_process, args=(cfg, _servo_cfg()), name="servo")
+    servo.start()
+    return servo
+
+
+def _start_sim(cfg: Config) -> BaseProcess:
+    sim_cfg = SimConfig(publish_frames=False, publish_ground_truth=False)
+    sim = SPAWN.Process(
+        target=run_sim_process, args=(cfg,), kwargs={"sim_cfg": sim_cfg}, name="sim"
+    )
+    sim.start()
+    return sim
+
+
+def _inode(name: str) -> int:
+    """The segment's inode (a new segment under the same name has a new one); -1 if absent."""
+    try:
+        return os.stat(f"/dev/shm/{name}").st_ino
+    except FileNotFoundError:
+        return -1
+
+
+def _wait_reopened(d: Deployment, what: str) -> None:
+    """Re-map the view's channels until the new process reports both arms OK."""
+
+    def healthy() -> bool:
+        try:
+            d.view.reopen()
+        except (ChannelError, AssertionError):
+            return False
+        return d.view.healthy()
+
+    _wait(healthy, START_TIMEOUT_S, what)
 
 
 def _arrive(d: Deployment, q_goal: np.ndarray) -> None:
@@ -515,3 +561,51 @@ def test_sigterm_brakes_the_arm_and_both_processes_exit_cleanly() -> None:
         t0 = time.monotonic()
         d.sim.join(SHUTDOWN_S)
         assert d.sim.exitcode == 0, (d.sim.exitcode, time.monotonic() - t0)
+
+
+def test_a_restarted_servo_takes_the_daemons_targets_again() -> None:
+    """kill -9 of the servo: the daemon's joint_targets segment stays the daemon's, the new
+    servo attaches to it, drives the arm again and writes a new joint_state."""
+    with deployment(frames=False) as d:
+        _arrive(d, HOME)
+        targets = channels.joint_targets(d.robot)
+        inode = _inode(targets)
+        state_inode = _inode(channels.joint_state(d.robot))
+        d.servo.kill()
+        d.servo.join(5.0)
+        servo = _start_servo(d.cfg)
+        try:
+            _wait(
+                lambda: _inode(channels.joint_state(d.robot)) != state_inode,
+                START_TIMEOUT_S,
+                "the new servo's joint_state segment",
+            )
+            _wait_reopened(d, "the new servo to report both arms OK")
+            assert _inode(targets) == inode  # the servo never replaces the daemon's channel
+            goal = HOME.copy()
+            goal[LEFT, J1] += 0.1
+            _arrive(d, goal)
+        finally:
+            _stop(servo)
+
+
+def test_the_servo_follows_a_restarted_world() -> None:
+    """kill -9 of the world: the servo reports the loss; a new world process (a new
+    sim_feedback segment, arms at home) is followed and driven without restarting the servo."""
+    with deployment(frames=False) as d:
+        goal = HOME.copy()
+        goal[LEFT, J1] += 0.1
+        _arrive(d, goal)
+        d.daemon.track(HOME)  # the world restarts at home: nothing to move meanwhile
+        _arrive(d, HOME)
+        d.sim.kill()
+        d.sim.join(5.0)
+        _wait(lambda: not d.view.healthy(), START_TIMEOUT_S, "the servo to report the loss")
+        lost = d.view.read_state()[STATE_STATUS]
+        assert np.all(lost == float(Status.COMM_LOSS)), lost
+        sim = _start_sim(d.cfg)
+        try:
+            _wait_reopened(d, "the servo to report both arms OK with the new world")
+            _arrive(d, goal)  # the new world follows the servo's references again
+        finally:
+            _stop(sim)

@@ -15,7 +15,14 @@ from rtdom.hal.scene import HOME_Q_RAD
 from rtdom.motion.description import ARMS
 from rtdom.runtime.clock import ClockMode, FakeTime, LoopClock
 from rtdom.runtime.goals import Goal, GoalStatus
-from rtdom.runtime.loop import SERVO_LOSS_S, ControllerLoop, FeatureSample, HoldReason, Mode
+from rtdom.runtime.loop import (
+    SERVO_LOSS_S,
+    SERVO_LOSS_TICKS,
+    ControllerLoop,
+    FeatureSample,
+    HoldReason,
+    Mode,
+)
 from rtdom.transport.channels import ServoCommand
 from rtdom.transport.messages import DaemonMode, LoopStats, StateMsg
 
@@ -258,6 +265,26 @@ def test_a_link_without_down_reason_latches_servo_down() -> None:
     rig.servo.up = False
     rig.ticks(LOSS_TICKS)
     assert rig.out[0] is Mode.FAULT and rig.loop.fault == "servo down"
+
+
+def test_one_stall_of_the_daemon_between_two_failed_reads_is_not_a_servo_loss() -> None:
+    rig = Rig()
+    rig.ticks(3)
+    assert rig.loop.set_goal(rig.goal()) is None
+    rig.ticks(2)
+    rig.servo.up = False
+    rig.ticks(1)
+    rig.now.advance(2 * round(SERVO_LOSS_S * 1e9))  # the daemon itself is not scheduled
+    rig.ticks(SERVO_LOSS_TICKS - 2)
+    assert rig.out == (Mode.HOLDING, HoldReason.SERVO_DOWN) and rig.loop.fault == ""
+    rig.servo.up = True
+    rig.ticks(1)
+    assert rig.out == (Mode.RUNNING, HoldReason.NONE)
+    rig.servo.up = False  # a new outage counts from its own first tick
+    rig.ticks(SERVO_LOSS_TICKS - 1)
+    assert rig.loop.fault == ""
+    rig.ticks(LOSS_TICKS)
+    assert rig.out[0] is Mode.FAULT
 
 
 def test_servo_loss_s_is_validated() -> None:
