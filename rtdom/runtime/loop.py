@@ -47,13 +47,15 @@ The fault latch (:attr:`ControllerLoop.fault`):
 - Once it has seen the servo, every tick whose ``read`` fails (no or stale joint state, an
   arm status other than OK, invalid state) holds at once with ``SERVO_DOWN``. Failed reads
   on :data:`SERVO_LOSS_TICKS` consecutive ticks spanning at least ``servo_loss_s`` (default
-  :data:`SERVO_LOSS_S`, 0.5 s) are a *servo loss* and latch the fault. The grace exists
-  because a loaded 2-core machine starves processes now and then (measured here, load 5-10:
-  the daemon saw 100-160 ms old joint state from a live servo, the servo saw 50 ms gaps in
-  the world's feedback, the daemon itself stalled 660 ms between two ticks); that must hold
-  a tick, not end the task. Both conditions are needed: time alone counts one stall of the
-  daemon between two failed reads as an outage, ticks alone are short when ticks are late.
-  A killed servo or world latches ``servo_loss_s`` after the hold.
+  :data:`SERVO_LOSS_S`, 1 s) are a *servo loss* and latch the fault. 1 s is the YuMi's own
+  EGM ``\\CommTimeout``: a servo silent for as long as the robot tolerates is lost. The
+  grace exists because a loaded 2-core machine starves processes now and then (measured
+  here at load 5-15: the daemon saw 100-630 ms old joint state from a live servo, the
+  servo saw 50 ms gaps in the world's feedback, the daemon itself stalled 660 ms between
+  two ticks); that must hold the arm for a moment, not end the task. Both conditions are
+  needed: time alone counts one stall of the daemon between two failed reads as an outage,
+  ticks alone are short when ticks come late. A killed servo or world latches about
+  ``servo_loss_s`` after the hold.
 - When the fault latches, the mode is ``fault`` from that tick on, the reason is kept (the
   link's ``down_reason()`` when it has one), a ``fault`` event is queued, the active goal is
   **cancelled** (status ``cancelled``; a goal-free policy is stopped) and the servo is
@@ -123,7 +125,7 @@ TCP_HISTORY_LEN = 32
 MAX_FAULT_TEXT_LEN = 400
 #: Servo state missing for this long [s], and on :data:`SERVO_LOSS_TICKS` consecutive
 #: ticks, is a servo loss: the fault latches (module docstring, "The fault latch").
-SERVO_LOSS_S = 0.5
+SERVO_LOSS_S = 1.0
 SERVO_LOSS_TICKS = 5
 
 
