@@ -340,6 +340,7 @@ class ShmServoLink:
     def write(self, q_target: np.ndarray, command: ServoCommand) -> bool:
         self._buf[: channels.NQ] = q_target.reshape(-1)
         self._buf[channels.TARGETS_COMMAND] = float(command)
+        # The host's monotonic clock, whatever now_ns is: the servo ages targets with it.
         self.writer.write(self._buf, time.monotonic_ns())
         return True
 
