@@ -9,6 +9,7 @@
 - :mod:`rtdom.transport.session` — sessions, latest-value subscriber, publishers, query
   server and client.
 - :mod:`rtdom.transport.shm_channel` — the 250 Hz shared-memory seqlock channel.
+- :mod:`rtdom.transport.follower` — a channel reader that follows a restarted writer.
 - :mod:`rtdom.transport.testing` — real-session helpers for tests and benchmarks.
 
 Importing this package imports nothing heavy; import the submodule you need.
