@@ -61,7 +61,8 @@ class ChannelFollower:
         self._reader: ShmChannelReader | None = None
         self._next_attach_ns = 0
         self._scratch = np.zeros(n)
-        #: The newest value read (zeros until :attr:`has_value`).
+        #: The newest value read (zeros until :attr:`has_value`); one array for the follower's
+        #: lifetime, updated in place, so callers may keep views into it.
         self.values = np.zeros(n)
         #: The writer's stamp of :attr:`values` [ns] (0 until :attr:`has_value`).
         self.stamp_ns = 0
