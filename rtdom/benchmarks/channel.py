@@ -32,6 +32,7 @@ import numpy as np
 
 from rtdom.benchmarks.common import Report, parser
 from rtdom.transport import keys
+from rtdom.transport.auth import DeploymentUsers, Role, SessionAuth
 from rtdom.transport.config import ZenohConfig
 from rtdom.transport.messages import FeatureMsg, GoalMode, GoalReply, GoalRequest, RgbdFrameMsg
 from rtdom.transport.session import (
@@ -43,7 +44,7 @@ from rtdom.transport.session import (
     request,
 )
 from rtdom.transport.shm_channel import ShmChannelReader, ShmChannelWriter
-from rtdom.transport.testing import wait_until
+from rtdom.transport.testing import loopback_auth, wait_until
 
 SMOKE_ITERATIONS = 20
 #: Values in the benchmark channel: 2 arms × 7 joints, as for joint targets.
@@ -139,11 +140,11 @@ def _frame_msg() -> RgbdFrameMsg:
 
 
 def _zenoh_peer(
-    port: int, n_puts: int, n_frames: int, shared_memory: bool, conn: Connection
+    port: int, users_path: str, n_puts: int, n_frames: int, shared_memory: bool, conn: Connection
 ) -> None:
     """Child process: subscriber callbacks that only stamp arrivals, and a goal server."""
     cfg = ZenohConfig.connecting_to(port).replace(shared_memory=shared_memory)
-    session = open_session(cfg)
+    session = open_session(cfg, SessionAuth(Role.CLIENT, DeploymentUsers.load(users_path)))
     puts = np.zeros(n_puts, dtype=np.int64)
     frames = np.zeros(n_frames, dtype=np.int64)
 
@@ -188,10 +189,13 @@ def bench_zenoh(n_puts: int, n_frames: int, *, shared_memory: bool = True) -> di
     """
     ctx = mp.get_context("spawn")
     port = free_tcp_port()
-    hub = open_session(ZenohConfig.listening_on(port).replace(shared_memory=shared_memory))
+    auth = loopback_auth()  # both ends are users of one throwaway deployment, as in rtdom
+    hub = open_session(ZenohConfig.listening_on(port).replace(shared_memory=shared_memory), auth)
     parent_conn, child_conn = ctx.Pipe()
     proc = ctx.Process(
-        target=_zenoh_peer, args=(port, n_puts, n_frames, shared_memory, child_conn), daemon=True
+        target=_zenoh_peer,
+        args=(port, str(auth.users.path), n_puts, n_frames, shared_memory, child_conn),
+        daemon=True,
     )
     proc.start()
     try:

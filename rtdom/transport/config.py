@@ -1,4 +1,4 @@
-"""Config section of a Zenoh session (``[zenoh]``): mode, endpoints, scouting, security file.
+"""Config section of a Zenoh session (``[zenoh]``): mode, endpoints, scouting, security.
 
 The default keeps everything on this host: peer mode, listening on a loopback port chosen
 by the OS, connecting nowhere, multicast scouting off. A deployment picks one process (the
@@ -10,9 +10,16 @@ controller daemon) to listen on a fixed loopback port and points the others at i
 Peers that connect to the same peer learn about each other through Zenoh's gossip over
 those links (no multicast) and connect to each other directly, which is why every peer keeps
 a loopback listen endpoint (port 0 is fine): peers do not route traffic for other peers, so
-a peer that listens nowhere only ever talks to the peer it connected to. Listening beyond loopback is refused unless
-``allow_remote = true``; reaching the daemon from another host is meant to go through TLS
-endpoints and access control, which live in a Zenoh JSON5 file named by ``config_file``.
+a peer that listens nowhere only ever talks to the peer it connected to.
+
+Security (on by default, ``access_control = true``; :mod:`rtdom.transport.auth` says what
+listens where and who may command the robot): every session authenticates every link with
+the deployment's own Zenoh users (user-password, one password per role, in a users file of
+mode 0600 under ``credentials_dir``, or in a private runtime folder of the robot when that
+is empty), and the daemon and perception sessions drop what a role may not send. Listening
+beyond loopback is refused unless ``allow_remote = true``; reaching the daemon from another
+host is meant to go through TLS endpoints, configured in a Zenoh JSON5 file named by
+``config_file``, with a copy of the users file on that host.
 """
 
 from __future__ import annotations
@@ -89,6 +96,18 @@ class ZenohConfig:
         "",
         "Zenoh JSON5 file loaded first (TLS, access control); the fields above override it",
     )
+    access_control: bool = param(
+        True,
+        "authenticate every link with the deployment's Zenoh users and drop what a role may "
+        "not send (rtdom.transport.auth); false: any process that reaches an endpoint may "
+        "command the robot",
+    )
+    credentials_dir: str = param(
+        "",
+        "folder of the deployment's users file zenoh_users (folder 0700, file 0600; made by "
+        "`rtdom credentials init`); empty: a private runtime folder of the robot name, made "
+        "by the first process of the deployment",
+    )
     hub_port: int = param(
         7447,
         "the deployment's hub: the daemon listens on tcp/127.0.0.1:<port> and every other "
@@ -130,7 +149,7 @@ class ZenohConfig:
                 if not endpoint_is_loopback(endpoint):
                     raise ValueError(
                         f"listen[{i}]: {endpoint!r} is reachable from other hosts; set "
-                        "allow_remote = true (with TLS and access control in config_file) "
+                        "allow_remote = true (with TLS endpoints in config_file) "
                         "or listen on 127.0.0.1"
                     )
 

@@ -14,6 +14,7 @@ selector (``?``) into a key.
 | :func:`cmd` | ``rtdom/{robot}/cmd`` | queryable |
 | :func:`state` | ``rtdom/{robot}/state`` | pub, 30 Hz |
 | :func:`events` | ``rtdom/{robot}/events`` | pub |
+| :func:`deployment` | ``rtdom/{robot}/**`` | every key of one robot (access control rules) |
 """
 
 from __future__ import annotations
@@ -23,6 +24,7 @@ import re
 __all__ = [
     "DEFAULT_ROBOT",
     "ROOT",
+    "GROUND_TRUTH_FEATURE",
     "check_chunk",
     "camera_rgbd",
     "features",
@@ -31,12 +33,15 @@ __all__ = [
     "cmd",
     "state",
     "events",
+    "deployment",
     "shm_joint_targets",
     "shm_joint_state",
 ]
 
 DEFAULT_ROBOT = "yumi"
 ROOT = "rtdom"
+#: Feature name of the simulated world's ground-truth marker positions (``rtdom sim``).
+GROUND_TRUTH_FEATURE = "gt_markers"
 _CHUNK_RE = re.compile(r"[A-Za-z0-9_-]{1,64}")
 
 
@@ -87,6 +92,11 @@ def state(robot: str = DEFAULT_ROBOT) -> str:
 def events(robot: str = DEFAULT_ROBOT) -> str:
     """Daemon events (:class:`~rtdom.transport.messages.EventMsg`)."""
     return _key(robot, "events")
+
+
+def deployment(robot: str = DEFAULT_ROBOT) -> str:
+    """Every key of ``robot`` (``rtdom/{robot}/**``): the scope of its access control rules."""
+    return _key(robot, "**")
 
 
 def shm_joint_targets(robot: str = DEFAULT_ROBOT) -> str:

@@ -1,6 +1,9 @@
 """Zenoh sessions and the four ways rtdom uses them, with no work in any Zenoh callback.
 
-- :func:`open_session` opens a session from a :class:`~rtdom.transport.config.ZenohConfig`.
+- :func:`open_session` opens a session from a :class:`~rtdom.transport.config.ZenohConfig`
+  and, with access control on (the default), the session's identity in its deployment
+  (:class:`~rtdom.transport.auth.SessionAuth`: role and users file, see
+  :mod:`rtdom.transport.auth` for who may send what).
 - :class:`LatestValue` subscribes and keeps only the newest raw payload and its receive stamp;
   the consumer thread decodes on :meth:`~LatestValue.take` / :meth:`~LatestValue.peek`.
 - :class:`MsgPublisher` encodes and puts; :class:`FramePublisher` does the same for camera
@@ -28,6 +31,7 @@ from typing import Any, Generic, TypeVar, overload
 
 import zenoh
 
+from rtdom.transport.auth import SessionAuth
 from rtdom.transport.base import Message, MessageError, RequestTimeout, TransportError
 from rtdom.transport.config import ZenohConfig
 from rtdom.transport.messages import (
@@ -72,15 +76,25 @@ DEFAULT_REQUEST_CAPACITY = 8
 DEFAULT_FRAME_POOL_BYTES = 16 << 20
 
 
-def zenoh_config(cfg: ZenohConfig) -> zenoh.Config:
+def zenoh_config(cfg: ZenohConfig, auth: SessionAuth | None = None) -> zenoh.Config:
     """The ``zenoh.Config`` for ``cfg``: its JSON5 file (if any), then rtdom's fields on top.
 
     rtdom always sets ``mode``, ``listen/endpoints``, ``connect/endpoints``,
     ``scouting/multicast/enabled`` and ``transport/shared_memory/enabled``; everything else
-    (TLS certificates, access control, timeouts) comes from ``cfg.config_file``.
-    Raises TransportError when the file cannot be read or parsed.
+    (TLS certificates, timeouts) comes from ``cfg.config_file``. With ``cfg.access_control``
+    (the default) it also sets, from ``auth``, ``transport/auth/usrpwd``, the gossip
+    autoconnection and (daemon and perception) ``access_control``
+    (:meth:`SessionAuth.settings`); a ``config_file`` that sets its own user-password
+    authentication or access control is then refused rather than silently replaced.
+    Raises TransportError when the file cannot be read or parsed, when access control is on
+    and ``auth`` is None, or on that conflict.
     """
     cfg.validate()
+    if cfg.access_control and auth is None:
+        raise TransportError(
+            "zenoh.access_control is on: this session needs its deployment's Zenoh user "
+            "(a SessionAuth, see rtdom.transport.auth)"
+        )
     if cfg.config_file:
         path = Path(cfg.config_file)
         if not path.is_file():
@@ -89,6 +103,8 @@ def zenoh_config(cfg: ZenohConfig) -> zenoh.Config:
             conf = zenoh.Config.from_file(path)
         except zenoh.ZError as exc:
             raise TransportError(f"zenoh.config_file: {path}: {exc}") from None
+        if cfg.access_control:
+            _refuse_own_security(conf, path)
     else:
         conf = zenoh.Config()
     conf.insert_json5("mode", json.dumps(cfg.mode))
@@ -96,18 +112,38 @@ def zenoh_config(cfg: ZenohConfig) -> zenoh.Config:
     conf.insert_json5("connect/endpoints", json.dumps(list(cfg.connect)))
     conf.insert_json5("scouting/multicast/enabled", json.dumps(cfg.multicast_scouting))
     conf.insert_json5("transport/shared_memory/enabled", json.dumps(cfg.shared_memory))
+    if cfg.access_control and auth is not None:
+        for key, value in auth.settings().items():
+            conf.insert_json5(key, json.dumps(value))
     return conf
 
 
-def open_session(cfg: ZenohConfig | None = None) -> zenoh.Session:
-    """Open a Zenoh session (default config: loopback only, no multicast).
+def _refuse_own_security(conf: zenoh.Config, path: Path) -> None:
+    """TransportError if the JSON5 file sets what rtdom's access control sets itself."""
+    usrpwd = json.loads(conf.get_json("transport/auth/usrpwd"))
+    acl_on = json.loads(conf.get_json("access_control/enabled"))
+    if acl_on or any(v is not None for v in usrpwd.values()):
+        what = "access_control" if acl_on else "transport/auth/usrpwd"
+        raise TransportError(
+            f"zenoh.config_file: {path} sets {what}, which rtdom sets itself while "
+            "zenoh.access_control is on; remove it there, or set access_control = false "
+            "to use your own"
+        )
 
-    Raises TransportError when Zenoh refuses (a listen port already taken, a bad config file).
-    Connecting to an endpoint nobody listens on is not an error: Zenoh keeps retrying in the
-    background, so processes may start in any order. Close with ``session.close()`` or use
+
+def open_session(cfg: ZenohConfig | None = None, auth: SessionAuth | None = None) -> zenoh.Session:
+    """Open a Zenoh session (default config: loopback only, no multicast, access control).
+
+    ``auth`` is the session's role in its deployment and the deployment's users file
+    (required while ``cfg.access_control`` is on, ignored when it is off; see
+    :func:`zenoh_config`). Raises TransportError when Zenoh refuses (a listen port already
+    taken, a bad config file, no ``auth``). Connecting to an endpoint nobody listens on is
+    not an error: Zenoh keeps retrying in the background, so processes may start in any
+    order; neither is connecting to a session that refuses this one's credentials (there is
+    simply no link, see :mod:`rtdom.transport.auth`). Close with ``session.close()`` or use
     the session as a context manager.
     """
-    conf = zenoh_config(cfg or ZenohConfig())
+    conf = zenoh_config(cfg or ZenohConfig(), auth)
     try:
         return zenoh.open(conf)
     except zenoh.ZError as exc:
@@ -591,7 +627,8 @@ def request(
         while not _is_matching(querier.matching_status):
             if time.monotonic() >= deadline:
                 raise RequestTimeout(
-                    f"{key}: nothing answers there (is the daemon running and connected?)"
+                    f"{key}: nothing answers there (is the daemon running and connected, "
+                    "and is this session one of its users?)"
                 )
             time.sleep(0.001)
         remaining = max(deadline - time.monotonic(), 1e-3)

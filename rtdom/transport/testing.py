@@ -1,7 +1,15 @@
 """Test and benchmark helpers the transport package ships (no mocks: real sessions).
 
+Every session these helpers open is a user of a deployment, as rtdom's own processes are
+(:mod:`rtdom.transport.auth`): by default the ``client`` user of a throwaway users file made
+once per process in a private temporary folder (:func:`shared_users`, removed at exit).
+Pass ``roles`` (or an explicit :class:`~rtdom.transport.auth.SessionAuth`) to get the
+daemon's or perception's access control, or the users file of a real deployment.
+
 - :func:`loopback_sessions`: N real Zenoh sessions on loopback that find each other with
   multicast scouting off (the first listens on a free port, the others connect to it).
+- :func:`open_loopback_hub` / :func:`open_loopback_peer`: one such session.
+- :func:`shared_users` / :func:`loopback_auth`: the throwaway users file, a role in it.
 - :func:`wait_until`: poll a condition with a deadline (Zenoh declarations propagate
   asynchronously, so a test waits for an effect instead of sleeping a fixed time).
 - :func:`sample_messages`: one small valid instance of every message type.
@@ -9,13 +17,19 @@
 
 from __future__ import annotations
 
+import atexit
 import contextlib
+import shutil
+import tempfile
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Iterator, Sequence
+from pathlib import Path
 
 import numpy as np
 import zenoh
 
+from rtdom.transport import keys
+from rtdom.transport.auth import USERS_FILE, DeploymentUsers, Role, SessionAuth
 from rtdom.transport.base import Message, TransportError
 from rtdom.transport.config import ZenohConfig
 from rtdom.transport.messages import (
@@ -37,40 +51,103 @@ from rtdom.transport.session import free_tcp_port, open_session
 
 __all__ = [
     "loopback_sessions",
+    "loopback_auth",
+    "shared_users",
+    "make_users",
     "open_loopback_hub",
+    "open_loopback_peer",
     "wait_until",
     "sample_messages",
     "sample_frame",
 ]
 
 
-def open_loopback_hub(attempts: int = 5) -> tuple[zenoh.Session, int]:
-    """A session listening on a free loopback port, and the port. Retries with a new port if
-    another process grabbed the chosen one first; TransportError after ``attempts``."""
+#: Feature name the daemon role's access control lets perception put (PerceptionConfig's).
+DEFAULT_FEATURE = "shape"
+
+_shared: DeploymentUsers | None = None
+
+
+def make_users(directory: str | Path | None = None) -> DeploymentUsers:
+    """A users file with fresh passwords in ``directory`` (made private, mode 0700), or in
+    a new private temporary folder that is removed when the process exits."""
+    if directory is None:
+        directory = tempfile.mkdtemp(prefix="rtdom_users_")
+        atexit.register(shutil.rmtree, directory, True)
+    return DeploymentUsers.create(Path(directory) / USERS_FILE, replace=True)
+
+
+def shared_users() -> DeploymentUsers:
+    """This process's throwaway users file (made on first use, removed at exit)."""
+    global _shared
+    if _shared is None:
+        _shared = make_users()
+    return _shared
+
+
+def loopback_auth(
+    role: Role = Role.CLIENT,
+    *,
+    users: DeploymentUsers | None = None,
+    robot: str = keys.DEFAULT_ROBOT,
+    feature: str = DEFAULT_FEATURE,
+) -> SessionAuth:
+    """``role`` of ``users`` (default: :func:`shared_users`) for robot ``robot``."""
+    return SessionAuth(role, users or shared_users(), robot, feature)
+
+
+def open_loopback_hub(
+    attempts: int = 5, *, auth: SessionAuth | None = None
+) -> tuple[zenoh.Session, int]:
+    """A session listening on a free loopback port, and the port. ``auth``: who it is
+    (default :func:`loopback_auth`, the client user). Retries with a new port if another
+    process grabbed the chosen one first; TransportError after ``attempts``."""
+    auth = auth or loopback_auth()
     for _ in range(attempts):
         port = free_tcp_port()
         try:
-            return open_session(ZenohConfig.listening_on(port)), port
+            return open_session(ZenohConfig.listening_on(port), auth), port
         except TransportError:
             continue
     raise TransportError(f"no free loopback port after {attempts} attempts")
 
 
+def open_loopback_peer(port: int, *, auth: SessionAuth | None = None) -> zenoh.Session:
+    """A session connecting to ``tcp/127.0.0.1:{port}`` (listening on a free loopback port
+    for the peers that learn of it by gossip). ``auth`` as for :func:`open_loopback_hub`."""
+    return open_session(ZenohConfig.connecting_to(port), auth or loopback_auth())
+
+
 @contextlib.contextmanager
-def loopback_sessions(n: int = 2, *, attempts: int = 5) -> Iterator[list[zenoh.Session]]:
+def loopback_sessions(
+    n: int = 2,
+    *,
+    roles: Sequence[Role] | None = None,
+    users: DeploymentUsers | None = None,
+    robot: str = keys.DEFAULT_ROBOT,
+    feature: str = DEFAULT_FEATURE,
+    attempts: int = 5,
+) -> Iterator[list[zenoh.Session]]:
     """``n`` connected sessions: ``[hub, peer, …]``; all are closed on exit.
 
     The hub listens on a free loopback port and every other session connects to it (and
-    listens on its own ephemeral port, so peers mesh through gossip). Retries with a new
-    port if another process grabbed the chosen one first.
+    listens on its own ephemeral port, so peers mesh through gossip). ``roles`` gives each
+    session's user (default: all ``client``), of ``users`` (default :func:`shared_users`)
+    for robot ``robot``; the daemon and perception users never connect by gossip, so two of
+    them need a third session between them. Retries with a new port if another process
+    grabbed the chosen one first.
     """
     if n < 1:
         raise ValueError(f"n: must be >= 1 (got {n})")
-    hub, port = open_loopback_hub(attempts)
+    roles = tuple(roles) if roles is not None else (Role.CLIENT,) * n
+    if len(roles) != n:
+        raise ValueError(f"roles: {len(roles)} given for {n} sessions")
+    auths = [loopback_auth(r, users=users, robot=robot, feature=feature) for r in roles]
+    hub, port = open_loopback_hub(attempts, auth=auths[0])
     sessions = [hub]
     try:
-        for _ in range(n - 1):
-            sessions.append(open_session(ZenohConfig.connecting_to(port)))
+        for auth in auths[1:]:
+            sessions.append(open_loopback_peer(port, auth=auth))
         # Full mesh: every session sees every other one (spokes find each other by gossip).
         if not wait_until(lambda: all(len(s.info.peers_zid()) >= n - 1 for s in sessions), 5.0):
             raise TransportError(f"sessions did not mesh through tcp/127.0.0.1:{port}")

@@ -12,6 +12,7 @@ from rtdom.transport import keys
 from rtdom.transport.base import TransportError
 from rtdom.transport.config import ZenohConfig, endpoint_is_loopback
 from rtdom.transport.session import zenoh_config
+from rtdom.transport.testing import loopback_auth
 
 
 def test_keys_match_the_design_table() -> None:
@@ -22,6 +23,7 @@ def test_keys_match_the_design_table() -> None:
     assert keys.cmd() == "rtdom/yumi/cmd"
     assert keys.state() == "rtdom/yumi/state"
     assert keys.events() == "rtdom/yumi/events"
+    assert keys.deployment() == "rtdom/yumi/**"
     assert keys.state("yumi-2") == "rtdom/yumi-2/state"
     assert keys.shm_joint_targets() == "rtdom_yumi_joint_targets"
     assert keys.shm_joint_state("lab_b") == "rtdom_lab_b_joint_state"
@@ -41,7 +43,8 @@ def test_default_config_is_loopback_peer_without_multicast() -> None:
     assert cfg.listen == ("tcp/127.0.0.1:0",)
     assert cfg.connect == ()
     assert cfg.multicast_scouting is False
-    conf = zenoh_config(cfg)
+    assert cfg.access_control is True  # on by default (rtdom.transport.auth)
+    conf = zenoh_config(cfg, loopback_auth())
     assert json.loads(conf.get_json("scouting/multicast/enabled")) is False
     assert json.loads(conf.get_json("listen/endpoints")) == ["tcp/127.0.0.1:0"]
     assert json.loads(conf.get_json("connect/endpoints")) == []
@@ -102,7 +105,7 @@ def test_config_file_is_the_base_and_rtdom_fields_override_it(tmp_path: Path) ->
         " listen: { endpoints: ['tcp/0.0.0.0:7447'] } }",
         encoding="utf-8",
     )
-    conf = zenoh_config(ZenohConfig(config_file=str(path)))
+    conf = zenoh_config(ZenohConfig(config_file=str(path)), loopback_auth())
     assert json.loads(conf.get_json("metadata"))["name"] == "robot-pc"
     assert json.loads(conf.get_json("scouting/multicast/enabled")) is False
     assert json.loads(conf.get_json("listen/endpoints")) == ["tcp/127.0.0.1:0"]
@@ -110,11 +113,11 @@ def test_config_file_is_the_base_and_rtdom_fields_override_it(tmp_path: Path) ->
 
 def test_missing_or_broken_config_file_is_a_transport_error(tmp_path: Path) -> None:
     with pytest.raises(TransportError, match=r"does not exist"):
-        zenoh_config(ZenohConfig(config_file=str(tmp_path / "nope.json5")))
+        zenoh_config(ZenohConfig(config_file=str(tmp_path / "nope.json5")), loopback_auth())
     broken = tmp_path / "broken.json5"
     broken.write_text("{ mode: ", encoding="utf-8")
     with pytest.raises(TransportError, match=r"broken.json5"):
-        zenoh_config(ZenohConfig(config_file=str(broken)))
+        zenoh_config(ZenohConfig(config_file=str(broken)), loopback_auth())
 
 
 def test_hub_and_peer_presets() -> None:

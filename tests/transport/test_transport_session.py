@@ -16,6 +16,7 @@ import pytest
 import zenoh
 
 from rtdom.transport import keys
+from rtdom.transport.auth import Role
 from rtdom.transport.base import MessageError, RequestTimeout, TransportError
 from rtdom.transport.config import ZenohConfig
 from rtdom.transport.messages import (
@@ -39,7 +40,13 @@ from rtdom.transport.session import (
     open_session,
     request,
 )
-from rtdom.transport.testing import loopback_sessions, sample_frame, sample_messages, wait_until
+from rtdom.transport.testing import (
+    loopback_auth,
+    loopback_sessions,
+    sample_frame,
+    sample_messages,
+    wait_until,
+)
 
 TIMEOUT_S = 5.0  # generous: CI machines are slow and shared; tests pass long before it
 GOAL = GoalRequest(GoalMode.SINGLE, np.array([[0.1, 0.2, 0.3]]), 0.01, 10.0, "centroid")
@@ -81,7 +88,10 @@ def test_two_sessions_find_each_other_with_multicast_off() -> None:
 
 
 def test_unconnected_default_sessions_do_not_see_each_other() -> None:
-    a, b = open_session(ZenohConfig()), open_session(ZenohConfig())
+    a, b = (
+        open_session(ZenohConfig(), loopback_auth()),
+        open_session(ZenohConfig(), loopback_auth()),
+    )
     try:
         sub = LatestValue(a, keys.state(), StateMsg)
         for _ in range(20):
@@ -152,10 +162,12 @@ def test_subscriber_in_another_process_receives_state(tmp_path: Any) -> None:
         """
         import json, sys
         from rtdom.transport import keys
+        from rtdom.transport.auth import DeploymentUsers, Role, SessionAuth
         from rtdom.transport.config import ZenohConfig
         from rtdom.transport.messages import StateMsg
         from rtdom.transport.session import LatestValue, open_session
-        session = open_session(ZenohConfig.connecting_to(int(sys.argv[1])))
+        auth = SessionAuth(Role.CLIENT, DeploymentUsers.load(sys.argv[2]))
+        session = open_session(ZenohConfig.connecting_to(int(sys.argv[1])), auth)
         sub = LatestValue(session, keys.state(), StateMsg)
         print("ready", flush=True)
         if not sub.wait(20.0):
@@ -168,9 +180,12 @@ def test_subscriber_in_another_process_receives_state(tmp_path: Any) -> None:
         """
     )
     port = free_tcp_port()
-    hub = open_session(ZenohConfig.listening_on(port))
+    auth = loopback_auth(Role.DAEMON)  # the daemon's user, as the state's publisher
+    hub = open_session(ZenohConfig.listening_on(port), auth)
     proc = subprocess.Popen(
-        [sys.executable, "-c", script, str(port)], stdout=subprocess.PIPE, text=True
+        [sys.executable, "-c", script, str(port), str(auth.users.path)],
+        stdout=subprocess.PIPE,
+        text=True,
     )
     try:
         assert proc.stdout is not None and proc.stdout.readline().strip() == "ready"
@@ -348,10 +363,10 @@ def test_request_server_checks_its_types() -> None:
 
 def test_listen_port_already_taken_is_a_transport_error() -> None:
     port = free_tcp_port()
-    first = open_session(ZenohConfig.listening_on(port))
+    first = open_session(ZenohConfig.listening_on(port), loopback_auth())
     try:
         with pytest.raises(TransportError, match=r"cannot open Zenoh session"):
-            open_session(ZenohConfig.listening_on(port))
+            open_session(ZenohConfig.listening_on(port), loopback_auth())
     finally:
         first.close()
 
@@ -408,7 +423,7 @@ def test_frame_falls_back_to_a_plain_put() -> None:
 
 
 def test_publisher_put_reports_failure_instead_of_raising() -> None:
-    session = open_session(ZenohConfig())
+    session = open_session(ZenohConfig(), loopback_auth())
     pub = MsgPublisher(session, keys.state())
     session.close()
     assert pub.put(_feature(1)) is False
