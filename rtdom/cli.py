@@ -159,6 +159,41 @@ def _cmd_perception(args: argparse.Namespace) -> int:
     return run_perception(cfg, seconds=args.seconds)
 
 
+def _cmd_credentials(args: argparse.Namespace) -> int:
+    """``rtdom credentials init|path``: the deployment's Zenoh users file (rtdom.transport.auth)."""
+    cfg = _load_or_exit(args.config)
+    from rtdom.runtime.identity import IdentityError, robot_processes
+    from rtdom.transport.auth import CredentialsError, DeploymentUsers, users_path
+
+    try:
+        path = users_path(cfg.zenoh.credentials_dir, cfg.robot)
+        if args.action == "path":
+            print(path)
+            return EXIT_OK
+        if path.exists() and not args.force:
+            print(
+                f"rtdom credentials: {path} exists already; --force makes new passwords (every "
+                "process of the deployment, on every host, then needs the new file)",
+                file=sys.stderr,
+            )
+            return EXIT_FAILURE
+        held = robot_processes(cfg.robot)
+        if held:
+            who = ", ".join(f"{r.value} {h.describe()}" for r, h in held)
+            print(
+                f"rtdom credentials: robot {cfg.robot!r} is running on this host ({who}); "
+                "stop it before replacing its users",
+                file=sys.stderr,
+            )
+            return EXIT_FAILURE
+        DeploymentUsers.create(path, replace=True)
+    except (CredentialsError, IdentityError) as exc:
+        print(f"rtdom credentials: {exc}", file=sys.stderr)
+        return EXIT_CONFIG
+    print(f"wrote {path} (Zenoh users daemon, perception, sim and client; mode 0600)")
+    return EXIT_OK
+
+
 def _parse_target(text: str) -> list[float]:
     try:
         values = [float(v) for v in text.replace(" ", "").split(",") if v]
@@ -326,6 +361,17 @@ def build_parser() -> argparse.ArgumentParser:
     cmd.add_argument("--config", help="TOML config")
     cmd.add_argument("--request-timeout", type=float, default=3.0, help="reply timeout [s]")
     cmd.set_defaults(func=_cmd_command)
+
+    creds = sub.add_parser(
+        "credentials",
+        help="the deployment's Zenoh users file: init makes it (mode 0600), path prints where",
+    )
+    creds.add_argument("action", choices=("init", "path"))
+    creds.add_argument("--config", help="TOML config ([zenoh].credentials_dir and robot)")
+    creds.add_argument(
+        "--force", action="store_true", help="init: replace an existing file (new passwords)"
+    )
+    creds.set_defaults(func=_cmd_credentials)
 
     model = sub.add_parser("model", help="robot and scene models")
     msub = model.add_subparsers(dest="model_command", required=True)

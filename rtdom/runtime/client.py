@@ -1,8 +1,14 @@
 """Zenoh clients of the daemon: ``rtdom goal``, ``rtdom status``, ``rtdom cmd``.
 
-Each opens a short-lived Zenoh session connected to the daemon's hub port, sends one query
-and prints the reply. Exit status: 0 accepted / ok (and, with ``--wait``, reached), 1
-rejected or not reached, 3 no daemon answered.
+Each opens a short-lived Zenoh session connected to the daemon's hub port as the
+deployment's ``client`` user (the only user whose goal and command queries the daemon
+answers, :mod:`rtdom.transport.auth`), sends one query and prints the reply. The users file
+comes from the config (``[zenoh].credentials_dir``, or the robot's runtime folder); a client
+never creates one. Exit status: 0 accepted / ok (and, with ``--wait``, reached), 1 rejected
+or not reached, 2 the users file is unusable (unsafe permissions, malformed), 3 no daemon
+answered: none runs (no users file for that robot on this host, nothing on the hub port, the
+hub port held by another robot's daemon) or it did not take this session's credentials.
+Every failure is one line on stderr.
 """
 
 from __future__ import annotations
@@ -15,14 +21,52 @@ import numpy as np
 import zenoh
 
 from rtdom.config import Config
+from rtdom.runtime.identity import hub_owner, open_role_session
 from rtdom.transport import keys
+from rtdom.transport.auth import CredentialsError, CredentialsMissing, Role
 from rtdom.transport.base import MessageError, RequestTimeout, TransportError
 from rtdom.transport.messages import CmdReply, CmdRequest, Command, GoalMode, GoalRequest
-from rtdom.transport.session import open_session, request
+from rtdom.transport.session import request
 
 EXIT_OK = 0
 EXIT_REJECTED = 1
+EXIT_BAD_CREDENTIALS = 2
 EXIT_NO_DAEMON = 3
+
+
+def _open(cfg: Config, what: str) -> zenoh.Session | int:
+    """The client session of ``cfg``'s deployment, or the exit status (reason printed)."""
+    port = cfg.zenoh.hub_port
+    owner = hub_owner(port)
+    if owner is not None and owner.robot not in (None, cfg.robot):
+        print(
+            f"{what}: hub port {port} is the hub of robot {owner.robot!r} "
+            f"({owner.describe()}), not of robot {cfg.robot!r}",
+            file=sys.stderr,
+        )
+        return EXIT_NO_DAEMON
+    try:
+        return open_role_session(cfg, Role.CLIENT, create=False)
+    except CredentialsMissing as exc:
+        print(f"{what}: {exc}", file=sys.stderr)
+        return EXIT_NO_DAEMON
+    except CredentialsError as exc:
+        print(f"{what}: {exc}", file=sys.stderr)
+        return EXIT_BAD_CREDENTIALS
+    except TransportError as exc:
+        print(f"{what}: {exc}", file=sys.stderr)
+        return EXIT_NO_DAEMON
+
+
+def _unanswered(session: zenoh.Session, cfg: Config, exc: Exception) -> str:
+    """Why a request got no answer: no link at all says more than a timeout."""
+    if not list(session.info.peers_zid()):
+        port = cfg.zenoh.hub_port
+        return (
+            f"{exc}; this session has no Zenoh link: nothing listens on the hub port "
+            f"{port}, or it refused this deployment's credentials"
+        )
+    return str(exc)
 
 
 def send_goal(
@@ -56,12 +100,14 @@ def send_goal(
     except MessageError as exc:
         print(f"rtdom goal: rejected before sending: {exc}", file=sys.stderr)
         return EXIT_REJECTED
-    session = open_session(cfg.zenoh.as_client())
+    session = _open(cfg, "rtdom goal")
+    if isinstance(session, int):
+        return session
     try:
         try:
             reply = request(session, keys.goal(cfg.robot), msg, timeout_s=request_timeout_s)
         except (RequestTimeout, TransportError) as exc:
-            print(f"rtdom goal: {exc}", file=sys.stderr)
+            print(f"rtdom goal: {_unanswered(session, cfg, exc)}", file=sys.stderr)
             return EXIT_NO_DAEMON
         if not reply.accepted:
             print(f"rejected: {reply.reason}")
@@ -117,7 +163,9 @@ def _num(v: object) -> float:
 
 def send_command(cfg: Config, name: str, *, request_timeout_s: float = 3.0) -> int:
     """Send one command (``status`` included) and print the reply's status map."""
-    session = open_session(cfg.zenoh.as_client())
+    session = _open(cfg, f"rtdom {name}")
+    if isinstance(session, int):
+        return session
     try:
         try:
             reply: CmdReply = request(
@@ -127,7 +175,7 @@ def send_command(cfg: Config, name: str, *, request_timeout_s: float = 3.0) -> i
                 timeout_s=request_timeout_s,
             )
         except (RequestTimeout, TransportError) as exc:
-            print(f"rtdom {name}: {exc}", file=sys.stderr)
+            print(f"rtdom {name}: {_unanswered(session, cfg, exc)}", file=sys.stderr)
             return EXIT_NO_DAEMON
     finally:
         session.close()

@@ -9,14 +9,24 @@ frozen and disabled otherwise).
 
 Zenoh topology: the daemon is the hub. It listens on ``tcp/127.0.0.1:{zenoh.hub_port}``
 (loopback, multicast scouting off) and every other rtdom process connects there; extra
-endpoints in ``[zenoh]`` (a router, TLS) are added on top.
+endpoints in ``[zenoh]`` (TLS for another host) are added on top. The session is the
+deployment's ``daemon`` Zenoh user (:mod:`rtdom.transport.auth`): only sessions of the
+deployment's users get a link, only its ``client`` user's goal and command queries and only
+its ``perception`` user's features (``rtdom/{robot}/features/{perception.name}``) reach the
+daemon; the daemon never opens a link itself, so it knows the user of every link.
+
+One daemon per robot and per hub port (:mod:`rtdom.runtime.identity`): before it opens the
+session or its shared-memory channel to the servo, the daemon takes the robot's daemon lock
+and the hub port's lock. A second ``rtdom run`` for the same robot or hub port, or one whose
+hub port another program listens on, logs one line naming what runs there and exits 2,
+leaving the running deployment and its segments alone.
 
 Stopping: SIGTERM or SIGINT cancels the goal and commands the servo's Ruckig stop (velocity
 interface, zero target); the daemon keeps ticking until the servo reports rest or
 ``daemon.stop_timeout_s`` passes (within 1 s), sends ``STOPPING`` to systemd and exits 0.
 
-Refusing to start: the controller is built before anything is opened; a controller that
-cannot be built (an offline model file that is missing or unreadable, or whose dimensions
+Refusing to start (exit 2, one line, nothing left open): the controller is built before
+anything is opened; a controller that cannot be built (an offline model file that is missing or unreadable, or whose dimensions
 differ from the configured features, e.g. a forest not trained on the 768-D HOW feature)
 is logged as one line naming the file and the config field, and ``rtdom run`` exits 2
 without opening Zenoh or the servo channels. A relative ``model_path`` is resolved against
@@ -50,12 +60,14 @@ from rtdom.runtime.clock import LoopClock
 from rtdom.runtime.deadline import DeadlineMonitor, Stage
 from rtdom.runtime.goals import Goal
 from rtdom.runtime.goals import GoalMode as LoopGoalMode
+from rtdom.runtime.identity import IdentityError, ProcessRole, claim, open_role_session
 from rtdom.runtime.loop import ControllerLoop, FeatureSample, Mode, goal_free_reason
 from rtdom.runtime.rt import apply_realtime, collect_in_slack, restore_gc
 from rtdom.runtime.sdnotify import SdNotify
 from rtdom.runtime.telemetry import TelemetryRecorder
 from rtdom.transport import channels, keys
-from rtdom.transport.base import ChannelNotFoundError
+from rtdom.transport.auth import Role
+from rtdom.transport.base import ChannelNotFoundError, TransportError
 from rtdom.transport.channels import ServoCommand
 from rtdom.transport.messages import (
     CmdReply,
@@ -70,7 +82,7 @@ from rtdom.transport.messages import (
     LoopStats,
     StateMsg,
 )
-from rtdom.transport.session import LatestValue, MsgPublisher, RequestServer, open_session
+from rtdom.transport.session import LatestValue, MsgPublisher, RequestServer
 from rtdom.transport.shm_channel import ShmChannelReader, ShmChannelWriter
 
 log = logging.getLogger("rtdom.daemon")
@@ -229,7 +241,17 @@ class Daemon:
         # First, before any session or channel exists: a controller that cannot be built
         # (a missing model file) must stop the start-up with nothing to clean up.
         controller = build_controller(cfg, self.feature_dim)
-        self.session = open_session(cfg.zenoh.as_hub())
+        # Then this robot's and this hub port's place, before the session and the servo
+        # channel exist: a second daemon must leave the running one's segments alone.
+        try:
+            self.claim = claim(cfg, ProcessRole.DAEMON)
+        except IdentityError as exc:
+            raise DaemonStartError(str(exc)) from None
+        try:
+            self.session = open_role_session(cfg, Role.DAEMON)
+        except TransportError as exc:
+            self.claim.release()
+            raise DaemonStartError(_session_error(cfg, exc)) from None
         robot = cfg.robot
         self.feature_sub: LatestValue[FeatureMsg] = LatestValue(
             self.session, keys.features(cfg.perception.name, robot), FeatureMsg
@@ -452,14 +474,28 @@ class Daemon:
             closer.close()
         self.link.close()
         self.session.close()
+        self.claim.release()
         restore_gc()
+
+
+def _session_error(cfg: Config, exc: TransportError) -> str:
+    """One line for a hub session that Zenoh refused (the port taken by another program)."""
+    port = cfg.zenoh.hub_port
+    if port and "Address already in use" in str(exc):
+        return (
+            f"hub port {port} (tcp/127.0.0.1:{port}) is in use by another program; stop "
+            "it, or set [zenoh].hub_port to a free port"
+        )
+    return " ".join(str(exc).split())
 
 
 def run_daemon(cfg: Config, *, seconds: float | None = None, run_dir: Path | None = None) -> int:
     """Run the daemon until SIGTERM/SIGINT (or ``seconds``); returns the exit status.
 
     0 after a stop; :data:`EXIT_CANNOT_START` (logged, one line) when the controller cannot
-    be built from the config (see :func:`build_controller`).
+    be built from the config (see :func:`build_controller`), when this robot or hub port
+    already has a daemon, when the hub port is taken by another program, or when the
+    deployment's users file is unusable (module docstring).
     """
     notify = SdNotify()
     try:

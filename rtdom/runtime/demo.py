@@ -6,7 +6,9 @@ daemon, each in its own process (:class:`~rtdom.runtime.supervisor.Deployment`) 
 goal shape (the features the object shows after a known gripper move, made in lockstep on a
 fresh world), sends it like ``rtdom goal`` does, shows a live one-line status (feature
 error, loop rate, deadline misses), and at the end prints a summary, writes a PNG of the
-last camera frame and the latency report of the daemon's telemetry.
+last camera frame and the latency report of the daemon's telemetry. Beside a running
+deployment of the same robot name or the same hub port it refuses with one line and exit
+status 2, before it starts anything (:mod:`rtdom.runtime.identity`).
 
 :func:`run_demo` (``rtdom demo --scripted``) is the first demo (Foundation issue): lockstep,
 headless, no controller. Both TCPs follow a scripted
@@ -162,9 +164,11 @@ def run_demo(cfg: Config, *, seconds: float, out_dir: Path) -> int:
 
 def run_closed_loop_demo(cfg: Config, *, seconds: float, out_dir: Path) -> int:
     """The closed-loop demo on the real process deployment; returns the exit status."""
+    from rtdom.runtime.identity import EXIT_CONFLICT, IdentityError
     from rtdom.runtime.report import format_table, write_report
     from rtdom.runtime.supervisor import Deployment
     from rtdom.tasks.shapes import DEFAULT_OFFSETS_M, goal_from_offsets
+    from rtdom.transport.base import TransportError
 
     if not (seconds > 0 and math.isfinite(seconds)):
         print("rtdom demo: --seconds must be a positive number", file=sys.stderr)
@@ -177,7 +181,12 @@ def run_closed_loop_demo(cfg: Config, *, seconds: float, out_dir: Path) -> int:
     t_start = time.monotonic()
     reached_at: float | None = None
     final_error = math.nan
-    with Deployment(cfg, out_dir) as dep:
+    try:
+        deployment = Deployment(cfg, out_dir)
+    except (IdentityError, TransportError) as exc:
+        print(f"rtdom demo: {exc}", file=sys.stderr)
+        return EXIT_CONFLICT
+    with deployment as dep:
         print(f"  starting sim, servo, perception and daemon (logs in {dep.logs}) ...")
         dep.start()
         why = dep.wait_ready(timeout_s=90.0)

@@ -64,11 +64,19 @@ from rtdom.perception.config import MarkerConfig, PerceptionConfig
 from rtdom.perception.markers import CameraIntrinsics, MarkerObservation, MarkerTracker
 from rtdom.perception.segmentation import Segmenter
 from rtdom.perception.spec import FeatureSet, build_feature_set
+from rtdom.runtime.identity import (
+    EXIT_CONFLICT,
+    IdentityError,
+    ProcessRole,
+    claim,
+    open_role_session,
+)
 from rtdom.tasks.objects import object_spec
 from rtdom.transport import keys
+from rtdom.transport.auth import Role
 from rtdom.transport.base import MessageError, TransportError
 from rtdom.transport.messages import MAX_FEATURE_DIM, MAX_TEXT_LEN, FeatureMsg, RgbdFrameMsg
-from rtdom.transport.session import LatestValue, MsgPublisher, open_session
+from rtdom.transport.session import LatestValue, MsgPublisher
 
 __all__ = [
     "CaptureFrameSource",
@@ -683,7 +691,8 @@ def run_perception(
     Stops on ``stop_event``, SIGTERM / SIGINT (handlers are installed when called from the
     main thread, and restored on return), after ``seconds`` [s] of wall time when given, or
     at the end of a non-looping video. Exit status 0 after a stop; 1 when the Zenoh session
-    or the frame source cannot be opened, or a camera device stops delivering (logged).
+    or the frame source cannot be opened, or a camera device stops delivering; 2 when the
+    robot already has a perception process on this host (all logged, one line).
     Raises ValueError (before anything starts) when ``seconds`` is not positive or the
     composed feature vector is longer than a feature message carries. Runs the loop on the
     calling thread.
@@ -715,8 +724,13 @@ def run_perception(
     session = None
     source: FrameSource | None = None
     try:
+        place = claim(cfg, ProcessRole.PERCEPTION)  # one per robot (rtdom.runtime.identity)
+    except IdentityError as exc:
+        _log.error("perception: %s", exc)
+        return EXIT_CONFLICT
+    try:
         try:
-            session = open_session(cfg.zenoh.as_client())
+            session = open_role_session(cfg, Role.PERCEPTION)
         except TransportError as exc:
             _log.error("perception: %s", exc)
             return 1
@@ -784,6 +798,7 @@ def run_perception(
             source.close()
         if session is not None:
             session.close()
+        place.release()
         for signum, handler in previous.items():
             signal.signal(signum, handler)  # type: ignore[arg-type]
         _log.info(stats.summary(pcfg.source.kind))

@@ -22,6 +22,11 @@ logged once, until fresh targets arrive. SIGTERM/SIGINT: brake to rest (at most
 ``stop_timeout_s``), release the channels and return 0. The loop never raises: backends
 report :class:`~rtdom.hal.base.Status` values, which go into ``joint_state`` per arm.
 
+One servo per robot on a host (:mod:`rtdom.runtime.identity`): the servo takes the robot's
+servo lock before it creates its shared-memory segments (``joint_state``, and the sim
+backend's ``sim_reference``). A second servo for a robot that has one logs one line naming
+the running one and exits 2 without touching that one's segments.
+
 Statistics for benchmarks (``rtdom servo --stats FILE``, EGM backend): each SIGUSR1 records a
 *mark* on the loop thread after the current cycle (the time, and per arm the backend's
 counters and how many reply latencies were recorded so far); at exit the process writes
@@ -55,6 +60,7 @@ from rtdom.hal.egm import EgmBackend, MciState, MotorState, RapidState
 from rtdom.hal.sim_backend import ChannelFollower, SimShmBackend
 from rtdom.motion.description import ARMS, N_ARM_JOINTS
 from rtdom.runtime.clock import ClockMode, LoopClock
+from rtdom.runtime.identity import EXIT_CONFLICT, IdentityError, ProcessRole, claim
 from rtdom.runtime.marks import Marks, mark_signal, write_atomic
 from rtdom.runtime.proc_config import ServoConfig
 from rtdom.runtime.rt import RealtimeState, apply_realtime, collect_in_slack, restore_gc
@@ -79,6 +85,7 @@ if TYPE_CHECKING:
     from rtdom.config import Config
 
 __all__ = [
+    "EXIT_CONFLICT",
     "EXIT_FAILURE",
     "EXIT_OK",
     "ServoMode",
@@ -456,7 +463,8 @@ def run_servo(
     to rest, for at most ``stop_timeout_s``, then releases everything.
 
     Returns :data:`EXIT_OK` (0) after a requested stop, :data:`EXIT_FAILURE` (1) when the
-    daemon's channel never appeared or the backend could not start. Signal handlers are
+    daemon's channel never appeared or the backend could not start, :data:`EXIT_CONFLICT`
+    (2) when the robot already has a servo on this host (nothing created, module docstring). Signal handlers are
     installed only when called from the main thread. Raises ValueError/TypeError for a bad
     config or ``seconds`` (before anything starts).
     """
@@ -465,7 +473,12 @@ def run_servo(
         raise ValueError(f"seconds: must be a finite number > 0 (got {seconds!r})")
     stop: StopFlag = stop_event if stop_event is not None else threading.Event()
     stats = None if stats_path is None else ServoStats(stats_path)
-    with install_stop_signals(stop, "servo"), mark_signal(stats, log):
+    try:
+        place = claim(cfg, ProcessRole.SERVO)  # before any segment exists
+    except IdentityError as exc:
+        log.error("servo: %s", exc)
+        return EXIT_CONFLICT
+    with place, install_stop_signals(stop, "servo"), mark_signal(stats, log):
         return _run_servo(cfg, servo_cfg, stop, seconds, stats)
 
 

@@ -33,6 +33,11 @@ from the physics thread (cheap). With ``render_thread = false`` the camera rende
 physics thread between chunks, or inside the plant's advance, as before (≈ 4 ms of delay per
 frame: in EGM mode about 30 robot messages a second go out late).
 
+One world per robot on a host (:mod:`rtdom.runtime.identity`): the process takes the robot's
+sim lock before it opens its Zenoh session (the deployment's ``sim`` user, which perception
+accepts camera frames from) or creates ``sim_feedback``. A second ``rtdom sim`` for a robot
+that has one logs one line naming the running one and exits 2, leaving its segments alone.
+
 Statistics windows (``stats_path``, ``rtdom sim --stats FILE``): each SIGUSR1 asks for a mark
 (a snapshot of the counters on the loop thread); at exit the marks and a final block go to
 the file as JSON (see :class:`SimStats`).
@@ -59,10 +64,18 @@ from rtdom.hal.mujoco_plant import MuJoCoPlant
 from rtdom.hal.sim_backend import ChannelFollower
 from rtdom.hal.world import RgbdRenderer, World
 from rtdom.motion.description import ARMS, N_ARM_JOINTS
+from rtdom.runtime.identity import (
+    EXIT_CONFLICT,
+    IdentityError,
+    ProcessRole,
+    claim,
+    open_role_session,
+)
 from rtdom.runtime.marks import Marks, mark_signal, write_atomic
 from rtdom.runtime.proc_config import SimConfig
 from rtdom.runtime.servo import EXIT_FAILURE, EXIT_OK, StopFlag, install_stop_signals
 from rtdom.transport import keys
+from rtdom.transport.auth import Role
 from rtdom.transport.base import ChannelError, TransportError
 from rtdom.transport.channels import (
     SIM_FEEDBACK_LEN,
@@ -72,7 +85,7 @@ from rtdom.transport.channels import (
     sim_reference,
 )
 from rtdom.transport.messages import FeatureMsg, RgbdFrameMsg
-from rtdom.transport.session import FramePublisher, MsgPublisher, open_session
+from rtdom.transport.session import FramePublisher, MsgPublisher
 from rtdom.transport.shm_channel import ShmChannelWriter
 
 if TYPE_CHECKING:
@@ -92,7 +105,7 @@ __all__ = [
 log = logging.getLogger("rtdom.sim")
 
 #: Feature name of the ground-truth marker positions (base frame, 3N values [m]).
-GT_MARKERS_FEATURE = "gt_markers"
+GT_MARKERS_FEATURE = keys.GROUND_TRUTH_FEATURE
 #: EGM mode: emulator run slices between stop checks (and stats marks), in EGM cycles
 #: (25 × 4 ms = 0.1 s).
 _EGM_SLICE_CYCLES = 25
@@ -527,7 +540,8 @@ def run_sim(
 
     Returns 0 after a requested stop (or the end of ``seconds``), 1 when something needed
     could not start (GL context, Zenoh session, the channels, the emulator's sockets) or the
-    stats file could not be written; the reason is logged. The physics runs on the calling
+    stats file could not be written, 2 when the robot already has a world process on this
+    host (nothing created); the reason is logged. The physics runs on the calling
     thread, the camera on a render thread of its own (``sim_cfg.render_thread``) or on the
     calling thread. Raises ValueError for bad arguments (before anything starts).
     """
@@ -555,7 +569,12 @@ def run_sim(
         emu_cfg = dataclasses.replace(emu_cfg, **overrides)  # type: ignore[arg-type]
         emu_cfg.validate()
     stop: StopFlag = stop_event if stop_event is not None else threading.Event()
-    with install_stop_signals(stop, "sim"), mark_signal(stats, log):
+    try:
+        place = claim(cfg, ProcessRole.SIM)  # before the session and any segment exist
+    except IdentityError as exc:
+        log.error("sim: %s", exc)
+        return EXIT_CONFLICT
+    with place, install_stop_signals(stop, "sim"), mark_signal(stats, log):
         return _run(cfg, sim_cfg, emu_cfg if egm else None, stop, seconds, stats)
 
 
@@ -573,7 +592,7 @@ def _run(
     try:
         if sim_cfg.publish_frames or sim_cfg.publish_ground_truth:
             try:
-                session = open_session(cfg.zenoh.as_client())
+                session = open_role_session(cfg, Role.SIM)
             except TransportError as exc:
                 log.error("sim: %s", exc)
                 return EXIT_FAILURE

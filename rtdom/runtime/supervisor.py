@@ -3,8 +3,17 @@
 ``rtdom demo`` and ``tools/bench_loop.py`` use :class:`Deployment`, which runs the same four
 commands a robot PC runs (``rtdom sim`` standing in for the robot and camera), each in its
 own process with its log in ``<out>/logs/``, all from one effective config written to
-``<out>/config.toml``. The supervisor itself is a Zenoh client of the daemon: it watches
-the 30 Hz state messages and sends goals like ``rtdom goal`` does.
+``<out>/config.toml``. The supervisor itself is a Zenoh client of the daemon (the
+deployment's ``client`` user): it watches the 30 Hz state messages and sends goals like
+``rtdom goal`` does.
+
+One deployment per robot name and hub port (:mod:`rtdom.runtime.identity`): before it
+writes anything or starts a child, :class:`Deployment` takes the robot's supervisor lock
+and refuses (:class:`~rtdom.runtime.identity.DeploymentConflict`, one line) when a
+deployment of the same robot name or the same hub port runs on this host, or another
+program listens on the hub port. Its children take their own locks as they start. With
+``[zenoh].credentials_dir`` empty it makes the robot's users file if there is none, so the
+children find it.
 
 Stopping order: daemon first (SIGTERM: it brakes the arms through the servo and exits 0),
 then perception, servo and sim; anything still running after its grace period is killed
@@ -29,8 +38,16 @@ from pathlib import Path
 import numpy as np
 
 from rtdom.config import Config
+from rtdom.runtime.identity import (
+    DeploymentConflict,
+    ProcessRole,
+    claim,
+    open_role_session,
+    running,
+)
 from rtdom.schema import to_dict
 from rtdom.transport import keys
+from rtdom.transport.auth import Role
 from rtdom.transport.base import RequestTimeout, TransportError
 from rtdom.transport.messages import (
     CmdReply,
@@ -42,7 +59,7 @@ from rtdom.transport.messages import (
     RgbdFrameMsg,
     StateMsg,
 )
-from rtdom.transport.session import LatestValue, open_session, request
+from rtdom.transport.session import LatestValue, request
 
 #: Start order; stop order is daemon first, then the reverse of the rest.
 PROCESSES = ("daemon", "sim", "servo", "perception")
@@ -59,7 +76,13 @@ class Child:
 
 
 class Deployment:
-    """The four rtdom processes on one host, supervised (see the module docstring)."""
+    """The four rtdom processes on one host, supervised (see the module docstring).
+
+    Raises :class:`~rtdom.runtime.identity.DeploymentConflict` (one line) when a deployment
+    of ``cfg.robot`` or of its hub port runs here, ``IdentityError`` / ``TransportError``
+    when the runtime folder, the users file or the session cannot be had; nothing is
+    started or written then.
+    """
 
     def __init__(
         self,
@@ -71,6 +94,16 @@ class Deployment:
     ) -> None:
         import tomli_w
 
+        why = running(cfg)
+        if why is not None:
+            raise DeploymentConflict(why)
+        # Two supervisors that both passed the look: only one gets the lock.
+        self.claim = claim(cfg, ProcessRole.SUPERVISOR)
+        try:
+            self.session = open_role_session(cfg, Role.CLIENT)  # makes the users file
+        except BaseException:
+            self.claim.release()
+            raise
         self.cfg = cfg
         self.out_dir = Path(out_dir)
         self.logs = self.out_dir / "logs"
@@ -83,7 +116,6 @@ class Deployment:
         self.servo_stats_path = self.out_dir / "servo_stats.npz"
         self.sim_stats_path = self.out_dir / "sim_stats.json"
         self.children: dict[str, Child] = {}
-        self.session = open_session(cfg.zenoh.as_client())
         self.state: LatestValue[StateMsg] = LatestValue(
             self.session, keys.state(cfg.robot), StateMsg
         )
@@ -169,6 +201,7 @@ class Deployment:
         self.state.close()
         self.frames.close()
         self.session.close()
+        self.claim.release()
 
     def __enter__(self) -> Deployment:
         return self
