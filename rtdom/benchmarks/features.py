@@ -154,16 +154,22 @@ def perception_config_toml(
     *,
     obj: str = "cloth",
     robot_base_pos_m: tuple[float, ...] = (0.0, 0.0, 0.0),
+    robot: str = "yumi",
+    credentials_dir: str = "",
 ) -> str:
     """A TOML config for a perception process that connects to ``tcp/127.0.0.1:{port}``.
 
-    ``obj`` is the simulated world's object: the marker radius follows it.
+    ``obj`` is the simulated world's object: the marker radius follows it. ``robot`` and
+    ``credentials_dir`` (the folder of the Zenoh users file the other sessions use) say
+    whose perception it is (rtdom.transport.auth).
     """
     specs = ", ".join(f'"{f}"' for f in features)
     base = ", ".join(repr(float(v)) for v in robot_base_pos_m)
     return (
+        f'robot = "{robot}"\n'
         f'[world]\nobject = "{obj}"\nrobot_base_pos_m = [{base}]\n'
         f'[zenoh]\nlisten = ["tcp/127.0.0.1:0"]\nconnect = ["tcp/127.0.0.1:{port}"]\n'
+        f"credentials_dir = {str(credentials_dir)!r}\n"
         f'[perception]\nfeatures = [{specs}]\nname = "{name}"\n'
         f'[perception.source]\nkind = "zenoh"\n'
     )
@@ -212,12 +218,19 @@ def parse_summary(log_text: str) -> dict[str, str]:
 def bench_frame_to_feature(seconds: float) -> dict[str, Any]:
     """End-to-end latencies [ms] frame published → feature received (see the module doc)."""
     from rtdom.transport import keys
+    from rtdom.transport.auth import Role
     from rtdom.transport.messages import FeatureMsg, RgbdFrameMsg
     from rtdom.transport.session import FramePublisher
-    from rtdom.transport.testing import open_loopback_hub, wait_until
+    from rtdom.transport.testing import (
+        loopback_auth,
+        make_users,
+        open_loopback_hub,
+        open_loopback_peer,
+        wait_until,
+    )
 
     frames = world_frames(E2E_DISTINCT_FRAMES)
-    hub, port = open_loopback_hub()
+    robot = f"bench{os.getpid()}"  # its own perception, beside any deployment on this host
     arrivals: list[tuple[int, bytes]] = []
     lock = threading.Lock()
 
@@ -228,15 +241,25 @@ def bench_frame_to_feature(seconds: float) -> dict[str, Any]:
             arrivals.append((now, data))
 
     with tempfile.TemporaryDirectory(prefix="rtdom_bench_e2e_") as tmp:
+        users = make_users(Path(tmp) / "users")
+        hub, port = open_loopback_hub(auth=loopback_auth(users=users, robot=robot))
+        # The frames come from the sim's Zenoh user, as in a deployment: perception takes
+        # camera frames only from that user, on links the others open to it.
+        camera = open_loopback_peer(port, auth=loopback_auth(Role.SIM, users=users, robot=robot))
         cfg_path, log_path = Path(tmp) / "perception.toml", Path(tmp) / "perception.log"
         cfg_path.write_text(
             perception_config_toml(
-                port, ["positions"], E2E_FEATURE_NAME, robot_base_pos_m=frames.robot_base_pos_m
+                port,
+                ["positions"],
+                E2E_FEATURE_NAME,
+                robot_base_pos_m=frames.robot_base_pos_m,
+                robot=robot,
+                credentials_dir=str(users.path.parent),
             )
         )
         proc = start_perception_process(cfg_path, log_path)
-        sub = hub.declare_subscriber(keys.features(E2E_FEATURE_NAME), on_feature)
-        pub = FramePublisher(hub, keys.camera_rgbd())
+        sub = hub.declare_subscriber(keys.features(E2E_FEATURE_NAME, robot), on_feature)
+        pub = FramePublisher(camera, keys.camera_rgbd(robot))
         sent: dict[int, int] = {}  # stamp → frame index
         published = 0
         try:
@@ -276,6 +299,7 @@ def bench_frame_to_feature(seconds: float) -> dict[str, Any]:
             code = stop_process(proc)
             sub.undeclare()
             pub.close()
+            camera.close()
             hub.close()
         summary = parse_summary(log_path.read_text(errors="replace"))
     with lock:

@@ -22,12 +22,15 @@ import pytest
 import zenoh
 
 from rtdom.config import Config
+from rtdom.runtime.identity import open_role_session
 from rtdom.runtime.supervisor import Deployment
 from rtdom.runtime.telemetry import read_run
 from rtdom.tasks.shapes import DEFAULT_OFFSETS_M, goal_from_offsets
 from rtdom.transport import keys
+from rtdom.transport.auth import Role
 from rtdom.transport.messages import EventKind, EventMsg, FeatureMsg, GoalMode, GoalRequest
 from rtdom.transport.session import free_tcp_port
+from rtdom.transport.testing import wait_until
 
 pytestmark = pytest.mark.slow
 
@@ -159,7 +162,11 @@ def test_goal_flood_and_malformed_features_leave_the_tick_rate_unchanged(
     bad_feature = FeatureMsg(
         name="shape", values=np.zeros(3), valid=True, reason="", seq=1, stamp_ns=1
     ).encode()
-    pub = dep.session.declare_publisher(keys.features(dep.cfg.perception.name, dep.cfg.robot))
+    # Malformed features as the deployment's perception user sends them: any other user's
+    # features never reach the daemon (tests/integration/test_deployment_identity.py).
+    injector = open_role_session(dep.cfg, Role.PERCEPTION, create=False)
+    pub = injector.declare_publisher(keys.features(dep.cfg.perception.name, dep.cfg.robot))
+    assert wait_until(lambda: pub.matching_status.matching, 10.0)  # type: ignore[attr-defined]
     goal_key = keys.goal(dep.cfg.robot)
     sent = 0
     t_end = time.monotonic() + 10.0
@@ -175,6 +182,7 @@ def test_goal_flood_and_malformed_features_leave_the_tick_rate_unchanged(
             time.sleep(delay)
     flood_to = time.monotonic_ns()
     pub.undeclare()
+    injector.close()
     assert sent >= 9000
     dep.stop()
     _, rows = read_run(dep.run_dir)

@@ -1,8 +1,9 @@
 """End to end: simulated-world frames → the real perception process → feature messages.
 
-Three processes on loopback, multicast scouting off: this test's Zenoh session listens on a
-free port (the hub) and subscribes to the features; a publisher process (multiprocessing,
-spawn) publishes the simulated world's RGB-D frames at 30 Hz with the ground truth of each
+Three processes on loopback, multicast scouting off, all users of one throwaway deployment
+(a users file in the test's folder): this test's Zenoh session listens on a free port (the
+hub) and subscribes to the features; a publisher process (multiprocessing, spawn), the
+deployment's ``sim`` user, publishes the simulated world's RGB-D frames at 30 Hz with the ground truth of each
 (``gt_markers``, as the sim process does), then a stream of malformed frames, then good
 frames again; the perception process (``python -m rtdom.runtime.perception_process``)
 connects to the hub. The world frames are rendered once before publishing starts (arms and
@@ -44,17 +45,22 @@ from rtdom.runtime.perception_process import (
     run_perception,
 )
 from rtdom.transport import keys
-from rtdom.transport.base import TransportError
+from rtdom.transport.auth import DeploymentUsers, Role, SessionAuth
 from rtdom.transport.config import ZenohConfig
 from rtdom.transport.messages import FeatureMsg, RgbdFrameMsg
 from rtdom.transport.session import (
     FramePublisher,
     LatestValue,
     MsgPublisher,
-    free_tcp_port,
     open_session,
 )
-from rtdom.transport.testing import loopback_sessions, wait_until
+from rtdom.transport.testing import (
+    loopback_auth,
+    loopback_sessions,
+    make_users,
+    open_loopback_hub,
+    wait_until,
+)
 
 pytestmark = pytest.mark.slow
 
@@ -71,14 +77,9 @@ POINT_TOL_M = 0.003
 STARTUP_S = 60.0
 
 
-def _hub() -> tuple[Any, int]:
-    for _ in range(5):
-        port = free_tcp_port()
-        try:
-            return open_session(ZenohConfig.listening_on(port)), port
-        except TransportError:
-            continue
-    raise RuntimeError("no free loopback port")
+def _hub(users: DeploymentUsers) -> tuple[Any, int]:
+    """This test's session (the deployment's client user), listening on a free port."""
+    return open_loopback_hub(auth=loopback_auth(users=users))
 
 
 def _malformed_payloads(frame: RgbdFrameMsg) -> dict[str, bytes | RgbdFrameMsg]:
@@ -120,10 +121,11 @@ def _malformed_payloads(frame: RgbdFrameMsg) -> dict[str, bytes | RgbdFrameMsg]:
     }
 
 
-def _publisher(port: int, conn: Connection) -> None:
+def _publisher(port: int, users_path: str, conn: Connection) -> None:
     """Child process: world frames at 30 Hz with ground truth, malformed frames, good again."""
     frames = world_frames(20)
-    session = open_session(ZenohConfig.connecting_to(port))
+    auth = SessionAuth(Role.SIM, DeploymentUsers.load(users_path))  # perception's frame source
+    session = open_session(ZenohConfig.connecting_to(port), auth)
     frame_pub = FramePublisher(session, keys.camera_rgbd())
     raw_pub = session.declare_publisher(keys.camera_rgbd())
     gt_pub = MsgPublisher(session, keys.features("gt_markers"))
@@ -223,19 +225,22 @@ class _Collector:
 def test_world_frames_to_valid_features_at_camera_rate_and_malformed_frames_survive(
     tmp_path: Path,
 ) -> None:
-    hub, port = _hub()
+    users = make_users(tmp_path / "users")
+    hub, port = _hub(users)
     features, truth = _Collector(), _Collector()
     subs = [
         hub.declare_subscriber(keys.features(FEATURE), features),
         hub.declare_subscriber(keys.features("gt_markers"), truth),
     ]
     cfg_path, log_path = tmp_path / "perception.toml", tmp_path / "perception.log"
-    cfg_path.write_text(perception_config_toml(port, ["positions"], FEATURE))
+    cfg_path.write_text(
+        perception_config_toml(port, ["positions"], FEATURE, credentials_dir=str(users.path.parent))
+    )
     loads(cfg_path.read_text())  # the config the child gets is valid
     ctx = mp.get_context("spawn")  # no fork: this process holds Zenoh runtime threads
     parent, child = ctx.Pipe()
     perception = start_perception_process(cfg_path, log_path)
-    publisher = ctx.Process(target=_publisher, args=(port, child), daemon=True)
+    publisher = ctx.Process(target=_publisher, args=(port, str(users.path), child), daemon=True)
     publisher.start()
     try:
         assert parent.poll(STARTUP_S), "publisher did not start"
@@ -365,10 +370,11 @@ def _run_video(tmp_path: Path, features: list[str], n_frames: int) -> tuple[int,
     video = tmp_path / "cloth.avi"
     if not video.exists():
         _write_video(video, n_frames)
-    hub, port = _hub()
-    toml = perception_config_toml(port, features, FEATURE).replace(
-        'kind = "zenoh"', f'kind = "video"\npath = "{video}"\nrate_hz = 60.0'
-    )
+    users = make_users(tmp_path / "users")
+    hub, port = _hub(users)
+    toml = perception_config_toml(
+        port, features, FEATURE, credentials_dir=str(users.path.parent)
+    ).replace('kind = "zenoh"', f'kind = "video"\npath = "{video}"\nrate_hz = 60.0')
     cfg = loads(toml)
     out: list[FeatureMsg] = []
     codes: list[int] = []

@@ -58,6 +58,7 @@ from rtdom.transport.config import ZenohConfig
 from rtdom.transport.messages import FeatureMsg, RgbdFrameMsg
 from rtdom.transport.session import LatestValue, free_tcp_port, open_session
 from rtdom.transport.shm_channel import ShmChannelReader, ShmChannelWriter
+from rtdom.transport.testing import loopback_auth, make_users
 
 pytestmark = pytest.mark.slow
 
@@ -239,10 +240,14 @@ def deployment(*, frames: bool) -> Iterator[Deployment]:
         zenoh_cfg = ZenohConfig()
         if frames:
             # The test is the hub on a free loopback port; the world process connects to it
-            # (the default config listens on an ephemeral port and connects nowhere).
+            # (the default config listens on an ephemeral port and connects nowhere). Both
+            # are users of one throwaway deployment (rtdom.transport.auth).
+            users = make_users()
             port = free_tcp_port()
-            hub = open_session(ZenohConfig.listening_on(port))
-            zenoh_cfg = ZenohConfig.connecting_to(port)
+            hub = open_session(ZenohConfig.listening_on(port), loopback_auth(users=users))
+            zenoh_cfg = ZenohConfig.connecting_to(port).replace(
+                credentials_dir=str(users.path.parent)
+            )
         cfg = dataclasses.replace(Config(), robot=robot, world=_world_cfg(), zenoh=zenoh_cfg)
         daemon = FakeDaemon(robot)
         sim = SPAWN.Process(

@@ -36,7 +36,7 @@ from rtdom.transport import keys
 from rtdom.transport.config import ZenohConfig
 from rtdom.transport.messages import FeatureMsg, RgbdFrameMsg
 from rtdom.transport.session import free_udp_ports
-from rtdom.transport.testing import open_loopback_hub
+from rtdom.transport.testing import open_loopback_hub, shared_users
 
 CAMERA = CameraConfig(width_px=160, height_px=120)
 CAMERA_RATE_HZ = 30.0
@@ -163,8 +163,10 @@ def test_frames_arrive_at_the_camera_rate_stamped_with_their_snapshot(
     render_thread: bool, monkeypatch: pytest.MonkeyPatch, tmp_path: Path
 ) -> None:
     threads = _Threads(monkeypatch)
-    hub, port = open_loopback_hub()
-    cfg = _cfg(ZenohConfig.connecting_to(port))
+    hub, port = open_loopback_hub()  # the client user of this process's throwaway users
+    cfg = _cfg(
+        ZenohConfig.connecting_to(port).replace(credentials_dir=str(shared_users().path.parent))
+    )
     frames: list[RgbdFrameMsg] = []
     truth: dict[int, int] = {}  # seq -> stamp of the ground truth
 

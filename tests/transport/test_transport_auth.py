@@ -44,7 +44,7 @@ from rtdom.transport.messages import (
     GoalReply,
     GoalRequest,
 )
-from rtdom.transport.session import RequestServer, open_session, request, zenoh_config
+from rtdom.transport.session import RequestServer, request, zenoh_config
 from rtdom.transport.testing import (
     DEFAULT_FEATURE,
     loopback_auth,
