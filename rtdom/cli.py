@@ -107,6 +107,8 @@ def _setup_logging(verbose: bool = False) -> None:
         level=logging.DEBUG if verbose else logging.INFO,
         format="%(asctime)s %(name)s %(levelname)s: %(message)s",
     )
+    if not verbose:  # PyOpenGL says at import, at INFO, that an optional speed-up is absent
+        logging.getLogger("OpenGL").setLevel(logging.WARNING)
 
 
 def _run_dir(cfg: Config, given: str | None) -> Path | None:
