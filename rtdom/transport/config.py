@@ -90,11 +90,12 @@ class ZenohConfig:
         True, "Zenoh shared-memory transport between processes on this host"
     )
     allow_remote: bool = param(
-        False, "allow listen endpoints beyond loopback (use TLS and access control)"
+        False, "allow listen endpoints beyond loopback (use TLS endpoints; rtdom.transport.auth)"
     )
     config_file: str = param(
         "",
-        "Zenoh JSON5 file loaded first (TLS, access control); the fields above override it",
+        "Zenoh JSON5 file loaded first (TLS certificates, timeouts; its own authentication and "
+        "access control only with access_control = false); the fields above override it",
     )
     access_control: bool = param(
         True,
