@@ -358,6 +358,7 @@ def session_auth(cfg: Config, role: Role, *, create: bool) -> SessionAuth | None
     path = users_path(z.credentials_dir, cfg.robot)
     try:
         if create and not z.credentials_dir:
+            runtime_dir(cfg.robot)  # the private folders first (a parent made by mkdir is not)
             users = DeploymentUsers.ensure(path)
         else:
             users = DeploymentUsers.load(path)

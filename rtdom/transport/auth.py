@@ -188,28 +188,32 @@ def private_dir(path: Path) -> Path:
     return path
 
 
-def runtime_root() -> Path:
+def runtime_root(*, create: bool = True) -> Path:
     """This user's private runtime folder: ``/dev/shm/rtdom-<uid>`` (beside the
     deployment's shared-memory segments, module docstring), or ``<tmp>/rtdom-<uid>`` where
-    there is no ``/dev/shm``. Created on first use (mode 0700)."""
+    there is no ``/dev/shm``. Made on first use (mode 0700) unless ``create`` is False."""
     base = Path("/dev/shm")
     if not base.is_dir():
         base = Path(tempfile.gettempdir())
-    return private_dir(base / f"rtdom-{os.geteuid()}")
+    root = base / f"rtdom-{os.geteuid()}"
+    return private_dir(root) if create else root
 
 
-def runtime_dir(robot: str) -> Path:
+def runtime_dir(robot: str, *, create: bool = True) -> Path:
     """The private runtime folder of one robot name (its role locks and, without
-    ``credentials_dir``, its users file). Created on first use (mode 0700)."""
-    return private_dir(runtime_root() / keys.check_chunk("robot", robot))
+    ``credentials_dir``, its users file). Made on first use (mode 0700) unless ``create``
+    is False."""
+    path = runtime_root(create=create) / keys.check_chunk("robot", robot)
+    return private_dir(path) if create else path
 
 
 def users_path(credentials_dir: str, robot: str) -> Path:
     """Where the users file of ``robot``'s deployment is: ``credentials_dir`` (``~``
-    expanded) when given, else the robot's runtime folder (see the module docstring)."""
+    expanded) when given, else the robot's runtime folder (see the module docstring).
+    Nothing is created."""
     if credentials_dir:
         return Path(credentials_dir).expanduser() / USERS_FILE
-    return runtime_dir(robot) / USERS_FILE
+    return runtime_dir(robot, create=False) / USERS_FILE
 
 
 @dataclass(frozen=True)
