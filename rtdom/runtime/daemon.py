@@ -26,11 +26,12 @@ interface, zero target); the daemon keeps ticking until the servo reports rest o
 ``daemon.stop_timeout_s`` passes (within 1 s), sends ``STOPPING`` to systemd and exits 0.
 
 Refusing to start (exit 2, one line, nothing left open): the controller is built before
-anything is opened; a controller that cannot be built (an offline model file that is missing or unreadable, or whose dimensions
-differ from the configured features, e.g. a forest not trained on the 768-D HOW feature)
-is logged as one line naming the file and the config field, and ``rtdom run`` exits 2
-without opening Zenoh or the servo channels. A relative ``model_path`` is resolved against
-the daemon's working directory (systemd: ``WorkingDirectory``).
+anything is opened; a controller that cannot be built (an offline model file that is
+missing or unreadable, or whose dimensions differ from the configured features, e.g. a
+forest not trained on the 768-D HOW feature) is logged as one line naming the file and the
+config field, and ``rtdom run`` exits 2 without opening Zenoh or the servo channels. A
+relative ``model_path`` is resolved against the daemon's working directory (systemd:
+``WorkingDirectory``).
 
 Goal-free controllers (the forest policy, see :mod:`rtdom.runtime.loop`): ``rtdom cmd
 start`` starts the policy, goals are refused with the reason, and the status says

@@ -464,9 +464,9 @@ def run_servo(
 
     Returns :data:`EXIT_OK` (0) after a requested stop, :data:`EXIT_FAILURE` (1) when the
     daemon's channel never appeared or the backend could not start, :data:`EXIT_CONFLICT`
-    (2) when the robot already has a servo on this host (nothing created, module docstring). Signal handlers are
-    installed only when called from the main thread. Raises ValueError/TypeError for a bad
-    config or ``seconds`` (before anything starts).
+    (2) when the robot already has a servo on this host (nothing created, module
+    docstring). Signal handlers are installed only when called from the main thread.
+    Raises ValueError/TypeError for a bad config or ``seconds`` (before anything starts).
     """
     servo_cfg = servo_config_of(cfg, servo_cfg)
     if seconds is not None and not (math.isfinite(seconds) and seconds > 0.0):

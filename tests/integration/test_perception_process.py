@@ -3,9 +3,9 @@
 Three processes on loopback, multicast scouting off, all users of one throwaway deployment
 (a users file in the test's folder): this test's Zenoh session listens on a free port (the
 hub) and subscribes to the features; a publisher process (multiprocessing, spawn), the
-deployment's ``sim`` user, publishes the simulated world's RGB-D frames at 30 Hz with the ground truth of each
-(``gt_markers``, as the sim process does), then a stream of malformed frames, then good
-frames again; the perception process (``python -m rtdom.runtime.perception_process``)
+deployment's ``sim`` user, publishes the simulated world's RGB-D frames at 30 Hz with the
+ground truth of each (``gt_markers``, as the sim process does), then a stream of malformed
+frames, then good frames again; the perception process (``python -m rtdom.runtime.perception_process``)
 connects to the hub. The world frames are rendered once before publishing starts (arms and
 human moving), so the 30 Hz stream does not depend on the render time on a loaded machine.
 
