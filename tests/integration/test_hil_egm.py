@@ -64,18 +64,22 @@ def goal() -> np.ndarray:
 
 def run_task(cfg: Config, out: Path, goal: np.ndarray) -> tuple[Deployment, dict[str, object]]:
     dep = Deployment(cfg, out)
-    dep.start()
-    why = dep.wait_ready(timeout_s=90.0)
-    assert why is None, why
-    reply = dep.send_goal(goal, GOAL_TOL, timeout_s=40.0)
-    assert reply.accepted, reply.reason
-    deadline = time.monotonic() + 45.0
-    status: dict[str, object] = {}
-    while time.monotonic() < deadline:
-        status = dep.status()
-        if status["goal_status"] != GoalStatus.ACTIVE.value:
-            break
-        time.sleep(0.2)
+    try:
+        dep.start()
+        why = dep.wait_ready(timeout_s=90.0)
+        assert why is None, why
+        reply = dep.send_goal(goal, GOAL_TOL, timeout_s=40.0)
+        assert reply.accepted, reply.reason
+        deadline = time.monotonic() + 45.0
+        status: dict[str, object] = {}
+        while time.monotonic() < deadline:
+            status = dep.status()
+            if status["goal_status"] != GoalStatus.ACTIVE.value:
+                break
+            time.sleep(0.2)
+    except BaseException:
+        dep.close()  # a failed start must not leave the four processes running
+        raise
     return dep, status
 
 
