@@ -231,12 +231,12 @@ class Claim:
         self.release()
 
 
-def _role_lock(robot: str, role: ProcessRole) -> Path:
-    return runtime_dir(robot) / f"{role.value}.lock"
+def _role_lock(robot: str, role: ProcessRole, *, create: bool = True) -> Path:
+    return runtime_dir(robot, create=create) / f"{role.value}.lock"
 
 
-def _hub_lock(port: int) -> Path:
-    return runtime_root() / f"hub-{port}.lock"
+def _hub_lock(port: int, *, create: bool = True) -> Path:
+    return runtime_root(create=create) / f"hub-{port}.lock"
 
 
 def _conflict_line(robot: str, role: ProcessRole, holder: Holder) -> str:
@@ -301,7 +301,7 @@ def hub_owner(port: int) -> Holder | None:
     """The daemon that holds hub port ``port`` on this host for this user (None if none)."""
     if not port:
         return None
-    return _look(_hub_lock(port))
+    return _look(_hub_lock(port, create=False))
 
 
 def _port_in_use(port: int) -> bool:
@@ -318,7 +318,7 @@ def _port_in_use(port: int) -> bool:
 
 def robot_processes(robot: str) -> list[tuple[ProcessRole, Holder]]:
     """The processes of ``robot`` that run on this host for this user (their locks)."""
-    found = [(r, _look(_role_lock(robot, r))) for r in ProcessRole]
+    found = [(r, _look(_role_lock(robot, r, create=False))) for r in ProcessRole]
     return [(r, h) for r, h in found if h is not None]
 
 
