@@ -20,12 +20,13 @@ are created after the claim). ``rtdom demo`` (the supervisor) refuses to start b
 deployment with the same robot name or the same hub port (:func:`running`).
 
 Why ``flock``: the kernel releases the lock when the process ends, however it ends (SIGKILL,
-a crash), so a dead deployment never blocks a restart and there is no pid file to clean up.
-Lock files are never deleted (deleting one while another process waits on it would break
-the exclusion); they are a few bytes each. The holder writes its pid, robot, role, hub port
-and start time into the file for the refusal message; a look that finds the lock held
-(:func:`running`, :func:`hub_owner`) takes it shared for a moment, and a claim retries for
-:data:`CLAIM_RETRY_S` so that such a look never makes a starting process fail.
+a crash), so a dead deployment never blocks a restart and a stale lock file means nothing.
+A process that stops normally removes its lock files while it still holds them; a claim
+checks, once it has the lock, that the file it locked is still the one of that name (else it
+starts over), so a removal never lets two processes in. The holder writes its pid, robot,
+role, hub port and start time into the file for the refusal message; a look that finds the
+lock held (:func:`running`, :func:`hub_owner`) takes it shared for a moment, and a claim
+retries for :data:`CLAIM_RETRY_S` so that such a look never makes a starting process fail.
 
 Limits: locks and users files are per Unix user (the runtime folder is). A deployment of
 another user on this host is kept apart by the OS instead, with less friendly messages: it
@@ -173,8 +174,13 @@ def _lock_exclusive(path: Path, holder: Holder) -> int | None:
                 return None
             time.sleep(_CLAIM_POLL_S)
             continue
-        # Locked; make sure it is still the file of that name (not one renamed away).
-        if os.fstat(fd).st_ino != os.stat(path).st_ino:
+        # Locked; make sure it is still the file of that name (its last holder may have
+        # removed it on release, and another claimant made a new one).
+        try:
+            same = os.fstat(fd).st_ino == os.stat(path).st_ino
+        except FileNotFoundError:
+            same = False
+        if not same:
             os.close(fd)
             continue
         text = json.dumps(
@@ -211,18 +217,24 @@ def _look(path: Path) -> Holder | None:
 class Claim:
     """Locks held by this process (released by :meth:`release`, or when it exits)."""
 
-    def __init__(self, what: str, fds: list[int]) -> None:
+    def __init__(self, what: str, locks: list[tuple[Path, int]]) -> None:
         self.what = what
-        self._fds = fds
+        self._locks = locks
 
     @property
     def held(self) -> bool:
-        return bool(self._fds)
+        return bool(self._locks)
 
     def release(self) -> None:
-        """Drop the locks (idempotent). The lock files stay (module docstring)."""
-        while self._fds:
-            os.close(self._fds.pop())  # closing the only fd of the lock releases it
+        """Remove the lock files, then drop the locks (idempotent; module docstring)."""
+        while self._locks:
+            path, fd = self._locks.pop()
+            try:
+                if os.fstat(fd).st_ino == os.stat(path).st_ino:
+                    os.unlink(path)  # still ours: nobody else can hold it now
+            except OSError:
+                pass  # already gone: the lock is dropped all the same
+            os.close(fd)  # closing the only fd of the lock releases it
 
     def __enter__(self) -> Claim:
         return self
@@ -278,23 +290,23 @@ def _claim(cfg: Config, role: ProcessRole) -> Claim:
     fd = _lock_exclusive(path, holder)
     if fd is None:
         raise DeploymentConflict(_conflict_line(robot, role, _read_holder(path)))
-    fds = [fd]
+    locks = [(path, fd)]
     if role is ProcessRole.DAEMON and hub_port:
         hub = _hub_lock(hub_port)
         try:
             hub_fd = _lock_exclusive(hub, holder)
         except OSError:
-            os.close(fd)
+            Claim("", locks).release()
             raise
         if hub_fd is None:
-            os.close(fd)
+            Claim("", locks).release()
             other = _read_holder(hub)
             raise DeploymentConflict(
                 f"hub port {hub_port} is already the hub of robot {other.robot or '?'!r} "
                 f"({other.describe()}); set [zenoh].hub_port to a free port"
             )
-        fds.append(hub_fd)
-    return Claim(f"{role.value} of robot {robot!r}", fds)
+        locks.append((hub, hub_fd))
+    return Claim(f"{role.value} of robot {robot!r}", locks)
 
 
 def hub_owner(port: int) -> Holder | None:

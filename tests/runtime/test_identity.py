@@ -110,6 +110,34 @@ def test_a_look_never_makes_a_starting_process_fail() -> None:
             t.join()
 
 
+def test_removing_lock_files_on_release_never_lets_two_holders_in() -> None:
+    cfg = _cfg()
+    path = runtime_dir(cfg.robot) / "servo.lock"
+    holders, most = [0], [0]
+    guard = threading.Lock()
+
+    def contend() -> None:
+        for _ in range(200):
+            try:
+                c = claim(cfg, ProcessRole.SERVO)
+            except DeploymentConflict:
+                continue
+            with guard:
+                holders[0] += 1
+                most[0] = max(most[0], holders[0])
+            with guard:
+                holders[0] -= 1
+            c.release()
+
+    threads = [threading.Thread(target=contend) for _ in range(4)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    assert most[0] == 1
+    assert not path.exists()  # the last holder removed it
+
+
 def test_the_deployment_makes_its_users_file_and_clients_only_read_it(tmp_path: Path) -> None:
     cfg = _cfg()
     with pytest.raises(CredentialsMissing, match=rf"no Zenoh users for robot {cfg.robot!r}"):
