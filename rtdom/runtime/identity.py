@@ -126,7 +126,7 @@ class Holder:
     since: str | None = None
 
     def describe(self) -> str:
-        """``pid 1234, hub port 7447, since 15:40:02`` (what is known of it)."""
+        """``pid 1234, hub port 7447, since 2026-01-05 15:40:02`` (what is known of it)."""
         parts = [f"pid {self.pid}" if self.pid is not None else "pid unknown"]
         if self.hub_port:
             parts.append(f"hub port {self.hub_port}")
