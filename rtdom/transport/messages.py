@@ -24,7 +24,23 @@ message; copy it out (``np.array(msg.values)``) to get a writable one.
 Clock: every ``stamp_ns`` is ``time.monotonic_ns()`` [ns] taken on the producing host.
 CLOCK_MONOTONIC is one clock for all processes on a Linux host, so stamps compare across
 the perception process, the daemon and the servo on the robot PC; they do not compare
-across hosts.
+across hosts. A stamp is therefore never later than the reader's own clock: one more than
+:data:`MAX_STAMP_SKEW_NS` in the future of this host's ``time.monotonic_ns()`` (checked when
+the message is built or decoded) is refused, because a receiver that trusted it would think
+the data fresh for as long as the stamp lies ahead (a +1 h feature stamp switched the
+staleness watchdog off for an hour).
+
+Bounds: every number a remote party controls is bounded here, at the decoder, and the
+reason is in the one :class:`MessageError`; consumers check only what depends on them (the
+daemon: the feature name and dimension). Feature values and goal targets:
+|x| ≤ :data:`MAX_FEATURE_ABS`; goal tolerance: 0 < tol ≤ :data:`MAX_GOAL_TOLERANCE`; goal
+timeout: 0 (none) ≤ t ≤ :data:`MAX_GOAL_TIMEOUT_S`; joints in the state message:
+|q| ≤ :data:`MAX_JOINT_ABS_RAD`; the feature error: ≤ :data:`MAX_FEATURE_ERROR`; loop
+timings: ≤ :data:`MAX_DURATION_MS`; camera frames: depth ≤ :data:`MAX_DEPTH_M`, intrinsics
+≤ :data:`MAX_INTRINSIC_PX`, camera position ≤ :data:`MAX_POSITION_M`; stamps as above;
+integers (counters, ids) in int64. The values of scalar maps (command status, event data)
+are display values for people and logs, which no rtdom code computes with: they are only
+required to be finite (floats) and int64 (integers).
 """
 
 from __future__ import annotations
@@ -32,6 +48,7 @@ from __future__ import annotations
 import dataclasses
 import math
 import re
+import time
 import types
 from collections.abc import Mapping
 from dataclasses import dataclass
@@ -55,7 +72,18 @@ __all__ = [
     "MAX_NAME_LEN",
     "MAX_TEXT_LEN",
     "MAX_MAP_ENTRIES",
+    "MAX_FEATURE_ABS",
+    "MAX_FEATURE_ERROR",
+    "MAX_GOAL_TOLERANCE",
+    "MAX_GOAL_TIMEOUT_S",
+    "MAX_STAMP_SKEW_NS",
+    "MAX_JOINT_ABS_RAD",
+    "MAX_DURATION_MS",
+    "MAX_DEPTH_M",
+    "MAX_INTRINSIC_PX",
+    "MAX_POSITION_M",
     "N_ARM_JOINTS",
+    "stamp_future_ns",
     "Scalar",
     "MsgType",
     "GoalMode",
@@ -97,6 +125,49 @@ MAX_TEXT_LEN = 1024
 MAX_MAP_ENTRIES = 64
 #: Joints per YuMi arm (ABB order joint_1 … joint_7, see rtdom.motion.description).
 N_ARM_JOINTS = 7
+
+#: Largest magnitude of a feature value and of a goal target element [feature units].
+#: rtdom's features (rtdom.perception) are: positions and centroids in the robot base frame
+#: [m] (a few metres at most), squared distances [m²] (tens at most), surface variation in
+#: [0, 1/3], histograms (FPFH, HOG, colour) in [0, 1], and HOW cell sums of Gabor energy (at
+#: most about 4.5 per working pixel, grey levels in [0, 1]) over at most MAX_IMAGE_PIXELS
+#: pixels, below 4e7 even for one cell spanning the largest frame. 1e8 holds every one with
+#: margin; a larger value is a fault, not a feature (and 1e300 overflows ‖s − s*‖² to inf).
+MAX_FEATURE_ABS = 1e8
+#: Largest goal tolerance, the reach radius ‖s − s*‖ [feature units]: 1 % of
+#: MAX_FEATURE_ABS. It is generous for the largest feature (HOW, whose default cell sums are
+#: at most ~5e4) and, being smaller than MAX_FEATURE_ABS, leaves admissible features outside
+#: the tolerance ball of every admissible target: no accepted tolerance makes every goal
+#: "reached" at once (1e308 did).
+MAX_GOAL_TOLERANCE = 1e6
+#: Longest goal timeout [s] (24 h); 0 means no timeout. A cloth manipulation goal takes
+#: seconds to minutes; longer than a day is a typo or an attack (1e300 s overflowed the
+#: goal manager's deadline in ns).
+MAX_GOAL_TIMEOUT_S = 86_400.0
+#: How far a stamp may lie in the future of the receiving host's ``time.monotonic_ns()``
+#: [ns]. All rtdom processes stamp with the one CLOCK_MONOTONIC of the robot PC and a stamp
+#: is taken before its message is sent, so a true stamp is never in the future; the 10 ms
+#: allow for a camera driver that maps its device clock onto the host clock (the sensor's
+#: exposure time, with a millisecond-level mapping error). The staleness watchdog's limit
+#: then holds to within this skew.
+MAX_STAMP_SKEW_NS = 10_000_000
+#: Largest joint angle in a state message [rad]: one turn. No YuMi joint reaches it (the
+#: widest, joint_4, is ±5.06 rad, rtdom.motion.description).
+MAX_JOINT_ABS_RAD = 2.0 * math.pi
+#: Largest feature error ‖s − s*‖ [feature units]: the diameter of the admissible feature
+#: box, 2 · MAX_FEATURE_ABS · √MAX_FEATURE_DIM.
+MAX_FEATURE_ERROR = 2.0 * MAX_FEATURE_ABS * math.sqrt(MAX_FEATURE_DIM)
+#: Largest duration in the loop statistics [ms] (one hour: a tick that took longer is not a
+#: measurement the daemon reports).
+MAX_DURATION_MS = 3_600_000.0
+#: Largest depth in a camera frame [m]. Depth cameras measure to tens of metres and the
+#: simulated world's far plane is 20 m; 10 km is a fault, not a depth.
+MAX_DEPTH_M = 10_000.0
+#: Largest camera intrinsic (fx, fy, |cx|, |cy|) [px]. A 4096-px image with a 1° field of
+#: view needs fx ≈ 2.3e5 px.
+MAX_INTRINSIC_PX = 1e6
+#: Largest coordinate of the camera position in ``T_world_camera`` [m].
+MAX_POSITION_M = 1_000.0
 
 _INT64_MAX = (1 << 63) - 1
 E = TypeVar("E", bound=Enum)
@@ -204,16 +275,47 @@ def _check_float(
     *,
     gt: float | None = None,
     ge: float | None = None,
+    le: float | None = None,
+    why: str = "",
 ) -> float:
+    """``value`` as a finite float within the given bounds; ``why`` explains ``le``."""
     if isinstance(value, bool) or not isinstance(value, int | float | np.integer | np.floating):
         raise _fail(owner, name, f"must be a number (got {type(value).__name__})")
-    v = float(value)
+    try:
+        v = float(value)
+    except OverflowError:  # a Python int beyond the float range
+        raise _fail(
+            owner, name, f"must be finite (got an integer of {int(value).bit_length()} bits)"
+        ) from None
     if not math.isfinite(v):
         raise _fail(owner, name, f"must be finite (got {v})")
     if gt is not None and not v > gt:
         raise _fail(owner, name, f"must be > {gt} (got {v})")
     if ge is not None and not v >= ge:
         raise _fail(owner, name, f"must be >= {ge} (got {v})")
+    if le is not None and not v <= le:
+        raise _fail(owner, name, f"must be <= {le:g}{why} (got {v:g})")
+    return v
+
+
+def stamp_future_ns(stamp_ns: int, now_ns: int | None = None) -> int:
+    """How far ``stamp_ns`` lies in the future of ``now_ns`` (default: this host's
+    ``time.monotonic_ns()``) [ns]; 0 or negative for a stamp in the past. A stamp with more
+    than :data:`MAX_STAMP_SKEW_NS` is invalid (module docstring, "Clock")."""
+    return stamp_ns - (time.monotonic_ns() if now_ns is None else now_ns)
+
+
+def _check_stamp(owner: str, name: str, value: Any) -> int:
+    """A ``time.monotonic_ns()`` stamp [ns]: int64, >= 0, not in the future beyond the skew."""
+    v = _check_int(owner, name, value)
+    ahead_ns = stamp_future_ns(v)
+    if ahead_ns > MAX_STAMP_SKEW_NS:
+        raise _fail(
+            owner,
+            name,
+            f"{ahead_ns / 1e6:.0f} ms in the future of this host's clock (time.monotonic_ns(); "
+            f"at most {MAX_STAMP_SKEW_NS / 1e6:g} ms allowed, all rtdom processes share it)",
+        )
     return v
 
 
@@ -285,11 +387,14 @@ def _check_array(
     shape: tuple[int | None, ...],
     max_elems: int,
     finite: bool,
+    max_abs: float | None = None,
+    unit: str = "",
 ) -> np.ndarray:
     """A read-only array of ``dtype`` whose shape matches ``shape`` (None = any length).
 
     Float fields accept any real numeric input and convert it; integer (image) fields
-    require exactly their dtype, so a float image is refused instead of truncated.
+    require exactly their dtype, so a float image is refused instead of truncated. With
+    ``max_abs`` every element must satisfy ``|x| <= max_abs`` (``unit`` names its unit).
     """
     target = _WIRE_DTYPES[dtype]
     if isinstance(value, np.ndarray):
@@ -318,6 +423,18 @@ def _check_array(
     if finite and target.kind == "f" and arr.size and not np.isfinite(arr).all():
         bad = int(np.flatnonzero(~np.isfinite(arr.reshape(-1)))[0])
         raise _fail(owner, name, f"must be finite ({arr.reshape(-1)[bad]} at flat index {bad})")
+    if max_abs is not None and arr.size:
+        # Two reductions, no temporary: the decoder runs on the loop thread for features.
+        lo, hi = float(arr.min()), float(arr.max())
+        if lo < -max_abs or hi > max_abs:
+            flat = arr.reshape(-1)
+            bad = int(np.argmin(flat) if lo < -max_abs else np.argmax(flat))
+            raise _fail(
+                owner,
+                name,
+                f"magnitude {abs(float(flat[bad])):g}{unit} at flat index {bad} exceeds the "
+                f"bound {max_abs:g}{unit}",
+            )
     view = arr.view()
     view.flags.writeable = False
     return view
@@ -488,7 +605,8 @@ class FeatureMsg(_MessageBase):
 
     Published at the camera rate (30 Hz). An invalid feature (object not found, markers
     occluded …) has ``valid=False`` and a non-empty ``reason``; its ``values`` may be empty
-    but are never NaN.
+    but are never NaN. Values are bounded by :data:`MAX_FEATURE_ABS`; the stamp may not lie
+    in the future (:data:`MAX_STAMP_SKEW_NS`).
     """
 
     TYPE: ClassVar[MsgType] = MsgType.FEATURE
@@ -511,12 +629,13 @@ class FeatureMsg(_MessageBase):
             shape=(None,),
             max_elems=MAX_FEATURE_DIM,
             finite=True,
+            max_abs=MAX_FEATURE_ABS,
         )
         _set(self, "values", values)
         _set(self, "valid", _check_bool(o, "valid", self.valid))
         _set(self, "reason", _check_text(o, "reason", self.reason))
         _set(self, "seq", _check_int(o, "seq", self.seq))
-        _set(self, "stamp_ns", _check_int(o, "stamp_ns", self.stamp_ns))
+        _set(self, "stamp_ns", _check_stamp(o, "stamp_ns", self.stamp_ns))
         if self.valid and values.size == 0:
             raise _fail(o, "values", "a valid feature needs at least one value")
         if not self.valid and not self.reason:
@@ -586,9 +705,11 @@ class GoalRequest(_MessageBase):
     REPLY: ClassVar[type[GoalReply]] = GoalReply
 
     mode: GoalMode
-    targets: np.ndarray  # (K, D) float64 target feature vectors; K == 1 for SINGLE
-    tolerance: float  # > 0, distance ‖s − s*‖ counted as reached, feature units
-    timeout_s: float  # >= 0 [s]; 0 means no timeout
+    targets: (
+        np.ndarray
+    )  # (K, D) float64 target feature vectors; K == 1 for SINGLE; |x| <= MAX_FEATURE_ABS
+    tolerance: float  # (0, MAX_GOAL_TOLERANCE], distance ‖s − s*‖ counted as reached, feature units
+    timeout_s: float  # [0, MAX_GOAL_TIMEOUT_S] [s]; 0 means no timeout
     feature: str  # name of the feature the targets are expressed in
 
     def __post_init__(self) -> None:
@@ -603,6 +724,7 @@ class GoalRequest(_MessageBase):
             shape=(None, None),
             max_elems=MAX_GOAL_TARGETS * MAX_FEATURE_DIM,
             finite=True,
+            max_abs=MAX_FEATURE_ABS,
         )
         k, d = targets.shape
         if not 1 <= k <= MAX_GOAL_TARGETS:
@@ -612,8 +734,24 @@ class GoalRequest(_MessageBase):
         if mode is GoalMode.SINGLE and k != 1:
             raise _fail(o, "targets", f"mode 'single' takes exactly one target (got {k})")
         _set(self, "targets", targets)
-        _set(self, "tolerance", _check_float(o, "tolerance", self.tolerance, gt=0.0))
-        _set(self, "timeout_s", _check_float(o, "timeout_s", self.timeout_s, ge=0.0))
+        tolerance = _check_float(
+            o,
+            "tolerance",
+            self.tolerance,
+            gt=0.0,
+            le=MAX_GOAL_TOLERANCE,
+            why=" feature units (a larger reach radius would count goals reached at once)",
+        )
+        _set(self, "tolerance", tolerance)
+        timeout_s = _check_float(
+            o,
+            "timeout_s",
+            self.timeout_s,
+            ge=0.0,
+            le=MAX_GOAL_TIMEOUT_S,
+            why=" s (24 h; 0 means no timeout)",
+        )
+        _set(self, "timeout_s", timeout_s)
         _set(self, "feature", _check_name(o, "feature", self.feature))
 
     def _to_fields(self) -> dict[str, Any]:
@@ -715,12 +853,14 @@ class LoopStats:
         _set(
             self,
             "last_compute_ms",
-            _check_float(o, "last_compute_ms", self.last_compute_ms, ge=0.0),
+            _check_float(o, "last_compute_ms", self.last_compute_ms, ge=0.0, le=MAX_DURATION_MS),
         )
         _set(
             self,
             "prev_tick_latency_ms",
-            _check_float(o, "prev_tick_latency_ms", self.prev_tick_latency_ms, ge=0.0),
+            _check_float(
+                o, "prev_tick_latency_ms", self.prev_tick_latency_ms, ge=0.0, le=MAX_DURATION_MS
+            ),
         )
 
     def to_map(self) -> dict[str, Any]:
@@ -747,8 +887,8 @@ _JOINT_FIELDS = ("left_q_target_rad", "right_q_target_rad", "left_q_rad", "right
 class StateMsg(_MessageBase):
     """The daemon's state at 30 Hz on ``rtdom/{robot}/state``.
 
-    Joint vectors are per arm, ABB order joint_1 … joint_7 [rad]: the targets the daemon
-    last wrote to the servo and the joints it last read back.
+    Joint vectors are per arm, ABB order joint_1 … joint_7 [rad], |q| <= MAX_JOINT_ABS_RAD:
+    the targets the daemon last wrote to the servo and the joints it last read back.
     """
 
     TYPE: ClassVar[MsgType] = MsgType.STATE
@@ -768,13 +908,15 @@ class StateMsg(_MessageBase):
     def __post_init__(self) -> None:
         o = type(self).__name__
         _set(self, "seq", _check_int(o, "seq", self.seq))
-        _set(self, "stamp_ns", _check_int(o, "stamp_ns", self.stamp_ns))
+        _set(self, "stamp_ns", _check_stamp(o, "stamp_ns", self.stamp_ns))
         _set(self, "mode", _check_enum(o, "mode", self.mode, DaemonMode))
         _set(self, "controller", _check_name(o, "controller", self.controller))
         _set(self, "goal_id", _check_int(o, "goal_id", self.goal_id))
         if self.feature_error is not None:
             _set(
-                self, "feature_error", _check_float(o, "feature_error", self.feature_error, ge=0.0)
+                self,
+                "feature_error",
+                _check_float(o, "feature_error", self.feature_error, ge=0.0, le=MAX_FEATURE_ERROR),
             )
         if not isinstance(self.loop, LoopStats):
             raise _fail(o, "loop", f"must be LoopStats (got {type(self.loop).__name__})")
@@ -787,6 +929,8 @@ class StateMsg(_MessageBase):
                 shape=(N_ARM_JOINTS,),
                 max_elems=N_ARM_JOINTS,
                 finite=True,
+                max_abs=MAX_JOINT_ABS_RAD,
+                unit=" rad",
             )
             _set(self, name, arr)
 
@@ -835,7 +979,7 @@ class EventMsg(_MessageBase):
         o = type(self).__name__
         _set(self, "kind", _check_enum(o, "kind", self.kind, EventKind))
         _set(self, "text", _check_text(o, "text", self.text))
-        _set(self, "stamp_ns", _check_int(o, "stamp_ns", self.stamp_ns))
+        _set(self, "stamp_ns", _check_stamp(o, "stamp_ns", self.stamp_ns))
         _set(self, "data", _check_scalar_map(o, "data", self.data))
 
     def _to_fields(self) -> dict[str, Any]:
@@ -873,7 +1017,7 @@ class RgbdFrameMsg(_MessageBase):
     def __post_init__(self) -> None:
         o = type(self).__name__
         _set(self, "seq", _check_int(o, "seq", self.seq))
-        _set(self, "stamp_ns", _check_int(o, "stamp_ns", self.stamp_ns))
+        _set(self, "stamp_ns", _check_stamp(o, "stamp_ns", self.stamp_ns))
         rgb = _check_array(
             o,
             "rgb",
@@ -903,6 +1047,8 @@ class RgbdFrameMsg(_MessageBase):
             shape=(h, w),
             max_elems=MAX_IMAGE_PIXELS,
             finite=True,
+            max_abs=MAX_DEPTH_M,
+            unit=" m",
         )
         if depth.size and float(depth.min()) < 0.0:
             raise _fail(o, "depth_m", f"must be >= 0 (min {float(depth.min())})")
@@ -910,10 +1056,11 @@ class RgbdFrameMsg(_MessageBase):
         k = self.intrinsics
         if not isinstance(k, list | tuple | np.ndarray) or len(k) != 4:
             raise _fail(o, "intrinsics", f"must be (fx, fy, cx, cy) (got {k!r:.80})")
-        fx = _check_float(o, "intrinsics[0] (fx)", k[0], gt=0.0)
-        fy = _check_float(o, "intrinsics[1] (fy)", k[1], gt=0.0)
-        cx = _check_float(o, "intrinsics[2] (cx)", k[2])
-        cy = _check_float(o, "intrinsics[3] (cy)", k[3])
+        px = MAX_INTRINSIC_PX
+        fx = _check_float(o, "intrinsics[0] (fx)", k[0], gt=0.0, le=px, why=" px")
+        fy = _check_float(o, "intrinsics[1] (fy)", k[1], gt=0.0, le=px, why=" px")
+        cx = _check_float(o, "intrinsics[2] (cx)", k[2], ge=-px, le=px, why=" px")
+        cy = _check_float(o, "intrinsics[3] (cy)", k[3], ge=-px, le=px, why=" px")
         _set(self, "intrinsics", (fx, fy, cx, cy))
         T = _check_array(
             o,
@@ -924,6 +1071,12 @@ class RgbdFrameMsg(_MessageBase):
             max_elems=16,
             finite=True,
         )
+        if float(np.max(np.abs(T[:3, 3]))) > MAX_POSITION_M:
+            raise _fail(
+                o,
+                "T_world_camera",
+                f"camera position {T[:3, 3].tolist()} m beyond {MAX_POSITION_M:g} m of the origin",
+            )
         if not np.array_equal(T[3], [0.0, 0.0, 0.0, 1.0]):
             raise _fail(o, "T_world_camera", f"last row must be [0, 0, 0, 1] (got {T[3].tolist()})")
         R = T[:3, :3]

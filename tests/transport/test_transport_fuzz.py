@@ -1,20 +1,35 @@
 """Fuzzing the decoders: whatever the bytes, decoding returns a message or raises MessageError.
 
-Seeded, so every run checks the same few thousand inputs. A decoder that leaks another
+And what does decode is bounded: hypothesis puts any float and integer a remote party can
+send into goals and features, and every decoded number is within its documented bound.
+
+Seeded (hypothesis derandomized), so every run checks the same few thousand inputs. A decoder that leaks another
 exception type (IndexError, TypeError, …) or falls back to its "internal error" safety net
 fails these tests: the net exists for production, not to hide a missing check.
 """
 
 from __future__ import annotations
 
+import time
 from typing import Any
 
 import msgpack
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from rtdom.transport.base import Message, MessageError
-from rtdom.transport.messages import MESSAGE_TYPES, decode_any
+from rtdom.transport.messages import (
+    MAX_FEATURE_ABS,
+    MAX_GOAL_TIMEOUT_S,
+    MAX_GOAL_TOLERANCE,
+    MAX_STAMP_SKEW_NS,
+    MESSAGE_TYPES,
+    FeatureMsg,
+    GoalRequest,
+    decode_any,
+)
 from rtdom.transport.testing import sample_messages
 
 DECODERS = [*(cls.decode for cls in MESSAGE_TYPES.values()), decode_any]
@@ -132,3 +147,75 @@ def _random_value(rng: np.random.Generator, depth: int) -> Any:
         "shape": [int(rng.integers(0, 3)), 3],
         "bytes": b"\x00" * 24 * int(rng.integers(0, 3)),
     }
+
+
+# ------------------------------------------- every decoded number is bounded (hypothesis)
+
+#: Any float a remote party can put on the wire, the issue's values among them.
+_WIRE_FLOATS = st.one_of(
+    st.floats(allow_nan=True, allow_infinity=True),
+    st.sampled_from([1e300, -1e300, 1e308, MAX_FEATURE_ABS, MAX_GOAL_TOLERANCE, 0.0, -0.0]),
+)
+_WIRE_STAMPS = st.one_of(
+    st.integers(min_value=-(2**63), max_value=2**63 - 1),
+    st.integers(min_value=-(10**12), max_value=3600 * 10**9).map(lambda d: time.monotonic_ns() + d),
+)
+
+
+def _wire_array(values: list[float], shape: list[int]) -> dict[str, Any]:
+    return {"dtype": "float64", "shape": shape, "bytes": np.array(values, "<f8").tobytes()}
+
+
+@settings(max_examples=150, deadline=None, derandomize=True)
+@given(
+    targets=st.lists(_WIRE_FLOATS, min_size=1, max_size=6),
+    tolerance=_WIRE_FLOATS,
+    timeout_s=_WIRE_FLOATS,
+)
+def test_a_decoded_goal_has_every_number_within_its_bound(
+    targets: list[float], tolerance: float, timeout_s: float
+) -> None:
+    wire = {
+        "v": 1,
+        "type": "goal_request",
+        "mode": "set",
+        "targets": _wire_array(targets, [len(targets), 1]),
+        "tolerance": tolerance,
+        "timeout_s": timeout_s,
+        "feature": "centroid",
+    }
+    try:
+        goal = GoalRequest.decode(msgpack.packb(wire, use_bin_type=True))
+    except MessageError as exc:
+        assert "internal error" not in exc.reason, str(exc)
+        return
+    assert float(np.max(np.abs(goal.targets))) <= MAX_FEATURE_ABS
+    assert 0.0 < goal.tolerance <= MAX_GOAL_TOLERANCE
+    assert 0.0 <= goal.timeout_s <= MAX_GOAL_TIMEOUT_S
+    # What the goal manager does with it: a deadline in int64 nanoseconds.
+    assert round(goal.timeout_s * 1e9) < 2**63
+
+
+@settings(max_examples=150, deadline=None, derandomize=True)
+@given(values=st.lists(_WIRE_FLOATS, max_size=6), seq=_WIRE_STAMPS, stamp_ns=_WIRE_STAMPS)
+def test_a_decoded_feature_has_bounded_values_and_no_future_stamp(
+    values: list[float], seq: int, stamp_ns: int
+) -> None:
+    wire = {
+        "v": 1,
+        "type": "feature",
+        "name": "centroid",
+        "values": _wire_array(values, [len(values)]),
+        "valid": bool(values),
+        "reason": "" if values else "nothing seen",
+        "seq": seq,
+        "stamp_ns": stamp_ns,
+    }
+    try:
+        msg = FeatureMsg.decode(msgpack.packb(wire, use_bin_type=True))
+    except MessageError as exc:
+        assert "internal error" not in exc.reason, str(exc)
+        return
+    assert msg.values.size == 0 or float(np.max(np.abs(msg.values))) <= MAX_FEATURE_ABS
+    assert 0 <= msg.seq < 2**63
+    assert 0 <= msg.stamp_ns <= time.monotonic_ns() + MAX_STAMP_SKEW_NS

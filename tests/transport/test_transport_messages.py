@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import time
 import types
 from collections.abc import Callable
 from typing import Any
@@ -13,8 +14,14 @@ import pytest
 
 from rtdom.transport.base import MessageError
 from rtdom.transport.messages import (
+    MAX_DEPTH_M,
+    MAX_FEATURE_ABS,
     MAX_FEATURE_DIM,
+    MAX_GOAL_TIMEOUT_S,
+    MAX_GOAL_TOLERANCE,
+    MAX_JOINT_ABS_RAD,
     MAX_MESSAGE_BYTES,
+    MAX_STAMP_SKEW_NS,
     MAX_TEXT_LEN,
     MESSAGE_TYPES,
     SCHEMA_VERSION,
@@ -432,3 +439,119 @@ def test_garbage_is_refused_as_a_message_error(data: Any) -> None:
             cls.decode(data)
     with pytest.raises(MessageError):
         decode_any(data)
+
+
+# ------------------------------------------------------------ bounds on outside numbers
+
+
+def test_goal_timeout_is_bounded_and_zero_still_means_none() -> None:
+    goal = SAMPLES[2]
+    for ok in (0.0, 5.0, MAX_GOAL_TIMEOUT_S):
+        back = GoalRequest.decode(_tampered(goal, lambda m, v=ok: m.__setitem__("timeout_s", v)))
+        assert back.timeout_s == ok
+    for bad in (1e300, MAX_GOAL_TIMEOUT_S * 1.0001):  # the issue's `--timeout 1e300`
+        data = _tampered(goal, lambda m, v=bad: m.__setitem__("timeout_s", v))
+        err = _reject(GoalRequest, data, "GoalRequest.timeout_s")
+        assert "<= 86400" in err.reason and "0 means no timeout" in err.reason
+    with pytest.raises(MessageError, match=r"GoalRequest.timeout_s: must be <= 86400"):
+        GoalRequest(GoalMode.SINGLE, np.zeros((1, 3)), 0.1, 1e300, "centroid")
+
+
+def test_goal_targets_are_bounded_in_magnitude() -> None:
+    goal = SAMPLES[2]
+    edge = np.full((3, 4), -MAX_FEATURE_ABS)
+    assert np.array_equal(
+        GoalRequest.decode(_tampered(goal, _set_array("targets", edge))).targets, edge
+    )
+    huge = np.ones((3, 4))
+    huge[1, 2] = 1e300  # the issue's targets, accepted and then refused every tick
+    err = _reject(GoalRequest, _tampered(goal, _set_array("targets", huge)), "GoalRequest.targets")
+    assert "1e+300" in err.reason and "flat index 6" in err.reason and "1e+08" in err.reason
+    just_over = np.full((3, 4), -MAX_FEATURE_ABS * 1.0001)
+    _reject(GoalRequest, _tampered(goal, _set_array("targets", just_over)), "GoalRequest.targets")
+
+
+def test_goal_tolerance_is_bounded_so_no_goal_is_reached_at_once() -> None:
+    goal = SAMPLES[2]
+    back = GoalRequest.decode(
+        _tampered(goal, lambda m: m.__setitem__("tolerance", MAX_GOAL_TOLERANCE))
+    )
+    assert back.tolerance == MAX_GOAL_TOLERANCE
+    for bad in (1e308, MAX_GOAL_TOLERANCE * 1.0001):  # the issue's 1e308, "reached" at once
+        data = _tampered(goal, lambda m, v=bad: m.__setitem__("tolerance", v))
+        err = _reject(GoalRequest, data, "GoalRequest.tolerance")
+        assert "reached at once" in err.reason
+    # With the largest accepted tolerance, every accepted target still has accepted feature
+    # vectors outside its reach radius: the one at the far end of the value bound.
+    for target in (-MAX_FEATURE_ABS, 0.0, MAX_FEATURE_ABS):
+        far = -MAX_FEATURE_ABS if target >= 0 else MAX_FEATURE_ABS
+        FeatureMsg("centroid", np.full(1, far), True, "", 0, 0)  # an admissible feature
+        assert abs(far - target) > MAX_GOAL_TOLERANCE
+
+
+def test_feature_values_are_bounded_in_magnitude() -> None:
+    FeatureMsg("how", np.full(3, MAX_FEATURE_ABS), True, "", 0, 0)
+    values = np.array([1.0, -1e300, 3.0])
+    err = _reject(
+        FeatureMsg, _tampered(SAMPLES[0], _set_array("values", values)), "FeatureMsg.values"
+    )
+    assert "1e+300" in err.reason and "index 1" in err.reason
+
+
+def _stamped(msg: Any, ahead_ns: int) -> bytes:
+    """``msg``'s encoding with its stamp ``ahead_ns`` in the future of this host's clock."""
+    return _tampered(msg, lambda m: m.__setitem__("stamp_ns", time.monotonic_ns() + ahead_ns))
+
+
+STAMPED = [m for m in SAMPLES if "stamp_ns" in {f.name for f in dataclasses.fields(m)}]
+
+
+@pytest.mark.parametrize("msg", STAMPED, ids=[type(m).__name__ for m in STAMPED])
+def test_a_stamp_in_the_future_is_refused(msg: Any) -> None:
+    hour_ns = 3600 * 10**9  # the issue's +1 h feature stamp
+    err = _reject(type(msg), _stamped(msg, hour_ns), f"{type(msg).__name__}.stamp_ns")
+    assert "in the future" in err.reason and "3600000 ms" in err.reason
+    _reject(type(msg), _stamped(msg, 3 * MAX_STAMP_SKEW_NS), f"{type(msg).__name__}.stamp_ns")
+    # Within the documented skew, and any time in the past, is fine.
+    assert type(msg).decode(_stamped(msg, MAX_STAMP_SKEW_NS // 2)).stamp_ns > 0
+    assert type(msg).decode(_stamped(msg, -(time.monotonic_ns() // 2))).stamp_ns > 0
+    with pytest.raises(MessageError, match=r"stamp_ns: \d+ ms in the future"):
+        dataclasses.replace(msg, stamp_ns=time.monotonic_ns() + hour_ns)
+
+
+def test_state_message_numbers_are_bounded() -> None:
+    state = SAMPLES[7]
+    joints = np.zeros(7)
+    joints[3] = 1e9  # feedback of 1e9 rad is no YuMi pose
+    err = _reject(
+        StateMsg, _tampered(state, _set_array("left_q_rad", joints)), "StateMsg.left_q_rad"
+    )
+    assert "1e+09 rad" in err.reason and f"{MAX_JOINT_ABS_RAD:g} rad" in err.reason
+    bad = _tampered(state, lambda m: m.__setitem__("feature_error", 1e300))
+    _reject(StateMsg, bad, "StateMsg.feature_error")
+    bad = _tampered(state, lambda m: m["loop"].__setitem__("last_compute_ms", 1e300))
+    _reject(StateMsg, bad, "StateMsg.loop.last_compute_ms")
+
+
+def test_camera_frame_numbers_are_bounded() -> None:
+    frame = SAMPLES[9]
+    assert isinstance(frame, RgbdFrameMsg)
+    depth = np.array(frame.depth_m)
+    depth[2, 2] = 1e30
+    err = _reject(
+        RgbdFrameMsg, _tampered(frame, _set_array("depth_m", depth)), "RgbdFrameMsg.depth_m"
+    )
+    assert f"{MAX_DEPTH_M:g} m" in err.reason
+    _reject(
+        RgbdFrameMsg,
+        _tampered(frame, lambda m: m.__setitem__("intrinsics", [1e300, 600.0, 4.0, 3.0])),
+        "RgbdFrameMsg.intrinsics[0] (fx)",
+    )
+    far = np.eye(4)
+    far[0, 3] = 1e12
+    err = _reject(
+        RgbdFrameMsg,
+        _tampered(frame, _set_array("T_world_camera", far)),
+        "RgbdFrameMsg.T_world_camera",
+    )
+    assert "camera position" in err.reason
