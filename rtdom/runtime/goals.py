@@ -21,6 +21,17 @@ tick holds.
 
 Threading: the manager belongs to the loop thread. ``set_goal`` copies the targets into
 buffers allocated at construction; ``active_target`` runs once per tick without allocating.
+
+One goal mode and one set of bounds cross the stack: :class:`GoalMode` *is*
+:class:`rtdom.transport.messages.GoalMode`, and a goal from the wire was bounded by the
+decoder (:class:`~rtdom.transport.messages.GoalRequest`: targets within
+``MAX_FEATURE_ABS``, tolerance within ``MAX_GOAL_TOLERANCE``, timeout within
+``MAX_GOAL_TIMEOUT_S``) and becomes a :class:`Goal` through :meth:`Goal.from_request`.
+:func:`validate` applies the same bounds, taken from that module, to goals built in
+process (lockstep runs, tasks), and checks what depends on the manager: the feature
+dimension and the capacity. Whatever a goal holds, ``set_goal`` and ``active_target`` do
+not raise for it: a goal that passes :func:`validate` has a deadline that fits in int64 ns
+and distances that cannot overflow.
 """
 
 from __future__ import annotations
@@ -31,15 +42,16 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from rtdom.transport.messages import (
+    MAX_FEATURE_ABS,
+    MAX_FEATURE_ERROR,
+    MAX_GOAL_TIMEOUT_S,
+    MAX_GOAL_TOLERANCE,
+    GoalMode,
+    GoalRequest,
+)
+
 __all__ = ["Goal", "GoalManager", "GoalMode", "GoalStatus", "validate"]
-
-
-class GoalMode(enum.Enum):
-    """How the targets of a goal are used."""
-
-    SINGLE = "single"
-    SET = "set"
-    SEQUENCE = "sequence"
 
 
 class GoalStatus(enum.Enum):
@@ -59,8 +71,10 @@ class Goal:
     Attributes:
         mode: single, set or sequence.
         targets: ``K×D`` feature targets (units of the active feature).
-        tolerance: reach radius, Euclidean in feature space (same units), > 0.
-        timeout_s: time allowed to reach the goal from ``set_goal`` [s], > 0; ``inf`` = none.
+        tolerance: reach radius, Euclidean in feature space (same units), in
+            ``(0, MAX_GOAL_TOLERANCE]``.
+        timeout_s: time allowed to reach the goal from ``set_goal`` [s], in
+            ``(0, MAX_GOAL_TIMEOUT_S]``; ``inf`` = none.
         costs: sequence only, optional: per-target sequential cost (``K``), ≥ 0, added to
             the distance when choosing the next target; None = zeros (closest next).
     """
@@ -75,6 +89,16 @@ class Goal:
     def single(cls, target: np.ndarray, tolerance: float, timeout_s: float = math.inf) -> Goal:
         """A single-target goal from one ``D`` vector."""
         return cls(GoalMode.SINGLE, np.atleast_2d(np.asarray(target)), tolerance, timeout_s)
+
+    @classmethod
+    def from_request(cls, req: GoalRequest) -> Goal:
+        """The goal a decoded :class:`GoalRequest` asks for (its timeout 0 = none = ``inf``).
+
+        The targets are the request's read-only array; :meth:`GoalManager.set_goal` copies
+        them into its own buffers.
+        """
+        timeout_s = math.inf if req.timeout_s == 0 else float(req.timeout_s)
+        return cls(req.mode, req.targets, float(req.tolerance), timeout_s)
 
 
 def validate(goal: Goal, feature_dim: int, max_targets: int = 64) -> str | None:
@@ -101,6 +125,9 @@ def validate(goal: Goal, feature_dim: int, max_targets: int = 64) -> str | None:
     if not np.all(np.isfinite(t)):
         row = int(np.flatnonzero(~np.isfinite(t).all(axis=1))[0])
         return f"targets are not finite (NaN or inf in target {row})"
+    if np.any(np.abs(t) > MAX_FEATURE_ABS):
+        row = int(np.flatnonzero((np.abs(t) > MAX_FEATURE_ABS).any(axis=1))[0])
+        return f"targets exceed the feature bound {MAX_FEATURE_ABS:g} in magnitude (target {row})"
     tol = goal.tolerance
     if (
         isinstance(tol, bool)
@@ -109,9 +136,16 @@ def validate(goal: Goal, feature_dim: int, max_targets: int = 64) -> str | None:
         or tol <= 0
     ):
         return f"tolerance must be a finite number > 0 (got {tol!r})"
+    if tol > MAX_GOAL_TOLERANCE:
+        return (
+            f"tolerance must be <= {MAX_GOAL_TOLERANCE:g} feature units (a larger reach radius "
+            f"would count goals reached at once) (got {tol:g})"
+        )
     to = goal.timeout_s
     if isinstance(to, bool) or not isinstance(to, int | float) or math.isnan(to) or to <= 0:
         return f"timeout_s must be > 0 (inf for none) (got {to!r})"
+    if not math.isinf(to) and to > MAX_GOAL_TIMEOUT_S:
+        return f"timeout_s must be <= {MAX_GOAL_TIMEOUT_S:g} s (24 h; inf for none) (got {to:g})"
     if goal.costs is not None:
         if goal.mode is not GoalMode.SEQUENCE:
             return "costs are only meaningful for a sequence goal"
@@ -120,6 +154,9 @@ def validate(goal: Goal, feature_dim: int, max_targets: int = 64) -> str | None:
             return f"costs must be a numeric vector of length K={k}"
         if not np.all(np.isfinite(c)) or np.any(c < 0):
             return "costs must be finite and >= 0"
+        if np.any(c > MAX_FEATURE_ERROR):
+            # A cost is added to a distance: beyond the largest distance it means nothing.
+            return f"costs must be <= {MAX_FEATURE_ERROR:g} (the largest feature distance)"
     return None
 
 

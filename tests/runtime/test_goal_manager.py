@@ -8,6 +8,8 @@ import numpy as np
 import pytest
 
 from rtdom.runtime.goals import Goal, GoalManager, GoalMode, GoalStatus, validate
+from rtdom.transport import messages
+from rtdom.transport.messages import MAX_GOAL_TIMEOUT_S
 
 S = 1_000_000_000  # ns per s
 D = 3
@@ -221,3 +223,59 @@ def test_switching_the_feature_dimension_cancels_the_goal() -> None:
     assert gm.status is GoalStatus.CANCELLED and gm.feature_dim == 5
     assert gm.set_goal(Goal.single(np.ones(5), 0.1), 0) is None
     assert gm.active_target(np.zeros(5), 0) is not None
+
+
+# ------------------------------------------------- the bounds of the decoder apply here too
+
+
+@pytest.mark.parametrize(
+    ("g", "reason"),
+    [
+        (
+            goal(GoalMode.SINGLE, [[0.0, 0, 0]], timeout_s=1e300),
+            "timeout_s must be <= 86400 s (24 h; inf for none) (got 1e+300)",
+        ),
+        (
+            goal(GoalMode.SINGLE, [[0.0, 0, 0]], tol=1e308),
+            "tolerance must be <= 1e+06 feature units (a larger reach radius would count goals "
+            "reached at once) (got 1e+308)",
+        ),
+        (
+            goal(GoalMode.SET, [[0.0, 0, 0], [1e300, 1e300, 1e300]]),
+            "targets exceed the feature bound 1e+08 in magnitude (target 1)",
+        ),
+        (
+            goal(GoalMode.SEQUENCE, [[0.0, 0, 0]], costs=np.array([1e300])),
+            "costs must be <= 1.28e+10 (the largest feature distance)",
+        ),
+    ],
+    ids=["timeout-1e300", "tolerance-1e308", "targets-1e300", "cost-1e300"],
+)
+def test_validate_refuses_the_issue_values(g: Goal, reason: str) -> None:
+    assert validate(g, D, max_targets=4) == reason
+
+
+def test_a_huge_timeout_is_refused_not_an_overflow_and_the_goal_is_kept() -> None:
+    gm = GoalManager(D)
+    assert gm.set_goal(Goal.single(np.ones(D), 0.1, timeout_s=5.0), 0) is None
+    # On main: OverflowError out of set_goal (the deadline in ns), through the daemon's handler.
+    reason = gm.set_goal(Goal.single(np.zeros(D), 0.1, timeout_s=1e300), S)
+    assert reason is not None and reason.startswith("timeout_s must be <= 86400")
+    assert gm.status is GoalStatus.ACTIVE
+    t = gm.active_target(np.zeros(D), S)
+    assert t is not None and t.tolist() == [1.0, 1.0, 1.0]  # the old goal, its old deadline
+    assert gm.active_target(np.zeros(D), 5 * S) is None and gm.status is GoalStatus.TIMED_OUT
+    # The longest accepted timeout still gives a deadline.
+    assert gm.set_goal(Goal.single(np.ones(D), 0.1, timeout_s=MAX_GOAL_TIMEOUT_S), 0) is None
+
+
+def test_one_goal_mode_and_a_request_becomes_a_goal() -> None:
+    assert GoalMode is messages.GoalMode  # one enum across the stack
+    req = messages.GoalRequest(messages.GoalMode.SET, np.ones((2, D)), 0.2, 0.0, "centroid")
+    g = Goal.from_request(req)
+    assert g.mode is GoalMode.SET and g.tolerance == 0.2 and math.isinf(g.timeout_s)
+    assert validate(g, D) is None
+    timed = Goal.from_request(
+        messages.GoalRequest(messages.GoalMode.SINGLE, np.ones((1, D)), 0.2, 3.0, "centroid")
+    )
+    assert timed.timeout_s == 3.0
