@@ -7,6 +7,7 @@ Per tick (30 Hz, the loop thread), in order, each stage timed by the
    (:class:`ServoLink`); the watchdogs decide whether this tick may move: features missing,
    invalid or older than ``loop.feature_max_age_s`` → hold; no active goal (a goal-free
    controller: not started) → hold; servo state invalid → hold (and the mode turns ``fault``).
+   Nothing the sources hand over is trusted (see "Inputs" below).
 2. **act** — the goal manager picks the active target ``s*``, the controller is given the
    state ``r`` (the commanded TCP positions, :meth:`Controller.set_state`) and computes
    ``δr = H(η·(s* − s))`` (a goal-free policy: ``δr`` from ``s`` and ``r`` alone). If
@@ -53,6 +54,31 @@ The loop then runs in *policy* mode (:attr:`ControllerLoop.drive` is ``"policy"`
   feature-space goal, and there is none. The size of the policy's step is in
   :attr:`TickOutput.action_m` (``action_m`` in the status).
 - Every watchdog, the envelope, the leash and the IK apply unchanged.
+
+Inputs: nothing a source hands the loop can raise out of :meth:`ControllerLoop.tick` or
+reach the joint targets unchecked; the tick holds with a reason instead.
+
+- Joints from the servo link: a vector that is not finite, or beyond a joint limit by more
+  than :data:`MEASURED_LIMIT_MARGIN_RAD`, is refused (``servo_refused``, the reason in
+  :attr:`ControllerLoop.servo_fault`, a rate-limited ``fault`` event); the tick holds as
+  for a servo that is down (``SERVO_DOWN``, mode ``fault``) and ``q_meas`` keeps the last
+  accepted joints. The targets anchored at the measured pose are clipped into the limits,
+  and the write stage clips every target into them, so a joint target is always finite and
+  within the limits. A servo stamp that is not a time on the loop's clock (negative, or in
+  its future beyond ``MAX_STAMP_SKEW_NS``) is not entered into the TCP history.
+- Feature samples: the stamp is not trusted. A sample stamped more than
+  ``MAX_STAMP_SKEW_NS`` in the future of the loop's clock is invalid
+  (``INVALID_FEATURES``, the reason in :attr:`ControllerLoop.feature_reason`): were it
+  accepted, its negative age would keep it "fresh" until the clock caught up with the stamp,
+  and the staleness watchdog would be off for that long. A valid sample whose values are not
+  a length-``D`` vector of finite numbers within ``MAX_FEATURE_ABS`` is invalid too.
+- The controller: an input error or a numeric failure (``ArithmeticError``, ``LinAlgError``)
+  in ``act`` or ``learn`` holds the tick (``ACT_ERROR``); any other exception is a bug and
+  leaves the tick (the daemon's last-resort guard stops the arms).
+- Events: one key per source of a repeated fault (and kind + text otherwise) publishes at
+  most once per :data:`EVENT_REPEAT_INTERVAL_NS`; the repeats in between are counted
+  (``events_suppressed``) and the next published one says how many (``repeats``), so a
+  fault that recurs every tick cannot flood ``rtdom/{robot}/events``.
 """
 
 from __future__ import annotations
@@ -77,6 +103,7 @@ from rtdom.runtime.deadline import DeadlineMonitor, Stage
 from rtdom.runtime.goals import Goal, GoalManager, GoalStatus
 from rtdom.runtime.telemetry import TelemetryRecorder
 from rtdom.transport.channels import ServoCommand
+from rtdom.transport.messages import MAX_FEATURE_ABS, MAX_STAMP_SKEW_NS
 
 #: How far the commanded TCP may lead the measured one [m] (two max steps).
 MAX_LEAD_M = 0.01
@@ -85,8 +112,43 @@ MIN_LEARN_STEP_M = 1e-4
 #: Events kept for publication; older ones are dropped (and counted) if nobody publishes.
 EVENT_QUEUE_LEN = 64
 _SEPARATION = EnvelopeFlag.SEPARATION_MAX | EnvelopeFlag.SEPARATION_MIN
+#: Controller failures that hold the tick: inputs it refuses, numeric failures on them.
+_NUMERIC_ERRORS = (ControllerInputError, ArithmeticError, np.linalg.LinAlgError)
 #: Measured TCP positions kept to pair feature changes with gripper motion (≈ 1 s at 30 Hz).
 TCP_HISTORY_LEN = 32
+#: Measured joints may read this far beyond a joint limit and still be accepted [rad]: a
+#: simulator's soft joint limits and a real arm's encoders overshoot a limit by a few mrad.
+#: Beyond it the reading is not a YuMi pose but a fault (the servo also refuses it).
+MEASURED_LIMIT_MARGIN_RAD = 0.05
+#: Events under one key publish at most once per this interval [ns] (rate limit).
+EVENT_REPEAT_INTERVAL_NS = 1_000_000_000
+#: Keys the event rate limiter tracks; past this, keys idle for an interval are forgotten.
+EVENT_KEYS_MAX = 64
+_INT64_MIN, _INT64_MAX = -(1 << 63), (1 << 63) - 1
+
+
+def _clamp_i64(v: int) -> int:
+    """``v`` limited to int64 (telemetry columns), for differences of untrusted stamps."""
+    return _INT64_MIN if v < _INT64_MIN else _INT64_MAX if v > _INT64_MAX else v
+
+
+class _FeatureFault(enum.IntEnum):
+    """Why the loop refused the newest feature sample (formatted only when reported)."""
+
+    NONE = 0
+    INVALID = 1  # the source said so (its reason)
+    FUTURE_STAMP = 2
+    BAD_VALUES = 3  # not finite or beyond MAX_FEATURE_ABS
+    BAD_SHAPE = 4  # not a numeric length-D vector
+
+
+class _ServoFault(enum.IntEnum):
+    """Why the loop refused the servo's joints (formatted only when reported)."""
+
+    NONE = 0
+    UNAVAILABLE = 1  # the link said no
+    NON_FINITE = 2
+    BEYOND_LIMITS = 3
 
 
 class Mode(enum.IntEnum):
@@ -234,6 +296,14 @@ class ControllerLoop:
         self._now_ns = now_ns
         self._perf_ns = perf_ns
         self.max_feature_age_ns = round(cfg.loop.feature_max_age_s * 1e9)
+        # Joint limits (ABB order per arm): targets are clipped into them, measured joints
+        # are accepted up to MEASURED_LIMIT_MARGIN_RAD beyond them.
+        self.q_lower_rad = np.stack([self.kin.lower_rad(a) for a in ARMS])
+        self.q_upper_rad = np.stack([self.kin.upper_rad(a) for a in ARMS])
+        self._q_lower_meas = self.q_lower_rad - MEASURED_LIMIT_MARGIN_RAD
+        self._q_upper_meas = self.q_upper_rad + MEASURED_LIMIT_MARGIN_RAD
+        self._q_read = np.zeros((2, 7))  # the link writes here; copied to q_meas if usable
+        self._q_excess = np.zeros((2, 7))
         self.feature_wait_ns = round(cfg.loop.feature_wait_ms * 1e6) if wait_for_features else 0
         # Preallocated state.
         self.q_meas = np.zeros((2, 7))
@@ -269,6 +339,22 @@ class ControllerLoop:
         self.learned = 0
         self.act_errors = 0
         self.ik_failures = 0
+        #: Joint vectors from the servo link refused (non-finite, beyond the limits).
+        self.servo_refused = 0
+        #: Servo stamps not entered into the TCP history (not a time on the loop's clock).
+        self.servo_stamps_refused = 0
+        #: Valid feature samples refused (future stamp, bad values or shape).
+        self.features_refused = 0
+        #: Events not queued by the rate limiter, and queued events dropped unpublished.
+        self.events_suppressed = 0
+        self.events_dropped = 0
+        self._event_slots: dict[str, list[int]] = {}  # key → [last queued ns, repeats since]
+        self._repeats = 0  # repeats of the key _may_report last allowed
+        self._feature_fault = _FeatureFault.NONE
+        self._feature_fault_ns = 0  # how far in the future (FUTURE_STAMP) [ns]
+        self._feature_invalid_reason = ""  # the source's reason (INVALID), a reference
+        self._servo_fault = _ServoFault.NONE
+        self._servo_fault_at = (0, 0, 0.0)  # arm, joint index, value of the first bad joint
         self.last_tick: TickInfo | None = None
         self._last_goal_status = GoalStatus.NONE
         self._last_mode = Mode.IDLE
@@ -277,16 +363,105 @@ class ControllerLoop:
     # -- lifecycle and commands (loop thread) ---------------------------------------------
 
     def start(self) -> bool:
-        """Anchor the commanded TCPs at the measured pose. False if the servo has no state."""
-        if not self.link.read(self.q_meas):
+        """Anchor the commanded TCPs at the measured pose. False if the servo has no usable
+        state (unavailable, or joints refused: see the module docstring, "Inputs")."""
+        if not self._read_servo():
             return False
-        self.q_target[:] = self.q_meas
+        self._anchor()
+        return True
+
+    def _anchor(self) -> None:
+        """Targets and commanded TCPs at the (accepted) measured joints ``q_meas``.
+
+        The joint targets are the measured joints clipped into the limits (they may read up
+        to MEASURED_LIMIT_MARGIN_RAD beyond), so no target is ever outside them.
+        """
+        np.clip(self.q_meas, self.q_lower_rad, self.q_upper_rad, out=self.q_target)
         for i, arm in enumerate(ARMS):
-            T = self.kin.fk(arm, self.q_meas[i])
+            T = self.kin.fk(arm, self.q_target[i])
             self.r_cmd[i] = T[:3, 3]
             self.R_hold[i] = T[:3, :3]
         self._have_prev = False
         self.started = True
+
+    def _read_servo(self) -> bool:
+        """Read the link; accept the joints into ``q_meas`` if usable. Loop thread, no
+        allocation: two reductions decide (NaN fails both comparisons)."""
+        if not self.link.read(self._q_read):
+            self._servo_fault = _ServoFault.UNAVAILABLE
+            return False
+        q = self._q_read
+        np.subtract(q, self._q_upper_meas, out=self._q_excess)
+        above = float(self._q_excess.max())
+        np.subtract(self._q_lower_meas, q, out=self._q_excess)
+        below = float(self._q_excess.max())
+        if above <= 0.0 and below <= 0.0:
+            self._servo_fault = _ServoFault.NONE
+            self.q_meas[:] = q
+            return True
+        # The fault path (the tick holds): small temporaries are fine here.
+        self.servo_refused += 1
+        finite = np.isfinite(q)
+        if not finite.all():
+            self._servo_fault = _ServoFault.NON_FINITE
+            arm, j = (int(x) for x in np.argwhere(~finite)[0])
+        else:
+            self._servo_fault = _ServoFault.BEYOND_LIMITS
+            beyond = (q > self._q_upper_meas) | (q < self._q_lower_meas)
+            arm, j = (int(x) for x in np.argwhere(beyond)[0])
+        self._servo_fault_at = (arm, j, float(q[arm, j]))
+        if self._may_report("servo_joints"):
+            self._queue_event("fault", f"servo joint state refused: {self.servo_fault}")
+        return False
+
+    @property
+    def servo_fault(self) -> str:
+        """Why the servo's joints were last refused ("" if they were accepted or the link had
+        none). Formats a string: for reports, not the hot path."""
+        f = self._servo_fault
+        if f is _ServoFault.NONE:
+            return ""
+        if f is _ServoFault.UNAVAILABLE:
+            return "servo link has no joint state"
+        arm, j, v = self._servo_fault_at
+        name = f"{ARMS[arm]}/joint_{j + 1}"
+        if f is _ServoFault.NON_FINITE:
+            return f"{name} = {v} rad is not finite; holding (fault)"
+        lo, hi = self.q_lower_rad[arm, j], self.q_upper_rad[arm, j]
+        return (
+            f"{name} = {v:.6g} rad is beyond its limits [{lo:.4f}, {hi:.4f}] rad by more than "
+            f"{MEASURED_LIMIT_MARGIN_RAD} rad; holding (fault)"
+        )
+
+    @property
+    def feature_reason(self) -> str:
+        """Why the newest feature sample was not used ("" if it was). Formats a string."""
+        f = self._feature_fault
+        if f is _FeatureFault.NONE:
+            return ""
+        if f is _FeatureFault.INVALID:
+            return self._feature_invalid_reason or "invalid"
+        if f is _FeatureFault.FUTURE_STAMP:
+            return (
+                f"feature stamp {self._feature_fault_ns / 1e6:.0f} ms in the future of the "
+                f"loop's clock (at most {MAX_STAMP_SKEW_NS / 1e6:g} ms): not trusted as fresh"
+            )
+        if f is _FeatureFault.BAD_VALUES:
+            return f"feature values not finite or beyond the bound {MAX_FEATURE_ABS:g}"
+        return f"feature values are not a numeric vector of {self.feature_dim} values"
+
+    def _features_usable(self, values: object) -> bool:
+        """Whether a valid sample's ``values`` may enter the controller (no allocation)."""
+        if (
+            not isinstance(values, np.ndarray)
+            or values.shape != (self.feature_dim,)
+            or values.dtype.kind not in "fiu"
+        ):
+            self._feature_fault = _FeatureFault.BAD_SHAPE
+            return False
+        if not (float(values.min()) >= -MAX_FEATURE_ABS and float(values.max()) <= MAX_FEATURE_ABS):
+            self._feature_fault = _FeatureFault.BAD_VALUES
+            return False
         return True
 
     @property
@@ -370,11 +545,11 @@ class ControllerLoop:
 
         # 1. read
         mon.begin(Stage.READ)
-        servo_ok = self.link.read(self.q_meas)
+        servo_ok = self._read_servo()
         if servo_ok and not self.started:
-            self.start()
+            self._anchor()
         if servo_ok:
-            self._record_tcp(self.link.stamp_ns)
+            self._record_tcp(self.link.stamp_ns, now)
         sample = self.features.latest()
         if (
             self.feature_wait_ns > 0
@@ -393,16 +568,30 @@ class ControllerLoop:
         hold = HoldReason.NONE
         fresh = False
         out.feature_age_ns = -1
+        self._feature_fault = _FeatureFault.NONE
         if not (servo_ok and self.started):
             hold = HoldReason.SERVO_DOWN
         elif sample is None:
             hold = HoldReason.NO_FEATURES
         else:
-            out.feature_age_ns = now - sample.stamp_ns
+            # The stamp comes from outside: its age may be anything (clamped for telemetry).
+            age_ns = now - sample.stamp_ns
+            out.feature_age_ns = _clamp_i64(age_ns)
             if not sample.valid:
                 hold = HoldReason.INVALID_FEATURES
-            elif out.feature_age_ns > self.max_feature_age_ns:
+                self._feature_fault = _FeatureFault.INVALID
+                self._feature_invalid_reason = sample.reason
+            elif age_ns < -MAX_STAMP_SKEW_NS:
+                # A future stamp would read as fresh until the clock reached it: not trusted.
+                hold = HoldReason.INVALID_FEATURES
+                self._feature_fault = _FeatureFault.FUTURE_STAMP
+                self._feature_fault_ns = -out.feature_age_ns
+                self.features_refused += 1
+            elif age_ns > self.max_feature_age_ns:
                 hold = HoldReason.STALE_FEATURES
+            elif not self._features_usable(sample.values):
+                hold = HoldReason.INVALID_FEATURES
+                self.features_refused += 1
             else:
                 self._s[:] = sample.values
                 fresh = sample.seq != self._last_seq
@@ -443,10 +632,14 @@ class ControllerLoop:
                     self._dr[:] = action.dr
                     out.variance = action.variance
                     out.action_m = math.sqrt(float(np.dot(self._dr, self._dr)))
-                except ControllerInputError as exc:
+                except _NUMERIC_ERRORS as exc:
+                    # Inputs the controller cannot use (or a numeric failure on them): hold.
                     self.act_errors += 1
                     hold = HoldReason.ACT_ERROR
-                    self._event("fault", f"controller rejected its input: {exc}")
+                    if self._may_report("act_error"):
+                        self._queue_event(
+                            "fault", f"controller rejected its input: {type(exc).__name__}: {exc}"
+                        )
         if not mon.end(Stage.ACT) and hold is HoldReason.NONE:
             hold = HoldReason.ACT_LATE  # fallback HOLD: the late result is discarded
         if hold is not HoldReason.NONE:
@@ -496,10 +689,12 @@ class ControllerLoop:
         # Nothing is written before the loop has anchored its targets at measured joints:
         # the servo then holds the arm (stale targets → Ruckig stop) instead of being sent
         # the zero-initialised buffer.
-        written = self.started and self.link.write(self.q_target, self.command)
+        written = (
+            self.started and self._targets_safe() and self.link.write(self.q_target, self.command)
+        )
         mon.end(Stage.WRITE)
         if written and fresh and sample is not None and moved:
-            out.feature_to_command_ns = self._now_ns() - sample.recv_ns
+            out.feature_to_command_ns = _clamp_i64(self._now_ns() - sample.recv_ns)
         else:
             out.feature_to_command_ns = -1
 
@@ -567,8 +762,36 @@ class ControllerLoop:
             return True
         return False
 
-    def _record_tcp(self, stamp_ns: int) -> None:
-        """Append the measured TCPs (FK of the servo's joints) at ``stamp_ns`` to the ring."""
+    def _targets_safe(self) -> bool:
+        """Last line before the write: every joint target finite and within the limits.
+
+        The anchor clips and the IK clamps, so this changes nothing unless a bug slipped a
+        bad target through; then the clip keeps it within the limits, and a non-finite
+        target is not written at all: the loop re-anchors at the measured pose next tick
+        (the servo holds on the stale targets meanwhile). No allocation.
+        """
+        np.clip(self.q_target, self.q_lower_rad, self.q_upper_rad, out=self.q_target)
+        if math.isfinite(float(np.sum(self.q_target))):
+            return True
+        self.started = False
+        if self._may_report("targets"):
+            self._queue_event("fault", "joint targets not finite: not written, re-anchoring")
+        return False
+
+    def _record_tcp(self, stamp_ns: int, now_ns: int) -> None:
+        """Append the measured TCPs (FK of the servo's joints) at ``stamp_ns`` to the ring.
+
+        ``stamp_ns`` comes from the link: one that is not an integer time on the loop's
+        clock up to ``now_ns`` + MAX_STAMP_SKEW_NS is not recorded (counted), since a future
+        stamp would also block every later, true one (the ring only moves forward).
+        """
+        if (
+            isinstance(stamp_ns, bool)
+            or not isinstance(stamp_ns, int | np.integer)
+            or not 0 <= stamp_ns <= now_ns + MAX_STAMP_SKEW_NS
+        ):
+            self.servo_stamps_refused += 1
+            return
         n = self._hist_n
         if n and stamp_ns <= self._hist_t[(n - 1) % TCP_HISTORY_LEN]:
             return  # the servo has not written since the last read
@@ -617,8 +840,12 @@ class ControllerLoop:
                 try:
                     self.controller.learn(self._ds, self._dr_meas)
                     self.learned += 1
-                except ControllerInputError as exc:
-                    self._event("fault", f"controller rejected a learning pair: {exc}")
+                except _NUMERIC_ERRORS as exc:
+                    if self._may_report("learn_error"):
+                        self._queue_event(
+                            "fault",
+                            f"controller rejected a learning pair: {type(exc).__name__}: {exc}",
+                        )
                 self.monitor.end(Stage.LEARN)
         self._s_prev[:] = self._s
         self._r_meas_prev[:] = self._r_meas
@@ -658,12 +885,62 @@ class ControllerLoop:
                 HoldReason.NO_FEATURES,
                 HoldReason.INVALID_FEATURES,
             ):
-                self._event("stale_features", f"holding: {hold.name.lower().replace('_', ' ')}")
+                why = self.feature_reason
+                self._event(
+                    "stale_features",
+                    f"holding: {hold.name.lower().replace('_', ' ')}"
+                    + (f" ({why})" if why else ""),
+                )
             elif hold is HoldReason.ACT_LATE:
                 self._event("deadline_miss", "act exceeded its budget: holding this tick")
             self._last_hold = hold
 
-    def _event(self, kind: str, text: str, **data: float | int | str) -> None:
+    def _event(
+        self, kind: str, text: str, *, key: str | None = None, **data: float | int | str
+    ) -> None:
+        """Queue an event, rate-limited under ``key`` (default: kind and text)."""
+        if self._may_report(key if key is not None else f"{kind}: {text}"):
+            self._queue_event(kind, text, **data)
+
+    def _may_report(self, key: str) -> bool:
+        """The rate limiter: True if an event under ``key`` may be queued now.
+
+        At most one per :data:`EVENT_REPEAT_INTERVAL_NS` per key; a refused one is counted
+        (``events_suppressed``, and for the key: the next queued event carries ``repeats``).
+        Call before formatting an event's text, so a suppressed repeat costs no string.
+        """
+        now = self._now_ns()
+        slot = self._event_slots.get(key)
+        if slot is None:
+            if len(self._event_slots) >= EVENT_KEYS_MAX:
+                for k in [
+                    k
+                    for k, v in self._event_slots.items()
+                    if now - v[0] >= EVENT_REPEAT_INTERVAL_NS
+                ]:
+                    del self._event_slots[k]
+                if len(self._event_slots) >= EVENT_KEYS_MAX:
+                    self._event_slots.clear()  # all recent and distinct: start over
+            self._event_slots[key] = [now, 0]
+            self._repeats = 0
+            return True
+        if now - slot[0] >= EVENT_REPEAT_INTERVAL_NS:
+            self._repeats = slot[1]
+            slot[0], slot[1] = now, 0
+            return True
+        slot[1] += 1
+        self.events_suppressed += 1
+        return False
+
+    def _queue_event(self, kind: str, text: str, **data: float | int | str) -> None:
+        """Append an event (after :meth:`_may_report` said yes); counts one dropped when the
+        queue is full (nobody published)."""
+        if self._repeats:
+            data["repeats"] = self._repeats
+            text = f"{text} (and {self._repeats} more like it since the last report)"
+            self._repeats = 0
+        if len(self.events) == self.events.maxlen:
+            self.events_dropped += 1  # the deque drops the oldest
         self.events.append(LoopEvent(kind, text, self._now_ns(), dict(data)))
 
     def _fill_row(self, row: np.void, info: TickInfo, compute_ns: int) -> None:
