@@ -25,6 +25,23 @@ the daemon's working directory (systemd: ``WorkingDirectory``).
 Goal-free controllers (the forest policy, see :mod:`rtdom.runtime.loop`): ``rtdom cmd
 start`` starts the policy, goals are refused with the reason, and the status says
 ``drive = policy``.
+
+Inputs: goals and commands arrive decoded and bounded (:mod:`rtdom.transport.messages`);
+:meth:`Daemon.handle_goal` checks only what depends on this daemon (the feature name and
+dimension, a goal-free controller). Feature messages, goals and commands, and the joints the
+servo link returns cannot raise out of the loop (:mod:`rtdom.runtime.loop`, "Inputs"), and
+:meth:`Daemon._publish` never raises: a value a message would refuse is left out (a feature
+error beyond the bound is published as none, texts are cut to the cap) and a message that
+still fails is counted (``publish_errors``), not sent.
+
+Last-resort guard: anything else that raises in a tick, in a goal or command handler or in
+the slack work is a bug, and a robot controller must not die of it holding the hub port and
+leaving the servo on its last targets. The daemon logs it once with the traceback, cancels
+the goal, commands the servo's Ruckig STOP, publishes a ``fault`` event and latches an
+*internal fault*: each tick then only reads the servo, commands STOP and publishes the
+state (mode ``fault``); goal and command queries are still answered (goals are refused,
+``start`` too, with the reason) until ``rtdom cmd reset`` clears the latch and resets the
+controller. Further errors while latched are counted (``internal_errors``), not logged again.
 """
 
 from __future__ import annotations
@@ -46,18 +63,20 @@ from rtdom.config import Config
 from rtdom.control.base import Controller
 from rtdom.control.registry import make_controller
 from rtdom.perception.spec import build_feature_set
-from rtdom.runtime.clock import LoopClock
+from rtdom.runtime.clock import LoopClock, TickInfo
 from rtdom.runtime.deadline import DeadlineMonitor, Stage
 from rtdom.runtime.goals import Goal
-from rtdom.runtime.goals import GoalMode as LoopGoalMode
-from rtdom.runtime.loop import ControllerLoop, FeatureSample, Mode, goal_free_reason
+from rtdom.runtime.loop import ControllerLoop, FeatureSample, LoopEvent, Mode, goal_free_reason
 from rtdom.runtime.rt import apply_realtime, collect_in_slack, restore_gc
 from rtdom.runtime.sdnotify import SdNotify
 from rtdom.runtime.telemetry import TelemetryRecorder
 from rtdom.transport import channels, keys
-from rtdom.transport.base import ChannelNotFoundError
+from rtdom.transport.base import ChannelNotFoundError, MessageError
 from rtdom.transport.channels import ServoCommand
 from rtdom.transport.messages import (
+    MAX_DURATION_MS,
+    MAX_FEATURE_ERROR,
+    MAX_TEXT_LEN,
     CmdReply,
     CmdRequest,
     Command,
@@ -68,6 +87,7 @@ from rtdom.transport.messages import (
     GoalReply,
     GoalRequest,
     LoopStats,
+    Scalar,
     StateMsg,
 )
 from rtdom.transport.session import LatestValue, MsgPublisher, RequestServer, open_session
@@ -80,11 +100,6 @@ _MODE_MSG = {
     Mode.RUNNING: DaemonMode.RUNNING,
     Mode.HOLDING: DaemonMode.HOLDING,
     Mode.FAULT: DaemonMode.FAULT,
-}
-_GOAL_MODE = {
-    "single": LoopGoalMode.SINGLE,
-    "set": LoopGoalMode.SET,
-    "sequence": LoopGoalMode.SEQUENCE,
 }
 #: The servo's joint state is stale after this long [ns] (it writes at 250 Hz).
 SERVO_STALE_NS = 100_000_000
@@ -263,9 +278,15 @@ class Daemon:
         )
         self.clock = LoopClock.from_config(cfg.loop)
         self._state_seq = 0
-        self._deadline_keys = [s.label for s in Stage]
         self._phase_seq = -1
         self._phase_err_ns = 0.0
+        #: Why the last-resort guard latched (None: not latched); see the module docstring.
+        self.internal_fault: str | None = None
+        #: Exceptions the guard caught (all of them, logged or not).
+        self.internal_errors = 0
+        #: State or event messages that could not be built or sent.
+        self.publish_errors = 0
+        self._fault_q = np.zeros((2, 7))  # joints read while latched (keeps at_rest current)
 
     def lock_phase(self, tick_start_ns: int) -> None:
         """Phase-lock the schedule to feature arrivals (slack work, once per tick).
@@ -289,44 +310,30 @@ class Daemon:
     # -- slack work ------------------------------------------------------------------------
 
     def _publish(self, loop: ControllerLoop) -> None:
-        """Publish stage: the state message, then pending events."""
-        mon = loop.monitor
-        info = loop.last_tick
+        """Publish stage: the state message, then pending events. Never raises (loop thread):
+        values the messages would refuse are left out, and a message that still cannot be
+        built is counted in ``publish_errors`` and logged (the first, then every 1000th)."""
         self._state_seq += 1
-        stats = LoopStats(
-            ticks=loop.ticks,
-            overruns=self.clock.overruns,
-            deadline_misses={
-                k: mon.misses(s) for k, s in zip(self._deadline_keys, Stage, strict=True)
-            },
-            last_compute_ms=mon.last_compute_ns / 1e6,
-            prev_tick_latency_ms=self._start_to_write_ms(mon),
-        )
-        err = loop.out.feature_error
-        msg = StateMsg(
-            seq=self._state_seq,
-            stamp_ns=info.start_ns if info is not None else time.monotonic_ns(),
-            mode=_MODE_MSG[loop.out.mode],
-            controller=loop.controller.name,
-            goal_id=loop.goal_id,
-            feature_error=None if not math.isfinite(err) else float(err),
-            loop=stats,
-            left_q_target_rad=loop.q_target[0],
-            right_q_target_rad=loop.q_target[1],
-            left_q_rad=loop.q_meas[0],
-            right_q_rad=loop.q_meas[1],
-        )
-        self.state_pub.put(msg)
+        try:
+            msg = state_message(loop, self._state_seq, self.clock.overruns)
+        except MessageError as exc:
+            self._publish_failed(f"state message: {exc}")
+        else:
+            self.state_pub.put(msg)
         while loop.events:
             ev = loop.events.popleft()
             try:
-                kind = EventKind(ev.kind)
-            except ValueError:
-                kind = EventKind.FAULT
-            self.events_pub.put(
-                EventMsg(kind=kind, text=ev.text, stamp_ns=ev.stamp_ns, data=ev.data)
-            )
+                event = event_message(ev)
+            except MessageError as exc:
+                self._publish_failed(f"event {ev.kind}: {exc}")
+                continue
+            self.events_pub.put(event)
             log.info("event %s: %s", ev.kind, ev.text)
+
+    def _publish_failed(self, what: str) -> None:
+        self.publish_errors += 1
+        if self.publish_errors == 1 or self.publish_errors % 1000 == 0:
+            log.error("could not publish (%d so far): %s", self.publish_errors, what)
 
     @staticmethod
     def _start_to_write_ms(mon: DeadlineMonitor) -> float:
@@ -337,27 +344,15 @@ class Daemon:
         return total / 1e6
 
     def handle_goal(self, req: GoalRequest) -> GoalReply:
-        if self.loop.goal_free:  # first: whatever the goal, this controller takes none
-            return GoalReply.rejected(goal_free_reason(self.loop.controller.name))
-        if req.feature != self.cfg.perception.name:
-            return GoalReply.rejected(
-                f"goal is for feature {req.feature!r}; this daemon controls {self.cfg.perception.name!r}"
-            )
-        if req.targets.shape[1] != self.feature_dim:
-            return GoalReply.rejected(
-                f"goal targets have dimension {req.targets.shape[1]}; feature "
-                f"{self.cfg.perception.name!r} has dimension {self.feature_dim}"
-            )
-        goal = Goal(
-            _GOAL_MODE[req.mode.value],
-            np.array(req.targets, dtype=np.float64),
-            float(req.tolerance),
-            math.inf if req.timeout_s == 0 else float(req.timeout_s),
-        )
-        reason = self.loop.set_goal(goal)
-        if reason is not None:
-            return GoalReply.rejected(reason)
-        return GoalReply(accepted=True, reason="", goal_id=self.loop.goal_id)
+        """Accept or refuse a decoded goal (slack work, loop thread).
+
+        The decoder bounded every number in ``req``; this checks only what depends on the
+        daemon: the controller takes goals, the feature name, the dimension, no latched
+        internal fault.
+        """
+        if self.internal_fault is not None:
+            return GoalReply.rejected(self._fault_refusal())
+        return goal_reply(self.loop, self.cfg.perception.name, self.feature_dim, req)
 
     def status_map(self) -> Mapping[str, str | int | float | bool]:
         loop = self.loop
@@ -382,20 +377,99 @@ class Daemon:
         }
 
     def handle_cmd(self, req: CmdRequest) -> CmdReply:
+        """Run a decoded command (slack work, loop thread). With a latched internal fault,
+        ``reset`` clears it, ``start`` is refused and the others run as usual."""
         loop = self.loop
-        if req.command is Command.START:
-            loop.start_command()  # lifts a hold; starts a goal-free policy
-        elif req.command is Command.HOLD:
-            loop.hold()
-        elif req.command is Command.STOP:
-            loop.stop()
-        elif req.command is Command.RESET:
-            loop.reset_model()
+        if self.internal_fault is not None:
+            if req.command is Command.START:
+                return CmdReply(ok=False, reason=self._fault_refusal(), status=self.status_map())
+            if req.command is Command.RESET:
+                log.info("reset: clearing the internal fault (%s)", self.internal_fault)
+                self.internal_fault = None
+            elif req.command is Command.STATUS:
+                return CmdReply(ok=True, reason=self._fault_refusal(), status=self.status_map())
+        run_command(loop, req.command)
         return CmdReply(ok=True, reason="", status=self.status_map())
 
     def slack_work(self) -> None:
-        self.goal_server.poll(self.handle_goal, max_requests=4)
-        self.cmd_server.poll(self.handle_cmd, max_requests=4)
+        self.goal_server.poll(self._guarded_goal, max_requests=4)
+        self.cmd_server.poll(self._guarded_cmd, max_requests=4)
+
+    # -- the last-resort guard (module docstring) --------------------------------------------
+
+    def _guarded_goal(self, req: GoalRequest) -> GoalReply:
+        try:
+            return self.handle_goal(req)
+        except Exception as exc:  # a handler bug: latch the fault, still answer the client
+            self._internal_error(exc, "goal handler")
+            return GoalReply.rejected(self._fault_refusal())
+
+    def _guarded_cmd(self, req: CmdRequest) -> CmdReply:
+        try:
+            return self.handle_cmd(req)
+        except Exception as exc:
+            self._internal_error(exc, f"{req.command.value} command")
+            return CmdReply.rejected(self._fault_refusal())
+
+    def _fault_refusal(self) -> str:
+        return (
+            f"daemon in fault after an internal error ({self.internal_fault}); the arms were "
+            "stopped: send `rtdom cmd reset`"
+        )[:MAX_TEXT_LEN]
+
+    def tick_guarded(self, info: TickInfo) -> None:
+        """One tick: the loop's, or while the internal fault is latched, only STOP and the
+        state. An exception latches the fault (loop thread)."""
+        try:
+            if self.internal_fault is None:
+                self.loop.tick(info)
+            else:
+                self._fault_tick(info)
+        except Exception as exc:
+            self._internal_error(exc, "tick")
+
+    def _fault_tick(self, info: TickInfo) -> None:
+        """A tick with the internal fault latched: command STOP, publish the state as mode
+        ``fault``, read the servo (so shutdown sees it come to rest). STOP first: whatever
+        fails after it, the servo has been told to brake this tick."""
+        loop = self.loop
+        loop.last_tick = info
+        loop.out.mode = Mode.FAULT
+        loop.link.write(loop.q_target, ServoCommand.STOP)
+        self._publish(loop)
+        loop.link.read(self._fault_q)
+
+    def _internal_error(self, exc: Exception, where: str) -> None:
+        """Latch the internal fault for ``exc`` (raised in ``where``): log it once with the
+        traceback, cancel the goal, command STOP, publish a fault event. Never raises."""
+        self.internal_errors += 1
+        if self.internal_fault is not None:
+            return  # latched already: counted, not logged again
+        self.internal_fault = f"{where}: {type(exc).__name__}: {exc}"[:300]
+        log.error(
+            "internal error in the %s: stopping the arms, fault until `rtdom cmd reset`",
+            where,
+            exc_info=exc,
+        )
+        loop = self.loop
+        loop.out.mode = Mode.FAULT
+        for action in (
+            loop.stop,  # cancels the goal; the loop's own command becomes STOP too
+            lambda: loop.link.write(loop.q_target, ServoCommand.STOP),
+            lambda: self.events_pub.put(
+                EventMsg(
+                    kind=EventKind.FAULT,
+                    text=f"internal error, arms stopped: {self.internal_fault}"[:MAX_TEXT_LEN],
+                    stamp_ns=time.monotonic_ns(),
+                    data={"internal_errors": self.internal_errors},
+                )
+            ),
+        ):
+            try:
+                action()
+            except Exception as nested:  # keep going: the STOP matters more than the event
+                self.internal_errors += 1
+                log.error("while stopping after the internal error: %r", nested)
 
     # -- lifecycle -------------------------------------------------------------------------
 
@@ -416,9 +490,12 @@ class Daemon:
         mon = self.loop.monitor
         while not self.stop_requested.is_set():
             info = self.clock.tick()
-            self.loop.tick(info)
-            self.slack_work()
-            self.lock_phase(info.start_ns)
+            self.tick_guarded(info)
+            try:
+                self.slack_work()
+                self.lock_phase(info.start_ns)
+            except Exception as exc:  # the last-resort guard (module docstring)
+                self._internal_error(exc, "slack work")
             notify.watchdog_if_due(time.monotonic_ns())
             collect_in_slack(mon.slack_ns())
             if end_ns is not None and time.monotonic_ns() >= end_ns:
@@ -432,7 +509,7 @@ class Daemon:
         deadline = time.monotonic_ns() + round(self.cfg.daemon.stop_timeout_s * 1e9)
         while time.monotonic_ns() < deadline:
             info = self.clock.tick()
-            self.loop.tick(info)
+            self.tick_guarded(info)
             if self.link.reader is None or (self.link.stopping and self.link.at_rest()):
                 break
         self.close()
@@ -453,6 +530,108 @@ class Daemon:
         self.link.close()
         self.session.close()
         restore_gc()
+
+
+def goal_reply(loop: ControllerLoop, feature: str, feature_dim: int, req: GoalRequest) -> GoalReply:
+    """The daemon's answer to a decoded goal for ``loop``, which controls ``feature`` of
+    dimension ``feature_dim``; accepting it sets the goal (loop thread).
+
+    The decoder bounded every number in ``req``; this checks only what depends on the
+    daemon: a controller that takes goals, the feature name and the dimension.
+    """
+    if loop.goal_free:  # first: whatever the goal, this controller takes none
+        return GoalReply.rejected(goal_free_reason(loop.controller.name))
+    if req.feature != feature:
+        return GoalReply.rejected(
+            f"goal is for feature {req.feature!r}; this daemon controls {feature!r}"
+        )
+    if req.targets.shape[1] != feature_dim:
+        return GoalReply.rejected(
+            f"goal targets have dimension {req.targets.shape[1]}; feature "
+            f"{feature!r} has dimension {feature_dim}"
+        )
+    reason = loop.set_goal(Goal.from_request(req))
+    if reason is not None:
+        return GoalReply.rejected(reason)
+    return GoalReply(accepted=True, reason="", goal_id=loop.goal_id)
+
+
+def run_command(loop: ControllerLoop, command: Command) -> None:
+    """What a decoded command does to ``loop`` (``status`` nothing; loop thread)."""
+    if command is Command.START:
+        loop.start_command()  # lifts a hold; starts a goal-free policy
+    elif command is Command.HOLD:
+        loop.hold()
+    elif command is Command.STOP:
+        loop.stop()
+    elif command is Command.RESET:
+        loop.reset_model()
+
+
+_DEADLINE_KEYS = tuple(s.label for s in Stage)
+
+
+def state_message(loop: ControllerLoop, seq: int, overruns: int) -> StateMsg:
+    """The state message for ``loop``'s last tick (publish stage, loop thread).
+
+    Values a message would refuse are left out rather than failing: a feature error that is
+    not finite or beyond MAX_FEATURE_ERROR is "none", durations are clipped to
+    [0, MAX_DURATION_MS]. The joints are the loop's, finite and within the limits (plus the
+    measured margin) by the loop's checks; a MessageError here means that guarantee broke.
+    """
+    mon = loop.monitor
+    info = loop.last_tick
+    err = loop.out.feature_error
+    stats = LoopStats(
+        ticks=loop.ticks,
+        overruns=overruns,
+        deadline_misses={k: mon.misses(s) for k, s in zip(_DEADLINE_KEYS, Stage, strict=True)},
+        last_compute_ms=_duration_ms(mon.last_compute_ns / 1e6),
+        prev_tick_latency_ms=_duration_ms(Daemon._start_to_write_ms(mon)),
+    )
+    return StateMsg(
+        seq=seq,
+        stamp_ns=info.start_ns if info is not None else time.monotonic_ns(),
+        mode=_MODE_MSG[loop.out.mode],
+        controller=loop.controller.name,
+        goal_id=loop.goal_id,
+        feature_error=float(err) if 0.0 <= err <= MAX_FEATURE_ERROR else None,
+        loop=stats,
+        left_q_target_rad=loop.q_target[0],
+        right_q_target_rad=loop.q_target[1],
+        left_q_rad=loop.q_meas[0],
+        right_q_rad=loop.q_meas[1],
+    )
+
+
+def event_message(ev: LoopEvent) -> EventMsg:
+    """The event message for a loop event: an unknown kind is a fault, the text is cut to
+    the cap, non-finite data values become none."""
+    try:
+        kind = EventKind(ev.kind)
+    except ValueError:
+        kind = EventKind.FAULT
+    return EventMsg(
+        kind=kind,
+        text=ev.text[:MAX_TEXT_LEN],
+        stamp_ns=ev.stamp_ns,
+        data={k: _display_scalar(v) for k, v in ev.data.items()},
+    )
+
+
+def _duration_ms(ms: float) -> float:
+    """A loop timing for the state message: within [0, MAX_DURATION_MS] [ms]."""
+    return ms if 0.0 <= ms <= MAX_DURATION_MS else (0.0 if not ms > 0.0 else MAX_DURATION_MS)
+
+
+def _display_scalar(v: Scalar) -> Scalar:
+    """An event data value the message takes: non-finite floats become None, long texts
+    are cut to the cap."""
+    if isinstance(v, float) and not math.isfinite(v):
+        return None
+    if isinstance(v, str):
+        return v[:MAX_TEXT_LEN]
+    return v
 
 
 def run_daemon(cfg: Config, *, seconds: float | None = None, run_dir: Path | None = None) -> int:
