@@ -22,6 +22,14 @@ A frame that cannot be used (empty, wrong size or dtype, all background, markers
 without depth, a payload that does not decode) gives an *invalid* message whose reason says
 why; nothing in a frame can crash the process or put a NaN on the wire.
 
+Frame stamps are not trusted: a frame stamped more than ``MAX_STAMP_SKEW_NS`` in the future
+of this host's ``time.monotonic_ns()`` (:func:`frame_stamp_reason`) is refused, published as
+an invalid feature stamped with its arrival time, and never processed. A valid feature with
+that stamp would read as fresh to the controller until the clock caught up with it (the
+daemon refuses such a message too). The Zenoh source's decoder already refuses it
+(:class:`~rtdom.transport.messages.RgbdFrameMsg`); the check in the loop covers every
+source.
+
 Frames: ``T_base_camera = inv(T_world_base) · T_world_camera``. The frame message carries
 ``T_world_camera``; ``T_world_base`` is the pure translation ``cfg.world.robot_base_pos_m``
 (the simulated world builds the robot base with axes parallel to the world's, see
@@ -67,7 +75,14 @@ from rtdom.perception.spec import FeatureSet, build_feature_set
 from rtdom.tasks.objects import object_spec
 from rtdom.transport import keys
 from rtdom.transport.base import MessageError, TransportError
-from rtdom.transport.messages import MAX_FEATURE_DIM, MAX_TEXT_LEN, FeatureMsg, RgbdFrameMsg
+from rtdom.transport.messages import (
+    MAX_FEATURE_DIM,
+    MAX_STAMP_SKEW_NS,
+    MAX_TEXT_LEN,
+    FeatureMsg,
+    RgbdFrameMsg,
+    stamp_future_ns,
+)
 from rtdom.transport.session import LatestValue, MsgPublisher, open_session
 
 __all__ = [
@@ -129,6 +144,19 @@ def T_world_base_from_config(cfg: Config) -> np.ndarray:
     T = np.eye(4)
     T[:3, 3] = cfg.world.robot_base_pos_m
     return T
+
+
+def frame_stamp_reason(stamp_ns: int, now_ns: int | None = None) -> str | None:
+    """Why a frame stamped ``stamp_ns`` [ns] cannot be used (None if it can): a capture
+    stamp more than ``MAX_STAMP_SKEW_NS`` in the future of ``now_ns`` (default: this host's
+    ``time.monotonic_ns()``, the clock every rtdom process stamps with)."""
+    ahead_ns = stamp_future_ns(stamp_ns, now_ns)
+    if ahead_ns <= MAX_STAMP_SKEW_NS:
+        return None
+    return (
+        f"camera frame stamped {ahead_ns / 1e6:.0f} ms in the future of this host's clock "
+        f"(at most {MAX_STAMP_SKEW_NS / 1e6:g} ms): refused"
+    )
 
 
 def _clip(text: str) -> str:
@@ -766,6 +794,10 @@ def run_perception(
                 publisher.publish(FeatureResult.invalid(item), last_frame_ns)
                 continue
             stats.frames += 1
+            future = frame_stamp_reason(item.stamp_ns, last_frame_ns)
+            if future is not None:  # not processed: no valid feature may carry this stamp
+                publisher.publish(FeatureResult.invalid(future), last_frame_ns)
+                continue
             try:
                 result = pipeline.process(item)
             except Exception as exc:  # a bug in an extractor must not stop the camera loop
