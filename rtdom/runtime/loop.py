@@ -75,10 +75,14 @@ reach the joint targets unchecked; the tick holds with a reason instead.
 - The controller: an input error or a numeric failure (``ArithmeticError``, ``LinAlgError``)
   in ``act`` or ``learn`` holds the tick (``ACT_ERROR``); any other exception is a bug and
   leaves the tick (the daemon's last-resort guard stops the arms).
-- Events: one key per source of a repeated fault (and kind + text otherwise) publishes at
-  most once per :data:`EVENT_REPEAT_INTERVAL_NS`; the repeats in between are counted
+- Events: one key per source of a repeated fault, one per kind of transition (mode change,
+  features stale, act late) and kind + text otherwise (goals) publishes at most once per
+  :data:`EVENT_REPEAT_INTERVAL_NS`; the repeats in between are counted
   (``events_suppressed``) and the next published one says how many (``repeats``), so a
-  fault that recurs every tick cannot flood ``rtdom/{robot}/events``.
+  fault that recurs every tick, or inputs that make the mode flap, cannot flood
+  ``rtdom/{robot}/events``. A suppressed transition (mode change, features stale …) is not
+  lost: the newest of its kind is published, with its own stamp, when the interval ends, so
+  the last mode change published is the mode the loop is in.
 """
 
 from __future__ import annotations
@@ -233,6 +237,15 @@ class LoopEvent:
 
 
 @dataclass
+class _EventSlot:
+    """The rate limiter's state for one event key."""
+
+    last_ns: int  # when an event under this key was last queued
+    repeats: int = 0  # suppressed since then
+    pending: LoopEvent | None = None  # the newest suppressed one, queued when the interval ends
+
+
+@dataclass
 class TickOutput:
     """What the last tick did (preallocated, overwritten every tick)."""
 
@@ -348,8 +361,9 @@ class ControllerLoop:
         #: Events not queued by the rate limiter, and queued events dropped unpublished.
         self.events_suppressed = 0
         self.events_dropped = 0
-        self._event_slots: dict[str, list[int]] = {}  # key → [last queued ns, repeats since]
+        self._event_slots: dict[str, _EventSlot] = {}
         self._repeats = 0  # repeats of the key _may_report last allowed
+        self._pending_events = 0  # slots holding a suppressed event to publish later
         self._feature_fault = _FeatureFault.NONE
         self._feature_fault_ns = 0  # how far in the future (FUTURE_STAMP) [ns]
         self._feature_invalid_reason = ""  # the source's reason (INVALID), a reference
@@ -875,8 +889,12 @@ class ControllerLoop:
             by = (
                 f" (policy {self.controller.name!r})" if self.goal_free and not self.stopped else ""
             )
+            # One key per kind of transition: a suppressed one is superseded by the newest,
+            # so the last published mode change is the current mode.
             self._event(
-                "mode_change", f"mode {self._last_mode.name.lower()} -> {mode.name.lower()}{by}"
+                "mode_change",
+                f"mode {self._last_mode.name.lower()} -> {mode.name.lower()}{by}",
+                key="mode_change",
             )
             self._last_mode = mode
         if hold is not self._last_hold:
@@ -890,17 +908,32 @@ class ControllerLoop:
                     "stale_features",
                     f"holding: {hold.name.lower().replace('_', ' ')}"
                     + (f" ({why})" if why else ""),
+                    key="stale_features",
                 )
             elif hold is HoldReason.ACT_LATE:
-                self._event("deadline_miss", "act exceeded its budget: holding this tick")
+                self._event(
+                    "deadline_miss", "act exceeded its budget: holding this tick", key="act_late"
+                )
             self._last_hold = hold
+        self._flush_coalesced()
 
     def _event(
         self, kind: str, text: str, *, key: str | None = None, **data: float | int | str
     ) -> None:
-        """Queue an event, rate-limited under ``key`` (default: kind and text)."""
-        if self._may_report(key if key is not None else f"{kind}: {text}"):
+        """Queue an event, rate-limited under ``key`` (default: kind and text).
+
+        A suppressed one is kept (the newest per key, with its own stamp) and queued when the
+        key's interval ends (:meth:`_flush_coalesced`), so the last of a run of changes is
+        always reported, at most once per interval per key, never lost.
+        """
+        k = key if key is not None else f"{kind}: {text}"
+        if self._may_report(k):
             self._queue_event(kind, text, **data)
+            return
+        slot = self._event_slots[k]
+        if slot.pending is None:
+            self._pending_events += 1
+        slot.pending = LoopEvent(kind, text, self._now_ns(), dict(data))
 
     def _may_report(self, key: str) -> bool:
         """The rate limiter: True if an event under ``key`` may be queued now.
@@ -916,32 +949,67 @@ class ControllerLoop:
                 for k in [
                     k
                     for k, v in self._event_slots.items()
-                    if now - v[0] >= EVENT_REPEAT_INTERVAL_NS
+                    if v.pending is None and now - v.last_ns >= EVENT_REPEAT_INTERVAL_NS
                 ]:
                     del self._event_slots[k]
                 if len(self._event_slots) >= EVENT_KEYS_MAX:
-                    self._event_slots.clear()  # all recent and distinct: start over
-            self._event_slots[key] = [now, 0]
+                    self._flush_coalesced(force=True)  # all recent and distinct: start over
+                    self._event_slots.clear()
+            self._event_slots[key] = _EventSlot(now)
             self._repeats = 0
             return True
-        if now - slot[0] >= EVENT_REPEAT_INTERVAL_NS:
-            self._repeats = slot[1]
-            slot[0], slot[1] = now, 0
+        if now - slot.last_ns >= EVENT_REPEAT_INTERVAL_NS:
+            if slot.pending is not None:  # superseded by this newer one (already counted)
+                slot.pending = None
+                self._pending_events -= 1
+            self._repeats = slot.repeats
+            slot.last_ns, slot.repeats = now, 0
             return True
-        slot[1] += 1
+        slot.repeats += 1
         self.events_suppressed += 1
         return False
 
+    def _flush_coalesced(self, *, force: bool = False) -> None:
+        """Queue the kept events whose key's interval has ended, oldest first (end of every
+        tick; ``force``: all of them). Allocates only when there are some."""
+        if not self._pending_events:
+            return
+        now = self._now_ns()
+        due = [
+            slot
+            for slot in self._event_slots.values()
+            if slot.pending is not None
+            and (force or now - slot.last_ns >= EVENT_REPEAT_INTERVAL_NS)
+        ]
+        due.sort(key=lambda slot: slot.pending.stamp_ns if slot.pending is not None else 0)
+        for slot in due:
+            ev = slot.pending
+            if ev is None:  # not reachable (selected above); narrows the type
+                continue
+            slot.pending = None
+            self._pending_events -= 1
+            self.events_suppressed -= 1  # published after all
+            repeats = slot.repeats - 1  # the others it stands for
+            slot.last_ns, slot.repeats = now, 0
+            if repeats:
+                ev.data["repeats"] = repeats
+                ev.text = f"{ev.text} (and {repeats} more like it since the last report)"
+            self._append_event(ev)
+
     def _queue_event(self, kind: str, text: str, **data: float | int | str) -> None:
-        """Append an event (after :meth:`_may_report` said yes); counts one dropped when the
-        queue is full (nobody published)."""
+        """Append an event now (after :meth:`_may_report` said yes), with the repeats it
+        stands for."""
         if self._repeats:
             data["repeats"] = self._repeats
             text = f"{text} (and {self._repeats} more like it since the last report)"
             self._repeats = 0
+        self._append_event(LoopEvent(kind, text, self._now_ns(), dict(data)))
+
+    def _append_event(self, ev: LoopEvent) -> None:
+        """Into the queue; counts one dropped when it is full (nobody published)."""
         if len(self.events) == self.events.maxlen:
             self.events_dropped += 1  # the deque drops the oldest
-        self.events.append(LoopEvent(kind, text, self._now_ns(), dict(data)))
+        self.events.append(ev)
 
     def _fill_row(self, row: np.void, info: TickInfo, compute_ns: int) -> None:
         mon = self.monitor

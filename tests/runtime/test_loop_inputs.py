@@ -271,3 +271,54 @@ def test_a_fault_that_repeats_every_tick_is_rate_limited_and_counted() -> None:
     assert len(faults) + repeats <= TEN_S_TICKS <= len(faults) + repeats + 30
     assert rig.loop.events_suppressed == TEN_S_TICKS - len(faults)
     assert "and 29 more like it" in faults[1].text or "and 30 more like it" in faults[1].text
+
+
+def test_flapping_inputs_cannot_flood_events_and_the_last_change_is_still_reported() -> None:
+    """A feature publisher that alternates valid and invalid messages flips the mode every
+    tick; the events stay bounded per key, and the final state's events still arrive."""
+    rig = Rig()
+    rig.running()
+    rig.events.clear()
+    for i in range(TEN_S_TICKS):
+        rig.features.push(np.zeros(DIM), valid=i % 2 == 1, reason="" if i % 2 else "occluded")
+        rig.tick()
+    per_kind_bound = TEN_S_TICKS * TICK_NS // EVENT_REPEAT_INTERVAL_NS + 2
+    changes = rig.kinds("mode_change")
+    assert 2 <= len(changes) <= per_kind_bound  # not one per tick (300 on main)
+    # Every change is published, counted as a repeat of a published one, or waiting for the
+    # end of the current interval (at most one interval's worth of ticks).
+    accounted = len(changes) + sum(int(e.data.get("repeats", 0)) for e in changes)
+    assert TEN_S_TICKS - EVENT_REPEAT_INTERVAL_NS // TICK_NS - 1 <= accounted <= TEN_S_TICKS
+    assert 1 <= len(rig.kinds("stale_features")) <= per_kind_bound
+    # It stops flapping, held (the camera lost the object): within one interval the newest
+    # change is published with the stamp of the tick it happened in.
+    rig.features.push(np.zeros(DIM), valid=False, reason="occluded")
+    rig.tick()
+    t_change = rig.now.now_ns() - TICK_NS  # stamped inside that tick
+    rig.events.clear()
+    rig.tick(EVENT_REPEAT_INTERVAL_NS // TICK_NS + 2)
+    assert rig.loop.out.mode is Mode.HOLDING
+    last_mode = rig.kinds("mode_change")[-1]
+    assert last_mode.text.startswith("mode running -> holding")
+    assert last_mode.stamp_ns >= t_change - TICK_NS
+    stale = rig.kinds("stale_features")
+    assert stale and "occluded" in stale[-1].text
+
+
+def test_a_transition_soon_after_the_same_one_is_delayed_not_lost() -> None:
+    """Perception killed within a second of an earlier stall: the stale event still comes,
+    stamped when the loop began to hold."""
+    rig = Rig()
+    rig.running()
+    rig.features.push(np.zeros(DIM))  # frozen: stale after the age limit
+    rig.tick(5)
+    assert rig.loop.out.hold is HoldReason.STALE_FEATURES
+    rig.features.auto = True  # back
+    rig.tick()
+    rig.events.clear()
+    rig.features.push(np.zeros(DIM))  # killed
+    t_kill = rig.now.now_ns()
+    rig.tick(EVENT_REPEAT_INTERVAL_NS // TICK_NS + 2)
+    stale = [e for e in rig.kinds("stale_features") if e.stamp_ns > t_kill]
+    assert stale, [e.text for e in rig.events]
+    assert stale[0].stamp_ns - t_kill <= rig.loop.max_feature_age_ns + 2 * TICK_NS
