@@ -20,7 +20,6 @@ raises either). Example counts are small and derandomized: the file runs in seco
 from __future__ import annotations
 
 import dataclasses
-import tempfile
 from pathlib import Path
 from typing import Any
 
@@ -47,7 +46,6 @@ FEATURE = "shape"
 TICK_NS = 33_333_333
 HOUR_NS = 3600 * 10**9
 _KIN = YumiKinematics(Config().ik)  # pinocchio models, built once for every example
-_RUN_DIR = Path(tempfile.mkdtemp(prefix="rtdom-fuzz-"))
 
 _ANY_FLOAT = st.floats(allow_nan=True, allow_infinity=True)
 _EXTREMES = st.sampled_from([np.nan, np.inf, -np.inf, 1e300, -1e300, 1e308, 1e9, 1e8, 0.0])
@@ -127,7 +125,7 @@ _steps = st.lists(
 
 
 class _Rig:
-    def __init__(self, controller_name: str) -> None:
+    def __init__(self, controller_name: str, run_dir: Path) -> None:
         cfg = Config()
         cfg = dataclasses.replace(
             cfg, controller=dataclasses.replace(cfg.controller, name=controller_name)
@@ -135,7 +133,7 @@ class _Rig:
         self.now = FakeTime(start_ns=10**12)
         self.features = ScriptedFeatures(DIM, self.now.now_ns)
         self.link = ScriptedServoLink(self.now.now_ns)
-        self.telemetry = TelemetryRecorder(_RUN_DIR / controller_name, {"rate_hz": 30.0})
+        self.telemetry = TelemetryRecorder(run_dir / controller_name, {"rate_hz": 30.0})
         self.published = 0
         self.loop = ControllerLoop(
             cfg,
@@ -229,18 +227,24 @@ class _Rig:
         assert np.all(np.isfinite(loop.r_cmd))
 
 
+@pytest.fixture(scope="module")
+def run_dir(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """Telemetry of every example (module-scoped: hypothesis reuses it across examples)."""
+    return tmp_path_factory.mktemp("fuzz")
+
+
 @pytest.mark.parametrize("controller_name", ["linear", "jacobian", "fogpr"])
 @settings(
-    max_examples=25,
+    max_examples=50,
     deadline=None,
     derandomize=True,
     suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large],
 )
 @given(first_goal=_plausible_goal, steps=_steps)
 def test_the_loop_survives_any_input_and_never_writes_an_unsafe_target(
-    controller_name: str, first_goal: tuple[Any, ...], steps: list[tuple[Any, ...]]
+    run_dir: Path, controller_name: str, first_goal: tuple[Any, ...], steps: list[tuple[Any, ...]]
 ) -> None:
-    rig = _Rig(controller_name)
+    rig = _Rig(controller_name, run_dir)
     try:
         rig.tick()  # started at the home pose, live features
         rig.apply(first_goal)  # usually accepted: the loop moves before the script begins
