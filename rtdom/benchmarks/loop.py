@@ -22,6 +22,13 @@ inherit that affinity and share ``N`` cores. Besides the loop's figures it repor
 degrades: ``held_ticks`` (ticks a watchdog or the deadline monitor held), ``feature_age``
 (capture → the tick that read it) and ``stale_holds`` / ``late_holds`` (ticks held for stale
 or invalid features, and for a stage over budget).
+
+``--flood HZ``: the second half of the measured window floods the daemon with goal queries at
+``HZ`` (three in four good, one malformed) and malformed feature messages (from the
+deployment's perception user) at ``HZ / 10``, and the run reports ``tick_jitter`` over the
+quiet half and the flooded half separately (``tick_jitter_quiet``, ``tick_jitter_flood``) and
+their p99 ratio: a daemon that worked in its Zenoh callbacks, or queued every goal, would
+show it there (tests/integration/test_daemon_processes.py checks the behaviour).
 """
 
 from __future__ import annotations
@@ -90,6 +97,45 @@ def _holds(rows: np.ndarray, kind: str) -> int:
     return int(np.isin(rows["hold_reason"], [int(r) for r in reasons]).sum())
 
 
+def _flood(dep: Deployment, goal: np.ndarray, rate_hz: float, until: float) -> int:
+    """Goal queries at ``rate_hz`` until ``until`` (``time.monotonic``), malformed features at
+    a tenth of it; returns how many queries were sent."""
+    from rtdom.runtime.identity import open_role_session
+    from rtdom.transport import keys
+    from rtdom.transport.auth import Role
+    from rtdom.transport.messages import FeatureMsg, GoalMode, GoalRequest
+
+    cfg = dep.cfg
+    good = GoalRequest(
+        mode=GoalMode.SINGLE,
+        targets=np.atleast_2d(goal),
+        tolerance=1e-9,
+        timeout_s=0.0,
+        feature=cfg.perception.name,
+    ).encode()
+    garbage = [b"", b"\xc1\xff\x00", os.urandom(64)]
+    bad_feature = FeatureMsg("shape", np.zeros(3), True, "", 1, time.monotonic_ns()).encode()
+    injector = open_role_session(cfg, Role.PERCEPTION, create=False)
+    pub = injector.declare_publisher(keys.features(cfg.perception.name, cfg.robot))
+    key = keys.goal(cfg.robot)
+    sent = 0
+    next_t = time.monotonic()
+    try:
+        while time.monotonic() < until and not dep.dead():
+            dep.session.get(key, payload=good if sent % 4 else garbage[sent % 3])
+            if sent % 10 == 0:
+                pub.put(bad_feature if sent % 20 == 0 else garbage[(sent // 10) % 3])
+            sent += 1
+            next_t += 1.0 / rate_hz
+            delay = next_t - time.monotonic()
+            if delay > 0:
+                time.sleep(delay)
+    finally:
+        pub.undeclare()
+        injector.close()
+    return sent
+
+
 def main(argv: list[str] | None = None) -> int:
     p = parser(__doc__.splitlines()[0])
     p.add_argument("--seconds", type=float, default=60.0, help="measured run length [s]")
@@ -103,6 +149,12 @@ def main(argv: list[str] | None = None) -> int:
         type=int,
         default=0,
         help="run every process on the first N CPUs only (degraded machine; 0: all)",
+    )
+    p.add_argument(
+        "--flood",
+        type=float,
+        default=0.0,
+        help="flood goal queries at this rate [Hz] over the second half of the window",
     )
     args = p.parse_args(argv)
     cpus = _restrict_cpus(args.cpus)
@@ -130,6 +182,7 @@ def main(argv: list[str] | None = None) -> int:
                 print(f"bench loop: deployment did not come up: {why}")
                 dep.stop()
                 return 0
+            goal: np.ndarray | None = None
             if dep.goal_free():
                 accepted = dep.command(Command.START).ok
             else:
@@ -137,8 +190,20 @@ def main(argv: list[str] | None = None) -> int:
                 accepted = dep.send_goal(goal, tolerance=1e-9, timeout_s=0.0).accepted
             t_goal = time.monotonic_ns()
             deadline = time.monotonic() + seconds + args.warmup
+            flood_at = time.monotonic() + args.warmup + seconds / 2
+            flood_ns = [0, 0]
             last_print = 0.0
             while time.monotonic() < deadline and not dep.dead():
+                if (
+                    args.flood > 0
+                    and goal is not None
+                    and time.monotonic() >= flood_at
+                    and not flood_ns[0]
+                ):
+                    flood_ns[0] = time.monotonic_ns()
+                    _flood(dep, goal, args.flood, deadline)
+                    flood_ns[1] = time.monotonic_ns()
+                    continue
                 time.sleep(0.5)
                 if seconds >= 60 and time.monotonic() - last_print > 30:
                     last_print = time.monotonic()
@@ -154,6 +219,18 @@ def main(argv: list[str] | None = None) -> int:
         report.value("overruns", m["overruns"]["value"], "count")
         report.value("ticks", int(measured.size), "count")
         report.value("held_ticks", m["held_ticks"]["value"], "count")
+        if args.flood > 0 and flood_ns[1]:
+            quiet = measured[measured["start_ns"] < flood_ns[0]]
+            flooded = measured[
+                (measured["start_ns"] >= flood_ns[0]) & (measured["start_ns"] < flood_ns[1])
+            ]
+            jq = np.abs(quiet["jitter_ns"]) / 1e6
+            jf = np.abs(flooded["jitter_ns"]) / 1e6
+            report.latency("tick_jitter_quiet", jq, "ms")
+            report.latency("tick_jitter_flood", jf, "ms")
+            if jq.size and jf.size:
+                ratio = float(np.percentile(jf, 99)) / max(float(np.percentile(jq, 99)), 1e-6)
+                report.value("flood_jitter_p99_ratio", ratio, "x")
         age = measured["feature_age_ns"]
         report.latency("feature_age", age[age >= 0] / 1e6, "ms")
         report.value("stale_holds", _holds(measured, "stale"), "count")

@@ -22,11 +22,13 @@ import pytest
 from rtdom.config import Config
 from rtdom.runtime.daemon import Daemon
 from rtdom.runtime.doubles import ScriptedServoLink
+from rtdom.runtime.identity import open_role_session
 from rtdom.runtime.sdnotify import SdNotify
 from rtdom.transport import keys
+from rtdom.transport.auth import Role
 from rtdom.transport.channels import ServoCommand
 from rtdom.transport.messages import CmdReply, CmdRequest, Command, GoalMode, GoalRequest
-from rtdom.transport.session import free_tcp_port, open_session, request
+from rtdom.transport.session import free_tcp_port, request
 
 #: Generous waits for a loaded machine [s]; conditions are polled, never slept for.
 WAIT_S = 30.0
@@ -76,7 +78,7 @@ def test_an_exception_in_a_tick_stops_the_arms_and_the_daemon_keeps_answering(
     _until(lambda: d.loop.started and d.loop.ticks > 3, "the loop to start on the servo double")
     caplog.set_level(logging.ERROR, logger="rtdom.daemon")
     link.raise_on_read = RuntimeError("driver bug")
-    session = open_session(d.cfg.zenoh.as_client())
+    session = open_role_session(d.cfg, Role.CLIENT, create=False)
     try:
 
         def status() -> CmdReply:

@@ -160,7 +160,10 @@ def test_a_bad_joint_vector_holds_in_fault_and_the_loop_keeps_ticking(
     rig.link.q_rad[arm, joint] = value
     for _ in range(TEN_S_TICKS):
         rig.tick()
-        assert rig.loop.out.hold is HoldReason.SERVO_DOWN and rig.loop.out.mode is Mode.FAULT
+        # Held at once; the fault latches once the servo has been unusable for SERVO_LOSS_S.
+        assert rig.loop.out.hold is HoldReason.SERVO_DOWN
+        assert rig.loop.out.mode in (Mode.HOLDING, Mode.FAULT)
+    assert rig.loop.out.mode is Mode.FAULT and rig.loop.fault
     assert rig.loop.ticks == 2 + TEN_S_TICKS
     assert np.array_equal(rig.loop.q_meas, good_q)  # the last accepted joints, not the bad ones
     assert np.array_equal(rig.loop.r_cmd, r_before)
@@ -170,14 +173,15 @@ def test_a_bad_joint_vector_holds_in_fault_and_the_loop_keeps_ticking(
     assert name in rig.loop.servo_fault
     # One event per second at most, however many ticks repeat it, each saying how many.
     faults = rig.kinds("fault")
-    assert 1 <= len(faults) <= TEN_S_TICKS * TICK_NS // EVENT_REPEAT_INTERVAL_NS + 1
+    # (+ 2: the first report, and the fault latch's own event)
+    assert 1 <= len(faults) <= TEN_S_TICKS * TICK_NS // EVENT_REPEAT_INTERVAL_NS + 2
     assert name in faults[0].text and "servo joint state refused" in faults[0].text
     assert faults[1].data["repeats"] >= 25
     assert rig.loop.events_suppressed >= TEN_S_TICKS - len(faults)
-    # Good joints again: the loop takes them (the fault latch is the mode machine's business).
+    # Good joints again: the loop takes them, and stays in the latched fault until `reset`.
     rig.link.q_rad[:] = home_q_rad()
     rig.tick()
-    assert rig.loop.out.hold is not HoldReason.SERVO_DOWN and rig.loop.servo_fault == ""
+    assert rig.loop.out.hold is HoldReason.FAULT and rig.loop.servo_fault == ""
 
 
 def test_a_bad_joint_vector_before_the_start_anchors_nothing() -> None:
@@ -265,7 +269,8 @@ def test_a_fault_that_repeats_every_tick_is_rate_limited_and_counted() -> None:
     assert rig.loop.act_errors == TEN_S_TICKS
     assert rig.loop.out.hold is HoldReason.ACT_ERROR
     faults = rig.kinds("fault")
-    assert 1 <= len(faults) <= TEN_S_TICKS * TICK_NS // EVENT_REPEAT_INTERVAL_NS + 1
+    # (+ 2: the first report, and the fault latch's own event)
+    assert 1 <= len(faults) <= TEN_S_TICKS * TICK_NS // EVENT_REPEAT_INTERVAL_NS + 2
     repeats = sum(int(e.data.get("repeats", 0)) for e in faults)
     # Every refusal is accounted for: reported, counted as a repeat, or still pending.
     assert len(faults) + repeats <= TEN_S_TICKS <= len(faults) + repeats + 30

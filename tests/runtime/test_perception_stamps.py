@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import threading
 import time
+from pathlib import Path
 from typing import Any
 
 import msgpack
@@ -22,10 +23,9 @@ from rtdom.config import loads
 from rtdom.perception.synthetic import SyntheticScene, default_wrinkles, render
 from rtdom.runtime.perception_process import frame_stamp_reason, run_perception
 from rtdom.transport import keys
-from rtdom.transport.config import ZenohConfig
+from rtdom.transport.auth import Role
 from rtdom.transport.messages import MAX_STAMP_SKEW_NS, RgbdFrameMsg
-from rtdom.transport.session import open_session
-from rtdom.transport.testing import open_loopback_hub
+from rtdom.transport.testing import loopback_auth, make_users, open_loopback_hub, open_loopback_peer
 
 FEATURE = "shape"
 HOUR_NS = 3600 * 10**9
@@ -57,9 +57,12 @@ def test_frame_stamp_reason() -> None:
     assert why is not None and "3600000 ms in the future" in why
 
 
-def test_a_future_stamped_frame_is_refused_not_published_as_a_valid_feature() -> None:
+def test_a_future_stamped_frame_is_refused_not_published_as_a_valid_feature(
+    tmp_path: Path,
+) -> None:
     rgb = render(SyntheticScene(wrinkles=default_wrinkles()))[0]
-    hub, port = open_loopback_hub()
+    users = make_users(tmp_path / "users")
+    hub, port = open_loopback_hub(auth=loopback_auth(users=users))
     got: list[dict[str, Any]] = []
     lock = threading.Lock()
 
@@ -68,13 +71,20 @@ def test_a_future_stamped_frame_is_refused_not_published_as_a_valid_feature() ->
             got.append(msgpack.unpackb(sample.payload.to_bytes(), raw=False))
 
     sub = hub.declare_subscriber(keys.features(FEATURE), on_feature)
-    cfg = loads(perception_config_toml(port, ["hog"], FEATURE))
+    cfg = loads(
+        perception_config_toml(port, ["hog"], FEATURE, credentials_dir=str(users.path.parent))
+    )
     stop = threading.Event()
     codes: list[int] = []
-    thread = threading.Thread(target=lambda: codes.append(run_perception(cfg, stop_event=stop)))
+    # A daemon thread, stopped in `finally`: a failure must not leave it running the process.
+    thread = threading.Thread(
+        target=lambda: codes.append(run_perception(cfg, stop_event=stop)), daemon=True
+    )
     thread.start()
-    peer = open_session(ZenohConfig.connecting_to(port))
+    peer = None
     try:
+        # The frames come from the deployment's sim user: perception takes no one else's.
+        peer = open_loopback_peer(port, auth=loopback_auth(Role.SIM, users=users))
 
         def publish_until(seq: int, stamp_ns: int, done: Any) -> dict[str, Any]:
             deadline = time.monotonic() + WAIT_S
@@ -104,7 +114,8 @@ def test_a_future_stamped_frame_is_refused_not_published_as_a_valid_feature() ->
     finally:
         stop.set()
         thread.join(WAIT_S)
-        peer.close()
+        if peer is not None:
+            peer.close()
         sub.undeclare()
         hub.close()
     assert codes == [0]
