@@ -85,7 +85,7 @@ from google.protobuf.message import DecodeError
 
 from rtdom.hal.base import ArmBackend, BackendEvent, LatencyRing, Lifecycle, Status, worst
 from rtdom.hal.egm_config import EgmConfig
-from rtdom.motion.description import N_ARM_JOINTS, YUMI
+from rtdom.motion.description import FEEDBACK_LIMIT_MARGIN_RAD, N_ARM_JOINTS, YUMI
 from rtdom.motion.smoothing import JointSmoother, TargetStatus
 
 __all__ = [
@@ -110,10 +110,6 @@ _HALF32 = 0x80000000
 #: A sequence number this far behind the newest is a restarted robot, not a reordering.
 REORDER_WINDOW = 16
 _WINDOW_MASK = (1 << 64) - 1
-#: Feedback beyond the joint limits by more than this is rejected [rad] (2 deg): room for
-#: calibration offsets and a small overshoot of a real arm at a limit, and for MuJoCo's soft
-#: joint limits in the emulator, while anything wild (1e9 deg, a wrapped angle) is refused.
-FEEDBACK_LIMIT_MARGIN_RAD = math.radians(2.0)
 #: Factor on the hardware velocity limit × elapsed time that a joint may move between two
 #: accepted feedback messages: a real arm never exceeds its limit; 1.5 absorbs the robot's
 #: sampling jitter and the rounding of its degree values.

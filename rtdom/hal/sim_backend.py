@@ -26,8 +26,8 @@ import time
 import numpy as np
 
 from rtdom.hal.base import ArmBackend, BackendEvent, Lifecycle, Status
-from rtdom.hal.egm import FEEDBACK_LIMIT_MARGIN_RAD, ReferenceGuard
-from rtdom.motion.description import ARMS, N_ARM_JOINTS, YUMI
+from rtdom.hal.egm import ReferenceGuard
+from rtdom.motion.description import ARMS, FEEDBACK_LIMIT_MARGIN_RAD, N_ARM_JOINTS, YUMI
 from rtdom.motion.smoothing import JointSmoother, SmootherConfig, TargetStatus
 from rtdom.transport.base import ChannelError
 from rtdom.transport.channels import (

@@ -31,12 +31,19 @@ in the URDF; the world places the base frame on the table (see :mod:`rtdom.hal.s
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
 
 ARMS: tuple[str, str] = ("left", "right")
 N_ARM_JOINTS = 7
+#: Measured joints may read this far beyond a joint limit and still be a YuMi pose [rad]
+#: (2 deg): room for calibration offsets and a small overshoot of a real arm at a limit, and
+#: for MuJoCo's soft joint limits, while anything wild (1e9 deg, a wrapped angle) is not.
+#: One number for every place that checks measured joints: the EGM wire, the sim backend,
+#: the daemon's servo link and the loop (a reading one of them accepts, none refuses).
+FEEDBACK_LIMIT_MARGIN_RAD = math.radians(2.0)
 
 #: ABB joint numbers in physical order from the body (index into the ABB-ordered vector is
 #: ``number - 1``).

@@ -75,7 +75,7 @@ from rtdom.config import Config
 from rtdom.control.base import Controller
 from rtdom.control.registry import make_controller
 from rtdom.hal.base import Status
-from rtdom.motion.description import ARMS, N_ARM_JOINTS, YUMI
+from rtdom.motion.description import ARMS, FEEDBACK_LIMIT_MARGIN_RAD, N_ARM_JOINTS, YUMI
 from rtdom.perception.spec import build_feature_set
 from rtdom.runtime.clock import LoopClock, TickInfo
 from rtdom.runtime.deadline import DeadlineMonitor, Stage
@@ -125,8 +125,8 @@ SERVO_STALE_NS = 100_000_000
 #: often [s]: a restarted servo creates a new segment under the same name.
 SERVO_RETRY_S = 0.25
 #: Measured joints may lie this far outside the joint limits before the state is invalid
-#: [rad] (a position-controlled joint overshoots its limit slightly; 0.02 rad ≈ 1.1°).
-STATE_LIMIT_MARGIN_RAD = 0.02
+#: [rad] (the robot description's one margin, as at the EGM wire and in the loop).
+STATE_LIMIT_MARGIN_RAD = FEEDBACK_LIMIT_MARGIN_RAD
 #: Exit status of ``rtdom run`` when the config cannot be run (as for a bad config file).
 EXIT_CANNOT_START = 2
 

@@ -133,7 +133,7 @@ import numpy as np
 
 from rtdom.config import Config
 from rtdom.control.base import Controller, ControllerInputError
-from rtdom.motion.description import ARMS
+from rtdom.motion.description import ARMS, FEEDBACK_LIMIT_MARGIN_RAD
 from rtdom.motion.envelope import EnvelopeFlag, SafetyEnvelope
 from rtdom.motion.kinematics import YumiKinematics
 from rtdom.runtime.clock import TickInfo
@@ -160,10 +160,9 @@ MAX_FAULT_TEXT_LEN = 400
 #: ticks, is a servo loss: the fault latches (module docstring, "The fault latch").
 SERVO_LOSS_S = 1.0
 SERVO_LOSS_TICKS = 5
-#: Measured joints may read this far beyond a joint limit and still be accepted [rad]: a
-#: simulator's soft joint limits and a real arm's encoders overshoot a limit by a few mrad.
-#: Beyond it the reading is not a YuMi pose but a fault (the servo also refuses it).
-MEASURED_LIMIT_MARGIN_RAD = 0.05
+#: Measured joints may read this far beyond a joint limit and still be accepted [rad]
+#: (the robot description's one margin; the servo refuses the same readings).
+MEASURED_LIMIT_MARGIN_RAD = FEEDBACK_LIMIT_MARGIN_RAD
 #: Events under one key publish at most once per this interval [ns] (rate limit).
 EVENT_REPEAT_INTERVAL_NS = 1_000_000_000
 #: Keys the event rate limiter tracks; past this, keys idle for an interval are forgotten.
