@@ -230,11 +230,19 @@ class Deployment:
             if dead:
                 return f"process {dead[0]} exited with code {self.children[dead[0]].exit_code} (see {self.children[dead[0]].log_path})"
             try:
-                st = self.status(timeout_s=1.0)
+                reply = self.command(Command.STATUS, timeout_s=1.0)
             except (RequestTimeout, TransportError) as exc:
                 why = str(exc)
                 time.sleep(0.2)
                 continue
+            if not reply.ok:  # answered, but refused (busy, shutting down, internal fault)
+                why = f"daemon refused the status request: {reply.reason}"
+                time.sleep(0.2)
+                continue
+            st = reply.status
+            if st.get("mode") == "fault":
+                # Latched: it needs `rtdom cmd reset`, so waiting longer cannot help.
+                return f"the daemon is in fault: {st.get('fault') or 'no reason given'}"
             hold = str(st.get("hold"))
             # Ready: waiting for a goal, or (goal-free policy) for `start`, or already running.
             if hold in ("no_goal", "not_started", "none"):
