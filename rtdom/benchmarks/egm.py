@@ -33,6 +33,9 @@ figures are taken over ``--seconds``:
 In deployment mode the daemon's figures over the same run are printed beside them
 (``loop_tick_compute``, ``loop_deadline_misses``) to show the controller was working, and
 ``egm_emulator_overruns`` counts robot cycles the emulator itself sent late.
+``egm_window_skew`` [ms] is how much of the servo's window lies outside the emulator's
+(each process takes its mark when its loop next reaches it): compare ``egm_replies`` with
+``egm_robot_messages`` allowing one reply per arm per 4 ms of it.
 
 Issue targets: reply p99 ≤ 0.5 ms, max ≤ 2 ms, zero missed replies without faults.
 """
@@ -369,6 +372,11 @@ def run_deployment(
         sum(m1["counters"][a]["replies"] - m0["counters"][a]["replies"] for a in lat),
     )
     report.value("egm_emulator_overruns", int(s1["overruns"]) - int(s0["overruns"]), "cycles")
+    # The two processes take a mark when their loop next gets to it (the emulator at the end
+    # of its 0.1 s slice), so their windows differ: the part of the servo's window outside
+    # the emulator's, during which replies count but robot messages do not.
+    skew_ns = max(0, int(s0["t_ns"]) - int(m0["t_ns"])) + max(0, int(m1["t_ns"]) - int(s1["t_ns"]))
+    report.value("egm_window_skew", skew_ns * 1e-6, "ms")
     report.value("emulator_sched_fifo", int(emulator_rt), "bool")
     measured = rows[(rows["start_ns"] >= t0) & (rows["start_ns"] < t1)]
     lm = latency_metrics(measured)

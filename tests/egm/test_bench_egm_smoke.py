@@ -47,7 +47,11 @@ def test_bench_egm_deployment_smoke_measures_replies_while_the_daemon_works(
     # Replies were measured in the window, at most one per robot message (2 arms, 250 Hz).
     assert 0 < n_replies <= 2 * 250 * seconds * 1.05
     assert metrics["egm_replies"]["value"] >= n_replies - 10
-    assert metrics["egm_replies"]["value"] <= robot_messages + 10
+    # The servo and the emulator cut their windows at slightly different times (each takes
+    # its mark when its loop next gets to it): replies in the servo's window outside the
+    # emulator's had no robot message counted, at most one per arm per 4 ms cycle.
+    skew_s = metrics["egm_window_skew"]["value"] * 1e-3
+    assert metrics["egm_replies"]["value"] <= robot_messages + 10 + 2 * 250 * skew_s * 1.05
     # The daemon ran its 30 Hz loop over the same window (never faster than its rate), and
     # every process exited cleanly.
     assert 0 < metrics["loop_ticks"]["value"] <= 30 * seconds * 1.05 + 2
