@@ -21,7 +21,8 @@ CPUs before it starts the deployment, so all four processes (and every thread th
 inherit that affinity and share ``N`` cores. Besides the loop's figures it reports what
 degrades: ``held_ticks`` (ticks a watchdog or the deadline monitor held), ``feature_age``
 (capture → the tick that read it) and ``stale_holds`` / ``late_holds`` (ticks held for stale
-or invalid features, and for a stage over budget).
+or invalid features, and for a stage over budget); ``hold_<reason>`` counts the held ticks
+per hold reason (``hold_no_features``, ``hold_stale_features`` …) in every run.
 
 ``--flood HZ``: the second half of the measured window floods the daemon with goal queries at
 ``HZ`` (three in four good, one malformed) and malformed feature messages (from the
@@ -81,6 +82,19 @@ def _restrict_cpus(n: int) -> set[int]:
         cpus = cpus[:n]
         os.sched_setaffinity(0, cpus)
     return set(cpus)
+
+
+def _holds_by_reason(rows: np.ndarray) -> dict[str, int]:
+    """Held ticks per hold reason (``no_features``, ``stale_features`` …: every reason but
+    ``none``, zeros included, so the JSON has the same keys in every run)."""
+    from rtdom.runtime.loop import HoldReason
+
+    if "hold_reason" not in (rows.dtype.names or ()):
+        return {}
+    codes = rows["hold_reason"]
+    return {
+        r.name.lower(): int((codes == int(r)).sum()) for r in HoldReason if r is not HoldReason.NONE
+    }
 
 
 def _holds(rows: np.ndarray, kind: str) -> int:
@@ -235,6 +249,8 @@ def main(argv: list[str] | None = None) -> int:
         report.latency("feature_age", age[age >= 0] / 1e6, "ms")
         report.value("stale_holds", _holds(measured, "stale"), "count")
         report.value("late_holds", _holds(measured, "late"), "count")
+        for reason, n in _holds_by_reason(measured).items():
+            report.value(f"hold_{reason}", n, "count")
         report.value("warmup_ticks_left_out", int(rows.size - measured.size), "count")
         period_ms = 1e3 / cfg.loop.rate_hz
         dt = np.diff(measured["start_ns"]) / 1e6 if measured.size > 1 else np.zeros(0)
