@@ -4,7 +4,7 @@
 the file and the field. ``Config()`` is the embedded default: the simulated world with the
 rolled towel and the FO-GPR controller, which is what ``rtdom demo`` (``make demo``) runs
 when no file is given.
-Sections live beside the code they configure (``rtdom/hal/config.py`` …); this module
+Sections live beside the code they configure (``rtdom/world/config.py`` …); this module
 composes them.
 """
 
@@ -16,7 +16,6 @@ from pathlib import Path
 from typing import Any
 
 from rtdom.control.config import ControllerConfig
-from rtdom.hal.config import HumanConfig, WorldConfig
 from rtdom.hal.egm_config import EgmConfig, EgmEmulatorConfig
 from rtdom.motion.config import EnvelopeConfig, IKConfig
 from rtdom.perception.config import PerceptionConfig
@@ -24,6 +23,7 @@ from rtdom.runtime.config import DaemonConfig, LoopConfig
 from rtdom.runtime.proc_config import ServoConfig, SimConfig
 from rtdom.schema import ConfigError, build, param
 from rtdom.transport.config import ZenohConfig
+from rtdom.world.config import HumanConfig, WorldConfig
 
 __all__ = ["Config", "ConfigError", "load", "loads"]
 

@@ -21,8 +21,8 @@ CONFIG = Path(__file__).resolve().parents[1] / "configs" / "forest_bent.toml"
 
 
 def main(argv: list[str] | None = None) -> int:
-    from rtdom.benchmarks.common import Report
     from rtdom.config import load
+    from rtdom.stats import Report
     from rtdom.tasks.tracking import track_expert
 
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0] if __doc__ else None)

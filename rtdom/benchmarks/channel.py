@@ -30,7 +30,8 @@ from typing import Any
 
 import numpy as np
 
-from rtdom.benchmarks.common import Report, parser
+from rtdom.benchmarks.common import parser
+from rtdom.stats import Report
 from rtdom.transport import keys
 from rtdom.transport.auth import DeploymentUsers, Role, SessionAuth
 from rtdom.transport.config import ZenohConfig

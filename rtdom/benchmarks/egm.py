@@ -55,7 +55,8 @@ from typing import Any
 
 import numpy as np
 
-from rtdom.benchmarks.common import Report, parser
+from rtdom.benchmarks.common import parser
+from rtdom.stats import Report
 from rtdom.transport.session import free_udp_ports
 
 _CONTROL_PERIOD_NS = round(1e9 / 30.0)

@@ -45,12 +45,13 @@ from typing import Any
 import cv2
 import numpy as np
 
-from rtdom.benchmarks.common import Report, parser
+from rtdom.benchmarks.common import parser
 from rtdom.perception.config import PerceptionConfig
 from rtdom.perception.markers import CameraIntrinsics, MarkerTracker
 from rtdom.perception.segmentation import ColourGmmSegmenter
 from rtdom.perception.spec import build_feature_set
 from rtdom.perception.synthetic import SyntheticScene, Wrinkle, default_markers, render
+from rtdom.stats import Report
 
 __all__ = ["bench_frame_to_feature", "main", "world_frames"]
 
@@ -116,8 +117,8 @@ def world_frames(
     scripted human moves its corners. One frame every ``steps_per_frame`` control periods.
     Used by the end-to-end benchmark and by tests/integration/test_perception_process.py.
     """
-    from rtdom.hal.config import WorldConfig
     from rtdom.hal.world import World
+    from rtdom.world.config import WorldConfig
 
     wcfg = WorldConfig(object=obj, seed=seed)  # type: ignore[arg-type]  # checked by World
     with World(wcfg) as world:

@@ -38,7 +38,7 @@ from functools import partial
 
 import numpy as np
 
-from rtdom.benchmarks.common import Report, parser
+from rtdom.benchmarks.common import parser
 from rtdom.control.dictionary import DictionaryController, VisualFeedbackDictionary
 from rtdom.control.forest import (
     DEFAULT_N_TREES,
@@ -48,6 +48,7 @@ from rtdom.control.forest import (
     mean_shift_labels,
     train_forest,
 )
+from rtdom.stats import Report
 
 FEATURE_DIM = 768  # paper, Table "Meta-parameters": dimension of the HOW feature
 ACTION_DIM = 6  # two grasped points × 3 coordinates [m]

@@ -36,10 +36,11 @@ from scipy.spatial.distance import cdist
 from sklearn.gaussian_process import GaussianProcessRegressor
 from sklearn.gaussian_process.kernels import RBF
 
-from rtdom.benchmarks.common import Report, parser
+from rtdom.benchmarks.common import parser
 from rtdom.control.fogpr import FOGPR, PAPER_SIGMA_N, PAPER_SIGMA_RBF
 from rtdom.control.standard_gpr import StandardGPR
 from rtdom.control.synthetic import clustered_stream
+from rtdom.stats import Report
 
 SIZES_M = (100, 300, 1000)
 INPUT_DIMS = (4, 6, 135)

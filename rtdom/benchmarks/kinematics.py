@@ -22,9 +22,10 @@ from collections.abc import Callable
 
 import numpy as np
 
-from rtdom.benchmarks.common import Report, parser
+from rtdom.benchmarks.common import parser
 from rtdom.motion.description import ARMS
 from rtdom.motion.kinematics import COMFORT_TCP_M, YumiKinematics
+from rtdom.stats import Report
 
 #: Per-axis standard deviation of the per-tick target step [m].
 TICK_STEP_SIGMA_M = 0.004

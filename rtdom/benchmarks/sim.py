@@ -22,10 +22,11 @@ import time
 
 import numpy as np
 
-from rtdom.benchmarks.common import Report, parser
-from rtdom.hal.config import CameraConfig, WorldConfig
+from rtdom.benchmarks.common import parser
 from rtdom.hal.world import World
 from rtdom.motion.description import ARMS
+from rtdom.stats import Report
+from rtdom.world.config import CameraConfig, WorldConfig
 
 SMOKE_SECONDS = 0.5
 #: Joint-target sinusoid around home: amplitude per joint [rad] and frequency [Hz].

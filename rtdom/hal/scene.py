@@ -3,7 +3,7 @@
 :func:`build_scene_xml` returns one complete, self-contained MJCF document (compile it with
 ``mujoco.MjModel.from_xml_string``); :func:`scene_layout` returns the same layout as plain
 numbers (no MuJoCo) for the world and for tests. Both are pure functions of the
-:class:`~rtdom.hal.config.WorldConfig`.
+:class:`~rtdom.world.config.WorldConfig`.
 
 Frames and layout (all [m], [rad])
 ----------------------------------
@@ -18,7 +18,7 @@ Frames and layout (all [m], [rad])
   least squares on :func:`~rtdom.motion.description.compose_flange_pose` ·
   :func:`~rtdom.motion.description.flange_to_tcp` maximising the smallest joint-limit margin
   (0.71 rad, joint_3); ``tests/hal/test_scene.py`` checks the numbers against the FK.
-- **Object frame** (:mod:`rtdom.tasks.objects`): origin at the left TCP's home position, x
+- **Object frame** (:mod:`rtdom.world.objects`): origin at the left TCP's home position, x
   toward the right TCP (world −y), z up, y = z × x away from the robot (world +x). Every object
   rests flat (or straight) at the TCP height, 0.20 m above the table: the cloth spans world
   x ∈ [0.40, 0.75], y ∈ [−0.15, 0.15]; the human's hands hold v2, v3 at x = 0.75.
@@ -83,14 +83,14 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 import mujoco
 import numpy as np
 
-from rtdom.hal.config import WorldConfig
 from rtdom.motion.description import (
     ARMS,
     compose_flange_pose,
     flange_to_tcp,
     mjcf_robot_xml,
 )
-from rtdom.tasks.objects import ObjectSpec, object_spec
+from rtdom.world.config import WorldConfig
+from rtdom.world.objects import ObjectSpec, object_spec
 
 __all__ = [
     "CAMERA_NAME",
@@ -98,7 +98,6 @@ __all__ = [
     "HOME_TCP_POS_BASE_M",
     "HOME_TCP_RPY_BASE_RAD",
     "HUMAN_MOCAP_BODIES",
-    "MARKER_RADIUS_M",
     "TABLE_TOP_Z_M",
     "GraspPoint",
     "SceneLayout",
@@ -145,9 +144,7 @@ HOME_Q_RAD: dict[str, tuple[float, ...]] = {
 }
 
 CAMERA_NAME = "camera"
-#: Marker sphere radius [m]: ≈ 11 px across at 0.85 m with the default 45° / 480 px camera.
-MARKER_RADIUS_M = 0.008
-#: Holder name (tasks.objects) → mocap body of the scripted human.
+#: Holder name (world.objects) → mocap body of the scripted human.
 HUMAN_MOCAP_BODIES: dict[str, str] = {"human_v2": "human/hand_v2", "human_v3": "human/hand_v3"}
 _HAND_RADIUS_M = 0.03
 _SITE_GROUP_HIDDEN = 5  # sites the camera must not see (grasp anchors)
@@ -390,7 +387,7 @@ def build_spec(cfg: WorldConfig) -> tuple[mujoco.MjSpec, SceneLayout]:
         spec.body(vertex_body_name(obj.name, marker.vertex)).add_geom(
             name=f"marker/{marker.name}",
             type=mujoco.mjtGeom.mjGEOM_SPHERE,
-            size=[max(MARKER_RADIUS_M, obj.radius_m + 0.003), 0.0, 0.0],
+            size=[obj.marker_radius_m, 0.0, 0.0],
             rgba=list(marker.rgba),
             material="marker",
             contype=0,

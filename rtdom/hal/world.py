@@ -12,7 +12,7 @@ Frames and units
 Everything is in the **world frame** of :mod:`rtdom.hal.scene` (z up, table top at z = 0) in
 metres and radians unless a name says otherwise: ``tcp_pose`` → ``T_world_tcp``,
 ``T_world_base`` (the robot base ``yumi_base_link``), ``T_world_object`` (the object frame of
-:mod:`rtdom.tasks.objects`), ``T_world_camera`` in the **OpenCV** camera convention (x right,
+:mod:`rtdom.world.objects`), ``T_world_camera`` in the **OpenCV** camera convention (x right,
 y down, z forward), so a world point p projects to pixel
 ``u = fx·X/Z + cx, v = fy·Y/Z + cy`` with ``[X, Y, Z] = T_camera_world · p`` and pixel centres
 at integer (u, v), row 0 at the top. Joint vectors are per arm in ABB order
@@ -40,7 +40,6 @@ from types import TracebackType
 import mujoco
 import numpy as np
 
-from rtdom.hal.config import WorldConfig
 from rtdom.hal.scene import (
     CAMERA_NAME,
     HOME_Q_RAD,
@@ -52,7 +51,8 @@ from rtdom.hal.scene import (
     vertex_body_name,
 )
 from rtdom.motion.description import ARMS, N_ARM_JOINTS, YUMI
-from rtdom.tasks.human import ScriptedHuman
+from rtdom.world.config import WorldConfig
+from rtdom.world.human import ScriptedHuman
 
 __all__ = ["RgbdRenderer", "World"]
 
@@ -305,7 +305,7 @@ class World:
 
     @property
     def T_world_object(self) -> np.ndarray:
-        """Rest pose of the object frame (tasks.objects) in the world frame (4×4, a copy)."""
+        """Rest pose of the object frame (world.objects) in the world frame (4×4, a copy)."""
         return self.layout.T_world_object.copy()
 
     # ------------------------------------------------------------------ object

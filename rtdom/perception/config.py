@@ -19,6 +19,7 @@ from dataclasses import dataclass
 from typing import Literal
 
 from rtdom.schema import param
+from rtdom.world.markers import MARKER_COLOURS_RGB
 
 __all__ = [
     "ColorHistConfig",
@@ -129,10 +130,14 @@ class PointFeaturesConfig:
 
 @dataclass(frozen=True)
 class MarkerConfig:
-    """Coloured markers on the feedback points (one colour per point, in order)."""
+    """Coloured markers on the feedback points (one colour per point, in order).
+
+    The defaults are the simulated world's markers (:mod:`rtdom.world.markers`): its colours,
+    and ``radius_m = "auto"`` for its sphere radius.
+    """
 
     colours_rgb: tuple[tuple[int, int, int], ...] = param(
-        ((255, 0, 0), (0, 255, 0), (0, 0, 255), (255, 255, 0)),
+        MARKER_COLOURS_RGB,
         "marker colours (r, g, b) 0..255, one per feedback point",
         ge=0,
         le=255,

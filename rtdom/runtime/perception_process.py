@@ -66,7 +66,6 @@ import numpy as np
 import zenoh
 
 from rtdom.config import Config, ConfigError, load
-from rtdom.hal.config import WorldConfig
 from rtdom.perception.base import FeatureResult
 from rtdom.perception.config import MarkerConfig, PerceptionConfig
 from rtdom.perception.markers import CameraIntrinsics, MarkerObservation, MarkerTracker
@@ -79,7 +78,6 @@ from rtdom.runtime.identity import (
     claim,
     open_role_session,
 )
-from rtdom.tasks.objects import object_spec
 from rtdom.transport import keys
 from rtdom.transport.auth import Role
 from rtdom.transport.base import MessageError, TransportError
@@ -92,6 +90,7 @@ from rtdom.transport.messages import (
     stamp_future_ns,
 )
 from rtdom.transport.session import LatestValue, MsgPublisher
+from rtdom.world.objects import sim_marker_radius_m
 
 __all__ = [
     "CaptureFrameSource",
@@ -104,7 +103,6 @@ __all__ = [
     "main",
     "marker_radius_m",
     "run_perception",
-    "sim_marker_radius_m",
     "T_world_base_from_config",
 ]
 
@@ -122,23 +120,8 @@ FIT_STEP_TOL_M = 1e-7
 #: depth offset √(r² − ρ²) with ρ² uniform over the disc has median r·√½); used when the
 #: sphere fit has too few pixels.
 _MEDIAN_SURFACE_OFFSET = math.sqrt(0.5)
-#: The simulated world's marker spheres (rtdom.hal.scene): at least 8 mm, and 3 mm proud of
-#: the object's flex radius [m].
-SIM_MARKER_RADIUS_M = 0.008
-SIM_MARKER_STANDOUT_M = 0.003
 _EMPTY = np.empty(0, dtype=np.float64)
 _EMPTY.setflags(write=False)
-
-
-def sim_marker_radius_m(world: WorldConfig) -> float:
-    """Radius [m] of the simulated world's marker spheres for ``world.object``.
-
-    Mirrors :func:`rtdom.hal.scene.build_scene_xml` (``max(MARKER_RADIUS_M, flex radius +
-    3 mm)``, so a marker stands out of a thick rod) without importing MuJoCo here;
-    tests/perception/test_perception_sim_markers.py checks it against the compiled scene.
-    """
-    spec = object_spec(world.object, world.cloth_grid)
-    return max(SIM_MARKER_RADIUS_M, spec.radius_m + SIM_MARKER_STANDOUT_M)
 
 
 def marker_radius_m(cfg: Config) -> float:

@@ -15,8 +15,8 @@ from typing import Any
 
 import numpy as np
 
-from rtdom.benchmarks.common import latency_stats
 from rtdom.runtime.telemetry import STAGE_NAMES, read_run
+from rtdom.stats import latency_stats
 
 
 def latency_metrics(rows: np.ndarray) -> dict[str, dict[str, Any]]:

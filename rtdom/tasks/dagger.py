@@ -807,7 +807,7 @@ def main_train(argv: list[str]) -> int:
 
 def main_eval(argv: list[str]) -> int:
     """``rtdom eval forest MODEL --task T --problems N --seed S --json OUT``."""
-    from rtdom.benchmarks.common import Report
+    from rtdom.stats import Report
 
     p = argparse.ArgumentParser(
         prog="rtdom eval forest", description="Evaluate a forest on held-out cloth problems."

@@ -11,7 +11,6 @@ import mujoco
 import numpy as np
 import pytest
 
-from rtdom.hal.config import WorldConfig
 from rtdom.hal.scene import (
     CAMERA_NAME,
     HOME_Q_RAD,
@@ -28,7 +27,8 @@ from rtdom.motion.description import (
     flange_to_tcp,
     rpy_to_matrix,
 )
-from rtdom.tasks.objects import CLOTH_CORNERS_M, OBJECT_NAMES, grid_index, object_spec
+from rtdom.world.config import WorldConfig
+from rtdom.world.objects import CLOTH_CORNERS_M, OBJECT_NAMES, grid_index, object_spec
 
 GRASP_ATOL_M = 0.002  # home TCPs on the grasp points (the 2 mm)
 FK_ATOL_M = 1e-6

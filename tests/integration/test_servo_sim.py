@@ -29,7 +29,6 @@ import zenoh
 
 from rtdom.config import Config
 from rtdom.hal.base import Status
-from rtdom.hal.config import CameraConfig, HumanConfig, WorldConfig
 from rtdom.hal.scene import HOME_Q_RAD
 from rtdom.hal.sim_backend import SimShmBackend
 from rtdom.hal.world import World
@@ -60,6 +59,7 @@ from rtdom.transport.messages import FeatureMsg, RgbdFrameMsg
 from rtdom.transport.session import LatestValue, free_tcp_port, open_session
 from rtdom.transport.shm_channel import ShmChannelReader, ShmChannelWriter
 from rtdom.transport.testing import loopback_auth, make_users
+from rtdom.world.config import CameraConfig, HumanConfig, WorldConfig
 
 pytestmark = pytest.mark.slow
 

@@ -22,7 +22,6 @@ import pytest
 
 from rtdom.config import Config
 from rtdom.hal.base import Status
-from rtdom.hal.config import CameraConfig, HumanConfig, WorldConfig
 from rtdom.hal.egm_config import EgmConfig, EgmEmulatorConfig
 from rtdom.hal.mujoco_plant import MuJoCoPlant
 from rtdom.hal.scene import HOME_Q_RAD
@@ -44,6 +43,7 @@ from rtdom.transport.channels import (
 )
 from rtdom.transport.session import free_udp_ports
 from rtdom.transport.shm_channel import ShmChannelReader, ShmChannelWriter
+from rtdom.world.config import CameraConfig, HumanConfig, WorldConfig
 
 pytestmark = pytest.mark.slow
 

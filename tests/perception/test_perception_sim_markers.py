@@ -15,11 +15,12 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from rtdom.hal.config import WorldConfig
 from rtdom.hal.world import World
 from rtdom.perception.config import MarkerConfig
 from rtdom.perception.markers import CameraIntrinsics, MarkerStatus
-from rtdom.runtime.perception_process import MarkerLocator, sim_marker_radius_m
+from rtdom.runtime.perception_process import MarkerLocator
+from rtdom.world.config import WorldConfig
+from rtdom.world.objects import sim_marker_radius_m
 
 #: Agreement of a tracked marker with its ground-truth centre at 640×480 [m].
 POINT_TOL_M = 0.003
@@ -41,7 +42,7 @@ def _marker_config(world: World) -> MarkerConfig:
 
 @pytest.mark.parametrize("obj", ["cloth", "towel", "sheet", "fabric"])
 def test_sim_marker_radius_matches_the_compiled_scene(obj: str) -> None:
-    """The process's copy of the scene's marker-radius rule agrees with the MJCF."""
+    """The radius perception resolves for 'auto' is the compiled scene's, sphere by sphere."""
     import mujoco
 
     from rtdom.hal.scene import build_scene_xml
@@ -54,6 +55,13 @@ def test_sim_marker_radius_matches_the_compiled_scene(obj: str) -> None:
         if (model.geom(g).name or "").startswith("marker/")
     ]
     assert sizes and all(s == pytest.approx(sim_marker_radius_m(cfg), abs=1e-12) for s in sizes)
+
+
+@pytest.mark.parametrize("obj", ["cloth", "towel"])
+def test_default_marker_colours_are_the_compiled_scene_s(obj: str) -> None:
+    """Perception's default colours track the world's markers with no config (0..255 rgb)."""
+    with World(WorldConfig(object=obj)) as world:  # type: ignore[arg-type]
+        assert _marker_config(world).colours_rgb == MarkerConfig().colours_rgb
 
 
 def _locator(world: World, markers: MarkerConfig) -> MarkerLocator:

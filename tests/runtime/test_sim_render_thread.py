@@ -27,7 +27,6 @@ import zenoh
 
 from rtdom.cli import build_parser
 from rtdom.config import Config
-from rtdom.hal.config import CameraConfig, HumanConfig, WorldConfig
 from rtdom.hal.egm_config import EgmEmulatorConfig
 from rtdom.hal.world import RgbdRenderer, World
 from rtdom.runtime.proc_config import SimConfig
@@ -37,6 +36,7 @@ from rtdom.transport.config import ZenohConfig
 from rtdom.transport.messages import FeatureMsg, RgbdFrameMsg
 from rtdom.transport.session import free_udp_ports
 from rtdom.transport.testing import open_loopback_hub, shared_users
+from rtdom.world.config import CameraConfig, HumanConfig, WorldConfig
 
 CAMERA = CameraConfig(width_px=160, height_px=120)
 CAMERA_RATE_HZ = 30.0

@@ -7,8 +7,8 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-from rtdom.hal.config import HumanConfig
-from rtdom.tasks.human import ScriptedHuman
+from rtdom.world.config import HumanConfig
+from rtdom.world.human import ScriptedHuman
 
 REST_V2 = np.array([0.75, 0.15, 0.20])
 REST_V3 = np.array([0.75, -0.15, 0.20])

@@ -1,7 +1,8 @@
 """Per-object facts of the simulated deformable objects: vertices, grasps, markers, holes, pegs.
 
 Pure data and geometry (no MuJoCo): the scene builder (:mod:`rtdom.hal.scene`) turns an
-:class:`ObjectSpec` into MJCF, and tasks, goal samplers and tests read the same facts.
+:class:`ObjectSpec` into MJCF, and perception, tasks, goal samplers and tests read the same
+facts. The markers' colours and sphere radius come from :mod:`rtdom.world.markers`.
 
 Object frame
 ------------
@@ -31,8 +32,9 @@ sheet      0.30 × 0.20   9×7    v0=0 + 9 (left), v1=8 + 17 (right): clamped co
 fabric     0.30 × 0.20   13×9   v0=0 (left), v1=12 (right); holes at cells (3,5) and (8,5)
 =========  ============  =====  ================================================================
 
-Marked feedback points (four per object, colours red, green, blue, yellow in that order, the
-default marker colours of the perception config):
+Marked feedback points (four per object, colours red, green, blue, yellow in that order:
+:data:`~rtdom.world.markers.MARKER_COLOURS_RGB`, the default marker colours of the perception
+config):
 
 - cloth 13×15: ``near_left`` (3,4)=55, ``near_right`` (9,4)=61, ``far_left`` (3,10)=133,
   ``far_right`` (9,10)=139 ("near" = robot side, "left" = the robot's left);
@@ -52,17 +54,20 @@ from typing import Literal
 
 import numpy as np
 
+from rtdom.world.config import WorldConfig
+from rtdom.world.markers import MARKER_COLOURS_RGBA, marker_radius_m
+
 __all__ = [
     "CLOTH_CORNERS_M",
     "GraspSpec",
     "HolderName",
-    "MARKER_COLOURS_RGBA",
     "MarkerSpec",
     "OBJECT_NAMES",
     "ObjectSpec",
     "PegSpec",
     "grid_index",
     "object_spec",
+    "sim_marker_radius_m",
 ]
 
 OBJECT_NAMES: tuple[str, ...] = ("cloth", "towel", "sheet", "fabric")
@@ -77,15 +82,6 @@ CLOTH_CORNERS_M: dict[str, tuple[float, float, float]] = {
     "v2": (0.0, 0.35, 0.0),
     "v3": (0.3, 0.35, 0.0),
 }
-
-#: Marker colours (r, g, b, a) in [0, 1]: pure primaries and yellow, far apart in RGB so a
-#: per-channel threshold separates them, and far from the objects' light colours.
-MARKER_COLOURS_RGBA: tuple[tuple[float, float, float, float], ...] = (
-    (1.0, 0.0, 0.0, 1.0),
-    (0.0, 1.0, 0.0, 1.0),
-    (0.0, 0.0, 1.0, 1.0),
-    (1.0, 1.0, 0.0, 1.0),
-)
 
 
 @dataclass(frozen=True)
@@ -149,6 +145,11 @@ class ObjectSpec:
     @property
     def n_vertices(self) -> int:
         return int(self.points_m.shape[0])
+
+    @property
+    def marker_radius_m(self) -> float:
+        """Radius [m] of this object's marker spheres (:func:`~rtdom.world.markers.marker_radius_m`)."""
+        return marker_radius_m(self.radius_m)
 
     def grasp(self, name: str) -> GraspSpec:
         """The grasp called ``name``; KeyError lists the valid names."""
@@ -348,3 +349,12 @@ def object_spec(name: str, cloth_grid: tuple[int, int] = (13, 15)) -> ObjectSpec
     if name == "fabric":
         return _fabric()
     raise ValueError(f"object: unknown object {name!r}; valid: {', '.join(OBJECT_NAMES)}")
+
+
+def sim_marker_radius_m(world: WorldConfig) -> float:
+    """Radius [m] of the simulated world's marker spheres for ``world.object``.
+
+    What ``[perception.markers].radius_m = "auto"`` resolves to; the scene builds the spheres
+    with the same :attr:`ObjectSpec.marker_radius_m`.
+    """
+    return object_spec(world.object, world.cloth_grid).marker_radius_m

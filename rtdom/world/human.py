@@ -32,7 +32,7 @@ import math
 
 import numpy as np
 
-from rtdom.hal.config import HumanConfig
+from rtdom.world.config import HumanConfig
 
 __all__ = ["ScriptedHuman"]
 
