@@ -42,7 +42,7 @@ def _load_or_exit(path: str | None) -> Config:
 
 def _cmd_demo(args: argparse.Namespace) -> int:
     cfg = _load_or_exit(args.config)
-    from rtdom.runtime.demo import run_closed_loop_demo, run_demo
+    from rtdom.tasks.demo import run_closed_loop_demo, run_demo
 
     if args.scripted:
         return run_demo(cfg, seconds=args.seconds or 8.0, out_dir=Path(args.out))

@@ -405,7 +405,7 @@ def test_policy_demo_starts_the_forest_in_the_real_deployment(
     of a goal, the daemon running the policy (it commands motion, never faults), every process
     exiting 0. Holds from deadline misses are allowed: how many there are depends on the
     machine (a 3x slower one missed 48 in 4 s), not on the feature under test."""
-    from rtdom.runtime.demo import run_closed_loop_demo
+    from rtdom.tasks.demo import run_closed_loop_demo
     from rtdom.transport.session import free_tcp_port
 
     cfg = dataclasses.replace(

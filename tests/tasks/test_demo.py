@@ -11,7 +11,7 @@ GRASP_TOL_MM = 2.0
 
 
 def test_scripted_demo_on_the_cloth(tmp_path: Path, capsys) -> None:  # type: ignore[no-untyped-def]
-    cloth = Path(__file__).resolve().parent.parent / "configs" / "cloth.toml"
+    cloth = Path(__file__).resolve().parents[2] / "configs" / "cloth.toml"
     rc = main(
         ["demo", "--scripted", "--seconds", "1.5", "--config", str(cloth), "--out", str(tmp_path)]
     )

@@ -10,6 +10,10 @@ last camera frame and the latency report of the daemon's telemetry. Beside a run
 deployment of the same robot name or the same hub port it refuses with one line and exit
 status 2, before it starts anything (:mod:`rtdom.runtime.identity`).
 
+The demo is an application on the top floor (``tasks/``, beside the other things a user
+runs), not part of the runtime: it composes a deployment (runtime), a goal shape
+(:mod:`rtdom.tasks.shapes`) and the latency report, and nothing in the runtime needs it.
+
 :func:`run_demo` (``rtdom demo --scripted``) is the first demo (Foundation issue): lockstep,
 headless, no controller. Both TCPs follow a scripted
 stretch-and-relax in the robot base frame (apart and up, then back together and down),
