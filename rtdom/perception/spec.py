@@ -28,12 +28,11 @@ import dataclasses
 import re
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
-from typing import Any, Literal
+from typing import TYPE_CHECKING, Any, Literal
 
 import numpy as np
 
 from rtdom.perception.base import FeatureResult, ImageFeature, PointFeature
-from rtdom.perception.config import PerceptionConfig
 from rtdom.perception.how import HowFeature
 from rtdom.perception.image import ColorHistFeature, HogFeature, ImagePreparer
 from rtdom.perception.points import (
@@ -45,6 +44,11 @@ from rtdom.perception.points import (
     SurfaceVariation,
 )
 from rtdom.perception.segmentation import BackgroundGmmSegmenter, ColourGmmSegmenter, Segmenter
+
+if TYPE_CHECKING:
+    # Only the type: the config validates itself by building a FeatureSet (config -> spec at
+    # run time), so a run-time import back would make the two modules a cycle.
+    from rtdom.perception.config import PerceptionConfig
 
 __all__ = ["FEATURES", "FeatureSet", "Spec", "build_feature_set", "make_segmenter", "parse_spec"]
 
