@@ -196,13 +196,14 @@ def read_servo_stats(path: str | Path) -> tuple[dict[str, Any], dict[str, np.nda
 
 
 def servo_config_of(cfg: Config, servo_cfg: ServoConfig | None = None) -> ServoConfig:
-    """``servo_cfg`` if given, else ``cfg.servo`` (once the top-level Config has it), else the
-    defaults; validated."""
-    chosen = servo_cfg if servo_cfg is not None else getattr(cfg, "servo", None)
-    if chosen is None:
-        chosen = ServoConfig()
+    """``servo_cfg`` if given, else ``cfg.servo``; validated.
+
+    A missing or wrong section is a TypeError naming it (``servo_cfg`` or ``cfg.servo``), not
+    a silent fall-back to the defaults: a servo must not run on settings nobody chose.
+    """
+    chosen, field = (servo_cfg, "servo_cfg") if servo_cfg is not None else (cfg.servo, "cfg.servo")
     if not isinstance(chosen, ServoConfig):
-        raise TypeError(f"servo_cfg: must be a ServoConfig (got {type(chosen).__name__})")
+        raise TypeError(f"{field}: must be a ServoConfig (got {type(chosen).__name__})")
     chosen.validate()
     chosen.smoother.validate()
     chosen.realtime.validate()
