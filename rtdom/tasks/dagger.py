@@ -113,7 +113,7 @@ from typing import Any, TextIO
 
 import numpy as np
 
-from rtdom.config import Config, loads
+from rtdom.config import Config
 from rtdom.config import load as load_config
 from rtdom.control.forest import ForestModel, ForestTrainParams, train_forest
 from rtdom.hal.world import World
@@ -122,9 +122,9 @@ from rtdom.motion.kinematics import YumiKinematics
 from rtdom.perception.spec import FeatureSet, build_feature_set
 from rtdom.schema import param
 from rtdom.tasks.cloth_tasks import ClothTask, expert_action, get_task, task_names
+from rtdom.world.config import WorldConfig
 
 __all__ = [
-    "CLOTH_CONFIG_TOML",
     "DAGGER_BANDWIDTH_M",
     "PAPER_MIXING",
     "PAPER_SAMPLES_PER_ITERATION",
@@ -154,20 +154,6 @@ REACH_BOX_M: dict[str, tuple[tuple[float, float], tuple[float, float], tuple[flo
     "left": ((0.25, 0.60), (0.02, 0.40), (0.05, 0.35)),
     "right": ((0.25, 0.60), (-0.40, -0.02), (0.05, 0.35)),
 }
-#: World of the paper's random-forest experiments (the world section of configs/cloth.toml,
-#: embedded so the entry points need no file): 13 × 15 cloth, the human moving v2, v3.
-CLOTH_CONFIG_TOML = """
-[world]
-object = "cloth"
-physics_rate_hz = 480.0
-control_rate_hz = 30.0
-cloth_grid = [13, 15]
-
-[world.human]
-enabled = true
-max_speed_m_s = 0.08
-max_separation_m = 0.3
-"""
 #: Mean-shift bandwidth on the 6-D actions [m]. Not in the paper. The data-estimated
 #: bandwidth (forest default) collapses to a handful of classes here: on 500 expert samples
 #: of "bent" it gave 10 labels and a held-out error of 195 % of the actions' spread (worse
@@ -185,8 +171,14 @@ _EVAL_KEY = 1
 
 
 def default_config() -> Config:
-    """The cloth world with the scripted human (:data:`CLOTH_CONFIG_TOML`)."""
-    return loads(CLOTH_CONFIG_TOML, source="rtdom.tasks.dagger.CLOTH_CONFIG_TOML")
+    """The world of the paper's random-forest experiments, every other section the default.
+
+    That world (13 × 15 cloth, the scripted human moving v2, v3 at < 0.1 m/s, ‖v2 − v3‖ ≤
+    0.3 m) is what the ``[world]`` section's own defaults are (:class:`WorldConfig`), so they
+    are its one source; ``configs/cloth.toml`` and ``configs/forest_bent.toml`` spell the same
+    values out for a reader, and tests check that they agree.
+    """
+    return Config(world=WorldConfig())
 
 
 def _world_seed(seed: int, key: int, a: int, b: int) -> int:

@@ -9,6 +9,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from rtdom.config import Config, load
 from rtdom.control.forest import ForestModel, ForestTrainParams, train_forest
 from rtdom.tasks.cloth_tasks import get_task
 from rtdom.tasks.dagger import (
@@ -23,6 +24,18 @@ from rtdom.tasks.dagger import (
     main_train,
     run_dagger,
 )
+from rtdom.world.config import WorldConfig
+
+ROOT = Path(__file__).resolve().parents[2]
+
+
+def test_default_config_is_the_shipped_cloth_world() -> None:
+    """DAgger trains in the [world] section's defaults, which configs/cloth.toml spells out."""
+    cfg = default_config()
+    assert cfg == Config(world=WorldConfig())
+    assert cfg.world == load(ROOT / "configs" / "cloth.toml").world
+    assert cfg.world.object == "cloth" and cfg.world.human.enabled
+
 
 # Tiny sizes: 2 iterations x 20 samples, 4 trees (full 640x480 frames: the physics, not the
 # render, dominates a sample).
