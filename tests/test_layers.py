@@ -214,34 +214,34 @@ def _unit(row: Row) -> str:
     return row.modules[0]
 
 
-def upward_imports(imports: Iterable[Import], rows: tuple[Row, ...] = LAYERS) -> list[str]:
-    """One line per import that runs up the order: importer, imported, both layers, line."""
-    out: list[str] = []
+def _rows(imports: Iterable[Import], rows: tuple[Row, ...]) -> Iterator[tuple[Import, Row, Row]]:
+    """Each import with the rows of its importer and of the module it imports."""
     for imp in imports:
         a, b = row_of(imp.importer, rows), row_of(imp.imported, rows)
         assert a is not None and b is not None
-        line = (
-            f"{imp.importer} (layer {a.layer}) imports {imp.imported} (layer {b.layer}) "
-            f"at line {imp.line}"
-        )
-        if b.layer > a.layer and line not in out:  # one line per import statement
-            out.append(line)
-    return out
+        yield imp, a, b
+
+
+def upward_imports(imports: Iterable[Import], rows: tuple[Row, ...] = LAYERS) -> list[str]:
+    """One line per import that runs up the order: importer, imported, both layers, line."""
+    found = (
+        f"{imp.importer} (layer {a.layer}) imports {imp.imported} (layer {b.layer}) "
+        f"at line {imp.line}"
+        for imp, a, b in _rows(imports, rows)
+        if b.layer > a.layer
+    )
+    return list(dict.fromkeys(found))  # one line per import statement, in order
 
 
 def peer_imports(imports: Iterable[Import], rows: tuple[Row, ...] = LAYERS) -> list[str]:
     """One line per import between two rows of one layer that the importer does not list."""
-    out: list[str] = []
-    for imp in imports:
-        a, b = row_of(imp.importer, rows), row_of(imp.imported, rows)
-        assert a is not None and b is not None
-        line = (
-            f"{imp.importer} imports {imp.imported} (both layer {a.layer}; "
-            f"{_unit(a)} lists peers {list(a.peers)}) at line {imp.line}"
-        )
-        if a.layer == b.layer and a is not b and _unit(b) not in a.peers and line not in out:
-            out.append(line)
-    return out
+    found = (
+        f"{imp.importer} imports {imp.imported} (both layer {a.layer}; "
+        f"{_unit(a)} lists peers {list(a.peers)}) at line {imp.line}"
+        for imp, a, b in _rows(imports, rows)
+        if a.layer == b.layer and a is not b and _unit(b) not in a.peers
+    )
+    return list(dict.fromkeys(found))
 
 
 def _cycles(edges: dict[str, set[str]]) -> list[list[str]]:
