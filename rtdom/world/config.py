@@ -1,4 +1,11 @@
-"""Config sections of the simulated world: physics, object, camera, scripted human."""
+"""Config sections of the simulated world: physics, object, camera, scripted human.
+
+They live with the world's facts rather than with the HAL that builds MuJoCo from them: they
+say what the world *is* (which object, its grid, the rates, the camera, how the human moves),
+the scripted human (:mod:`rtdom.world.human`) is configured by :class:`HumanConfig`, and
+perception resolves the ``"auto"`` marker radius from :class:`WorldConfig` — neither needs
+MuJoCo. Pure data (layer 1).
+"""
 
 from __future__ import annotations
 
