@@ -90,7 +90,7 @@ from rtdom.motion.description import (
     flange_to_tcp,
     mjcf_robot_xml,
 )
-from rtdom.tasks.objects import ObjectSpec, object_spec
+from rtdom.tasks.objects import ObjectSpec, marker_radius_m, object_spec
 
 __all__ = [
     "CAMERA_NAME",
@@ -98,7 +98,6 @@ __all__ = [
     "HOME_TCP_POS_BASE_M",
     "HOME_TCP_RPY_BASE_RAD",
     "HUMAN_MOCAP_BODIES",
-    "MARKER_RADIUS_M",
     "TABLE_TOP_Z_M",
     "GraspPoint",
     "SceneLayout",
@@ -145,8 +144,6 @@ HOME_Q_RAD: dict[str, tuple[float, ...]] = {
 }
 
 CAMERA_NAME = "camera"
-#: Marker sphere radius [m]: ≈ 11 px across at 0.85 m with the default 45° / 480 px camera.
-MARKER_RADIUS_M = 0.008
 #: Holder name (tasks.objects) → mocap body of the scripted human.
 HUMAN_MOCAP_BODIES: dict[str, str] = {"human_v2": "human/hand_v2", "human_v3": "human/hand_v3"}
 _HAND_RADIUS_M = 0.03
@@ -390,7 +387,7 @@ def build_spec(cfg: WorldConfig) -> tuple[mujoco.MjSpec, SceneLayout]:
         spec.body(vertex_body_name(obj.name, marker.vertex)).add_geom(
             name=f"marker/{marker.name}",
             type=mujoco.mjtGeom.mjGEOM_SPHERE,
-            size=[max(MARKER_RADIUS_M, obj.radius_m + 0.003), 0.0, 0.0],
+            size=[marker_radius_m(obj), 0.0, 0.0],
             rgba=list(marker.rgba),
             material="marker",
             contype=0,

@@ -32,7 +32,13 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-__all__ = ["CameraIntrinsics", "MarkerObservation", "MarkerStatus", "MarkerTracker"]
+__all__ = [
+    "CameraIntrinsics",
+    "MarkerObservation",
+    "MarkerStatus",
+    "MarkerTracker",
+    "colour_bounds",
+]
 
 
 @dataclass(frozen=True)
@@ -51,6 +57,22 @@ class CameraIntrinsics:
             raise ValueError(f"fx, fy: focal lengths must be > 0 px (got {self.fx}, {self.fy})")
         if self.width_px < 1 or self.height_px < 1:
             raise ValueError("width_px, height_px: must be >= 1")
+
+
+def colour_bounds(
+    colours_rgb: Sequence[tuple[int, int, int]] | np.ndarray, tolerance: int
+) -> tuple[np.ndarray, np.ndarray]:
+    """Per-channel thresholds of the marker colours: ``(lo, hi)``, each (M, 3) uint8.
+
+    A pixel is marker m's colour when every channel lies in ``[lo[m], hi[m]]``, i.e. within
+    ``tolerance`` [0 … 255] of ``colours_rgb[m]`` (r, g, b), clipped to 0 … 255. The one
+    definition of "a marker's colour": :class:`MarkerTracker` and the sphere fit of
+    :class:`rtdom.perception.pipeline.MarkerLocator` both threshold through it.
+    """
+    cols = np.asarray(colours_rgb, dtype=np.int64).reshape(-1, 3)
+    lo = np.clip(cols - int(tolerance), 0, 255).astype(np.uint8)
+    hi = np.clip(cols + int(tolerance), 0, 255).astype(np.uint8)
+    return lo, hi
 
 
 #: A second blob of a marker's colour makes it ambiguous only if it has at least this
@@ -138,8 +160,7 @@ class MarkerTracker:
         self.intrinsics = intrinsics
         self.T_base_camera = T
         self.n_markers = cols.shape[0]
-        self._lo = [np.clip(c - tolerance, 0, 255).astype(np.uint8) for c in cols]
-        self._hi = [np.clip(c + tolerance, 0, 255).astype(np.uint8) for c in cols]
+        self._lo, self._hi = colour_bounds(cols, tolerance)
         self.min_pixels = int(min_pixels)
         self.search_scale = int(search_scale)
         # A speck smaller than a quarter of the smallest marker (in search pixels) is noise.
@@ -149,6 +170,15 @@ class MarkerTracker:
         m = self.n_markers
         self._points = np.full((m, 3), np.nan)
         self._uv = np.full((m, 2), np.nan)
+
+    def colour_mask(self, m: int, rgb: np.ndarray) -> np.ndarray:
+        """Marker ``m``'s pixels in ``rgb`` (h, w, 3) uint8: (h, w) uint8, 255 where the
+        pixel is the marker's colour (:func:`colour_bounds`), else 0."""
+        return cv2.inRange(rgb, self._lo[m], self._hi[m])
+
+    def depth_ok(self, z_m: np.ndarray) -> np.ndarray:
+        """Which depths ``z_m`` [m] are valid: finite and within ``[depth_min_m, depth_max_m]``."""
+        return np.isfinite(z_m) & (z_m >= self.depth_min_m) & (z_m <= self.depth_max_m)
 
     def _bad_frame(self, reason: str) -> MarkerObservation:
         m = self.n_markers
@@ -194,8 +224,7 @@ class MarkerTracker:
         reasons: list[str] = []
         R, t = self.T_base_camera[:3, :3], self.T_base_camera[:3, 3]
         for m in range(self.n_markers):
-            lo, hi = self._lo[m], self._hi[m]
-            coarse = cv2.inRange(small, lo, hi)
+            coarse = self.colour_mask(m, small)
             n, _, stats, _ = cv2.connectedComponentsWithStats(coarse, connectivity=8)
             blobs = [i for i in range(1, n) if stats[i, cv2.CC_STAT_AREA] >= self._min_blob]
             if not blobs:
@@ -233,7 +262,7 @@ class MarkerTracker:
             # Blob box in full-resolution pixels, grown by one search step on every side.
             u0, v0 = max(0, (x0 - 1) * s), max(0, (y0 - 1) * s)
             u1, v1 = min(shape[1], (x0 + bw + 1) * s), min(shape[0], (y0 + bh + 1) * s)
-            fine = cv2.inRange(rgb[v0:v1, u0:u1], lo, hi)
+            fine = self.colour_mask(m, rgb[v0:v1, u0:u1])
             vs, us = np.nonzero(fine)
             if vs.size < self.min_pixels:
                 status.append(MarkerStatus.OCCLUDED)
@@ -242,7 +271,7 @@ class MarkerTracker:
                 )
                 continue
             z = depth_m[v0:v1, u0:u1][vs, us]
-            ok = np.isfinite(z) & (z >= self.depth_min_m) & (z <= self.depth_max_m)
+            ok = self.depth_ok(z)
             n_ok = int(np.count_nonzero(ok))
             if n_ok < max(1, int(np.ceil(self.min_depth_fraction * vs.size))):
                 status.append(MarkerStatus.NO_DEPTH)

@@ -9,11 +9,10 @@ seams differ:
   features come from the world's marked feedback points, in the robot base frame: ground
   truth by default, or tracked from the rendered RGB-D frame (``tracked=True``, the
   perception path). Image features (HOW, HOG, colour histogram) are computed from the
-  world's rendered camera frame by the same :class:`~rtdom.perception.spec.FeatureSet` the
-  perception process builds (``build_feature_set(cfg.perception)``, called with the frame's
-  ``rgb`` and ``depth`` as :class:`~rtdom.runtime.perception_process.FramePipeline` calls it),
-  so a policy trained on HOW features sees the same vector in lockstep as in the daemon.
-  The frame is rendered once per step and shared by the tracker and the image features.
+  world's rendered camera frame. Both go through the perception process's
+  :class:`~rtdom.perception.pipeline.FramePipeline` (frame → markers → features), so a
+  policy trained on HOW features sees the same vector in lockstep as in the daemon. The
+  frame is rendered once per step and shared by the tracker and the image features.
 - :class:`LocalServo` plays the servo: one Ruckig smoother per arm stepped once per tick
   (the servo process steps it at 250 Hz), its setpoint sent to the world's position
   actuators.
@@ -31,10 +30,12 @@ from rtdom.control.registry import make_controller
 from rtdom.hal.world import World
 from rtdom.motion.description import ARMS, YUMI
 from rtdom.motion.smoothing import JointSmoother, SmootherConfig
+from rtdom.perception.pipeline import Frame, FramePipeline, resolve_marker_radius_m
 from rtdom.perception.spec import FeatureSet, build_feature_set
 from rtdom.runtime.clock import ClockMode, LoopClock
 from rtdom.runtime.loop import ControllerLoop, FeatureSample
 from rtdom.runtime.telemetry import TelemetryRecorder
+from rtdom.tasks.objects import marker_radius_m as sim_marker_radius_m
 from rtdom.transport.channels import ServoCommand
 
 
@@ -52,16 +53,23 @@ class SimTime:
 class WorldFeatures:
     """The configured features of the world, once per world step (see the module docstring).
 
+    Every step goes through the perception process's
+    :class:`~rtdom.perception.pipeline.FramePipeline`: the rendered frame (with the world's
+    camera model) when there are image features or ``tracked``, and, without ``tracked``,
+    the world's marked feedback points in the robot base frame as the point features' input.
+    So the same world state gives the vector (or the invalid reason) the daemon would get.
+
     Args:
         world: the simulated world (its camera renders the frames).
         features: the feature set (point and/or image features).
         clock: the lockstep clock (feature stamps).
-        tracked: point features from markers tracked in the rendered frame (needs ``cfg``)
-            rather than the ground-truth marker positions.
-        cfg: the config (markers section for tracking).
+        cfg: the config: ``[perception]`` (markers, image size) and, for
+            ``markers.radius_m = "auto"``, the world's marker radius.
+        tracked: point features from markers tracked in the rendered frame rather than the
+            ground-truth marker positions.
 
-    Raises ValueError when image features are configured for a camera size other than the
-    world's (every frame would be refused) or tracking lacks the config.
+    Raises ValueError when the perception image size differs from the world's camera while
+    a frame is needed (every frame would be refused, as in the daemon).
     """
 
     def __init__(
@@ -70,46 +78,38 @@ class WorldFeatures:
         features: FeatureSet,
         clock: SimTime,
         *,
+        cfg: Config,
         tracked: bool = False,
-        cfg: Config | None = None,
     ) -> None:
         self.world = world
         self.features = features
         self.clock = clock
         self.sample = FeatureSample(values=np.zeros(features.dim))
-        self._T_base_world = np.linalg.inv(world.T_world_base)
-        self._points = np.zeros((len(world.marker_names), 3))
         self._seq = 0
-        self._tracker = None
+        self._points: np.ndarray | None = None
+        if features.needs_points and not tracked:
+            self._points = np.zeros((len(world.marker_names), 3))
+        radius_m = resolve_marker_radius_m(
+            cfg.perception.markers.radius_m, sim_marker_radius_m(world.layout.object)
+        )
+        self.pipeline = FramePipeline(
+            cfg.perception, world.T_world_base, marker_radius_m=radius_m, features=features
+        )
         self._rgb: np.ndarray | None = None
         self._depth: np.ndarray | None = None
         if features.needs_image or tracked:
             w, h = world.camera_resolution
-            prep = features.preparer
-            if prep is not None and (prep.width_px, prep.height_px) != (w, h):
+            pw, ph = cfg.perception.width_px, cfg.perception.height_px
+            if (pw, ph) != (w, h):
                 raise ValueError(
-                    f"perception.width_px, perception.height_px: the image features expect "
-                    f"{prep.width_px}x{prep.height_px} frames, the world's camera renders "
-                    f"{w}x{h} (world.camera)"
+                    f"perception.width_px, perception.height_px: the pipeline expects "
+                    f"{pw}x{ph} frames, the world's camera renders {w}x{h} (world.camera)"
                 )
             # Rendered into in place every step (no per-frame allocation).
             self._rgb = np.empty((h, w, 3), dtype=np.uint8)
             self._depth = np.empty((h, w), dtype=np.float32)
-        if tracked:
-            from rtdom.perception.markers import CameraIntrinsics
-            from rtdom.runtime.perception_process import MarkerLocator, marker_radius_m
-
-            if cfg is None:
-                raise ValueError("cfg: tracked features need the config (markers section)")
-            fx, fy, cx, cy = world.camera_intrinsics
-            w, h = world.camera_resolution
-            T_base_camera = self._T_base_world @ world.T_world_camera
-            self._tracker = MarkerLocator(
-                cfg.perception.markers,
-                CameraIntrinsics(fx, fy, cx, cy, w, h),
-                T_base_camera,
-                radius_m=marker_radius_m(cfg),
-            )
+        self._intrinsics = world.camera_intrinsics
+        self._T_world_camera = world.T_world_camera
 
     def latest(self) -> FeatureSample:
         """The features captured after the last world step (the loop's read stage)."""
@@ -125,28 +125,13 @@ class WorldFeatures:
         """Compute the features of the current world state: the camera's shutter, once per
         world step, outside the controller's tick (as the perception process is)."""
         now = self.clock.now_ns()
-        fs = self.features
-        rgb = depth = None
+        frame = None
         if self._rgb is not None and self._depth is not None:
             rgb, depth = self.world.render_rgbd(self._rgb, self._depth)
-        points = valid = None
-        if fs.needs_points:
-            if self._tracker is not None:
-                assert rgb is not None and depth is not None  # rendered when tracked
-                obs = self._tracker.locate(rgb, depth)
-                points, valid = np.nan_to_num(obs.points_base_m), obs.valid
-            else:
-                world_pts = self.world.marker_positions()
-                self._points[:] = (
-                    world_pts @ self._T_base_world[:3, :3].T + self._T_base_world[:3, 3]
-                )
-                points = self._points
-        result = fs.extract(
-            points=points,
-            valid=valid,
-            rgb=rgb if fs.needs_image else None,
-            depth=depth if fs.needs_image else None,
-        )
+            frame = Frame(rgb, depth, self._intrinsics, self._T_world_camera, now, self._seq + 1)
+        if self._points is not None:
+            self._points[:] = self.world.to_base(self.world.marker_positions())
+        result = self.pipeline.process(frame, points_base_m=self._points)
         s = self.sample
         s.valid = bool(result.valid and result.values is not None)
         s.reason = result.reason
@@ -245,7 +230,7 @@ def make_lockstep(
     fs = build_feature_set(cfg.perception, n_points=len(world.marker_names))
     if controller is None:
         controller = make_controller(cfg.controller, fs.dim, 6)
-    features = WorldFeatures(world, fs, simtime, tracked=tracked, cfg=cfg)
+    features = WorldFeatures(world, fs, simtime, cfg=cfg, tracked=tracked)
     smoother = getattr(getattr(cfg, "servo", None), "smoother", SmootherConfig())
     servo = LocalServo(world, smoother, cfg.world.control_period_s, simtime)
     # Stage timing on the sim clock (which does not move within a tick): no deadline

@@ -10,9 +10,10 @@ Per frame, on the main thread:
    ``rtdom/{robot}/camera/rgbd`` through a latest-value subscriber; :class:`CaptureFrameSource`:
    an OpenCV device or a recorded video, RGB only). Frames that were overwritten before the
    loop took them are counted as ``dropped``; the loop never works through a backlog;
-2. point features: track the coloured markers (:class:`MarkerLocator`) to 3-D points in the
-   **robot base frame** and compute the configured point features; image features: the
-   shared image stage and HOW / HOG / colour histogram (:func:`~rtdom.perception.spec.build_feature_set`);
+2. turn it into the configured feature vector with
+   :class:`~rtdom.perception.pipeline.FramePipeline` (markers to 3-D points in the **robot
+   base frame** and the point features; the image stage and HOW / HOG / colour histogram),
+   the same pipeline lockstep and DAgger training run;
 3. publish ``FeatureMsg(name=cfg.perception.name, values, valid, reason, seq, stamp_ns)`` on
    ``rtdom/{robot}/features/{name}``, where ``stamp_ns`` is the frame's **capture** stamp
    (``time.monotonic_ns()`` of the camera host), so the controller's staleness check measures
@@ -30,17 +31,16 @@ daemon refuses such a message too). The Zenoh source's decoder already refuses i
 (:class:`~rtdom.transport.messages.RgbdFrameMsg`); the check in the loop covers every
 source.
 
-Frames: ``T_base_camera = inv(T_world_base) · T_world_camera``. The frame message carries
-``T_world_camera``; ``T_world_base`` is the pure translation ``cfg.world.robot_base_pos_m``
-(the simulated world builds the robot base with axes parallel to the world's, see
-:mod:`rtdom.hal.scene`). A real camera driver calibrated against the robot base publishes
-``T_world_camera = T_base_camera`` and leaves ``robot_base_pos_m`` at zero.
+Frames: the frame message carries ``T_world_camera``; ``T_world_base`` is the pure
+translation ``cfg.world.robot_base_pos_m`` (the simulated world builds the robot base with
+axes parallel to the world's, see :mod:`rtdom.hal.scene`). A real camera driver calibrated
+against the robot base publishes ``T_world_camera = T_base_camera`` and leaves
+``robot_base_pos_m`` at zero.
 
-Markers: the simulated world's markers are spheres centred on the feedback points; the
-tracker sees their surface, and :class:`MarkerLocator` fits a sphere of the marker radius to
-find each centre. The radius is ``[perception.markers].radius_m``, or, when it is ``"auto"``
-(the default), the simulated world's for ``[world].object`` (:func:`marker_radius_m`); set
-it to 0 for flat markers on a real object.
+Markers: the pipeline fits spheres of ``[perception.markers].radius_m`` to the simulated
+world's spherical markers; when it is ``"auto"`` (the default) this process gives it the
+simulated world's radius for ``[world].object`` (:func:`marker_radius_m`); set it to 0 for
+flat markers on a real object.
 
 SIGTERM / SIGINT stop the loop within one poll interval (0.1 s) and the process exits 0,
 logging a one-line summary (frames, published, valid, invalid, dropped, decode errors).
@@ -49,7 +49,6 @@ logging a one-line summary (frames, published, valid, invalid, dropped, decode e
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import logging
 import math
 import signal
@@ -66,12 +65,8 @@ import numpy as np
 import zenoh
 
 from rtdom.config import Config, ConfigError, load
-from rtdom.hal.config import WorldConfig
 from rtdom.perception.base import FeatureResult
-from rtdom.perception.config import MarkerConfig, PerceptionConfig
-from rtdom.perception.markers import CameraIntrinsics, MarkerObservation, MarkerTracker
-from rtdom.perception.segmentation import Segmenter
-from rtdom.perception.spec import FeatureSet, build_feature_set
+from rtdom.perception.pipeline import Frame, FramePipeline, resolve_marker_radius_m
 from rtdom.runtime.identity import (
     EXIT_CONFLICT,
     IdentityError,
@@ -79,6 +74,7 @@ from rtdom.runtime.identity import (
     claim,
     open_role_session,
 )
+from rtdom.tasks.objects import marker_radius_m as sim_marker_radius_m
 from rtdom.tasks.objects import object_spec
 from rtdom.transport import keys
 from rtdom.transport.auth import Role
@@ -95,16 +91,12 @@ from rtdom.transport.session import LatestValue, MsgPublisher
 
 __all__ = [
     "CaptureFrameSource",
-    "Frame",
-    "FramePipeline",
     "FrameSource",
-    "MarkerLocator",
     "PerceptionStats",
     "ZenohFrameSource",
     "main",
     "marker_radius_m",
     "run_perception",
-    "sim_marker_radius_m",
     "T_world_base_from_config",
 ]
 
@@ -112,39 +104,16 @@ _log = logging.getLogger("rtdom.perception")
 
 #: Longest wait for a frame before the loop checks its stop conditions [s].
 POLL_S = 0.1
-#: Sphere fit of spherical markers: fewest surface pixels, largest window half size [px],
-#: Gauss–Newton iterations and the step below which it has converged [m].
-MIN_FIT_POINTS = 8
-MAX_FIT_WINDOW_PX = 64
-FIT_ITERATIONS = 10
-FIT_STEP_TOL_M = 1e-7
-#: Median depth of a fully visible sphere's pixels lies r/√2 in front of its centre (the
-#: depth offset √(r² − ρ²) with ρ² uniform over the disc has median r·√½); used when the
-#: sphere fit has too few pixels.
-_MEDIAN_SURFACE_OFFSET = math.sqrt(0.5)
-#: The simulated world's marker spheres (rtdom.hal.scene): at least 8 mm, and 3 mm proud of
-#: the object's flex radius [m].
-SIM_MARKER_RADIUS_M = 0.008
-SIM_MARKER_STANDOUT_M = 0.003
 _EMPTY = np.empty(0, dtype=np.float64)
 _EMPTY.setflags(write=False)
 
 
-def sim_marker_radius_m(world: WorldConfig) -> float:
-    """Radius [m] of the simulated world's marker spheres for ``world.object``.
-
-    Mirrors :func:`rtdom.hal.scene.build_scene_xml` (``max(MARKER_RADIUS_M, flex radius +
-    3 mm)``, so a marker stands out of a thick rod) without importing MuJoCo here;
-    tests/perception/test_perception_sim_markers.py checks it against the compiled scene.
-    """
-    spec = object_spec(world.object, world.cloth_grid)
-    return max(SIM_MARKER_RADIUS_M, spec.radius_m + SIM_MARKER_STANDOUT_M)
-
-
 def marker_radius_m(cfg: Config) -> float:
-    """``[perception.markers].radius_m`` [m], the simulated world's when it is ``"auto"``."""
-    r = cfg.perception.markers.radius_m
-    return sim_marker_radius_m(cfg.world) if r == "auto" else float(r)
+    """``[perception.markers].radius_m`` [m], or the simulated world's marker radius for
+    ``[world].object`` (:func:`rtdom.tasks.objects.marker_radius_m`) when it is ``"auto"``.
+    Raises ValueError naming the field when it is not a radius."""
+    world_r = sim_marker_radius_m(object_spec(cfg.world.object, cfg.world.cloth_grid))
+    return resolve_marker_radius_m(cfg.perception.markers.radius_m, world_r)
 
 
 def T_world_base_from_config(cfg: Config) -> np.ndarray:
@@ -173,24 +142,6 @@ def _clip(text: str) -> str:
 
 
 # ---------------------------------------------------------------------------------- frames
-@dataclass(frozen=True)
-class Frame:
-    """One camera frame from any source.
-
-    ``rgb`` (H, W, 3) uint8; ``depth_m`` (H, W) float [m] along the optical axis, 0 where
-    invalid, or None for an RGB-only source; ``intrinsics`` (fx, fy, cx, cy) [px] and
-    ``T_world_camera`` (4×4, OpenCV optical frame) or None when the source does not know them;
-    ``stamp_ns`` the capture stamp (``time.monotonic_ns()``); ``seq`` the source's frame counter.
-    """
-
-    rgb: np.ndarray
-    depth_m: np.ndarray | None
-    intrinsics: tuple[float, float, float, float] | None
-    T_world_camera: np.ndarray | None
-    stamp_ns: int
-    seq: int
-
-
 class FrameSource(Protocol):
     """Where frames come from. Used from the process's main thread only.
 
@@ -412,218 +363,6 @@ class CaptureFrameSource:
         self._stop.set()
         self._thread.join(timeout=2.0)
         self._cap.release()
-
-
-# ---------------------------------------------------------------------------------- markers
-class MarkerLocator:
-    """Coloured markers → 3-D feedback points in the robot base frame, for spherical markers.
-
-    :class:`~rtdom.perception.markers.MarkerTracker` back-projects the median depth of a
-    marker's pixels: a point on the surface the camera sees. The feedback point is the
-    marker's *centre* (in the simulated world, the flex vertex the sphere sits on), and that
-    surface point lies 0.7–0.85 r in front of it along the viewing ray (6 mm for the cloth's
-    8 mm spheres, 19 mm for the towel's 23 mm ones). A fixed shift along the ray is not
-    enough: the cloth hides the lower half of each sphere, which moves the pixel centroid
-    (up to 3.7 mm of error once the cloth tilts). So for ``radius_m`` > 0 every valid marker
-    is refined by fitting a sphere of that known radius to its visible surface: the
-    marker-coloured pixels with a valid depth in a window around the tracked centroid are
-    back-projected to camera-frame points p_i, and Gauss–Newton minimises
-    Σ (‖p_i − c‖ − r)² over the centre c, starting from the surface point moved r along its
-    ray. Any visible part of a sphere determines its centre, so partial occlusion does not
-    bias it (simulated world: ≤ 0.1 mm cloth, ≤ 0.2 mm towel). With fewer than
-    ``MIN_FIT_POINTS`` pixels, or a fit that does not converge near the start, the surface
-    point moves r/√2 along its ray instead (the median depth of a fully visible sphere lies
-    r/√2 in front of its centre). ``radius_m`` = 0 (flat markers) keeps the tracker's points.
-    The ``radius_m`` argument overrides ``markers.radius_m``; one of them must be a number
-    (``"auto"`` is resolved by :func:`marker_radius_m`).
-
-    Built when the camera model changes; :meth:`locate` once per frame on the perception
-    thread (≈ 0.1 ms per marker for the fit).
-    """
-
-    def __init__(
-        self,
-        markers: MarkerConfig,
-        intrinsics: CameraIntrinsics,
-        T_base_camera: np.ndarray,
-        radius_m: float | None = None,
-    ) -> None:
-        radius = markers.radius_m if radius_m is None else radius_m
-        if isinstance(radius, str) or not (0.0 <= radius <= 0.1):
-            raise ValueError(
-                f"radius_m: need the marker radius in [0, 0.1] m (got {radius!r}); "
-                "markers.radius_m = 'auto' is resolved by marker_radius_m(cfg)"
-            )
-        self.tracker = MarkerTracker(
-            markers.colours_rgb,
-            intrinsics,
-            T_base_camera,
-            tolerance=markers.tolerance,
-            min_pixels=markers.min_pixels,
-            search_scale=markers.search_scale,
-            depth_min_m=markers.depth_min_m,
-            depth_max_m=markers.depth_max_m,
-            min_depth_fraction=markers.min_depth_fraction,
-        )
-        self.radius_m = float(radius)
-        self.intrinsics = intrinsics
-        cols = np.asarray(markers.colours_rgb, dtype=np.int16)
-        self._lo = np.clip(cols - markers.tolerance, 0, 255).astype(np.uint8)
-        self._hi = np.clip(cols + markers.tolerance, 0, 255).astype(np.uint8)
-        self._depth_min, self._depth_max = markers.depth_min_m, markers.depth_max_m
-        T = self.tracker.T_base_camera
-        self._R, self._t = T[:3, :3].copy(), T[:3, 3].copy()
-        self.fallbacks = 0  # markers placed by the r/√2 shift instead of the sphere fit
-
-    def locate(self, rgb: np.ndarray, depth_m: np.ndarray) -> MarkerObservation:
-        """Markers of one frame (see :meth:`MarkerTracker.track`), centres for spheres."""
-        obs = self.tracker.track(rgb, depth_m)
-        if self.radius_m <= 0.0 or not np.any(obs.valid):
-            return obs
-        points = obs.points_base_m.copy()
-        for m in np.flatnonzero(obs.valid):
-            surface = self._R.T @ (points[m] - self._t)  # camera frame [m]
-            centre = self._fit_centre(int(m), rgb, depth_m, obs.pixels_uv[m], surface)
-            if centre is None:
-                self.fallbacks += 1
-                ray = surface / np.linalg.norm(surface)
-                centre = surface + self.radius_m * _MEDIAN_SURFACE_OFFSET * ray
-            points[m] = self._R @ centre + self._t
-        return dataclasses.replace(obs, points_base_m=points)
-
-    def _fit_centre(
-        self,
-        m: int,
-        rgb: np.ndarray,
-        depth_m: np.ndarray,
-        uv: np.ndarray,
-        surface: np.ndarray,
-    ) -> np.ndarray | None:
-        """Centre (camera frame [m]) of the sphere of radius r through marker m's pixels."""
-        K, r = self.intrinsics, self.radius_m
-        # Window: 1.5 projected radii around the centroid, plus a margin for the centroid's
-        # shift under partial occlusion.
-        half = min(MAX_FIT_WINDOW_PX, int(math.ceil(1.5 * K.fx * r / surface[2])) + 2)
-        ui, vi = int(round(float(uv[0]))), int(round(float(uv[1])))
-        u0, v0 = max(0, ui - half), max(0, vi - half)
-        u1, v1 = min(K.width_px, ui + half + 1), min(K.height_px, vi + half + 1)
-        z = depth_m[v0:v1, u0:u1]
-        own = cv2.inRange(rgb[v0:v1, u0:u1], self._lo[m], self._hi[m]) > 0
-        own &= np.isfinite(z) & (z >= self._depth_min) & (z <= self._depth_max)
-        vs, us = np.nonzero(own)
-        if vs.size < MIN_FIT_POINTS:
-            return None
-        zs = z[vs, us].astype(np.float64)
-        P = np.empty((vs.size, 3))
-        P[:, 0] = (us + u0 - K.cx) * zs / K.fx
-        P[:, 1] = (vs + v0 - K.cy) * zs / K.fy
-        P[:, 2] = zs
-        start = surface + r * surface / np.linalg.norm(surface)
-        c = start.copy()
-        for _ in range(FIT_ITERATIONS):
-            d = P - c
-            n = np.linalg.norm(d, axis=1)
-            if np.any(n < 1e-9):
-                return None
-            J = d / n[:, None]  # −∂(‖p − c‖ − r)/∂c
-            step = np.linalg.solve(J.T @ J + 1e-12 * np.eye(3), J.T @ (n - r))
-            c += step
-            if float(step @ step) < FIT_STEP_TOL_M**2:
-                break
-        if not np.all(np.isfinite(c)) or np.linalg.norm(c - start) > r:
-            return None  # not a sphere of this radius (a flat patch of the marker's colour)
-        return c
-
-
-# ---------------------------------------------------------------------------------- pipeline
-class FramePipeline:
-    """One frame → the configured feature vector (or the reason there is none).
-
-    ``cfg``: the perception section; ``T_world_base`` (4×4): the robot base in the frame the
-    frames' ``T_world_camera`` is given in; ``marker_radius_m`` [m] overrides
-    ``cfg.markers.radius_m`` (one must be a number when there are point features: see
-    :func:`marker_radius_m`); ``segmenter`` overrides the config's (a fitted colour model,
-    for example). Runs on the perception thread, once per frame; never raises on frame
-    contents. Raises ValueError at construction for a bad transform or a missing radius.
-    """
-
-    def __init__(
-        self,
-        cfg: PerceptionConfig,
-        T_world_base: np.ndarray,
-        *,
-        marker_radius_m: float | None = None,
-        segmenter: Segmenter | None = None,
-    ) -> None:
-        T = np.asarray(T_world_base, dtype=np.float64)
-        if T.shape != (4, 4) or not np.all(np.isfinite(T)):
-            raise ValueError(f"T_world_base: must be a finite 4x4 matrix, got shape {T.shape}")
-        self.cfg = cfg
-        self.features: FeatureSet = build_feature_set(cfg, segmenter=segmenter)
-        r = cfg.markers.radius_m if marker_radius_m is None else marker_radius_m
-        self.marker_radius_m: float | None = None if isinstance(r, str) else float(r)
-        if self.features.needs_points and self.marker_radius_m is None:
-            raise ValueError(
-                "marker_radius_m: the point features need the marker radius (markers.radius_m "
-                "is 'auto'; resolve it with marker_radius_m(cfg))"
-            )
-        self._T_base_world = np.linalg.inv(T)
-        self._locator: MarkerLocator | None = None
-        self._camera_key: tuple[tuple[float, ...], bytes] | None = None
-        self.last_observation: MarkerObservation | None = None
-
-    @property
-    def dim(self) -> int:
-        """Length of the published vector when valid."""
-        return self.features.dim
-
-    def _locator_for(self, frame: Frame) -> MarkerLocator | str:
-        """The locator for this frame's camera model (rebuilt only when it changes)."""
-        if frame.intrinsics is None or frame.T_world_camera is None:
-            return "the frame has no camera model (intrinsics, pose): point features need one"
-        key = (tuple(frame.intrinsics), np.asarray(frame.T_world_camera).tobytes())
-        if self._locator is None or key != self._camera_key:
-            fx, fy, cx, cy = frame.intrinsics
-            try:
-                intr = CameraIntrinsics(fx, fy, cx, cy, self.cfg.width_px, self.cfg.height_px)
-                T_base_camera = self._T_base_world @ np.asarray(frame.T_world_camera)
-                self._locator = MarkerLocator(
-                    self.cfg.markers, intr, T_base_camera, self.marker_radius_m
-                )
-            except ValueError as exc:
-                self._locator = None
-                return f"unusable camera model in the frame: {exc}"
-            self._camera_key = key
-        return self._locator
-
-    def process(self, frame: Frame) -> FeatureResult:
-        """The feature vector of ``frame`` (valid) or an invalid result with its reason."""
-        fs = self.features
-        points = valid = None
-        obs = None
-        if fs.needs_points:
-            if frame.depth_m is None:
-                return FeatureResult.invalid(
-                    "the frame has no depth (RGB-only source): point features need RGB-D "
-                    "frames to put the markers in 3-D"
-                )
-            locator = self._locator_for(frame)
-            if isinstance(locator, str):
-                return FeatureResult.invalid(locator)
-            obs = locator.locate(frame.rgb, frame.depth_m)
-            self.last_observation = obs
-            points, valid = obs.points_base_m, obs.valid
-        result = fs.extract(
-            points=points,
-            valid=valid,
-            rgb=frame.rgb if fs.needs_image else None,
-            depth=frame.depth_m if fs.needs_image else None,
-        )
-        if not result.valid and obs is not None and not obs.all_valid:
-            # Say which markers failed and why (the feature alone only knows "point k").
-            why = list(dict.fromkeys(r for r in obs.reasons if r))
-            return FeatureResult.invalid(f"{result.reason} ({'; '.join(why)})")
-        return result
 
 
 # ---------------------------------------------------------------------------------- process

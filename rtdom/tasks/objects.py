@@ -57,11 +57,14 @@ __all__ = [
     "GraspSpec",
     "HolderName",
     "MARKER_COLOURS_RGBA",
+    "MARKER_RADIUS_M",
+    "MARKER_STANDOUT_M",
     "MarkerSpec",
     "OBJECT_NAMES",
     "ObjectSpec",
     "PegSpec",
     "grid_index",
+    "marker_radius_m",
     "object_spec",
 ]
 
@@ -86,6 +89,11 @@ MARKER_COLOURS_RGBA: tuple[tuple[float, float, float, float], ...] = (
     (0.0, 0.0, 1.0, 1.0),
     (1.0, 1.0, 0.0, 1.0),
 )
+#: Marker spheres: at least this radius [m] (≈ 11 px across at 0.85 m with the default
+#: 45° / 480 px camera), and standing this far out of the object's flex radius [m], so a
+#: marker shows on a thick rod (see :func:`marker_radius_m`).
+MARKER_RADIUS_M = 0.008
+MARKER_STANDOUT_M = 0.003
 
 
 @dataclass(frozen=True)
@@ -157,6 +165,17 @@ class ObjectSpec:
                 return g
         valid = ", ".join(g.name for g in self.grasps)
         raise KeyError(f"object {self.name!r} has no grasp {name!r}; valid: {valid}")
+
+
+def marker_radius_m(spec: ObjectSpec) -> float:
+    """Radius [m] of the marker spheres on ``spec``'s feedback points: ``max(MARKER_RADIUS_M,
+    spec.radius_m + MARKER_STANDOUT_M)`` (8 mm on the cloth, 23 mm on the towel).
+
+    The one definition: :mod:`rtdom.hal.scene` builds the spheres with it, and the
+    perception process and lockstep fit spheres of this radius when
+    ``[perception.markers].radius_m`` is ``"auto"``.
+    """
+    return max(MARKER_RADIUS_M, spec.radius_m + MARKER_STANDOUT_M)
 
 
 def grid_index(ix: int, iy: int, nx: int) -> int:

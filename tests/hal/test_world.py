@@ -8,10 +8,10 @@ import numpy as np
 import pytest
 
 from rtdom.hal.config import HumanConfig, WorldConfig
-from rtdom.hal.scene import HOME_TCP_POS_BASE_M, MARKER_RADIUS_M
+from rtdom.hal.scene import HOME_TCP_POS_BASE_M
 from rtdom.hal.world import World
 from rtdom.motion.description import ARMS, YUMI, compose_flange_pose, flange_to_tcp
-from rtdom.tasks.objects import OBJECT_NAMES
+from rtdom.tasks.objects import MARKER_RADIUS_M, OBJECT_NAMES
 
 GRASP_TOL_M = 0.002  # grasped vertices stay within 2 mm of their holders
 EPISODE_S = 60.0

@@ -15,7 +15,6 @@ the benchmark's smoke run.
 
 from __future__ import annotations
 
-import dataclasses
 import multiprocessing as mp
 import threading
 import time
@@ -36,14 +35,9 @@ from rtdom.benchmarks.features import (
     world_frames,
 )
 from rtdom.config import loads
-from rtdom.perception.config import PerceptionConfig
+from rtdom.perception.pipeline import Frame
 from rtdom.perception.synthetic import SyntheticScene, default_markers, default_wrinkles, render
-from rtdom.runtime.perception_process import (
-    Frame,
-    FramePipeline,
-    ZenohFrameSource,
-    run_perception,
-)
+from rtdom.runtime.perception_process import ZenohFrameSource, run_perception
 from rtdom.transport import keys
 from rtdom.transport.auth import DeploymentUsers, Role, SessionAuth
 from rtdom.transport.config import ZenohConfig
@@ -359,29 +353,6 @@ def test_zenoh_source_takes_the_newest_frame_and_counts_the_dropped_ones() -> No
         assert source.decode_errors == 1 and source.dropped == 4
         pub.close()
         source.close()
-
-
-def test_pipeline_mixes_point_and_image_features_and_reports_missing_camera_model() -> None:
-    frames = world_frames(1)
-    cfg = PerceptionConfig(features=("centroid", "distance(0,1)", "hog"))
-    pipeline = FramePipeline(cfg, np.eye(4), marker_radius_m=0.008)  # the cloth's spheres
-    frame = Frame(frames.rgb[0], frames.depth_m[0], frames.intrinsics, frames.T_world_camera, 7, 1)
-    r = pipeline.process(frame)
-    assert r.valid and r.values is not None and r.values.shape == (3 + 1 + 1260,)
-    np.testing.assert_allclose(r.values[:3], frames.markers_base_m[0].mean(axis=0), atol=0.003)
-    # No camera model (an RGB-D driver that does not send one): invalid, with the reason.
-    r = pipeline.process(dataclasses.replace(frame, intrinsics=None))
-    assert not r.valid and "camera model" in r.reason
-    with pytest.raises(ValueError, match="marker_radius_m"):
-        FramePipeline(cfg, np.eye(4))  # radius 'auto' needs the world: marker_radius_m
-    # Image features alone need neither depth nor a camera model (nor a marker radius).
-    hog = FramePipeline(PerceptionConfig(features=("hog",)), np.eye(4))
-    r = hog.process(Frame(frames.rgb[0], None, None, None, 7, 1))
-    assert r.valid and r.values is not None and r.values.shape == (1260,)
-    # A garbage array where the image should be: invalid, never an exception.
-    bad = Frame(np.zeros((3, 3), dtype=np.float64), None, None, None, 7, 1)
-    r = hog.process(bad)
-    assert not r.valid and r.reason
 
 
 def _write_video(path: Path, n: int) -> None:

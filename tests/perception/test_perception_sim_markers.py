@@ -19,7 +19,8 @@ from rtdom.hal.config import WorldConfig
 from rtdom.hal.world import World
 from rtdom.perception.config import MarkerConfig
 from rtdom.perception.markers import CameraIntrinsics, MarkerStatus
-from rtdom.runtime.perception_process import MarkerLocator, sim_marker_radius_m
+from rtdom.perception.pipeline import MarkerLocator
+from rtdom.tasks.objects import marker_radius_m, object_spec
 
 #: Agreement of a tracked marker with its ground-truth centre at 640×480 [m].
 POINT_TOL_M = 0.003
@@ -36,24 +37,16 @@ def _marker_config(world: World) -> MarkerConfig:
         (int(round(255 * c[0])), int(round(255 * c[1])), int(round(255 * c[2])))
         for c in world.marker_rgba
     )
-    return MarkerConfig(colours_rgb=colours, radius_m=sim_marker_radius_m(world.cfg))
+    return MarkerConfig(colours_rgb=colours, radius_m=marker_radius_m(world.layout.object))
 
 
-@pytest.mark.parametrize("obj", ["cloth", "towel", "sheet", "fabric"])
-def test_sim_marker_radius_matches_the_compiled_scene(obj: str) -> None:
-    """The process's copy of the scene's marker-radius rule agrees with the MJCF."""
-    import mujoco
-
-    from rtdom.hal.scene import build_scene_xml
-
-    cfg = WorldConfig(object=obj)  # type: ignore[arg-type]
-    model = mujoco.MjModel.from_xml_string(build_scene_xml(cfg))
-    sizes = [
-        float(model.geom_size[g, 0])
-        for g in range(model.ngeom)
-        if (model.geom(g).name or "").startswith("marker/")
-    ]
-    assert sizes and all(s == pytest.approx(sim_marker_radius_m(cfg), abs=1e-12) for s in sizes)
+@pytest.mark.parametrize(
+    "obj, radius_m", [("cloth", 0.008), ("towel", 0.023), ("sheet", 0.008), ("fabric", 0.008)]
+)
+def test_marker_radius_of_each_object(obj: str, radius_m: float) -> None:
+    """The one marker-radius rule (the scene builds its spheres with it, perception fits
+    them): 8 mm, or 3 mm proud of a thicker object (the towel's 20 mm rod)."""
+    assert marker_radius_m(object_spec(obj)) == pytest.approx(radius_m, abs=1e-12)
 
 
 def _locator(world: World, markers: MarkerConfig) -> MarkerLocator:
@@ -123,7 +116,7 @@ def test_towel_markers_match_ground_truth_within_3mm_or_are_reported_invalid() -
 @pytest.mark.parametrize("obj", ["cloth", "towel"])
 def test_without_the_radius_step_points_lie_in_front_of_the_centres(obj: str) -> None:
     """The sphere fit is what brings the error under 3 mm (flat-marker setting: radius 0)."""
-    radius = sim_marker_radius_m(WorldConfig(object=obj))  # type: ignore[arg-type]
+    radius = marker_radius_m(object_spec(obj))
     tracked, truth, status = _run(obj, MarkerConfig(radius_m=0.0))
     ok = np.array([[s is MarkerStatus.OK for s in frame] for frame in status])
     err = np.linalg.norm(tracked - truth, axis=2)[ok]

@@ -21,12 +21,13 @@ from rtdom.control.linear import LinearServoController
 from rtdom.hal.scene import HOME_Q_RAD
 from rtdom.motion.description import ARMS
 from rtdom.motion.kinematics import YumiKinematics
+from rtdom.perception.pipeline import Frame, FramePipeline
 from rtdom.runtime.clock import ClockMode, FakeTime, LoopClock
 from rtdom.runtime.daemon import EXIT_CANNOT_START, DaemonStartError, build_controller, run_daemon
 from rtdom.runtime.goals import Goal, GoalStatus
 from rtdom.runtime.lockstep import make_lockstep
 from rtdom.runtime.loop import ControllerLoop, FeatureSample, HoldReason, Mode, goal_free_reason
-from rtdom.runtime.perception_process import Frame, FramePipeline, T_world_base_from_config
+from rtdom.runtime.perception_process import T_world_base_from_config
 from rtdom.tasks.dagger import DaggerParams, default_config, run_dagger
 from rtdom.tasks.tracking import track_expert
 from rtdom.transport.channels import ServoCommand
