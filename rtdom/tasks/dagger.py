@@ -19,7 +19,8 @@ For iterations ``i = 1 … N``:
 3. **Aggregate** the new samples with all earlier ones and **retrain** the forest
    (:func:`rtdom.control.forest.train_forest`: mean-shift labels, trees, L-BFGS-B leaves).
 
-One sample: render the frame and extract HOW (the state ``s``), read the human's hands and
+One sample: render the frame and extract HOW through the perception process's pipeline
+(:class:`~rtdom.perception.pipeline.FramePipeline`: the state ``s``), read the human's hands and
 compute ``r*`` (the label), choose the executed action, then move: clamp the two TCP
 targets into the reachable region, IK each arm (orientation held at the home TCP
 orientation), interpolate the joint targets linearly over ``move_ticks`` control periods and
@@ -119,6 +120,7 @@ from rtdom.control.forest import ForestModel, ForestTrainParams, train_forest
 from rtdom.hal.world import World
 from rtdom.motion.description import ARMS
 from rtdom.motion.kinematics import YumiKinematics
+from rtdom.perception.pipeline import Frame, FramePipeline
 from rtdom.perception.spec import FeatureSet, build_feature_set
 from rtdom.schema import param
 from rtdom.tasks.cloth_tasks import ClothTask, expert_action, get_task, task_names
@@ -267,12 +269,19 @@ class ClothSampler:
         self.world = World(cfg.world)
         self.kin = YumiKinematics(cfg.ik)
         self.features: FeatureSet = build_feature_set(cfg.perception, specs=["how"])
+        # The perception process's pipeline, so the forest learns from the vector the
+        # daemon will feed it (HOW only: no markers, so no marker radius).
+        self.pipeline = FramePipeline(
+            cfg.perception, self.world.T_world_base, features=self.features
+        )
         if not np.allclose(self.world.T_world_base[:3, :3], np.eye(3)):
             raise ValueError("cfg: the robot base must not be rotated in the world")
         self._R_home = {arm: self.world.tcp_pose(arm)[:3, :3].copy() for arm in ARMS}
         w, h = self.world.camera_resolution
         self._rgb = np.empty((h, w, 3), dtype=np.uint8)
         self._depth = np.empty((h, w), dtype=np.float32)
+        self._intrinsics = self.world.camera_intrinsics
+        self._T_world_camera = self.world.T_world_camera
         self._lo = {a: np.array([r[0] for r in REACH_BOX_M[a]]) for a in ARMS}
         self._hi = {a: np.array([r[1] for r in REACH_BOX_M[a]]) for a in ARMS}
         self._prev_vertices = self.world.vertex_positions()
@@ -288,7 +297,8 @@ class ClothSampler:
     def observe(self) -> np.ndarray | None:
         """The HOW feature of the current frame (D,), or None when perception refused it."""
         rgb, depth = self.world.render_rgbd(self._rgb, self._depth)
-        r = self.features.extract(rgb=rgb, depth=depth)
+        frame = Frame(rgb, depth, self._intrinsics, self._T_world_camera, 0, 0)
+        r = self.pipeline.process(frame)
         return r.values if r.valid else None
 
     def hands_base(self) -> np.ndarray:

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 from pathlib import Path
@@ -10,6 +11,8 @@ import numpy as np
 import pytest
 
 from rtdom.control.forest import ForestModel, ForestTrainParams, train_forest
+from rtdom.perception.pipeline import Frame, FramePipeline
+from rtdom.runtime.perception_process import T_world_base_from_config
 from rtdom.tasks.cloth_tasks import get_task
 from rtdom.tasks.dagger import (
     DAGGER_BANDWIDTH_M,
@@ -241,3 +244,24 @@ def test_expert_lag_is_a_property_of_the_problems_not_of_the_model(
     # ones whatever the model; their figures differ with the model.
     assert 0 < a.at_rest_samples < a.samples and a.at_rest_samples == b.at_rest_samples
     assert a.at_rest["mean_action_error_mm"] != b.at_rest["mean_action_error_mm"]
+
+
+def test_the_sampler_observes_what_the_perception_process_computes() -> None:
+    """The state s the forest learns from is the HOW vector the perception process would
+    publish for the same frame (the one pipeline)."""
+    cfg = default_config()
+    sampler = ClothSampler(cfg, get_task("bent"), ticks_per_sample=3, move_ticks=2)
+    try:
+        sampler.reset(3)
+        sampler.execute(sampler.expert())  # the cloth and the human moved
+        s = sampler.observe()
+        w = sampler.world
+        rgb, depth = w.render_rgbd()
+        frame = Frame(rgb, depth, w.camera_intrinsics, w.T_world_camera, 0, 0)
+    finally:
+        sampler.close()
+    how_only = dataclasses.replace(cfg.perception, features=("how",))
+    r = FramePipeline(how_only, T_world_base_from_config(cfg)).process(frame)
+    assert s is not None and r.valid and r.values is not None
+    assert s.shape == (768,)
+    np.testing.assert_array_equal(s, r.values)
