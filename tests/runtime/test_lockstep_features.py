@@ -8,7 +8,7 @@ import pytest
 
 from rtdom.config import Config, loads
 from rtdom.perception.pipeline import Frame, FramePipeline
-from rtdom.runtime.lockstep import make_lockstep
+from rtdom.runtime.lockstep import LockstepRun, make_lockstep
 from rtdom.runtime.perception_process import T_world_base_from_config, marker_radius_m
 
 
@@ -25,7 +25,7 @@ colours_rgb = {colours}
     )
 
 
-def _process_result(cfg: Config, run) -> tuple[bool, str, np.ndarray | None]:  # type: ignore[no-untyped-def]
+def _process_result(cfg: Config, run: LockstepRun) -> tuple[bool, str, np.ndarray | None]:
     """What the perception process computes from the world's current frame."""
     rgb, depth = run.world.render_rgbd()
     pipeline = FramePipeline(
