@@ -63,13 +63,14 @@ class WorldFeatures:
         world: the simulated world (its camera renders the frames).
         features: the feature set (point and/or image features).
         clock: the lockstep clock (feature stamps).
-        cfg: the config: ``[perception]`` (markers, image size) and, for
-            ``markers.radius_m = "auto"``, the world's marker radius.
+        cfg: the config: ``[perception]`` (markers, image size); its
+            ``markers.radius_m = "auto"`` resolves to this world's marker spheres.
         tracked: point features from markers tracked in the rendered frame rather than the
             ground-truth marker positions.
 
     Raises ValueError when the perception image size differs from the world's camera while
-    a frame is needed (every frame would be refused, as in the daemon).
+    a frame is needed, tracked markers included (the daemon's perception would refuse every
+    frame; lockstep used to track at the camera's size whatever ``[perception]`` said).
     """
 
     def __init__(
