@@ -18,7 +18,7 @@ import pytest
 from rtdom.hal.world import World
 from rtdom.perception.config import MarkerConfig
 from rtdom.perception.markers import CameraIntrinsics, MarkerStatus
-from rtdom.runtime.perception_process import MarkerLocator
+from rtdom.perception.pipeline import MarkerLocator
 from rtdom.world.config import WorldConfig
 from rtdom.world.objects import sim_marker_radius_m
 
