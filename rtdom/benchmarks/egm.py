@@ -281,7 +281,7 @@ def run_deployment(
 ) -> Report:
     """The HIL deployment with FO-GPR in the daemon (module docstring)."""
     from rtdom.runtime.report import latency_metrics
-    from rtdom.runtime.servo import read_servo_stats
+    from rtdom.runtime.servo_stats import read_servo_stats
     from rtdom.runtime.supervisor import Deployment
     from rtdom.runtime.telemetry import read_run
     from rtdom.tasks.shapes import DEFAULT_OFFSETS_M, goal_from_offsets

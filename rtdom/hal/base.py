@@ -11,9 +11,27 @@ message objects); ``read()`` and ``write()`` run in the servo loop and return a
 a context manager: ``with backend:`` configures and activates, and its exit brings the arms to
 rest and releases resources without masking an exception that is already unwinding.
 
+What the servo needs, the same for every backend (so the servo process needs no adapter and
+no ``isinstance``):
+
+- **the servo core**: every backend owns one :class:`~rtdom.motion.servo_core.ServoCore`
+  (:attr:`ArmBackend.core`: Ruckig per arm, the final reference guard, the target watchdog),
+  fed by :meth:`ArmBackend.write` and stepped once per cycle of the arm;
+- **the clock source** (:attr:`ArmBackend.clock`, a :class:`ClockSource`): wall-periodic at a
+  period (the servo sleeps to an absolute schedule and calls :meth:`ArmBackend.cycle`, which
+  steps the core and hands the references to the hardware), or hardware-clocked by a
+  blocking read the backend provides (EGM: the robot's messages set the rate; the core is
+  stepped inside that read, per message, and the reply carries its newest setpoint);
+- **per-arm status** (:meth:`ArmBackend.arm_status`), **stop** (:meth:`ArmBackend.stop`:
+  brake every arm through Ruckig), **at rest** (:attr:`ArmBackend.at_rest`) and
+  :attr:`ArmBackend.stopping`; counters for telemetry (:meth:`ArmBackend.counters_dict`) and,
+  where the backend replies to hardware, the reply-latency rings
+  (:meth:`ArmBackend.latency_ring`).
+
 Joint vectors are per arm in ABB order (joint_1 … joint_7) [rad]; arrays that cover several
 arms are shaped ``(n_arms, 7)`` in the order of :attr:`ArmBackend.arms`.
 Implementations: :class:`rtdom.hal.fake.FakeArmBackend` (test double),
+:class:`rtdom.hal.sim_backend.SimShmBackend` (the MuJoCo world process),
 :class:`rtdom.hal.egm.EgmBackend` (ABB EGM, sensor side).
 """
 
@@ -21,19 +39,26 @@ from __future__ import annotations
 
 import enum
 import logging
+import math
+import time
 from abc import ABC, abstractmethod
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
 from types import TracebackType
 from typing import Self
 
 import numpy as np
 
 from rtdom.motion.description import ARMS, N_ARM_JOINTS
+from rtdom.motion.servo_core import CoreCounters, ServoCore, StepEvents
+from rtdom.motion.smoothing import JointSmoother, SmootherConfig, TargetStatus
 
 __all__ = [
     "ArmBackend",
     "BackendError",
     "BackendEvent",
+    "ClockKind",
+    "ClockSource",
     "EventRing",
     "JointState",
     "LatencyRing",
@@ -72,6 +97,33 @@ class Lifecycle(enum.Enum):
     UNCONFIGURED = "unconfigured"
     INACTIVE = "inactive"
     ACTIVE = "active"
+
+
+class ClockKind(enum.Enum):
+    """What sets a backend's servo rate."""
+
+    WALL_PERIODIC = "wall-periodic"  # the servo's monotonic clock, on an absolute schedule
+    HARDWARE_CLOCKED = "hardware-clocked"  # a blocking read of the hardware (EGM's robot)
+
+
+@dataclass(frozen=True)
+class ClockSource:
+    """How a backend is clocked: ``kind``, the nominal period ``period_s`` [s] (the core's
+    Ruckig cycle), and for ``HARDWARE_CLOCKED`` the blocking read ``wait(timeout_s) ->
+    Status`` that serves the hardware's next messages (``TIMEOUT`` when none came)."""
+
+    kind: ClockKind
+    period_s: float
+    wait: Callable[[float], Status] | None = None
+
+    def __post_init__(self) -> None:
+        if not (math.isfinite(self.period_s) and self.period_s > 0.0):
+            raise ValueError(f"period_s: must be > 0 (got {self.period_s!r})")
+        if (self.wait is None) is (self.kind is ClockKind.HARDWARE_CLOCKED):
+            raise ValueError(
+                "wait: a HARDWARE_CLOCKED source needs the blocking read; "
+                "a WALL_PERIODIC one has none"
+            )
 
 
 class BackendError(RuntimeError):
@@ -199,21 +251,63 @@ class JointState:
 
 
 class ArmBackend(ABC):
-    """Lifecycle-managed arm backend. Subclasses implement the ``_on_*`` hooks, ``read`` and
-    ``write``; the public lifecycle methods enforce the state machine and never raise.
+    """Lifecycle-managed arm backend around one servo core (module docstring). Subclasses
+    implement the ``_on_*`` hooks, ``read``, ``arm_status`` and, when wall-periodic,
+    ``cycle``; the public lifecycle methods enforce the state machine and never raise.
+
+    Args:
+        arms: the arms served, distinct names among ``left``, ``right``.
+        clock: how the backend is clocked; ``clock.period_s`` is the core's Ruckig cycle.
+        smoother: the Ruckig limits (defaults: :class:`SmootherConfig`).
+        target_timeout_s: the core's target watchdog [s] (None: none).
+        event_capacity: size of :attr:`events`.
+        now_ns: the clock of targets and events [ns] (the backend's feedback clock).
 
     Thread: one servo thread calls everything (not thread-safe).
     """
 
-    def __init__(self, arms: Sequence[str] = ARMS, *, event_capacity: int = 256) -> None:
+    def __init__(
+        self,
+        arms: Sequence[str] = ARMS,
+        *,
+        clock: ClockSource,
+        smoother: SmootherConfig | None = None,
+        target_timeout_s: float | None = None,
+        event_capacity: int = 256,
+        now_ns: Callable[[], int] = time.perf_counter_ns,
+    ) -> None:
         arms = tuple(arms)
         unknown = [a for a in arms if a not in ARMS]
         if not arms or unknown or len(set(arms)) != len(arms):
             raise ValueError(f"arms: must be distinct names among {', '.join(ARMS)} (got {arms})")
+        if target_timeout_s is not None and not (
+            math.isfinite(target_timeout_s) and target_timeout_s > 0.0
+        ):
+            raise ValueError(f"target_timeout_s: must be > 0 or None (got {target_timeout_s!r})")
         self.arms: tuple[str, ...] = arms
         self.state = JointState(arms)
         self.events = EventRing(event_capacity, arms)
+        self.clock = clock
+        self.smoother_cfg = SmootherConfig() if smoother is None else smoother
+        self.smoother_cfg.validate()
+        self.target_timeout_s = target_timeout_s
+        self._now_ns = now_ns
         self._lifecycle = Lifecycle.UNCONFIGURED
+        #: The servo core (replaced by a fresh one at each configure).
+        self.core = self._new_core()
+
+    def _new_core(self) -> ServoCore:
+        return ServoCore(
+            self.arms,
+            self.smoother_cfg,
+            self.clock.period_s,
+            target_timeout_s=self.target_timeout_s,
+            counters=self._core_counters(),
+        )
+
+    def _core_counters(self) -> Sequence[CoreCounters] | None:
+        """The per-arm counters the core updates (None: its own). Called at configure."""
+        return None
 
     @property
     def lifecycle(self) -> Lifecycle:
@@ -221,11 +315,12 @@ class ArmBackend(ABC):
 
     # ------------------------------------------------------------------ lifecycle
     def configure(self) -> Status:
-        """Allocate resources (sockets, buffers, solvers). UNCONFIGURED → INACTIVE."""
+        """Allocate resources (sockets, buffers, a fresh servo core). UNCONFIGURED → INACTIVE."""
         if self._lifecycle is not Lifecycle.UNCONFIGURED:
             return Status.ERROR
         status = self._on_configure()
         if status is Status.OK:
+            self.core = self._new_core()
             self._lifecycle = Lifecycle.INACTIVE
         return status
 
@@ -274,16 +369,110 @@ class ArmBackend(ABC):
     @abstractmethod
     def _on_cleanup(self) -> Status: ...
 
+    # ------------------------------------------------------------------ what the servo reads
+    def smoother(self, arm: str) -> JointSmoother:
+        """The Ruckig smoother of ``arm`` (the core's)."""
+        return self.core.smoothers[self.state.index(arm)]
+
+    @abstractmethod
+    def arm_status(self, index: int) -> Status:
+        """Status of arm ``index`` (in :attr:`arms` order) now, as the servo publishes it in
+        ``joint_state``. Servo thread; no I/O."""
+
+    def _engaged(self, index: int) -> bool:
+        """Whether arm ``index``'s core is being stepped (a backend that cannot step an arm
+        now, e.g. no EGM session, says False: that arm does not hold :attr:`at_rest` up)."""
+        return True
+
+    def _takes_target(self, index: int) -> bool:
+        """Whether arm ``index`` takes targets now (False e.g. before its core is seeded at
+        the measured joints: a target then would be based on a state the arm may not be in)."""
+        return True
+
+    @property
+    def at_rest(self) -> bool:
+        """Every engaged arm's setpoint is at rest (Ruckig finished, zero velocity)."""
+        core = self.core
+        return all(core.at_rest(i) or not self._engaged(i) for i in range(len(self.arms)))
+
+    @property
+    def stopping(self) -> bool:
+        """Some arm's smoother is braking to rest (after :meth:`stop`, the watchdog or an
+        error) or resting after one, until its next target."""
+        core = self.core
+        return any(core.stopping(i) for i in range(len(self.arms)))
+
+    def counters_dict(self) -> dict[str, dict[str, int]]:
+        """All counters by arm (telemetry, statistics files; allocates)."""
+        return {arm: self.core.counters[i].as_dict() for i, arm in enumerate(self.arms)}
+
+    def latency_ring(self, arm: str) -> LatencyRing | None:
+        """The reply-latency ring of ``arm`` [ns], for backends that reply to hardware
+        messages (EGM); None otherwise."""
+        return None
+
     # ------------------------------------------------------------------ loop
     @abstractmethod
     def read(self) -> Status:
         """Fill :attr:`state` in place with the newest feedback (servo rate; no blocking)."""
 
-    @abstractmethod
     def write(self, q_target_rad: np.ndarray) -> Status:
         """Hand the newest joint targets, ``(n_arms, 7)`` [rad] in :attr:`arms` order, to the
-        arms' smoothing. Out-of-range joints are clamped, non-finite or misshaped targets
-        refused (``ERROR``); nothing outside the limits is ever sent."""
+        core. Out-of-range joints are clamped (event ``TARGET_CLAMPED``), non-finite rows or a
+        misshaped array refused (``ERROR``, event ``TARGET_REFUSED``); nothing outside the
+        limits is ever sent. Arms that do not take targets now (:meth:`_takes_target`) skip
+        theirs. Servo thread; no I/O, no allocation."""
+        if self._lifecycle is not Lifecycle.ACTIVE:
+            return Status.ERROR
+        now = self._now_ns()
+        core = self.core
+        if not isinstance(q_target_rad, np.ndarray) or q_target_rad.shape != (
+            len(self.arms),
+            N_ARM_JOINTS,
+        ):
+            core.refuse_misshaped()
+            self.events.push(now, 0, BackendEvent.TARGET_REFUSED)
+            return Status.ERROR
+        status = Status.OK
+        for i in range(len(self.arms)):
+            if not self._takes_target(i):
+                continue
+            result = core.set_target(i, q_target_rad[i], now)
+            if result is TargetStatus.REFUSED:
+                self.events.push(now, i, BackendEvent.TARGET_REFUSED)
+                status = Status.ERROR
+            elif result is TargetStatus.CLAMPED:
+                self.events.push(now, i, BackendEvent.TARGET_CLAMPED)
+        return status
+
+    def stop(self) -> None:
+        """Brake every arm to rest through Ruckig (velocity interface, zero target); the next
+        :meth:`write` resumes tracking. Servo thread."""
+        self.core.stop_all()
+
+    def cycle(self) -> Status:
+        """One wall-periodic servo cycle: step the core once per engaged arm and hand the
+        references to the hardware. Servo thread, at the clock's rate; allocation-free.
+
+        A hardware-clocked backend steps its core inside its blocking read
+        (:attr:`ClockSource.wait`), so for it this does nothing and returns ``OK``."""
+        if self._lifecycle is not Lifecycle.ACTIVE:
+            return Status.ERROR
+        return Status.OK
+
+    def _step_arm(self, index: int, t_ns: int) -> bool:
+        """Step arm ``index``'s core once at ``t_ns`` and record what happened as events;
+        True when Ruckig reported an error (the arm fell back to a stop)."""
+        happened = self.core.step(index, t_ns)
+        if not happened:
+            return False  # the common case, without touching the flags
+        if happened & StepEvents.TARGET_STALE:
+            self.events.push(t_ns, index, BackendEvent.TARGET_STALE)
+        if happened & StepEvents.SMOOTHER_ERROR:
+            self.events.push(t_ns, index, BackendEvent.SMOOTHER_ERROR)
+        if happened & StepEvents.GUARD_CLAMP:
+            self.events.push(t_ns, index, BackendEvent.GUARD_CLAMP)
+        return bool(happened & StepEvents.SMOOTHER_ERROR)
 
     # ------------------------------------------------------------------ context manager
     def __enter__(self) -> Self:

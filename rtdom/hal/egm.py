@@ -8,11 +8,17 @@ arm angle) travels in ``externalJoints[0]`` and joints 1–6 in ``joints``, both
 robot's feedback and for the sensor's ``planned`` references; rtdom's vectors are in ABB
 order, so the mapping is ``q[0:6] ↔ joints`` and ``q[6] ↔ externalJoints[0]``.
 
-Hardware-clocked loop: :meth:`EgmBackend.serve_once` blocks on the robot messages; each new
-message steps that arm's Ruckig smoother once (``dt`` = the EGM cycle, 4 ms), passes the
-setpoint through a final :class:`ReferenceGuard` (joint limits and the per-cycle Ruckig
-velocity bound) and replies at once with it. The controller's targets arrive through
-:meth:`EgmBackend.write` between calls, in the same thread.
+Hardware-clocked loop: :meth:`EgmBackend.serve_once` (the backend's
+:class:`~rtdom.hal.base.ClockSource` wait) blocks on the robot messages; each new message
+steps that arm's servo core once (:class:`~rtdom.motion.servo_core.ServoCore`: the target
+watchdog, Ruckig with ``dt`` = the EGM cycle, 4 ms, and the final
+:class:`~rtdom.motion.smoothing.ReferenceGuard`: joint limits and the per-cycle Ruckig
+velocity bound) and replies at once with the core's reference for that arm. The core is
+stepped *inside* ``serve_once``, between the receive and the send, rather than once per servo
+cycle outside it: each arm is clocked by its own robot (the two arms' messages need not arrive
+together), and the reply carries the setpoint computed for the message it answers, with no
+extra cycle of delay. The controller's targets arrive through :meth:`EgmBackend.write` (the
+base's: into the core) between calls, in the same thread.
 
 Session tracking per arm: the first message and any restart (sequence number 0, or a jump
 backwards beyond any plausible reordering) start a session, in which the smoother is
@@ -77,16 +83,25 @@ import select
 import socket
 import time
 from collections.abc import Sequence
-from dataclasses import asdict, dataclass
+from dataclasses import dataclass
 
 import numpy as np
 from abb_robot_client._egm_protobuf import egm_pb2
 from google.protobuf.message import DecodeError
 
-from rtdom.hal.base import ArmBackend, BackendEvent, LatencyRing, Lifecycle, Status, worst
+from rtdom.hal.base import (
+    ArmBackend,
+    BackendEvent,
+    ClockKind,
+    ClockSource,
+    LatencyRing,
+    Lifecycle,
+    Status,
+    worst,
+)
 from rtdom.hal.egm_config import EgmConfig
 from rtdom.motion.description import FEEDBACK_LIMIT_MARGIN_RAD, N_ARM_JOINTS, YUMI
-from rtdom.motion.smoothing import JointSmoother, TargetStatus
+from rtdom.motion.servo_core import CoreCounters
 
 __all__ = [
     "FEEDBACK_FAULT_RUN",
@@ -99,7 +114,6 @@ __all__ = [
     "MciState",
     "MotorState",
     "RapidState",
-    "ReferenceGuard",
     "RxKind",
 ]
 
@@ -163,12 +177,13 @@ class RxKind(enum.Enum):
 
 
 @dataclass
-class EgmArmCounters:
-    """Per-arm event counts since configure (plain ints; :meth:`as_dict` for telemetry)."""
+class EgmArmCounters(CoreCounters):
+    """Per-arm event counts since configure (plain ints; :meth:`as_dict` for telemetry): the
+    servo core's (``steps``: one per new in-session message while active, target clamps and
+    refusals, guard clamps, Ruckig errors, watchdog stops) and the channel's."""
 
     messages: int = 0  # robot messages accepted (not malformed/foreign/refused/rejected)
     replies: int = 0
-    steps: int = 0  # Ruckig steps (one per new in-session message while active)
     sessions: int = 0
     lost_packets: int = 0  # sequence gaps within sessions
     duplicates: int = 0
@@ -184,43 +199,6 @@ class EgmArmCounters:
     send_errors: int = 0
     missed_replies: int = 0  # robot messages (while active) that got no reply
     comm_losses: int = 0
-    guard_clamps: int = 0
-    targets_clamped: int = 0
-    targets_refused: int = 0
-    smoother_errors: int = 0
-    stale_stops: int = 0
-
-    def as_dict(self) -> dict[str, int]:
-        return asdict(self)
-
-
-class ReferenceGuard:
-    """The last check on every reference before it is sent: finite, inside the joint limits,
-    and no step beyond ``max_step_rad`` (the Ruckig velocity limit times the cycle) from the
-    reference sent before. Position limits take precedence over the step bound.
-    Allocation-free; thread: the servo thread."""
-
-    def __init__(self, lower_rad: np.ndarray, upper_rad: np.ndarray, max_step_rad: np.ndarray):
-        self.lower = np.array(lower_rad, dtype=float)
-        self.upper = np.array(upper_rad, dtype=float)
-        self.max_step = np.array(max_step_rad, dtype=float)
-        if not (self.lower.shape == self.upper.shape == self.max_step.shape):
-            raise ValueError("lower_rad, upper_rad, max_step_rad: must have the same shape")
-        if not np.all(self.max_step > 0.0):
-            raise ValueError("max_step_rad: must be > 0")
-        self._lo = np.empty_like(self.lower)
-        self._hi = np.empty_like(self.lower)
-
-    def apply(self, q_rad: np.ndarray, q_last_rad: np.ndarray) -> bool:
-        """Move ``q_last_rad`` (in place) to the guarded version of ``q_rad``; True if clamped."""
-        if not np.all(np.isfinite(q_rad)):
-            return True  # hold the last reference
-        lo = np.subtract(q_last_rad, self.max_step, out=self._lo)
-        hi = np.add(q_last_rad, self.max_step, out=self._hi)
-        np.maximum(lo, self.lower, out=lo)
-        np.minimum(hi, self.upper, out=hi)
-        np.minimum(np.maximum(q_rad, lo, out=lo), hi, out=q_last_rad)
-        return not np.array_equal(q_last_rad, q_rad)
 
 
 class EgmArmChannel:
@@ -586,8 +564,8 @@ class EgmArmChannel:
 
 
 class EgmBackend(ArmBackend):
-    """Both YuMi arms over EGM (sensor side), one :class:`EgmArmChannel` and one Ruckig
-    :class:`~rtdom.motion.smoothing.JointSmoother` per arm.
+    """Both YuMi arms over EGM (sensor side), one :class:`EgmArmChannel` per arm, and the
+    servo core (:attr:`core`, Ruckig per arm) stepped inside :meth:`serve_once`.
 
     Loop (servo thread, hardware-clocked)::
 
@@ -598,24 +576,26 @@ class EgmBackend(ArmBackend):
                 if new_target: egm.write(q_target_rad)   # (n_arms, 7) [rad]
 
     Before :meth:`activate` (and after :meth:`deactivate`) messages are tracked but not
-    answered. Every reference sent has passed the :class:`ReferenceGuard`. Rejected feedback,
+    answered. Every reference sent has passed the core's guard. Rejected feedback,
     refused restarts and the feedback-fault latch are described in the module docstring.
     """
 
     def __init__(self, cfg: EgmConfig | None = None) -> None:
         cfg = EgmConfig() if cfg is None else cfg
         cfg.validate()
-        super().__init__(cfg.arms, event_capacity=cfg.event_capacity)
+        self._channels: list[EgmArmChannel] = []  # before the base asks for their counters
+        super().__init__(
+            cfg.arms,
+            clock=ClockSource(ClockKind.HARDWARE_CLOCKED, cfg.cycle_s, wait=self.serve_once),
+            smoother=cfg.smoother,
+            target_timeout_s=cfg.target_timeout_s,
+            event_capacity=cfg.event_capacity,
+            now_ns=time.perf_counter_ns,
+        )
         self.cfg = cfg
         n = len(self.arms)
-        self._channels: list[EgmArmChannel] = []
-        self._smoothers: list[JointSmoother] = []
-        self._guards: list[ReferenceGuard] = []
         self._fd_index: dict[int, int] = {}
         self._epoll: select.epoll | None = None
-        self._q_ref = np.zeros((n, N_ARM_JOINTS))  # the reference sent last, per arm
-        self._last_write_ns = np.zeros(n, dtype=np.int64)
-        self._has_target = np.zeros(n, dtype=bool)
         self._needs_reseed = np.ones(n, dtype=bool)
         self._comm_lost = np.zeros(n, dtype=bool)
         self._fault = np.zeros(n, dtype=bool)
@@ -624,14 +604,14 @@ class EgmBackend(ArmBackend):
         self._zero_qd = np.zeros(N_ARM_JOINTS)  # the speed reference of a held reference
         self._prev_mci = [MciState.UNDEFINED] * n
         self._comm_timeout_ns = round(cfg.comm_timeout_s * 1e9)
-        self._target_timeout_ns = round(cfg.target_timeout_s * 1e9)
+
+    def _core_counters(self) -> list[CoreCounters] | None:
+        # The core counts into the channels' counters: one set of figures per arm.
+        return [ch.counters for ch in self._channels] if self._channels else None
 
     # ------------------------------------------------------------------ accessors (after configure)
     def channel(self, arm: str) -> EgmArmChannel:
         return self._channels[self.state.index(arm)]
-
-    def smoother(self, arm: str) -> JointSmoother:
-        return self._smoothers[self.state.index(arm)]
 
     def counters(self, arm: str) -> EgmArmCounters:
         return self.channel(arm).counters
@@ -672,19 +652,6 @@ class EgmBackend(ArmBackend):
                 c.close()
             return Status.ERROR
         self._channels = channels
-        self._smoothers = []
-        self._guards = []
-        v_max = np.asarray(cfg.smoother.max_velocity_rad_s)
-        for arm in self.arms:
-            spec = YUMI.arm(arm)
-            q_mid = 0.5 * (spec.lower_rad + spec.upper_rad)
-            self._smoothers.append(
-                JointSmoother.from_config(cfg.smoother, arm, dt_s=cfg.cycle_s, q0=q_mid)
-            )
-            # 1e-6 relative slack: Ruckig's own rounding must not count as a clamp.
-            self._guards.append(
-                ReferenceGuard(spec.lower_rad, spec.upper_rad, v_max * cfg.cycle_s * (1 + 1e-6))
-            )
         self._epoll = select.epoll()
         self._fd_index = {}
         for i, ch in enumerate(self._channels):
@@ -707,18 +674,12 @@ class EgmBackend(ArmBackend):
 
     def _on_deactivate(self) -> Status:
         """Brake both arms to rest through Ruckig while still answering the robot."""
-        for i, sm in enumerate(self._smoothers):
-            sm.stop()
-            self._has_target[i] = False
+        self.stop()
         deadline = time.perf_counter_ns() + round(self.cfg.stop_timeout_s * 1e9)
+        core = self.core
         while True:
             moving = [
-                i
-                for i, ch in enumerate(self._channels)
-                if ch.in_session
-                and not self._comm_lost[i]
-                and not self._feedback_fault[i]  # held, never stepped again
-                and not self._smoothers[i].at_rest
+                i for i in range(len(self._channels)) if self._engaged(i) and not core.at_rest(i)
             ]
             if not moving:
                 return Status.OK
@@ -799,21 +760,23 @@ class EgmBackend(ArmBackend):
         if self._lifecycle is not Lifecycle.ACTIVE:
             self._needs_reseed[i] = True  # track only; seed at activation
             return
-        q_ref = self._q_ref[i]
+        core = self.core
         moving = running and not self._feedback_fault[i]
         if not running:
             # Hold at the robot's position so a restart never sees a stale reference.
-            guard = self._guards[i]
-            np.clip(ch.q_fb_rad, guard.lower, guard.upper, out=q_ref)
+            core.hold(i, ch.q_fb_rad)
             self._needs_reseed[i] = True
         elif moving:
             if self._needs_reseed[i]:
                 self._reseed(i)
-            if kind is RxKind.DATA or kind is RxKind.NEW_SESSION:
-                self._step(i, t_ns)
+            # The servo core's cycle for this arm, clocked by this message; the reply below
+            # carries the setpoint it produced.
+            stepped = kind is RxKind.DATA or kind is RxKind.NEW_SESSION
+            if stepped and self._step_arm(i, t_ns):
+                self._fault[i] = True
         # (A feedback fault holds the last reference: the feedback cannot be trusted.)
-        qd = self._smoothers[i].qd_rad_s if moving else self._zero_qd
-        if not ch.send_reference(q_ref, qd, t_ns):
+        qd = core.smoothers[i].qd_rad_s if moving else self._zero_qd
+        if not ch.send_reference(core.q_ref_rad[i], qd, t_ns):
             self._fault[i] = True
             self.events.push(t_ns, i, BackendEvent.IO_ERROR)
 
@@ -831,8 +794,7 @@ class EgmBackend(ArmBackend):
             self.events.push(t_ns, i, BackendEvent.FEEDBACK_FAULT)
             # The reference is held from now on; the smoother is braked so that whatever
             # steps it later (a re-seed replaces it) starts from a stop, not from a motion.
-            self._smoothers[i].stop()
-            self._has_target[i] = False
+            self.core.stop(i)
             log.error(
                 "EGM %s: %d consecutive messages with feedback that fails the checks; arm "
                 "holds in ERROR until the robot restarts EGM or the backend is re-activated",
@@ -841,36 +803,14 @@ class EgmBackend(ArmBackend):
             )
         if kind is not RxKind.REJECTED or self._lifecycle is not Lifecycle.ACTIVE:
             return  # a rejected session start is not answered: no session, no reference
-        if not ch.send_reference(self._q_ref[i], self._zero_qd, t_ns):
+        if not ch.send_reference(self.core.q_ref_rad[i], self._zero_qd, t_ns):
             self._fault[i] = True
             self.events.push(t_ns, i, BackendEvent.IO_ERROR)
 
-    def _step(self, i: int, t_ns: int) -> None:
-        sm = self._smoothers[i]
-        counters = self._channels[i].counters
-        if self._has_target[i] and t_ns - self._last_write_ns[i] > self._target_timeout_ns:
-            sm.stop()  # watchdog: the controller's targets went stale
-            self._has_target[i] = False
-            counters.stale_stops += 1
-            self.events.push(t_ns, i, BackendEvent.TARGET_STALE)
-        result = sm.step()
-        counters.steps += 1
-        if result.is_error:
-            counters.smoother_errors += 1
-            self._fault[i] = True
-            self.events.push(t_ns, i, BackendEvent.SMOOTHER_ERROR)
-        if self._guards[i].apply(sm.q_rad, self._q_ref[i]):
-            counters.guard_clamps += 1
-            self.events.push(t_ns, i, BackendEvent.GUARD_CLAMP)
-
     def _reseed(self, i: int) -> None:
-        """Seed arm ``i``'s smoother at the robot's feedback, at rest, holding there."""
-        q = self._channels[i].q_fb_rad
-        spec = YUMI.arm(self.arms[i])
-        q_hold = np.clip(q, spec.lower_rad, spec.upper_rad)
-        self._smoothers[i].reset(q_hold)
-        self._q_ref[i] = q_hold
-        self._has_target[i] = False
+        """Seed arm ``i``'s core at the robot's feedback (clipped into the limits), at rest,
+        holding there until a target."""
+        self.core.seed(i, self._channels[i].q_fb_rad)
         self._needs_reseed[i] = False
 
     def _status(self, now_ns: int, received: bool) -> Status:
@@ -911,7 +851,7 @@ class EgmBackend(ArmBackend):
         for i, ch in enumerate(self._channels):
             st.q_rad[i] = ch.q_fb_rad
             st.qd_rad_s[i] = ch.qd_fb_rad_s
-            st.q_ref_rad[i] = self._q_ref[i]
+            st.q_ref_rad[i] = self.core.q_ref_rad[i]
             st.valid[i] = (
                 ch.has_feedback
                 and ch.in_session
@@ -922,45 +862,41 @@ class EgmBackend(ArmBackend):
         st.stamp_ns = stamp
         return self._status(time.perf_counter_ns(), True)
 
-    def write(self, q_target_rad: np.ndarray) -> Status:
-        """Set each arm's Ruckig target, ``(n_arms, 7)`` [rad]; clamps into the joint limits
-        (minus the smoother margin), refuses non-finite rows (``ERROR``). No I/O.
-
-        An arm without a running EGM session ignores targets: when its session starts it
+    # write() is the base's (into the core), gated per arm by _takes_target:
+    def _takes_target(self, index: int) -> bool:
+        """An arm without a running EGM session ignores targets: when its session starts it
         holds at the robot's position until the next target (targets written before the
         session would be based on a state the robot may have left). So does an arm latched
-        in a feedback fault (it holds until a new session or re-activation).
-        """
-        if self._lifecycle is not Lifecycle.ACTIVE:
+        in a feedback fault (it holds until a new session or re-activation); a target now
+        would be thrown away by the re-seed anyway."""
+        return not (self._needs_reseed[index] or self._feedback_fault[index])
+
+    def _engaged(self, index: int) -> bool:
+        # Only an arm in a live session, not latched, is stepped (and so can come to rest).
+        ch = self._channels[index]
+        return ch.in_session and not self._comm_lost[index] and not self._feedback_fault[index]
+
+    def arm_status(self, index: int) -> Status:
+        """Status of arm ``index`` as the servo publishes it: ``ERROR`` with motors off, the
+        robot's EGM in error or a feedback fault latched; ``DEACTIVATE`` when RAPID or EGM
+        stopped; ``COMM_LOSS`` without a live session (none yet, or the robot went silent);
+        else ``OK``. From the session state the last :meth:`serve_once` left; no I/O."""
+        ch = self._channels[index] if self._channels else None
+        if ch is None:
             return Status.ERROR
-        now = time.perf_counter_ns()
-        if not isinstance(q_target_rad, np.ndarray) or q_target_rad.shape != (
-            len(self.arms),
-            N_ARM_JOINTS,
-        ):
-            for ch in self._channels:
-                ch.counters.targets_refused += 1
-            self.events.push(now, 0, BackendEvent.TARGET_REFUSED)
+        if ch.motors is MotorState.OFF or ch.mci is MciState.ERROR:
             return Status.ERROR
-        status = Status.OK
-        for i, sm in enumerate(self._smoothers):
-            counters = self._channels[i].counters
-            if self._needs_reseed[i] or self._feedback_fault[i]:
-                # No session yet (or one about to be re-seeded): a target now would be
-                # thrown away by the re-seed, so it is not taken.
-                continue
-            result = sm.set_target(q_target_rad[i])
-            if result is TargetStatus.REFUSED:
-                counters.targets_refused += 1
-                self.events.push(now, i, BackendEvent.TARGET_REFUSED)
-                status = Status.ERROR
-                continue
-            if result is TargetStatus.CLAMPED:
-                counters.targets_clamped += 1
-                self.events.push(now, i, BackendEvent.TARGET_CLAMPED)
-            self._last_write_ns[i] = now
-            self._has_target[i] = True
-        return status
+        if self._feedback_fault[index]:
+            return Status.ERROR  # a run of feedback the backend rejected: the arm holds
+        if ch.rapid is RapidState.STOPPED or ch.mci is MciState.STOPPED:
+            return Status.DEACTIVATE
+        if not self.state.valid[index]:
+            return Status.COMM_LOSS  # no session yet, or the robot went silent
+        return Status.OK
+
+    def latency_ring(self, arm: str) -> LatencyRing | None:
+        """Reply latencies of ``arm`` [ns] (robot message woke the loop → reply sent)."""
+        return self.channel(arm).latency
 
     def counters_dict(self) -> dict[str, dict[str, int]]:
         """All counters by arm (telemetry; allocates)."""

@@ -9,8 +9,8 @@ flow"). The world process (:mod:`rtdom.runtime.sim_process`) writes the measured
 Per servo cycle (the servo thread, ``rate_hz``, wall-periodic)::
 
     backend.read()          # newest sim_feedback → state (COMM_LOSS when stale)
-    backend.write(q_target) # newest daemon target → per-arm Ruckig targets (when one is new)
-    backend.cycle()         # one Ruckig step per arm → reference guard → sim_reference
+    backend.write(q_target) # newest daemon target → the servo core (when one is new)
+    backend.cycle()         # the core: one Ruckig step per arm → reference guard → sim_reference
 
 The feedback is read with :class:`~rtdom.transport.follower.ChannelFollower`, which attaches
 lazily and attaches again while the channel is stale, so a restarted world process (a new
@@ -25,10 +25,9 @@ import time
 
 import numpy as np
 
-from rtdom.hal.base import ArmBackend, BackendEvent, Lifecycle, Status
-from rtdom.hal.egm import ReferenceGuard
+from rtdom.hal.base import ArmBackend, BackendEvent, ClockKind, ClockSource, Lifecycle, Status
 from rtdom.motion.description import ARMS, FEEDBACK_LIMIT_MARGIN_RAD, N_ARM_JOINTS, YUMI
-from rtdom.motion.smoothing import JointSmoother, SmootherConfig, TargetStatus
+from rtdom.motion.smoothing import SmootherConfig
 from rtdom.transport.base import ChannelError
 from rtdom.transport.channels import (
     SIM_FEEDBACK_LEN,
@@ -49,10 +48,10 @@ log = logging.getLogger(__name__)
 class SimShmBackend(ArmBackend):
     """Both YuMi arms of the MuJoCo world process, through ``sim_reference`` / ``sim_feedback``.
 
-    One Ruckig :class:`~rtdom.motion.smoothing.JointSmoother` per arm, stepped once per
-    :meth:`cycle` (``dt`` = 1 / ``rate_hz``); every reference passes a
-    :class:`~rtdom.hal.egm.ReferenceGuard` (joint limits, per-cycle velocity bound), so no
-    reference outside the joint limits is ever written. Until the first fresh feedback the
+    The servo core (:attr:`core`: Ruckig per arm, stepped once per :meth:`cycle` with ``dt``
+    = 1 / ``rate_hz``; every reference passes its guard: joint limits, per-cycle velocity
+    bound) so no reference outside the joint limits is ever written; ``target_timeout_s`` is
+    the core's watchdog (None: none). Until the first fresh feedback the
     smoothers are not seeded and nothing is written (the world holds its pose); at the first
     fresh feedback, and again after a communication loss (the world may have restarted at its
     home pose), they are re-seeded at the measured joints and hold there until a target.
@@ -71,18 +70,24 @@ class SimShmBackend(ArmBackend):
         rate_hz: float = 250.0,
         feedback_timeout_s: float = 0.05,
         stop_timeout_s: float = 1.0,
+        target_timeout_s: float | None = None,
         event_capacity: int = 256,
         now_ns: NowNs = time.monotonic_ns,
     ) -> None:
-        super().__init__(ARMS, event_capacity=event_capacity)
         if not (math.isfinite(rate_hz) and rate_hz > 0.0):
             raise ValueError(f"rate_hz: must be > 0 (got {rate_hz!r})")
         if not (math.isfinite(feedback_timeout_s) and feedback_timeout_s > 0.0):
             raise ValueError(f"feedback_timeout_s: must be > 0 (got {feedback_timeout_s!r})")
         if not (math.isfinite(stop_timeout_s) and stop_timeout_s > 0.0):
             raise ValueError(f"stop_timeout_s: must be > 0 (got {stop_timeout_s!r})")
-        self.smoother_cfg = SmootherConfig() if smoother is None else smoother
-        self.smoother_cfg.validate()
+        super().__init__(
+            ARMS,
+            clock=ClockSource(ClockKind.WALL_PERIODIC, 1.0 / float(rate_hz)),
+            smoother=smoother,
+            target_timeout_s=target_timeout_s,
+            event_capacity=event_capacity,
+            now_ns=now_ns,
+        )
         self.robot = robot
         self.reference_name = sim_reference(robot)
         self.feedback_name = sim_feedback(robot)
@@ -90,10 +95,7 @@ class SimShmBackend(ArmBackend):
         self.dt_s = 1.0 / self.rate_hz
         self.stop_timeout_s = float(stop_timeout_s)
         self._feedback_timeout_ns = round(feedback_timeout_s * 1e9)
-        self._now_ns = now_ns
         n = len(self.arms)
-        self._smoothers: list[JointSmoother] = []
-        self._guards: list[ReferenceGuard] = []
         self._writer: ShmChannelWriter | None = None
         self._follower: ChannelFollower | None = None
         self._q_ref = np.zeros((n, N_ARM_JOINTS))  # the reference written last, per arm
@@ -115,16 +117,28 @@ class SimShmBackend(ArmBackend):
         self.cycles = 0
         self.references_written = 0
         self.comm_losses = 0
-        self.smoother_errors = 0
-        self.guard_clamps = 0
-        self.targets_clamped = 0
-        self.targets_refused = 0
         self.feedback_rejected = 0
 
     # ------------------------------------------------------------------ accessors
-    def smoother(self, arm: str) -> JointSmoother:
-        """The Ruckig smoother of ``arm`` (after configure)."""
-        return self._smoothers[self.state.index(arm)]
+    @property
+    def smoother_errors(self) -> int:
+        """Ruckig errors since configure (both arms)."""
+        return sum(c.smoother_errors for c in self.core.counters)
+
+    @property
+    def guard_clamps(self) -> int:
+        """References the guard clamped since configure (both arms)."""
+        return sum(c.guard_clamps for c in self.core.counters)
+
+    @property
+    def targets_clamped(self) -> int:
+        """Targets clamped into the limits since configure (both arms)."""
+        return sum(c.targets_clamped for c in self.core.counters)
+
+    @property
+    def targets_refused(self) -> int:
+        """Targets refused since configure (both arms; a misshaped array counts once)."""
+        return sum(c.targets_refused for c in self.core.counters)
 
     @property
     def seeded(self) -> bool:
@@ -138,18 +152,12 @@ class SimShmBackend(ArmBackend):
         view.flags.writeable = False
         return view
 
-    def arm_status(self, index: int) -> Status:
-        """Status of arm ``index`` now (both arms share the feedback channel)."""
-        if self._lifecycle is Lifecycle.UNCONFIGURED:
-            return Status.ERROR
-        if self._fault or self._feedback_invalid:
-            return Status.ERROR
-        return Status.COMM_LOSS if self._comm_lost else Status.OK
+    def _engaged(self, index: int) -> bool:
+        # Before seeding nothing is stepped or written: the world holds its pose.
+        return self._seeded
 
-    @property
-    def at_rest(self) -> bool:
-        """Every smoother's setpoint is at rest (trivially true before seeding)."""
-        return not self._seeded or all(sm.at_rest for sm in self._smoothers)
+    def _takes_target(self, index: int) -> bool:
+        return self._seeded
 
     # ------------------------------------------------------------------ lifecycle
     def _on_configure(self) -> Status:
@@ -164,18 +172,6 @@ class SimShmBackend(ArmBackend):
             stale_after_s=self._feedback_timeout_ns * 1e-9,
             now_ns=self._now_ns,
         )
-        cfg = self.smoother_cfg
-        v_max = np.asarray(cfg.max_velocity_rad_s)
-        self._smoothers = []
-        self._guards = []
-        for arm in self.arms:
-            spec = YUMI.arm(arm)
-            q_mid = 0.5 * (spec.lower_rad + spec.upper_rad)
-            self._smoothers.append(JointSmoother.from_config(cfg, arm, dt_s=self.dt_s, q0=q_mid))
-            # 1e-6 relative slack: Ruckig's own rounding must not count as a clamp.
-            self._guards.append(
-                ReferenceGuard(spec.lower_rad, spec.upper_rad, v_max * self.dt_s * (1 + 1e-6))
-            )
         self._seeded = False
         self._comm_lost = True
         return Status.OK
@@ -221,7 +217,7 @@ class SimShmBackend(ArmBackend):
         than ``feedback_timeout_s`` (or absent). Servo thread, every cycle; no blocking.
 
         Feedback whose joints are not finite or lie beyond the joint limits by more than
-        :data:`~rtdom.hal.egm.FEEDBACK_LIMIT_MARGIN_RAD`, or whose velocities are not finite
+        :data:`~rtdom.motion.description.FEEDBACK_LIMIT_MARGIN_RAD`, or whose velocities are not finite
         (a diverged simulation), never reaches :attr:`state`: the state keeps the last good
         values with ``valid`` False, the status is ``ERROR`` (also in :meth:`arm_status`)
         until a good sample arrives, nothing is written meanwhile (the world holds its last
@@ -288,59 +284,28 @@ class SimShmBackend(ArmBackend):
         return Status.ERROR if self._fault else Status.OK
 
     def _seed(self) -> None:
-        """Re-seed each smoother at the measured joints (clipped into the limits), holding there
+        """Re-seed the core at the measured joints (clipped into the limits), holding there
         with the measured velocity braked away. Allocates (not every cycle: only on a (re)start)."""
         st = self.state
-        for i, sm in enumerate(self._smoothers):
-            g = self._guards[i]
-            q = np.clip(st.q_rad[i], g.lower, g.upper)
-            v_max = sm.v_max
-            qd = np.clip(st.qd_rad_s[i], -v_max, v_max)
-            sm.reset(q, qd)
-            self._q_ref[i] = q
+        for i in range(len(self.arms)):
+            self.core.seed(i, st.q_rad[i], st.qd_rad_s[i])
+        self._q_ref[:] = self.core.q_ref_rad
         self._seeded = True
         log.info("sim backend: smoothers seeded at the world's joints")
 
-    def write(self, q_target_rad: np.ndarray) -> Status:
-        """Set each arm's Ruckig target, ``(2, 7)`` [rad] (left, right; ABB order); clamps into
-        the joint limits minus the smoother margin, refuses non-finite rows (``ERROR``).
+    # write() and stop() are the base's (the core); targets are taken once seeded.
 
-        Before the smoothers are seeded (no fresh feedback yet) targets are not taken: they
-        would be based on a state the world may not be in. Servo thread; no I/O.
-        """
-        if self._lifecycle is not Lifecycle.ACTIVE:
+    def arm_status(self, index: int) -> Status:
+        """Status of arm ``index`` now (both arms share the feedback channel)."""
+        if self._lifecycle is Lifecycle.UNCONFIGURED:
             return Status.ERROR
-        now = self._now_ns()
-        if not isinstance(q_target_rad, np.ndarray) or q_target_rad.shape != (
-            len(self.arms),
-            N_ARM_JOINTS,
-        ):
-            self.targets_refused += 1
-            self.events.push(now, 0, BackendEvent.TARGET_REFUSED)
+        if self._fault or self._feedback_invalid:
             return Status.ERROR
-        if not self._seeded:
-            return Status.OK
-        status = Status.OK
-        for i, sm in enumerate(self._smoothers):
-            result = sm.set_target(q_target_rad[i])
-            if result is TargetStatus.REFUSED:
-                self.targets_refused += 1
-                self.events.push(now, i, BackendEvent.TARGET_REFUSED)
-                status = Status.ERROR
-            elif result is TargetStatus.CLAMPED:
-                self.targets_clamped += 1
-                self.events.push(now, i, BackendEvent.TARGET_CLAMPED)
-        return status
-
-    def stop(self) -> None:
-        """Brake both arms to rest through Ruckig (velocity interface, zero target); the next
-        :meth:`write` resumes tracking. Servo thread."""
-        for sm in self._smoothers:
-            sm.stop()
+        return Status.COMM_LOSS if self._comm_lost else Status.OK
 
     def cycle(self) -> Status:
-        """One servo cycle: step each arm's smoother once (``dt`` = 1 / ``rate_hz``), guard the
-        setpoint and write both arms' references to ``sim_reference``. Servo thread, at
+        """One servo cycle: step the core once per arm (``dt`` = 1 / ``rate_hz``: Ruckig, the
+        guard) and write both arms' references to ``sim_reference``. Servo thread, at
         ``rate_hz``; allocation-free. Before seeding nothing is written (``COMM_LOSS``)."""
         if self._lifecycle is not Lifecycle.ACTIVE:
             return Status.ERROR
@@ -352,15 +317,10 @@ class SimShmBackend(ArmBackend):
         if not self._seeded or self._writer is None:
             return Status.COMM_LOSS
         now = self._now_ns()
-        for i, sm in enumerate(self._smoothers):
-            result = sm.step()
-            if result.is_error:
-                self.smoother_errors += 1
+        for i in range(len(self.arms)):
+            if self._step_arm(i, now):
                 self._fault = True
-                self.events.push(now, i, BackendEvent.SMOOTHER_ERROR)
-            if self._guards[i].apply(sm.q_rad, self._q_ref[i]):
-                self.guard_clamps += 1
-                self.events.push(now, i, BackendEvent.GUARD_CLAMP)
+        self._q_ref[:] = self.core.q_ref_rad
         self._reference.reshape(len(self.arms), N_ARM_JOINTS)[:] = self._q_ref
         self._writer.write(self._reference, now)
         self.references_written += 1

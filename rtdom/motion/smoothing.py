@@ -34,6 +34,7 @@ from rtdom.schema import param
 __all__ = [
     "SmootherConfig",
     "JointSmoother",
+    "ReferenceGuard",
     "StepResult",
     "TargetStatus",
     "classify_ruckig_error",
@@ -462,3 +463,32 @@ class JointSmoother:
             if bound.min < self.q_min[i] - tol or bound.max > self.q_max[i] + tol:
                 return True
         return False
+
+
+class ReferenceGuard:
+    """The last check on every reference before it is sent: finite, inside the joint limits,
+    and no step beyond ``max_step_rad`` (the Ruckig velocity limit times the cycle) from the
+    reference sent before. Position limits take precedence over the step bound.
+    Allocation-free; thread: the servo thread."""
+
+    def __init__(self, lower_rad: np.ndarray, upper_rad: np.ndarray, max_step_rad: np.ndarray):
+        self.lower = np.array(lower_rad, dtype=float)
+        self.upper = np.array(upper_rad, dtype=float)
+        self.max_step = np.array(max_step_rad, dtype=float)
+        if not (self.lower.shape == self.upper.shape == self.max_step.shape):
+            raise ValueError("lower_rad, upper_rad, max_step_rad: must have the same shape")
+        if not np.all(self.max_step > 0.0):
+            raise ValueError("max_step_rad: must be > 0")
+        self._lo = np.empty_like(self.lower)
+        self._hi = np.empty_like(self.lower)
+
+    def apply(self, q_rad: np.ndarray, q_last_rad: np.ndarray) -> bool:
+        """Move ``q_last_rad`` (in place) to the guarded version of ``q_rad``; True if clamped."""
+        if not np.all(np.isfinite(q_rad)):
+            return True  # hold the last reference
+        lo = np.subtract(q_last_rad, self.max_step, out=self._lo)
+        hi = np.add(q_last_rad, self.max_step, out=self._hi)
+        np.maximum(lo, self.lower, out=lo)
+        np.minimum(hi, self.upper, out=hi)
+        np.minimum(np.maximum(q_rad, lo, out=lo), hi, out=q_last_rad)
+        return not np.array_equal(q_last_rad, q_rad)

@@ -1,38 +1,42 @@
-"""The servo process (HAL): the daemon's joint targets → Ruckig → the arms, joint state back.
+"""The servo process (HAL): the daemon's joint targets → the servo core → the arms, joint state
+back.
 
 The servo is the third process of the deployment (DESIGN.md, "Processes and data flow"). It
 reads the controller daemon's newest joint targets from the ``joint_targets`` shared-memory
-channel, steps one Ruckig smoother per arm, drives the arms, and writes the measured joints to
-the ``joint_state`` channel every cycle (layouts in :mod:`rtdom.transport.channels`).
+channel, hands them to the backend's servo core (:class:`~rtdom.motion.servo_core.ServoCore`:
+Ruckig per arm, the reference guard, the target watchdog), drives the arms, and writes the
+measured joints to the ``joint_state`` channel every cycle (layouts in
+:mod:`rtdom.transport.channels`).
 
-Backends (``[servo].backend``):
+Backends (``[servo].backend``, :data:`BACKENDS`; or any :class:`~rtdom.hal.base.ArmBackend`
+passed to :func:`run_servo`, e.g. the shipped fake). The servo reads only the interface: the
+backend's clock source picks the loop clock, and per-arm status, stop, at-rest and stopping
+come from the backend, whichever it is:
 
 - ``mujoco``: :class:`~rtdom.hal.sim_backend.SimShmBackend`, the world process through the
-  ``sim_reference`` / ``sim_feedback`` channels; the loop runs on the monotonic clock,
-  wall-periodic at ``rate_hz`` (250 Hz), on an absolute schedule.
-- ``egm``: :class:`~rtdom.hal.egm.EgmBackend`, the YuMi (or the EGM emulator) over UDP; the
-  loop is hardware-clocked by the robot's messages (4 ms), each answered at once with the
-  newest Ruckig setpoint.
+  ``sim_reference`` / ``sim_feedback`` channels; wall-periodic at ``rate_hz`` (250 Hz) on
+  the monotonic clock, on an absolute schedule; the core steps in ``backend.cycle()``.
+- ``egm``: :class:`~rtdom.hal.egm.EgmBackend`, the YuMi (or the EGM emulator) over UDP;
+  hardware-clocked by the robot's messages (4 ms): the loop clock's blocking read is the
+  backend's, which steps the core per message and answers at once with its newest setpoint.
 
 Per cycle: read the backend; take the newest targets; act on the command word
-(:class:`~rtdom.transport.channels.ServoCommand`): ``TRACK`` hands the targets to the smoothers,
+(:class:`~rtdom.transport.channels.ServoCommand`): ``TRACK`` hands the targets to the core,
 ``STOP`` brakes the arms to rest through Ruckig (velocity interface, zero target); targets
-older than ``target_timeout_s`` (the daemon stopped writing) stop the arms the same way,
-logged once, until fresh targets arrive. SIGTERM/SIGINT: brake to rest (at most
-``stop_timeout_s``), release the channels and return 0. The loop never raises: backends
-report :class:`~rtdom.hal.base.Status` values, which go into ``joint_state`` per arm.
+older than ``target_timeout_s`` on the channel (the daemon stopped writing) stop the arms the
+same way, logged once, until fresh targets arrive (the core's own watchdog, at the same
+timeout, stops an arm whose targets stop arriving whatever the channel says). SIGTERM/SIGINT:
+brake to rest (at most ``stop_timeout_s``), release the channels and return 0. The loop never
+raises: backends report :class:`~rtdom.hal.base.Status` values, which go into
+``joint_state`` per arm.
 
 One servo per robot on a host (:mod:`rtdom.runtime.identity`): the servo takes the robot's
 servo lock before it creates its shared-memory segments (``joint_state``, and the sim
 backend's ``sim_reference``). A second servo for a robot that has one logs one line naming
 the running one and exits 2 without touching that one's segments.
 
-Statistics for benchmarks (``rtdom servo --stats FILE``, EGM backend): each SIGUSR1 records a
-*mark* on the loop thread after the current cycle (the time, and per arm the backend's
-counters and how many reply latencies were recorded so far); at exit the process writes
-``FILE`` (npz: the reply-latency samples per arm and the marks as JSON), so a benchmark can
-cut out the window between two marks (:func:`read_servo_stats`). The handler only counts the
-request; nothing is written during the loop.
+Statistics for benchmarks (``rtdom servo --stats FILE``): SIGUSR1 marks and the file written
+at exit are in :mod:`rtdom.runtime.servo_stats`.
 """
 
 from __future__ import annotations
@@ -40,14 +44,11 @@ from __future__ import annotations
 import contextlib
 import dataclasses
 import enum
-import io
-import json
 import logging
 import math
 import signal
 import threading
 import time
-from abc import ABC, abstractmethod
 from collections.abc import Callable, Iterator
 from pathlib import Path
 from types import FrameType
@@ -55,15 +56,16 @@ from typing import TYPE_CHECKING, Any, Protocol
 
 import numpy as np
 
-from rtdom.hal.base import ArmBackend, BackendError, Status
-from rtdom.hal.egm import EgmBackend, MciState, MotorState, RapidState
+from rtdom.hal.base import ArmBackend, BackendError, ClockKind, Status
+from rtdom.hal.egm import EgmBackend
 from rtdom.hal.sim_backend import SimShmBackend
 from rtdom.motion.description import ARMS, N_ARM_JOINTS
 from rtdom.runtime.clock import ClockMode, LoopClock
 from rtdom.runtime.identity import EXIT_CONFLICT, IdentityError, ProcessRole, claim
-from rtdom.runtime.marks import Marks, mark_signal, write_atomic
+from rtdom.runtime.marks import mark_signal
 from rtdom.runtime.proc_config import ServoConfig
 from rtdom.runtime.rt import RealtimeState, apply_realtime, collect_in_slack, restore_gc
+from rtdom.runtime.servo_stats import ServoStats
 from rtdom.transport.base import ChannelError
 from rtdom.transport.channels import (
     NQ,
@@ -86,13 +88,14 @@ if TYPE_CHECKING:
     from rtdom.config import Config
 
 __all__ = [
+    "BACKENDS",
     "EXIT_CONFLICT",
     "EXIT_FAILURE",
     "EXIT_OK",
     "ServoMode",
     "StopFlag",
     "install_stop_signals",
-    "read_servo_stats",
+    "make_backend",
     "run_servo",
     "run_servo_process",
     "servo_config_of",
@@ -105,8 +108,8 @@ EXIT_FAILURE = 1
 
 #: Poll interval while waiting for the daemon's channel [s] (a stop request is seen this fast).
 _WAIT_POLL_S = 0.05
-#: How long one hardware-clocked EGM read may block [s]: a few cycles, so a stop is seen.
-_EGM_READ_TIMEOUT_S = 0.02
+#: How long one hardware-clocked read may block [s]: a few EGM cycles, so a stop is seen.
+_HARDWARE_READ_TIMEOUT_S = 0.02
 
 
 class StopFlag(Protocol):
@@ -150,51 +153,6 @@ def install_stop_signals(stop: StopFlag, what: str) -> Iterator[None]:
             signal.signal(sig, old)
 
 
-class ServoStats(Marks):
-    """SIGUSR1 marks (:class:`~rtdom.runtime.marks.Marks`) and, at exit, the stats file
-    (module docstring). The loop polls with :meth:`snapshot` of its backend after each cycle;
-    :meth:`write` saves the file atomically (temporary file + rename) after the loop."""
-
-    def __init__(self, path: str | Path) -> None:
-        super().__init__()
-        self.path = Path(path)
-
-    @staticmethod
-    def snapshot(backend: ArmBackend) -> dict[str, Any]:
-        """One mark: the time, and for the EGM backend its counters and how many reply
-        latencies each arm has recorded."""
-        mark: dict[str, Any] = {"t_ns": time.monotonic_ns()}
-        if isinstance(backend, EgmBackend):
-            mark["counters"] = backend.counters_dict()
-            mark["latency_count"] = {a: backend.channel(a).latency.count for a in backend.arms}
-        return mark
-
-    def write(self, backend: ArmBackend) -> None:
-        final = self.snapshot(backend)
-        arrays: dict[str, np.ndarray] = {}
-        if isinstance(backend, EgmBackend):
-            for arm in backend.arms:
-                arrays[f"latency_ns_{arm}"] = backend.channel(arm).latency.samples_ns()
-        doc = {"marks": self.marks, "final": final}
-        arrays["meta"] = np.frombuffer(json.dumps(doc).encode("utf-8"), dtype=np.uint8)
-        buf = io.BytesIO()
-        # numpy's stub types **kwds as the keyword-only allow_pickle's bool.
-        np.savez(buf, **arrays)  # type: ignore[arg-type]
-        write_atomic(self.path, buf.getvalue())
-
-
-def read_servo_stats(path: str | Path) -> tuple[dict[str, Any], dict[str, np.ndarray]]:
-    """The marks document and the latency samples per arm [ns] of a ``--stats`` file.
-
-    Latency samples are the newest ``len`` of ``final["latency_count"][arm]`` recorded, oldest
-    first: sample ``i`` of the array is recording number ``count − len + i``.
-    """
-    with np.load(path, allow_pickle=False) as z:
-        doc = json.loads(bytes(z["meta"]).decode("utf-8"))
-        arrays = {k[len("latency_ns_") :]: z[k] for k in z.files if k.startswith("latency_ns_")}
-    return doc, arrays
-
-
 def servo_config_of(cfg: Config, servo_cfg: ServoConfig | None = None) -> ServoConfig:
     """``servo_cfg`` if given, else ``cfg.servo`` (once the top-level Config has it), else the
     defaults; validated."""
@@ -209,101 +167,21 @@ def servo_config_of(cfg: Config, servo_cfg: ServoConfig | None = None) -> ServoC
     return chosen
 
 
-# ---------------------------------------------------------------------------- backend adapters
+# ---------------------------------------------------------------------------- backends
 
 
-class _Adapter(ABC):
-    """What the servo loop needs from a backend beyond :class:`ArmBackend` (servo thread)."""
-
-    backend: ArmBackend
-    period_s: float  #: nominal servo period [s]
-
-    def cycle(self) -> Status:
-        """Step the smoothers once, when the loop (not the hardware) paces them."""
-        return Status.OK
-
-    @abstractmethod
-    def arm_status(self, index: int) -> Status:
-        """Status of the backend's arm ``index`` now (for joint_state)."""
-
-    @abstractmethod
-    def stop_arms(self) -> None:
-        """Brake every arm through Ruckig (velocity interface, zero target)."""
-
-    @abstractmethod
-    def at_rest(self) -> bool:
-        """Every commanded arm's setpoint is at rest."""
-
-    @abstractmethod
-    def stopping(self) -> bool:
-        """Some arm's smoother is braking (or resting) after a stop."""
+def _sim_backend(cfg: Config, servo_cfg: ServoConfig) -> ArmBackend:
+    return SimShmBackend(
+        cfg.robot,
+        smoother=servo_cfg.smoother,
+        rate_hz=servo_cfg.rate_hz,
+        feedback_timeout_s=servo_cfg.feedback_timeout_s,
+        stop_timeout_s=servo_cfg.stop_timeout_s,
+        target_timeout_s=servo_cfg.target_timeout_s,
+    )
 
 
-class _SimAdapter(_Adapter):
-    def __init__(self, backend: SimShmBackend) -> None:
-        self.backend = backend
-        self.sim = backend
-        self.period_s = backend.dt_s
-
-    def cycle(self) -> Status:
-        return self.sim.cycle()
-
-    def arm_status(self, index: int) -> Status:
-        return self.sim.arm_status(index)
-
-    def stop_arms(self) -> None:
-        self.sim.stop()
-
-    def at_rest(self) -> bool:
-        return self.sim.at_rest
-
-    def stopping(self) -> bool:
-        return any(self.sim.smoother(arm).stopping for arm in self.sim.arms)
-
-
-class _EgmAdapter(_Adapter):
-    def __init__(self, backend: EgmBackend) -> None:
-        self.backend = backend
-        self.egm = backend
-        self.period_s = backend.cfg.cycle_s
-
-    def arm_status(self, index: int) -> Status:
-        # From the channel's public session state (EgmBackend has no per-arm status accessor).
-        egm = self.egm
-        ch = egm.channel(egm.arms[index])
-        if ch.motors is MotorState.OFF or ch.mci is MciState.ERROR:
-            return Status.ERROR
-        if egm.feedback_fault(egm.arms[index]):
-            return Status.ERROR  # a run of feedback the backend rejected: the arm holds
-        if ch.rapid is RapidState.STOPPED or ch.mci is MciState.STOPPED:
-            return Status.DEACTIVATE
-        if not egm.state.valid[index]:
-            return Status.COMM_LOSS  # no session yet, or the robot went silent
-        return Status.OK
-
-    def stop_arms(self) -> None:
-        for arm in self.egm.arms:
-            self.egm.smoother(arm).stop()
-
-    def at_rest(self) -> bool:
-        egm = self.egm
-        return all(egm.smoother(arm).at_rest or not egm.channel(arm).in_session for arm in egm.arms)
-
-    def stopping(self) -> bool:
-        return any(self.egm.smoother(arm).stopping for arm in self.egm.arms)
-
-
-def _make_adapter(cfg: Config, servo_cfg: ServoConfig) -> _Adapter:
-    if servo_cfg.backend == "mujoco":
-        return _SimAdapter(
-            SimShmBackend(
-                cfg.robot,
-                smoother=servo_cfg.smoother,
-                rate_hz=servo_cfg.rate_hz,
-                feedback_timeout_s=servo_cfg.feedback_timeout_s,
-                stop_timeout_s=servo_cfg.stop_timeout_s,
-            )
-        )
+def _egm_backend(cfg: Config, servo_cfg: ServoConfig) -> ArmBackend:
     egm_cfg = cfg.egm
     if egm_cfg.smoother != servo_cfg.smoother:
         log.info("servo: [servo].smoother replaces [egm].smoother for the EGM backend")
@@ -313,24 +191,48 @@ def _make_adapter(cfg: Config, servo_cfg: ServoConfig) -> _Adapter:
         target_timeout_s=max(servo_cfg.target_timeout_s, 2.0 * egm_cfg.cycle_s),
         stop_timeout_s=servo_cfg.stop_timeout_s,
     )
-    return _EgmAdapter(EgmBackend(egm_cfg))
+    return EgmBackend(egm_cfg)
+
+
+#: ``[servo].backend`` → how to build it from the config.
+BACKENDS: dict[str, Callable[[Config, ServoConfig], ArmBackend]] = {
+    "mujoco": _sim_backend,
+    "egm": _egm_backend,
+}
+
+#: The loop clock's mode for each kind of backend clock.
+_CLOCK_MODES = {
+    ClockKind.WALL_PERIODIC: ClockMode.WALL_PERIODIC,
+    ClockKind.HARDWARE_CLOCKED: ClockMode.HARDWARE_CLOCKED,
+}
+
+
+def make_backend(cfg: Config, servo_cfg: ServoConfig) -> ArmBackend:
+    """The backend ``[servo].backend`` names (:data:`BACKENDS`), built from the config."""
+    try:
+        factory = BACKENDS[servo_cfg.backend]
+    except KeyError:
+        raise ValueError(
+            f"servo.backend: {servo_cfg.backend!r} is not one of {', '.join(BACKENDS)}"
+        ) from None
+    return factory(cfg, servo_cfg)
 
 
 # ---------------------------------------------------------------------------- the loop core
 
 
-class _ServoCore:
-    """Targets → backend → joint_state, once per cycle (servo thread; allocation-free)."""
+class _ServoCycle:
+    """The daemon's channel → the backend (and its servo core) → joint_state, once per cycle
+    (servo thread; allocation-free)."""
 
     def __init__(
         self,
-        adapter: _Adapter,
+        backend: ArmBackend,
         targets: ChannelFollower,
         state_writer: ShmChannelWriter,
         servo_cfg: ServoConfig,
     ) -> None:
-        self.adapter = adapter
-        self.backend = adapter.backend
+        self.backend = backend
         self.targets = targets
         self.state_writer = state_writer
         self.timeout_ns = round(servo_cfg.target_timeout_s * 1e9)
@@ -355,7 +257,7 @@ class _ServoCore:
         elif mode is ServoMode.WAITING:
             return
         else:
-            self.adapter.stop_arms()
+            self.backend.stop()
             level = logging.INFO if mode is ServoMode.SHUTDOWN else logging.WARNING
             log.log(level, "servo: %s%s", mode.value, detail)
 
@@ -402,14 +304,14 @@ class _ServoCore:
         q = state[STATE_Q].reshape(len(ARMS), N_ARM_JOINTS)
         qd = state[STATE_QD].reshape(len(ARMS), N_ARM_JOINTS)
         status = state[STATE_STATUS]
-        adapter = self.adapter
+        backend = self.backend
         for k, row in enumerate(self.rows):
             q[row] = st.q_rad[k]
             qd[row] = st.qd_rad_s[k]
-            status[row] = float(adapter.arm_status(k))
+            status[row] = float(backend.arm_status(k))
         self.cycles += 1
         state[STATE_CYCLES] = float(self.cycles)
-        state[STATE_STOPPING] = 1.0 if adapter.stopping() else 0.0
+        state[STATE_STOPPING] = 1.0 if backend.stopping else 0.0
         self.state_writer.write(state, now_ns)
 
 
@@ -452,11 +354,16 @@ def run_servo(
     stop_event: StopFlag | None = None,
     seconds: float | None = None,
     stats_path: str | Path | None = None,
+    backend: ArmBackend | None = None,
 ) -> int:
     """Run the servo process until SIGTERM/SIGINT, ``stop_event`` or ``seconds`` [s] of running.
 
     ``stats_path``: record SIGUSR1 marks and write this statistics file at exit (module
-    docstring; :func:`read_servo_stats` reads it).
+    docstring; :func:`rtdom.runtime.servo_stats.read_servo_stats` reads it).
+
+    ``backend``: an unconfigured backend to run instead of the one ``[servo].backend`` names
+    (e.g. the shipped :class:`~rtdom.hal.fake.FakeArmBackend` in tests, or other hardware);
+    the servo runs it through the same interface (its clock source, core, statuses).
 
     ``servo_cfg`` defaults to ``cfg.servo`` (once the top-level Config has it) or
     :class:`ServoConfig`'s defaults. Creates the ``joint_state`` writer (replacing a stale
@@ -482,7 +389,7 @@ def run_servo(
         log.error("servo: %s", exc)
         return EXIT_CONFLICT
     with place, install_stop_signals(stop, "servo"), mark_signal(stats, log):
-        return _run_servo(cfg, servo_cfg, stop, seconds, stats)
+        return _run_servo(cfg, servo_cfg, stop, seconds, stats, backend)
 
 
 def _run_servo(
@@ -491,6 +398,7 @@ def _run_servo(
     stop: StopFlag,
     seconds: float | None,
     stats: ServoStats | None = None,
+    backend: ArmBackend | None = None,
 ) -> int:
     robot = cfg.robot
     try:
@@ -506,16 +414,17 @@ def _run_servo(
         if targets is None:
             return EXIT_OK if stop.is_set() else EXIT_FAILURE
         try:
-            adapter = _make_adapter(cfg, servo_cfg)
-            with adapter.backend:
-                core = _ServoCore(adapter, targets, state_writer, servo_cfg)
+            if backend is None:
+                backend = make_backend(cfg, servo_cfg)
+            with backend:
+                core = _ServoCycle(backend, targets, state_writer, servo_cfg)
+                clock = backend.clock
                 log.info(
-                    "servo: %s backend active for robot %r (%s)",
-                    servo_cfg.backend,
+                    "servo: %s active for robot %r (%s, %g ms cycle)",
+                    type(backend).__name__,
                     robot,
-                    f"{servo_cfg.rate_hz:g} Hz wall-periodic"
-                    if servo_cfg.backend == "mujoco"
-                    else f"hardware-clocked, {adapter.period_s * 1e3:g} ms EGM cycle",
+                    clock.kind.value,
+                    clock.period_s * 1e3,
                 )
                 apply_realtime(servo_cfg.realtime, logger=log, state=rt_state)
                 try:
@@ -523,7 +432,7 @@ def _run_servo(
                 finally:
                     if stats is not None:
                         try:
-                            stats.write(adapter.backend)
+                            stats.write(backend)
                         except OSError as exc:
                             log.error("servo: cannot write the stats file %s: %s", stats.path, exc)
                 log.info(
@@ -545,7 +454,7 @@ def _run_servo(
 
 
 def _loop(
-    core: _ServoCore,
+    core: _ServoCycle,
     servo_cfg: ServoConfig,
     stop: StopFlag,
     seconds: float | None,
@@ -555,19 +464,24 @@ def _loop(
 ) -> None:
     """The servo loop, then braking to rest; returns when the arms are at rest (or after
     ``stop_timeout_s`` of braking)."""
-    adapter = core.adapter
     backend = core.backend
-    if isinstance(adapter, _EgmAdapter):
-        clock = LoopClock(
-            ClockMode.HARDWARE_CLOCKED, adapter.period_s, pace=_egm_pace(adapter.egm), logger=log
-        )
-    else:
-        clock = LoopClock(
-            ClockMode.WALL_PERIODIC,
-            adapter.period_s,
-            spin_ns=round(servo_cfg.spin_us * 1e3),
-            logger=log,
-        )
+    source = backend.clock
+    wait = source.wait
+    pace: Callable[[], object] | None = None
+    if wait is not None:
+
+        def pace() -> object:
+            # The backend's blocking read (EGM: serve the robot's next messages, step the
+            # core per message, reply); bounded so a stop request is seen within a few cycles.
+            return wait(_HARDWARE_READ_TIMEOUT_S)
+
+    clock = LoopClock(
+        _CLOCK_MODES[source.kind],
+        source.period_s,
+        pace=pace,
+        spin_ns=round(servo_cfg.spin_us * 1e3),
+        logger=log,
+    )
     period_ns = clock.period_ns
     gc_slack_ns = round(servo_cfg.realtime.gc_slack_ms * 1e6)
     end_ns = None if seconds is None else time.monotonic_ns() + round(seconds * 1e9)
@@ -587,14 +501,14 @@ def _loop(
             brake_deadline_ns = now + round(servo_cfg.stop_timeout_s * 1e9)
         backend.read()  # per-arm statuses are read back in publish_state
         core.take_targets(now, shutting_down=brake_deadline_ns is not None)
-        cycle_status = adapter.cycle()
+        cycle_status = backend.cycle()  # wall-periodic: the core's step (else nothing)
         if cycle_status is Status.ERROR:
             core.backend_errors += 1
         core.publish_state(now)
         if stats is not None:
             stats.poll(take)
         if brake_deadline_ns is not None:
-            if adapter.at_rest():
+            if backend.at_rest:
                 return
             if now >= brake_deadline_ns:
                 log.warning(
@@ -605,15 +519,6 @@ def _loop(
         if gc_frozen:
             # Slack until the next cycle is due (nominal for the hardware clock).
             collect_in_slack(info.start_ns + period_ns - time.monotonic_ns(), gc_slack_ns)
-
-
-def _egm_pace(egm: EgmBackend) -> Callable[[], object]:
-    """The hardware clock's blocking read: serve the robot's next messages (step, reply)."""
-
-    def pace() -> object:
-        return egm.serve_once(_EGM_READ_TIMEOUT_S)
-
-    return pace
 
 
 def run_servo_process(

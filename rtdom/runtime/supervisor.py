@@ -22,7 +22,7 @@ and reported.
 ``stats=True`` (benchmarks): the servo and the world process record statistics windows —
 :meth:`Deployment.mark` sends both SIGUSR1, each takes a snapshot of its counters on its own
 loop thread, and at exit they write ``<out>/servo_stats.npz`` and ``<out>/sim_stats.json``
-(:func:`rtdom.runtime.servo.read_servo_stats`; the sim's file is JSON).
+(:func:`rtdom.runtime.servo_stats.read_servo_stats`; the sim's file is JSON).
 """
 
 from __future__ import annotations

@@ -17,10 +17,10 @@ from abb_robot_client._egm_protobuf import egm_pb2
 from scripted_robot import Q_FB_DEG, Robot, exchange, planned_rad, wait_for_comm_loss
 
 from rtdom.hal.base import BackendEvent, Lifecycle, Status
-from rtdom.hal.egm import EgmBackend, MciState, MotorState, RapidState, ReferenceGuard
+from rtdom.hal.egm import EgmBackend, MciState, MotorState, RapidState
 from rtdom.hal.egm_config import EgmConfig
 from rtdom.motion.description import YUMI
-from rtdom.motion.smoothing import SmootherConfig
+from rtdom.motion.smoothing import ReferenceGuard, SmootherConfig
 from rtdom.schema import ConfigError, build
 
 LEFT = YUMI.arm("left")

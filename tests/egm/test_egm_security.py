@@ -28,7 +28,6 @@ from rtdom.hal.egm import (
 )
 from rtdom.hal.egm_config import EgmConfig
 from rtdom.motion.description import YUMI
-from rtdom.runtime.servo import _EgmAdapter
 from rtdom.schema import ConfigError, build
 
 CONFIG_DIR = Path(__file__).resolve().parents[2] / "configs"
@@ -200,7 +199,7 @@ def test_a_run_of_rejected_feedback_latches_the_arm_in_error(
     # The arm is in ERROR (and so is what the servo publishes for it), its state not valid.
     assert backend.read() is Status.ERROR
     assert not backend.state.valid[0]
-    assert _EgmAdapter(backend).arm_status(0) is Status.ERROR
+    assert backend.arm_status(0) is Status.ERROR
     assert backend.feedback_fault("left")
     assert c.feedback_faults == 1 and c.feedback_nonfinite == FEEDBACK_FAULT_RUN
     assert event_kinds(backend) == [BackendEvent.FEEDBACK_REJECTED, BackendEvent.FEEDBACK_FAULT]

@@ -19,6 +19,7 @@ from rtdom.hal.base import (
 )
 from rtdom.hal.fake import FakeArmBackend
 from rtdom.motion.description import YUMI
+from rtdom.motion.smoothing import SmootherConfig
 
 Q0 = {
     "left": [0.1, -0.5, 0.2, 0.3, 0.4, 0.5, 0.6],
@@ -40,32 +41,47 @@ def test_lifecycle_transitions_are_enforced() -> None:
     assert fake.cleanup() is Status.OK and fake.lifecycle is Lifecycle.UNCONFIGURED
 
 
-def test_first_order_tracking_of_targets() -> None:
+def test_first_order_tracking_of_the_cores_references() -> None:
     tau, dt = 0.05, 0.004
     fake = FakeArmBackend(q0_rad=Q0, tau_s=tau, dt_s=dt)
     with fake:
-        target = np.array([Q0["left"], Q0["right"]]) + 0.2
+        q0 = np.array([Q0["left"], Q0["right"]])
+        target = q0 + 0.2
         assert fake.write(target) is Status.OK
+        alpha = 1.0 - math.exp(-dt / tau)
+        expected = q0.copy()
         n = 50
+        previous_ref = q0.copy()
         for _ in range(n):
+            assert fake.cycle() is Status.OK  # the servo core: one Ruckig step per arm
+            ref = fake.reference_rad
+            np.testing.assert_array_equal(ref, fake.core.q_ref_rad)
+            assert np.all(ref >= previous_ref) and np.all(ref <= target)  # smoothed, no jump
+            previous_ref = ref
             assert fake.read() is Status.OK
-        decay = math.exp(-dt / tau) ** n
-        expected = target + (np.array([Q0["left"], Q0["right"]]) - target) * decay
+            expected += alpha * (ref - expected)
         np.testing.assert_allclose(fake.state.q_rad, expected, atol=1e-12)
         assert np.all(fake.state.qd_rad_s > 0.0)
         assert fake.state.stamp_ns == round(n * dt * 1e9)
+        assert fake.cycles == fake.reads == n
+        for _ in range(1000):  # 4 s: Ruckig arrives, the lag follows
+            fake.cycle()
+            fake.read()
+        np.testing.assert_allclose(fake.reference_rad, target, atol=1e-9)
+        np.testing.assert_allclose(fake.state.q_rad, target, atol=1e-6)
 
 
 def test_out_of_range_targets_are_clamped_and_bad_ones_refused() -> None:
     with FakeArmBackend(q0_rad=Q0) as fake:
+        margin = SmootherConfig().limit_margin_rad
         far = np.full((2, 7), 50.0)
         assert fake.write(far) is Status.OK
-        np.testing.assert_allclose(fake.target_rad[0], YUMI.arm("left").upper_rad)
+        np.testing.assert_allclose(fake.target_rad[0], YUMI.arm("left").upper_rad - margin)
         assert fake.targets_clamped == 2
         bad = np.array([Q0["left"], [math.nan] * 7])
         assert fake.write(bad) is Status.ERROR
         np.testing.assert_allclose(fake.target_rad[0], Q0["left"])  # the good row was taken
-        np.testing.assert_allclose(fake.target_rad[1], YUMI.arm("right").upper_rad)  # kept
+        np.testing.assert_allclose(fake.target_rad[1], YUMI.arm("right").upper_rad - margin)
         assert fake.write(np.zeros((2, 6))) is Status.ERROR
         assert fake.targets_refused == 2
         kinds = [kind for _, _, kind in fake.events.drain()]
@@ -78,6 +94,7 @@ def test_context_exit_stops_the_arms_without_masking_the_exception() -> None:
     with pytest.raises(ZeroDivisionError), fake:
         fake.write(np.array([Q0["left"], Q0["right"]]) + 0.3)
         for _ in range(10):
+            fake.cycle()
             fake.read()
         assert np.any(fake.state.qd_rad_s != 0.0)
         _ = 1 / 0
