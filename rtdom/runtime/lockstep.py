@@ -14,9 +14,10 @@ seams differ:
   ``rgb`` and ``depth`` as :class:`~rtdom.runtime.perception_process.FramePipeline` calls it),
   so a policy trained on HOW features sees the same vector in lockstep as in the daemon.
   The frame is rendered once per step and shared by the tracker and the image features.
-- :class:`LocalServo` plays the servo: one Ruckig smoother per arm stepped once per tick
-  (the servo process steps it at 250 Hz), its setpoint sent to the world's position
-  actuators.
+- :class:`LocalServo` plays the servo: the same servo core as every arm backend
+  (:class:`~rtdom.motion.servo_core.ServoCore`: Ruckig per arm, the reference guard) stepped
+  once per tick (the servo process steps it at 250 Hz), its guarded reference sent to the
+  world's position actuators.
 """
 
 from __future__ import annotations
@@ -29,8 +30,9 @@ from rtdom.config import Config
 from rtdom.control.base import Controller
 from rtdom.control.registry import make_controller
 from rtdom.hal.world import World
-from rtdom.motion.description import ARMS, YUMI
-from rtdom.motion.smoothing import JointSmoother, SmootherConfig
+from rtdom.motion.description import ARMS
+from rtdom.motion.servo_core import ServoCore
+from rtdom.motion.smoothing import SmootherConfig
 from rtdom.perception.spec import FeatureSet, build_feature_set
 from rtdom.runtime.clock import ClockMode, LoopClock
 from rtdom.runtime.loop import ControllerLoop, FeatureSample
@@ -160,18 +162,20 @@ class WorldFeatures:
 
 
 class LocalServo:
-    """The servo in lockstep: Ruckig per arm, one step per tick, into the world's actuators."""
+    """The servo in lockstep: the servo core (Ruckig per arm and the reference guard), one
+    step per tick, into the world's actuators.
+
+    The core is seeded at the world's joints. It has no target watchdog: lockstep writes a
+    target (or a stop) every tick, in the same thread, so a target cannot go stale.
+    """
 
     def __init__(self, world: World, smoother: SmootherConfig, dt_s: float, clock: SimTime) -> None:
         self.world = world
         self.clock = clock
         self.stamp_ns = 0
-        self.smoothers = {
-            arm: JointSmoother.from_config(smoother, arm, dt_s=dt_s, q0=world.joint_state(arm)[0])
-            for arm in ARMS
-        }
-        self._lower = np.stack([YUMI.arm(a).lower_rad for a in ARMS])
-        self._upper = np.stack([YUMI.arm(a).upper_rad for a in ARMS])
+        self.core = ServoCore(ARMS, smoother, dt_s)
+        for i, arm in enumerate(ARMS):
+            self.core.seed(i, world.joint_state(arm)[0])
 
     def read(self, q_out: np.ndarray) -> bool:
         for i, arm in enumerate(ARMS):
@@ -180,15 +184,16 @@ class LocalServo:
         return True
 
     def write(self, q_target: np.ndarray, command: ServoCommand) -> bool:
+        core = self.core
+        now = self.clock.now_ns()
         for i, arm in enumerate(ARMS):
-            sm = self.smoothers[arm]
             if command is ServoCommand.STOP:
-                if not sm.stopping:
-                    sm.stop()
+                if not core.stopping(i):
+                    core.stop(i)
             else:
-                sm.set_target(q_target[i])
-            sm.step()
-            self.world.set_joint_targets(arm, sm.q_rad)
+                core.set_target(i, q_target[i], now)
+            core.step(i, now)
+            self.world.set_joint_targets(arm, core.q_ref_rad[i])
         return True
 
 
@@ -246,8 +251,7 @@ def make_lockstep(
     if controller is None:
         controller = make_controller(cfg.controller, fs.dim, 6)
     features = WorldFeatures(world, fs, simtime, tracked=tracked, cfg=cfg)
-    smoother = getattr(getattr(cfg, "servo", None), "smoother", SmootherConfig())
-    servo = LocalServo(world, smoother, cfg.world.control_period_s, simtime)
+    servo = LocalServo(world, cfg.servo.smoother, cfg.world.control_period_s, simtime)
     # Stage timing on the sim clock (which does not move within a tick): no deadline
     # fallback can fire because the machine was busy, so the same seed gives the same
     # trajectory. Real timing is what the daemon and tools/bench_loop.py measure.

@@ -154,11 +154,8 @@ def install_stop_signals(stop: StopFlag, what: str) -> Iterator[None]:
 
 
 def servo_config_of(cfg: Config, servo_cfg: ServoConfig | None = None) -> ServoConfig:
-    """``servo_cfg`` if given, else ``cfg.servo`` (once the top-level Config has it), else the
-    defaults; validated."""
-    chosen = servo_cfg if servo_cfg is not None else getattr(cfg, "servo", None)
-    if chosen is None:
-        chosen = ServoConfig()
+    """``servo_cfg`` if given, else ``cfg.servo``; validated."""
+    chosen = servo_cfg if servo_cfg is not None else cfg.servo
     if not isinstance(chosen, ServoConfig):
         raise TypeError(f"servo_cfg: must be a ServoConfig (got {type(chosen).__name__})")
     chosen.validate()
@@ -365,8 +362,7 @@ def run_servo(
     (e.g. the shipped :class:`~rtdom.hal.fake.FakeArmBackend` in tests, or other hardware);
     the servo runs it through the same interface (its clock source, core, statuses).
 
-    ``servo_cfg`` defaults to ``cfg.servo`` (once the top-level Config has it) or
-    :class:`ServoConfig`'s defaults. Creates the ``joint_state`` writer (replacing a stale
+    ``servo_cfg`` defaults to ``cfg.servo``. Creates the ``joint_state`` writer (replacing a stale
     segment: the servo owns it), waits up to ``targets_wait_s`` for the daemon's
     ``joint_targets`` channel, configures and activates the backend, applies the real-time
     options to this thread, and loops (see the module docstring). On stop it brakes the arms
