@@ -72,6 +72,14 @@ authentication, so the servo binds each arm's session to one peer and checks eve
 
 A party that can forge the robot's source address and port on the robot network is not
 stopped by these checks (EGM has no authentication): keep the robot network separate.
+
+Why this module is about 900 lines and not split: it is one protocol. The wire checks of the
+channel (:class:`EgmArmChannel`: peer binding, sequence tracking, feedback checks) and the
+backend's session handling (:class:`EgmBackend`: what a rejected, refused or new-session
+message does to the arm, the fault latch, the reply) implement the security rules above
+together, and the rules are read and reviewed as one; the tests of those rules import both
+sides' constants from here. Ruckig, the guard and the watchdog are no longer here (the servo
+core, :mod:`rtdom.motion.servo_core`).
 """
 
 from __future__ import annotations

@@ -1,5 +1,9 @@
 """EGM emulator, robot side: plays the YuMi controller's EGM for hardware-in-the-loop runs.
 
+(About 640 lines, not split: :class:`EgmEmulator` is one state machine per arm, the session,
+the fault injection and the 4 ms loop share that state; the plant model is the only separable
+piece and is 60 lines.)
+
 Per arm, every ``cycle_s`` (4 ms) on an absolute monotonic schedule, the emulator sends an
 ``EgmRobot`` to the sensor (rtdom's servo, or any EGM sensor such as ``abb_robot_client``'s
 ``EGM``) with the plant's joint feedback and the planned (filtered) reference, in degrees,
