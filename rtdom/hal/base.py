@@ -402,6 +402,16 @@ class ArmBackend(ABC):
         core = self.core
         return any(core.stopping(i) for i in range(len(self.arms)))
 
+    @property
+    def targets_clamped(self) -> int:
+        """Targets clamped into the limits since configure (all arms)."""
+        return sum(c.targets_clamped for c in self.core.counters)
+
+    @property
+    def targets_refused(self) -> int:
+        """Targets refused since configure (all arms; a misshaped array counts once)."""
+        return sum(c.targets_refused for c in self.core.counters)
+
     def counters_dict(self) -> dict[str, dict[str, int]]:
         """All counters by arm (telemetry, statistics files; allocates)."""
         return {arm: self.core.counters[i].as_dict() for i, arm in enumerate(self.arms)}

@@ -105,16 +105,6 @@ class FakeArmBackend(ArmBackend):
         """The reference the arms track now (the core's, after the last cycle) [rad] (a copy)."""
         return self._reference.copy()
 
-    @property
-    def targets_clamped(self) -> int:
-        """Targets clamped into the limits since configure (all arms)."""
-        return sum(c.targets_clamped for c in self.core.counters)
-
-    @property
-    def targets_refused(self) -> int:
-        """Targets refused since configure (all arms; a misshaped array counts once)."""
-        return sum(c.targets_refused for c in self.core.counters)
-
     # ------------------------------------------------------------------ what the servo reads
     def arm_status(self, index: int) -> Status:
         return Status.ERROR if self._lifecycle is Lifecycle.UNCONFIGURED else Status.OK

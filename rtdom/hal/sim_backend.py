@@ -121,26 +121,6 @@ class SimShmBackend(ArmBackend):
 
     # ------------------------------------------------------------------ accessors
     @property
-    def smoother_errors(self) -> int:
-        """Ruckig errors since configure (both arms)."""
-        return sum(c.smoother_errors for c in self.core.counters)
-
-    @property
-    def guard_clamps(self) -> int:
-        """References the guard clamped since configure (both arms)."""
-        return sum(c.guard_clamps for c in self.core.counters)
-
-    @property
-    def targets_clamped(self) -> int:
-        """Targets clamped into the limits since configure (both arms)."""
-        return sum(c.targets_clamped for c in self.core.counters)
-
-    @property
-    def targets_refused(self) -> int:
-        """Targets refused since configure (both arms; a misshaped array counts once)."""
-        return sum(c.targets_refused for c in self.core.counters)
-
-    @property
     def seeded(self) -> bool:
         """Whether the smoothers start from fresh world feedback (references are written)."""
         return self._seeded

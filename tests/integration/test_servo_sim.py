@@ -26,6 +26,7 @@ from multiprocessing.process import BaseProcess
 import numpy as np
 import pytest
 import zenoh
+from servo_daemon import FakeDaemon
 
 from rtdom.config import Config
 from rtdom.hal.base import Status
@@ -51,8 +52,6 @@ from rtdom.transport.channels import (
     STATE_QD,
     STATE_STATUS,
     STATE_STOPPING,
-    TARGETS_COMMAND,
-    TARGETS_LEN,
     ServoCommand,
 )
 from rtdom.transport.config import ZenohConfig
@@ -70,7 +69,6 @@ SERVO_V_MAX = 0.5  # rad/s per joint in these tests: slow enough to stop a move 
 SHUTDOWN_S = 1.0  # s: SIGTERM → exit 0 within this (the processes' shutdown contract)
 START_TIMEOUT_S = 30.0  # s: spawn, imports, world build (generous for a loaded 2-core CI)
 MOVE_TIMEOUT_S = 10.0  # s
-DAEMON_RATE_HZ = 30.0
 
 HOME = np.array([HOME_Q_RAD[arm] for arm in ARMS])  # (2, 7) [rad]
 LEFT, J1, J6 = 0, 0, 5  # row of the left arm; ABB joint_1 and joint_6 (indices)
@@ -111,58 +109,6 @@ def _wait(condition: Callable[[], bool], timeout_s: float, what: str) -> None:
         if time.monotonic() > deadline:
             raise AssertionError(f"timed out after {timeout_s:g} s waiting for {what}")
         time.sleep(0.005)
-
-
-class FakeDaemon:
-    """Plays the controller daemon's side of ``joint_targets``: writes at 30 Hz from a thread."""
-
-    def __init__(self, robot: str) -> None:
-        self.writer = ShmChannelWriter(channels.joint_targets(robot), TARGETS_LEN, replace=True)
-        self._payload = np.zeros(TARGETS_LEN)
-        self._payload[:NQ] = HOME.reshape(-1)
-        self._payload[TARGETS_COMMAND] = float(ServoCommand.TRACK)
-        self._lock = threading.Lock()
-        self._writing = threading.Event()
-        self._writing.set()
-        self._closed = threading.Event()
-        self._thread = threading.Thread(target=self._run, name="fake-daemon", daemon=True)
-        self._thread.start()
-
-    def _run(self) -> None:
-        period_ns = round(1e9 / DAEMON_RATE_HZ)
-        next_ns = time.monotonic_ns()
-        while not self._closed.is_set():
-            if self._writing.is_set():
-                self._write()
-            next_ns += period_ns
-            time.sleep(max(0.0, (next_ns - time.monotonic_ns()) * 1e-9))
-
-    def _write(self) -> None:
-        with self._lock:
-            self.writer.write(self._payload, time.monotonic_ns())
-
-    def track(self, q_rad: np.ndarray, command: ServoCommand = ServoCommand.TRACK) -> None:
-        """Write ``q_rad`` (2, 7) with ``command`` from now on, at 30 Hz."""
-        with self._lock:
-            self._payload[:NQ] = q_rad.reshape(-1)
-            self._payload[TARGETS_COMMAND] = float(command)
-        self._writing.set()
-
-    def pause(self) -> None:
-        """Stop writing (the daemon hangs): the newest targets go stale."""
-        self._writing.clear()
-        time.sleep(2.0 / DAEMON_RATE_HZ)  # let a write in flight finish
-
-    def write_once(self, q_rad: np.ndarray) -> None:
-        with self._lock:
-            self._payload[:NQ] = q_rad.reshape(-1)
-            self._payload[TARGETS_COMMAND] = float(ServoCommand.TRACK)
-        self._write()
-
-    def close(self) -> None:
-        self._closed.set()
-        self._thread.join(1.0)
-        self.writer.close()
 
 
 class StateView:
@@ -259,7 +205,7 @@ def deployment(*, frames: bool) -> Iterator[Deployment]:
                 credentials_dir=str(users.path.parent)
             )
         cfg = dataclasses.replace(Config(), robot=robot, world=_world_cfg(), zenoh=zenoh_cfg)
-        daemon = FakeDaemon(robot)
+        daemon = FakeDaemon(robot, HOME)
         sim = SPAWN.Process(
             target=run_sim_process, args=(cfg,), kwargs={"sim_cfg": sim_cfg}, name="sim"
         )

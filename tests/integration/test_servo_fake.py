@@ -1,4 +1,4 @@
-"""The servo process's loop driven with the shipped fake backend (orchestration tier).
+"""The servo process's loop driven with the shipped fake backend (orchestration tier: fast).
 
 The fake stands in for the arms; everything else is real: the servo loop of
 :func:`rtdom.runtime.servo.run_servo` on its wall-periodic clock, the backend's servo core
@@ -19,6 +19,7 @@ from collections.abc import Callable, Iterator
 
 import numpy as np
 import pytest
+from servo_daemon import FakeDaemon
 
 from rtdom.config import Config
 from rtdom.hal.base import Lifecycle, Status
@@ -28,19 +29,8 @@ from rtdom.motion.smoothing import SmootherConfig
 from rtdom.runtime.proc_config import ServoConfig
 from rtdom.runtime.servo import run_servo
 from rtdom.transport import channels
-from rtdom.transport.channels import (
-    NQ,
-    STATE_CYCLES,
-    STATE_LEN,
-    STATE_Q,
-    STATE_QD,
-    STATE_STATUS,
-    STATE_STOPPING,
-    TARGETS_COMMAND,
-    TARGETS_LEN,
-    ServoCommand,
-)
-from rtdom.transport.shm_channel import ShmChannelReader, ShmChannelWriter
+from rtdom.transport.channels import STATE_CYCLES, STATE_STATUS, STATE_STOPPING, ServoCommand
+from rtdom.transport.shm_channel import ShmChannelReader
 
 WAIT_S = 20.0  # s: generous for a loaded 2-core machine
 JOINT_ATOL = 1e-3  # rad: the fake's joints arrive this close to a reachable target
@@ -50,48 +40,13 @@ TARGET_TIMEOUT_S = 0.2  # s
 Q0 = np.array([[0.1, -0.5, 0.2, 0.3, 0.4, 0.5, 0.6], [-0.1, -0.5, 0.2, -0.3, 0.4, 0.5, -0.6]])
 
 
-class Daemon:
-    """The daemon's side: writes ``joint_targets`` at about 30 Hz from a thread, until paused."""
-
-    def __init__(self, robot: str) -> None:
-        self.writer = ShmChannelWriter(channels.joint_targets(robot), TARGETS_LEN, replace=True)
-        self._payload = np.zeros(TARGETS_LEN)
-        self._lock = threading.Lock()
-        self._writing = threading.Event()
-        self._closed = threading.Event()
-        self.send(Q0)
-        self._thread = threading.Thread(target=self._run, daemon=True)
-        self._thread.start()
-
-    def _run(self) -> None:
-        while not self._closed.is_set():
-            if self._writing.is_set():
-                with self._lock:
-                    self.writer.write(self._payload, time.monotonic_ns())
-            time.sleep(1.0 / 30.0)
-
-    def send(self, q_rad: np.ndarray, command: ServoCommand = ServoCommand.TRACK) -> None:
-        with self._lock:
-            self._payload[:NQ] = q_rad.reshape(-1)
-            self._payload[TARGETS_COMMAND] = float(command)
-        self._writing.set()
-
-    def pause(self) -> None:
-        """Stop writing (a hung daemon): the newest targets go stale."""
-        self._writing.clear()
-
-    def close(self) -> None:
-        self._closed.set()
-        self._thread.join(2.0)
-        self.writer.close()
-
-
 class State:
     """The daemon's reader of ``joint_state``."""
 
     def __init__(self, robot: str) -> None:
-        self.reader = ShmChannelReader(channels.joint_state(robot), STATE_LEN, timeout_s=WAIT_S)
-        self.values = np.zeros(STATE_LEN)
+        n = channels.STATE_LEN
+        self.reader = ShmChannelReader(channels.joint_state(robot), n, timeout_s=WAIT_S)
+        self.values = np.zeros(n)
 
     def read(self) -> np.ndarray:
         self.reader.read(self.values)
@@ -99,11 +54,11 @@ class State:
 
     @property
     def q(self) -> np.ndarray:
-        return self.read()[STATE_Q].reshape(len(ARMS), N_ARM_JOINTS)
+        return self.read()[channels.STATE_Q].reshape(len(ARMS), N_ARM_JOINTS)
 
     @property
     def qd(self) -> np.ndarray:
-        return self.read()[STATE_QD].reshape(len(ARMS), N_ARM_JOINTS)
+        return self.read()[channels.STATE_QD].reshape(len(ARMS), N_ARM_JOINTS)
 
     def close(self) -> None:
         self.reader.close()
@@ -128,7 +83,7 @@ def at_rest(state: State) -> bool:
 @dataclasses.dataclass
 class Running:
     fake: FakeArmBackend
-    daemon: Daemon
+    daemon: FakeDaemon
     state: State
     stop: threading.Event
     result: list[int]
@@ -150,7 +105,7 @@ def running() -> Iterator[Running]:
         smoother=servo_cfg.smoother,
         target_timeout_s=TARGET_TIMEOUT_S,
     )
-    daemon = Daemon(robot)
+    daemon = FakeDaemon(robot, Q0)
     stop = threading.Event()
     result: list[int] = []
     thread = threading.Thread(
@@ -179,7 +134,7 @@ def test_the_fake_drives_the_servo_targets_in_joint_state_out(running: Running) 
     np.testing.assert_allclose(state.q, Q0, atol=JOINT_ATOL)  # held where the arms were
     assert np.all(state.read()[STATE_STATUS] == float(Status.OK))
     target = Q0 + np.array([0.3, -0.2, 0.1, 0.2, -0.1, 0.3, -0.2])
-    running.daemon.send(target)
+    running.daemon.track(target)
     wait_until(lambda: np.allclose(state.q, target, atol=JOINT_ATOL), "the joints at the target")
     assert running.fake.core.counters[0].steps > 0  # through the servo core (Ruckig)
     assert state.read()[STATE_STOPPING] == 0.0
@@ -189,9 +144,9 @@ def test_the_fake_drives_the_servo_targets_in_joint_state_out(running: Running) 
 def test_a_stop_command_brakes_short_of_the_target(running: Running) -> None:
     state = running.state
     far = Q0 + 1.0  # 2 s away at V_MAX
-    running.daemon.send(far)
+    running.daemon.track(far)
     wait_until(lambda: np.all(state.qd[:, 0] > 0.5 * V_MAX), "the arms moving")
-    running.daemon.send(far, ServoCommand.STOP)  # fresh targets, but STOP
+    running.daemon.track(far, ServoCommand.STOP)  # fresh targets, but STOP
     wait_until(lambda: state.read()[STATE_STOPPING] == 1.0, "the stopping flag")
     wait_until(lambda: at_rest(state), "the arms at rest")
     assert np.all(state.q[:, 0] < far[:, 0] - 0.3)  # braked, not arrived
@@ -201,20 +156,20 @@ def test_a_stop_command_brakes_short_of_the_target(running: Running) -> None:
 def test_stale_targets_stop_the_arms_and_fresh_ones_resume(running: Running) -> None:
     state = running.state
     far = Q0 + 1.0
-    running.daemon.send(far)
+    running.daemon.track(far)
     wait_until(lambda: np.all(state.qd[:, 0] > 0.5 * V_MAX), "the arms moving")
     running.daemon.pause()  # the daemon hangs
     wait_until(lambda: state.read()[STATE_STOPPING] == 1.0, "the stopping flag")
     wait_until(lambda: at_rest(state), "the arms at rest")
     assert np.all(state.q[:, 0] < far[:, 0] - 0.3)
-    running.daemon.send(far)  # the daemon is back: tracking resumes
+    running.daemon.track(far)  # the daemon is back: tracking resumes
     wait_until(lambda: np.allclose(state.q, far, atol=JOINT_ATOL), "the joints at the target")
     assert state.read()[STATE_STOPPING] == 0.0
 
 
 def test_stopping_the_servo_brakes_and_releases_the_fake(running: Running) -> None:
     state = running.state
-    running.daemon.send(Q0 + 1.0)
+    running.daemon.track(Q0 + 1.0)
     wait_until(lambda: np.all(state.qd[:, 0] > 0.5 * V_MAX), "the arms moving")
     running.stop.set()
     running.thread.join(WAIT_S)
