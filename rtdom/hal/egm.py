@@ -881,6 +881,8 @@ class EgmBackend(ArmBackend):
 
     def _engaged(self, index: int) -> bool:
         # Only an arm in a live session, not latched, is stepped (and so can come to rest).
+        if not self._channels:
+            return False  # not configured: nothing is commanded
         ch = self._channels[index]
         return ch.in_session and not self._comm_lost[index] and not self._feedback_fault[index]
 

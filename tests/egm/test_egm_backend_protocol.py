@@ -16,7 +16,7 @@ import pytest
 from abb_robot_client._egm_protobuf import egm_pb2
 from scripted_robot import Q_FB_DEG, Robot, exchange, planned_rad, wait_for_comm_loss
 
-from rtdom.hal.base import BackendEvent, Lifecycle, Status
+from rtdom.hal.base import BackendEvent, ClockKind, Lifecycle, Status
 from rtdom.hal.egm import EgmBackend, MciState, MotorState, RapidState
 from rtdom.hal.egm_config import EgmConfig
 from rtdom.motion.description import YUMI
@@ -324,3 +324,27 @@ def test_config_is_validated() -> None:
     assert (EgmConfig().left_mech_unit, EgmConfig().right_mech_unit) == ("rob_l", "rob_r")
     with pytest.raises(ValueError, match="right_port"):
         EgmBackend(EgmConfig(left_port=7000, right_port=7000))
+
+
+def test_the_backend_is_clocked_by_the_robot_and_the_core_steps_per_message(
+    backend: EgmBackend, robot: Robot
+) -> None:
+    clock = backend.clock
+    assert clock.kind is ClockKind.HARDWARE_CLOCKED and clock.period_s == DT_S
+    assert clock.wait is not None
+    assert clock.wait(0.01) is Status.TIMEOUT  # nothing from the robot yet
+    robot.send(0)
+    assert clock.wait(1.0) is Status.OK  # the clock's read serves the message
+    assert robot.recv() is not None
+    target = np.vstack([np.radians(Q_FB_DEG) + 0.2, np.zeros(7)])
+    assert backend.write(target) is Status.OK
+    steps = backend.counters("left").steps
+    for seq in range(1, 6):
+        reply = exchange(backend, robot, seq)
+        # The reply carries the setpoint the core computed for this very message.
+        np.testing.assert_allclose(planned_rad(reply), backend.core.q_ref_rad[0], atol=1e-12)
+    assert backend.counters("left").steps == steps + 5  # one core step per robot message
+    assert backend.cycle() is Status.OK  # the servo's cycle() steps nothing more
+    assert backend.counters("left").steps == steps + 5
+    backend.read()  # as the servo does before it publishes the statuses
+    assert backend.arm_status(0) is Status.OK and backend.arm_status(1) is Status.COMM_LOSS

@@ -11,6 +11,8 @@ import pytest
 from rtdom.hal.base import (
     BackendError,
     BackendEvent,
+    ClockKind,
+    ClockSource,
     EventRing,
     LatencyRing,
     Lifecycle,
@@ -165,3 +167,31 @@ def test_latency_ring_keeps_the_newest_in_order() -> None:
     assert ring.count == 6
     ring.clear()
     assert ring.samples_ns().size == 0
+
+
+def test_a_clock_source_says_how_the_backend_is_clocked() -> None:
+    assert FakeArmBackend(dt_s=0.002).clock == ClockSource(ClockKind.WALL_PERIODIC, 0.002)
+    with pytest.raises(ValueError, match="wait"):
+        ClockSource(ClockKind.HARDWARE_CLOCKED, 0.004)  # a hardware clock needs its read
+    with pytest.raises(ValueError, match="wait"):
+        ClockSource(ClockKind.WALL_PERIODIC, 0.004, wait=lambda timeout_s: Status.OK)
+    with pytest.raises(ValueError, match="period_s"):
+        ClockSource(ClockKind.WALL_PERIODIC, 0.0)
+
+
+def test_stop_brakes_through_the_core_and_at_rest_follows() -> None:
+    with FakeArmBackend(q0_rad=Q0, tau_s=0.0) as fake:
+        fake.write(np.array([Q0["left"], Q0["right"]]) + 1.0)
+        for _ in range(50):
+            fake.cycle()
+            fake.read()
+        assert not fake.at_rest and not fake.stopping
+        fake.stop()
+        assert fake.stopping
+        for _ in range(500):
+            fake.cycle()
+            fake.read()
+        assert fake.at_rest and fake.stopping  # resting after the stop, until a target
+        assert np.all(fake.state.q_rad < np.array([Q0["left"], Q0["right"]]) + 0.9)
+        fake.write(np.array([Q0["left"], Q0["right"]]))
+        assert not fake.stopping
