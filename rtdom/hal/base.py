@@ -33,6 +33,9 @@ arms are shaped ``(n_arms, 7)`` in the order of :attr:`ArmBackend.arms`.
 Implementations: :class:`rtdom.hal.fake.FakeArmBackend` (test double),
 :class:`rtdom.hal.sim_backend.SimShmBackend` (the MuJoCo world process),
 :class:`rtdom.hal.egm.EgmBackend` (ABB EGM, sensor side).
+
+(A little over 500 lines: this is the package's one interface file, and the vocabulary every
+backend and the servo share, statuses, events, rings and the joint state, lives beside it.)
 """
 
 from __future__ import annotations
