@@ -1,0 +1,391 @@
+"""Seeded lockstep episodes for controller studies: goals from a stated range of gripper motions.
+
+The study behind issue 12 (why FO-GPR lost to its own baseline, ``tools/fogpr_study.py``):
+N seeded episodes per (object, controller variant), each servoing the object from home to a
+goal shape made open loop (:func:`rtdom.tasks.shapes.goal_from_offsets`) from gripper offsets
+drawn from a :class:`GoalRange`, and the figures a comparison needs (success, time to
+converge, final error, IK failures, envelope clamps).
+
+Goal range. The offsets are drawn as motions of the *pair* of grippers, so the range says
+what happens to the object rather than to each gripper:
+
+- a common translation of the grippers' midpoint (forward, sideways, up/down);
+- a change of the grippers' separation from the home 0.30 m: negative bends the object
+  (a 12 cm approach folds the 30 cm towel into a deep sag), positive stretches it toward
+  the envelope's 0.34 m limit;
+- a rotation of the grippers' line about the vertical (yaw, one gripper forward and the
+  other back), and a tilt (one up, the other down).
+
+Each component is drawn uniformly and independently from its interval by a generator
+seeded with the episode's seed, so a seed names the same goal for every controller.
+
+Emulated perception faults (:class:`FaultyFeatures`, lockstep only, deterministic): the
+features the loop reads can be ``lag_ticks`` control periods old (stamped with their real
+capture time, as the perception process stamps them) and carry Gaussian noise of
+``noise_std`` [feature units] drawn from a generator seeded with the episode's seed. This is
+how the real-time HIL deployment's old frames and noisy features are reproduced in lockstep
+without touching the loop.
+
+Runs in the study tool's process or its worker processes (one episode per call, no shared
+state), so the same seeds give the same results whatever the pool.
+"""
+
+from __future__ import annotations
+
+import math
+import tomllib
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from rtdom.config import Config
+from rtdom.schema import build
+
+__all__ = [
+    "CONFIG_DIR",
+    "EpisodeResult",
+    "EpisodeSpec",
+    "FaultyFeatures",
+    "GoalRange",
+    "HOME_SEPARATION_M",
+    "OBJECTS",
+    "explore_pairs",
+    "parse_overrides",
+    "run_episode",
+    "study_config",
+    "summarise",
+]
+
+#: The repository's ``configs/`` directory (the study's worlds).
+CONFIG_DIR = Path(__file__).resolve().parents[2] / "configs"
+
+#: Study objects → (config file, overrides that make the task). "cloth" is the 4-corner
+#: cloth: the scripted human holds v2, v3 still (enabled = false), so the cloth is held at
+#: all four corners and the robot bends it with v0, v1.
+OBJECTS: dict[str, tuple[str, dict[str, Any]]] = {
+    "towel": ("towel.toml", {}),
+    "cloth": ("cloth.toml", {"world": {"human": {"enabled": False}}}),
+    "sheet": ("sheet.toml", {}),
+    "fabric": ("fabric.toml", {}),
+}
+
+#: The grippers' separation at home [m] (the objects are 0.30 m between the grasps).
+HOME_SEPARATION_M = 0.30
+
+
+@dataclass(frozen=True)
+class GoalRange:
+    """Intervals of the gripper-pair motions that make a goal (see the module docstring).
+
+    All [m] except ``yaw_deg`` [deg]. Defaults: wide enough that the objects' response is
+    clearly nonlinear (a 12 cm approach is a deep bend; a 30° yaw moves each gripper 8 cm
+    along x; +3 cm separation is within 1 cm of the envelope's 0.34 m), and inside the
+    envelope's workspace boxes and separation band so every goal is reachable.
+    """
+
+    forward_m: tuple[float, float] = (0.0, 0.05)
+    lateral_m: tuple[float, float] = (-0.02, 0.02)
+    lift_m: tuple[float, float] = (-0.04, 0.05)
+    separation_m: tuple[float, float] = (-0.12, 0.03)
+    yaw_deg: tuple[float, float] = (-30.0, 30.0)
+    tilt_m: tuple[float, float] = (-0.04, 0.04)
+
+    def offsets(self, seed: int, home_m: np.ndarray) -> np.ndarray:
+        """The (2, 3) gripper offsets [m] of goal ``seed`` from the home TCPs ``home_m``
+        (rows left, right; robot base frame)."""
+        rng = np.random.default_rng([12, int(seed)])
+
+        def draw(iv: tuple[float, float]) -> float:
+            return float(rng.uniform(iv[0], iv[1]))
+
+        fwd, lat, lift = draw(self.forward_m), draw(self.lateral_m), draw(self.lift_m)
+        dsep, yaw, tilt = (
+            draw(self.separation_m),
+            math.radians(draw(self.yaw_deg)),
+            draw(self.tilt_m),
+        )
+        mid = 0.5 * (home_m[0] + home_m[1]) + np.array([fwd, lat, lift])
+        axis = home_m[0] - home_m[1]
+        axis[2] = 0.0
+        axis /= np.linalg.norm(axis)
+        c, s = math.cos(yaw), math.sin(yaw)
+        axis = np.array([c * axis[0] - s * axis[1], s * axis[0] + c * axis[1], 0.0])
+        sep = HOME_SEPARATION_M + dsep
+        horiz = math.sqrt(max(sep**2 - tilt**2, 0.0))  # the 3-D separation is ``sep``
+        half = 0.5 * horiz * axis + np.array([0.0, 0.0, 0.5 * tilt])
+        targets = np.stack([mid + half, mid - half])
+        return targets - home_m
+
+    def describe(self) -> str:
+        return (
+            f"forward {self.forward_m} m, lateral {self.lateral_m} m, lift {self.lift_m} m, "
+            f"separation change {self.separation_m} m, yaw {self.yaw_deg} deg, "
+            f"tilt {self.tilt_m} m"
+        )
+
+
+def parse_overrides(text: str) -> dict[str, Any]:
+    """``"a.b=1,c=x"`` → nested ``{"a": {"b": 1}, "c": "x"}`` (values parsed as TOML)."""
+    out: dict[str, Any] = {}
+    for item in filter(None, (t.strip() for t in text.split(","))):
+        key, sep, raw = item.partition("=")
+        if not sep:
+            raise ValueError(f"override {item!r}: expected key=value")
+        try:
+            value = tomllib.loads(f"v = {raw}")["v"]
+        except tomllib.TOMLDecodeError:
+            value = raw  # a bare word: a string
+        node = out
+        *parents, leaf = key.strip().split(".")
+        for p in parents:
+            node = node.setdefault(p, {})
+        node[leaf] = value
+    return out
+
+
+def _merge(base: dict[str, Any], extra: dict[str, Any]) -> dict[str, Any]:
+    out = dict(base)
+    for k, v in extra.items():
+        out[k] = _merge(out[k], v) if isinstance(v, dict) and isinstance(out.get(k), dict) else v
+    return out
+
+
+def study_config(obj: str, overrides: dict[str, Any] | None = None) -> Config:
+    """The config of study object ``obj`` (:data:`OBJECTS`) with ``overrides`` merged in."""
+    if obj not in OBJECTS:
+        raise ValueError(f"object: unknown study object {obj!r} (valid: {', '.join(OBJECTS)})")
+    fname, extra = OBJECTS[obj]
+    path = CONFIG_DIR / fname
+    data = tomllib.loads(path.read_text())
+    data = _merge(_merge(data, extra), overrides or {})
+    return build(Config, data, source=str(path))
+
+
+@dataclass(frozen=True)
+class EpisodeSpec:
+    """One episode: object, controller variant (label + config overrides), seed, and setup.
+
+    ``seed`` picks the goal (:meth:`GoalRange.offsets`), the FO-GPR exploration generator
+    (unless the overrides set it) and the emulated feature noise. ``explore_ticks`` > 0 runs
+    an open-loop exploration phase (:func:`explore_pairs`) on a separate world first and
+    hands its pairs to the controller's ``learn`` before the goal is set (the offline GP's
+    training data; an online controller keeps learning after it).
+    """
+
+    obj: str
+    variant: str
+    overrides: dict[str, Any]
+    seed: int
+    goal_range: GoalRange = field(default_factory=GoalRange)
+    tolerance: float = 0.003
+    max_ticks: int = 600
+    lag_ticks: int = 0
+    noise_std: float = 0.0
+    explore_ticks: int = 0
+
+
+@dataclass
+class EpisodeResult:
+    """The figures of one episode (JSON-ready)."""
+
+    obj: str
+    variant: str
+    seed: int
+    reached: bool
+    ticks: int  # ticks run after the goal was set
+    time_s: float | None  # time to converge (reached only) [s]
+    start_error: float
+    final_error: float
+    min_error: float
+    max_error: float
+    ik_failures: int
+    envelope_clamps: int  # ticks whose δr the box or separation band limited
+    step_clamps: int  # ticks whose δr the envelope's per-tick step limit shortened
+    learned: int
+    offsets_m: list[list[float]]
+
+    def to_dict(self) -> dict[str, Any]:
+        return asdict(self)
+
+
+class FaultyFeatures:
+    """A :class:`~rtdom.runtime.loop.FeatureSource` that serves ``lag_ticks``-old, noisy copies.
+
+    Wraps the lockstep's :class:`~rtdom.runtime.lockstep.WorldFeatures`: every call to
+    :meth:`latest` (once per tick, after the world step captured the new sample) pushes a copy
+    of the newest sample into a ring and returns the one ``lag_ticks`` older, with its own
+    capture stamp (so the loop sees its true age and pairs it with the joints of its instant),
+    and Gaussian noise of ``noise_std`` added to its values. Deterministic for a seed.
+    """
+
+    def __init__(self, inner: Any, lag_ticks: int, noise_std: float, seed: int) -> None:
+        from rtdom.runtime.loop import FeatureSample
+
+        if lag_ticks < 0:
+            raise ValueError(f"lag_ticks: must be >= 0 (got {lag_ticks})")
+        if not noise_std >= 0.0:
+            raise ValueError(f"noise_std: must be >= 0 (got {noise_std})")
+        self.inner = inner
+        self.lag_ticks = int(lag_ticks)
+        self.noise_std = float(noise_std)
+        self._rng = np.random.default_rng([34, int(seed)])
+        dim = len(inner.sample.values)
+        self._ring = [FeatureSample(values=np.zeros(dim)) for _ in range(self.lag_ticks + 1)]
+        self._n = 0
+        self._last_seq = -1
+
+    def latest(self) -> Any:
+        s = self.inner.latest()
+        if s.seq != self._last_seq:  # a new frame: it enters the ring
+            self._last_seq = s.seq
+            slot = self._ring[self._n % len(self._ring)]
+            slot.values[:] = s.values
+            if self.noise_std > 0.0:
+                slot.values += self._rng.normal(0.0, self.noise_std, len(slot.values))
+            slot.valid, slot.reason = s.valid, s.reason
+            slot.seq, slot.stamp_ns, slot.recv_ns = s.seq, s.stamp_ns, s.recv_ns
+            self._n += 1
+        if self._n <= self.lag_ticks:
+            return None  # nothing old enough yet: the loop holds (NO_FEATURES)
+        return self._ring[(self._n - 1 - self.lag_ticks) % len(self._ring)]
+
+    def wait_newer(self, seq: int, timeout_ns: int) -> Any:
+        return self.latest()
+
+
+def explore_pairs(
+    cfg: Config, seed: int, ticks: int, *, radius_m: float = 0.04, step_m: float = 0.002
+) -> tuple[np.ndarray, np.ndarray]:
+    """Pairs ``(δs, δr)`` of an open-loop exploration phase: a random walk of the grippers.
+
+    From home on a fresh world, each gripper walks in random directions of ``step_m`` per
+    tick (a new direction every 15 ticks, turned back toward home beyond ``radius_m``);
+    ``δs`` is the measured feature change per tick and ``δr`` the measured TCP displacement
+    (FK of the joints), as the loop forms its learning pairs. Returns arrays (n, d), (n, 6).
+    """
+    from rtdom.runtime.lockstep import make_lockstep
+
+    rng = np.random.default_rng([56, int(seed)])
+    S, R = [], []
+    with make_lockstep(cfg) as run:
+        world, kin = run.world, run.loop.kin
+        arms = ("left", "right")
+        T0 = {arm: kin.fk(arm, world.joint_state(arm)[0]) for arm in arms}
+        home = np.stack([T0[a][:3, 3] for a in arms])
+        target = home.copy()
+        direction = np.zeros((2, 3))
+        s_prev = run.features.latest().values.copy()
+        r_prev = home.copy()
+        for k in range(ticks):
+            if k % 15 == 0:
+                direction = rng.normal(size=(2, 3))
+                direction /= np.linalg.norm(direction, axis=1, keepdims=True)
+            for i in range(2):
+                away = target[i] - home[i]
+                if np.linalg.norm(away) > radius_m and float(away @ direction[i]) > 0.0:
+                    direction[i] -= 2.0 * (away @ direction[i]) / (away @ away) * away
+                target[i] += step_m * direction[i]
+                r = kin.ik(
+                    arms[i], target[i], world.joint_state(arms[i])[0], R_target=T0[arms[i]][:3, :3]
+                )
+                world.set_joint_targets(arms[i], r.q_rad)
+            world.step()
+            sample = run.features.capture()
+            r_now = np.stack([kin.fk(a, world.joint_state(a)[0])[:3, 3] for a in arms])
+            if sample.valid:
+                S.append(sample.values - s_prev)
+                R.append((r_now - r_prev).reshape(-1))
+                s_prev = sample.values.copy()
+            r_prev = r_now
+    return np.array(S), np.array(R)
+
+
+def run_episode(spec: EpisodeSpec) -> EpisodeResult:
+    """Run one episode (see :class:`EpisodeSpec`); deterministic for the spec."""
+    from rtdom.motion.envelope import EnvelopeFlag
+    from rtdom.runtime.goals import Goal, GoalStatus
+    from rtdom.runtime.lockstep import make_lockstep
+    from rtdom.tasks.shapes import goal_from_offsets
+
+    overrides = _merge({"controller": {"fogpr": {"seed": spec.seed}}}, spec.overrides)
+    cfg = study_config(spec.obj, overrides)
+    clamp_mask = int(
+        EnvelopeFlag.BOX_LEFT
+        | EnvelopeFlag.BOX_RIGHT
+        | EnvelopeFlag.SEPARATION_MAX
+        | EnvelopeFlag.SEPARATION_MIN
+    )
+    step_mask = int(EnvelopeFlag.STEP_LEFT | EnvelopeFlag.STEP_RIGHT)
+    pairs = explore_pairs(cfg, spec.seed, spec.explore_ticks) if spec.explore_ticks else None
+    with make_lockstep(cfg) as run:
+        loop = run.loop
+        home = np.stack(
+            [loop.kin.fk(a, run.world.joint_state(a)[0])[:3, 3] for a in ("left", "right")]
+        )
+        offsets = spec.goal_range.offsets(spec.seed, home)
+        goal = goal_from_offsets(cfg, offsets)
+        if pairs is not None:
+            for ds, dr in zip(*pairs, strict=True):
+                loop.controller.learn(ds, dr)
+        if spec.lag_ticks or spec.noise_std:
+            loop.features = FaultyFeatures(run.features, spec.lag_ticks, spec.noise_std, spec.seed)
+        run.step()
+        start_error = float(np.linalg.norm(goal - run.features.latest().values))
+        reason = loop.set_goal(Goal.single(goal, spec.tolerance, timeout_s=math.inf))
+        if reason is not None:
+            raise RuntimeError(f"goal refused: {reason}")
+        errors: list[float] = []
+        clamps = steps = 0
+        ticks = 0
+        while ticks < spec.max_ticks:
+            ticks += 1
+            run.step()
+            e = loop.out.feature_error
+            if math.isfinite(e):
+                errors.append(e)
+            clamps += bool(loop.out.envelope_flags & clamp_mask)
+            steps += bool(loop.out.envelope_flags & step_mask)
+            if loop.goals.status is not GoalStatus.ACTIVE:
+                break
+        reached = loop.goals.status is GoalStatus.REACHED
+        period_s = cfg.world.control_period_s
+        return EpisodeResult(
+            obj=spec.obj,
+            variant=spec.variant,
+            seed=spec.seed,
+            reached=reached,
+            ticks=ticks,
+            time_s=ticks * period_s if reached else None,
+            start_error=start_error,
+            final_error=errors[-1] if errors else math.nan,
+            min_error=min(errors) if errors else math.nan,
+            max_error=max(errors) if errors else math.nan,
+            ik_failures=loop.ik_failures,
+            envelope_clamps=clamps,
+            step_clamps=steps,
+            learned=loop.learned,
+            offsets_m=offsets.round(5).tolist(),
+        )
+
+
+def summarise(results: list[EpisodeResult]) -> dict[str, Any]:
+    """Success rate, median / p90 time to converge (reached episodes), median final error,
+    IK failures and envelope clamps over ``results`` (one object and variant)."""
+    n = len(results)
+    times = sorted(r.time_s for r in results if r.time_s is not None)
+    finals = [r.final_error for r in results]
+    return {
+        "episodes": n,
+        "reached": sum(r.reached for r in results),
+        "success": sum(r.reached for r in results) / n if n else math.nan,
+        "time_p50_s": float(np.median(times)) if times else math.nan,
+        "time_p90_s": float(np.percentile(times, 90)) if times else math.nan,
+        "final_error_p50": float(np.median(finals)) if finals else math.nan,
+        "final_error_max": float(max(finals)) if finals else math.nan,
+        "max_error_max": float(max(r.max_error for r in results)) if results else math.nan,
+        "ik_failures": sum(r.ik_failures for r in results),
+        "envelope_clamps": sum(r.envelope_clamps for r in results),
+        "failed_seeds": [r.seed for r in results if not r.reached],
+    }
