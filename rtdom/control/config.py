@@ -25,6 +25,7 @@ from rtdom.control.fogpr import (
     PAPER_SIGMA_RBF,
     MeanName,
     MethodName,
+    ScalingName,
 )
 from rtdom.schema import param
 
@@ -54,10 +55,13 @@ class FOGPRConfig:
     #: point features are millimetres. With σ_RBF = 0.6 m every pair of inputs has kernel ≈ 1
     #: and the GP cannot tell directions apart (measured: the lockstep cloth task diverged);
     #: 0.01 m matches the scale of δs and converges (tests/integration). The paper's features
-    #: were in other units; ``FOGPR``'s own default stays the paper's 0.6.
+    #: were in other units; ``FOGPR``'s own default stays the paper's 0.6. With
+    #: ``input_scaling`` on, σ_RBF is in units of each feature's per-tick RMS change and 1.0
+    #: is the matching value (issue 12's study).
     sigma_rbf: float = param(
         0.01,
-        "RBF spread σ_RBF: the kernel length scale, a standard deviation [feature units]; "
+        "RBF spread σ_RBF: the kernel length scale, a standard deviation, in the units of the "
+        "scaled input δs / c (feature units when input_scaling = 'none'); "
         f"paper: {PAPER_SIGMA_RBF} in its units",
         gt=0.0,
     )
@@ -70,6 +74,46 @@ class FOGPRConfig:
     # 'linear' by default: with a zero mean the GP's answer decays to 0 wherever the query
     # η·(s* − s) leaves the data and the servo stalls (5 of 20 synthetic runs); the linear
     # mean falls back to a learned Jacobian-like map there (0 of 20).
+    #: Issue 12: with the unit amplitude (1 m) σ_n = 1 mm is a nugget (σ_n/σ_f)² = 1e-6, so
+    #: the GP interpolates every noisy pair and can override its own mean (measured on the
+    #: sheet, seed 4: it commanded up while the goal was 5 cm lower and diverged to an error
+    #: of 0.33). 0.005 (the loop's max step) removed those divergences (sheet seeds 0, 3, 4:
+    #: no error grew past its start) but made the servo slower (sheet 1 of 2, towel seed 0
+    #: 158 ticks against 42–60); the default stays 1.0 until a table shows 0.005 wins.
+    signal_std_m: float = param(
+        1.0,
+        "σ_f, the kernel's amplitude: prior standard deviation of H's output δr [m] (the "
+        "loop's max step); the noise-to-signal ratio σ_n/σ_f sets how closely the GP "
+        "follows each pair",
+        gt=0.0,
+        le=10.0,
+    )
+    #: Issue 12: 'per_feature' makes the law independent of the features' units (centroid m,
+    #: squared distance m², surface variation dimensionless). With σ_RBF = 1, σ_f = 5 mm and
+    #: query_clip = 1 it took the sheet's hard seeds from 2/5 to 4/5, but the cloth from 5/8
+    #: to 2/7 and slowed the towel (84–143 ticks): the clip at the data's own radius keeps
+    #: the steps as small as the data (0.2–1.5 mm/tick). Off by default (issue 12's log).
+    input_scaling: ScalingName = param(
+        "none",
+        "scale of the GP's input δs, learned online from the pairs: 'none' (feature units), "
+        "'isotropic' (one scale, the RMS of ‖δs‖) or 'per_feature' (each feature's RMS)",
+    )
+    #: Issue 12: the query η·(s* − s) is a desired change; at the start of a large goal it
+    #: is 10–15× any per-tick δs in the data (in scaled units), where the GP is its prior
+    #: and the linear mean extrapolates an unlearned column (measured on the sheet with
+    #: scaling but no clip: 2 of 5 goals; with clip 1: 4 of 5).
+    query_clip: float = param(
+        0.0,
+        "limit ‖η·(s* − s)‖ to this multiple of the learned pairs' RMS ‖δs‖ (scaled units) "
+        "before querying; 0 = off",
+        ge=0.0,
+    )
+    freeze_after: int = param(
+        0,
+        "stop learning after this many pairs (an offline GP fitted on an exploration phase, "
+        "then frozen); 0 = learn online for ever",
+        ge=0,
+    )
     mean: MeanName = param(
         "linear", "mean function: 'linear' m(δs) = W·δs learned online (paper's choice) or 'zero'"
     )
@@ -207,6 +251,11 @@ class ControllerConfig:
     )
 
     def validate(self) -> None:
+        if self.fogpr.sigma_n / self.fogpr.signal_std_m < MIN_SIGMA_N:
+            raise ValueError(
+                f"fogpr.sigma_n: must be >= {MIN_SIGMA_N}·signal_std_m "
+                f"({self.fogpr.sigma_n} with signal_std_m {self.fogpr.signal_std_m})"
+            )
         if self.fogpr.exploration_scale_m > self.max_step_m:
             raise ValueError(
                 "fogpr.exploration_scale_m: must not exceed max_step_m "

@@ -44,6 +44,17 @@ Mean function: ``"zero"``, or ``"linear"`` ``m(δs) = W·δs`` with ``W`` (``out
 input_dim``) learned online by a normalised gradient step on ``½‖δr − W·δs‖²`` (the paper's
 choice); the GP then models the residual ``δr − W·δs`` with the current ``W``.
 
+Kernel amplitude (``signal_std`` σ_f, issue 12): the kernel is ``σ_f²·k`` and the noise
+``σ_n²``, both in δr units², so the regularisation of the fit is the ratio ``(σ_n/σ_f)²``.
+The class default σ_f = 1 is the paper's unit amplitude; the daemon's config sets σ_f to the
+loop's max step (5 mm), the scale of H's output, so σ_n = 1 mm really is a millimetre of
+noise on a pair rather than 1e-3 of a one-metre prior (nugget 1e-6, which made the GP
+interpolate every noisy pair). The returned variance is relative to σ_f², in [0, 1].
+
+Input scale (:meth:`FOGPR.set_input_scale`): the kernel and the linear mean see ``δs / c``
+with a per-feature scale ``c``; the controller sets ``c`` online from the pairs'
+statistics (``input_scaling``), so σ_RBF is in units of each feature's own per-tick change.
+
 Threads and rates: one thread. :meth:`FOGPR.predict` runs inside the controller's ``act`` at
 the control rate (30 Hz); :meth:`FOGPR.update` runs after the tick's write. Both are
 allocation-free apart from numpy's small fixed iteration buffers: every array they touch is
@@ -73,6 +84,7 @@ __all__ = [
     "DEFAULT_DRIFT_TOL",
     "DEFAULT_INVERSE_DRIFT_TOL",
     "DEFAULT_REFRESH_EVERY",
+    "DEFAULT_RESCALE_RATIO",
     "FOGPR",
     "FOGPRController",
     "GPStats",
@@ -83,11 +95,14 @@ __all__ = [
     "PAPER_MAX_SIZE",
     "PAPER_SIGMA_N",
     "PAPER_SIGMA_RBF",
+    "SCALE_FLOOR",
+    "ScalingName",
     "rbf_row",
 ]
 
 MeanName = Literal["zero", "linear"]
 MethodName = Literal["cholesky", "inverse"]
+ScalingName = Literal["none", "isotropic", "per_feature"]
 
 #: Paper, "Nonlinear DOM controller based on GPR": maximum Gram size M.
 PAPER_MAX_SIZE = 300
@@ -120,6 +135,12 @@ _qr_delete = getattr(qr_delete, "__wrapped__", qr_delete)
 MIN_SIGMA_N = 1e-5
 #: Normalised-LMS regulariser for the linear mean: W's step divides by (ε + ‖δs‖²).
 LMS_EPSILON = 1e-9
+#: Controller: re-standardise the GP's inputs when a feature's running scale has moved by
+#: more than this factor since the last rescale (each rescale rebuilds the factor, O(M³)).
+DEFAULT_RESCALE_RATIO = 1.25
+#: Controller: a feature's scale is at least this fraction of the largest one, so a feature
+#: that (almost) never moves does not blow up the scaled distances.
+SCALE_FLOOR = 1e-6
 
 
 def rbf_row(
@@ -157,7 +178,9 @@ class FOGPR:
         output_dim: dimension ``p`` of ``δr`` (the GP outputs, one shared Gram matrix).
         max_size: ``M``, the most points kept.
         sigma_rbf: RBF length scale ``σ_RBF`` (standard deviation) [feature units].
-        sigma_n: observation-noise standard deviation ``σ_n``; ``A = K + σ_n² I`` [δr units].
+        sigma_n: observation-noise standard deviation ``σ_n`` [δr units].
+        signal_std: kernel amplitude ``σ_f`` [δr units]: ``A = σ_f²K + σ_n² I``, held
+            internally as ``K + (σ_n/σ_f)² I`` (the predictive mean is the same).
         mean: ``"zero"`` or ``"linear"`` (``m(δs) = W·δs``, ``W`` learned online).
         mean_rate: normalised step size in (0, 2) of the linear mean's update.
         method: ``"cholesky"`` (default, exact) or ``"inverse"`` (the paper's explicit
@@ -178,6 +201,7 @@ class FOGPR:
         max_size: int = PAPER_MAX_SIZE,
         sigma_rbf: float = PAPER_SIGMA_RBF,
         sigma_n: float = PAPER_SIGMA_N,
+        signal_std: float = 1.0,
         mean: MeanName = "zero",
         mean_rate: float = 0.5,
         method: MethodName = "cholesky",
@@ -193,8 +217,14 @@ class FOGPR:
         if max_size < 2:
             raise ValueError(f"max_size: must be >= 2 (got {max_size})")
         check_positive("sigma_rbf", sigma_rbf)
-        if not (sigma_n >= MIN_SIGMA_N and math.isfinite(sigma_n)):
-            raise ValueError(f"sigma_n: must be >= {MIN_SIGMA_N} (got {sigma_n})")
+        check_positive("signal_std", signal_std)
+        if not (sigma_n > 0.0 and math.isfinite(sigma_n)):
+            raise ValueError(f"sigma_n: must be a positive number (got {sigma_n})")
+        if not sigma_n / signal_std >= MIN_SIGMA_N:
+            raise ValueError(
+                f"sigma_n: must be >= {MIN_SIGMA_N}·signal_std (got {sigma_n} with "
+                f"signal_std {signal_std})"
+            )
         if mean not in ("zero", "linear"):
             raise ValueError(f"mean: must be 'zero' or 'linear' (got {mean!r})")
         if not 0.0 < mean_rate < 2.0:
@@ -214,6 +244,7 @@ class FOGPR:
         self.max_size = int(max_size)
         self.sigma_rbf = float(sigma_rbf)
         self.sigma_n = float(sigma_n)
+        self.signal_std = float(signal_std)
         self.mean: MeanName = mean
         self.mean_rate = float(mean_rate)
         self.method: MethodName = method
@@ -221,8 +252,9 @@ class FOGPR:
         self.check_every = int(check_every)
         self.drift_tol = float(drift_tol)
         self.inverse_drift_tol = float(inverse_drift_tol)
-        #: σ_n², added to the Gram diagonal.
-        self.noise_variance = self.sigma_n**2
+        #: (σ_n / σ_f)², added to the diagonal of the unit-amplitude Gram matrix (the kernel
+        #: σ_f²·k̂ with noise σ_n², divided through by σ_f²; the mean does not change).
+        self.noise_variance = (self.sigma_n / self.signal_std) ** 2
         self._neg_gamma = -1.0 / (2.0 * self.sigma_rbf**2)
         self._diag = 1.0 + self.noise_variance  # A[i, i]: k(x, x) = 1 plus the noise variance
 
@@ -255,7 +287,10 @@ class FOGPR:
         self._sd = np.zeros(d)
         self._mp = np.zeros(p)
         self._resid = np.zeros(p)
-        self._W = np.zeros((p, d))
+        self._W = np.zeros((p, d))  # in scaled input units: m(δs) = W·(δs / c)
+        self._xs = np.zeros(d)  # the scaled input of the current call
+        self._scale = np.ones(d)  # c, the per-feature input scale [feature units]
+        self._ratio = np.zeros(d)
         self.reset()
 
     # ------------------------------------------------------------------ public API
@@ -267,8 +302,38 @@ class FOGPR:
 
     @property
     def weights(self) -> np.ndarray:
-        """The linear mean's ``W`` (``output_dim × input_dim``, a copy; zero for mean="zero")."""
-        return self._W.copy()
+        """The linear mean's ``W`` in raw units, ``m(δs) = W·δs`` (``output_dim × input_dim``,
+        a copy; zero for mean="zero")."""
+        return self._W / self._scale
+
+    @property
+    def input_scale(self) -> np.ndarray:
+        """The per-feature input scale ``c`` (a copy): the kernel and the linear mean see
+        ``δs / c`` [feature units]. Ones unless :meth:`set_input_scale` changed it."""
+        return self._scale.copy()
+
+    def set_input_scale(self, scale: np.ndarray) -> None:
+        """Measure inputs in units of ``scale`` (``input_dim``,) > 0 from now on.
+
+        The kernel becomes ``exp(−‖(a − b)/c‖² / (2σ_RBF²))`` (``σ_RBF`` then in units of
+        ``c``). The retained inputs and the linear mean's ``W`` are re-expressed in the new
+        units (the mean function is the same function of the raw ``δs``) and the Gram
+        representation is rebuilt: O(n²d + n³), about 0.6 ms at M = 300; called from the
+        learning slack, not from ``act``. Raises ValueError (state unchanged) unless every
+        entry is finite and > 0.
+        """
+        c = np.asarray(scale, dtype=np.float64)
+        if c.shape != (self.input_dim,):
+            raise ValueError(f"scale: expected shape ({self.input_dim},), got {c.shape}")
+        if not (np.all(np.isfinite(c)) and np.all(c > 0.0)):
+            raise ValueError("scale: every entry must be a finite number > 0")
+        r = self._ratio
+        np.divide(self._scale, c, out=r)  # old / new
+        n = self._n
+        self._S[self._cur][:n] *= r
+        self._W *= 1.0 / r
+        self._scale[:] = c
+        self.refresh()
 
     @property
     def stats(self) -> GPStats:
@@ -289,6 +354,7 @@ class FOGPR:
         for a in (*self._S, *self._Y, *self._rowsum):
             a.fill(0.0)
         self._W.fill(0.0)
+        self._scale.fill(1.0)
         if self.method == "cholesky":
             for a in (self._R, self._Q):
                 a.fill(0.0)
@@ -305,9 +371,9 @@ class FOGPR:
         self._max_drift = 0.0
 
     def retained(self) -> tuple[np.ndarray, np.ndarray]:
-        """Copies of the retained inputs ``S`` (n × d) and raw targets ``R`` (n × p)."""
+        """Copies of the retained raw inputs ``S`` (n × d) and raw targets ``R`` (n × p)."""
         n = self._n
-        return self._S[self._cur][:n].copy(), self._Y[self._cur][:n].copy()
+        return self._S[self._cur][:n] * self._scale, self._Y[self._cur][:n].copy()
 
     def next_forget(self) -> int | None:
         """Row of :meth:`retained` that the next update would forget, or None while not full.
@@ -326,6 +392,7 @@ class FOGPR:
         """
         x = check_vector("ds", ds, self.input_dim)
         y = check_vector("dr", dr, self.output_dim)
+        x = np.divide(x, self._scale, out=self._xs)
         if self.mean == "linear":
             self._update_mean(x, y)
         if self.method == "cholesky":
@@ -347,11 +414,12 @@ class FOGPR:
         """Predictive mean (shape ``(output_dim,)``) and latent variance at ``ds``.
 
         The variance ``k(x, x) − kᵀA⁻¹k`` is the same for every output dimension (shared Gram
-        matrix); it is dimensionless in [0, 1] (unit kernel amplitude) and excludes the
-        observation noise, as in the paper. With ``out`` the mean is written there (no
+        matrix); it is returned relative to the prior's ``σ_f²``, so dimensionless in [0, 1],
+        and excludes the observation noise, as in the paper. With ``out`` the mean is written there (no
         allocation); otherwise a new array is returned. Runs inside ``act`` at 30 Hz.
         """
         x = check_vector("ds", ds, self.input_dim)
+        x = np.divide(x, self._scale, out=self._xs)
         if out is None:
             out = np.empty(self.output_dim)
         elif out.shape != (self.output_dim,) or out.dtype != np.float64:
@@ -629,6 +697,25 @@ class FOGPRController(Controller):
     scale says how many metres one prior standard deviation is worth. With scale 0 the action
     is the deterministic mean.
 
+    Issue 12 (``tools/fogpr_study.py``; each option off by default here, on in the shipped
+    config, :class:`rtdom.control.config.FOGPRConfig`):
+
+    - ``input_scaling``: the GP's inputs are standardised online. The controller keeps the
+      running mean of ``δs²`` per feature over about the last ``M`` pairs and, when a
+      feature's RMS has moved by more than ``rescale_ratio`` since the GP's scale was set
+      (and at the first pair), calls :meth:`FOGPR.set_input_scale` (a refresh, O(M³), in
+      the learning slack; a few times per episode). ``"per_feature"``: each feature's RMS,
+      so the law does not depend on the features' units (m, m², dimensionless);
+      ``"isotropic"``: one scale, the RMS of ``‖δs‖`` (the raw metric, σ_RBF set from the
+      data). A feature's scale is floored at :data:`SCALE_FLOOR` of the largest.
+    - ``query_clip`` κ: the query ``q = η·(s* − s)`` is a *desired* change and at the start
+      of a large goal is far beyond every per-tick ``δs`` in the data, where the GP knows
+      nothing but its prior; ``q`` is scaled down (direction kept) so that
+      ``‖q / c‖ ≤ κ · RMS‖δs / c‖`` of the learned pairs. Allocation-free, in ``act``.
+    - ``freeze_after`` N > 0: learn the first N pairs after construction or :meth:`clear`,
+      then ignore pairs (the offline GP of the paper's online-vs-offline comparison: fitted
+      on an exploration phase, then frozen).
+
     ``zero_anchor``: command ``μ(q) − μ(0)`` instead of ``μ(q)``. For a quasi-static object
     no feature change needs no motion, H(0) = 0; the GP's mean at 0 is not exactly zero once
     it has data (a residual of the fit), and without the anchor that bias is commanded every
@@ -652,11 +739,25 @@ class FOGPRController(Controller):
         seed: int = 0,
         gp: FOGPR | None = None,
         zero_anchor: bool = False,
+        input_scaling: ScalingName = "none",
+        query_clip: float = 0.0,
+        freeze_after: int = 0,
+        rescale_ratio: float = DEFAULT_RESCALE_RATIO,
     ) -> None:
         super().__init__(feature_dim, action_dim, max_step_m=max_step_m)
         check_positive("eta", eta)
         if not (exploration_scale_m >= 0.0 and math.isfinite(exploration_scale_m)):
             raise ValueError(f"exploration_scale_m: must be >= 0 (got {exploration_scale_m})")
+        if input_scaling not in ("none", "isotropic", "per_feature"):
+            raise ValueError(
+                f"input_scaling: must be 'none', 'isotropic' or 'per_feature' (got {input_scaling!r})"
+            )
+        if not (query_clip >= 0.0 and math.isfinite(query_clip)):
+            raise ValueError(f"query_clip: must be >= 0 (got {query_clip})")
+        if freeze_after < 0:
+            raise ValueError(f"freeze_after: must be >= 0 (got {freeze_after})")
+        if not (rescale_ratio > 1.0 and math.isfinite(rescale_ratio)):
+            raise ValueError(f"rescale_ratio: must be > 1 (got {rescale_ratio})")
         if gp is None:
             gp = FOGPR(feature_dim, action_dim)
         if (gp.input_dim, gp.output_dim) != (feature_dim, action_dim):
@@ -672,8 +773,17 @@ class FOGPRController(Controller):
         self._query = np.zeros(feature_dim)
         self._noise = np.zeros(action_dim)
         self.zero_anchor = bool(zero_anchor)
+        self.input_scaling: ScalingName = input_scaling
+        self.query_clip = float(query_clip)
+        self.freeze_after = int(freeze_after)
+        self.rescale_ratio = float(rescale_ratio)
         self._zero = np.zeros(feature_dim)
         self._mu0 = np.zeros(action_dim)
+        self._m2 = np.zeros(feature_dim)  # running mean of δs² per feature [feature units²]
+        self._c = np.zeros(feature_dim)  # scale scratch
+        self._z = np.zeros(feature_dim)  # scaled query scratch
+        self._pairs = 0
+        self._data_radius = 0.0  # RMS ‖δs / c‖ of the learned pairs (scaled units)
         self._refresh_anchor()
 
     def _refresh_anchor(self) -> None:
@@ -681,9 +791,23 @@ class FOGPRController(Controller):
         if self.zero_anchor:
             self.gp.predict(self._zero, out=self._mu0)
 
+    @property
+    def pairs(self) -> int:
+        """Pairs learned since construction or :meth:`clear` (frozen pairs not counted)."""
+        return self._pairs
+
+    @property
+    def frozen(self) -> bool:
+        """True once ``freeze_after`` pairs were learned: :meth:`learn` then ignores pairs."""
+        return self.freeze_after > 0 and self._pairs >= self.freeze_after
+
     def clear(self) -> None:
-        """Discard the GP's data and restart the exploration generator from ``seed``."""
+        """Discard the GP's data, the input statistics and the freeze, and restart the
+        exploration generator from ``seed``."""
         self.gp.reset()
+        self._m2.fill(0.0)
+        self._pairs = 0
+        self._data_radius = 0.0
         self._refresh_anchor()
         self._rng = np.random.default_rng(self.seed)
 
@@ -691,6 +815,13 @@ class FOGPRController(Controller):
         q = self._query
         np.subtract(goal, s, out=q)
         q *= self.eta
+        if self.query_clip > 0.0 and self._data_radius > 0.0:
+            z = self._z
+            np.divide(q, self.gp._scale, out=z)
+            nz = math.sqrt(float(np.dot(z, z)))
+            limit = self.query_clip * self._data_radius
+            if nz > limit:
+                q *= limit / nz
         _, var = self.gp.predict(q, out=out)
         if self.zero_anchor:
             out -= self._mu0
@@ -702,5 +833,40 @@ class FOGPRController(Controller):
         return var, ActionSource.SAMPLE
 
     def _learn(self, ds: np.ndarray, dr: np.ndarray) -> None:
+        if self.frozen:
+            return
+        self._pairs += 1
+        # Running mean of δs² over about the last M pairs (the horizon of the GP's set).
+        w = 1.0 / min(self._pairs, self.gp.max_size)
+        c = self._c
+        np.multiply(ds, ds, out=c)
+        c -= self._m2
+        c *= w
+        self._m2 += c
+        if self.input_scaling != "none":
+            self._rescale_if_moved()
+        np.divide(self._m2, self.gp._scale, out=c)
+        c /= self.gp._scale
+        self._data_radius = math.sqrt(float(c.sum()))
         self.gp.update(ds, dr)
         self._refresh_anchor()
+
+    def _rescale_if_moved(self) -> None:
+        """Set the GP's input scale from the running δs statistics when it has moved by more
+        than ``rescale_ratio`` in any feature (or for the first pair)."""
+        c = self._c
+        if self.input_scaling == "isotropic":
+            c.fill(math.sqrt(float(self._m2.sum())))
+        else:
+            np.sqrt(self._m2, out=c)
+        top = float(c.max())
+        if not top > 0.0:
+            return  # no feature has moved yet: nothing to scale by
+        np.maximum(c, SCALE_FLOOR * top, out=c)
+        cur = self.gp._scale
+        if self._pairs > 1:
+            ratio = np.divide(c, cur, out=self._z)
+            hi, lo = float(ratio.max()), float(ratio.min())
+            if hi <= self.rescale_ratio and lo >= 1.0 / self.rescale_ratio:
+                return
+        self.gp.set_input_scale(c)

@@ -38,6 +38,7 @@ def _make_fogpr(cfg: ControllerConfig, feature_dim: int, action_dim: int) -> Con
         max_size=c.max_size,
         sigma_rbf=c.sigma_rbf,
         sigma_n=c.sigma_n,
+        signal_std=c.signal_std_m,
         mean=c.mean,
         mean_rate=c.mean_rate,
         method=c.method,
@@ -54,6 +55,9 @@ def _make_fogpr(cfg: ControllerConfig, feature_dim: int, action_dim: int) -> Con
         seed=c.seed,
         gp=gp,
         zero_anchor=c.zero_anchor,
+        input_scaling=c.input_scaling,
+        query_clip=c.query_clip,
+        freeze_after=c.freeze_after,
     )
 
 

@@ -59,3 +59,43 @@ def test_predict_writes_into_out() -> None:
     assert mean is out
     np.testing.assert_allclose(out, [1.0, -1.0], atol=1e-5)
     assert 0.0 <= var < 1e-5
+
+
+def test_controller_with_scaling_and_clip_does_not_allocate() -> None:
+    """act (query clip) and learn (running scale, rescale + refresh) of the controller."""
+    from rtdom.control.fogpr import FOGPRController
+
+    d, p = 4, 6
+    X, Y = clustered_stream(M + 1200, d, p, seed=2)
+    X[:, 3] *= 1e-3  # a feature in other units, as the sheet's surface variation
+    gp = FOGPR(d, p, max_size=M, sigma_rbf=1.0, signal_std=0.005, mean="linear")
+    c = FOGPRController(
+        d,
+        p,
+        eta=0.1,
+        max_step_m=0.005,
+        exploration_scale_m=0.0005,
+        gp=gp,
+        zero_anchor=True,
+        input_scaling="per_feature",
+        query_clip=1.0,
+        rescale_ratio=1.01,  # rescale often, so the refresh path runs in the window
+    )
+    s, goal = np.zeros(d), np.full(d, 0.05)
+    for i in range(M + 100):
+        c.learn(X[i], Y[i])
+        c.act(s, goal)
+    refreshes = gp.stats.refreshes
+    tracemalloc.start()
+    try:
+        before, _ = tracemalloc.get_traced_memory()
+        tracemalloc.reset_peak()
+        for i in range(M + 100, M + 600):
+            c.learn(X[i], Y[i])
+            c.act(s, goal)  # the Action and its δr are the contract's only allocations
+        after, peak = tracemalloc.get_traced_memory()
+    finally:
+        tracemalloc.stop()
+    assert gp.stats.refreshes > refreshes
+    assert after - before <= MAX_RETAINED_B
+    assert peak - before <= MAX_TRANSIENT_B
