@@ -18,6 +18,7 @@ from rtdom.control.dictionary import DEFAULT_MAX_ITER, DEFAULT_SPARSITY, DEFAULT
 from rtdom.control.fogpr import (
     DEFAULT_CHECK_EVERY,
     DEFAULT_DRIFT_TOL,
+    DEFAULT_MEAN_DAMPING,
     DEFAULT_REFRESH_EVERY,
     MIN_SIGMA_N,
     PAPER_MAX_SIZE,
@@ -115,10 +116,32 @@ class FOGPRConfig:
         ge=0,
     )
     mean: MeanName = param(
-        "linear", "mean function: 'linear' m(δs) = W·δs learned online (paper's choice) or 'zero'"
+        "linear",
+        "mean function: 'linear' m(δs) = W·δs with W learned online by LMS (paper's choice), "
+        "'jacobian' (W the adaptive Jacobian's damped inverse (ĴᵀĴ + λ²I)⁻¹Ĵᵀ of a Broyden Ĵ "
+        "learned from the same pairs; the GP models the residual) or 'zero'",
     )
     mean_rate: float = param(
-        0.5, "normalised LMS step of the linear mean's W (stable in (0, 2))", gt=0.0, lt=2.0
+        0.5,
+        "normalised step of the mean's update: LMS on W ('linear') or Broyden's γ on Ĵ "
+        "('jacobian'); stable in (0, 2)",
+        gt=0.0,
+        lt=2.0,
+    )
+    mean_damping: float = param(
+        DEFAULT_MEAN_DAMPING,
+        "'jacobian' mean: relative damping ρ of its inverse, λ = ρ·‖Ĵ‖_F with Ĵ in the GP's "
+        "input units (dimensionless)",
+        ge=0.0,
+        le=1.0,
+    )
+    mean_init_gain: float = param(
+        1.0, "'jacobian' mean: initial Ĵ = mean_init_gain·E [feature units per m]"
+    )
+    residual: bool = param(
+        True,
+        "false: the GP keeps no points and FO-GPR is its mean function alone (with mean = "
+        "'jacobian', the adaptive Jacobian servo); for studies",
     )
     zero_anchor: bool = param(
         True,
@@ -255,6 +278,11 @@ class ControllerConfig:
             raise ValueError(
                 f"fogpr.sigma_n: must be >= {MIN_SIGMA_N}·signal_std_m "
                 f"({self.fogpr.sigma_n} with signal_std_m {self.fogpr.signal_std_m})"
+            )
+        if self.fogpr.mean == "jacobian" and self.fogpr.mean_init_gain == 0.0:
+            raise ValueError(
+                "fogpr.mean_init_gain: must be non-zero with mean = 'jacobian' (a zero "
+                "Jacobian never moves)"
             )
         if self.fogpr.exploration_scale_m > self.max_step_m:
             raise ValueError(

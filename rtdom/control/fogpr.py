@@ -44,6 +44,25 @@ Mean function: ``"zero"``, or ``"linear"`` ``m(δs) = W·δs`` with ``W`` (``out
 input_dim``) learned online by a normalised gradient step on ``½‖δr − W·δs‖²`` (the paper's
 choice); the GP then models the residual ``δr − W·δs`` with the current ``W``.
 
+``"jacobian"`` (issue 12, round 2): ``W`` is the adaptive Jacobian's law,
+``W = (ĴᵀĴ + λ²I)⁻¹Ĵᵀ``, with ``Ĵ`` (``δs ≈ Ĵ·δr``) learned from the same pairs by the same
+Broyden rule (:class:`rtdom.control.jacobian.BroydenJacobian`, step ``mean_rate``) and
+recomputed after each update (a ``p × p`` Cholesky solve, in the learning slack). Why: the
+paper notes that the adaptive Jacobian "can be considered as a special version of our method
+using the linear mean function", and far from its data a GP *is* its mean; learning ``W``
+directly on the inverse map ``δr ≈ W·δs`` by LMS is badly conditioned (a feature that barely
+moves gets a huge column) and undamped, while the forward map ``δs ≈ Ĵ·δr`` is well posed
+(each pair's ``δr`` is a few mm) and its damped inverse is bounded. With this mean, where the
+GP has no data FO-GPR *is* the Jacobian servo, and where it has data it corrects the
+Jacobian's error by the GP on the residual ``δr − W·δs``. The damping is relative,
+``λ = mean_damping·‖Ĵ‖_F`` with ``Ĵ`` in the GP's (scaled) input units, so it does not
+depend on the features' units or on the input scale; ``Ĵ`` itself is kept in the scaled
+units (``diag(1/c)·Ĵ_raw``, re-expressed on every :meth:`FOGPR.set_input_scale`), which is
+exactly the raw Broyden estimate because the update is linear in ``δs``.
+
+``residual = False`` keeps no points: the regressor is its mean function alone (the "GP
+off" arm of the study; with ``mean = "jacobian"`` the adaptive Jacobian servo exactly).
+
 Kernel amplitude (``signal_std`` σ_f, issue 12): the kernel is ``σ_f²·k`` and the noise
 ``σ_n²``, both in δr units², so the regularisation of the fit is the ratio ``(σ_n/σ_f)²``.
 The class default σ_f = 1 is the paper's unit amplitude; the daemon's config sets σ_f to the
@@ -78,16 +97,19 @@ from rtdom.control.base import (
     check_positive,
     check_vector,
 )
+from rtdom.control.jacobian import BroydenJacobian
 
 __all__ = [
     "DEFAULT_CHECK_EVERY",
     "DEFAULT_DRIFT_TOL",
     "DEFAULT_INVERSE_DRIFT_TOL",
+    "DEFAULT_MEAN_DAMPING",
     "DEFAULT_REFRESH_EVERY",
     "DEFAULT_RESCALE_RATIO",
     "FOGPR",
     "FOGPRController",
     "GPStats",
+    "JACOBIAN_MIN_STEP_M",
     "LMS_EPSILON",
     "MIN_SIGMA_N",
     "MeanName",
@@ -100,7 +122,7 @@ __all__ = [
     "rbf_row",
 ]
 
-MeanName = Literal["zero", "linear"]
+MeanName = Literal["zero", "linear", "jacobian"]
 MethodName = Literal["cholesky", "inverse"]
 ScalingName = Literal["none", "isotropic", "per_feature"]
 
@@ -133,8 +155,15 @@ _qr_delete = getattr(qr_delete, "__wrapped__", qr_delete)
 #: Smallest σ_n accepted: below it σ_n² no longer dominates the rounding of a Gram matrix of
 #: up to a few thousand points (‖A‖·eps ≈ 1e-12), and the factorisation can fail.
 MIN_SIGMA_N = 1e-5
-#: Normalised-LMS regulariser for the linear mean: W's step divides by (ε + ‖δs‖²).
+#: Normalised-LMS regulariser for the linear mean: W's step divides by (ε + ‖δs‖²). The
+#: Jacobian mean's Broyden step uses the same ε on ‖δr‖² [m²] (the Jacobian servo's default).
 LMS_EPSILON = 1e-9
+#: Jacobian mean: relative damping ``λ = ρ·‖Ĵ‖_F``. The adaptive Jacobian servo's absolute
+#: λ = 1e-3 [feature units per m] against its learned ‖Ĵ‖_F ≈ 0.7–1.5 on the study's objects
+#: is ρ ≈ 1e-3: the same law, made unit-free.
+DEFAULT_MEAN_DAMPING = 1e-3
+#: Jacobian mean: pairs with ‖δr‖ below this do not update Ĵ [m] (the Jacobian servo's).
+JACOBIAN_MIN_STEP_M = 1e-6
 #: Controller: re-standardise the GP's inputs when a feature's running scale has moved by
 #: more than this factor since the last rescale (each rescale rebuilds the factor, O(M³)).
 DEFAULT_RESCALE_RATIO = 1.25
@@ -181,8 +210,16 @@ class FOGPR:
         sigma_n: observation-noise standard deviation ``σ_n`` [δr units].
         signal_std: kernel amplitude ``σ_f`` [δr units]: ``A = σ_f²K + σ_n² I``, held
             internally as ``K + (σ_n/σ_f)² I`` (the predictive mean is the same).
-        mean: ``"zero"`` or ``"linear"`` (``m(δs) = W·δs``, ``W`` learned online).
-        mean_rate: normalised step size in (0, 2) of the linear mean's update.
+        mean: ``"zero"``, ``"linear"`` (``m(δs) = W·δs``, ``W`` learned online by LMS) or
+            ``"jacobian"`` (``W`` the damped inverse of a Broyden ``Ĵ``; module docstring).
+        mean_rate: normalised step size in (0, 2) of the mean's update (LMS on ``W``, or
+            Broyden's ``γ`` on ``Ĵ``).
+        mean_damping: ``"jacobian"``: relative damping ``ρ``, ``λ = ρ·‖Ĵ‖_F`` (dimensionless).
+        mean_init_gain: ``"jacobian"``: initial ``Ĵ = mean_init_gain·E`` [feature units per
+            δr unit], as the Jacobian servo's ``init_gain``.
+        initial_jacobian: ``"jacobian"``: explicit initial ``Ĵ`` (``input_dim × output_dim``)
+            [feature units per δr unit], instead of ``mean_init_gain·E``.
+        residual: False: keep no points, predict the mean function alone (variance 1).
         method: ``"cholesky"`` (default, exact) or ``"inverse"`` (the paper's explicit
             inverse with drift check and refresh). See the module docstring.
         refresh_every: rebuild the representation from the kernel every this many updates
@@ -204,6 +241,10 @@ class FOGPR:
         signal_std: float = 1.0,
         mean: MeanName = "zero",
         mean_rate: float = 0.5,
+        mean_damping: float = DEFAULT_MEAN_DAMPING,
+        mean_init_gain: float = 1.0,
+        initial_jacobian: np.ndarray | None = None,
+        residual: bool = True,
         method: MethodName = "cholesky",
         refresh_every: int = DEFAULT_REFRESH_EVERY,
         check_every: int = DEFAULT_CHECK_EVERY,
@@ -225,10 +266,14 @@ class FOGPR:
                 f"sigma_n: must be >= {MIN_SIGMA_N}·signal_std (got {sigma_n} with "
                 f"signal_std {signal_std})"
             )
-        if mean not in ("zero", "linear"):
-            raise ValueError(f"mean: must be 'zero' or 'linear' (got {mean!r})")
+        if mean not in ("zero", "linear", "jacobian"):
+            raise ValueError(f"mean: must be 'zero', 'linear' or 'jacobian' (got {mean!r})")
         if not 0.0 < mean_rate < 2.0:
             raise ValueError(f"mean_rate: must be in (0, 2) (got {mean_rate})")
+        if not (mean_damping >= 0.0 and math.isfinite(mean_damping)):
+            raise ValueError(f"mean_damping: must be >= 0 (got {mean_damping})")
+        if not math.isfinite(mean_init_gain):
+            raise ValueError(f"mean_init_gain: must be finite (got {mean_init_gain})")
         if method not in ("cholesky", "inverse"):
             raise ValueError(f"method: must be 'cholesky' or 'inverse' (got {method!r})")
         if refresh_every < 0:
@@ -247,6 +292,22 @@ class FOGPR:
         self.signal_std = float(signal_std)
         self.mean: MeanName = mean
         self.mean_rate = float(mean_rate)
+        self.residual = bool(residual)
+        #: The Jacobian mean's Broyden estimate, in the scaled input units (None otherwise).
+        self.jacobian_model: BroydenJacobian | None = None
+        if mean == "jacobian":
+            self.jacobian_model = BroydenJacobian(
+                input_dim,
+                output_dim,
+                gain=mean_rate,
+                epsilon=LMS_EPSILON,
+                min_step_m=JACOBIAN_MIN_STEP_M,
+                init_gain=mean_init_gain,
+                initial_jacobian=initial_jacobian,
+                damping=0.0,
+                relative_damping=mean_damping,
+            )
+        self.mean_damping = float(mean_damping)
         self.method: MethodName = method
         self.refresh_every = int(refresh_every)
         self.check_every = int(check_every)
@@ -307,6 +368,14 @@ class FOGPR:
         return self._W / self._scale
 
     @property
+    def jacobian(self) -> np.ndarray | None:
+        """The Jacobian mean's ``Ĵ`` in raw units, ``δs ≈ Ĵ·δr`` (``input_dim × output_dim``,
+        a copy), or None unless mean="jacobian"."""
+        if self.jacobian_model is None:
+            return None
+        return self.jacobian_model.J * self._scale[:, None]
+
+    @property
     def input_scale(self) -> np.ndarray:
         """The per-feature input scale ``c`` (a copy): the kernel and the linear mean see
         ``δs / c`` [feature units]. Ones unless :meth:`set_input_scale` changed it."""
@@ -331,7 +400,13 @@ class FOGPR:
         np.divide(self._scale, c, out=r)  # old / new
         n = self._n
         self._S[self._cur][:n] *= r
-        self._W *= 1.0 / r
+        if self.jacobian_model is not None:
+            # Ĵ in the new units; W is recomputed there, so the relative damping is the
+            # new units' (the law's tiny λ is the only part that depends on the scale).
+            self.jacobian_model.scale_rows(r)
+            self.jacobian_model.solve(self._W)
+        else:
+            self._W *= 1.0 / r
         self._scale[:] = c
         self.refresh()
 
@@ -355,6 +430,9 @@ class FOGPR:
             a.fill(0.0)
         self._W.fill(0.0)
         self._scale.fill(1.0)
+        if self.jacobian_model is not None:
+            self.jacobian_model.reset()  # its initial Ĵ is in raw units, the scale's again
+            self.jacobian_model.solve(self._W)
         if self.method == "cholesky":
             for a in (self._R, self._Q):
                 a.fill(0.0)
@@ -395,6 +473,11 @@ class FOGPR:
         x = np.divide(x, self._scale, out=self._xs)
         if self.mean == "linear":
             self._update_mean(x, y)
+        elif self.jacobian_model is not None and self.jacobian_model.update(x, y):
+            self.jacobian_model.solve(self._W)  # zero W if singular: the GP alone then
+        if not self.residual:
+            self._updates += 1
+            return
         if self.method == "cholesky":
             needs_refresh = self._chol_insert(x, y)
         else:
@@ -430,7 +513,7 @@ class FOGPR:
         n = self._n
         if n == 0:
             out.fill(0.0)
-            if self.mean == "linear":
+            if self.mean != "zero":
                 np.dot(self._W, x, out=out)
             return out, 1.0
         S, Y = self._S[self._cur], self._Y[self._cur]
@@ -447,7 +530,7 @@ class FOGPR:
             np.dot(self._Ainv, k, out=u)
             var = 1.0 - float(np.dot(k, u))
         np.dot(u, Y, out=out)
-        if self.mean == "linear":
+        if self.mean != "zero":
             # μ = Wx + uᵀ(Y − SWᵀ) = uᵀY + W(x − Sᵀu)
             sd = self._sd
             np.dot(u, S, out=sd)

@@ -4,8 +4,9 @@ It keeps every pair it is given and refits the exact GP (Cholesky of the full Gr
 on every update, so an update costs O(N³) and memory grows without bound — the behaviour the
 paper's Figure "time cost of FO-GPR and standard GPR" shows. Same kernel, noise and mean
 conventions as :class:`rtdom.control.fogpr.FOGPR` (RBF length scale ``σ_RBF``, noise standard
-deviation ``σ_n``, Gram ``K + σ_n² I``, optional linear mean learned by normalised LMS), so the
-two agree exactly until FO-GPR's set fills. Used by ``tools/bench_gpr.py`` and as a reference
+deviation ``σ_n``, Gram ``K + σ_n² I``, optional linear mean learned by normalised LMS or the
+adaptive Jacobian's damped inverse of a Broyden ``Ĵ``, in raw input units), so the two agree
+exactly until FO-GPR's set fills. Used by ``tools/bench_gpr.py`` and as a reference
 in tests.
 """
 
@@ -16,7 +17,15 @@ from scipy.linalg import cho_factor, solve_triangular
 from scipy.spatial.distance import cdist
 
 from rtdom.control.base import check_vector
-from rtdom.control.fogpr import LMS_EPSILON, PAPER_SIGMA_N, PAPER_SIGMA_RBF, MeanName
+from rtdom.control.fogpr import (
+    DEFAULT_MEAN_DAMPING,
+    JACOBIAN_MIN_STEP_M,
+    LMS_EPSILON,
+    PAPER_SIGMA_N,
+    PAPER_SIGMA_RBF,
+    MeanName,
+)
+from rtdom.control.jacobian import BroydenJacobian
 
 __all__ = ["StandardGPR"]
 
@@ -37,6 +46,7 @@ class StandardGPR:
         sigma_n: float = PAPER_SIGMA_N,
         mean: MeanName = "zero",
         mean_rate: float = 0.5,
+        mean_damping: float = DEFAULT_MEAN_DAMPING,
         initial_capacity: int = 256,
     ) -> None:
         if input_dim < 1 or output_dim < 1:
@@ -45,8 +55,8 @@ class StandardGPR:
             raise ValueError(f"sigma_rbf: must be > 0 (got {sigma_rbf})")
         if not sigma_n > 0.0:
             raise ValueError(f"sigma_n: must be > 0 (got {sigma_n})")
-        if mean not in ("zero", "linear"):
-            raise ValueError(f"mean: must be 'zero' or 'linear' (got {mean!r})")
+        if mean not in ("zero", "linear", "jacobian"):
+            raise ValueError(f"mean: must be 'zero', 'linear' or 'jacobian' (got {mean!r})")
         self.input_dim = int(input_dim)
         self.output_dim = int(output_dim)
         self.sigma_rbf = float(sigma_rbf)
@@ -54,6 +64,7 @@ class StandardGPR:
         self.noise_variance = self.sigma_n**2
         self.mean: MeanName = mean
         self.mean_rate = float(mean_rate)
+        self.mean_damping = float(mean_damping)
         self._neg_gamma = -1.0 / (2.0 * self.sigma_rbf**2)
         self._capacity = max(int(initial_capacity), 1)
         self.reset()
@@ -70,6 +81,18 @@ class StandardGPR:
         self._S = np.zeros((self._capacity, self.input_dim))
         self._Y = np.zeros((self._capacity, self.output_dim))
         self._W = np.zeros((self.output_dim, self.input_dim))
+        self._jac: BroydenJacobian | None = None
+        if self.mean == "jacobian":
+            self._jac = BroydenJacobian(
+                self.input_dim,
+                self.output_dim,
+                gain=self.mean_rate,
+                epsilon=LMS_EPSILON,
+                min_step_m=JACOBIAN_MIN_STEP_M,
+                damping=0.0,
+                relative_damping=self.mean_damping,
+            )
+            self._jac.solve(self._W)
         self._n = 0
         self._L: np.ndarray | None = None
 
@@ -83,6 +106,8 @@ class StandardGPR:
         if self.mean == "linear":
             r = y - self._W @ x
             self._W += (self.mean_rate / (LMS_EPSILON + float(x @ x))) * np.outer(r, x)
+        elif self._jac is not None and self._jac.update(x, y):
+            self._jac.solve(self._W)
         self._append(x[None, :], y[None, :])
         self._refit()
 
@@ -122,7 +147,7 @@ class StandardGPR:
         """Predictive mean ``(output_dim,)`` and latent variance at ``ds`` (as FO-GPR)."""
         x = check_vector("ds", ds, self.input_dim)
         if self._L is None:
-            mean0 = self._W @ x if self.mean == "linear" else np.zeros(self.output_dim)
+            mean0 = self._W @ x if self.mean != "zero" else np.zeros(self.output_dim)
             return mean0, 1.0
         S, Y = self._S[: self._n], self._Y[: self._n]
         k = np.exp(self._neg_gamma * cdist(x[None, :], S, "sqeuclidean")[0])
@@ -130,6 +155,6 @@ class StandardGPR:
         var = max(1.0 - float(v @ v), 0.0)
         u = solve_triangular(self._L, v, lower=True, trans="T", check_finite=False)
         mean = u @ Y
-        if self.mean == "linear":
+        if self.mean != "zero":
             mean += self._W @ (x - S.T @ u)
         return mean, var

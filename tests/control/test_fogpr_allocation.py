@@ -99,3 +99,82 @@ def test_controller_with_scaling_and_clip_does_not_allocate() -> None:
     assert gp.stats.refreshes > refreshes
     assert after - before <= MAX_RETAINED_B
     assert peak - before <= MAX_TRANSIENT_B
+
+
+def _measure(step, n: int) -> tuple[int, int]:  # type: ignore[no-untyped-def]
+    """(retained, peak transient) bytes over ``n`` calls of ``step(i)``."""
+    tracemalloc.start()
+    try:
+        before, _ = tracemalloc.get_traced_memory()
+        tracemalloc.reset_peak()
+        for i in range(n):
+            step(i)
+        after, peak = tracemalloc.get_traced_memory()
+    finally:
+        tracemalloc.stop()
+    return after - before, peak - before
+
+
+@pytest.mark.parametrize("residual", [True, False])
+def test_controller_with_the_jacobian_mean_does_not_allocate(residual: bool) -> None:
+    """act and learn with mean = "jacobian" (Broyden step, the p × p solve of W after every
+    pair, rescales that re-express Ĵ) and per-feature scaling, GP on and off."""
+    from rtdom.control.fogpr import FOGPRController
+
+    d, p = 4, 6
+    X, Y = clustered_stream(M + 1200, d, p, seed=3)
+    X[:, 3] *= 1e-3
+    gp = FOGPR(
+        d, p, max_size=M, sigma_rbf=1.0, signal_std=0.002, mean="jacobian", residual=residual
+    )
+    c = FOGPRController(
+        d,
+        p,
+        eta=0.1,
+        max_step_m=0.005,
+        exploration_scale_m=0.0005,
+        gp=gp,
+        zero_anchor=True,
+        input_scaling="per_feature",
+        rescale_ratio=1.01,
+    )
+    s, goal = np.zeros(d), np.full(d, 0.05)
+    for i in range(M + 100):
+        c.learn(X[i], Y[i])
+        c.act(s, goal)
+    refreshes = gp.stats.refreshes
+    W = gp.weights
+
+    def step(i: int) -> None:
+        c.learn(X[M + 100 + i], Y[M + 100 + i])
+        c.act(s, goal)
+
+    retained, transient = _measure(step, 500)
+    assert gp.stats.refreshes > refreshes  # rescales (with their W solve) ran in the window
+    assert not np.array_equal(gp.weights, W)  # and the mean kept learning
+    assert retained <= MAX_RETAINED_B
+    assert transient <= MAX_TRANSIENT_B
+
+
+def test_adaptive_jacobian_does_not_allocate() -> None:
+    """The Jacobian servo's law (act: one p × d product) and learn (Broyden step by BLAS, W by
+    LAPACK in place) allocate no arrays: only Python scalars and LAPACK's return tuple are
+    left, a few hundred bytes at most (before issue 12 round 2 the np.outer and
+    np.linalg.solve temporaries made it 2.1 kB per learn and 1.2 kB per act)."""
+    from rtdom.control.jacobian import AdaptiveJacobianController
+
+    d, p = 4, 6
+    X, Y = clustered_stream(1200, d, p, seed=4)
+    pairs = [(X[i], Y[i]) for i in range(len(X))]  # the views made before the window
+    c = AdaptiveJacobianController(d, p, eta=0.1, max_step_m=0.005)
+    s, goal, dr = np.zeros(d), np.full(d, 0.05), np.zeros(p)
+    for i in range(100):
+        c.learn(*pairs[i])
+        c._act(s, goal, dr)
+    J = c.jacobian
+    learn = _measure(lambda i: c._learn(*pairs[100 + i]), 1000)  # the update itself
+    act = _measure(lambda i: c._act(s, goal, dr), 1000)  # the law, without the fresh Action
+    assert not np.array_equal(c.jacobian, J)  # it did learn
+    for retained, transient in (learn, act):
+        assert retained <= MAX_RETAINED_B
+        assert transient <= 512
