@@ -138,6 +138,13 @@ class FOGPRConfig:
     mean_init_gain: float = param(
         1.0, "'jacobian' mean: initial Ĵ = mean_init_gain·E [feature units per m]"
     )
+    min_progress: float = param(
+        0.0,
+        "'jacobian' mean: the GP's residual may not cut the Jacobian-predicted progress toward "
+        "the goal below this fraction of the mean's own (0 = off, 1 = never against it)",
+        ge=0.0,
+        le=1.0,
+    )
     residual: bool = param(
         True,
         "false: the GP keeps no points and FO-GPR is its mean function alone (with mean = "

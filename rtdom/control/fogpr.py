@@ -348,6 +348,7 @@ class FOGPR:
         self._sd = np.zeros(d)
         self._mp = np.zeros(p)
         self._resid = np.zeros(p)
+        self._g = np.zeros(p)
         self._W = np.zeros((p, d))  # in scaled input units: m(δs) = W·(δs / c)
         self._xs = np.zeros(d)  # the scaled input of the current call
         self._scale = np.ones(d)  # c, the per-feature input scale [feature units]
@@ -538,6 +539,38 @@ class FOGPR:
             np.dot(self._W, sd, out=self._mp)
             out += self._mp
         return out, max(var, 0.0)
+
+    def limit_residual(self, ds: np.ndarray, mu: np.ndarray, min_progress: float) -> bool:
+        """Jacobian mean: keep the residual part of ``mu`` from undoing the mean's progress.
+
+        ``mu`` (``output_dim``,) is a command for the desired feature change ``ds`` whose
+        mean part is ``m = W·ds`` (the Jacobian's law) and whose rest ``ρ = mu − m`` is the
+        GP's correction. Progress is measured by the Jacobian's own first-order prediction
+        in the scaled units, ``P(δr) = (ds/c)ᵀ·Ĵ_s·δr`` (unit-free; ``P(m) ≥ 0`` always,
+        since ``Ĵ_sW`` is positive semi-definite). If ``P(mu) < min_progress·P(m)``, ``mu`` is
+        replaced by ``m + α·ρ`` with the largest ``α`` in [0, 1) that meets the bound, and
+        True is returned; otherwise ``mu`` is unchanged (False). No-op for other means.
+        Allocation-free; runs in ``act``.
+        """
+        J = self.jacobian_model
+        if J is None:
+            return False
+        x = np.divide(ds, self._scale, out=self._xs)
+        m = self._mp
+        np.dot(self._W, x, out=m)
+        g = self._g
+        np.dot(J.JT, x, out=g)  # Ĵ_sᵀ x: P(δr) = g·δr
+        p0 = float(np.dot(g, m))
+        if not p0 > 0.0:
+            return False
+        r = self._resid
+        np.subtract(mu, m, out=r)
+        p1 = float(np.dot(g, r))
+        if p0 + p1 >= min_progress * p0:
+            return False
+        r *= (min_progress - 1.0) * p0 / p1  # p1 < (min_progress − 1)·p0 ≤ 0
+        np.add(m, r, out=mu)
+        return True
 
     def refresh(self) -> None:
         """Rebuild the Gram representation (and the row sums) from the retained points.
@@ -826,6 +859,7 @@ class FOGPRController(Controller):
         query_clip: float = 0.0,
         freeze_after: int = 0,
         rescale_ratio: float = DEFAULT_RESCALE_RATIO,
+        min_progress: float = 0.0,
     ) -> None:
         super().__init__(feature_dim, action_dim, max_step_m=max_step_m)
         check_positive("eta", eta)
@@ -841,6 +875,8 @@ class FOGPRController(Controller):
             raise ValueError(f"freeze_after: must be >= 0 (got {freeze_after})")
         if not (rescale_ratio > 1.0 and math.isfinite(rescale_ratio)):
             raise ValueError(f"rescale_ratio: must be > 1 (got {rescale_ratio})")
+        if not 0.0 <= min_progress <= 1.0:
+            raise ValueError(f"min_progress: must be in [0, 1] (got {min_progress})")
         if gp is None:
             gp = FOGPR(feature_dim, action_dim)
         if (gp.input_dim, gp.output_dim) != (feature_dim, action_dim):
@@ -860,6 +896,9 @@ class FOGPRController(Controller):
         self.query_clip = float(query_clip)
         self.freeze_after = int(freeze_after)
         self.rescale_ratio = float(rescale_ratio)
+        self.min_progress = float(min_progress)
+        #: Ticks on which ``min_progress`` limited the GP's residual (since construction).
+        self.limited = 0
         self._zero = np.zeros(feature_dim)
         self._mu0 = np.zeros(action_dim)
         self._m2 = np.zeros(feature_dim)  # running mean of δs² per feature [feature units²]
@@ -908,6 +947,8 @@ class FOGPRController(Controller):
         _, var = self.gp.predict(q, out=out)
         if self.zero_anchor:
             out -= self._mu0
+        if self.min_progress > 0.0 and self.gp.limit_residual(q, out, self.min_progress):
+            self.limited += 1
         if self.exploration_scale_m == 0.0:
             return var, ActionSource.MEAN
         self._rng.standard_normal(out=self._noise)

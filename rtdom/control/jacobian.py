@@ -119,6 +119,11 @@ class BroydenJacobian:
         only be written in place (views of it are held for BLAS)."""
         return self._J
 
+    @property
+    def JT(self) -> np.ndarray:
+        """``Ĵᵀ`` (p × d) as a live view (no copy, no new view object per call)."""
+        return self._JT
+
     def reset(self) -> None:
         """Back to the initial ``Ĵ``."""
         self._J[...] = self.initial

@@ -61,6 +61,7 @@ def _make_fogpr(cfg: ControllerConfig, feature_dim: int, action_dim: int) -> Con
         input_scaling=c.input_scaling,
         query_clip=c.query_clip,
         freeze_after=c.freeze_after,
+        min_progress=c.min_progress,
     )
 
 

@@ -288,3 +288,43 @@ def test_constructor_names_bad_arguments() -> None:
         FOGPR(D, P, mean="jacobian", initial_jacobian=np.zeros((P, D)))
     with pytest.raises(ValueError, match="relative_damping"):
         AdaptiveJacobianController(D, P, eta=ETA, max_step_m=MAX_STEP_M, relative_damping=-1.0)
+
+
+def test_min_progress_keeps_the_residual_from_undoing_the_mean() -> None:
+    """A residual that cancels the Jacobian's command (the near-goal stall: the GP learned
+    that small feature changes need no motion) is cut back until the Jacobian-predicted
+    progress is min_progress of the mean's own; a residual that helps is left alone."""
+    gp = FOGPR(D, P, mean="jacobian", sigma_rbf=0.01)
+    S, R = random_pairs(20, seed=7)
+    for ds, dr in zip(S, R, strict=True):
+        gp.update(ds, dr)
+    q = np.array([0.002, -0.001, 0.001, 0.0005])
+    J, W = gp.jacobian, gp.weights
+    assert J is not None
+    m = W @ q
+    progress = lambda dr: float(q @ J @ dr)  # noqa: E731  (unscaled units: scale is 1 here)
+    assert progress(m) > 0.0
+    for rho, kappa in (
+        (-0.9 * m, 0.5),
+        (-1.5 * m + np.array([0.0, 0.0, 0.0, 0.0, 1e-3, 0.0]), 0.25),
+    ):
+        mu = m + rho
+        assert gp.limit_residual(q, mu, kappa)
+        assert progress(mu) == pytest.approx(kappa * progress(m), rel=1e-9)
+        alpha = np.linalg.lstsq(rho[:, None], mu - m, rcond=None)[0][0]
+        np.testing.assert_allclose(mu, m + alpha * rho, rtol=1e-9, atol=1e-15)  # along ρ
+    helpful = m + 0.3 * m + np.array([1e-4, 0.0, 0.0, 0.0, 0.0, -1e-4])
+    mu = helpful.copy()
+    assert not gp.limit_residual(q, mu, 0.5)
+    np.testing.assert_array_equal(mu, helpful)
+    assert not FOGPR(D, P, mean="linear").limit_residual(q, mu, 0.5)  # Jacobian mean only
+
+
+def test_min_progress_is_counted_and_validated() -> None:
+    cfg = build(ControllerConfig, {"fogpr": {"mean": "jacobian", "min_progress": 0.5}})
+    c = make_controller(cfg, D, P)
+    assert isinstance(c, FOGPRController) and c.min_progress == 0.5
+    with pytest.raises(ConfigError, match=r"controller\.fogpr\.min_progress"):
+        build(ControllerConfig, {"fogpr": {"min_progress": 1.5}}, prefix="controller")
+    with pytest.raises(ValueError, match="min_progress"):
+        FOGPRController(D, P, eta=ETA, max_step_m=MAX_STEP_M, min_progress=-0.1)
