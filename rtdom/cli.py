@@ -248,6 +248,10 @@ def _cmd_record(args: argparse.Namespace) -> int:
 
 
 def _cmd_eval(args: argparse.Namespace) -> int:
+    if args.kind == "control":
+        from rtdom.tasks.eval_control import main as main_control
+
+        return main_control(list(args.rest))
     from rtdom.tasks.dagger import main_eval
 
     return main_eval(list(args.rest))
@@ -420,9 +424,17 @@ def build_parser() -> argparse.ArgumentParser:
     )
     add_record_arguments(record)
     record.set_defaults(func=_cmd_record)
-    evaluate = sub.add_parser("eval", help="evaluate a saved offline controller on fresh problems")
-    evaluate.add_argument("kind", choices=("forest",))
-    evaluate.add_argument("rest", nargs=argparse.REMAINDER, help="MODEL --task T --problems N ...")
+    evaluate = sub.add_parser(
+        "eval",
+        help="evaluate: 'control' runs the paper's online-control suite; 'forest' a saved "
+        "forest on fresh problems",
+    )
+    evaluate.add_argument("kind", choices=("control", "forest"))
+    evaluate.add_argument(
+        "rest",
+        nargs=argparse.REMAINDER,
+        help="control: --task T --controller C --seeds N ...; forest: MODEL --task T ...",
+    )
     evaluate.set_defaults(func=_cmd_eval)
 
     bench = sub.add_parser("bench", help="run a benchmark (same as tools/bench_NAME.py)")

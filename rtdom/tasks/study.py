@@ -171,7 +171,9 @@ class EpisodeSpec:
     (unless the overrides set it) and the emulated feature noise. ``explore_ticks`` > 0 runs
     an open-loop exploration phase (:func:`explore_pairs`) on a separate world first and
     hands its pairs to the controller's ``learn`` before the goal is set (the offline GP's
-    training data; an online controller keeps learning after it).
+    training data; an online controller keeps learning after it);
+    ``freeze_after_exploration`` then stops an FO-GPR controller learning once those pairs
+    are in (the offline GP: fitted once, then frozen).
     """
 
     obj: str
@@ -184,6 +186,7 @@ class EpisodeSpec:
     lag_ticks: int = 0
     noise_std: float = 0.0
     explore_ticks: int = 0
+    freeze_after_exploration: bool = False
 
 
 @dataclass
@@ -205,6 +208,10 @@ class EpisodeResult:
     step_clamps: int  # ticks whose δr the envelope's per-tick step limit shortened
     learned: int
     offsets_m: list[list[float]]
+    errors: list[float] = field(default_factory=list)  # feature error per tick after the goal
+    #: Pairs FO-GPR's model took in (exploration + episode; a frozen model takes none); −1
+    #: for the other controllers.
+    model_pairs: int = -1
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)
@@ -329,6 +336,8 @@ def run_episode(spec: EpisodeSpec) -> EpisodeResult:
         if pairs is not None:
             for ds, dr in zip(*pairs, strict=True):
                 loop.controller.learn(ds, dr)
+            if spec.freeze_after_exploration:
+                _freeze(loop.controller)
         if spec.lag_ticks or spec.noise_std:
             loop.features = FaultyFeatures(run.features, spec.lag_ticks, spec.noise_std, spec.seed)
         run.step()
@@ -367,7 +376,20 @@ def run_episode(spec: EpisodeSpec) -> EpisodeResult:
             step_clamps=steps,
             learned=loop.learned,
             offsets_m=offsets.round(5).tolist(),
+            errors=[round(e, 6) for e in errors],
+            model_pairs=int(getattr(loop.controller, "pairs", -1)),
         )
+
+
+def _freeze(controller: Any) -> None:
+    """Stop ``controller`` learning from now on (the offline GP after its exploration)."""
+    from rtdom.control.fogpr import FOGPRController
+
+    if not isinstance(controller, FOGPRController):
+        raise ValueError(
+            f"freeze_after_exploration: only FO-GPR can be frozen (got {type(controller).__name__})"
+        )
+    controller.freeze_after = max(controller.pairs, 1)
 
 
 def summarise(results: list[EpisodeResult]) -> dict[str, Any]:

@@ -1,0 +1,139 @@
+"""The paper's online-control tasks, each named with its object, features, goals and success.
+
+The paper evaluates its GPR-based controller on six tasks ("The set of tasks used to evaluate
+the performance of the GPR-based nonlinear DOM controller") and its random forest on a
+4-corner cloth. Each :class:`Task` here says what one of them is in rtdom's simulated world:
+the object and its configuration file, the feature vector, how goals are made (a
+:class:`~rtdom.tasks.study.GoalRange` of gripper-pair motions, drawn per seed), the success
+criterion, the time limit, and which seeds were used for tuning.
+
+Success (every task built so far): the loop's goal manager reports the goal *reached* — the
+feature error ``‖s* − s‖`` at or below the task's tolerance — within the time limit
+(:meth:`Task.succeeded`). The time to converge is the time of the tick that reached it.
+
+Seeds. Seeds 0–7 and 100–105 (and 200–209, the check of the shipped FO-GPR settings) were
+used while tuning FO-GPR (issue 12's study, ``tools/fogpr_study.py``); the README's table is
+measured on :data:`HELD_OUT_FIRST_SEED` onwards, which no tuning run ever used.
+
+Not built yet (named in :data:`NOT_BUILT`, refused with the reason): the occluded sheet (c)
+needs an occluder in the scene and features from the rendered frame; the peg-in-hole tasks
+(d, e) need pegs, holes and a lowering phase in the world; the towel folding task (f) needs
+the 135-D extended-FPFH feature.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+from rtdom.tasks.study import EpisodeResult, GoalRange
+
+__all__ = [
+    "HELD_OUT_FIRST_SEED",
+    "NOT_BUILT",
+    "TASKS",
+    "TUNING_SEEDS",
+    "Task",
+    "UnknownTask",
+    "get_task",
+]
+
+#: Seeds the FO-GPR study tuned on (never report on these).
+TUNING_SEEDS: tuple[int, ...] = (*range(0, 8), *range(100, 106), *range(200, 210))
+#: The held-out seeds start here (the README's table: 20 seeds from it).
+HELD_OUT_FIRST_SEED = 1000
+
+
+class UnknownTask(ValueError):
+    """A task name that is not in the catalogue (the message lists the valid ones)."""
+
+
+@dataclass(frozen=True)
+class Task:
+    """One task of the suite (see the module docstring).
+
+    ``obj`` is a key of :data:`rtdom.tasks.study.OBJECTS` (its configuration file and the
+    overrides that make the task); ``tolerance`` is in the features' units; ``time_limit_s``
+    is simulated time at the control rate (30 Hz). ``explore_ticks`` is the exploration phase
+    the offline GP is fitted on before it is frozen.
+    """
+
+    name: str
+    paper: str
+    obj: str
+    features: str
+    success: str
+    goal_range: GoalRange = field(default_factory=GoalRange)
+    tolerance: float = 0.003
+    time_limit_s: float = 20.0
+    explore_ticks: int = 150
+
+    def max_ticks(self, control_rate_hz: float = 30.0) -> int:
+        """The time limit in control ticks."""
+        return round(self.time_limit_s * control_rate_hz)
+
+    def succeeded(self, result: EpisodeResult, control_rate_hz: float = 30.0) -> bool:
+        """The task's success criterion on one episode: the goal reached (error ≤
+        ``tolerance``) within the time limit."""
+        return bool(
+            result.reached
+            and result.time_s is not None
+            and result.ticks <= self.max_ticks(control_rate_hz)
+            and result.final_error <= self.tolerance
+        )
+
+
+_BEND = "goal reached: the feature error ‖s* − s‖ at or below the tolerance within the time limit"
+
+TASKS: dict[str, Task] = {
+    t.name: t
+    for t in (
+        Task(
+            name="towel_bend",
+            paper="(a) rolled towel bending",
+            obj="towel",
+            features="s = [c, d]: centroid of the marked points (3) and squared distance of the "
+            "first two (1), metres",
+            success=_BEND,
+        ),
+        Task(
+            name="sheet_bend",
+            paper="(b) plastic sheet bending",
+            obj="sheet",
+            features="s = [c, σ]: centroid of the marked points (3) and their surface "
+            "variation (1)",
+            success=_BEND,
+        ),
+        Task(
+            name="cloth_corners",
+            paper="4-corner cloth (the random forest's object)",
+            obj="cloth",
+            features="s = [c, d]: centroid (3) and squared distance of the first two marked "
+            "points (1); v2, v3 held still by the scripted human",
+            success=_BEND,
+        ),
+    )
+}
+
+#: The paper's tasks rtdom does not build yet, with what each needs.
+NOT_BUILT: dict[str, str] = {
+    "sheet_occluded": "(c) sheet bending under occlusion: needs an occluder in the scene and "
+    "features from the rendered frame",
+    "peg_in_hole": "(d) peg-in-hole, unstretchable fabric: needs pegs, holes and a lowering "
+    "phase in the world",
+    "peg_in_hole_stretch": "(e) peg-in-hole, stretchable fabric: as (d), with a stretchable fabric",
+    "towel_fold": "(f) towel folding: needs the 135-D extended-FPFH feature and its "
+    "exploration phase",
+}
+
+
+def get_task(name: str) -> Task:
+    """The task ``name``; :class:`UnknownTask` (listing the valid names, and saying why a
+    paper task that is not built is missing) otherwise."""
+    try:
+        return TASKS[name]
+    except KeyError:
+        pass
+    valid = ", ".join(sorted(TASKS))
+    if name in NOT_BUILT:
+        raise UnknownTask(f"task {name!r} is not built yet ({NOT_BUILT[name]}); built: {valid}")
+    raise UnknownTask(f"unknown task {name!r}; valid tasks: {valid}")

@@ -1,0 +1,375 @@
+"""``rtdom eval control``: the paper's online-control experiments as one reproducible suite.
+
+Each (task, controller, seed) is one lockstep episode (:func:`rtdom.tasks.study.run_episode`:
+the real loop, controllers, IK and envelope against the MuJoCo world, stepped in simulated
+time, so an episode is deterministic for its spec). The tasks are the catalogue's
+(:mod:`rtdom.tasks.catalogue`); the controllers (:data:`CONTROLLERS`) are
+
+- ``fogpr``: FO-GPR as the object's configuration file ships it (the settings the README's
+  table is measured with);
+- ``gpr``: standard GPR, unbounded: the same GP with no forgetting within an episode (its
+  ``max_size`` set to more pairs than the episode can make: one per tick);
+- ``offline``: the same GP fitted once on the task's open-loop exploration phase, then frozen
+  (the paper's online-versus-offline comparison);
+- ``jacobian``: the adaptive-Jacobian baseline (Broyden update, damped inverse);
+- ``linear``: the fixed linear servo.
+
+Runs are independent, so they go to a pool: local worker processes by default (``--workers``,
+one per core), or an existing Ray cluster with ``--ray ADDRESS`` (Ray is an optional extra:
+``pip install rtdom[ray]``). Results come back in the order of the specs whatever the backend,
+so the same seeds give the same table in one process, in a local pool or on Ray.
+
+Printed and written (``--json``) per task and controller: success rate (the task's criterion,
+:meth:`~rtdom.tasks.catalogue.Task.succeeded`), median and p90 time to converge over the
+successful episodes, median final feature error, IK failures and envelope clamps; the JSON
+also holds every episode with its per-tick error. ``--plots DIR`` draws per task the feature
+error against time (median and interquartile band per controller; an episode that ended keeps
+its last error).
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import json
+import math
+import multiprocessing
+import platform
+import sys
+import time
+from collections.abc import Callable, Iterable, Iterator, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from rtdom.tasks.catalogue import HELD_OUT_FIRST_SEED, NOT_BUILT, TASKS, Task, get_task
+from rtdom.tasks.study import EpisodeResult, EpisodeSpec, summarise
+
+__all__ = [
+    "CONTROLLERS",
+    "ControllerVariant",
+    "UnknownController",
+    "episode_specs",
+    "main",
+    "run_specs",
+    "summary_table",
+]
+
+
+class UnknownController(ValueError):
+    """A controller name that is not in :data:`CONTROLLERS` (the message lists them)."""
+
+
+@dataclass(frozen=True)
+class ControllerVariant:
+    """A controller of the suite: config overrides on the task's file, whether it is fitted
+    on the exploration phase and frozen (``offline``), and whether the GP keeps every pair of
+    the episode (``unbounded``: ``max_size`` = the episode's ticks + exploration + 1)."""
+
+    name: str
+    description: str
+    overrides: dict[str, Any]
+    offline: bool = False
+    unbounded: bool = False
+
+
+CONTROLLERS: dict[str, ControllerVariant] = {
+    v.name: v
+    for v in (
+        ControllerVariant("fogpr", "FO-GPR, as shipped", {"controller": {"name": "fogpr"}}),
+        ControllerVariant(
+            "gpr",
+            "standard GPR, no forgetting (M > the episode's pairs)",
+            {"controller": {"name": "fogpr"}},
+            unbounded=True,
+        ),
+        ControllerVariant(
+            "offline",
+            "FO-GPR fitted on the exploration phase, then frozen",
+            {"controller": {"name": "fogpr"}},
+            offline=True,
+        ),
+        ControllerVariant(
+            "jacobian", "adaptive Jacobian (baseline)", {"controller": {"name": "jacobian"}}
+        ),
+        ControllerVariant("linear", "linear servo", {"controller": {"name": "linear"}}),
+    )
+}
+
+
+def _names(text: str, valid: Iterable[str]) -> list[str]:
+    if text == "all":
+        return list(valid)
+    return [n.strip() for n in text.split(",") if n.strip()]
+
+
+def resolve_tasks(text: str) -> list[Task]:
+    """``all`` or comma-separated task names → tasks (``UnknownTask`` names the valid ones)."""
+    return [get_task(n) for n in _names(text, TASKS)]
+
+
+def resolve_controllers(text: str) -> list[ControllerVariant]:
+    """``all`` or comma-separated controller names → variants (:class:`UnknownController`)."""
+    out = []
+    for n in _names(text, CONTROLLERS):
+        if n not in CONTROLLERS:
+            raise UnknownController(
+                f"unknown controller {n!r}; valid controllers: {', '.join(CONTROLLERS)}"
+            )
+        out.append(CONTROLLERS[n])
+    return out
+
+
+def episode_specs(
+    tasks: Sequence[Task],
+    controllers: Sequence[ControllerVariant],
+    seeds: Sequence[int],
+    *,
+    time_limit_s: float | None = None,
+    explore_ticks: int | None = None,
+) -> list[EpisodeSpec]:
+    """One spec per (task, controller, seed), in that nesting order (the table's order).
+    ``time_limit_s`` / ``explore_ticks`` replace the tasks' own (smoke sizes)."""
+    specs = []
+    for task in tasks:
+        limit = task.time_limit_s if time_limit_s is None else time_limit_s
+        explore = task.explore_ticks if explore_ticks is None else explore_ticks
+        max_ticks = round(limit * 30.0)
+        for ctl in controllers:
+            overrides = ctl.overrides
+            if ctl.unbounded:
+                size = max_ticks + (explore if ctl.offline else 0) + 1
+                overrides = {"controller": {**overrides["controller"], "fogpr": {"max_size": size}}}
+            for seed in seeds:
+                specs.append(
+                    EpisodeSpec(
+                        task.obj,
+                        f"{task.name}/{ctl.name}",
+                        overrides,
+                        int(seed),
+                        goal_range=task.goal_range,
+                        tolerance=task.tolerance,
+                        max_ticks=max_ticks,
+                        explore_ticks=explore if ctl.offline else 0,
+                        freeze_after_exploration=ctl.offline,
+                    )
+                )
+    return specs
+
+
+def _run_one(spec: EpisodeSpec) -> EpisodeResult:
+    from rtdom.tasks.study import run_episode
+
+    return run_episode(spec)
+
+
+def run_specs(
+    specs: Sequence[EpisodeSpec],
+    *,
+    workers: int = 1,
+    ray_address: str | None = None,
+) -> Iterator[EpisodeResult]:
+    """The episodes of ``specs``, yielded in the order of ``specs`` as they complete.
+
+    ``workers`` > 1: a local pool of that many spawned processes (a fresh interpreter each:
+    MuJoCo and OpenCV are not fork-safe once used). ``ray_address``: remote tasks on that
+    Ray cluster (``"auto"``, ``"local"`` or ``host:port``); Ray must be installed."""
+    if ray_address is not None:
+        yield from _run_ray(specs, ray_address)
+        return
+    if workers <= 1:
+        yield from map(_run_one, specs)
+        return
+    with multiprocessing.get_context("spawn").Pool(workers) as pool:
+        yield from pool.imap(_run_one, specs, chunksize=1)  # ordered: same output every run
+
+
+def _run_ray(specs: Sequence[EpisodeSpec], address: str) -> Iterator[EpisodeResult]:
+    try:
+        import ray  # type: ignore[import-not-found]
+    except ImportError as exc:
+        raise RuntimeError("--ray needs Ray, an optional extra: pip install 'rtdom[ray]'") from exc
+    ray.init(address=None if address == "local" else address, ignore_reinit_error=True)
+    remote = ray.remote(_run_one)
+    refs = [remote.remote(s) for s in specs]
+    for ref in refs:  # in spec order, whatever order the cluster finishes them in
+        yield ray.get(ref)
+
+
+def summary_table(
+    results: Sequence[EpisodeResult],
+    tasks: Sequence[Task],
+    controllers: Sequence[ControllerVariant],
+) -> dict[str, dict[str, Any]]:
+    """Per ``task/controller``: :func:`~rtdom.tasks.study.summarise`, with ``success`` and
+    ``reached`` by the task's own criterion."""
+    out: dict[str, dict[str, Any]] = {}
+    for task in tasks:
+        for ctl in controllers:
+            key = f"{task.name}/{ctl.name}"
+            rs = [r for r in results if r.variant == key]
+            s = summarise(rs)
+            ok = [task.succeeded(r) for r in rs]
+            s["reached"] = sum(ok)
+            s["success"] = sum(ok) / len(rs) if rs else math.nan
+            s["failed_seeds"] = [r.seed for r, k in zip(rs, ok, strict=True) if not k]
+            out[key] = s
+    return out
+
+
+def format_table(summaries: dict[str, dict[str, Any]]) -> str:
+    """The printed table (one row per task and controller)."""
+
+    def f(x: float) -> str:
+        return "-" if math.isnan(x) else f"{x:.2f}"
+
+    lines = [
+        f"{'task':14} {'controller':10} {'success':>12} {'t50 [s]':>8} {'t90 [s]':>8} "
+        f"{'final50':>8} {'ik':>4} {'clamps':>6}  failed seeds"
+    ]
+    for key, s in summaries.items():
+        task, ctl = key.split("/")
+        rate = f"{s['reached']}/{s['episodes']} {100 * s['success']:3.0f}%"
+        lines.append(
+            f"{task:14} {ctl:10} {rate:>12} {f(s['time_p50_s']):>8} {f(s['time_p90_s']):>8} "
+            f"{s['final_error_p50']:8.4f} {s['ik_failures']:>4} {s['envelope_clamps']:>6}  "
+            f"{s['failed_seeds']}"
+        )
+    return "\n".join(lines)
+
+
+def write_plots(
+    results: Sequence[EpisodeResult],
+    tasks: Sequence[Task],
+    controllers: Sequence[ControllerVariant],
+    out_dir: Path,
+    control_rate_hz: float = 30.0,
+) -> list[Path]:
+    """Per task, ``error_<task>.png``: feature error against time, the median and the
+    interquartile band per controller (an episode that ended keeps its last error)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    out_dir.mkdir(parents=True, exist_ok=True)
+    paths = []
+    for task in tasks:
+        fig, ax = plt.subplots(figsize=(7, 4))
+        for ctl in controllers:
+            rs = [r for r in results if r.variant == f"{task.name}/{ctl.name}" and r.errors]
+            if not rs:
+                continue
+            n = max(len(r.errors) for r in rs)
+            E = np.array([r.errors + [r.errors[-1]] * (n - len(r.errors)) for r in rs])
+            t = np.arange(1, n + 1) / control_rate_hz
+            q25, q50, q75 = np.percentile(E, [25, 50, 75], axis=0)
+            (line,) = ax.plot(t, q50, label=f"{ctl.name} ({len(rs)})")
+            ax.fill_between(t, q25, q75, color=line.get_color(), alpha=0.2)
+        ax.axhline(task.tolerance, color="k", lw=0.8, ls="--", label="tolerance")
+        ax.set_yscale("log")
+        ax.set_xlabel("time after the goal [s]")
+        ax.set_ylabel("feature error ‖s* − s‖")
+        ax.set_title(f"{task.name}: {task.paper}")
+        ax.legend(fontsize=8)
+        fig.tight_layout()
+        path = out_dir / f"error_{task.name}.png"
+        fig.savefig(path, dpi=110)
+        plt.close(fig)
+        paths.append(path)
+    return paths
+
+
+def _progress(k: int, n: int, r: EpisodeResult, t0: float) -> None:
+    width = 24
+    done = round(width * k / n)
+    outcome = f"reached in {r.time_s:.2f} s" if r.time_s is not None else "failed"
+    print(
+        f"\r[{'#' * done}{'.' * (width - done)}] {k}/{n} {time.perf_counter() - t0:6.0f} s  "
+        f"{r.variant} seed {r.seed}: {outcome}".ljust(100),
+        end="" if k < n else "\n",
+        file=sys.stderr,
+        flush=True,
+    )
+
+
+def parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="rtdom eval control", description=__doc__.splitlines()[0] if __doc__ else None
+    )
+    p.add_argument("--task", default="all", help=f"'all' or comma-separated: {', '.join(TASKS)}")
+    p.add_argument(
+        "--controller", default="all", help=f"'all' or comma-separated: {', '.join(CONTROLLERS)}"
+    )
+    p.add_argument("--seeds", type=int, default=20, help="number of seeds per task")
+    p.add_argument(
+        "--seed",
+        type=int,
+        default=HELD_OUT_FIRST_SEED,
+        help=f"first seed (default {HELD_OUT_FIRST_SEED}: the held-out seeds)",
+    )
+    p.add_argument("--json", default=None, help="write summaries and episodes here")
+    p.add_argument("--plots", default=None, help="write the PNG plots into this folder")
+    p.add_argument("--workers", type=int, default=2, help="local worker processes (1: in process)")
+    p.add_argument("--ray", default=None, metavar="ADDRESS", help="run on this Ray cluster")
+    p.add_argument(
+        "--time-limit", type=float, default=None, help="replace the tasks' time limit [s]"
+    )
+    p.add_argument(
+        "--explore-ticks", type=int, default=None, help="replace the offline GP's exploration"
+    )
+    return p
+
+
+def main(argv: list[str] | None = None, *, progress: Callable[..., None] | None = _progress) -> int:
+    """Run the suite (module docstring). Exit 2 with one line on a bad task or controller."""
+    a = parser().parse_args(argv)
+    try:
+        tasks = resolve_tasks(a.task)
+        controllers = resolve_controllers(a.controller)
+    except ValueError as exc:
+        print(f"rtdom eval control: {exc}", file=sys.stderr)
+        return 2
+    if a.seeds < 1:
+        print("rtdom eval control: --seeds must be >= 1", file=sys.stderr)
+        return 2
+    seeds = list(range(a.seed, a.seed + a.seeds))
+    specs = episode_specs(
+        tasks, controllers, seeds, time_limit_s=a.time_limit, explore_ticks=a.explore_ticks
+    )
+    t0 = time.perf_counter()
+    results: list[EpisodeResult] = []
+    with contextlib.suppress(KeyboardInterrupt):
+        for r in run_specs(specs, workers=a.workers, ray_address=a.ray):
+            results.append(r)
+            if progress is not None:
+                progress(len(results), len(specs), r, t0)
+    if len(results) < len(specs):
+        print(f"interrupted after {len(results)} of {len(specs)} runs", file=sys.stderr)
+        return 130
+    wall_s = time.perf_counter() - t0
+    summaries = summary_table(results, tasks, controllers)
+    print(
+        f"seeds {seeds[0]}..{seeds[-1]} ({len(seeds)} per task); {len(specs)} runs in {wall_s:.0f} s"
+    )
+    print(format_table(summaries))
+    if NOT_BUILT and a.task == "all":
+        print("not built: " + "; ".join(NOT_BUILT.values()))
+    if a.json:
+        doc = {
+            "machine": {"node": platform.node(), "python": platform.python_version()},
+            "args": vars(a),
+            "seeds": seeds,
+            "tasks": {t.name: {"paper": t.paper, "features": t.features} for t in tasks},
+            "controllers": {c.name: c.description for c in controllers},
+            "summaries": summaries,
+            "episodes": [r.to_dict() for r in results],
+        }
+        Path(a.json).write_text(json.dumps(doc, indent=1) + "\n", encoding="utf-8")
+        print(f"wrote {a.json}")
+    if a.plots:
+        for path in write_plots(results, tasks, controllers, Path(a.plots)):
+            print(f"wrote {path}")
+    return 0

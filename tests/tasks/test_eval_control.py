@@ -1,0 +1,122 @@
+"""The online-control suite (``rtdom eval control``): names, success criterion, determinism.
+
+Every episode here is a real lockstep run (MuJoCo world, loop, controller, IK, envelope), kept
+to a few simulated seconds so the file runs in CI.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+from pathlib import Path
+
+import pytest
+
+from rtdom.tasks.catalogue import (
+    HELD_OUT_FIRST_SEED,
+    NOT_BUILT,
+    TASKS,
+    TUNING_SEEDS,
+    UnknownTask,
+    get_task,
+)
+from rtdom.tasks.eval_control import (
+    CONTROLLERS,
+    UnknownController,
+    episode_specs,
+    main,
+    resolve_controllers,
+    run_specs,
+)
+from rtdom.tasks.study import OBJECTS, GoalRange, run_episode
+
+ZERO_RANGE = GoalRange(
+    forward_m=(0.0, 0.0),
+    lateral_m=(0.0, 0.0),
+    lift_m=(0.0, 0.0),
+    separation_m=(0.0, 0.0),
+    yaw_deg=(0.0, 0.0),
+    tilt_m=(0.0, 0.0),
+)
+
+
+def test_bad_task_and_controller_names_are_refused_with_the_valid_ones(
+    capsys: pytest.CaptureFixture[str],
+) -> None:
+    with pytest.raises(UnknownTask, match="valid tasks: cloth_corners, sheet_bend, towel_bend"):
+        get_task("towl_bend")
+    with pytest.raises(UnknownTask, match="not built yet.*peg"):
+        get_task("peg_in_hole")
+    with pytest.raises(UnknownController, match="valid controllers: fogpr, gpr, offline"):
+        resolve_controllers("fogpr,gp")
+    assert main(["--task", "towl_bend"]) == 2
+    assert "valid tasks" in capsys.readouterr().err
+    assert main(["--controller", "forest"]) == 2
+    assert "valid controllers" in capsys.readouterr().err
+
+
+def test_the_catalogue_names_real_objects_and_keeps_held_out_seeds_apart() -> None:
+    assert set(TASKS).isdisjoint(NOT_BUILT)
+    for task in TASKS.values():
+        assert task.obj in OBJECTS
+    assert max(TUNING_SEEDS) < HELD_OUT_FIRST_SEED
+
+
+def test_success_criterion_on_a_constructed_success_and_failure() -> None:
+    """A goal equal to the home shape is reached (success); a goal the object cannot reach
+    within a 1 s limit is not (failure); a goal reached after the limit does not count."""
+    task = dataclasses.replace(TASKS["towel_bend"], goal_range=ZERO_RANGE, time_limit_s=1.0)
+    (ok_spec,) = episode_specs([task], [CONTROLLERS["linear"]], [HELD_OUT_FIRST_SEED])
+    ok = run_episode(ok_spec)
+    assert ok.reached and task.succeeded(ok)
+    assert ok.final_error <= task.tolerance
+
+    far = dataclasses.replace(TASKS["towel_bend"], time_limit_s=0.5)  # 15 ticks: too short
+    (far_spec,) = episode_specs([far], [CONTROLLERS["linear"]], [HELD_OUT_FIRST_SEED])
+    bad = run_episode(far_spec)
+    assert not bad.reached and not far.succeeded(bad)
+    assert bad.final_error > far.tolerance
+    assert bad.ticks == far.max_ticks()
+
+    late = dataclasses.replace(ok, ticks=task.max_ticks() + 1)
+    assert not task.succeeded(late)
+
+
+def test_the_offline_controller_stops_learning_after_its_exploration() -> None:
+    task = dataclasses.replace(TASKS["towel_bend"], time_limit_s=0.5, explore_ticks=20)
+    specs = episode_specs([task], [CONTROLLERS["offline"], CONTROLLERS["fogpr"]], [7])
+    offline, online = (run_episode(s) for s in specs)
+    # The loop offered both models its pairs; the frozen one kept only the exploration's.
+    assert offline.learned > 0 and online.learned > 0
+    assert 0 < offline.model_pairs <= task.explore_ticks
+    assert online.model_pairs == online.learned
+
+
+@pytest.mark.timeout(600)
+def test_smoke_suite_gives_the_same_table_in_a_pool_and_in_one_process(tmp_path: Path) -> None:
+    """The CI size of the suite: one task, every controller, one seed, 1 s; run in a local
+    pool of two workers, then again in this process: the same episodes, error for error."""
+    out, plots = tmp_path / "eval.json", tmp_path / "plots"
+    args = ["--task", "towel_bend", "--seeds", "1", "--time-limit", "1", "--explore-ticks", "20"]
+    assert main([*args, "--workers", "2", "--json", str(out), "--plots", str(plots)]) == 0
+    doc = json.loads(out.read_text())
+    assert set(doc["summaries"]) == {f"towel_bend/{c}" for c in CONTROLLERS}
+    for s in doc["summaries"].values():
+        assert s["episodes"] == 1 and 0.0 <= s["success"] <= 1.0
+    assert (plots / "error_towel_bend.png").stat().st_size > 1000
+    specs = episode_specs(
+        [TASKS["towel_bend"]],
+        list(CONTROLLERS.values()),
+        [HELD_OUT_FIRST_SEED],
+        time_limit_s=1.0,
+        explore_ticks=20,
+    )
+    in_process = [r.to_dict() for r in run_specs(specs, workers=1)]
+    pooled = doc["episodes"]
+    assert len(pooled) == len(in_process)
+    for a, b in zip(pooled, in_process, strict=True):
+        assert a["variant"] == b["variant"] and a["seed"] == b["seed"]
+        assert a["errors"] == b["errors"]
+        assert a["reached"] == b["reached"] and a["ticks"] == b["ticks"]
+        assert math.isclose(a["final_error"], b["final_error"], rel_tol=0, abs_tol=0)
