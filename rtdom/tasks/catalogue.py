@@ -54,7 +54,9 @@ class Task:
     ``obj`` is a key of :data:`rtdom.tasks.study.OBJECTS` (its configuration file and the
     overrides that make the task); ``tolerance`` is in the features' units; ``time_limit_s``
     is simulated time at the control rate (30 Hz). ``explore_ticks`` is the exploration phase
-    the offline GP is fitted on before it is frozen.
+    the offline GP is fitted on before it is frozen. A goal closer than ``min_start_error``
+    to the start shape is redrawn (twice the tolerance: a goal the object nearly meets
+    already measures nothing).
     """
 
     name: str
@@ -66,6 +68,7 @@ class Task:
     tolerance: float = 0.003
     time_limit_s: float = 20.0
     explore_ticks: int = 150
+    min_start_error: float = 0.006
 
     def max_ticks(self, control_rate_hz: float = 30.0) -> int:
         """The time limit in control ticks."""

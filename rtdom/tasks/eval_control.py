@@ -154,6 +154,7 @@ def episode_specs(
                         max_ticks=max_ticks,
                         explore_ticks=explore if ctl.offline else 0,
                         freeze_after_exploration=ctl.offline,
+                        min_start_error=task.min_start_error,
                     )
                 )
     return specs

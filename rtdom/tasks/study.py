@@ -71,6 +71,9 @@ OBJECTS: dict[str, tuple[str, dict[str, Any]]] = {
     "fabric": ("fabric.toml", {}),
 }
 
+#: Draws of one seed's goal before :func:`run_episode` gives up on ``min_start_error``.
+MAX_GOAL_DRAWS = 10
+
 #: The grippers' separation at home [m] (the objects are 0.30 m between the grasps).
 HOME_SEPARATION_M = 0.30
 
@@ -92,10 +95,12 @@ class GoalRange:
     yaw_deg: tuple[float, float] = (-30.0, 30.0)
     tilt_m: tuple[float, float] = (-0.04, 0.04)
 
-    def offsets(self, seed: int, home_m: np.ndarray) -> np.ndarray:
+    def offsets(self, seed: int, home_m: np.ndarray, redraw: int = 0) -> np.ndarray:
         """The (2, 3) gripper offsets [m] of goal ``seed`` from the home TCPs ``home_m``
-        (rows left, right; robot base frame)."""
-        rng = np.random.default_rng([12, int(seed)])
+        (rows left, right; robot base frame). ``redraw`` > 0 gives the seed's further
+        independent draws (for a goal the object already meets)."""
+        key = [12, int(seed)] if redraw == 0 else [12, int(seed), int(redraw)]
+        rng = np.random.default_rng(key)
 
         def draw(iv: tuple[float, float]) -> float:
             return float(rng.uniform(iv[0], iv[1]))
@@ -173,7 +178,10 @@ class EpisodeSpec:
     hands its pairs to the controller's ``learn`` before the goal is set (the offline GP's
     training data; an online controller keeps learning after it);
     ``freeze_after_exploration`` then stops an FO-GPR controller learning once those pairs
-    are in (the offline GP: fitted once, then frozen).
+    are in (the offline GP: fitted once, then frozen). ``min_start_error`` > 0: a goal whose
+    error at the start is below it (the object already meets it: nothing to servo) is
+    redrawn (:meth:`GoalRange.offsets` ``redraw`` 1, 2, … of the same seed, at most
+    :data:`MAX_GOAL_DRAWS`).
     """
 
     obj: str
@@ -187,6 +195,7 @@ class EpisodeSpec:
     noise_std: float = 0.0
     explore_ticks: int = 0
     freeze_after_exploration: bool = False
+    min_start_error: float = 0.0
 
 
 @dataclass
@@ -331,8 +340,17 @@ def run_episode(spec: EpisodeSpec) -> EpisodeResult:
         home = np.stack(
             [loop.kin.fk(a, run.world.joint_state(a)[0])[:3, 3] for a in ("left", "right")]
         )
-        offsets = spec.goal_range.offsets(spec.seed, home)
-        goal = goal_from_offsets(cfg, offsets)
+        s_home = run.features.latest().values.copy()
+        for redraw in range(MAX_GOAL_DRAWS):
+            offsets = spec.goal_range.offsets(spec.seed, home, redraw)
+            goal = goal_from_offsets(cfg, offsets)
+            if float(np.linalg.norm(goal - s_home)) >= spec.min_start_error:
+                break
+        else:
+            raise RuntimeError(
+                f"seed {spec.seed}: no goal of {MAX_GOAL_DRAWS} draws is {spec.min_start_error:g} "
+                "from the start shape (the goal range is too narrow)"
+            )
         if pairs is not None:
             for ds, dr in zip(*pairs, strict=True):
                 loop.controller.learn(ds, dr)

@@ -120,3 +120,15 @@ def test_smoke_suite_gives_the_same_table_in_a_pool_and_in_one_process(tmp_path:
         assert a["errors"] == b["errors"]
         assert a["reached"] == b["reached"] and a["ticks"] == b["ticks"]
         assert math.isclose(a["final_error"], b["final_error"], rel_tol=0, abs_tol=0)
+
+
+def test_a_goal_the_object_already_meets_is_redrawn() -> None:
+    """Cloth seed 209 draws a goal 0.0015 from the start shape (inside the 0.003 tolerance:
+    'reached' after one tick, measuring nothing); the task redraws it."""
+    task = dataclasses.replace(TASKS["cloth_corners"], time_limit_s=0.1)
+    (spec,) = episode_specs([task], [CONTROLLERS["linear"]], [209])
+    trivial = run_episode(dataclasses.replace(spec, min_start_error=0.0))
+    assert trivial.start_error < task.tolerance
+    redrawn = run_episode(spec)
+    assert redrawn.start_error >= task.min_start_error
+    assert redrawn.offsets_m != trivial.offsets_m
