@@ -114,6 +114,7 @@ __all__ = [
     "MIN_SIGMA_N",
     "MeanName",
     "MethodName",
+    "ForgettingName",
     "PAPER_MAX_SIZE",
     "PAPER_SIGMA_N",
     "PAPER_SIGMA_RBF",
@@ -124,6 +125,7 @@ __all__ = [
 
 MeanName = Literal["zero", "linear", "jacobian"]
 MethodName = Literal["cholesky", "inverse"]
+ForgettingName = Literal["selective", "fifo"]
 ScalingName = Literal["none", "isotropic", "per_feature"]
 
 #: Paper, "Nonlinear DOM controller based on GPR": maximum Gram size M.
@@ -228,6 +230,10 @@ class FOGPR:
             inverse path checks every update).
         drift_tol: Cholesky drift threshold on ``|RᵀR − A|`` of one row.
         inverse_drift_tol: inverse drift threshold on ``‖A⁻¹a − e‖∞``.
+        forgetting: which point a full set forgets: ``"selective"`` (the paper's
+            ``argmax_i Σ_j A[i, j]``) or ``"fifo"`` (the oldest; the baseline of the paper's
+            selective-forgetting figure). FIFO needs ``method = "cholesky"``, whose rows are
+            kept in arrival order.
     """
 
     def __init__(
@@ -250,7 +256,12 @@ class FOGPR:
         check_every: int = DEFAULT_CHECK_EVERY,
         drift_tol: float = DEFAULT_DRIFT_TOL,
         inverse_drift_tol: float = DEFAULT_INVERSE_DRIFT_TOL,
+        forgetting: ForgettingName = "selective",
     ) -> None:
+        if forgetting not in ("selective", "fifo"):
+            raise ValueError(f"forgetting: must be 'selective' or 'fifo' (got {forgetting!r})")
+        if forgetting == "fifo" and method != "cholesky":
+            raise ValueError("forgetting: 'fifo' needs method = 'cholesky' (rows in arrival order)")
         if input_dim < 1:
             raise ValueError(f"input_dim: must be >= 1 (got {input_dim})")
         if output_dim < 1:
@@ -287,6 +298,7 @@ class FOGPR:
         self.input_dim = int(input_dim)
         self.output_dim = int(output_dim)
         self.max_size = int(max_size)
+        self.forgetting: ForgettingName = forgetting
         self.sigma_rbf = float(sigma_rbf)
         self.sigma_n = float(sigma_n)
         self.signal_std = float(signal_std)
@@ -461,6 +473,8 @@ class FOGPR:
         """
         if self._n < self.max_size:
             return None
+        if self.forgetting == "fifo":
+            return 0
         return int(np.argmax(self._rowsum[self._cur][: self._n]))
 
     def update(self, ds: np.ndarray, dr: np.ndarray) -> None:
@@ -650,8 +664,9 @@ class FOGPR:
             ok = self._chol_append(n, b)
             self._n = n + 1
             return not ok
-        # Full: forget i* (position p), shift the later points down one, append x at the end.
-        p = int(np.argmax(rs[:n]))
+        # Full: forget i* (position p), shift the later points down one, append x at the end
+        # (so the rows stay in arrival order and FIFO forgets row 0).
+        p = 0 if self.forgetting == "fifo" else int(np.argmax(rs[:n]))
         dst = 1 - src
         Sd, Yd, rd = self._S[dst], self._Y[dst], self._rowsum[dst]
         self._xp[:] = S[p]

@@ -24,7 +24,10 @@ Printed and written (``--json``) per task and controller: success rate (the task
 successful episodes, median final feature error, IK failures and envelope clamps; the JSON
 also holds every episode with its per-tick error. ``--plots DIR`` draws per task the feature
 error against time (median and interquartile band per controller; an episode that ended keeps
-its last error).
+its last error), and the paper's two analysis figures on a stream of ``--analysis-ticks``
+pairs of the first task's object (:mod:`rtdom.tasks.gp_analysis`: update time of FO-GPR
+against standard GPR; one-step prediction error under selective forgetting, no forgetting and
+FIFO forgetting).
 """
 
 from __future__ import annotations
@@ -321,6 +324,12 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--explore-ticks", type=int, default=None, help="replace the offline GP's exploration"
     )
+    p.add_argument(
+        "--analysis-ticks",
+        type=int,
+        default=600,
+        help="with --plots: length of the stream of the two GP analysis figures (0: skip)",
+    )
     return p
 
 
@@ -359,7 +368,7 @@ def main(argv: list[str] | None = None, *, progress: Callable[..., None] | None 
     if NOT_BUILT and a.task == "all":
         print("not built: " + "; ".join(NOT_BUILT.values()))
     if a.json:
-        doc = {
+        doc: dict[str, Any] = {
             "machine": {"node": platform.node(), "python": platform.python_version()},
             "args": vars(a),
             "seeds": seeds,
@@ -373,4 +382,19 @@ def main(argv: list[str] | None = None, *, progress: Callable[..., None] | None 
     if a.plots:
         for path in write_plots(results, tasks, controllers, Path(a.plots)):
             print(f"wrote {path}")
+    if a.plots and a.analysis_ticks > 0:
+        from rtdom.tasks import gp_analysis
+
+        an = gp_analysis.gp_analysis(tasks[0].obj, seeds[0], a.analysis_ticks)
+        print(f"GP analysis ({an['object']}, {an['pairs']} pairs, M = {an['max_size']}):")
+        for name, row in gp_analysis.summary(an).items():
+            print(
+                f"  {name:9} update p50 (last 100 steps) {row['update_us_last100_p50']:9.1f} us"
+                f"   one-step error after M {row['error_mm_after_M']:.3f} mm"
+            )
+        for path in gp_analysis.plot_gp_analysis(an, Path(a.plots)):
+            print(f"wrote {path}")
+        if a.json:
+            doc["gp_analysis"] = {**an, "summary": gp_analysis.summary(an)}
+            Path(a.json).write_text(json.dumps(doc, indent=1) + "\n", encoding="utf-8")
     return 0

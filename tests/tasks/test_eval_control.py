@@ -132,3 +132,24 @@ def test_a_goal_the_object_already_meets_is_redrawn() -> None:
     redrawn = run_episode(spec)
     assert redrawn.start_error >= task.min_start_error
     assert redrawn.offsets_m != trivial.offsets_m
+
+
+def test_gp_analysis_compares_the_three_regressors_on_one_stream(tmp_path: Path) -> None:
+    """The analysis figures' data: every model predicted each pair before learning it, and
+    the figures are drawn."""
+    from rtdom.tasks.gp_analysis import gp_analysis, plot_gp_analysis, summary
+
+    doc = gp_analysis("towel", seed=HELD_OUT_FIRST_SEED, ticks=40, max_size=10)
+    n = doc["pairs"]
+    assert 30 <= n <= 40
+    for name in ("fogpr", "fifo", "standard"):
+        assert len(doc["error_mm"][name]) == len(doc["update_us"][name]) == n
+        assert all(math.isfinite(e) for e in doc["error_mm"][name])
+    # Until the set is full the three are the same exact GP: the same predictions.
+    assert doc["error_mm"]["fogpr"][:10] == pytest.approx(doc["error_mm"]["standard"][:10])
+    assert doc["error_mm"]["fifo"][:10] == pytest.approx(doc["error_mm"]["standard"][:10])
+    # After it, forgetting makes them differ.
+    assert doc["error_mm"]["fogpr"][11:] != pytest.approx(doc["error_mm"]["standard"][11:])
+    assert set(summary(doc)) == {"fogpr", "fifo", "standard"}
+    for path in plot_gp_analysis(doc, tmp_path):
+        assert path.stat().st_size > 1000
