@@ -54,13 +54,13 @@ class FOGPRConfig:
     #: rtdom's default differs from the paper's 0.6 on purpose: the GP is queried with
     #: η·(s* − s) and trained on per-tick feature velocities δs, which for rtdom's metre-valued
     #: point features are millimetres. With σ_RBF = 0.6 m every pair of inputs has kernel ≈ 1
-    #: and the GP cannot tell directions apart (measured: the lockstep cloth task diverged);
-    #: 0.01 m matches the scale of δs and converges (tests/integration). The paper's features
-    #: were in other units; ``FOGPR``'s own default stays the paper's 0.6. With
-    #: ``input_scaling`` on, σ_RBF is in units of each feature's per-tick RMS change and 1.0
-    #: is the matching value (issue 12's study).
+    #: and the GP cannot tell directions apart (measured: the lockstep cloth task diverged).
+    #: The shipped ``input_scaling = 'per_feature'`` divides δs by each feature's per-tick
+    #: RMS change, so σ_RBF = 1 means one typical change whatever the feature's units (issue
+    #: 12; with ``input_scaling = 'none'`` 0.01 m was the value for metre features). The
+    #: paper's features were in other units; ``FOGPR``'s own default stays the paper's 0.6.
     sigma_rbf: float = param(
-        0.01,
+        1.0,
         "RBF spread σ_RBF: the kernel length scale, a standard deviation, in the units of the "
         "scaled input δs / c (feature units when input_scaling = 'none'); "
         f"paper: {PAPER_SIGMA_RBF} in its units",
@@ -78,11 +78,11 @@ class FOGPRConfig:
     #: Issue 12: with the unit amplitude (1 m) σ_n = 1 mm is a nugget (σ_n/σ_f)² = 1e-6, so
     #: the GP interpolates every noisy pair and can override its own mean (measured on the
     #: sheet, seed 4: it commanded up while the goal was 5 cm lower and diverged to an error
-    #: of 0.33). 0.005 (the loop's max step) removed those divergences (sheet seeds 0, 3, 4:
-    #: no error grew past its start) but made the servo slower (sheet 1 of 2, towel seed 0
-    #: 158 ticks against 42–60); the default stays 1.0 until a table shows 0.005 wins.
+    #: of 0.33). With the Jacobian mean the GP only corrects the mean's residual, whose scale
+    #: is about a millimetre a tick: σ_f = 1 mm (nugget 1) was the fastest of 1, 2 and 5 mm
+    #: on the tuning seeds (issue 12, round 2) and never diverged.
     signal_std_m: float = param(
-        1.0,
+        0.001,
         "σ_f, the kernel's amplitude: prior standard deviation of H's output δr [m] (the "
         "loop's max step); the noise-to-signal ratio σ_n/σ_f sets how closely the GP "
         "follows each pair",
@@ -90,12 +90,13 @@ class FOGPRConfig:
         le=10.0,
     )
     #: Issue 12: 'per_feature' makes the law independent of the features' units (centroid m,
-    #: squared distance m², surface variation dimensionless). With σ_RBF = 1, σ_f = 5 mm and
-    #: query_clip = 1 it took the sheet's hard seeds from 2/5 to 4/5, but the cloth from 5/8
-    #: to 2/7 and slowed the towel (84–143 ticks): the clip at the data's own radius keeps
-    #: the steps as small as the data (0.2–1.5 mm/tick). Off by default (issue 12's log).
+    #: squared distance m², surface variation dimensionless), so one σ_RBF serves every
+    #: task. (Round 1 paired it with query_clip = 1, which kept the steps as small as the
+    #: data and slowed the cloth and towel; the clip stays off.) With the Jacobian mean the
+    #: law becomes unit-independent only as Broyden forgets its initial Ĵ = mean_init_gain·E,
+    #: a prior in raw feature units per metre (right in size for metre features).
     input_scaling: ScalingName = param(
-        "none",
+        "per_feature",
         "scale of the GP's input δs, learned online from the pairs: 'none' (feature units), "
         "'isotropic' (one scale, the RMS of ‖δs‖) or 'per_feature' (each feature's RMS)",
     )
@@ -115,8 +116,14 @@ class FOGPRConfig:
         "then frozen); 0 = learn online for ever",
         ge=0,
     )
+    #: Issue 12: 'jacobian' by default. The paper calls the adaptive Jacobian "a special
+    #: version of our method using the linear mean function"; the LMS-learned linear mean
+    #: is an undamped fit of the inverse map and let FO-GPR diverge on the sheet (2 of 6
+    #: held-out goals) and lose the cloth (3 of 6), where the Jacobian servo reached 6 and 5.
+    #: With the Jacobian's damped inverse as the mean, FO-GPR is the baseline wherever the GP
+    #: has no data and corrects it where it has (the module docstring of control/fogpr.py).
     mean: MeanName = param(
-        "linear",
+        "jacobian",
         "mean function: 'linear' m(δs) = W·δs with W learned online by LMS (paper's choice), "
         "'jacobian' (W the adaptive Jacobian's damped inverse (ĴᵀĴ + λ²I)⁻¹Ĵᵀ of a Broyden Ĵ "
         "learned from the same pairs; the GP models the residual) or 'zero'",
@@ -138,8 +145,13 @@ class FOGPRConfig:
     mean_init_gain: float = param(
         1.0, "'jacobian' mean: initial Ĵ = mean_init_gain·E [feature units per m]"
     )
+    #: Issue 12, round 2: near the goal the GP learned that small feature changes need no
+    #: motion and its residual cancelled the mean (the sheet stalled at 0.005 for 500 ticks,
+    #: below the step at which the loop learns, so for good). κ = 0.5 took the sheet's
+    #: tuning seeds from 7/8 to 8/8 and changed neither the towel nor the cloth (0.25 and
+    #: 0.8 measured the same).
     min_progress: float = param(
-        0.0,
+        0.5,
         "'jacobian' mean: the GP's residual may not cut the Jacobian-predicted progress toward "
         "the goal below this fraction of the mean's own (0 = off, 1 = never against it)",
         ge=0.0,

@@ -34,7 +34,7 @@ def test_build_from_toml_table() -> None:
         prefix="controller",
     )
     assert cfg.eta == 0.3 and cfg.fogpr.max_size == 120 and cfg.fogpr.mean == "linear"
-    assert cfg.fogpr.sigma_rbf == 0.01  # untouched: rtdom default for metre-valued features
+    assert cfg.fogpr.sigma_rbf == 1.0  # untouched: the default (scaled input units)
     assert cfg.jacobian.gain == 1.0
     c = make_controller(cfg, 4, 6)
     assert isinstance(c, FOGPRController)
@@ -44,9 +44,9 @@ def test_build_from_toml_table() -> None:
 
 def test_defaults_are_the_paper_values() -> None:
     f = FOGPRConfig()
-    # M and sigma_n are the paper's; sigma_rbf is scaled to rtdom's metre-valued features
-    # (see FOGPRConfig), while the FOGPR class keeps the paper's 0.6.
-    assert (f.max_size, f.sigma_rbf, f.sigma_n) == (300, 0.01, 0.001)
+    # M and sigma_n are the paper's; sigma_rbf is in the per-feature scaled input units (see
+    # FOGPRConfig), while the FOGPR class keeps the paper's 0.6.
+    assert (f.max_size, f.sigma_rbf, f.sigma_n) == (300, 1.0, 0.001)
     assert FOGPR(4, 6).sigma_rbf == 0.6
     assert f.method == "cholesky"
     assert build(ControllerConfig, {}) == ControllerConfig()

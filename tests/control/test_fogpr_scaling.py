@@ -43,6 +43,8 @@ def pairs(n: int, seed: int = 0, feature_units: np.ndarray | None = None) -> lis
 
 #: The standardised configuration of issue 12's study (``fogpr_new`` in the log).
 SCALED = {
+    "mean": "linear",  # the Jacobian mean's initial Ĵ is a prior in raw units (see below)
+    "min_progress": 0.0,
     "input_scaling": "per_feature",
     "sigma_rbf": 1.0,
     "signal_std_m": 0.005,
@@ -161,12 +163,31 @@ def test_freeze_after_stops_learning_until_clear() -> None:
 
 
 def test_shipped_fogpr_defaults() -> None:
-    """The defaults the study's table used (issue 12): raw units, no clip, unit kernel
-    amplitude, online (the options are off until a table shows they win everywhere)."""
+    """The defaults the suite's table uses (issue 12, round 2): the Jacobian mean with the
+    progress guard, per-feature input scaling with σ_RBF = 1, σ_f = 1 mm, no clip, online."""
     f = FOGPRConfig()
-    assert (f.input_scaling, f.sigma_rbf, f.query_clip, f.freeze_after) == ("none", 0.01, 0.0, 0)
-    assert f.signal_std_m == 1.0
-    assert (f.max_size, f.sigma_n, f.mean, f.zero_anchor) == (300, 0.001, "linear", True)
+    assert (f.input_scaling, f.sigma_rbf, f.query_clip, f.freeze_after) == (
+        "per_feature",
+        1.0,
+        0.0,
+        0,
+    )
+    assert (f.signal_std_m, f.mean, f.min_progress) == (0.001, "jacobian", 0.5)
+    assert (f.max_size, f.sigma_n, f.zero_anchor) == (300, 0.001, True)
+
+
+def test_the_jacobian_means_initial_estimate_is_a_raw_unit_prior() -> None:
+    """With the Jacobian mean the law is unit-independent only once Broyden has forgotten its
+    initial Ĵ = mean_init_gain·E, which is in raw feature units per metre (a prior: 'each
+    feature moves about as far as the grippers'): before any pair, a feature in units 1000×
+    larger gets a different command; that is why the unit test above uses the linear mean."""
+    table = {**SCALED, "mean": "jacobian", "exploration_scale_m": 0.0}
+    a = make_controller(build(ControllerConfig, {"fogpr": table}), D, P)
+    b = make_controller(build(ControllerConfig, {"fogpr": table}), D, P)
+    e = np.array([0.004, -0.002, 0.003, 0.002])
+    ra = a.act(np.zeros(D), e * np.array([1.0, 1.0, 1.0, 1e-3]))
+    rb = b.act(np.zeros(D), e)
+    assert not np.allclose(ra.dr, rb.dr, rtol=1e-3)
 
 
 @pytest.mark.parametrize(
