@@ -18,6 +18,7 @@ from rtdom.control.dictionary import DEFAULT_MAX_ITER, DEFAULT_SPARSITY, DEFAULT
 from rtdom.control.fogpr import (
     DEFAULT_CHECK_EVERY,
     DEFAULT_DRIFT_TOL,
+    DEFAULT_MEAN_DAMPING,
     DEFAULT_REFRESH_EVERY,
     MIN_SIGMA_N,
     PAPER_MAX_SIZE,
@@ -25,6 +26,7 @@ from rtdom.control.fogpr import (
     PAPER_SIGMA_RBF,
     MeanName,
     MethodName,
+    ScalingName,
 )
 from rtdom.schema import param
 
@@ -52,12 +54,15 @@ class FOGPRConfig:
     #: rtdom's default differs from the paper's 0.6 on purpose: the GP is queried with
     #: η·(s* − s) and trained on per-tick feature velocities δs, which for rtdom's metre-valued
     #: point features are millimetres. With σ_RBF = 0.6 m every pair of inputs has kernel ≈ 1
-    #: and the GP cannot tell directions apart (measured: the lockstep cloth task diverged);
-    #: 0.01 m matches the scale of δs and converges (tests/integration). The paper's features
-    #: were in other units; ``FOGPR``'s own default stays the paper's 0.6.
+    #: and the GP cannot tell directions apart (measured: the lockstep cloth task diverged).
+    #: The shipped ``input_scaling = 'per_feature'`` divides δs by each feature's per-tick
+    #: RMS change, so σ_RBF = 1 means one typical change whatever the feature's units (issue
+    #: 12; with ``input_scaling = 'none'`` 0.01 m was the value for metre features). The
+    #: paper's features were in other units; ``FOGPR``'s own default stays the paper's 0.6.
     sigma_rbf: float = param(
-        0.01,
-        "RBF spread σ_RBF: the kernel length scale, a standard deviation [feature units]; "
+        1.0,
+        "RBF spread σ_RBF: the kernel length scale, a standard deviation, in the units of the "
+        "scaled input δs / c (feature units when input_scaling = 'none'); "
         f"paper: {PAPER_SIGMA_RBF} in its units",
         gt=0.0,
     )
@@ -70,11 +75,92 @@ class FOGPRConfig:
     # 'linear' by default: with a zero mean the GP's answer decays to 0 wherever the query
     # η·(s* − s) leaves the data and the servo stalls (5 of 20 synthetic runs); the linear
     # mean falls back to a learned Jacobian-like map there (0 of 20).
+    #: Issue 12: with the unit amplitude (1 m) σ_n = 1 mm is a nugget (σ_n/σ_f)² = 1e-6, so
+    #: the GP interpolates every noisy pair and can override its own mean (measured on the
+    #: sheet, seed 4: it commanded up while the goal was 5 cm lower and diverged to an error
+    #: of 0.33). With the Jacobian mean the GP only corrects the mean's residual, whose scale
+    #: is about a millimetre a tick: σ_f = 1 mm (nugget 1) was the fastest of 1, 2 and 5 mm
+    #: on the tuning seeds (issue 12, round 2) and never diverged.
+    signal_std_m: float = param(
+        0.001,
+        "σ_f, the kernel's amplitude: prior standard deviation of H's output δr [m] (the "
+        "loop's max step); the noise-to-signal ratio σ_n/σ_f sets how closely the GP "
+        "follows each pair",
+        gt=0.0,
+        le=10.0,
+    )
+    #: Issue 12: 'per_feature' makes the law independent of the features' units (centroid m,
+    #: squared distance m², surface variation dimensionless), so one σ_RBF serves every
+    #: task. (Round 1 paired it with query_clip = 1, which kept the steps as small as the
+    #: data and slowed the cloth and towel; the clip stays off.) With the Jacobian mean the
+    #: law becomes unit-independent only as Broyden forgets its initial Ĵ = mean_init_gain·E,
+    #: a prior in raw feature units per metre (right in size for metre features).
+    input_scaling: ScalingName = param(
+        "per_feature",
+        "scale of the GP's input δs, learned online from the pairs: 'none' (feature units), "
+        "'isotropic' (one scale, the RMS of ‖δs‖) or 'per_feature' (each feature's RMS)",
+    )
+    #: Issue 12: the query η·(s* − s) is a desired change; at the start of a large goal it
+    #: is 10–15× any per-tick δs in the data (in scaled units), where the GP is its prior
+    #: and the linear mean extrapolates an unlearned column (measured on the sheet with
+    #: scaling but no clip: 2 of 5 goals; with clip 1: 4 of 5).
+    query_clip: float = param(
+        0.0,
+        "limit ‖η·(s* − s)‖ to this multiple of the learned pairs' RMS ‖δs‖ (scaled units) "
+        "before querying; 0 = off",
+        ge=0.0,
+    )
+    freeze_after: int = param(
+        0,
+        "stop learning after this many pairs (an offline GP fitted on an exploration phase, "
+        "then frozen); 0 = learn online for ever",
+        ge=0,
+    )
+    #: Issue 12: 'jacobian' by default. The paper calls the adaptive Jacobian "a special
+    #: version of our method using the linear mean function"; the LMS-learned linear mean
+    #: is an undamped fit of the inverse map and let FO-GPR diverge on the sheet (2 of 6
+    #: held-out goals) and lose the cloth (3 of 6), where the Jacobian servo reached 6 and 5.
+    #: With the Jacobian's damped inverse as the mean, FO-GPR is the baseline wherever the GP
+    #: has no data and corrects it where it has (the module docstring of control/fogpr.py).
     mean: MeanName = param(
-        "linear", "mean function: 'linear' m(δs) = W·δs learned online (paper's choice) or 'zero'"
+        "jacobian",
+        "mean function: 'linear' m(δs) = W·δs with W learned online by LMS (paper's choice), "
+        "'jacobian' (W the adaptive Jacobian's damped inverse (ĴᵀĴ + λ²I)⁻¹Ĵᵀ of a Broyden Ĵ "
+        "learned from the same pairs; the GP models the residual) or 'zero'",
     )
     mean_rate: float = param(
-        0.5, "normalised LMS step of the linear mean's W (stable in (0, 2))", gt=0.0, lt=2.0
+        0.5,
+        "normalised step of the mean's update: LMS on W ('linear') or Broyden's γ on Ĵ "
+        "('jacobian'); stable in (0, 2)",
+        gt=0.0,
+        lt=2.0,
+    )
+    mean_damping: float = param(
+        DEFAULT_MEAN_DAMPING,
+        "'jacobian' mean: relative damping ρ of its inverse, λ = ρ·‖Ĵ‖_F with Ĵ in the GP's "
+        "input units (dimensionless)",
+        ge=0.0,
+        le=1.0,
+    )
+    mean_init_gain: float = param(
+        1.0, "'jacobian' mean: initial Ĵ = mean_init_gain·E [feature units per m]"
+    )
+    #: Issue 12, round 2: near the goal the GP learned that small feature changes need no
+    #: motion and its residual cancelled the mean (the sheet stalled at 0.005 for 500 ticks,
+    #: below the step at which the loop learns, so for good). κ = 0.5 took the sheet's
+    #: tuning seeds from 7/8 to 8/8 and changed neither the towel nor the cloth (0.25 and
+    #: 0.8 measured the same).
+    min_progress: float = param(
+        0.5,
+        "'jacobian' mean: the GP's residual may not cut the Jacobian-predicted progress toward "
+        "the goal below this fraction of the mean's own (0 = off, 1 = never against it)",
+        ge=0.0,
+        le=1.0,
+    )
+    residual: bool = param(
+        True,
+        "false: the GP keeps no points and FO-GPR is its mean function alone (with mean = "
+        "'jacobian', the adaptive Jacobian servo); for studies",
     )
     zero_anchor: bool = param(
         True,
@@ -207,6 +293,16 @@ class ControllerConfig:
     )
 
     def validate(self) -> None:
+        if self.fogpr.sigma_n / self.fogpr.signal_std_m < MIN_SIGMA_N:
+            raise ValueError(
+                f"fogpr.sigma_n: must be >= {MIN_SIGMA_N}·signal_std_m "
+                f"({self.fogpr.sigma_n} with signal_std_m {self.fogpr.signal_std_m})"
+            )
+        if self.fogpr.mean == "jacobian" and self.fogpr.mean_init_gain == 0.0:
+            raise ValueError(
+                "fogpr.mean_init_gain: must be non-zero with mean = 'jacobian' (a zero "
+                "Jacobian never moves)"
+            )
         if self.fogpr.exploration_scale_m > self.max_step_m:
             raise ValueError(
                 "fogpr.exploration_scale_m: must not exceed max_step_m "

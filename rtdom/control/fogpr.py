@@ -44,6 +44,36 @@ Mean function: ``"zero"``, or ``"linear"`` ``m(δs) = W·δs`` with ``W`` (``out
 input_dim``) learned online by a normalised gradient step on ``½‖δr − W·δs‖²`` (the paper's
 choice); the GP then models the residual ``δr − W·δs`` with the current ``W``.
 
+``"jacobian"`` (issue 12, round 2): ``W`` is the adaptive Jacobian's law,
+``W = (ĴᵀĴ + λ²I)⁻¹Ĵᵀ``, with ``Ĵ`` (``δs ≈ Ĵ·δr``) learned from the same pairs by the same
+Broyden rule (:class:`rtdom.control.jacobian.BroydenJacobian`, step ``mean_rate``) and
+recomputed after each update (a ``p × p`` Cholesky solve, in the learning slack). Why: the
+paper notes that the adaptive Jacobian "can be considered as a special version of our method
+using the linear mean function", and far from its data a GP *is* its mean; learning ``W``
+directly on the inverse map ``δr ≈ W·δs`` by LMS is badly conditioned (a feature that barely
+moves gets a huge column) and undamped, while the forward map ``δs ≈ Ĵ·δr`` is well posed
+(each pair's ``δr`` is a few mm) and its damped inverse is bounded. With this mean, where the
+GP has no data FO-GPR *is* the Jacobian servo, and where it has data it corrects the
+Jacobian's error by the GP on the residual ``δr − W·δs``. The damping is relative,
+``λ = mean_damping·‖Ĵ‖_F`` with ``Ĵ`` in the GP's (scaled) input units, so it does not
+depend on the features' units or on the input scale; ``Ĵ`` itself is kept in the scaled
+units (``diag(1/c)·Ĵ_raw``, re-expressed on every :meth:`FOGPR.set_input_scale`), which is
+exactly the raw Broyden estimate because the update is linear in ``δs``.
+
+``residual = False`` keeps no points: the regressor is its mean function alone (the "GP
+off" arm of the study; with ``mean = "jacobian"`` the adaptive Jacobian servo exactly).
+
+Kernel amplitude (``signal_std`` σ_f, issue 12): the kernel is ``σ_f²·k`` and the noise
+``σ_n²``, both in δr units², so the regularisation of the fit is the ratio ``(σ_n/σ_f)²``.
+The class default σ_f = 1 is the paper's unit amplitude; the daemon's config sets σ_f to the
+loop's max step (5 mm), the scale of H's output, so σ_n = 1 mm really is a millimetre of
+noise on a pair rather than 1e-3 of a one-metre prior (nugget 1e-6, which made the GP
+interpolate every noisy pair). The returned variance is relative to σ_f², in [0, 1].
+
+Input scale (:meth:`FOGPR.set_input_scale`): the kernel and the linear mean see ``δs / c``
+with a per-feature scale ``c``; the controller sets ``c`` online from the pairs'
+statistics (``input_scaling``), so σ_RBF is in units of each feature's own per-tick change.
+
 Threads and rates: one thread. :meth:`FOGPR.predict` runs inside the controller's ``act`` at
 the control rate (30 Hz); :meth:`FOGPR.update` runs after the tick's write. Both are
 allocation-free apart from numpy's small fixed iteration buffers: every array they touch is
@@ -67,27 +97,36 @@ from rtdom.control.base import (
     check_positive,
     check_vector,
 )
+from rtdom.control.jacobian import BroydenJacobian
 
 __all__ = [
     "DEFAULT_CHECK_EVERY",
     "DEFAULT_DRIFT_TOL",
     "DEFAULT_INVERSE_DRIFT_TOL",
+    "DEFAULT_MEAN_DAMPING",
     "DEFAULT_REFRESH_EVERY",
+    "DEFAULT_RESCALE_RATIO",
     "FOGPR",
     "FOGPRController",
     "GPStats",
+    "JACOBIAN_MIN_STEP_M",
     "LMS_EPSILON",
     "MIN_SIGMA_N",
     "MeanName",
     "MethodName",
+    "ForgettingName",
     "PAPER_MAX_SIZE",
     "PAPER_SIGMA_N",
     "PAPER_SIGMA_RBF",
+    "SCALE_FLOOR",
+    "ScalingName",
     "rbf_row",
 ]
 
-MeanName = Literal["zero", "linear"]
+MeanName = Literal["zero", "linear", "jacobian"]
 MethodName = Literal["cholesky", "inverse"]
+ForgettingName = Literal["selective", "fifo"]
+ScalingName = Literal["none", "isotropic", "per_feature"]
 
 #: Paper, "Nonlinear DOM controller based on GPR": maximum Gram size M.
 PAPER_MAX_SIZE = 300
@@ -118,8 +157,21 @@ _qr_delete = getattr(qr_delete, "__wrapped__", qr_delete)
 #: Smallest σ_n accepted: below it σ_n² no longer dominates the rounding of a Gram matrix of
 #: up to a few thousand points (‖A‖·eps ≈ 1e-12), and the factorisation can fail.
 MIN_SIGMA_N = 1e-5
-#: Normalised-LMS regulariser for the linear mean: W's step divides by (ε + ‖δs‖²).
+#: Normalised-LMS regulariser for the linear mean: W's step divides by (ε + ‖δs‖²). The
+#: Jacobian mean's Broyden step uses the same ε on ‖δr‖² [m²] (the Jacobian servo's default).
 LMS_EPSILON = 1e-9
+#: Jacobian mean: relative damping ``λ = ρ·‖Ĵ‖_F``. The adaptive Jacobian servo's absolute
+#: λ = 1e-3 [feature units per m] against its learned ‖Ĵ‖_F ≈ 0.7–1.5 on the study's objects
+#: is ρ ≈ 1e-3: the same law, made unit-free.
+DEFAULT_MEAN_DAMPING = 1e-3
+#: Jacobian mean: pairs with ‖δr‖ below this do not update Ĵ [m] (the Jacobian servo's).
+JACOBIAN_MIN_STEP_M = 1e-6
+#: Controller: re-standardise the GP's inputs when a feature's running scale has moved by
+#: more than this factor since the last rescale (each rescale rebuilds the factor, O(M³)).
+DEFAULT_RESCALE_RATIO = 1.25
+#: Controller: a feature's scale is at least this fraction of the largest one, so a feature
+#: that (almost) never moves does not blow up the scaled distances.
+SCALE_FLOOR = 1e-6
 
 
 def rbf_row(
@@ -157,9 +209,19 @@ class FOGPR:
         output_dim: dimension ``p`` of ``δr`` (the GP outputs, one shared Gram matrix).
         max_size: ``M``, the most points kept.
         sigma_rbf: RBF length scale ``σ_RBF`` (standard deviation) [feature units].
-        sigma_n: observation-noise standard deviation ``σ_n``; ``A = K + σ_n² I`` [δr units].
-        mean: ``"zero"`` or ``"linear"`` (``m(δs) = W·δs``, ``W`` learned online).
-        mean_rate: normalised step size in (0, 2) of the linear mean's update.
+        sigma_n: observation-noise standard deviation ``σ_n`` [δr units].
+        signal_std: kernel amplitude ``σ_f`` [δr units]: ``A = σ_f²K + σ_n² I``, held
+            internally as ``K + (σ_n/σ_f)² I`` (the predictive mean is the same).
+        mean: ``"zero"``, ``"linear"`` (``m(δs) = W·δs``, ``W`` learned online by LMS) or
+            ``"jacobian"`` (``W`` the damped inverse of a Broyden ``Ĵ``; module docstring).
+        mean_rate: normalised step size in (0, 2) of the mean's update (LMS on ``W``, or
+            Broyden's ``γ`` on ``Ĵ``).
+        mean_damping: ``"jacobian"``: relative damping ``ρ``, ``λ = ρ·‖Ĵ‖_F`` (dimensionless).
+        mean_init_gain: ``"jacobian"``: initial ``Ĵ = mean_init_gain·E`` [feature units per
+            δr unit], as the Jacobian servo's ``init_gain``.
+        initial_jacobian: ``"jacobian"``: explicit initial ``Ĵ`` (``input_dim × output_dim``)
+            [feature units per δr unit], instead of ``mean_init_gain·E``.
+        residual: False: keep no points, predict the mean function alone (variance 1).
         method: ``"cholesky"`` (default, exact) or ``"inverse"`` (the paper's explicit
             inverse with drift check and refresh). See the module docstring.
         refresh_every: rebuild the representation from the kernel every this many updates
@@ -168,6 +230,10 @@ class FOGPR:
             inverse path checks every update).
         drift_tol: Cholesky drift threshold on ``|RᵀR − A|`` of one row.
         inverse_drift_tol: inverse drift threshold on ``‖A⁻¹a − e‖∞``.
+        forgetting: which point a full set forgets: ``"selective"`` (the paper's
+            ``argmax_i Σ_j A[i, j]``) or ``"fifo"`` (the oldest; the baseline of the paper's
+            selective-forgetting figure). FIFO needs ``method = "cholesky"``, whose rows are
+            kept in arrival order.
     """
 
     def __init__(
@@ -178,14 +244,24 @@ class FOGPR:
         max_size: int = PAPER_MAX_SIZE,
         sigma_rbf: float = PAPER_SIGMA_RBF,
         sigma_n: float = PAPER_SIGMA_N,
+        signal_std: float = 1.0,
         mean: MeanName = "zero",
         mean_rate: float = 0.5,
+        mean_damping: float = DEFAULT_MEAN_DAMPING,
+        mean_init_gain: float = 1.0,
+        initial_jacobian: np.ndarray | None = None,
+        residual: bool = True,
         method: MethodName = "cholesky",
         refresh_every: int = DEFAULT_REFRESH_EVERY,
         check_every: int = DEFAULT_CHECK_EVERY,
         drift_tol: float = DEFAULT_DRIFT_TOL,
         inverse_drift_tol: float = DEFAULT_INVERSE_DRIFT_TOL,
+        forgetting: ForgettingName = "selective",
     ) -> None:
+        if forgetting not in ("selective", "fifo"):
+            raise ValueError(f"forgetting: must be 'selective' or 'fifo' (got {forgetting!r})")
+        if forgetting == "fifo" and method != "cholesky":
+            raise ValueError("forgetting: 'fifo' needs method = 'cholesky' (rows in arrival order)")
         if input_dim < 1:
             raise ValueError(f"input_dim: must be >= 1 (got {input_dim})")
         if output_dim < 1:
@@ -193,12 +269,22 @@ class FOGPR:
         if max_size < 2:
             raise ValueError(f"max_size: must be >= 2 (got {max_size})")
         check_positive("sigma_rbf", sigma_rbf)
-        if not (sigma_n >= MIN_SIGMA_N and math.isfinite(sigma_n)):
-            raise ValueError(f"sigma_n: must be >= {MIN_SIGMA_N} (got {sigma_n})")
-        if mean not in ("zero", "linear"):
-            raise ValueError(f"mean: must be 'zero' or 'linear' (got {mean!r})")
+        check_positive("signal_std", signal_std)
+        if not (sigma_n > 0.0 and math.isfinite(sigma_n)):
+            raise ValueError(f"sigma_n: must be a positive number (got {sigma_n})")
+        if not sigma_n / signal_std >= MIN_SIGMA_N:
+            raise ValueError(
+                f"sigma_n: must be >= {MIN_SIGMA_N}·signal_std (got {sigma_n} with "
+                f"signal_std {signal_std})"
+            )
+        if mean not in ("zero", "linear", "jacobian"):
+            raise ValueError(f"mean: must be 'zero', 'linear' or 'jacobian' (got {mean!r})")
         if not 0.0 < mean_rate < 2.0:
             raise ValueError(f"mean_rate: must be in (0, 2) (got {mean_rate})")
+        if not (mean_damping >= 0.0 and math.isfinite(mean_damping)):
+            raise ValueError(f"mean_damping: must be >= 0 (got {mean_damping})")
+        if not math.isfinite(mean_init_gain):
+            raise ValueError(f"mean_init_gain: must be finite (got {mean_init_gain})")
         if method not in ("cholesky", "inverse"):
             raise ValueError(f"method: must be 'cholesky' or 'inverse' (got {method!r})")
         if refresh_every < 0:
@@ -212,17 +298,36 @@ class FOGPR:
         self.input_dim = int(input_dim)
         self.output_dim = int(output_dim)
         self.max_size = int(max_size)
+        self.forgetting: ForgettingName = forgetting
         self.sigma_rbf = float(sigma_rbf)
         self.sigma_n = float(sigma_n)
+        self.signal_std = float(signal_std)
         self.mean: MeanName = mean
         self.mean_rate = float(mean_rate)
+        self.residual = bool(residual)
+        #: The Jacobian mean's Broyden estimate, in the scaled input units (None otherwise).
+        self.jacobian_model: BroydenJacobian | None = None
+        if mean == "jacobian":
+            self.jacobian_model = BroydenJacobian(
+                input_dim,
+                output_dim,
+                gain=mean_rate,
+                epsilon=LMS_EPSILON,
+                min_step_m=JACOBIAN_MIN_STEP_M,
+                init_gain=mean_init_gain,
+                initial_jacobian=initial_jacobian,
+                damping=0.0,
+                relative_damping=mean_damping,
+            )
+        self.mean_damping = float(mean_damping)
         self.method: MethodName = method
         self.refresh_every = int(refresh_every)
         self.check_every = int(check_every)
         self.drift_tol = float(drift_tol)
         self.inverse_drift_tol = float(inverse_drift_tol)
-        #: σ_n², added to the Gram diagonal.
-        self.noise_variance = self.sigma_n**2
+        #: (σ_n / σ_f)², added to the diagonal of the unit-amplitude Gram matrix (the kernel
+        #: σ_f²·k̂ with noise σ_n², divided through by σ_f²; the mean does not change).
+        self.noise_variance = (self.sigma_n / self.signal_std) ** 2
         self._neg_gamma = -1.0 / (2.0 * self.sigma_rbf**2)
         self._diag = 1.0 + self.noise_variance  # A[i, i]: k(x, x) = 1 plus the noise variance
 
@@ -255,7 +360,11 @@ class FOGPR:
         self._sd = np.zeros(d)
         self._mp = np.zeros(p)
         self._resid = np.zeros(p)
-        self._W = np.zeros((p, d))
+        self._g = np.zeros(p)
+        self._W = np.zeros((p, d))  # in scaled input units: m(δs) = W·(δs / c)
+        self._xs = np.zeros(d)  # the scaled input of the current call
+        self._scale = np.ones(d)  # c, the per-feature input scale [feature units]
+        self._ratio = np.zeros(d)
         self.reset()
 
     # ------------------------------------------------------------------ public API
@@ -267,8 +376,52 @@ class FOGPR:
 
     @property
     def weights(self) -> np.ndarray:
-        """The linear mean's ``W`` (``output_dim × input_dim``, a copy; zero for mean="zero")."""
-        return self._W.copy()
+        """The linear mean's ``W`` in raw units, ``m(δs) = W·δs`` (``output_dim × input_dim``,
+        a copy; zero for mean="zero")."""
+        return self._W / self._scale
+
+    @property
+    def jacobian(self) -> np.ndarray | None:
+        """The Jacobian mean's ``Ĵ`` in raw units, ``δs ≈ Ĵ·δr`` (``input_dim × output_dim``,
+        a copy), or None unless mean="jacobian"."""
+        if self.jacobian_model is None:
+            return None
+        return self.jacobian_model.J * self._scale[:, None]
+
+    @property
+    def input_scale(self) -> np.ndarray:
+        """The per-feature input scale ``c`` (a copy): the kernel and the linear mean see
+        ``δs / c`` [feature units]. Ones unless :meth:`set_input_scale` changed it."""
+        return self._scale.copy()
+
+    def set_input_scale(self, scale: np.ndarray) -> None:
+        """Measure inputs in units of ``scale`` (``input_dim``,) > 0 from now on.
+
+        The kernel becomes ``exp(−‖(a − b)/c‖² / (2σ_RBF²))`` (``σ_RBF`` then in units of
+        ``c``). The retained inputs and the linear mean's ``W`` are re-expressed in the new
+        units (the mean function is the same function of the raw ``δs``) and the Gram
+        representation is rebuilt: O(n²d + n³), about 0.6 ms at M = 300; called from the
+        learning slack, not from ``act``. Raises ValueError (state unchanged) unless every
+        entry is finite and > 0.
+        """
+        c = np.asarray(scale, dtype=np.float64)
+        if c.shape != (self.input_dim,):
+            raise ValueError(f"scale: expected shape ({self.input_dim},), got {c.shape}")
+        if not (np.all(np.isfinite(c)) and np.all(c > 0.0)):
+            raise ValueError("scale: every entry must be a finite number > 0")
+        r = self._ratio
+        np.divide(self._scale, c, out=r)  # old / new
+        n = self._n
+        self._S[self._cur][:n] *= r
+        if self.jacobian_model is not None:
+            # Ĵ in the new units; W is recomputed there, so the relative damping is the
+            # new units' (the law's tiny λ is the only part that depends on the scale).
+            self.jacobian_model.scale_rows(r)
+            self.jacobian_model.solve(self._W)
+        else:
+            self._W *= 1.0 / r
+        self._scale[:] = c
+        self.refresh()
 
     @property
     def stats(self) -> GPStats:
@@ -289,6 +442,10 @@ class FOGPR:
         for a in (*self._S, *self._Y, *self._rowsum):
             a.fill(0.0)
         self._W.fill(0.0)
+        self._scale.fill(1.0)
+        if self.jacobian_model is not None:
+            self.jacobian_model.reset()  # its initial Ĵ is in raw units, the scale's again
+            self.jacobian_model.solve(self._W)
         if self.method == "cholesky":
             for a in (self._R, self._Q):
                 a.fill(0.0)
@@ -305,9 +462,9 @@ class FOGPR:
         self._max_drift = 0.0
 
     def retained(self) -> tuple[np.ndarray, np.ndarray]:
-        """Copies of the retained inputs ``S`` (n × d) and raw targets ``R`` (n × p)."""
+        """Copies of the retained raw inputs ``S`` (n × d) and raw targets ``R`` (n × p)."""
         n = self._n
-        return self._S[self._cur][:n].copy(), self._Y[self._cur][:n].copy()
+        return self._S[self._cur][:n] * self._scale, self._Y[self._cur][:n].copy()
 
     def next_forget(self) -> int | None:
         """Row of :meth:`retained` that the next update would forget, or None while not full.
@@ -316,6 +473,8 @@ class FOGPR:
         """
         if self._n < self.max_size:
             return None
+        if self.forgetting == "fifo":
+            return 0
         return int(np.argmax(self._rowsum[self._cur][: self._n]))
 
     def update(self, ds: np.ndarray, dr: np.ndarray) -> None:
@@ -326,8 +485,14 @@ class FOGPR:
         """
         x = check_vector("ds", ds, self.input_dim)
         y = check_vector("dr", dr, self.output_dim)
+        x = np.divide(x, self._scale, out=self._xs)
         if self.mean == "linear":
             self._update_mean(x, y)
+        elif self.jacobian_model is not None and self.jacobian_model.update(x, y):
+            self.jacobian_model.solve(self._W)  # zero W if singular: the GP alone then
+        if not self.residual:
+            self._updates += 1
+            return
         if self.method == "cholesky":
             needs_refresh = self._chol_insert(x, y)
         else:
@@ -347,11 +512,12 @@ class FOGPR:
         """Predictive mean (shape ``(output_dim,)``) and latent variance at ``ds``.
 
         The variance ``k(x, x) − kᵀA⁻¹k`` is the same for every output dimension (shared Gram
-        matrix); it is dimensionless in [0, 1] (unit kernel amplitude) and excludes the
-        observation noise, as in the paper. With ``out`` the mean is written there (no
+        matrix); it is returned relative to the prior's ``σ_f²``, so dimensionless in [0, 1],
+        and excludes the observation noise, as in the paper. With ``out`` the mean is written there (no
         allocation); otherwise a new array is returned. Runs inside ``act`` at 30 Hz.
         """
         x = check_vector("ds", ds, self.input_dim)
+        x = np.divide(x, self._scale, out=self._xs)
         if out is None:
             out = np.empty(self.output_dim)
         elif out.shape != (self.output_dim,) or out.dtype != np.float64:
@@ -362,7 +528,7 @@ class FOGPR:
         n = self._n
         if n == 0:
             out.fill(0.0)
-            if self.mean == "linear":
+            if self.mean != "zero":
                 np.dot(self._W, x, out=out)
             return out, 1.0
         S, Y = self._S[self._cur], self._Y[self._cur]
@@ -379,7 +545,7 @@ class FOGPR:
             np.dot(self._Ainv, k, out=u)
             var = 1.0 - float(np.dot(k, u))
         np.dot(u, Y, out=out)
-        if self.mean == "linear":
+        if self.mean != "zero":
             # μ = Wx + uᵀ(Y − SWᵀ) = uᵀY + W(x − Sᵀu)
             sd = self._sd
             np.dot(u, S, out=sd)
@@ -387,6 +553,38 @@ class FOGPR:
             np.dot(self._W, sd, out=self._mp)
             out += self._mp
         return out, max(var, 0.0)
+
+    def limit_residual(self, ds: np.ndarray, mu: np.ndarray, min_progress: float) -> bool:
+        """Jacobian mean: keep the residual part of ``mu`` from undoing the mean's progress.
+
+        ``mu`` (``output_dim``,) is a command for the desired feature change ``ds`` whose
+        mean part is ``m = W·ds`` (the Jacobian's law) and whose rest ``ρ = mu − m`` is the
+        GP's correction. Progress is measured by the Jacobian's own first-order prediction
+        in the scaled units, ``P(δr) = (ds/c)ᵀ·Ĵ_s·δr`` (unit-free; ``P(m) ≥ 0`` always,
+        since ``Ĵ_sW`` is positive semi-definite). If ``P(mu) < min_progress·P(m)``, ``mu`` is
+        replaced by ``m + α·ρ`` with the largest ``α`` in [0, 1) that meets the bound, and
+        True is returned; otherwise ``mu`` is unchanged (False). No-op for other means.
+        Allocation-free; runs in ``act``.
+        """
+        J = self.jacobian_model
+        if J is None:
+            return False
+        x = np.divide(ds, self._scale, out=self._xs)
+        m = self._mp
+        np.dot(self._W, x, out=m)
+        g = self._g
+        np.dot(J.JT, x, out=g)  # Ĵ_sᵀ x: P(δr) = g·δr
+        p0 = float(np.dot(g, m))
+        if not p0 > 0.0:
+            return False
+        r = self._resid
+        np.subtract(mu, m, out=r)
+        p1 = float(np.dot(g, r))
+        if p0 + p1 >= min_progress * p0:
+            return False
+        r *= (min_progress - 1.0) * p0 / p1  # p1 < (min_progress − 1)·p0 ≤ 0
+        np.add(m, r, out=mu)
+        return True
 
     def refresh(self) -> None:
         """Rebuild the Gram representation (and the row sums) from the retained points.
@@ -466,8 +664,9 @@ class FOGPR:
             ok = self._chol_append(n, b)
             self._n = n + 1
             return not ok
-        # Full: forget i* (position p), shift the later points down one, append x at the end.
-        p = int(np.argmax(rs[:n]))
+        # Full: forget i* (position p), shift the later points down one, append x at the end
+        # (so the rows stay in arrival order and FIFO forgets row 0).
+        p = 0 if self.forgetting == "fifo" else int(np.argmax(rs[:n]))
         dst = 1 - src
         Sd, Yd, rd = self._S[dst], self._Y[dst], self._rowsum[dst]
         self._xp[:] = S[p]
@@ -629,6 +828,25 @@ class FOGPRController(Controller):
     scale says how many metres one prior standard deviation is worth. With scale 0 the action
     is the deterministic mean.
 
+    Issue 12 (``tools/fogpr_study.py``; each option off by default here, on in the shipped
+    config, :class:`rtdom.control.config.FOGPRConfig`):
+
+    - ``input_scaling``: the GP's inputs are standardised online. The controller keeps the
+      running mean of ``δs²`` per feature over about the last ``M`` pairs and, when a
+      feature's RMS has moved by more than ``rescale_ratio`` since the GP's scale was set
+      (and at the first pair), calls :meth:`FOGPR.set_input_scale` (a refresh, O(M³), in
+      the learning slack; a few times per episode). ``"per_feature"``: each feature's RMS,
+      so the law does not depend on the features' units (m, m², dimensionless);
+      ``"isotropic"``: one scale, the RMS of ``‖δs‖`` (the raw metric, σ_RBF set from the
+      data). A feature's scale is floored at :data:`SCALE_FLOOR` of the largest.
+    - ``query_clip`` κ: the query ``q = η·(s* − s)`` is a *desired* change and at the start
+      of a large goal is far beyond every per-tick ``δs`` in the data, where the GP knows
+      nothing but its prior; ``q`` is scaled down (direction kept) so that
+      ``‖q / c‖ ≤ κ · RMS‖δs / c‖`` of the learned pairs. Allocation-free, in ``act``.
+    - ``freeze_after`` N > 0: learn the first N pairs after construction or :meth:`clear`,
+      then ignore pairs (the offline GP of the paper's online-vs-offline comparison: fitted
+      on an exploration phase, then frozen).
+
     ``zero_anchor``: command ``μ(q) − μ(0)`` instead of ``μ(q)``. For a quasi-static object
     no feature change needs no motion, H(0) = 0; the GP's mean at 0 is not exactly zero once
     it has data (a residual of the fit), and without the anchor that bias is commanded every
@@ -652,11 +870,28 @@ class FOGPRController(Controller):
         seed: int = 0,
         gp: FOGPR | None = None,
         zero_anchor: bool = False,
+        input_scaling: ScalingName = "none",
+        query_clip: float = 0.0,
+        freeze_after: int = 0,
+        rescale_ratio: float = DEFAULT_RESCALE_RATIO,
+        min_progress: float = 0.0,
     ) -> None:
         super().__init__(feature_dim, action_dim, max_step_m=max_step_m)
         check_positive("eta", eta)
         if not (exploration_scale_m >= 0.0 and math.isfinite(exploration_scale_m)):
             raise ValueError(f"exploration_scale_m: must be >= 0 (got {exploration_scale_m})")
+        if input_scaling not in ("none", "isotropic", "per_feature"):
+            raise ValueError(
+                f"input_scaling: must be 'none', 'isotropic' or 'per_feature' (got {input_scaling!r})"
+            )
+        if not (query_clip >= 0.0 and math.isfinite(query_clip)):
+            raise ValueError(f"query_clip: must be >= 0 (got {query_clip})")
+        if freeze_after < 0:
+            raise ValueError(f"freeze_after: must be >= 0 (got {freeze_after})")
+        if not (rescale_ratio > 1.0 and math.isfinite(rescale_ratio)):
+            raise ValueError(f"rescale_ratio: must be > 1 (got {rescale_ratio})")
+        if not 0.0 <= min_progress <= 1.0:
+            raise ValueError(f"min_progress: must be in [0, 1] (got {min_progress})")
         if gp is None:
             gp = FOGPR(feature_dim, action_dim)
         if (gp.input_dim, gp.output_dim) != (feature_dim, action_dim):
@@ -672,8 +907,20 @@ class FOGPRController(Controller):
         self._query = np.zeros(feature_dim)
         self._noise = np.zeros(action_dim)
         self.zero_anchor = bool(zero_anchor)
+        self.input_scaling: ScalingName = input_scaling
+        self.query_clip = float(query_clip)
+        self.freeze_after = int(freeze_after)
+        self.rescale_ratio = float(rescale_ratio)
+        self.min_progress = float(min_progress)
+        #: Ticks on which ``min_progress`` limited the GP's residual (since construction).
+        self.limited = 0
         self._zero = np.zeros(feature_dim)
         self._mu0 = np.zeros(action_dim)
+        self._m2 = np.zeros(feature_dim)  # running mean of δs² per feature [feature units²]
+        self._c = np.zeros(feature_dim)  # scale scratch
+        self._z = np.zeros(feature_dim)  # scaled query scratch
+        self._pairs = 0
+        self._data_radius = 0.0  # RMS ‖δs / c‖ of the learned pairs (scaled units)
         self._refresh_anchor()
 
     def _refresh_anchor(self) -> None:
@@ -681,9 +928,23 @@ class FOGPRController(Controller):
         if self.zero_anchor:
             self.gp.predict(self._zero, out=self._mu0)
 
+    @property
+    def pairs(self) -> int:
+        """Pairs learned since construction or :meth:`clear` (frozen pairs not counted)."""
+        return self._pairs
+
+    @property
+    def frozen(self) -> bool:
+        """True once ``freeze_after`` pairs were learned: :meth:`learn` then ignores pairs."""
+        return self.freeze_after > 0 and self._pairs >= self.freeze_after
+
     def clear(self) -> None:
-        """Discard the GP's data and restart the exploration generator from ``seed``."""
+        """Discard the GP's data, the input statistics and the freeze, and restart the
+        exploration generator from ``seed``."""
         self.gp.reset()
+        self._m2.fill(0.0)
+        self._pairs = 0
+        self._data_radius = 0.0
         self._refresh_anchor()
         self._rng = np.random.default_rng(self.seed)
 
@@ -691,9 +952,18 @@ class FOGPRController(Controller):
         q = self._query
         np.subtract(goal, s, out=q)
         q *= self.eta
+        if self.query_clip > 0.0 and self._data_radius > 0.0:
+            z = self._z
+            np.divide(q, self.gp._scale, out=z)
+            nz = math.sqrt(float(np.dot(z, z)))
+            limit = self.query_clip * self._data_radius
+            if nz > limit:
+                q *= limit / nz
         _, var = self.gp.predict(q, out=out)
         if self.zero_anchor:
             out -= self._mu0
+        if self.min_progress > 0.0 and self.gp.limit_residual(q, out, self.min_progress):
+            self.limited += 1
         if self.exploration_scale_m == 0.0:
             return var, ActionSource.MEAN
         self._rng.standard_normal(out=self._noise)
@@ -702,5 +972,40 @@ class FOGPRController(Controller):
         return var, ActionSource.SAMPLE
 
     def _learn(self, ds: np.ndarray, dr: np.ndarray) -> None:
+        if self.frozen:
+            return
+        self._pairs += 1
+        # Running mean of δs² over about the last M pairs (the horizon of the GP's set).
+        w = 1.0 / min(self._pairs, self.gp.max_size)
+        c = self._c
+        np.multiply(ds, ds, out=c)
+        c -= self._m2
+        c *= w
+        self._m2 += c
+        if self.input_scaling != "none":
+            self._rescale_if_moved()
+        np.divide(self._m2, self.gp._scale, out=c)
+        c /= self.gp._scale
+        self._data_radius = math.sqrt(float(c.sum()))
         self.gp.update(ds, dr)
         self._refresh_anchor()
+
+    def _rescale_if_moved(self) -> None:
+        """Set the GP's input scale from the running δs statistics when it has moved by more
+        than ``rescale_ratio`` in any feature (or for the first pair)."""
+        c = self._c
+        if self.input_scaling == "isotropic":
+            c.fill(math.sqrt(float(self._m2.sum())))
+        else:
+            np.sqrt(self._m2, out=c)
+        top = float(c.max())
+        if not top > 0.0:
+            return  # no feature has moved yet: nothing to scale by
+        np.maximum(c, SCALE_FLOOR * top, out=c)
+        cur = self.gp._scale
+        if self._pairs > 1:
+            ratio = np.divide(c, cur, out=self._z)
+            hi, lo = float(ratio.max()), float(ratio.min())
+            if hi <= self.rescale_ratio and lo >= 1.0 / self.rescale_ratio:
+                return
+        self.gp.set_input_scale(c)

@@ -38,8 +38,12 @@ def _make_fogpr(cfg: ControllerConfig, feature_dim: int, action_dim: int) -> Con
         max_size=c.max_size,
         sigma_rbf=c.sigma_rbf,
         sigma_n=c.sigma_n,
+        signal_std=c.signal_std_m,
         mean=c.mean,
         mean_rate=c.mean_rate,
+        mean_damping=c.mean_damping,
+        mean_init_gain=c.mean_init_gain,
+        residual=c.residual,
         method=c.method,
         refresh_every=c.refresh_every,
         check_every=c.check_every,
@@ -54,6 +58,10 @@ def _make_fogpr(cfg: ControllerConfig, feature_dim: int, action_dim: int) -> Con
         seed=c.seed,
         gp=gp,
         zero_anchor=c.zero_anchor,
+        input_scaling=c.input_scaling,
+        query_clip=c.query_clip,
+        freeze_after=c.freeze_after,
+        min_progress=c.min_progress,
     )
 
 
