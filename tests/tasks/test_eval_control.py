@@ -66,7 +66,9 @@ def test_the_catalogue_names_real_objects_and_keeps_held_out_seeds_apart() -> No
 def test_success_criterion_on_a_constructed_success_and_failure() -> None:
     """A goal equal to the home shape is reached (success); a goal the object cannot reach
     within a 1 s limit is not (failure); a goal reached after the limit does not count."""
-    task = dataclasses.replace(TASKS["towel_bend"], goal_range=ZERO_RANGE, time_limit_s=1.0)
+    task = dataclasses.replace(
+        TASKS["towel_bend"], goal_range=ZERO_RANGE, time_limit_s=1.0, min_start_error=0.0
+    )
     (ok_spec,) = episode_specs([task], [CONTROLLERS["linear"]], [HELD_OUT_FIRST_SEED])
     ok = run_episode(ok_spec)
     assert ok.reached and task.succeeded(ok)
