@@ -14,6 +14,10 @@ sim_reference      servo → sim world    [0:14] q_reference_rad (the newest Ruc
 sim_feedback       sim world → servo    [0:14] q_rad; [14:28] qd_rad_s; [28] sim time [s]
 =================  ===================  =====================================================
 
+Channel names: :func:`joint_targets`, :func:`joint_state`, :func:`sim_reference`,
+:func:`sim_feedback` (``rtdom_{robot}_{channel}``, ``robot`` one key chunk as in
+:mod:`rtdom.transport.keys`); this module is the one place that spells them.
+
 The write stamp of every channel is ``time.monotonic_ns()`` of the writer (one clock for all
 processes on one host), so readers judge staleness from it.
 """
@@ -22,7 +26,7 @@ from __future__ import annotations
 
 import enum
 
-from rtdom.transport.keys import check_chunk
+from rtdom.transport.keys import ROOT, check_chunk
 
 N_ARMS = 2
 N_JOINTS = 7
@@ -53,16 +57,20 @@ class ServoCommand(enum.IntEnum):
 
 
 def joint_targets(robot: str) -> str:
-    return f"rtdom_{check_chunk('robot', robot)}_joint_targets"
+    """Shared-memory name of the joint targets channel, daemon → servo."""
+    return f"{ROOT}_{check_chunk('robot', robot)}_joint_targets"
 
 
 def joint_state(robot: str) -> str:
-    return f"rtdom_{check_chunk('robot', robot)}_joint_state"
+    """Shared-memory name of the joint state channel, servo → daemon."""
+    return f"{ROOT}_{check_chunk('robot', robot)}_joint_state"
 
 
 def sim_reference(robot: str) -> str:
-    return f"rtdom_{check_chunk('robot', robot)}_sim_reference"
+    """Shared-memory name of the sim reference channel, servo → sim world."""
+    return f"{ROOT}_{check_chunk('robot', robot)}_sim_reference"
 
 
 def sim_feedback(robot: str) -> str:
-    return f"rtdom_{check_chunk('robot', robot)}_sim_feedback"
+    """Shared-memory name of the sim feedback channel, sim world → servo."""
+    return f"{ROOT}_{check_chunk('robot', robot)}_sim_feedback"

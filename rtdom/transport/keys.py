@@ -1,4 +1,4 @@
-"""Zenoh key expressions of rtdom (DESIGN.md, "Zenoh key expressions") and shm channel names.
+"""Zenoh key expressions of rtdom (DESIGN.md, "Zenoh key expressions").
 
 Every key lives under ``rtdom/{robot}/``; ``robot`` is the config's ``robot`` field (default
 ``"yumi"``). Robot and feature names are single key chunks: letters, digits, '-' and '_'
@@ -15,6 +15,9 @@ selector (``?``) into a key.
 | :func:`state` | ``rtdom/{robot}/state`` | pub, 30 Hz |
 | :func:`events` | ``rtdom/{robot}/events`` | pub |
 | :func:`deployment` | ``rtdom/{robot}/**`` | every key of one robot (access control rules) |
+
+The shared-memory channel names are in :mod:`rtdom.transport.channels`, beside the
+layouts of their payloads (one place for each name).
 """
 
 from __future__ import annotations
@@ -34,8 +37,6 @@ __all__ = [
     "state",
     "events",
     "deployment",
-    "shm_joint_targets",
-    "shm_joint_state",
 ]
 
 DEFAULT_ROBOT = "yumi"
@@ -98,12 +99,3 @@ def deployment(robot: str = DEFAULT_ROBOT) -> str:
     """Every key of ``robot`` (``rtdom/{robot}/**``): the scope of its access control rules."""
     return _key(robot, "**")
 
-
-def shm_joint_targets(robot: str = DEFAULT_ROBOT) -> str:
-    """Shared-memory channel name for joint targets, daemon → servo (2 arms × 7 [rad])."""
-    return f"{ROOT}_{check_chunk('robot', robot)}_joint_targets"
-
-
-def shm_joint_state(robot: str = DEFAULT_ROBOT) -> str:
-    """Shared-memory channel name for measured joints, servo → daemon (2 arms × 7 [rad])."""
-    return f"{ROOT}_{check_chunk('robot', robot)}_joint_state"

@@ -99,7 +99,7 @@ def _check_len(n: int) -> int:
 class ShmChannelWriter:
     """The single writer of a channel: creates the segment, writes, unlinks on close.
 
-    ``name`` is the shared-memory name (``rtdom.transport.keys.shm_joint_targets()`` …),
+    ``name`` is the shared-memory name (``rtdom.transport.channels.joint_targets(robot)`` …),
     ``n`` the payload length [float64 elements]. ``replace=True`` unlinks a leftover segment
     of the same name first (a previous writer that crashed); only the process that owns the
     channel by construction (the daemon, the servo) may do that, since readers attached to

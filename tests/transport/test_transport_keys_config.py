@@ -8,7 +8,7 @@ from pathlib import Path
 import pytest
 
 from rtdom.schema import ConfigError, build
-from rtdom.transport import keys
+from rtdom.transport import channels, keys
 from rtdom.transport.base import TransportError
 from rtdom.transport.config import ZenohConfig, endpoint_is_loopback
 from rtdom.transport.session import zenoh_config
@@ -25,8 +25,10 @@ def test_keys_match_the_design_table() -> None:
     assert keys.events() == "rtdom/yumi/events"
     assert keys.deployment() == "rtdom/yumi/**"
     assert keys.state("yumi-2") == "rtdom/yumi-2/state"
-    assert keys.shm_joint_targets() == "rtdom_yumi_joint_targets"
-    assert keys.shm_joint_state("lab_b") == "rtdom_lab_b_joint_state"
+    assert channels.joint_targets(keys.DEFAULT_ROBOT) == "rtdom_yumi_joint_targets"
+    assert channels.joint_state("lab_b") == "rtdom_lab_b_joint_state"
+    assert channels.sim_reference("lab_b") == "rtdom_lab_b_sim_reference"
+    assert channels.sim_feedback("lab_b") == "rtdom_lab_b_sim_feedback"
 
 
 @pytest.mark.parametrize("bad", ["", "a/b", "*", "**", "x?y", "a b", "$*", "é"])
