@@ -168,11 +168,18 @@ class ZenohFeatures:
         self.dimension_errors = 0
 
     def wait_newer(self, seq: int, timeout_ns: int) -> FeatureSample | None:
-        """Poll (100 µs sleeps) for a sample newer than ``seq`` for up to ``timeout_ns``."""
+        """The newest sample, waiting up to ``timeout_ns`` [ns] for one newer than ``seq``.
+
+        Blocks in the subscriber's wake-up (:meth:`LatestValue.wait`), so it returns when
+        the message arrives, not at the next poll. A payload that does not decode, or
+        repeats ``seq``, does not end the wait early.
+        """
         deadline = time.monotonic_ns() + timeout_ns
         sample = self.latest()
-        while (sample is None or sample.seq == seq) and time.monotonic_ns() < deadline:
-            time.sleep(1e-4)
+        while sample is None or sample.seq == seq:
+            left_ns = deadline - time.monotonic_ns()
+            if left_ns <= 0 or not self.sub.wait(left_ns * 1e-9):
+                break
             sample = self.latest()
         return sample
 

@@ -222,22 +222,6 @@ class FrameSource(Protocol):
     def close(self) -> None: ...
 
 
-class _NotifyingLatestValue(LatestValue[RgbdFrameMsg]):
-    """A :class:`LatestValue` whose callback also sets an event, so the loop wakes at once.
-
-    Setting an event is a constant-time signal, not work: the payload is still only stored
-    by reference and decoded by the consumer.
-    """
-
-    def __init__(self, session: zenoh.Session, key: str) -> None:
-        self.arrived = threading.Event()
-        super().__init__(session, key, RgbdFrameMsg)
-
-    def _on_sample(self, sample: zenoh.Sample) -> None:
-        super()._on_sample(sample)
-        self.arrived.set()
-
-
 class ZenohFrameSource:
     """RGB-D frames (``RgbdFrameMsg``) on ``key`` through a latest-value subscriber."""
 
@@ -245,7 +229,7 @@ class ZenohFrameSource:
 
     def __init__(self, session: zenoh.Session, key: str) -> None:
         self.key = key
-        self._sub = _NotifyingLatestValue(session, key)
+        self._sub = LatestValue(session, key, RgbdFrameMsg)
         self._last_count = 0
         self.dropped = 0
         self.decode_errors = 0
@@ -268,10 +252,8 @@ class ZenohFrameSource:
         return self._sub.arrivals
 
     def poll(self, timeout_s: float) -> Frame | str | None:
-        if not self._sub.arrived.wait(timeout_s):
+        if not self._sub.wait(timeout_s):  # woken by the subscriber's callback
             return None
-        # Clear before taking: a payload that lands after the take sets the event again.
-        self._sub.arrived.clear()
         errors_before = self._sub.decode_errors
         got = self._sub.take()
         if got is None:

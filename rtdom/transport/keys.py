@@ -98,4 +98,3 @@ def events(robot: str = DEFAULT_ROBOT) -> str:
 def deployment(robot: str = DEFAULT_ROBOT) -> str:
     """Every key of ``robot`` (``rtdom/{robot}/**``): the scope of its access control rules."""
     return _key(robot, "**")
-

@@ -205,12 +205,18 @@ class LatestValue(Generic[M]):
     newest payload if it has not been taken yet. A payload that fails to decode is counted
     in ``decode_errors`` (reason in ``last_error``) and reported as no value, unless the
     caller asks for the exception.
+
+    Wake-up: the callback also notifies a condition (on the same lock), so a consumer that
+    has nothing to do until the next payload blocks in :meth:`wait` and wakes when it is
+    stored, not at the next poll (the daemon waiting for a due frame, the perception process
+    waiting for a camera frame). Notifying is a constant-time signal, not work.
     """
 
     def __init__(self, session: zenoh.Session, key: str, msg_type: type[M]) -> None:
         self.key = key
         self.msg_type = msg_type
         self._lock = threading.Lock()
+        self._arrived = threading.Condition(self._lock)
         self._slot: tuple[zenoh.ZBytes, int, int] | None = None
         self._arrivals = 0
         self._taken = 0
@@ -220,11 +226,12 @@ class LatestValue(Generic[M]):
         self._sub = session.declare_subscriber(key, self._on_sample)
 
     def _on_sample(self, sample: zenoh.Sample) -> None:
-        """Zenoh thread: keep a reference to the payload (no copy, no decode)."""
+        """Zenoh thread: keep a reference to the payload (no copy, no decode), wake a waiter."""
         stamp = time.monotonic_ns()
-        with self._lock:
+        with self._arrived:
             self._arrivals += 1
             self._slot = (sample.payload, stamp, self._arrivals)
+            self._arrived.notify_all()
 
     @property
     def arrivals(self) -> int:
@@ -252,20 +259,22 @@ class LatestValue(Generic[M]):
             return None
         return self._decode(slot, raise_errors)
 
-    def wait(self, timeout_s: float, poll_s: float = 0.001) -> bool:
-        """Block until a payload not yet taken is stored, or ``timeout_s`` [s] passes.
+    def wait(self, timeout_s: float) -> bool:
+        """Block until a payload not yet taken is stored, or ``timeout_s`` [s] passes; True
+        if there is one (then :meth:`take` returns it, or None if it does not decode).
 
-        For tools and tests; a control loop calls :meth:`take` on its own clock instead.
+        Consumer thread. Woken by the callback (class docstring), so it returns as soon as
+        the payload is stored, without polling. A wait that blocks costs one waiter lock
+        (``threading.Condition``), the price of not polling; one that finds a payload
+        returns without blocking.
         """
-        deadline = time.monotonic() + timeout_s
-        while True:
-            with self._lock:
-                slot = self._slot
-            if slot is not None and slot[2] != self._taken:
-                return True
-            if time.monotonic() >= deadline:
-                return False
-            time.sleep(poll_s)
+        with self._arrived:
+            return self._arrived.wait_for(self._untaken, max(timeout_s, 0.0))
+
+    def _untaken(self) -> bool:
+        """Whether a payload not yet taken is stored (called with the lock held)."""
+        slot = self._slot
+        return slot is not None and slot[2] != self._taken
 
     def _decode(
         self, slot: tuple[zenoh.ZBytes, int, int], raise_errors: bool

@@ -428,3 +428,40 @@ def test_publisher_put_reports_failure_instead_of_raising() -> None:
     session.close()
     assert pub.put(_feature(1)) is False
     assert pub.errors == 1 and pub.last_error
+
+
+class _SleepCounter:
+    """Counts ``time.sleep`` calls made by the thread that created it (a probe for polling;
+    the sleep itself still happens)."""
+
+    def __init__(self, real: Any) -> None:
+        self.real = real
+        self.thread = threading.get_ident()
+        self.calls = 0
+
+    def __call__(self, s: float) -> None:
+        if threading.get_ident() == self.thread:
+            self.calls += 1
+        self.real(s)
+
+
+def test_wait_is_woken_by_the_callback_not_by_polling(monkeypatch: pytest.MonkeyPatch) -> None:
+    with (
+        loopback_sessions(2) as (hub, peer),
+        LatestValue(hub, keys.features("centroid"), FeatureMsg) as sub,
+        MsgPublisher(peer, keys.features("centroid")) as pub,
+    ):
+        assert wait_until(lambda: pub.matching, TIMEOUT_S)
+        sleeps = _SleepCounter(time.sleep)
+        monkeypatch.setattr(time, "sleep", sleeps)
+        assert not sub.wait(0.05)  # nothing stored: the timeout ends the wait
+        putter = threading.Timer(0.05, lambda: pub.put(_feature(3)))
+        putter.start()
+        try:
+            assert sub.wait(TIMEOUT_S)  # the callback's notify ends it
+        finally:
+            putter.join()
+        got = sub.take()
+        assert got is not None and got.msg.seq == 3
+        assert sub.wait(0.0) is False  # taken: nothing new
+        assert sleeps.calls == 0, "wait polled with sleeps instead of blocking on a wake-up"
