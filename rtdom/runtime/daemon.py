@@ -62,12 +62,10 @@ import gc
 import logging
 import math
 import os
-import signal
 import threading
 import time
 from collections.abc import Callable, Mapping
 from pathlib import Path
-from types import FrameType
 
 import numpy as np
 
@@ -85,6 +83,7 @@ from rtdom.runtime.loop import ControllerLoop, FeatureSample, LoopEvent, Mode, g
 from rtdom.runtime.phase import ArrivalPhaseLock
 from rtdom.runtime.rt import apply_realtime, collect_in_slack, restore_gc
 from rtdom.runtime.sdnotify import SdNotify
+from rtdom.runtime.signals import stop_signals
 from rtdom.runtime.telemetry import TelemetryRecorder
 from rtdom.transport import channels, keys
 from rtdom.transport.auth import Role
@@ -828,13 +827,8 @@ def run_daemon(cfg: Config, *, seconds: float | None = None, run_dir: Path | Non
         log.error("rtdom run: %s", exc)
         return EXIT_CANNOT_START
 
-    def on_signal(signum: int, _frame: FrameType | None) -> None:
-        daemon.stop_requested.set()
-
-    old = {s: signal.signal(s, on_signal) for s in (signal.SIGTERM, signal.SIGINT)}
     try:
-        return daemon.run(seconds, notify)
+        with stop_signals(daemon.stop_requested, "daemon"):
+            return daemon.run(seconds, notify)
     finally:
-        for s, h in old.items():
-            signal.signal(s, h)
         gc.enable()

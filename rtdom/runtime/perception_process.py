@@ -52,13 +52,11 @@ import argparse
 import dataclasses
 import logging
 import math
-import signal
 import sys
 import threading
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass
-from types import FrameType
 from typing import Protocol
 
 import cv2
@@ -79,6 +77,7 @@ from rtdom.runtime.identity import (
     claim,
     open_role_session,
 )
+from rtdom.runtime.signals import install_stop_signals
 from rtdom.tasks.objects import object_spec
 from rtdom.transport import keys
 from rtdom.transport.auth import Role
@@ -722,14 +721,7 @@ def run_perception(
         )
     stats = PerceptionStats()
 
-    previous: dict[int, object] = {}
-    if threading.current_thread() is threading.main_thread():
-
-        def on_signal(signum: int, _frame: FrameType | None) -> None:
-            stop.set()
-
-        for sig in (signal.SIGTERM, signal.SIGINT):
-            previous[sig] = signal.signal(sig, on_signal)
+    restore_signals = install_stop_signals(stop, "perception")
 
     session = None
     source: FrameSource | None = None
@@ -813,8 +805,7 @@ def run_perception(
         if session is not None:
             session.close()
         place.release()
-        for signum, handler in previous.items():
-            signal.signal(signum, handler)  # type: ignore[arg-type]
+        restore_signals()
         _log.info(stats.summary(pcfg.source.kind))
 
 

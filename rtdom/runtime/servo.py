@@ -37,21 +37,18 @@ request; nothing is written during the loop.
 
 from __future__ import annotations
 
-import contextlib
 import dataclasses
 import enum
 import io
 import json
 import logging
 import math
-import signal
 import threading
 import time
 from abc import ABC, abstractmethod
-from collections.abc import Callable, Iterator
+from collections.abc import Callable
 from pathlib import Path
-from types import FrameType
-from typing import TYPE_CHECKING, Any, Protocol
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
@@ -64,6 +61,7 @@ from rtdom.runtime.identity import EXIT_CONFLICT, IdentityError, ProcessRole, cl
 from rtdom.runtime.marks import Marks, mark_signal, write_atomic
 from rtdom.runtime.proc_config import ServoConfig
 from rtdom.runtime.rt import RealtimeState, apply_realtime, collect_in_slack, restore_gc
+from rtdom.runtime.signals import StopFlag, stop_signals
 from rtdom.transport.base import ChannelError
 from rtdom.transport.channels import (
     NQ,
@@ -90,8 +88,6 @@ __all__ = [
     "EXIT_FAILURE",
     "EXIT_OK",
     "ServoMode",
-    "StopFlag",
-    "install_stop_signals",
     "read_servo_stats",
     "run_servo",
     "run_servo_process",
@@ -109,14 +105,6 @@ _WAIT_POLL_S = 0.05
 _EGM_READ_TIMEOUT_S = 0.02
 
 
-class StopFlag(Protocol):
-    """What stops a process loop: ``threading.Event``, ``multiprocessing.Event`` or alike."""
-
-    def is_set(self) -> bool: ...
-
-    def set(self) -> None: ...
-
-
 class ServoMode(enum.Enum):
     """What the servo does with the daemon's targets (logged on every change)."""
 
@@ -126,28 +114,6 @@ class ServoMode(enum.Enum):
     COMMANDED_STOP = "stopped by the daemon's STOP command"
     INVALID_COMMAND = "stopped: invalid command word"
     SHUTDOWN = "braking to rest for shutdown"
-
-
-@contextlib.contextmanager
-def install_stop_signals(stop: StopFlag, what: str) -> Iterator[None]:
-    """Within the block, SIGTERM and SIGINT set ``stop`` (the previous handlers come back
-    after). Only the main thread may install handlers; elsewhere this does nothing and the
-    caller's ``stop`` flag is the only way to end the loop."""
-    if threading.current_thread() is not threading.main_thread():
-        yield
-        return
-
-    def handler(signum: int, frame: FrameType | None) -> None:
-        # Only set a flag: the loop notices it within one cycle and brakes.
-        stop.set()
-
-    previous = {sig: signal.signal(sig, handler) for sig in (signal.SIGTERM, signal.SIGINT)}
-    log.debug("%s: SIGTERM/SIGINT stop the loop", what)
-    try:
-        yield
-    finally:
-        for sig, old in previous.items():
-            signal.signal(sig, old)
 
 
 class ServoStats(Marks):
@@ -481,7 +447,7 @@ def run_servo(
     except IdentityError as exc:
         log.error("servo: %s", exc)
         return EXIT_CONFLICT
-    with place, install_stop_signals(stop, "servo"), mark_signal(stats, log):
+    with place, stop_signals(stop, "servo"), mark_signal(stats, log):
         return _run_servo(cfg, servo_cfg, stop, seconds, stats)
 
 

@@ -72,7 +72,8 @@ from rtdom.runtime.identity import (
 )
 from rtdom.runtime.marks import Marks, mark_signal, write_atomic
 from rtdom.runtime.proc_config import SimConfig
-from rtdom.runtime.servo import EXIT_FAILURE, EXIT_OK, StopFlag, install_stop_signals
+from rtdom.runtime.servo import EXIT_FAILURE, EXIT_OK
+from rtdom.runtime.signals import StopFlag, stop_signals
 from rtdom.transport import keys
 from rtdom.transport.auth import Role
 from rtdom.transport.base import ChannelError, TransportError
@@ -574,7 +575,7 @@ def run_sim(
     except IdentityError as exc:
         log.error("sim: %s", exc)
         return EXIT_CONFLICT
-    with place, install_stop_signals(stop, "sim"), mark_signal(stats, log):
+    with place, stop_signals(stop, "sim"), mark_signal(stats, log):
         return _run(cfg, sim_cfg, emu_cfg if egm else None, stop, seconds, stats)
 
 
