@@ -34,7 +34,7 @@ from rtdom.benchmarks.common import Report, parser
 from rtdom.transport import keys
 from rtdom.transport.auth import DeploymentUsers, Role, SessionAuth
 from rtdom.transport.config import ZenohConfig
-from rtdom.transport.messages import FeatureMsg, GoalMode, GoalReply, GoalRequest, RgbdFrameMsg
+from rtdom.transport.messages import FeatureMsg, GoalReply, GoalRequest, RgbdFrameMsg
 from rtdom.transport.session import (
     FramePublisher,
     MsgPublisher,
@@ -45,6 +45,7 @@ from rtdom.transport.session import (
 )
 from rtdom.transport.shm_channel import ShmChannelReader, ShmChannelWriter
 from rtdom.transport.testing import loopback_auth, wait_until
+from rtdom.vocabulary import GoalMode
 
 SMOKE_ITERATIONS = 20
 #: Values in the benchmark channel: 2 arms × 7 joints, as for joint targets.

@@ -103,7 +103,8 @@ def _flood(dep: Deployment, goal: np.ndarray, rate_hz: float, until: float) -> i
     from rtdom.runtime.identity import open_role_session
     from rtdom.transport import keys
     from rtdom.transport.auth import Role
-    from rtdom.transport.messages import FeatureMsg, GoalMode, GoalRequest
+    from rtdom.transport.messages import FeatureMsg, GoalRequest
+    from rtdom.vocabulary import GoalMode
 
     cfg = dep.cfg
     good = GoalRequest(

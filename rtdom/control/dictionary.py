@@ -43,7 +43,6 @@ Goal modes (paper, "Goal configuration and mapping"; :class:`GoalSet`):
 
 from __future__ import annotations
 
-import enum
 import math
 from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
@@ -54,13 +53,13 @@ from scipy.linalg import lapack
 
 from rtdom.control.base import Action, ActionSource, Controller, check_positive, check_vector
 from rtdom.control.modelfile import ModelFileError, ShapeSpec, read_model_file, write_model_file
+from rtdom.vocabulary import GoalMode
 
 __all__ = [
     "DEFAULT_MAX_ITER",
     "DEFAULT_SPARSITY",
     "DEFAULT_TOL",
     "DictionaryController",
-    "GoalMode",
     "GoalSet",
     "SparseCoder",
     "VisualFeedbackDictionary",
@@ -377,14 +376,6 @@ class SparseCoder:
         alpha[active] = best
         theta[active] = np.sign(best)
         return k == 0 and bool(np.array_equal(theta[active], signs))
-
-
-class GoalMode(enum.Enum):
-    """How a goal request is turned into the tick's target (see the module docstring)."""
-
-    SINGLE = "single"
-    SET = "set"
-    SEQUENCE = "sequence"
 
 
 class GoalSet:

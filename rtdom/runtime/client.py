@@ -25,8 +25,9 @@ from rtdom.runtime.identity import hub_owner, open_role_session
 from rtdom.transport import keys
 from rtdom.transport.auth import CredentialsError, CredentialsMissing, Role
 from rtdom.transport.base import MessageError, RequestTimeout, TransportError
-from rtdom.transport.messages import CmdReply, CmdRequest, Command, GoalMode, GoalRequest
+from rtdom.transport.messages import CmdReply, CmdRequest, Command, GoalRequest
 from rtdom.transport.session import request
+from rtdom.vocabulary import GoalMode
 
 EXIT_OK = 0
 EXIT_REJECTED = 1

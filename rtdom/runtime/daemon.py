@@ -79,7 +79,7 @@ from rtdom.runtime.clock import LoopClock, TickInfo
 from rtdom.runtime.deadline import DeadlineMonitor, Stage
 from rtdom.runtime.goals import Goal
 from rtdom.runtime.identity import IdentityError, ProcessRole, claim, open_role_session
-from rtdom.runtime.loop import ControllerLoop, FeatureSample, LoopEvent, Mode, goal_free_reason
+from rtdom.runtime.loop import ControllerLoop, FeatureSample, LoopEvent, goal_free_reason
 from rtdom.runtime.phase import ArrivalPhaseLock
 from rtdom.runtime.rt import apply_realtime, collect_in_slack, restore_gc
 from rtdom.runtime.sdnotify import SdNotify
@@ -97,8 +97,6 @@ from rtdom.transport.messages import (
     CmdReply,
     CmdRequest,
     Command,
-    DaemonMode,
-    EventKind,
     EventMsg,
     FeatureMsg,
     GoalReply,
@@ -109,15 +107,10 @@ from rtdom.transport.messages import (
 )
 from rtdom.transport.session import LatestValue, MsgPublisher, RequestServer
 from rtdom.transport.shm_channel import ShmChannelWriter
+from rtdom.vocabulary import DaemonMode, EventKind
 
 log = logging.getLogger("rtdom.daemon")
 
-_MODE_MSG = {
-    Mode.IDLE: DaemonMode.IDLE,
-    Mode.RUNNING: DaemonMode.RUNNING,
-    Mode.HOLDING: DaemonMode.HOLDING,
-    Mode.FAULT: DaemonMode.FAULT,
-}
 #: The servo's joint state is stale after this long [ns] (it writes at 250 Hz).
 SERVO_STALE_NS = 100_000_000
 #: While the servo's joint state is stale (or absent), attach to ``joint_state`` again this
@@ -488,10 +481,10 @@ class Daemon:
             try:
                 event = event_message(ev)
             except MessageError as exc:
-                self._publish_failed(f"event {ev.kind}: {exc}")
+                self._publish_failed(f"event {ev.kind.value}: {exc}")
                 continue
             self.events_pub.put(event)
-            log.info("event %s: %s", ev.kind, ev.text)
+            log.info("event %s: %s", ev.kind.value, ev.text)
 
     def _publish_failed(self, what: str) -> None:
         self.publish_errors += 1
@@ -522,7 +515,7 @@ class Daemon:
         err = loop.out.feature_error
         step = loop.out.action_m
         return {
-            "mode": _MODE_MSG[loop.out.mode].value,
+            "mode": loop.out.mode.value,
             # Why the mode is fault ("" if it is not); only `rtdom cmd reset` clears it.
             "fault": loop.fault,
             "drive": loop.drive,
@@ -599,7 +592,7 @@ class Daemon:
         fails after it, the servo has been told to brake this tick."""
         loop = self.loop
         loop.last_tick = info
-        loop.out.mode = Mode.FAULT
+        loop.out.mode = DaemonMode.FAULT
         loop.link.write(loop.q_target, ServoCommand.STOP)
         self._publish(loop)
         loop.link.read(self._fault_q)
@@ -617,7 +610,7 @@ class Daemon:
             exc_info=exc,
         )
         loop = self.loop
-        loop.out.mode = Mode.FAULT
+        loop.out.mode = DaemonMode.FAULT
         for action in (
             loop.stop,  # cancels the goal; the loop's own command becomes STOP too
             lambda: loop.link.write(loop.q_target, ServoCommand.STOP),
@@ -769,7 +762,7 @@ def state_message(loop: ControllerLoop, seq: int, overruns: int) -> StateMsg:
     return StateMsg(
         seq=seq,
         stamp_ns=info.start_ns if info is not None else time.monotonic_ns(),
-        mode=_MODE_MSG[loop.out.mode],
+        mode=loop.out.mode,
         controller=loop.controller.name,
         goal_id=loop.goal_id,
         feature_error=float(err) if 0.0 <= err <= MAX_FEATURE_ERROR else None,
@@ -783,14 +776,10 @@ def state_message(loop: ControllerLoop, seq: int, overruns: int) -> StateMsg:
 
 
 def event_message(ev: LoopEvent) -> EventMsg:
-    """The event message for a loop event: an unknown kind is a fault, the text is cut to
-    the cap, non-finite data values become none."""
-    try:
-        kind = EventKind(ev.kind)
-    except ValueError:
-        kind = EventKind.FAULT
+    """The event message for a loop event (its kind is already an :class:`EventKind`): the
+    text is cut to the cap, non-finite data values become none."""
     return EventMsg(
-        kind=kind,
+        kind=ev.kind,
         text=ev.text[:MAX_TEXT_LEN],
         stamp_ns=ev.stamp_ns,
         data={k: _display_scalar(v) for k, v in ev.data.items()},

@@ -47,11 +47,11 @@ from rtdom.transport.messages import (
     MAX_FEATURE_ERROR,
     MAX_GOAL_TIMEOUT_S,
     MAX_GOAL_TOLERANCE,
-    GoalMode,
     GoalRequest,
 )
+from rtdom.vocabulary import GoalMode
 
-__all__ = ["Goal", "GoalManager", "GoalMode", "GoalStatus", "validate"]
+__all__ = ["Goal", "GoalManager", "GoalStatus", "validate"]
 
 
 class GoalStatus(enum.Enum):

@@ -142,6 +142,7 @@ from rtdom.runtime.goals import Goal, GoalManager, GoalStatus
 from rtdom.runtime.telemetry import TelemetryRecorder
 from rtdom.transport.channels import ServoCommand
 from rtdom.transport.messages import MAX_FEATURE_ABS, MAX_STAMP_SKEW_NS
+from rtdom.vocabulary import DaemonMode, EventKind
 
 #: How far the commanded TCP may lead the measured one [m] (two max steps).
 MAX_LEAD_M = 0.01
@@ -192,15 +193,6 @@ class _ServoFault(enum.IntEnum):
     UNAVAILABLE = 1  # the link said no
     NON_FINITE = 2
     BEYOND_LIMITS = 3
-
-
-class Mode(enum.IntEnum):
-    """Daemon mode (same order as :class:`rtdom.transport.messages.DaemonMode`)."""
-
-    IDLE = 0
-    RUNNING = 1
-    HOLDING = 2
-    FAULT = 3
 
 
 class HoldReason(enum.IntEnum):
@@ -276,7 +268,7 @@ class ServoLink(Protocol):
 
 @dataclass
 class LoopEvent:
-    kind: str  # an rtdom.transport.messages.EventKind value
+    kind: EventKind
     text: str
     stamp_ns: int
     data: dict[str, float | int | str] = field(default_factory=dict)
@@ -295,7 +287,7 @@ class _EventSlot:
 class TickOutput:
     """What the last tick did (preallocated, overwritten every tick)."""
 
-    mode: Mode = Mode.IDLE
+    mode: DaemonMode = DaemonMode.IDLE
     hold: HoldReason = HoldReason.NO_GOAL
     feature_error: float = math.nan
     feature_age_ns: int = -1
@@ -431,7 +423,7 @@ class ControllerLoop:
         self._servo_fault_at = (0, 0, 0.0)  # arm, joint index, value of the first bad joint
         self.last_tick: TickInfo | None = None
         self._last_goal_status = GoalStatus.NONE
-        self._last_mode = Mode.IDLE
+        self._last_mode = DaemonMode.IDLE
         self._last_hold = HoldReason.NO_GOAL
 
     # -- lifecycle and commands (loop thread) ---------------------------------------------
@@ -485,7 +477,7 @@ class ControllerLoop:
             arm, j = (int(x) for x in np.argwhere(beyond)[0])
         self._servo_fault_at = (arm, j, float(q[arm, j]))
         if self._may_report("servo_joints"):
-            self._queue_event("fault", f"servo joint state refused: {self.servo_fault}")
+            self._queue_event(EventKind.FAULT, f"servo joint state refused: {self.servo_fault}")
         return False
 
     @property
@@ -568,7 +560,7 @@ class ControllerLoop:
         self.stopped = False
         self.command = ServoCommand.TRACK
         self._event(
-            "goal_accepted",
+            EventKind.GOAL_ACCEPTED,
             f"goal {self.goal_id} accepted ({goal.mode.value}, {len(goal.targets)} targets)",
         )
         return None
@@ -617,7 +609,7 @@ class ControllerLoop:
         self.command = ServoCommand.TRACK
         self.fault = ""  # the next tick's mode_change event says "fault -> idle"
         anchored = self.start()
-        self.out.mode = Mode.IDLE
+        self.out.mode = DaemonMode.IDLE
         if not anchored:
             self.out.hold = HoldReason.SERVO_DOWN
         else:
@@ -749,7 +741,8 @@ class ControllerLoop:
                     hold = HoldReason.ACT_ERROR
                     if self._may_report("act_error"):
                         self._queue_event(
-                            "fault", f"controller rejected its input: {type(exc).__name__}: {exc}"
+                            EventKind.FAULT,
+                            f"controller rejected its input: {type(exc).__name__}: {exc}",
                         )
         if not mon.end(Stage.ACT) and hold is HoldReason.NONE:
             hold = HoldReason.ACT_LATE  # fallback HOLD: the late result is discarded
@@ -886,7 +879,9 @@ class ControllerLoop:
             return True
         self.started = False
         if self._may_report("targets"):
-            self._queue_event("fault", "joint targets not finite: not written, re-anchoring")
+            self._queue_event(
+                EventKind.FAULT, "joint targets not finite: not written, re-anchoring"
+            )
         return False
 
     def _record_tcp(self, stamp_ns: int, now_ns: int) -> None:
@@ -954,7 +949,7 @@ class ControllerLoop:
                 except _NUMERIC_ERRORS as exc:
                     if self._may_report("learn_error"):
                         self._queue_event(
-                            "fault",
+                            EventKind.FAULT,
                             f"controller rejected a learning pair: {type(exc).__name__}: {exc}",
                         )
                 self.monitor.end(Stage.LEARN)
@@ -976,28 +971,32 @@ class ControllerLoop:
         self.command = ServoCommand.STOP
         self._have_prev = False
         cancelled = f"; goal {goal} cancelled" if goal else ""
-        self._event("fault", f"fault: {self.fault}{cancelled}; send `rtdom cmd reset`")
+        self._event(EventKind.FAULT, f"fault: {self.fault}{cancelled}; send `rtdom cmd reset`")
 
-    def _mode(self, hold: HoldReason) -> Mode:
+    def _mode(self, hold: HoldReason) -> DaemonMode:
         """The mode of this tick: ``fault`` while latched, else from the goal and the hold.
 
         Before the servo was ever seen a ``SERVO_DOWN`` hold is waiting, not a fault."""
         if self.fault:
-            return Mode.FAULT
+            return DaemonMode.FAULT
         if self.stopped or (not self.goal_free and self.goals.status is not GoalStatus.ACTIVE):
-            return Mode.IDLE
-        return Mode.RUNNING if hold is HoldReason.NONE else Mode.HOLDING
+            return DaemonMode.IDLE
+        return DaemonMode.RUNNING if hold is HoldReason.NONE else DaemonMode.HOLDING
 
-    def _transitions(self, mode: Mode, hold: HoldReason) -> None:
+    def _transitions(self, mode: DaemonMode, hold: HoldReason) -> None:
         status = self.goals.status
         if status is not self._last_goal_status:
             if status is GoalStatus.REACHED:
                 self._event(
-                    "goal_reached", f"goal {self.goal_id} reached", error=self.goals.distance
+                    EventKind.GOAL_REACHED,
+                    f"goal {self.goal_id} reached",
+                    error=self.goals.distance,
                 )
             elif status is GoalStatus.TIMED_OUT:
                 self._event(
-                    "goal_timeout", f"goal {self.goal_id} timed out", error=self.goals.distance
+                    EventKind.GOAL_TIMEOUT,
+                    f"goal {self.goal_id} timed out",
+                    error=self.goals.distance,
                 )
             self._last_goal_status = status
         if mode is not self._last_mode:
@@ -1007,7 +1006,7 @@ class ControllerLoop:
             # One key per kind of transition: a suppressed one is superseded by the newest,
             # so the last published mode change is the current mode.
             self._event(
-                "mode_change",
+                EventKind.MODE_CHANGE,
                 f"mode {self._last_mode.name.lower()} -> {mode.name.lower()}{by}",
                 key="mode_change",
             )
@@ -1020,20 +1019,22 @@ class ControllerLoop:
             ):
                 why = self.feature_reason
                 self._event(
-                    "stale_features",
+                    EventKind.STALE_FEATURES,
                     f"holding: {hold.name.lower().replace('_', ' ')}"
                     + (f" ({why})" if why else ""),
                     key="stale_features",
                 )
             elif hold is HoldReason.ACT_LATE:
                 self._event(
-                    "deadline_miss", "act exceeded its budget: holding this tick", key="act_late"
+                    EventKind.DEADLINE_MISS,
+                    "act exceeded its budget: holding this tick",
+                    key="act_late",
                 )
             self._last_hold = hold
         self._flush_coalesced()
 
     def _event(
-        self, kind: str, text: str, *, key: str | None = None, **data: float | int | str
+        self, kind: EventKind, text: str, *, key: str | None = None, **data: float | int | str
     ) -> None:
         """Queue an event, rate-limited under ``key`` (default: kind and text).
 
@@ -1041,7 +1042,7 @@ class ControllerLoop:
         key's interval ends (:meth:`_flush_coalesced`), so the last of a run of changes is
         always reported, at most once per interval per key, never lost.
         """
-        k = key if key is not None else f"{kind}: {text}"
+        k = key if key is not None else f"{kind.value}: {text}"
         if self._may_report(k):
             self._queue_event(kind, text, **data)
             return
@@ -1111,7 +1112,7 @@ class ControllerLoop:
                 ev.text = f"{ev.text} (and {repeats} more like it since the last report)"
             self._append_event(ev)
 
-    def _queue_event(self, kind: str, text: str, **data: float | int | str) -> None:
+    def _queue_event(self, kind: EventKind, text: str, **data: float | int | str) -> None:
         """Append an event now (after :meth:`_may_report` said yes), with the repeats it
         stands for."""
         if self._repeats:
@@ -1146,7 +1147,7 @@ class ControllerLoop:
         row["feature_age_ns"] = out.feature_age_ns
         row["feature_to_command_ns"] = out.feature_to_command_ns
         row["feature_error"] = out.feature_error
-        row["mode"] = int(out.mode)
+        row["mode"] = out.mode.code
         row["held"] = 0 if out.hold is HoldReason.NONE else 1
         row["hold_reason"] = int(out.hold)
         row["envelope_flags"] = out.envelope_flags

@@ -53,13 +53,13 @@ from rtdom.transport.messages import (
     CmdReply,
     CmdRequest,
     Command,
-    GoalMode,
     GoalReply,
     GoalRequest,
     RgbdFrameMsg,
     StateMsg,
 )
 from rtdom.transport.session import LatestValue, request
+from rtdom.vocabulary import GoalMode
 
 #: Start order; stop order is daemon first, then the reverse of the rest.
 PROCESSES = ("daemon", "sim", "servo", "perception")

@@ -59,6 +59,7 @@ import msgpack
 import numpy as np
 
 from rtdom.transport.base import Message, MessageError
+from rtdom.vocabulary import DaemonMode, EventKind, GoalMode
 
 __all__ = [
     "MessageError",
@@ -86,10 +87,7 @@ __all__ = [
     "stamp_future_ns",
     "Scalar",
     "MsgType",
-    "GoalMode",
     "Command",
-    "DaemonMode",
-    "EventKind",
     "FeatureMsg",
     "GoalRequest",
     "GoalReply",
@@ -201,21 +199,6 @@ class MsgType(Enum):
     RGBD_FRAME = "rgbd_frame"
 
 
-class GoalMode(Enum):
-    """How a goal's targets are used (paper, "Goal configuration and mapping").
-
-    - ``SINGLE``: one target feature vector s*.
-    - ``SET``: a hidden state given as a set of feature vectors; the controller drives
-      toward whichever target gives the smallest motion, and the goal is reached when any
-      target is within tolerance.
-    - ``SEQUENCE``: targets reached one after the other, in order.
-    """
-
-    SINGLE = "single"
-    SET = "set"
-    SEQUENCE = "sequence"
-
-
 class Command(Enum):
     """Daemon commands on ``rtdom/{robot}/cmd``."""
 
@@ -224,29 +207,6 @@ class Command(Enum):
     HOLD = "hold"  # keep the current joint targets, keep reading inputs
     RESET = "reset"  # reset the controller (and clear a fault), back to idle
     STATUS = "status"  # no action; the reply's status map describes the daemon
-
-
-class DaemonMode(Enum):
-    """The daemon's mode as published in :class:`StateMsg`."""
-
-    IDLE = "idle"  # running, arms not servoing toward a goal
-    RUNNING = "running"  # closed-loop control toward the active goal
-    HOLDING = "holding"  # holding the last joint targets
-    FAULT = "fault"  # stopped after a fault; needs ``reset``
-
-
-class EventKind(Enum):
-    """What an :class:`EventMsg` reports."""
-
-    DEADLINE_MISS = "deadline_miss"  # a stage exceeded its budget; the fallback ran
-    OVERRUN = "overrun"  # a whole tick overran its period; cycles were skipped
-    FAULT = "fault"  # the daemon entered FAULT
-    MODE_CHANGE = "mode_change"
-    STALE_FEATURES = "stale_features"  # feature input older than its staleness limit
-    GOAL_ACCEPTED = "goal_accepted"
-    GOAL_REACHED = "goal_reached"
-    GOAL_TIMEOUT = "goal_timeout"
-    SAFETY_LIMIT = "safety_limit"  # the safety envelope clamped a command
 
 
 # --------------------------------------------------------------------------- field checks

@@ -36,11 +36,8 @@ from rtdom.transport.messages import (
     CmdReply,
     CmdRequest,
     Command,
-    DaemonMode,
-    EventKind,
     EventMsg,
     FeatureMsg,
-    GoalMode,
     GoalReply,
     GoalRequest,
     LoopStats,
@@ -48,6 +45,7 @@ from rtdom.transport.messages import (
     StateMsg,
 )
 from rtdom.transport.session import free_tcp_port, open_session
+from rtdom.vocabulary import DaemonMode, EventKind, GoalMode
 
 __all__ = [
     "loopback_sessions",

@@ -15,7 +15,6 @@ from rtdom.control.config import ControllerConfig
 from rtdom.control.dictionary import (
     DEFAULT_SPARSITY,
     DictionaryController,
-    GoalMode,
     GoalSet,
     SparseCoder,
     VisualFeedbackDictionary,
@@ -26,6 +25,7 @@ from rtdom.control.modelfile import ModelFileError, write_model_file
 from rtdom.control.registry import make_controller
 from rtdom.control.synthetic import LinearPlant, run_closed_loop
 from rtdom.schema import ConfigError, build
+from rtdom.vocabulary import GoalMode
 
 D, A = 768, 6
 

@@ -31,16 +31,14 @@ from rtdom.transport import channels, keys
 from rtdom.transport.auth import Role
 from rtdom.transport.base import RequestTimeout, TransportError
 from rtdom.transport.messages import (
-    DaemonMode,
-    EventKind,
     EventMsg,
     FeatureMsg,
-    GoalMode,
     GoalReply,
     GoalRequest,
 )
 from rtdom.transport.session import free_tcp_port
 from rtdom.transport.testing import wait_until
+from rtdom.vocabulary import DaemonMode, EventKind, GoalMode
 
 pytestmark = pytest.mark.slow
 

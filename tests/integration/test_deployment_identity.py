@@ -38,9 +38,10 @@ from rtdom.config import Config
 from rtdom.runtime.supervisor import Deployment
 from rtdom.schema import to_dict
 from rtdom.transport import channels, keys
-from rtdom.transport.messages import CmdRequest, Command, FeatureMsg, GoalMode, GoalRequest
+from rtdom.transport.messages import CmdRequest, Command, FeatureMsg, GoalRequest
 from rtdom.transport.session import free_tcp_port
 from rtdom.transport.testing import wait_until
+from rtdom.vocabulary import GoalMode
 
 pytestmark = pytest.mark.slow
 

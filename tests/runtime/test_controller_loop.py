@@ -10,8 +10,9 @@ from rtdom.hal.scene import HOME_Q_RAD
 from rtdom.runtime.clock import ClockMode, FakeTime, LoopClock
 from rtdom.runtime.deadline import Stage
 from rtdom.runtime.goals import Goal
-from rtdom.runtime.loop import ControllerLoop, FeatureSample, HoldReason, Mode
+from rtdom.runtime.loop import ControllerLoop, FeatureSample, HoldReason
 from rtdom.transport.channels import ServoCommand
+from rtdom.vocabulary import DaemonMode, EventKind
 
 DIM = 4
 
@@ -90,7 +91,7 @@ def test_nothing_is_written_before_the_servo_reports_joints() -> None:
         out = loop.tick(clock.tick())
     assert link.writes == []
     # Start-up order: waiting for the servo is not a fault (tests/runtime/test_fault_latch.py).
-    assert out.hold is HoldReason.SERVO_DOWN and out.mode is Mode.IDLE
+    assert out.hold is HoldReason.SERVO_DOWN and out.mode is DaemonMode.IDLE
     link.up = True
     loop.tick(clock.tick())
     assert len(link.writes) == 1
@@ -115,7 +116,7 @@ def test_late_act_is_discarded_for_the_hold_fallback() -> None:
         assert out.hold is HoldReason.ACT_LATE
     assert np.array_equal(link.writes[-1][0], q0)
     assert loop.monitor.misses(Stage.ACT) == 3
-    assert any(e.kind == "deadline_miss" for e in loop.events)
+    assert any(e.kind is EventKind.DEADLINE_MISS for e in loop.events)
 
 
 def test_envelope_holds_whatever_the_controller_outputs() -> None:
@@ -163,7 +164,7 @@ def test_stop_command_brakes_through_the_servo() -> None:
     loop.stop()
     out = loop.tick(clock.tick())
     assert link.writes[-1][1] is ServoCommand.STOP
-    assert out.mode is Mode.IDLE
+    assert out.mode is DaemonMode.IDLE
 
 
 class LateFeatures(Features):
@@ -218,3 +219,22 @@ def test_a_late_frame_is_waited_for_and_the_wait_is_not_compute() -> None:
     # Only the wait advanced the work clock: the tick's compute is zero, its slack is not.
     assert loop.monitor.last_compute_ns == 0
     assert loop.monitor.last_slack_ns <= loop.monitor.period_ns - 3_000_000
+
+
+def test_events_and_modes_are_the_shared_enums_end_to_end() -> None:
+    # One vocabulary (rtdom.vocabulary): the loop queues EventKind members and reports
+    # DaemonMode members; the daemon's messages carry them unchanged (no string mapping that
+    # could turn a misspelt kind into a fault).
+    from rtdom.runtime.daemon import event_message, state_message
+
+    loop, clock, _, _ = build(np.full(6, 0.003), act_ns=20_000_000)
+    loop.tick(clock.tick())
+    assert loop.set_goal(Goal.single(np.ones(DIM), 0.01)) is None
+    for _ in range(3):
+        out = loop.tick(clock.tick())
+    assert isinstance(out.mode, DaemonMode) and out.mode is DaemonMode.HOLDING
+    assert state_message(loop, seq=1, overruns=0).mode is out.mode
+    kinds = [e.kind for e in loop.events]
+    assert EventKind.GOAL_ACCEPTED in kinds and EventKind.DEADLINE_MISS in kinds
+    assert all(isinstance(k, EventKind) for k in kinds), kinds
+    assert [event_message(e).kind for e in loop.events] == kinds

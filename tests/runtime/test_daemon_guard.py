@@ -27,8 +27,9 @@ from rtdom.runtime.sdnotify import SdNotify
 from rtdom.transport import keys
 from rtdom.transport.auth import Role
 from rtdom.transport.channels import ServoCommand
-from rtdom.transport.messages import CmdReply, CmdRequest, Command, GoalMode, GoalRequest
+from rtdom.transport.messages import CmdReply, CmdRequest, Command, GoalRequest
 from rtdom.transport.session import free_tcp_port, request
+from rtdom.vocabulary import GoalMode
 
 #: Generous waits for a loaded machine [s]; conditions are polled, never slept for.
 WAIT_S = 30.0

@@ -21,10 +21,10 @@ from rtdom.runtime.loop import (
     ControllerLoop,
     FeatureSample,
     HoldReason,
-    Mode,
 )
 from rtdom.transport.channels import ServoCommand
-from rtdom.transport.messages import DaemonMode, LoopStats, StateMsg
+from rtdom.transport.messages import LoopStats, StateMsg
+from rtdom.vocabulary import DaemonMode, EventKind
 
 DIM = 4
 TICK_NS = 33_333_333
@@ -131,7 +131,7 @@ class Rig:
             self.loop.tick(self.clock.tick())
 
     @property
-    def out(self) -> tuple[Mode, HoldReason]:
+    def out(self) -> tuple[DaemonMode, HoldReason]:
         return self.loop.out.mode, self.loop.out.hold
 
     def goal(self) -> Goal:
@@ -142,16 +142,16 @@ def test_start_up_waits_for_the_servo_without_latching_a_fault() -> None:
     rig = Rig()
     rig.servo.up = False
     rig.ticks(3 * LOSS_TICKS)  # far longer than the grace period
-    assert rig.out == (Mode.IDLE, HoldReason.SERVO_DOWN)
+    assert rig.out == (DaemonMode.IDLE, HoldReason.SERVO_DOWN)
     assert rig.loop.fault == "" and rig.loop.faults == 0
     assert rig.servo.writes == []  # nothing is written before the loop anchored
     assert rig.loop.set_goal(rig.goal()) is None  # a goal may wait for the servo
     rig.ticks(2)
-    assert rig.out == (Mode.HOLDING, HoldReason.SERVO_DOWN)
+    assert rig.out == (DaemonMode.HOLDING, HoldReason.SERVO_DOWN)
     rig.servo.up = True
     rig.ticks(3)
-    assert rig.out == (Mode.RUNNING, HoldReason.NONE)
-    assert not any(e.kind == "fault" for e in rig.loop.events)
+    assert rig.out == (DaemonMode.RUNNING, HoldReason.NONE)
+    assert not any(e.kind is EventKind.FAULT for e in rig.loop.events)
 
 
 def test_a_short_servo_gap_holds_without_latching() -> None:
@@ -161,11 +161,11 @@ def test_a_short_servo_gap_holds_without_latching() -> None:
     rig.ticks(2)
     rig.servo.up = False
     rig.ticks(LOSS_TICKS - 3)  # shorter than the grace period
-    assert rig.out == (Mode.HOLDING, HoldReason.SERVO_DOWN)
+    assert rig.out == (DaemonMode.HOLDING, HoldReason.SERVO_DOWN)
     assert rig.loop.fault == ""
     rig.servo.up = True
     rig.ticks(2)
-    assert rig.out == (Mode.RUNNING, HoldReason.NONE)
+    assert rig.out == (DaemonMode.RUNNING, HoldReason.NONE)
     assert rig.loop.goals.status is GoalStatus.ACTIVE
 
 
@@ -176,14 +176,14 @@ def test_servo_loss_latches_fault_cancels_the_goal_and_only_reset_clears_it() ->
     assert loop.set_goal(rig.goal()) is None
     goal_id = loop.goal_id
     rig.ticks(5)
-    assert rig.out == (Mode.RUNNING, HoldReason.NONE)
+    assert rig.out == (DaemonMode.RUNNING, HoldReason.NONE)
     servo.up = False
     rig.ticks(LOSS_TICKS)
-    assert rig.out == (Mode.FAULT, HoldReason.SERVO_DOWN)
+    assert rig.out == (DaemonMode.FAULT, HoldReason.SERVO_DOWN)
     assert loop.fault == servo.reason and loop.faults == 1
     assert loop.goals.status is GoalStatus.CANCELLED
     assert servo.writes[-1][1] is ServoCommand.STOP
-    faults = [e for e in loop.events if e.kind == "fault"]
+    faults = [e for e in loop.events if e.kind is EventKind.FAULT]
     assert len(faults) == 1 and servo.reason in faults[0].text
     assert f"goal {goal_id} cancelled" in faults[0].text
 
@@ -193,7 +193,7 @@ def test_servo_loss_latches_fault_cancels_the_goal_and_only_reset_clears_it() ->
     servo.up = True
     q_held = loop.q_target.copy()
     rig.ticks(3 * LOSS_TICKS)
-    assert rig.out == (Mode.FAULT, HoldReason.FAULT)
+    assert rig.out == (DaemonMode.FAULT, HoldReason.FAULT)
     assert loop.goals.status is GoalStatus.CANCELLED and loop.drive == "none"
     for q, command in servo.writes[-3 * LOSS_TICKS :]:
         assert command is ServoCommand.STOP and np.array_equal(q, q_held)
@@ -205,21 +205,21 @@ def test_servo_loss_latches_fault_cancels_the_goal_and_only_reset_clears_it() ->
     loop.resume()
     loop.stop()
     rig.ticks(3)
-    assert rig.out[0] is Mode.FAULT and loop.fault == servo.reason
+    assert rig.out[0] is DaemonMode.FAULT and loop.fault == servo.reason
 
     # reset: idle at once (the status a reply carries), anchored at the measured joints.
     loop.reset_model()
-    assert loop.fault == "" and rig.out == (Mode.IDLE, HoldReason.NO_GOAL)
+    assert loop.fault == "" and rig.out == (DaemonMode.IDLE, HoldReason.NO_GOAL)
     rig.ticks(2)
-    assert rig.out == (Mode.IDLE, HoldReason.NO_GOAL)
+    assert rig.out == (DaemonMode.IDLE, HoldReason.NO_GOAL)
     q, command = servo.writes[-1]
     assert command is ServoCommand.TRACK and np.allclose(q, HOME + 0.05)  # holds where it is
-    assert any(e.kind == "mode_change" and "fault -> idle" in e.text for e in loop.events)
+    assert any(e.kind is EventKind.MODE_CHANGE and "fault -> idle" in e.text for e in loop.events)
     # A new goal is accepted and servoed.
     assert loop.set_goal(rig.goal()) is None
     r0 = loop.r_cmd.copy()
     rig.ticks(5)
-    assert rig.out == (Mode.RUNNING, HoldReason.NONE)
+    assert rig.out == (DaemonMode.RUNNING, HoldReason.NONE)
     assert np.linalg.norm(loop.r_cmd - r0) > 1e-3
 
 
@@ -228,11 +228,11 @@ def test_reset_while_the_servo_is_still_down_faults_again_on_the_next_tick() -> 
     rig.ticks(3)
     rig.servo.up = False
     rig.ticks(LOSS_TICKS)
-    assert rig.out[0] is Mode.FAULT
+    assert rig.out[0] is DaemonMode.FAULT
     rig.loop.reset_model()
-    assert rig.out == (Mode.IDLE, HoldReason.SERVO_DOWN) and rig.loop.fault == ""
+    assert rig.out == (DaemonMode.IDLE, HoldReason.SERVO_DOWN) and rig.loop.fault == ""
     rig.ticks(1)
-    assert rig.out == (Mode.FAULT, HoldReason.SERVO_DOWN)
+    assert rig.out == (DaemonMode.FAULT, HoldReason.SERVO_DOWN)
     assert rig.loop.faults == 2
 
 
@@ -242,21 +242,21 @@ def test_a_fault_stops_a_goal_free_policy_until_reset_and_start() -> None:
     rig.ticks(2)
     loop.start_command()
     rig.ticks(3)
-    assert rig.out == (Mode.RUNNING, HoldReason.NONE) and loop.drive == "policy"
+    assert rig.out == (DaemonMode.RUNNING, HoldReason.NONE) and loop.drive == "policy"
     rig.servo.up = False
     rig.ticks(LOSS_TICKS)
     rig.servo.up = True
     rig.ticks(3)
-    assert rig.out == (Mode.FAULT, HoldReason.FAULT) and loop.drive == "none"
+    assert rig.out == (DaemonMode.FAULT, HoldReason.FAULT) and loop.drive == "none"
     loop.start_command()  # start does not leave a fault
     rig.ticks(3)
-    assert rig.out == (Mode.FAULT, HoldReason.FAULT)
+    assert rig.out == (DaemonMode.FAULT, HoldReason.FAULT)
     loop.reset_model()
     rig.ticks(2)
-    assert rig.out == (Mode.IDLE, HoldReason.NOT_STARTED)
+    assert rig.out == (DaemonMode.IDLE, HoldReason.NOT_STARTED)
     loop.start_command()
     rig.ticks(3)
-    assert rig.out == (Mode.RUNNING, HoldReason.NONE)
+    assert rig.out == (DaemonMode.RUNNING, HoldReason.NONE)
 
 
 def test_a_link_without_down_reason_latches_servo_down() -> None:
@@ -264,7 +264,7 @@ def test_a_link_without_down_reason_latches_servo_down() -> None:
     rig.ticks(2)
     rig.servo.up = False
     rig.ticks(LOSS_TICKS)
-    assert rig.out[0] is Mode.FAULT and rig.loop.fault == "servo down"
+    assert rig.out[0] is DaemonMode.FAULT and rig.loop.fault == "servo down"
 
 
 def test_one_stall_of_the_daemon_between_two_failed_reads_is_not_a_servo_loss() -> None:
@@ -276,15 +276,15 @@ def test_one_stall_of_the_daemon_between_two_failed_reads_is_not_a_servo_loss() 
     rig.ticks(1)
     rig.now.advance(2 * round(SERVO_LOSS_S * 1e9))  # the daemon itself is not scheduled
     rig.ticks(SERVO_LOSS_TICKS - 2)
-    assert rig.out == (Mode.HOLDING, HoldReason.SERVO_DOWN) and rig.loop.fault == ""
+    assert rig.out == (DaemonMode.HOLDING, HoldReason.SERVO_DOWN) and rig.loop.fault == ""
     rig.servo.up = True
     rig.ticks(1)
-    assert rig.out == (Mode.RUNNING, HoldReason.NONE)
+    assert rig.out == (DaemonMode.RUNNING, HoldReason.NONE)
     rig.servo.up = False  # a new outage counts from its own first tick
     rig.ticks(SERVO_LOSS_TICKS - 1)
     assert rig.loop.fault == ""
     rig.ticks(LOSS_TICKS)
-    assert rig.out[0] is Mode.FAULT
+    assert rig.out[0] is DaemonMode.FAULT
 
 
 def test_servo_loss_s_is_validated() -> None:

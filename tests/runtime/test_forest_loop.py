@@ -25,11 +25,12 @@ from rtdom.runtime.clock import ClockMode, FakeTime, LoopClock
 from rtdom.runtime.daemon import EXIT_CANNOT_START, DaemonStartError, build_controller, run_daemon
 from rtdom.runtime.goals import Goal, GoalStatus
 from rtdom.runtime.lockstep import make_lockstep
-from rtdom.runtime.loop import ControllerLoop, FeatureSample, HoldReason, Mode, goal_free_reason
+from rtdom.runtime.loop import ControllerLoop, FeatureSample, HoldReason, goal_free_reason
 from rtdom.runtime.perception_process import Frame, FramePipeline, T_world_base_from_config
 from rtdom.tasks.dagger import DaggerParams, default_config, run_dagger
 from rtdom.tasks.tracking import track_expert
 from rtdom.transport.channels import ServoCommand
+from rtdom.vocabulary import DaemonMode, EventKind
 
 CONFIG = Path(__file__).resolve().parents[2] / "configs" / "forest_bent.toml"
 TRACKING_TOOL = Path(__file__).resolve().parents[2] / "tools" / "forest_tracking.py"
@@ -152,7 +153,7 @@ def test_nothing_moves_before_start_then_the_command_settles_on_the_policy(
     loop, clock, _, link, ctrl = build(model, s0)
     for _ in range(5):
         out = loop.tick(clock.tick())
-        assert out.hold is HoldReason.NOT_STARTED and out.mode is Mode.IDLE
+        assert out.hold is HoldReason.NOT_STARTED and out.mode is DaemonMode.IDLE
     assert loop.drive == "none"
     assert all(np.array_equal(q, link.writes[0][0]) for q, _ in link.writes)
     assert ctrl.states == []  # not acting: no state handed over
@@ -161,13 +162,15 @@ def test_nothing_moves_before_start_then_the_command_settles_on_the_policy(
     errors = []
     for _ in range(40):
         out = loop.tick(clock.tick())
-        assert out.hold is HoldReason.NONE and out.mode is Mode.RUNNING
+        assert out.hold is HoldReason.NONE and out.mode is DaemonMode.RUNNING
         assert math.isnan(out.feature_error)  # no feature-space goal
         assert out.action_m <= 0.005 + 1e-12
         errors.append(loop.r_cmd.reshape(-1) - r_star)
     assert loop.drive == "policy"
     assert any(
-        "running (policy 'forest')" in e.text for e in loop.events if e.kind == "mode_change"
+        "running (policy 'forest')" in e.text
+        for e in loop.events
+        if e.kind is EventKind.MODE_CHANGE
     )
     # Saturated steps first, then the first-order filter r_cmd ← r_cmd + g (r* − r_cmd):
     # each tick's error is (1 − g) times the last one, exactly (IK reaches every target).
@@ -205,13 +208,13 @@ def test_stale_features_hold_the_policy_and_it_resumes(synthetic_forest) -> None
         loop.tick(clock.tick())
     features.frozen = True
     holds = [loop.tick(clock.tick()).hold for _ in range(6)]
-    assert holds[-1] is HoldReason.STALE_FEATURES and loop.out.mode is Mode.HOLDING
+    assert holds[-1] is HoldReason.STALE_FEATURES and loop.out.mode is DaemonMode.HOLDING
     n_states, q_held = len(ctrl.states), link.writes[-1][0].copy()
     for _ in range(3):
         loop.tick(clock.tick())
         assert np.array_equal(link.writes[-1][0], q_held)
     assert len(ctrl.states) == n_states  # the controller did not act on stale input
-    assert any(e.kind == "stale_features" for e in loop.events)
+    assert any(e.kind is EventKind.STALE_FEATURES for e in loop.events)
     features.frozen = False
     assert loop.tick(clock.tick()).hold is HoldReason.NONE
     assert not np.array_equal(link.writes[-1][0], q_held)
@@ -229,7 +232,7 @@ def test_a_goal_is_refused_with_the_reason(synthetic_forest) -> None:
     loop.start_command()
     loop.tick(clock.tick())
     assert loop.set_goal(Goal.single(np.zeros(D), 0.01)) == reason
-    assert loop.tick(clock.tick()).mode is Mode.RUNNING  # the policy keeps running
+    assert loop.tick(clock.tick()).mode is DaemonMode.RUNNING  # the policy keeps running
 
 
 def test_hold_stop_start_and_reset_commands(synthetic_forest) -> None:
@@ -242,14 +245,14 @@ def test_hold_stop_start_and_reset_commands(synthetic_forest) -> None:
     loop.hold()
     q_held = link.writes[-1][0].copy()
     out = loop.tick(clock.tick())
-    assert out.hold is HoldReason.COMMANDED and out.mode is Mode.HOLDING
+    assert out.hold is HoldReason.COMMANDED and out.mode is DaemonMode.HOLDING
     assert np.array_equal(link.writes[-1][0], q_held)
     loop.start_command()  # lifts the hold
-    assert loop.tick(clock.tick()).mode is Mode.RUNNING
+    assert loop.tick(clock.tick()).mode is DaemonMode.RUNNING
 
     loop.stop()
     out = loop.tick(clock.tick())
-    assert out.mode is Mode.IDLE and out.hold is HoldReason.NOT_STARTED
+    assert out.mode is DaemonMode.IDLE and out.hold is HoldReason.NOT_STARTED
     assert link.writes[-1][1] is ServoCommand.STOP and loop.drive == "none"
     for _ in range(4):  # the lagging arm comes to rest short of the last command
         loop.tick(clock.tick())
@@ -258,11 +261,11 @@ def test_hold_stop_start_and_reset_commands(synthetic_forest) -> None:
     # Re-anchored at the measured pose before its first step: one step from it at most.
     r_meas = np.stack([loop.kin.fk(a, loop.q_meas[i])[:3, 3] for i, a in enumerate(ARMS)])
     assert np.all(np.linalg.norm(loop.r_cmd - r_meas, axis=1) <= 0.005 + 1e-9)
-    assert link.writes[-1][1] is ServoCommand.TRACK and loop.out.mode is Mode.RUNNING
+    assert link.writes[-1][1] is ServoCommand.TRACK and loop.out.mode is DaemonMode.RUNNING
 
     loop.reset_model()
     out = loop.tick(clock.tick())
-    assert out.hold is HoldReason.NOT_STARTED and out.mode is Mode.IDLE
+    assert out.hold is HoldReason.NOT_STARTED and out.mode is DaemonMode.IDLE
 
 
 def test_start_does_not_start_a_goal_driven_controller() -> None:
@@ -274,10 +277,10 @@ def test_start_does_not_start_a_goal_driven_controller() -> None:
     loop.tick(clock.tick())
     loop.start_command()
     out = loop.tick(clock.tick())
-    assert out.hold is HoldReason.NO_GOAL and out.mode is Mode.IDLE and loop.drive == "none"
+    assert out.hold is HoldReason.NO_GOAL and out.mode is DaemonMode.IDLE and loop.drive == "none"
     assert loop.set_goal(Goal.single(np.full(D, 0.01), 1e-4)) is None
     out = loop.tick(clock.tick())
-    assert out.mode is Mode.RUNNING and loop.drive == "goal"
+    assert out.mode is DaemonMode.RUNNING and loop.drive == "goal"
     assert math.isfinite(out.feature_error) and out.feature_error > 0.0
 
 

@@ -7,9 +7,10 @@ import math
 import numpy as np
 import pytest
 
-from rtdom.runtime.goals import Goal, GoalManager, GoalMode, GoalStatus, validate
+from rtdom.runtime.goals import Goal, GoalManager, GoalStatus, validate
 from rtdom.transport import messages
 from rtdom.transport.messages import MAX_GOAL_TIMEOUT_S
+from rtdom.vocabulary import GoalMode
 
 S = 1_000_000_000  # ns per s
 D = 3

@@ -24,9 +24,9 @@ from rtdom.runtime.loop import (
     ControllerLoop,
     HoldReason,
     LoopEvent,
-    Mode,
 )
 from rtdom.transport.messages import MAX_FEATURE_ABS, MAX_STAMP_SKEW_NS
+from rtdom.vocabulary import DaemonMode, EventKind
 
 DIM = 4
 TICK_NS = 33_333_333
@@ -92,10 +92,10 @@ class Rig:
         self.tick()
         assert self.loop.set_goal(Goal.single(np.full(DIM, 10.0), 0.01)) is None
         self.tick()
-        assert self.loop.out.hold is HoldReason.NONE and self.loop.out.mode is Mode.RUNNING
+        assert self.loop.out.hold is HoldReason.NONE and self.loop.out.mode is DaemonMode.RUNNING
 
-    def kinds(self, kind: str) -> list[LoopEvent]:
-        return [e for e in self.events if e.kind == kind]
+    def kinds(self, kind: EventKind) -> list[LoopEvent]:
+        return [e for e in self.events if e.kind is kind]
 
 
 def _assert_targets_safe(rig: Rig) -> None:
@@ -117,13 +117,13 @@ def test_a_future_feature_stamp_does_not_switch_the_staleness_watchdog_off() -> 
     for _ in range(TEN_S_TICKS):
         rig.tick()
         assert rig.loop.out.hold is HoldReason.INVALID_FEATURES
-        assert rig.loop.out.mode is Mode.HOLDING
+        assert rig.loop.out.mode is DaemonMode.HOLDING
     assert np.array_equal(rig.loop.r_cmd, r_before)  # not a millimetre
     held = rig.link.writes[n_writes - 1][0]
     assert all(np.array_equal(q, held) for q, _ in rig.link.writes[n_writes:])
     assert "in the future" in rig.loop.feature_reason
     assert rig.loop.features_refused == TEN_S_TICKS
-    stale = rig.kinds("stale_features")
+    stale = rig.kinds(EventKind.STALE_FEATURES)
     assert len(stale) == 1 and re.search(
         r"\(feature stamp 3599\d{3} ms in the future", stale[0].text
     )
@@ -162,8 +162,8 @@ def test_a_bad_joint_vector_holds_in_fault_and_the_loop_keeps_ticking(
         rig.tick()
         # Held at once; the fault latches once the servo has been unusable for SERVO_LOSS_S.
         assert rig.loop.out.hold is HoldReason.SERVO_DOWN
-        assert rig.loop.out.mode in (Mode.HOLDING, Mode.FAULT)
-    assert rig.loop.out.mode is Mode.FAULT and rig.loop.fault
+        assert rig.loop.out.mode in (DaemonMode.HOLDING, DaemonMode.FAULT)
+    assert rig.loop.out.mode is DaemonMode.FAULT and rig.loop.fault
     assert rig.loop.ticks == 2 + TEN_S_TICKS
     assert np.array_equal(rig.loop.q_meas, good_q)  # the last accepted joints, not the bad ones
     assert np.array_equal(rig.loop.r_cmd, r_before)
@@ -172,7 +172,7 @@ def test_a_bad_joint_vector_holds_in_fault_and_the_loop_keeps_ticking(
     name = f"{('left', 'right')[arm]}/joint_{joint + 1}"
     assert name in rig.loop.servo_fault
     # One event per second at most, however many ticks repeat it, each saying how many.
-    faults = rig.kinds("fault")
+    faults = rig.kinds(EventKind.FAULT)
     # (+ 2: the first report, and the fault latch's own event)
     assert 1 <= len(faults) <= TEN_S_TICKS * TICK_NS // EVENT_REPEAT_INTERVAL_NS + 2
     assert name in faults[0].text and "servo joint state refused" in faults[0].text
@@ -268,7 +268,7 @@ def test_a_fault_that_repeats_every_tick_is_rate_limited_and_counted() -> None:
     rig.tick(TEN_S_TICKS)
     assert rig.loop.act_errors == TEN_S_TICKS
     assert rig.loop.out.hold is HoldReason.ACT_ERROR
-    faults = rig.kinds("fault")
+    faults = rig.kinds(EventKind.FAULT)
     # (+ 2: the first report, and the fault latch's own event)
     assert 1 <= len(faults) <= TEN_S_TICKS * TICK_NS // EVENT_REPEAT_INTERVAL_NS + 2
     repeats = sum(int(e.data.get("repeats", 0)) for e in faults)
@@ -288,13 +288,13 @@ def test_flapping_inputs_cannot_flood_events_and_the_last_change_is_still_report
         rig.features.push(np.zeros(DIM), valid=i % 2 == 1, reason="" if i % 2 else "occluded")
         rig.tick()
     per_kind_bound = TEN_S_TICKS * TICK_NS // EVENT_REPEAT_INTERVAL_NS + 2
-    changes = rig.kinds("mode_change")
+    changes = rig.kinds(EventKind.MODE_CHANGE)
     assert 2 <= len(changes) <= per_kind_bound  # not one per tick (300 on main)
     # Every change is published, counted as a repeat of a published one, or waiting for the
     # end of the current interval (at most one interval's worth of ticks).
     accounted = len(changes) + sum(int(e.data.get("repeats", 0)) for e in changes)
     assert TEN_S_TICKS - EVENT_REPEAT_INTERVAL_NS // TICK_NS - 1 <= accounted <= TEN_S_TICKS
-    assert 1 <= len(rig.kinds("stale_features")) <= per_kind_bound
+    assert 1 <= len(rig.kinds(EventKind.STALE_FEATURES)) <= per_kind_bound
     # It stops flapping, held (the camera lost the object): within one interval the newest
     # change is published with the stamp of the tick it happened in.
     rig.features.push(np.zeros(DIM), valid=False, reason="occluded")
@@ -302,11 +302,11 @@ def test_flapping_inputs_cannot_flood_events_and_the_last_change_is_still_report
     t_change = rig.now.now_ns() - TICK_NS  # stamped inside that tick
     rig.events.clear()
     rig.tick(EVENT_REPEAT_INTERVAL_NS // TICK_NS + 2)
-    assert rig.loop.out.mode is Mode.HOLDING
-    last_mode = rig.kinds("mode_change")[-1]
+    assert rig.loop.out.mode is DaemonMode.HOLDING
+    last_mode = rig.kinds(EventKind.MODE_CHANGE)[-1]
     assert last_mode.text.startswith("mode running -> holding")
     assert last_mode.stamp_ns >= t_change - TICK_NS
-    stale = rig.kinds("stale_features")
+    stale = rig.kinds(EventKind.STALE_FEATURES)
     assert stale and "occluded" in stale[-1].text
 
 
@@ -324,6 +324,6 @@ def test_a_transition_soon_after_the_same_one_is_delayed_not_lost() -> None:
     rig.features.push(np.zeros(DIM))  # killed
     t_kill = rig.now.now_ns()
     rig.tick(EVENT_REPEAT_INTERVAL_NS // TICK_NS + 2)
-    stale = [e for e in rig.kinds("stale_features") if e.stamp_ns > t_kill]
+    stale = [e for e in rig.kinds(EventKind.STALE_FEATURES) if e.stamp_ns > t_kill]
     assert stale, [e.text for e in rig.events]
     assert stale[0].stamp_ns - t_kill <= rig.loop.max_feature_age_ns + 2 * TICK_NS

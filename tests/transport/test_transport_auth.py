@@ -40,7 +40,6 @@ from rtdom.transport.messages import (
     CmdRequest,
     Command,
     FeatureMsg,
-    GoalMode,
     GoalReply,
     GoalRequest,
 )
@@ -54,6 +53,7 @@ from rtdom.transport.testing import (
     open_loopback_peer,
     wait_until,
 )
+from rtdom.vocabulary import GoalMode
 
 TIMEOUT_S = 5.0  # generous: CI machines are slow and shared
 #: How long each sender publishes beside the positive control [s].

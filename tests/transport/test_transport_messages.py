@@ -28,11 +28,8 @@ from rtdom.transport.messages import (
     CmdReply,
     CmdRequest,
     Command,
-    DaemonMode,
-    EventKind,
     EventMsg,
     FeatureMsg,
-    GoalMode,
     GoalReply,
     GoalRequest,
     LoopStats,
@@ -43,6 +40,7 @@ from rtdom.transport.messages import (
     message_type_of,
 )
 from rtdom.transport.testing import sample_frame, sample_messages
+from rtdom.vocabulary import DaemonMode, EventKind, GoalMode
 
 SAMPLES = sample_messages(np.random.default_rng(0))
 IDS = [f"{type(m).__name__}-{i}" for i, m in enumerate(SAMPLES)]

@@ -24,7 +24,6 @@ from rtdom.transport.messages import (
     CmdRequest,
     Command,
     FeatureMsg,
-    GoalMode,
     GoalReply,
     GoalRequest,
     RgbdFrameMsg,
@@ -47,6 +46,7 @@ from rtdom.transport.testing import (
     sample_messages,
     wait_until,
 )
+from rtdom.vocabulary import GoalMode
 
 TIMEOUT_S = 5.0  # generous: CI machines are slow and shared; tests pass long before it
 GOAL = GoalRequest(GoalMode.SINGLE, np.array([[0.1, 0.2, 0.3]]), 0.01, 10.0, "centroid")
