@@ -508,7 +508,7 @@ class Daemon:
         """
         if self.internal_fault is not None:
             return GoalReply.rejected(self._fault_refusal())
-        return goal_reply(self.loop, self.cfg.perception.name, self.feature_dim, req)
+        return goal_reply(self.loop, self.cfg.perception.name, req)
 
     def status_map(self) -> Mapping[str, str | int | float | bool]:
         loop = self.loop
@@ -702,23 +702,19 @@ def _session_error(cfg: Config, exc: TransportError) -> str:
     return " ".join(str(exc).split())
 
 
-def goal_reply(loop: ControllerLoop, feature: str, feature_dim: int, req: GoalRequest) -> GoalReply:
-    """The daemon's answer to a decoded goal for ``loop``, which controls ``feature`` of
-    dimension ``feature_dim``; accepting it sets the goal (loop thread).
+def goal_reply(loop: ControllerLoop, feature: str, req: GoalRequest) -> GoalReply:
+    """The daemon's answer to a decoded goal for ``loop``, which controls ``feature``;
+    accepting it sets the goal (loop thread).
 
-    The decoder bounded every number in ``req``; this checks only what depends on the
-    daemon: a controller that takes goals, the feature name and the dimension.
+    The decoder checked the goal (:func:`rtdom.transport.messages.check_goal`); this checks
+    only what depends on the daemon: a controller that takes goals and the feature name.
+    The dimension and the capacity are the goal manager's (:func:`rtdom.runtime.goals.validate`).
     """
     if loop.goal_free:  # first: whatever the goal, this controller takes none
         return GoalReply.rejected(goal_free_reason(loop.controller.name))
     if req.feature != feature:
         return GoalReply.rejected(
             f"goal is for feature {req.feature!r}; this daemon controls {feature!r}"
-        )
-    if req.targets.shape[1] != feature_dim:
-        return GoalReply.rejected(
-            f"goal targets have dimension {req.targets.shape[1]}; feature "
-            f"{feature!r} has dimension {feature_dim}"
         )
     reason = loop.set_goal(Goal.from_request(req))
     if reason is not None:

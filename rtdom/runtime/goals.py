@@ -22,16 +22,17 @@ tick holds.
 Threading: the manager belongs to the loop thread. ``set_goal`` copies the targets into
 buffers allocated at construction; ``active_target`` runs once per tick without allocating.
 
-One goal mode and one set of bounds cross the stack: :class:`GoalMode` *is*
-:class:`rtdom.transport.messages.GoalMode`, and a goal from the wire was bounded by the
-decoder (:class:`~rtdom.transport.messages.GoalRequest`: targets within
-``MAX_FEATURE_ABS``, tolerance within ``MAX_GOAL_TOLERANCE``, timeout within
-``MAX_GOAL_TIMEOUT_S``) and becomes a :class:`Goal` through :meth:`Goal.from_request`.
-:func:`validate` applies the same bounds, taken from that module, to goals built in
-process (lockstep runs, tasks), and checks what depends on the manager: the feature
-dimension and the capacity. Whatever a goal holds, ``set_goal`` and ``active_target`` do
-not raise for it: a goal that passes :func:`validate` has a deadline that fits in int64 ns
-and distances that cannot overflow.
+One goal mode, one goal type and one set of checks cross the stack. The mode is
+:class:`rtdom.vocabulary.GoalMode`. A goal is checked once, when it is built, by the one
+function that bounds goals, :func:`rtdom.transport.messages.check_goal`: a goal from the
+wire when its :class:`~rtdom.transport.messages.GoalRequest` is decoded (and becomes a
+:class:`Goal` through :meth:`Goal.from_request`, trusted, not checked again), a goal built
+in process (lockstep runs, tasks, tests) in :class:`Goal`'s constructor, which raises
+:class:`~rtdom.transport.base.MessageError` naming the field (``Goal.tolerance: …``).
+:func:`validate` then checks only what the constructor cannot know, the feature dimension
+and the manager's capacity. Whatever a goal holds, ``set_goal`` and ``active_target`` do
+not raise for it: a goal that was built has a deadline that fits in int64 ns and distances
+that cannot overflow.
 """
 
 from __future__ import annotations
@@ -42,13 +43,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from rtdom.transport.messages import (
-    MAX_FEATURE_ABS,
-    MAX_FEATURE_ERROR,
-    MAX_GOAL_TIMEOUT_S,
-    MAX_GOAL_TOLERANCE,
-    GoalRequest,
-)
+from rtdom.transport.base import MessageError
+from rtdom.transport.messages import MAX_FEATURE_ERROR, GoalRequest, check_goal
 from rtdom.vocabulary import GoalMode
 
 __all__ = ["Goal", "GoalManager", "GoalStatus", "validate"]
@@ -66,17 +62,23 @@ class GoalStatus(enum.Enum):
 
 @dataclass(frozen=True, eq=False)
 class Goal:
-    """A feature-space goal as received from a client (validate with :func:`validate`).
+    """A feature-space goal, checked when built (module docstring).
 
     Attributes:
         mode: single, set or sequence.
-        targets: ``K×D`` feature targets (units of the active feature).
+        targets: ``K×D`` feature targets (units of the active feature), float64, read-only;
+            ``1 ≤ K ≤ MAX_GOAL_TARGETS`` (``K = 1`` for single), finite,
+            ``|x| ≤ MAX_FEATURE_ABS``.
         tolerance: reach radius, Euclidean in feature space (same units), in
             ``(0, MAX_GOAL_TOLERANCE]``.
         timeout_s: time allowed to reach the goal from ``set_goal`` [s], in
-            ``(0, MAX_GOAL_TIMEOUT_S]``; ``inf`` = none.
-        costs: sequence only, optional: per-target sequential cost (``K``), ≥ 0, added to
-            the distance when choosing the next target; None = zeros (closest next).
+            ``(0, MAX_GOAL_TIMEOUT_S]``; ``inf`` = none (the wire's 0).
+        costs: sequence only, optional: per-target sequential cost (``K``), in
+            ``[0, MAX_FEATURE_ERROR]``, added to the distance when choosing the next target;
+            None = zeros (closest next). Costs do not travel on the wire.
+
+    Raises:
+        MessageError: a field out of its bounds, named (``Goal.targets: …``).
     """
 
     mode: GoalMode
@@ -84,6 +86,23 @@ class Goal:
     tolerance: float
     timeout_s: float = math.inf
     costs: np.ndarray | None = None
+
+    def __post_init__(self) -> None:
+        to = self.timeout_s
+        number = isinstance(to, int | float) and not isinstance(to, bool)
+        if number and to == 0:
+            # The wire's "none" is 0; in process it is inf, and 0 s is no time at all.
+            raise MessageError("Goal.timeout_s", "must be > 0 (inf for none) (got 0)")
+        none = number and math.isinf(to) and to > 0
+        mode, targets, tolerance, timeout_s = check_goal(
+            "Goal", self.mode, self.targets, self.tolerance, 0.0 if none else to
+        )
+        object.__setattr__(self, "mode", mode)
+        object.__setattr__(self, "targets", targets)
+        object.__setattr__(self, "tolerance", tolerance)
+        object.__setattr__(self, "timeout_s", math.inf if none else timeout_s)
+        if self.costs is not None:
+            object.__setattr__(self, "costs", _check_costs(mode, self.costs, targets.shape[0]))
 
     @classmethod
     def single(cls, target: np.ndarray, tolerance: float, timeout_s: float = math.inf) -> Goal:
@@ -94,69 +113,48 @@ class Goal:
     def from_request(cls, req: GoalRequest) -> Goal:
         """The goal a decoded :class:`GoalRequest` asks for (its timeout 0 = none = ``inf``).
 
-        The targets are the request's read-only array; :meth:`GoalManager.set_goal` copies
-        them into its own buffers.
+        Trusted: the request ran the same checks when it was decoded, so they do not run
+        again. The targets are the request's read-only array; :meth:`GoalManager.set_goal`
+        copies them into its own buffers.
         """
-        timeout_s = math.inf if req.timeout_s == 0 else float(req.timeout_s)
-        return cls(req.mode, req.targets, float(req.tolerance), timeout_s)
+        goal = object.__new__(cls)
+        object.__setattr__(goal, "mode", req.mode)
+        object.__setattr__(goal, "targets", req.targets)
+        object.__setattr__(goal, "tolerance", req.tolerance)
+        object.__setattr__(goal, "timeout_s", math.inf if req.timeout_s == 0 else req.timeout_s)
+        object.__setattr__(goal, "costs", None)
+        return goal
+
+
+def _check_costs(mode: GoalMode, costs: object, k: int) -> np.ndarray:
+    """A sequence goal's costs as a read-only float64 ``(k,)`` array, or MessageError."""
+    if mode is not GoalMode.SEQUENCE:
+        raise MessageError("Goal.costs", "costs are only meaningful for a sequence goal")
+    if not isinstance(costs, np.ndarray) or costs.dtype.kind not in "fiu" or costs.shape != (k,):
+        raise MessageError("Goal.costs", f"must be a numeric vector of length K={k}")
+    c = costs.astype(np.float64)
+    if not np.all(np.isfinite(c)) or np.any(c < 0):
+        raise MessageError("Goal.costs", "must be finite and >= 0")
+    if np.any(c > MAX_FEATURE_ERROR):
+        # A cost is added to a distance: beyond the largest distance it means nothing.
+        raise MessageError(
+            "Goal.costs", f"must be <= {MAX_FEATURE_ERROR:g} (the largest feature distance)"
+        )
+    c.flags.writeable = False
+    return c
 
 
 def validate(goal: Goal, feature_dim: int, max_targets: int = 64) -> str | None:
-    """Why ``goal`` cannot be accepted for a feature of dimension ``feature_dim``, or None.
+    """Why ``goal`` cannot be accepted here, or None: what its constructor cannot know, the
+    feature dimension ``feature_dim`` and the manager's capacity ``max_targets``.
 
     The reason is one readable sentence for the client's reply.
     """
-    if not isinstance(goal.mode, GoalMode):
-        return f"mode must be one of {', '.join(m.value for m in GoalMode)} (got {goal.mode!r})"
-    t = goal.targets
-    if not isinstance(t, np.ndarray) or t.dtype.kind not in "fiu":
-        return "targets must be a numeric array"
-    if t.ndim != 2:
-        return f"targets must be a K×D array (got {t.ndim} dimension(s))"
-    k, d = t.shape
-    if k == 0:
-        return "targets is empty: a goal needs at least one target"
+    k, d = goal.targets.shape
     if k > max_targets:
         return f"too many targets: {k} > the limit of {max_targets}"
-    if goal.mode is GoalMode.SINGLE and k != 1:
-        return f"a single goal needs exactly one target (got {k})"
     if d != feature_dim:
         return f"dimension mismatch: targets have D={d} but the active feature has D={feature_dim}"
-    if not np.all(np.isfinite(t)):
-        row = int(np.flatnonzero(~np.isfinite(t).all(axis=1))[0])
-        return f"targets are not finite (NaN or inf in target {row})"
-    if np.any(np.abs(t) > MAX_FEATURE_ABS):
-        row = int(np.flatnonzero((np.abs(t) > MAX_FEATURE_ABS).any(axis=1))[0])
-        return f"targets exceed the feature bound {MAX_FEATURE_ABS:g} in magnitude (target {row})"
-    tol = goal.tolerance
-    if (
-        isinstance(tol, bool)
-        or not isinstance(tol, int | float)
-        or not math.isfinite(tol)
-        or tol <= 0
-    ):
-        return f"tolerance must be a finite number > 0 (got {tol!r})"
-    if tol > MAX_GOAL_TOLERANCE:
-        return (
-            f"tolerance must be <= {MAX_GOAL_TOLERANCE:g} feature units (a larger reach radius "
-            f"would count goals reached at once) (got {tol:g})"
-        )
-    to = goal.timeout_s
-    if isinstance(to, bool) or not isinstance(to, int | float) or math.isnan(to) or to <= 0:
-        return f"timeout_s must be > 0 (inf for none) (got {to!r})"
-    if not math.isinf(to) and to > MAX_GOAL_TIMEOUT_S:
-        return f"timeout_s must be <= {MAX_GOAL_TIMEOUT_S:g} s (24 h; inf for none) (got {to:g})"
-    if goal.costs is not None:
-        if goal.mode is not GoalMode.SEQUENCE:
-            return "costs are only meaningful for a sequence goal"
-        c = goal.costs
-        if not isinstance(c, np.ndarray) or c.dtype.kind not in "fiu" or c.shape != (k,):
-            return f"costs must be a numeric vector of length K={k}"
-        if not np.all(np.isfinite(c)) or np.any(c < 0):
-            return "costs must be finite and >= 0"
-        if np.any(c > MAX_FEATURE_ERROR):
-            # A cost is added to a distance: beyond the largest distance it means nothing.
-            return f"costs must be <= {MAX_FEATURE_ERROR:g} (the largest feature distance)"
     return None
 
 

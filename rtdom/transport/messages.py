@@ -85,6 +85,7 @@ __all__ = [
     "MAX_POSITION_M",
     "N_ARM_JOINTS",
     "stamp_future_ns",
+    "check_goal",
     "Scalar",
     "MsgType",
     "Command",
@@ -657,6 +658,57 @@ class GoalReply(_MessageBase):
         return cls(accepted=obj["accepted"], reason=obj["reason"], goal_id=obj["goal_id"])
 
 
+def check_goal(
+    owner: str, mode: Any, targets: Any, tolerance: Any, timeout_s: Any
+) -> tuple[GoalMode, np.ndarray, float, float]:
+    """The checks of a goal, once for the stack: ``(mode, targets, tolerance, timeout_s)``
+    coerced, or :class:`MessageError` naming ``owner.field`` and the reason.
+
+    :class:`GoalRequest` runs them when it is built or decoded, and
+    :class:`rtdom.runtime.goals.Goal` runs them when a goal is built in process (lockstep,
+    tasks), so a goal is bounded the same way wherever it comes from. ``targets``: a
+    ``(K, D)`` array of real numbers (float64, read-only), 1 ≤ K ≤ MAX_GOAL_TARGETS (K = 1
+    for ``single``), 1 ≤ D ≤ MAX_FEATURE_DIM, finite, |x| ≤ MAX_FEATURE_ABS; ``tolerance``
+    in (0, MAX_GOAL_TOLERANCE]; ``timeout_s`` in [0, MAX_GOAL_TIMEOUT_S] [s], 0 = none.
+    """
+    o = owner
+    mode = _check_enum(o, "mode", mode, GoalMode)
+    targets = _check_array(
+        o,
+        "targets",
+        targets,
+        dtype="float64",
+        shape=(None, None),
+        max_elems=MAX_GOAL_TARGETS * MAX_FEATURE_DIM,
+        finite=True,
+        max_abs=MAX_FEATURE_ABS,
+    )
+    k, d = targets.shape
+    if not 1 <= k <= MAX_GOAL_TARGETS:
+        raise _fail(o, "targets", f"needs 1-{MAX_GOAL_TARGETS} targets (got {k})")
+    if not 1 <= d <= MAX_FEATURE_DIM:
+        raise _fail(o, "targets", f"feature dimension must be 1-{MAX_FEATURE_DIM} (got {d})")
+    if mode is GoalMode.SINGLE and k != 1:
+        raise _fail(o, "targets", f"mode 'single' takes exactly one target (got {k})")
+    tolerance = _check_float(
+        o,
+        "tolerance",
+        tolerance,
+        gt=0.0,
+        le=MAX_GOAL_TOLERANCE,
+        why=" feature units (a larger reach radius would count goals reached at once)",
+    )
+    timeout_s = _check_float(
+        o,
+        "timeout_s",
+        timeout_s,
+        ge=0.0,
+        le=MAX_GOAL_TIMEOUT_S,
+        why=" s (24 h; 0 means no timeout)",
+    )
+    return mode, targets, tolerance, timeout_s
+
+
 @dataclass(frozen=True, eq=False)
 class GoalRequest(_MessageBase):
     """A goal for the daemon, a query on ``rtdom/{robot}/goal`` answered by :class:`GoalReply`."""
@@ -674,43 +726,12 @@ class GoalRequest(_MessageBase):
 
     def __post_init__(self) -> None:
         o = type(self).__name__
-        mode = _check_enum(o, "mode", self.mode, GoalMode)
+        mode, targets, tolerance, timeout_s = check_goal(
+            o, self.mode, self.targets, self.tolerance, self.timeout_s
+        )
         _set(self, "mode", mode)
-        targets = _check_array(
-            o,
-            "targets",
-            self.targets,
-            dtype="float64",
-            shape=(None, None),
-            max_elems=MAX_GOAL_TARGETS * MAX_FEATURE_DIM,
-            finite=True,
-            max_abs=MAX_FEATURE_ABS,
-        )
-        k, d = targets.shape
-        if not 1 <= k <= MAX_GOAL_TARGETS:
-            raise _fail(o, "targets", f"needs 1-{MAX_GOAL_TARGETS} targets (got {k})")
-        if not 1 <= d <= MAX_FEATURE_DIM:
-            raise _fail(o, "targets", f"feature dimension must be 1-{MAX_FEATURE_DIM} (got {d})")
-        if mode is GoalMode.SINGLE and k != 1:
-            raise _fail(o, "targets", f"mode 'single' takes exactly one target (got {k})")
         _set(self, "targets", targets)
-        tolerance = _check_float(
-            o,
-            "tolerance",
-            self.tolerance,
-            gt=0.0,
-            le=MAX_GOAL_TOLERANCE,
-            why=" feature units (a larger reach radius would count goals reached at once)",
-        )
         _set(self, "tolerance", tolerance)
-        timeout_s = _check_float(
-            o,
-            "timeout_s",
-            self.timeout_s,
-            ge=0.0,
-            le=MAX_GOAL_TIMEOUT_S,
-            why=" s (24 h; 0 means no timeout)",
-        )
         _set(self, "timeout_s", timeout_s)
         _set(self, "feature", _check_name(o, "feature", self.feature))
 

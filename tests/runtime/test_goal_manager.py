@@ -3,12 +3,14 @@
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 
 import numpy as np
 import pytest
 
 from rtdom.runtime.goals import Goal, GoalManager, GoalStatus, validate
 from rtdom.transport import messages
+from rtdom.transport.base import MessageError
 from rtdom.transport.messages import MAX_GOAL_TIMEOUT_S
 from rtdom.vocabulary import GoalMode
 
@@ -21,64 +23,86 @@ def goal(mode: GoalMode, targets: object, tol: float = 0.1, **kw: object) -> Goa
 
 
 @pytest.mark.parametrize(
+    ("make", "error"),
+    [
+        (
+            lambda: goal(GoalMode.SET, [[0.0, math.nan, 0.0], [1, 1, 1]]),
+            r"Goal.targets: must be finite \(nan at flat index 1\)",
+        ),
+        (
+            lambda: goal(GoalMode.SET, [[0.0, 0, 0], [1, math.inf, 1]]),
+            r"Goal.targets: must be finite \(inf at flat index 4\)",
+        ),
+        (
+            lambda: Goal(GoalMode.SET, np.zeros((0, D)), 0.1),
+            r"Goal.targets: needs 1-256 targets \(got 0\)",
+        ),
+        (
+            lambda: goal(GoalMode.SINGLE, [[0.0, 0, 0]], tol=0.0),
+            r"Goal.tolerance: must be > 0.0 \(got 0.0\)",
+        ),
+        (
+            lambda: goal(GoalMode.SINGLE, [[0.0, 0, 0]], tol=math.nan),
+            r"Goal.tolerance: must be finite \(got nan\)",
+        ),
+        (
+            lambda: goal(GoalMode.SINGLE, [[0.0, 0, 0], [1, 1, 1]]),
+            r"Goal.targets: mode 'single' takes exactly one target \(got 2\)",
+        ),
+        (
+            lambda: Goal(GoalMode.SINGLE, np.zeros(D), 0.1),
+            r"Goal.targets: must have shape N×N \(got \(3,\)\)",
+        ),
+        (
+            lambda: goal(GoalMode.SINGLE, [[0.0, 0, 0]], timeout_s=0.0),
+            r"Goal.timeout_s: must be > 0 \(inf for none\)",
+        ),
+        (
+            lambda: goal(GoalMode.SINGLE, [[0.0, 0, 0]], timeout_s=-1.0),
+            r"Goal.timeout_s: must be >= 0.0 \(got -1.0\)",
+        ),
+        (
+            lambda: goal(GoalMode.SET, [[0.0, 0, 0]], costs=np.zeros(1)),
+            r"Goal.costs: costs are only meaningful for a sequence goal",
+        ),
+        (
+            lambda: goal(GoalMode.SEQUENCE, [[0.0, 0, 0]], costs=np.zeros(2)),
+            r"Goal.costs: must be a numeric vector of length K=1",
+        ),
+        (
+            lambda: goal(GoalMode.SEQUENCE, [[0.0, 0, 0]], costs=np.array([-1.0])),
+            r"Goal.costs: must be finite and >= 0",
+        ),
+        (
+            lambda: Goal(GoalMode.SINGLE, np.array([["a", "b", "c"]]), 0.1),
+            r"Goal.targets: must be real numbers",
+        ),
+        (
+            lambda: Goal("spiral", np.zeros((1, D)), 0.1),  # type: ignore[arg-type]
+            r"Goal.mode: ",
+        ),
+    ],
+)
+def test_a_goal_is_checked_when_built_and_names_the_field(
+    make: Callable[[], Goal], error: str
+) -> None:
+    # In process as on the wire: the one goal check (messages.check_goal) runs in the
+    # constructor, so no unchecked goal exists to reach the manager.
+    with pytest.raises(MessageError, match=f"^{error}"):
+        make()
+
+
+@pytest.mark.parametrize(
     ("g", "reason"),
     [
         (
             goal(GoalMode.SINGLE, [[0.0, 0.0]]),
             "dimension mismatch: targets have D=2 but the active feature has D=3",
         ),
-        (
-            goal(GoalMode.SET, [[0.0, math.nan, 0.0], [1, 1, 1]]),
-            "targets are not finite (NaN or inf in target 0)",
-        ),
-        (
-            goal(GoalMode.SET, [[0.0, 0, 0], [1, math.inf, 1]]),
-            "targets are not finite (NaN or inf in target 1)",
-        ),
-        (
-            Goal(GoalMode.SET, np.zeros((0, D)), 0.1),
-            "targets is empty: a goal needs at least one target",
-        ),
-        (
-            goal(GoalMode.SINGLE, [[0.0, 0, 0]], tol=0.0),
-            "tolerance must be a finite number > 0 (got 0.0)",
-        ),
-        (
-            goal(GoalMode.SINGLE, [[0.0, 0, 0]], tol=math.nan),
-            "tolerance must be a finite number > 0 (got nan)",
-        ),
         (Goal(GoalMode.SET, np.zeros((5, D)), 0.1), "too many targets: 5 > the limit of 4"),
-        (
-            goal(GoalMode.SINGLE, [[0.0, 0, 0], [1, 1, 1]]),
-            "a single goal needs exactly one target (got 2)",
-        ),
-        (
-            Goal(GoalMode.SINGLE, np.zeros(D), 0.1),
-            "targets must be a K×D array (got 1 dimension(s))",
-        ),
-        (
-            goal(GoalMode.SINGLE, [[0.0, 0, 0]], timeout_s=0.0),
-            "timeout_s must be > 0 (inf for none) (got 0.0)",
-        ),
-        (
-            goal(GoalMode.SET, [[0.0, 0, 0]], costs=np.zeros(1)),
-            "costs are only meaningful for a sequence goal",
-        ),
-        (
-            goal(GoalMode.SEQUENCE, [[0.0, 0, 0]], costs=np.zeros(2)),
-            "costs must be a numeric vector of length K=1",
-        ),
-        (
-            goal(GoalMode.SEQUENCE, [[0.0, 0, 0]], costs=np.array([-1.0])),
-            "costs must be finite and >= 0",
-        ),
-        (
-            Goal(GoalMode.SINGLE, np.array([["a", "b", "c"]]), 0.1),
-            "targets must be a numeric array",
-        ),
     ],
 )
-def test_validate_names_the_reason(g: Goal, reason: str) -> None:
+def test_validate_checks_what_the_goal_cannot_know(g: Goal, reason: str) -> None:
     assert validate(g, D, max_targets=4) == reason
 
 
@@ -230,38 +254,39 @@ def test_switching_the_feature_dimension_cancels_the_goal() -> None:
 
 
 @pytest.mark.parametrize(
-    ("g", "reason"),
+    ("make", "error"),
     [
         (
-            goal(GoalMode.SINGLE, [[0.0, 0, 0]], timeout_s=1e300),
-            "timeout_s must be <= 86400 s (24 h; inf for none) (got 1e+300)",
+            lambda: goal(GoalMode.SINGLE, [[0.0, 0, 0]], timeout_s=1e300),
+            r"Goal.timeout_s: must be <= 86400 s \(24 h; 0 means no timeout\) \(got 1e\+300\)",
         ),
         (
-            goal(GoalMode.SINGLE, [[0.0, 0, 0]], tol=1e308),
-            "tolerance must be <= 1e+06 feature units (a larger reach radius would count goals "
-            "reached at once) (got 1e+308)",
+            lambda: goal(GoalMode.SINGLE, [[0.0, 0, 0]], tol=1e308),
+            r"Goal.tolerance: must be <= 1e\+06 feature units",
         ),
         (
-            goal(GoalMode.SET, [[0.0, 0, 0], [1e300, 1e300, 1e300]]),
-            "targets exceed the feature bound 1e+08 in magnitude (target 1)",
+            lambda: goal(GoalMode.SET, [[0.0, 0, 0], [1e300, 1e300, 1e300]]),
+            r"Goal.targets: magnitude 1e\+300 at flat index 3 exceeds the bound 1e\+08",
         ),
         (
-            goal(GoalMode.SEQUENCE, [[0.0, 0, 0]], costs=np.array([1e300])),
-            "costs must be <= 1.28e+10 (the largest feature distance)",
+            lambda: goal(GoalMode.SEQUENCE, [[0.0, 0, 0]], costs=np.array([1e300])),
+            r"Goal.costs: must be <= 1.28e\+10 \(the largest feature distance\)",
         ),
     ],
     ids=["timeout-1e300", "tolerance-1e308", "targets-1e300", "cost-1e300"],
 )
-def test_validate_refuses_the_issue_values(g: Goal, reason: str) -> None:
-    assert validate(g, D, max_targets=4) == reason
+def test_the_issue_values_cannot_make_a_goal(make: Callable[[], Goal], error: str) -> None:
+    with pytest.raises(MessageError, match=f"^{error}"):
+        make()
 
 
 def test_a_huge_timeout_is_refused_not_an_overflow_and_the_goal_is_kept() -> None:
     gm = GoalManager(D)
     assert gm.set_goal(Goal.single(np.ones(D), 0.1, timeout_s=5.0), 0) is None
-    # On main: OverflowError out of set_goal (the deadline in ns), through the daemon's handler.
-    reason = gm.set_goal(Goal.single(np.zeros(D), 0.1, timeout_s=1e300), S)
-    assert reason is not None and reason.startswith("timeout_s must be <= 86400")
+    # Once: OverflowError out of set_goal (the deadline in ns), through the daemon's handler.
+    # Now no such goal can be built, so the manager keeps the one it has.
+    with pytest.raises(MessageError, match=r"^Goal.timeout_s: must be <= 86400"):
+        gm.set_goal(Goal.single(np.zeros(D), 0.1, timeout_s=1e300), S)
     assert gm.status is GoalStatus.ACTIVE
     t = gm.active_target(np.zeros(D), S)
     assert t is not None and t.tolist() == [1.0, 1.0, 1.0]  # the old goal, its old deadline
@@ -271,12 +296,12 @@ def test_a_huge_timeout_is_refused_not_an_overflow_and_the_goal_is_kept() -> Non
 
 
 def test_one_goal_mode_and_a_request_becomes_a_goal() -> None:
-    assert GoalMode is messages.GoalMode  # one enum across the stack
-    req = messages.GoalRequest(messages.GoalMode.SET, np.ones((2, D)), 0.2, 0.0, "centroid")
+    assert messages.GoalRequest.__annotations__["mode"] == "GoalMode"  # the one enum
+    req = messages.GoalRequest(GoalMode.SET, np.ones((2, D)), 0.2, 0.0, "centroid")
     g = Goal.from_request(req)
     assert g.mode is GoalMode.SET and g.tolerance == 0.2 and math.isinf(g.timeout_s)
     assert validate(g, D) is None
     timed = Goal.from_request(
-        messages.GoalRequest(messages.GoalMode.SINGLE, np.ones((1, D)), 0.2, 3.0, "centroid")
+        messages.GoalRequest(GoalMode.SINGLE, np.ones((1, D)), 0.2, 3.0, "centroid")
     )
     assert timed.timeout_s == 3.0

@@ -191,7 +191,7 @@ class _Rig:
                 req = GoalRequest.decode(msgpack.packb(wire, use_bin_type=True))
             except MessageError:
                 return  # the RequestServer answers "malformed request: …"
-            assert isinstance(goal_reply(self.loop, FEATURE, DIM, req), GoalReply)
+            assert isinstance(goal_reply(self.loop, FEATURE, req), GoalReply)
         elif kind == "cmd":
             wire = {"v": 1, "type": "cmd_request", "command": step[1]}
             try:
