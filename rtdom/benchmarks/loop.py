@@ -86,7 +86,7 @@ def _restrict_cpus(n: int) -> set[int]:
 def _holds(rows: np.ndarray, kind: str) -> int:
     """Ticks held for stale/invalid features (``stale``) or for a stage over budget
     (``late``), from the telemetry's hold reason."""
-    from rtdom.runtime.loop import HoldReason
+    from rtdom.runtime.modes import HoldReason
 
     reasons = {
         "stale": (HoldReason.STALE_FEATURES, HoldReason.INVALID_FEATURES, HoldReason.NO_FEATURES),

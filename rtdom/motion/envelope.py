@@ -33,6 +33,14 @@ a zero request stays zero and any request that does not make the violation worse
 
 Runs on the loop thread once per tick; scalar Python arithmetic on six numbers (cheaper
 than numpy at this size), output written into one preallocated array.
+
+Two more pieces of envelope geometry the controller loop applies around the envelope:
+
+- :func:`leash`: each commanded TCP stays within a distance of the measured one (the
+  command integrates δr every tick while the arm follows a few ticks later).
+- :func:`slide_along_band`: when the separation band stopped most of a step, remove from
+  the request the relative motion that leaves the band, so the grippers can still move
+  along it; the envelope then checks the new request in full like any other.
 """
 
 from __future__ import annotations
@@ -45,7 +53,7 @@ import numpy as np
 
 from rtdom.motion.config import EnvelopeConfig
 
-__all__ = ["EnvelopeFlag", "EnvelopeResult", "SafetyEnvelope"]
+__all__ = ["EnvelopeFlag", "EnvelopeResult", "SafetyEnvelope", "leash", "slide_along_band"]
 
 #: Current TCP coordinates beyond this are treated as invalid (the YuMi reaches < 1 m) [m].
 TCP_SANE_LIMIT_M = 10.0
@@ -231,3 +239,50 @@ def _flat6(x: np.ndarray, name: str) -> list[float]:
     if a.dtype.kind not in "fiu":
         raise ValueError(f"{name}: expected a numeric array, got dtype {a.dtype}")
     return [float(v) for v in a.reshape(6).tolist()]
+
+
+def leash(r_cmd_m: np.ndarray, r_meas_m: np.ndarray, max_lead_m: float) -> None:
+    """Keep each commanded TCP (rows of ``r_cmd_m``, (2, 3), base frame [m], changed in
+    place) within ``max_lead_m`` of the measured one (``r_meas_m``, (2, 3) [m]).
+
+    The command integrates δr every tick while the arm follows through Ruckig a few ticks
+    later; without a bound the command would run ahead of the object's response (and wind
+    up against anything that holds the arm back), and the loop would act on an error the
+    arm has not had time to reduce. Loop thread, no allocation beyond numpy temporaries of
+    three elements.
+    """
+    for i in range(2):
+        d = r_cmd_m[i] - r_meas_m[i]
+        n = float(np.linalg.norm(d))
+        if n > max_lead_m:
+            r_cmd_m[i] = r_meas_m[i] + d * (max_lead_m / n)
+
+
+def slide_along_band(r_m: np.ndarray, dr_m: np.ndarray, flags: EnvelopeFlag) -> bool:
+    """Remove from ``dr_m`` (6, left xyz then right xyz [m], changed in place) the relative
+    motion that leaves the separation band at the TCPs ``r_m`` (2, 3) [m]; ``flags`` are the
+    envelope's for the request. True if ``dr_m`` changed (ask the envelope again).
+
+    Only the radial part of the relative motion that pushes past the bound the envelope hit
+    is removed; at the upper bound the pair is also pulled in by the second-order growth
+    ``|rel⊥|²/(2n)`` (with 10 % margin), so turning the pair does not lengthen it.
+    """
+    sep = r_m[0] - r_m[1]
+    n = float(np.linalg.norm(sep))
+    if n < 1e-9:
+        return False
+    u = sep / n
+    dr = dr_m.reshape(2, 3)
+    rate = float(u @ (dr[0] - dr[1]))
+    if (flags & EnvelopeFlag.SEPARATION_MAX and rate > 0.0) or (
+        flags & EnvelopeFlag.SEPARATION_MIN and rate < 0.0
+    ):
+        dr[0] -= 0.5 * rate * u
+        dr[1] += 0.5 * rate * u
+        if flags & EnvelopeFlag.SEPARATION_MAX:
+            rel = dr[0] - dr[1]
+            pull = 1.1 * float(rel @ rel) / (2.0 * n)
+            dr[0] -= 0.5 * pull * u
+            dr[1] += 0.5 * pull * u
+        return True
+    return False

@@ -79,7 +79,10 @@ from rtdom.runtime.clock import LoopClock, TickInfo
 from rtdom.runtime.deadline import DeadlineMonitor, Stage
 from rtdom.runtime.goals import Goal
 from rtdom.runtime.identity import IdentityError, ProcessRole, claim, open_role_session
-from rtdom.runtime.loop import ControllerLoop, FeatureSample, LoopEvent, goal_free_reason
+from rtdom.runtime.loop import ControllerLoop
+from rtdom.runtime.loop_events import LoopEvent
+from rtdom.runtime.loop_io import FeatureSample
+from rtdom.runtime.modes import goal_free_reason
 from rtdom.runtime.phase import ArrivalPhaseLock
 from rtdom.runtime.rt import apply_realtime, collect_in_slack, restore_gc
 from rtdom.runtime.sdnotify import SdNotify

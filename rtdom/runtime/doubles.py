@@ -1,7 +1,7 @@
 """Test doubles of the controller loop's input protocols, shipped with the package.
 
-:class:`ScriptedFeatures` (a :class:`~rtdom.runtime.loop.FeatureSource`) and
-:class:`ScriptedServoLink` (a :class:`~rtdom.runtime.loop.ServoLink`) hand the loop exactly
+:class:`ScriptedFeatures` (a :class:`~rtdom.runtime.loop_io.FeatureSource`) and
+:class:`ScriptedServoLink` (a :class:`~rtdom.runtime.loop_io.ServoLink`) hand the loop exactly
 what a test sets, unchecked: any values, validity, sequence number and stamps, any joint
 vector (NaN, inf, huge, beyond the limits), a link that is down or whose ``read`` raises.
 They stand in for the perception process and the servo (the robot), which cannot run in
@@ -17,7 +17,7 @@ import numpy as np
 
 from rtdom.hal.scene import HOME_Q_RAD
 from rtdom.motion.description import ARMS
-from rtdom.runtime.loop import FeatureSample
+from rtdom.runtime.loop_io import FeatureSample
 from rtdom.transport.channels import ServoCommand
 
 __all__ = ["ScriptedFeatures", "ScriptedServoLink", "home_q_rad"]

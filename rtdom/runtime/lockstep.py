@@ -33,7 +33,8 @@ from rtdom.motion.description import ARMS, YUMI
 from rtdom.motion.smoothing import JointSmoother, SmootherConfig
 from rtdom.perception.spec import FeatureSet, build_feature_set
 from rtdom.runtime.clock import ClockMode, LoopClock
-from rtdom.runtime.loop import ControllerLoop, FeatureSample
+from rtdom.runtime.loop import ControllerLoop
+from rtdom.runtime.loop_io import FeatureSample
 from rtdom.runtime.telemetry import TelemetryRecorder
 from rtdom.transport.channels import ServoCommand
 

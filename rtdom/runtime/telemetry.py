@@ -39,7 +39,7 @@ TICK_DTYPE = np.dtype(
         ("feature_error", "<f8"),  # ‖s* − s‖ of the active target; NaN = no goal/features
         ("mode", "<u1"),  # DaemonMode index
         ("held", "<u1"),  # 1 = this tick commanded hold (zero δr)
-        ("hold_reason", "<u1"),  # rtdom.runtime.loop.HoldReason value (0 = none)
+        ("hold_reason", "<u1"),  # rtdom.runtime.modes.HoldReason value (0 = none)
         ("envelope_flags", "<u2"),  # EnvelopeFlag bits
         ("variance", "<f8"),  # controller's predictive variance (NaN if none)
     ]

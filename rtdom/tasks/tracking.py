@@ -23,7 +23,7 @@ import numpy as np
 
 from rtdom.config import Config
 from rtdom.runtime.lockstep import make_lockstep
-from rtdom.runtime.loop import HoldReason
+from rtdom.runtime.modes import HoldReason
 from rtdom.tasks.cloth_tasks import ClothTask, expert_action, get_task
 
 __all__ = ["Tracking", "track_expert"]

@@ -23,7 +23,7 @@ import zenoh
 
 from rtdom.config import Config
 from rtdom.runtime.identity import open_role_session
-from rtdom.runtime.loop import HoldReason
+from rtdom.runtime.modes import HoldReason
 from rtdom.runtime.supervisor import Child, Deployment
 from rtdom.runtime.telemetry import read_run
 from rtdom.tasks.shapes import DEFAULT_OFFSETS_M, goal_from_offsets

@@ -10,7 +10,9 @@ from rtdom.hal.scene import HOME_Q_RAD
 from rtdom.runtime.clock import ClockMode, FakeTime, LoopClock
 from rtdom.runtime.deadline import Stage
 from rtdom.runtime.goals import Goal
-from rtdom.runtime.loop import ControllerLoop, FeatureSample, HoldReason
+from rtdom.runtime.loop import ControllerLoop
+from rtdom.runtime.loop_io import FeatureSample
+from rtdom.runtime.modes import HoldReason
 from rtdom.transport.channels import ServoCommand
 from rtdom.vocabulary import DaemonMode, EventKind
 

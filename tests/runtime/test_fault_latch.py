@@ -15,13 +15,9 @@ from rtdom.hal.scene import HOME_Q_RAD
 from rtdom.motion.description import ARMS
 from rtdom.runtime.clock import ClockMode, FakeTime, LoopClock
 from rtdom.runtime.goals import Goal, GoalStatus
-from rtdom.runtime.loop import (
-    SERVO_LOSS_S,
-    SERVO_LOSS_TICKS,
-    ControllerLoop,
-    FeatureSample,
-    HoldReason,
-)
+from rtdom.runtime.loop import ControllerLoop
+from rtdom.runtime.loop_io import FeatureSample
+from rtdom.runtime.modes import SERVO_LOSS_S, SERVO_LOSS_TICKS, HoldReason
 from rtdom.transport.channels import ServoCommand
 from rtdom.transport.messages import LoopStats, StateMsg
 from rtdom.vocabulary import DaemonMode, EventKind

@@ -25,7 +25,9 @@ from rtdom.runtime.clock import ClockMode, FakeTime, LoopClock
 from rtdom.runtime.daemon import EXIT_CANNOT_START, DaemonStartError, build_controller, run_daemon
 from rtdom.runtime.goals import Goal, GoalStatus
 from rtdom.runtime.lockstep import make_lockstep
-from rtdom.runtime.loop import ControllerLoop, FeatureSample, HoldReason, goal_free_reason
+from rtdom.runtime.loop import ControllerLoop
+from rtdom.runtime.loop_io import FeatureSample
+from rtdom.runtime.modes import HoldReason, goal_free_reason
 from rtdom.runtime.perception_process import Frame, FramePipeline, T_world_base_from_config
 from rtdom.tasks.dagger import DaggerParams, default_config, run_dagger
 from rtdom.tasks.tracking import track_expert

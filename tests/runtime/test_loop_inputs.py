@@ -18,13 +18,10 @@ from rtdom.control.base import ActionSource, Controller, ControllerInputError
 from rtdom.runtime.clock import ClockMode, FakeTime, LoopClock
 from rtdom.runtime.doubles import ScriptedFeatures, ScriptedServoLink, home_q_rad
 from rtdom.runtime.goals import Goal
-from rtdom.runtime.loop import (
-    EVENT_REPEAT_INTERVAL_NS,
-    MEASURED_LIMIT_MARGIN_RAD,
-    ControllerLoop,
-    HoldReason,
-    LoopEvent,
-)
+from rtdom.runtime.loop import ControllerLoop
+from rtdom.runtime.loop_events import EVENT_REPEAT_INTERVAL_NS, LoopEvent
+from rtdom.runtime.loop_inputs import MEASURED_LIMIT_MARGIN_RAD
+from rtdom.runtime.modes import HoldReason
 from rtdom.transport.messages import MAX_FEATURE_ABS, MAX_STAMP_SKEW_NS
 from rtdom.vocabulary import DaemonMode, EventKind
 
@@ -221,9 +218,9 @@ def test_a_servo_stamp_off_the_clock_is_not_recorded_and_raises_nothing() -> Non
         assert rig.loop.out.hold is HoldReason.NONE  # the joints themselves are fine
     assert rig.loop.servo_stamps_refused == 6
     rig.link.fixed_stamp_ns = None
-    n = rig.loop._hist_n
+    n = rig.loop.history.count
     rig.tick(2)
-    assert rig.loop._hist_n == n + 2  # true stamps are recorded again: the ring is not stuck
+    assert rig.loop.history.count == n + 2  # true stamps are recorded again: the ring is not stuck
 
 
 # ------------------------------------------------------------------ feature vectors

@@ -36,7 +36,8 @@ from rtdom.motion.kinematics import YumiKinematics
 from rtdom.runtime.clock import ClockMode, FakeTime, LoopClock
 from rtdom.runtime.daemon import event_message, goal_reply, run_command, state_message
 from rtdom.runtime.doubles import ScriptedFeatures, ScriptedServoLink, home_q_rad
-from rtdom.runtime.loop import MEASURED_LIMIT_MARGIN_RAD, ControllerLoop
+from rtdom.runtime.loop import ControllerLoop
+from rtdom.runtime.loop_inputs import MEASURED_LIMIT_MARGIN_RAD
 from rtdom.runtime.telemetry import TelemetryRecorder
 from rtdom.transport.base import MessageError
 from rtdom.transport.messages import CmdRequest, GoalReply, GoalRequest
