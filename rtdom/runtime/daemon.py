@@ -57,14 +57,13 @@ controller. Further errors while latched are counted (``internal_errors``), not 
 
 from __future__ import annotations
 
-import enum
 import gc
 import logging
 import math
 import os
 import threading
 import time
-from collections.abc import Callable, Mapping
+from collections.abc import Mapping
 from pathlib import Path
 
 import numpy as np
@@ -72,30 +71,28 @@ import numpy as np
 from rtdom.config import Config
 from rtdom.control.base import Controller
 from rtdom.control.registry import make_controller
-from rtdom.hal.base import Status
-from rtdom.motion.description import ARMS, FEEDBACK_LIMIT_MARGIN_RAD, N_ARM_JOINTS, YUMI
 from rtdom.perception.spec import build_feature_set
 from rtdom.runtime.clock import LoopClock, TickInfo
-from rtdom.runtime.deadline import DeadlineMonitor, Stage
-from rtdom.runtime.goals import Goal
+from rtdom.runtime.daemon_messages import (
+    ZenohFeatures,
+    event_message,
+    goal_reply,
+    run_command,
+    state_message,
+)
 from rtdom.runtime.identity import IdentityError, ProcessRole, claim, open_role_session
 from rtdom.runtime.loop import ControllerLoop
-from rtdom.runtime.loop_events import LoopEvent
-from rtdom.runtime.loop_io import FeatureSample
-from rtdom.runtime.modes import goal_free_reason
 from rtdom.runtime.phase import ArrivalPhaseLock
 from rtdom.runtime.rt import apply_realtime, collect_in_slack, restore_gc
 from rtdom.runtime.sdnotify import SdNotify
+from rtdom.runtime.servo_link import ShmServoLink
 from rtdom.runtime.signals import stop_signals
 from rtdom.runtime.telemetry import TelemetryRecorder
-from rtdom.transport import channels, keys
+from rtdom.transport import keys
 from rtdom.transport.auth import Role
 from rtdom.transport.base import MessageError, TransportError
 from rtdom.transport.channels import ServoCommand
-from rtdom.transport.follower import ChannelFollower
 from rtdom.transport.messages import (
-    MAX_DURATION_MS,
-    MAX_FEATURE_ERROR,
     MAX_TEXT_LEN,
     CmdReply,
     CmdRequest,
@@ -104,24 +101,12 @@ from rtdom.transport.messages import (
     FeatureMsg,
     GoalReply,
     GoalRequest,
-    LoopStats,
-    Scalar,
-    StateMsg,
 )
 from rtdom.transport.session import LatestValue, MsgPublisher, RequestServer
-from rtdom.transport.shm_channel import ShmChannelWriter
 from rtdom.vocabulary import DaemonMode, EventKind
 
 log = logging.getLogger("rtdom.daemon")
 
-#: The servo's joint state is stale after this long [ns] (it writes at 250 Hz).
-SERVO_STALE_NS = 100_000_000
-#: While the servo's joint state is stale (or absent), attach to ``joint_state`` again this
-#: often [s]: a restarted servo creates a new segment under the same name.
-SERVO_RETRY_S = 0.25
-#: Measured joints may lie this far outside the joint limits before the state is invalid
-#: [rad] (the robot description's one margin, as at the EGM wire and in the loop).
-STATE_LIMIT_MARGIN_RAD = FEEDBACK_LIMIT_MARGIN_RAD
 #: Exit status of ``rtdom run`` when the config cannot be run (as for a bad config file).
 EXIT_CANNOT_START = 2
 
@@ -150,235 +135,6 @@ def build_controller(cfg: Config, feature_dim: int) -> Controller:
                 where += f", resolved against the working directory {os.getcwd()}"
             where += f"; perception.features = {list(cfg.perception.features)} gives {feature_dim} values)"
         raise DaemonStartError(f"cannot build the {c.name!r} controller: {exc}{where}") from None
-
-
-class ZenohFeatures:
-    """Feature source over Zenoh: decode the newest FeatureMsg once per tick (loop thread)."""
-
-    def __init__(self, sub: LatestValue[FeatureMsg], dim: int) -> None:
-        self.sub = sub
-        self.dim = dim
-        self.sample = FeatureSample(values=np.zeros(dim))
-        self._have = False
-        self.dimension_errors = 0
-
-    def wait_newer(self, seq: int, timeout_ns: int) -> FeatureSample | None:
-        """The newest sample, waiting up to ``timeout_ns`` [ns] for one newer than ``seq``.
-
-        Blocks in the subscriber's wake-up (:meth:`LatestValue.wait`), so it returns when
-        the message arrives, not at the next poll. A payload that does not decode, or
-        repeats ``seq``, does not end the wait early.
-        """
-        deadline = time.monotonic_ns() + timeout_ns
-        sample = self.latest()
-        while sample is None or sample.seq == seq:
-            left_ns = deadline - time.monotonic_ns()
-            if left_ns <= 0 or not self.sub.wait(left_ns * 1e-9):
-                break
-            sample = self.latest()
-        return sample
-
-    def latest(self) -> FeatureSample | None:
-        rec = self.sub.take()
-        if rec is not None:
-            msg = rec.msg
-            s = self.sample
-            s.seq = msg.seq
-            s.stamp_ns = msg.stamp_ns
-            s.recv_ns = rec.recv_ns
-            if msg.valid and msg.values.shape == (self.dim,):
-                s.values[:] = msg.values
-                s.valid, s.reason = True, ""
-            elif msg.valid:
-                self.dimension_errors += 1
-                s.valid = False
-                s.reason = f"feature {msg.name!r} has {msg.values.size} values, the controller expects {self.dim}"
-            else:
-                s.valid, s.reason = False, msg.reason or "invalid"
-            self._have = True
-        return self.sample if self._have else None
-
-
-class LinkFault(enum.IntEnum):
-    """Why :meth:`ShmServoLink.read` returned False (:attr:`ShmServoLink.fault`)."""
-
-    NONE = 0
-    NO_STATE = 1  # no joint_state segment yet, or the servo has not written to it
-    STALE = 2  # the newest joint state is older than the staleness limit
-    STATE_INVALID = 3  # non-finite joints or velocities, or joints outside the limits
-    ARM_STATUS = 4  # the servo reports an arm that is not OK (world or robot not answering)
-
-
-class ShmServoLink:
-    """The daemon's side of the servo: joint targets down, joint state up (shared memory).
-
-    Loop thread (30 Hz) only. The daemon owns ``joint_targets`` (created with ``replace``);
-    ``joint_state`` is the servo's and is read through a
-    :class:`~rtdom.transport.follower.ChannelFollower`: the servo may start after the daemon
-    (the link attaches when the segment appears) and may restart (``kill -9`` and a new
-    process creates a new segment under the same name; while the state is stale the link
-    attaches again every ``retry_s``), so a restarted servo is picked up without restarting
-    the daemon. Re-attaching allocates; the steady state does not.
-
-    :meth:`read` hands the loop only joint state it can use: fresh (newer than
-    ``stale_after_s``), finite (joints and velocities) and inside the joint limits of
-    :data:`~rtdom.motion.description.YUMI` widened by :data:`STATE_LIMIT_MARGIN_RAD` (the
-    measured joint of a position-controlled arm may overshoot its limit a little; a value
-    beyond that is a broken servo or wire, not a pose). Invalid state leaves ``q_out``
-    untouched and is reported as "servo state invalid" (:attr:`fault`,
-    :meth:`down_reason`); the loop then holds with ``SERVO_DOWN`` and latches its fault.
-    """
-
-    def __init__(
-        self,
-        robot: str,
-        *,
-        stale_after_s: float = SERVO_STALE_NS * 1e-9,
-        retry_s: float = SERVO_RETRY_S,
-        now_ns: Callable[[], int] = time.monotonic_ns,
-    ) -> None:
-        self.robot = robot
-        self.writer = ShmChannelWriter(
-            channels.joint_targets(robot), channels.TARGETS_LEN, replace=True
-        )
-        self.follower = ChannelFollower(
-            channels.joint_state(robot),
-            channels.STATE_LEN,
-            stale_after_s=stale_after_s,
-            retry_s=retry_s,
-            now_ns=now_ns,
-        )
-        self._now_ns = now_ns
-        self._stale_ns = round(stale_after_s * 1e9)
-        # Views into the follower's value buffer, which it fills in place (made once here).
-        values = self.follower.values
-        self._q_in = values[channels.STATE_Q]
-        self._q_in_2x7 = self._q_in.reshape(len(ARMS), N_ARM_JOINTS)
-        self._qd_in = values[channels.STATE_QD]
-        self._status_in = values[channels.STATE_STATUS]
-        self._buf = np.zeros(channels.TARGETS_LEN)
-        margin = STATE_LIMIT_MARGIN_RAD
-        self._lower = np.stack([YUMI.arm(a).lower_rad for a in ARMS]).reshape(-1) - margin
-        self._upper = np.stack([YUMI.arm(a).upper_rad for a in ARMS]).reshape(-1) + margin
-        self._ok = np.zeros(channels.NQ, dtype=bool)  # scratch for the checks (no allocation)
-        self._ok2 = np.zeros(channels.NQ, dtype=bool)
-        self.stopping = False
-        #: Per-arm servo status of the newest valid state (0 = OK, see rtdom.hal.base.Status).
-        self.status = np.zeros(len(ARMS))
-        self._qd = np.zeros(channels.NQ)  # velocities of the newest valid state [rad/s]
-        self.stamp_ns = 0
-        #: Why the last :meth:`read` failed (NONE after a good read).
-        self.fault = LinkFault.NO_STATE
-        self._age_ns = 0
-        self.invalid_reads = 0  # reads refused as invalid state (telemetry, tests)
-
-    @property
-    def attached(self) -> bool:
-        """Whether the link maps a ``joint_state`` segment (the servo has started once)."""
-        return self.follower.attached
-
-    def read(self, q_out: np.ndarray) -> bool:
-        """Fill ``q_out`` (2, 7) [rad] with the servo's newest joints; True if they are fresh,
-        valid and both arms report OK. Never raises, allocates only when (re-)attaching.
-
-        Joints that are fresh and valid but come with an arm status other than OK are copied
-        (they are real measurements) and the read returns False (:attr:`fault` ARM_STATUS).
-        """
-        now = self._now_ns()
-        f = self.follower
-        f.poll(now)
-        if not f.has_value:
-            self.fault = LinkFault.NO_STATE
-            return False
-        self._age_ns = f.age_ns(now)
-        if self._age_ns > self._stale_ns:
-            self.fault = LinkFault.STALE
-            return False
-        q = self._q_in
-        ok, ok2 = self._ok, self._ok2
-        # NaN fails both comparisons and ±inf fails one: the limit test checks finiteness too.
-        np.less_equal(self._lower, q, out=ok)
-        np.less_equal(q, self._upper, out=ok2)
-        np.logical_and(ok, ok2, out=ok)
-        np.isfinite(self._qd_in, out=ok2)
-        np.logical_and(ok, ok2, out=ok)
-        stopping = f.values[channels.STATE_STOPPING]
-        if not ok.all() or not math.isfinite(stopping):
-            self.fault = LinkFault.STATE_INVALID
-            self.invalid_reads += 1
-            return False
-        q_out[:] = self._q_in_2x7
-        self._qd[:] = self._qd_in
-        self.stamp_ns = f.stamp_ns
-        self.status[:] = self._status_in
-        self.stopping = bool(stopping)
-        if self.status.any():  # any arm not OK (Status.OK is 0)
-            self.fault = LinkFault.ARM_STATUS
-            return False
-        self.fault = LinkFault.NONE
-        return True
-
-    def down_reason(self) -> str:
-        """Why the last :meth:`read` failed, one line for the operator ("" after a good read).
-
-        Builds the text (allocates): call it on a change of state, not every tick.
-        """
-        fault = self.fault
-        name = self.follower.name
-        if fault is LinkFault.NONE:
-            return ""
-        if fault is LinkFault.NO_STATE:
-            why = self.follower.last_error or f"the servo has not written {name!r} yet"
-            return f"servo down: no joint state ({why})"
-        if fault is LinkFault.STALE:
-            return (
-                f"servo down: joint state is {self._age_ns / 1e6:.0f} ms old (limit "
-                f"{self._stale_ns / 1e6:.0f} ms; servo stopped, hung or restarting?)"
-            )
-        if fault is LinkFault.STATE_INVALID:
-            return f"servo state invalid: {self._describe_invalid()}"
-        arms = []
-        for i, arm in enumerate(ARMS):
-            code = self.status[i]
-            if code != 0:
-                try:
-                    arms.append(f"{arm} {Status(int(code)).name.lower()}")
-                except (ValueError, OverflowError):  # not a Status code (NaN, inf, 7.5)
-                    arms.append(f"{arm} status {code!r}")
-        return f"servo down: arm status {', '.join(arms)} (world or robot not answering?)"
-
-    def _describe_invalid(self) -> str:
-        values = self.follower.values
-        q = values[channels.STATE_Q]
-        names = [n for a in ARMS for n in YUMI.arm(a).joint_names()]
-        for k in range(channels.NQ):
-            if not (self._lower[k] <= q[k] <= self._upper[k]):
-                return (
-                    f"{names[k]} = {q[k]!r} rad, outside the joint limits "
-                    f"[{self._lower[k] + STATE_LIMIT_MARGIN_RAD:.3f}, "
-                    f"{self._upper[k] - STATE_LIMIT_MARGIN_RAD:.3f}] rad "
-                    f"(+{STATE_LIMIT_MARGIN_RAD} rad margin)"
-                )
-        qd = values[channels.STATE_QD]
-        for k in range(channels.NQ):
-            if not math.isfinite(qd[k]):
-                return f"{names[k]} velocity = {qd[k]!r} rad/s (not finite)"
-        return f"stopping flag = {values[channels.STATE_STOPPING]!r} (not finite)"
-
-    def at_rest(self, tol_rad_s: float = 1e-3) -> bool:
-        """Whether every joint of the newest valid state moves slower than ``tol_rad_s``."""
-        return bool(np.max(np.abs(self._qd)) < tol_rad_s)
-
-    def write(self, q_target: np.ndarray, command: ServoCommand) -> bool:
-        self._buf[: channels.NQ] = q_target.reshape(-1)
-        self._buf[channels.TARGETS_COMMAND] = float(command)
-        # The host's monotonic clock, whatever now_ns is: the servo ages targets with it.
-        self.writer.write(self._buf, time.monotonic_ns())
-        return True
-
-    def close(self) -> None:
-        self.follower.close()
-        self.writer.close()
 
 
 class Daemon:
@@ -493,14 +249,6 @@ class Daemon:
         self.publish_errors += 1
         if self.publish_errors == 1 or self.publish_errors % 1000 == 0:
             log.error("could not publish (%d so far): %s", self.publish_errors, what)
-
-    @staticmethod
-    def _start_to_write_ms(mon: DeadlineMonitor) -> float:
-        """Tick start → joint targets written [ms]: the stages up to and including write."""
-        total = 0
-        for stage in (Stage.READ, Stage.ACT, Stage.ENVELOPE, Stage.IK, Stage.WRITE):
-            total += max(mon.last_ns(stage), 0)
-        return total / 1e6
 
     def handle_goal(self, req: GoalRequest) -> GoalReply:
         """Accept or refuse a decoded goal (slack work, loop thread).
@@ -703,101 +451,6 @@ def _session_error(cfg: Config, exc: TransportError) -> str:
             "it, or set [zenoh].hub_port to a free port"
         )
     return " ".join(str(exc).split())
-
-
-def goal_reply(loop: ControllerLoop, feature: str, req: GoalRequest) -> GoalReply:
-    """The daemon's answer to a decoded goal for ``loop``, which controls ``feature``;
-    accepting it sets the goal (loop thread).
-
-    The decoder checked the goal (:func:`rtdom.transport.messages.check_goal`); this checks
-    only what depends on the daemon: a controller that takes goals and the feature name.
-    The dimension and the capacity are the goal manager's (:func:`rtdom.runtime.goals.validate`).
-    """
-    if loop.goal_free:  # first: whatever the goal, this controller takes none
-        return GoalReply.rejected(goal_free_reason(loop.controller.name))
-    if req.feature != feature:
-        return GoalReply.rejected(
-            f"goal is for feature {req.feature!r}; this daemon controls {feature!r}"
-        )
-    reason = loop.set_goal(Goal.from_request(req))
-    if reason is not None:
-        return GoalReply.rejected(reason)
-    return GoalReply(accepted=True, reason="", goal_id=loop.goal_id)
-
-
-def run_command(loop: ControllerLoop, command: Command) -> None:
-    """What a decoded command does to ``loop`` (``status`` nothing; loop thread)."""
-    if command is Command.START:
-        loop.start_command()  # lifts a hold; starts a goal-free policy
-    elif command is Command.HOLD:
-        loop.hold()
-    elif command is Command.STOP:
-        loop.stop()
-    elif command is Command.RESET:
-        loop.reset_model()
-
-
-_DEADLINE_KEYS = tuple(s.label for s in Stage)
-
-
-def state_message(loop: ControllerLoop, seq: int, overruns: int) -> StateMsg:
-    """The state message for ``loop``'s last tick (publish stage, loop thread).
-
-    Values a message would refuse are left out rather than failing: a feature error that is
-    not finite or beyond MAX_FEATURE_ERROR is "none", durations are clipped to
-    [0, MAX_DURATION_MS]. The joints are the loop's, finite and within the limits (plus the
-    measured margin) by the loop's checks; a MessageError here means that guarantee broke.
-    """
-    mon = loop.monitor
-    info = loop.last_tick
-    err = loop.out.feature_error
-    stats = LoopStats(
-        ticks=loop.ticks,
-        overruns=overruns,
-        deadline_misses={k: mon.misses(s) for k, s in zip(_DEADLINE_KEYS, Stage, strict=True)},
-        last_compute_ms=_duration_ms(mon.last_compute_ns / 1e6),
-        prev_tick_latency_ms=_duration_ms(Daemon._start_to_write_ms(mon)),
-    )
-    return StateMsg(
-        seq=seq,
-        stamp_ns=info.start_ns if info is not None else time.monotonic_ns(),
-        mode=loop.out.mode,
-        controller=loop.controller.name,
-        goal_id=loop.goal_id,
-        feature_error=float(err) if 0.0 <= err <= MAX_FEATURE_ERROR else None,
-        loop=stats,
-        left_q_target_rad=loop.q_target[0],
-        right_q_target_rad=loop.q_target[1],
-        left_q_rad=loop.q_meas[0],
-        right_q_rad=loop.q_meas[1],
-        fault=loop.fault,
-    )
-
-
-def event_message(ev: LoopEvent) -> EventMsg:
-    """The event message for a loop event (its kind is already an :class:`EventKind`): the
-    text is cut to the cap, non-finite data values become none."""
-    return EventMsg(
-        kind=ev.kind,
-        text=ev.text[:MAX_TEXT_LEN],
-        stamp_ns=ev.stamp_ns,
-        data={k: _display_scalar(v) for k, v in ev.data.items()},
-    )
-
-
-def _duration_ms(ms: float) -> float:
-    """A loop timing for the state message: within [0, MAX_DURATION_MS] [ms]."""
-    return ms if 0.0 <= ms <= MAX_DURATION_MS else (0.0 if not ms > 0.0 else MAX_DURATION_MS)
-
-
-def _display_scalar(v: Scalar) -> Scalar:
-    """An event data value the message takes: non-finite floats become None, long texts
-    are cut to the cap."""
-    if isinstance(v, float) and not math.isfinite(v):
-        return None
-    if isinstance(v, str):
-        return v[:MAX_TEXT_LEN]
-    return v
 
 
 def run_daemon(cfg: Config, *, seconds: float | None = None, run_dir: Path | None = None) -> int:

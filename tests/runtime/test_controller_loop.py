@@ -227,7 +227,7 @@ def test_events_and_modes_are_the_shared_enums_end_to_end() -> None:
     # One vocabulary (rtdom.vocabulary): the loop queues EventKind members and reports
     # DaemonMode members; the daemon's messages carry them unchanged (no string mapping that
     # could turn a misspelt kind into a fault).
-    from rtdom.runtime.daemon import event_message, state_message
+    from rtdom.runtime.daemon_messages import event_message, state_message
 
     loop, clock, _, _ = build(np.full(6, 0.003), act_ns=20_000_000)
     loop.tick(clock.tick())

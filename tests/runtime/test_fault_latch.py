@@ -73,7 +73,7 @@ class BareServo:
 
 
 class Servo(BareServo):
-    """A link that says why it is down, as :class:`rtdom.runtime.daemon.ShmServoLink` does."""
+    """A link that says why it is down, as :class:`rtdom.runtime.servo_link.ShmServoLink` does."""
 
     def down_reason(self) -> str:
         return self.reason

@@ -6,7 +6,7 @@ package's shipped doubles for perception and the servo, fake time, telemetry on)
 - feature samples: any values (NaN, inf, huge, wrong length or shape), validity, seq and
   stamps (past, future, +1 h, beyond int64);
 - goal requests: any numbers on the wire, through the daemon's own path
-  (``GoalRequest.decode`` then :func:`rtdom.runtime.daemon.goal_reply`);
+  (``GoalRequest.decode`` then :func:`rtdom.runtime.daemon_messages.goal_reply`);
 - commands: any string on the wire (``CmdRequest.decode`` then ``run_command``);
 - joint vectors from the servo link: NaN, inf, huge, beyond the limits, or a plausible pose;
   a link that is down; servo stamps off the clock.
@@ -34,7 +34,7 @@ from rtdom.config import Config
 from rtdom.control.registry import make_controller
 from rtdom.motion.kinematics import YumiKinematics
 from rtdom.runtime.clock import ClockMode, FakeTime, LoopClock
-from rtdom.runtime.daemon import event_message, goal_reply, run_command, state_message
+from rtdom.runtime.daemon_messages import event_message, goal_reply, run_command, state_message
 from rtdom.runtime.doubles import ScriptedFeatures, ScriptedServoLink, home_q_rad
 from rtdom.runtime.loop import ControllerLoop
 from rtdom.runtime.loop_inputs import MEASURED_LIMIT_MARGIN_RAD

@@ -20,7 +20,7 @@ from rtdom.hal.base import Status
 from rtdom.hal.scene import HOME_Q_RAD
 from rtdom.motion.description import ARMS, YUMI
 from rtdom.runtime.clock import FakeTime
-from rtdom.runtime.daemon import (
+from rtdom.runtime.servo_link import (
     SERVO_RETRY_S,
     SERVO_STALE_NS,
     STATE_LIMIT_MARGIN_RAD,

@@ -8,7 +8,7 @@ import time
 import numpy as np
 import pytest
 
-from rtdom.runtime.daemon import ZenohFeatures
+from rtdom.runtime.daemon_messages import ZenohFeatures
 from rtdom.transport import keys
 from rtdom.transport.messages import FeatureMsg
 from rtdom.transport.session import LatestValue, MsgPublisher
