@@ -1,5 +1,10 @@
 """Message schemas: versioned msgpack maps, validated when built and when decoded.
 
+(About 1,100 lines, over the project's ~500, on purpose: the whole wire schema, every
+message with its bounds and its checks, is one file, so every number a remote party
+controls is read and reviewed in one place and decoding has one error type. Split per
+message, the bounds would be spread over files that must agree.)
+
 Wire format (schema version :data:`SCHEMA_VERSION`): every message is one msgpack map with
 
 - ``"v"``: the schema version (int). A decoder refuses any other version: a field change

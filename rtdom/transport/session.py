@@ -1,5 +1,9 @@
 """Zenoh sessions and the four ways rtdom uses them, with no work in any Zenoh callback.
 
+(About 650 lines, over the project's ~500: the session and its four uses, each class small,
+are kept together because they share the one rule that matters here, nothing but a stored
+reference in a Zenoh callback, and the request / reply framing.)
+
 - :func:`open_session` opens a session from a :class:`~rtdom.transport.config.ZenohConfig`
   and, with access control on (the default), the session's identity in its deployment
   (:class:`~rtdom.transport.auth.SessionAuth`: role and users file, see
