@@ -9,6 +9,7 @@ from rtdom.config import Config, loads
 from rtdom.runtime.goals import Goal, GoalStatus
 from rtdom.runtime.lockstep import LockstepRun, make_lockstep
 from rtdom.tasks.shapes import DEFAULT_OFFSETS_M, goal_from_offsets
+from rtdom.vocabulary import EventKind
 
 #: Feature-space tolerance of the goals [m] (centroid in m, distance in m²).
 GOAL_TOL = 0.002
@@ -105,4 +106,4 @@ def test_stale_features_hold_the_arms() -> None:
         assert np.array_equal(run.loop.q_target, q_after)
         assert not np.array_equal(q_before, q_after)  # it moved before the features froze
         kinds = [e.kind for e in run.loop.events]
-        assert "stale_features" in kinds
+        assert EventKind.STALE_FEATURES in kinds
