@@ -38,8 +38,9 @@ start`` starts the policy, goals are refused with the reason, and the status say
 ``drive = policy``.
 
 Inputs: goals and commands arrive decoded and bounded (:mod:`rtdom.transport.messages`);
-:meth:`Daemon.handle_goal` checks only what depends on this daemon (the feature name and
-dimension, a goal-free controller). Feature messages, goals and commands, and the joints the
+:meth:`Daemon.handle_goal` checks only what depends on this daemon (the feature name, a
+goal-free controller, an internal fault) and the goal manager what depends on it (the
+dimension, the capacity); nothing checks the goal's numbers again. Feature messages, goals and commands, and the joints the
 servo link returns cannot raise out of the loop (:mod:`rtdom.runtime.loop`, "Inputs"), and
 :meth:`Daemon._publish` never raises: a value a message would refuse is left out (a feature
 error beyond the bound is published as none, texts are cut to the cap) and a message that
@@ -253,9 +254,8 @@ class Daemon:
     def handle_goal(self, req: GoalRequest) -> GoalReply:
         """Accept or refuse a decoded goal (slack work, loop thread).
 
-        The decoder bounded every number in ``req``; this checks only what depends on the
-        daemon: the controller takes goals, the feature name, the dimension, no latched
-        internal fault.
+        The decoder checked the goal; this checks only what depends on the daemon: no
+        latched internal fault, then :func:`~rtdom.runtime.daemon_messages.goal_reply`.
         """
         if self.internal_fault is not None:
             return GoalReply.rejected(self._fault_refusal())

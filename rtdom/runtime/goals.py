@@ -154,7 +154,7 @@ def validate(goal: Goal, feature_dim: int, max_targets: int = 64) -> str | None:
     if k > max_targets:
         return f"too many targets: {k} > the limit of {max_targets}"
     if d != feature_dim:
-        return f"dimension mismatch: targets have D={d} but the active feature has D={feature_dim}"
+        return f"goal targets have dimension {d}; the active feature has dimension {feature_dim}"
     return None
 
 

@@ -97,7 +97,7 @@ def test_a_goal_is_checked_when_built_and_names_the_field(
     [
         (
             goal(GoalMode.SINGLE, [[0.0, 0.0]]),
-            "dimension mismatch: targets have D=2 but the active feature has D=3",
+            "goal targets have dimension 2; the active feature has dimension 3",
         ),
         (Goal(GoalMode.SET, np.zeros((5, D)), 0.1), "too many targets: 5 > the limit of 4"),
     ],
@@ -114,7 +114,7 @@ def test_rejected_goal_keeps_the_current_one() -> None:
     gm = GoalManager(D)
     assert gm.set_goal(Goal.single(np.ones(D), 0.1), 0) is None
     reason = gm.set_goal(Goal.single(np.ones(2), 0.1), 0)
-    assert reason is not None and reason.startswith("dimension mismatch")
+    assert reason is not None and reason.startswith("goal targets have dimension 2")
     assert gm.status is GoalStatus.ACTIVE
     t = gm.active_target(np.zeros(D), 0)
     assert t is not None and t.tolist() == [1.0, 1.0, 1.0]
