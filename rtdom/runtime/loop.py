@@ -1,6 +1,6 @@
 """One controller tick, the same object in the daemon and in lockstep.
 
-(About 700 lines, over the ~500 the project aims for, for a reason: this is one class, the
+(About 650 lines, over the ~500 the project aims for, for a reason: this is one class, the
 tick's seven stages in their order and the command surface the daemon and lockstep call,
 each method short. Every concern with state of its own is in a module of its own (below);
 splitting the class further would spread the order of one tick over several files.)
@@ -86,7 +86,7 @@ from rtdom.runtime.clock import TickInfo
 from rtdom.runtime.deadline import DeadlineMonitor, Stage
 from rtdom.runtime.goals import Goal, GoalManager, GoalStatus
 from rtdom.runtime.learning import LearningPairs, TcpHistory
-from rtdom.runtime.loop_events import EventQueue
+from rtdom.runtime.loop_events import EventQueue, Transitions
 from rtdom.runtime.loop_inputs import FeatureGate, JointGate, clamp_i64
 from rtdom.runtime.loop_io import FeatureSample, FeatureSource, ServoLink, TickOutput
 from rtdom.runtime.modes import SERVO_LOSS_S, HoldReason, ModeMachine
@@ -99,7 +99,6 @@ MAX_LEAD_M = 0.01
 _SEPARATION = EnvelopeFlag.SEPARATION_MAX | EnvelopeFlag.SEPARATION_MIN
 #: Controller failures that hold the tick: inputs it refuses, numeric failures on them.
 _NUMERIC_ERRORS = (ControllerInputError, ArithmeticError, np.linalg.LinAlgError)
-_FEATURE_HOLDS = (HoldReason.STALE_FEATURES, HoldReason.NO_FEATURES, HoldReason.INVALID_FEATURES)
 
 
 class ControllerLoop:
@@ -172,6 +171,7 @@ class ControllerLoop:
         self.history = TcpHistory(self.kin)
         self.pairs = LearningPairs(self.feature_dim)
         self.event_queue = EventQueue(now_ns)
+        self.transitions = Transitions(self.event_queue)
         #: Events for the publish stage (the daemon pops them).
         self.events = self.event_queue.events
         # Preallocated state.
@@ -197,7 +197,6 @@ class ControllerLoop:
         #: Servo stamps not entered into the TCP history (not a time on the loop's clock).
         self.servo_stamps_refused = 0
         self.last_tick: TickInfo | None = None
-        self._last_goal_status = GoalStatus.NONE
         # This tick's stage results (attributes, so the stages pass nothing around).
         self._now = 0
         self._hold = HoldReason.NONE
@@ -572,7 +571,8 @@ class ControllerLoop:
         out, hold = self.out, self._hold
         out.hold = hold
         out.mode = self.modes.mode(hold, self.goals.status is GoalStatus.ACTIVE)
-        self._transitions(out.mode, hold)
+        self.transitions.report(self, out.mode, hold)
+        self.event_queue.flush_due()
         self.monitor.begin(Stage.PUBLISH)
         if self.publish_cb is not None:
             self.publish_cb(self)
@@ -629,56 +629,6 @@ class ControllerLoop:
         self.event_queue.event(
             EventKind.FAULT, f"fault: {self.modes.fault}{cancelled}; send `rtdom cmd reset`"
         )
-
-    def _transitions(self, mode: DaemonMode, hold: HoldReason) -> None:
-        """Queue the events of what changed this tick: goal status, mode, hold."""
-        q, modes = self.event_queue, self.modes
-        status = self.goals.status
-        if status is not self._last_goal_status:
-            if status is GoalStatus.REACHED:
-                q.event(
-                    EventKind.GOAL_REACHED,
-                    f"goal {self.goal_id} reached",
-                    error=self.goals.distance,
-                )
-            elif status is GoalStatus.TIMED_OUT:
-                q.event(
-                    EventKind.GOAL_TIMEOUT,
-                    f"goal {self.goal_id} timed out",
-                    error=self.goals.distance,
-                )
-            self._last_goal_status = status
-        if mode is not modes.last_mode:
-            by = (
-                f" (policy {self.controller.name!r})"
-                if self.goal_free and not modes.stopped
-                else ""
-            )
-            # One key per kind of transition: a suppressed one is superseded by the newest,
-            # so the last published mode change is the current mode.
-            q.event(
-                EventKind.MODE_CHANGE,
-                f"mode {modes.last_mode.value} -> {mode.value}{by}",
-                key="mode_change",
-            )
-            modes.last_mode = mode
-        if hold is not modes.last_hold:
-            if hold in _FEATURE_HOLDS:
-                why = self.feature_reason
-                q.event(
-                    EventKind.STALE_FEATURES,
-                    f"holding: {hold.name.lower().replace('_', ' ')}"
-                    + (f" ({why})" if why else ""),
-                    key="stale_features",
-                )
-            elif hold is HoldReason.ACT_LATE:
-                q.event(
-                    EventKind.DEADLINE_MISS,
-                    "act exceeded its budget: holding this tick",
-                    key="act_late",
-                )
-            modes.last_hold = hold
-        q.flush_due()
 
     def _fill_row(self, row: np.void, info: TickInfo, compute_ns: int) -> None:
         mon = self.monitor

@@ -20,8 +20,14 @@ from __future__ import annotations
 import collections
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from typing import TYPE_CHECKING
 
-from rtdom.vocabulary import EventKind
+from rtdom.runtime.goals import GoalStatus
+from rtdom.runtime.modes import HoldReason
+from rtdom.vocabulary import DaemonMode, EventKind
+
+if TYPE_CHECKING:
+    from rtdom.runtime.loop import ControllerLoop
 
 __all__ = [
     "EVENT_KEYS_MAX",
@@ -29,6 +35,7 @@ __all__ = [
     "EVENT_REPEAT_INTERVAL_NS",
     "EventQueue",
     "LoopEvent",
+    "Transitions",
 ]
 
 #: Events kept for publication; older ones are dropped (and counted) if nobody publishes.
@@ -37,6 +44,7 @@ EVENT_QUEUE_LEN = 64
 EVENT_REPEAT_INTERVAL_NS = 1_000_000_000
 #: Keys the event rate limiter tracks; past this, keys idle for an interval are forgotten.
 EVENT_KEYS_MAX = 64
+_FEATURE_HOLDS = (HoldReason.STALE_FEATURES, HoldReason.NO_FEATURES, HoldReason.INVALID_FEATURES)
 
 
 @dataclass
@@ -168,3 +176,58 @@ class EventQueue:
         if len(self.events) == self.events.maxlen:
             self.dropped += 1  # the deque drops the oldest
         self.events.append(ev)
+
+
+class Transitions:
+    """The events of what changed from one tick to the next: the goal's status (reached,
+    timed out), the mode, the hold (features stale or invalid, act late). One key per kind
+    of transition, so a suppressed one is superseded by the newest and the last mode change
+    published is the current mode (module docstring). Loop thread, publish stage.
+    """
+
+    def __init__(self, queue: EventQueue) -> None:
+        self.queue = queue
+        self.last_goal_status = GoalStatus.NONE
+        self.last_mode = DaemonMode.IDLE
+        self.last_hold = HoldReason.NO_GOAL
+
+    def report(self, loop: ControllerLoop, mode: DaemonMode, hold: HoldReason) -> None:
+        """Queue the events for ``loop``'s tick that ended in ``mode`` and ``hold``."""
+        q = self.queue
+        goals = loop.goals
+        status = goals.status
+        if status is not self.last_goal_status:
+            if status is GoalStatus.REACHED:
+                q.event(
+                    EventKind.GOAL_REACHED, f"goal {loop.goal_id} reached", error=goals.distance
+                )
+            elif status is GoalStatus.TIMED_OUT:
+                q.event(
+                    EventKind.GOAL_TIMEOUT, f"goal {loop.goal_id} timed out", error=goals.distance
+                )
+            self.last_goal_status = status
+        if mode is not self.last_mode:
+            policy = loop.goal_free and not loop.stopped
+            by = f" (policy {loop.controller.name!r})" if policy else ""
+            q.event(
+                EventKind.MODE_CHANGE,
+                f"mode {self.last_mode.value} -> {mode.value}{by}",
+                key="mode_change",
+            )
+            self.last_mode = mode
+        if hold is not self.last_hold:
+            if hold in _FEATURE_HOLDS:
+                why = loop.feature_reason
+                q.event(
+                    EventKind.STALE_FEATURES,
+                    f"holding: {hold.name.lower().replace('_', ' ')}"
+                    + (f" ({why})" if why else ""),
+                    key="stale_features",
+                )
+            elif hold is HoldReason.ACT_LATE:
+                q.event(
+                    EventKind.DEADLINE_MISS,
+                    "act exceeded its budget: holding this tick",
+                    key="act_late",
+                )
+            self.last_hold = hold

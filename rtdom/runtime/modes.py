@@ -123,9 +123,6 @@ class ModeMachine:
         self.faults = 0
         self._down_since_ns = -1  # first tick of the current servo outage, -1: none
         self._down_ticks = 0  # consecutive ticks of the current outage
-        #: The mode and hold of the last transition reported (events on change).
-        self.last_mode = DaemonMode.IDLE
-        self.last_hold = HoldReason.NO_GOAL
 
     # -- the servo outage ------------------------------------------------------------------
 
