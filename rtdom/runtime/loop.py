@@ -40,8 +40,8 @@ Action space: ``δr`` is 6-D, left TCP xyz then right TCP xyz, robot base frame 
 The rest lives beside the loop, each in its own small module: the mode machine (modes, hold
 reasons, the fault latch, start / stop / reset: :mod:`rtdom.runtime.modes`, whose docstring
 states the rules), the input checks (:mod:`rtdom.runtime.loop_inputs`), the learning pairs
-(:mod:`rtdom.runtime.learning`) and the rate-limited event queue
-(:mod:`rtdom.runtime.loop_events`).
+(:mod:`rtdom.runtime.learning`), the rate-limited event queue and the transition events
+(:mod:`rtdom.runtime.loop_events`), the protocols of its sources (:mod:`rtdom.runtime.loop_io`).
 
 Goal-free controllers (``controller.goal_free``, the random-forest policy) run in *policy*
 mode (:attr:`ControllerLoop.drive` is ``"policy"``): ``start`` starts the policy,
