@@ -49,8 +49,8 @@ class Row:
 LAYERS: tuple[Row, ...] = (
     Row(
         0,
-        ("rtdom", "rtdom.schema", "rtdom.stats"),
-        "declarative config schema; latency statistics (p50/p99/max) and the figures report of benchmarks, reports and training",
+        ("rtdom", "rtdom.schema", "rtdom.stats", "rtdom.vocabulary"),
+        "declarative config schema; latency statistics (p50/p99/max) and the figures report of benchmarks, reports and training; the shared vocabulary (goal mode, daemon mode, event kind)",
     ),
     Row(
         1,
@@ -66,7 +66,7 @@ LAYERS: tuple[Row, ...] = (
     Row(
         1,
         ("rtdom.motion",),
-        "the YuMi description table (URDF/MJCF generated from it), pinocchio FK/Jacobians/IK, Ruckig smoothing, safety envelope",
+        "the YuMi description table (URDF/MJCF generated from it), pinocchio FK/Jacobians/IK, Ruckig smoothing, the servo core (Ruckig, reference guard, target watchdog), safety envelope",
     ),
     Row(
         1,
@@ -91,7 +91,7 @@ LAYERS: tuple[Row, ...] = (
     Row(
         4,
         ("rtdom.tasks",),
-        "the paper's three cloth tasks and their expert, goal shapes, DAgger, closed-loop tracking of the trained forest, recordings, the demo",
+        "the paper's online-control task catalogue and its suite (`rtdom eval control`), the three cloth tasks and their expert, goal shapes, DAgger, closed-loop tracking of the trained forest, recordings, the demo",
     ),
     Row(
         4,

@@ -35,7 +35,7 @@ from rtdom.stats import Report
 from rtdom.transport import keys
 from rtdom.transport.auth import DeploymentUsers, Role, SessionAuth
 from rtdom.transport.config import ZenohConfig
-from rtdom.transport.messages import FeatureMsg, GoalMode, GoalReply, GoalRequest, RgbdFrameMsg
+from rtdom.transport.messages import FeatureMsg, GoalReply, GoalRequest, RgbdFrameMsg
 from rtdom.transport.session import (
     FramePublisher,
     MsgPublisher,
@@ -46,6 +46,7 @@ from rtdom.transport.session import (
 )
 from rtdom.transport.shm_channel import ShmChannelReader, ShmChannelWriter
 from rtdom.transport.testing import loopback_auth, wait_until
+from rtdom.vocabulary import GoalMode
 
 SMOKE_ITERATIONS = 20
 #: Values in the benchmark channel: 2 arms × 7 joints, as for joint targets.

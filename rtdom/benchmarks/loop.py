@@ -101,7 +101,7 @@ def _holds_by_reason(rows: np.ndarray) -> dict[str, int]:
 def _holds(rows: np.ndarray, kind: str) -> int:
     """Ticks held for stale/invalid features (``stale``) or for a stage over budget
     (``late``), from the telemetry's hold reason."""
-    from rtdom.runtime.loop import HoldReason
+    from rtdom.runtime.modes import HoldReason
 
     reasons = {
         "stale": (HoldReason.STALE_FEATURES, HoldReason.INVALID_FEATURES, HoldReason.NO_FEATURES),
@@ -118,7 +118,8 @@ def _flood(dep: Deployment, goal: np.ndarray, rate_hz: float, until: float) -> i
     from rtdom.runtime.identity import open_role_session
     from rtdom.transport import keys
     from rtdom.transport.auth import Role
-    from rtdom.transport.messages import FeatureMsg, GoalMode, GoalRequest
+    from rtdom.transport.messages import FeatureMsg, GoalRequest
+    from rtdom.vocabulary import GoalMode
 
     cfg = dep.cfg
     good = GoalRequest(

@@ -35,7 +35,8 @@ from rtdom.motion.smoothing import SmootherConfig
 from rtdom.perception.pipeline import Frame, FramePipeline, resolve_marker_radius_m
 from rtdom.perception.spec import FeatureSet, build_feature_set
 from rtdom.runtime.clock import ClockMode, LoopClock
-from rtdom.runtime.loop import ControllerLoop, FeatureSample
+from rtdom.runtime.loop import ControllerLoop
+from rtdom.runtime.loop_io import FeatureSample
 from rtdom.runtime.telemetry import TelemetryRecorder
 from rtdom.transport.channels import ServoCommand
 

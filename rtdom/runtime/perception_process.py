@@ -52,13 +52,11 @@ from __future__ import annotations
 import argparse
 import logging
 import math
-import signal
 import sys
 import threading
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass
-from types import FrameType
 from typing import Protocol
 
 import cv2
@@ -76,6 +74,7 @@ from rtdom.runtime.identity import (
     claim,
     open_role_session,
 )
+from rtdom.runtime.signals import install_stop_signals
 from rtdom.transport import keys
 from rtdom.transport.auth import Role
 from rtdom.transport.base import MessageError, TransportError
@@ -173,22 +172,6 @@ class FrameSource(Protocol):
     def close(self) -> None: ...
 
 
-class _NotifyingLatestValue(LatestValue[RgbdFrameMsg]):
-    """A :class:`LatestValue` whose callback also sets an event, so the loop wakes at once.
-
-    Setting an event is a constant-time signal, not work: the payload is still only stored
-    by reference and decoded by the consumer.
-    """
-
-    def __init__(self, session: zenoh.Session, key: str) -> None:
-        self.arrived = threading.Event()
-        super().__init__(session, key, RgbdFrameMsg)
-
-    def _on_sample(self, sample: zenoh.Sample) -> None:
-        super()._on_sample(sample)
-        self.arrived.set()
-
-
 class ZenohFrameSource:
     """RGB-D frames (``RgbdFrameMsg``) on ``key`` through a latest-value subscriber."""
 
@@ -196,7 +179,7 @@ class ZenohFrameSource:
 
     def __init__(self, session: zenoh.Session, key: str) -> None:
         self.key = key
-        self._sub = _NotifyingLatestValue(session, key)
+        self._sub = LatestValue(session, key, RgbdFrameMsg)
         self._last_count = 0
         self.dropped = 0
         self.decode_errors = 0
@@ -219,10 +202,8 @@ class ZenohFrameSource:
         return self._sub.arrivals
 
     def poll(self, timeout_s: float) -> Frame | str | None:
-        if not self._sub.arrived.wait(timeout_s):
+        if not self._sub.wait(timeout_s):  # woken by the subscriber's callback
             return None
-        # Clear before taking: a payload that lands after the take sets the event again.
-        self._sub.arrived.clear()
         errors_before = self._sub.decode_errors
         got = self._sub.take()
         if got is None:
@@ -356,14 +337,7 @@ def run_perception(
         )
     stats = PerceptionStats()
 
-    previous: dict[int, object] = {}
-    if threading.current_thread() is threading.main_thread():
-
-        def on_signal(signum: int, _frame: FrameType | None) -> None:
-            stop.set()
-
-        for sig in (signal.SIGTERM, signal.SIGINT):
-            previous[sig] = signal.signal(sig, on_signal)
+    restore_signals = install_stop_signals(stop, "perception")
 
     session = None
     source: FrameSource | None = None
@@ -447,8 +421,7 @@ def run_perception(
         if session is not None:
             session.close()
         place.release()
-        for signum, handler in previous.items():
-            signal.signal(signum, handler)  # type: ignore[arg-type]
+        restore_signals()
         _log.info(stats.summary(pcfg.source.kind))
 
 

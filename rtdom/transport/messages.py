@@ -1,5 +1,10 @@
 """Message schemas: versioned msgpack maps, validated when built and when decoded.
 
+(About 1,100 lines, over the project's ~500, on purpose: the whole wire schema, every
+message with its bounds and its checks, is one file, so every number a remote party
+controls is read and reviewed in one place and decoding has one error type. Split per
+message, the bounds would be spread over files that must agree.)
+
 Wire format (schema version :data:`SCHEMA_VERSION`): every message is one msgpack map with
 
 - ``"v"``: the schema version (int). A decoder refuses any other version: a field change
@@ -59,6 +64,7 @@ import msgpack
 import numpy as np
 
 from rtdom.transport.base import Message, MessageError
+from rtdom.vocabulary import DaemonMode, EventKind, GoalMode
 
 __all__ = [
     "MessageError",
@@ -84,12 +90,10 @@ __all__ = [
     "MAX_POSITION_M",
     "N_ARM_JOINTS",
     "stamp_future_ns",
+    "check_goal",
     "Scalar",
     "MsgType",
-    "GoalMode",
     "Command",
-    "DaemonMode",
-    "EventKind",
     "FeatureMsg",
     "GoalRequest",
     "GoalReply",
@@ -201,21 +205,6 @@ class MsgType(Enum):
     RGBD_FRAME = "rgbd_frame"
 
 
-class GoalMode(Enum):
-    """How a goal's targets are used (paper, "Goal configuration and mapping").
-
-    - ``SINGLE``: one target feature vector s*.
-    - ``SET``: a hidden state given as a set of feature vectors; the controller drives
-      toward whichever target gives the smallest motion, and the goal is reached when any
-      target is within tolerance.
-    - ``SEQUENCE``: targets reached one after the other, in order.
-    """
-
-    SINGLE = "single"
-    SET = "set"
-    SEQUENCE = "sequence"
-
-
 class Command(Enum):
     """Daemon commands on ``rtdom/{robot}/cmd``."""
 
@@ -224,29 +213,6 @@ class Command(Enum):
     HOLD = "hold"  # keep the current joint targets, keep reading inputs
     RESET = "reset"  # reset the controller (and clear a fault), back to idle
     STATUS = "status"  # no action; the reply's status map describes the daemon
-
-
-class DaemonMode(Enum):
-    """The daemon's mode as published in :class:`StateMsg`."""
-
-    IDLE = "idle"  # running, arms not servoing toward a goal
-    RUNNING = "running"  # closed-loop control toward the active goal
-    HOLDING = "holding"  # holding the last joint targets
-    FAULT = "fault"  # stopped after a fault; needs ``reset``
-
-
-class EventKind(Enum):
-    """What an :class:`EventMsg` reports."""
-
-    DEADLINE_MISS = "deadline_miss"  # a stage exceeded its budget; the fallback ran
-    OVERRUN = "overrun"  # a whole tick overran its period; cycles were skipped
-    FAULT = "fault"  # the daemon entered FAULT
-    MODE_CHANGE = "mode_change"
-    STALE_FEATURES = "stale_features"  # feature input older than its staleness limit
-    GOAL_ACCEPTED = "goal_accepted"
-    GOAL_REACHED = "goal_reached"
-    GOAL_TIMEOUT = "goal_timeout"
-    SAFETY_LIMIT = "safety_limit"  # the safety envelope clamped a command
 
 
 # --------------------------------------------------------------------------- field checks
@@ -697,6 +663,57 @@ class GoalReply(_MessageBase):
         return cls(accepted=obj["accepted"], reason=obj["reason"], goal_id=obj["goal_id"])
 
 
+def check_goal(
+    owner: str, mode: Any, targets: Any, tolerance: Any, timeout_s: Any
+) -> tuple[GoalMode, np.ndarray, float, float]:
+    """The checks of a goal, once for the stack: ``(mode, targets, tolerance, timeout_s)``
+    coerced, or :class:`MessageError` naming ``owner.field`` and the reason.
+
+    :class:`GoalRequest` runs them when it is built or decoded, and
+    :class:`rtdom.runtime.goals.Goal` runs them when a goal is built in process (lockstep,
+    tasks), so a goal is bounded the same way wherever it comes from. ``targets``: a
+    ``(K, D)`` array of real numbers (float64, read-only), 1 ≤ K ≤ MAX_GOAL_TARGETS (K = 1
+    for ``single``), 1 ≤ D ≤ MAX_FEATURE_DIM, finite, |x| ≤ MAX_FEATURE_ABS; ``tolerance``
+    in (0, MAX_GOAL_TOLERANCE]; ``timeout_s`` in [0, MAX_GOAL_TIMEOUT_S] [s], 0 = none.
+    """
+    o = owner
+    mode = _check_enum(o, "mode", mode, GoalMode)
+    targets = _check_array(
+        o,
+        "targets",
+        targets,
+        dtype="float64",
+        shape=(None, None),
+        max_elems=MAX_GOAL_TARGETS * MAX_FEATURE_DIM,
+        finite=True,
+        max_abs=MAX_FEATURE_ABS,
+    )
+    k, d = targets.shape
+    if not 1 <= k <= MAX_GOAL_TARGETS:
+        raise _fail(o, "targets", f"needs 1-{MAX_GOAL_TARGETS} targets (got {k})")
+    if not 1 <= d <= MAX_FEATURE_DIM:
+        raise _fail(o, "targets", f"feature dimension must be 1-{MAX_FEATURE_DIM} (got {d})")
+    if mode is GoalMode.SINGLE and k != 1:
+        raise _fail(o, "targets", f"mode 'single' takes exactly one target (got {k})")
+    tolerance = _check_float(
+        o,
+        "tolerance",
+        tolerance,
+        gt=0.0,
+        le=MAX_GOAL_TOLERANCE,
+        why=" feature units (a larger reach radius would count goals reached at once)",
+    )
+    timeout_s = _check_float(
+        o,
+        "timeout_s",
+        timeout_s,
+        ge=0.0,
+        le=MAX_GOAL_TIMEOUT_S,
+        why=" s (24 h; 0 means no timeout)",
+    )
+    return mode, targets, tolerance, timeout_s
+
+
 @dataclass(frozen=True, eq=False)
 class GoalRequest(_MessageBase):
     """A goal for the daemon, a query on ``rtdom/{robot}/goal`` answered by :class:`GoalReply`."""
@@ -714,43 +731,12 @@ class GoalRequest(_MessageBase):
 
     def __post_init__(self) -> None:
         o = type(self).__name__
-        mode = _check_enum(o, "mode", self.mode, GoalMode)
+        mode, targets, tolerance, timeout_s = check_goal(
+            o, self.mode, self.targets, self.tolerance, self.timeout_s
+        )
         _set(self, "mode", mode)
-        targets = _check_array(
-            o,
-            "targets",
-            self.targets,
-            dtype="float64",
-            shape=(None, None),
-            max_elems=MAX_GOAL_TARGETS * MAX_FEATURE_DIM,
-            finite=True,
-            max_abs=MAX_FEATURE_ABS,
-        )
-        k, d = targets.shape
-        if not 1 <= k <= MAX_GOAL_TARGETS:
-            raise _fail(o, "targets", f"needs 1-{MAX_GOAL_TARGETS} targets (got {k})")
-        if not 1 <= d <= MAX_FEATURE_DIM:
-            raise _fail(o, "targets", f"feature dimension must be 1-{MAX_FEATURE_DIM} (got {d})")
-        if mode is GoalMode.SINGLE and k != 1:
-            raise _fail(o, "targets", f"mode 'single' takes exactly one target (got {k})")
         _set(self, "targets", targets)
-        tolerance = _check_float(
-            o,
-            "tolerance",
-            self.tolerance,
-            gt=0.0,
-            le=MAX_GOAL_TOLERANCE,
-            why=" feature units (a larger reach radius would count goals reached at once)",
-        )
         _set(self, "tolerance", tolerance)
-        timeout_s = _check_float(
-            o,
-            "timeout_s",
-            self.timeout_s,
-            ge=0.0,
-            le=MAX_GOAL_TIMEOUT_S,
-            why=" s (24 h; 0 means no timeout)",
-        )
         _set(self, "timeout_s", timeout_s)
         _set(self, "feature", _check_name(o, "feature", self.feature))
 

@@ -23,7 +23,7 @@ import zenoh
 
 from rtdom.config import Config
 from rtdom.runtime.identity import open_role_session
-from rtdom.runtime.loop import HoldReason
+from rtdom.runtime.modes import HoldReason
 from rtdom.runtime.supervisor import Child, Deployment
 from rtdom.runtime.telemetry import read_run
 from rtdom.tasks.shapes import DEFAULT_OFFSETS_M, goal_from_offsets
@@ -31,16 +31,14 @@ from rtdom.transport import channels, keys
 from rtdom.transport.auth import Role
 from rtdom.transport.base import RequestTimeout, TransportError
 from rtdom.transport.messages import (
-    DaemonMode,
-    EventKind,
     EventMsg,
     FeatureMsg,
-    GoalMode,
     GoalReply,
     GoalRequest,
 )
 from rtdom.transport.session import free_tcp_port
 from rtdom.transport.testing import wait_until
+from rtdom.vocabulary import DaemonMode, EventKind, GoalMode
 
 pytestmark = pytest.mark.slow
 
