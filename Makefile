@@ -23,7 +23,7 @@ typecheck: $(STAMP)
 	.venv/bin/mypy rtdom
 
 pytest: $(STAMP)
-	$(PY) -m pytest -q
+	$(PY) -m pytest -q --durations=15
 
 test: lint typecheck pytest
 

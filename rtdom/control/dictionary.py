@@ -39,6 +39,9 @@ Goal modes (paper, "Goal configuration and mapping"; :class:`GoalSet`):
 - sequence: ``i* = argmin_i cost_i + ‖H(η(s_i − s))‖`` over the goals not reached yet; a goal
   is reached (and removed for later ticks) when ``‖s − s_i‖ ≤ tolerance``. With the default
   costs ``cost_i = i`` [m], far above any per-tick command, the goals run in order.
+
+Length: just over 500 lines: the dictionary, its sparse coder, the goal set and the
+controller are the paper's one method and are used together only.
 """
 
 from __future__ import annotations

@@ -78,6 +78,12 @@ Threads and rates: one thread. :meth:`FOGPR.predict` runs inside the controller'
 the control rate (30 Hz); :meth:`FOGPR.update` runs after the tick's write. Both are
 allocation-free apart from numpy's small fixed iteration buffers: every array they touch is
 preallocated at construction.
+
+Length: over 500 lines because the regressor and its controller are one algorithm of the
+paper: the controller's options (input scaling, query clip, freeze, progress guard, zero
+anchor) work on the regressor's internal state (scaled units, the mean's ``W``, the Jacobian
+mean's ``Ĵ``), and the regressor carries two exact Gram representations with their drift
+checks.
 """
 
 from __future__ import annotations

@@ -81,6 +81,11 @@ without a feature-space goal (a goal passed to ``reset``/``act`` is ignored), an
 runs it between its ``start`` and ``stop`` commands (:mod:`rtdom.runtime.loop`), giving it
 the commanded TCP positions as ``r`` each tick. ``learn`` does nothing (offline model; DAgger
 retrains).
+
+Length: over 500 lines: the model file format, the leaf-action optimisation and the
+controller share the flattened-tree arrays and their checks (:func:`_check_structure`); the
+seam, if it grows, is training (:func:`train_forest`, :func:`optimise_leaves`) against the
+model and its controller.
 """
 
 from __future__ import annotations

@@ -26,6 +26,9 @@ human moves every physics step. Lockstep runs are deterministic: the same config
 bit-identical trajectories. The one exception is rendering on another thread: the world's
 thread copies its state with :meth:`World.snapshot_into`, and a renderer thread renders that
 copy with its own :meth:`World.new_camera_renderer` (the world process's render thread).
+
+Length: just over 500 lines: the MuJoCo world and its RGB-D renderer, which needs the
+world's model and camera and nothing else.
 """
 
 from __future__ import annotations

@@ -16,6 +16,9 @@ small arrays pinocchio's Python bindings and LAPACK's ``solve`` return); it is *
 thread-safe. The controller daemon creates one instance and calls
 :meth:`YumiKinematics.ik` once per arm per tick on the control thread (30 Hz); other
 threads (tests, tools, the servo) make their own instance.
+
+Length: just over 500 lines: the one kinematics class and its preallocated per-arm buffers
+(no allocation in the hot path).
 """
 
 from __future__ import annotations

@@ -37,6 +37,9 @@ the running one and exits 2 without touching that one's segments.
 
 Statistics for benchmarks (``rtdom servo --stats FILE``): SIGUSR1 marks and the file written
 at exit are in :mod:`rtdom.runtime.servo_stats`.
+
+Length: just over 500 lines: the servo process (backend choice, the wait for the daemon's
+channel, the cycle and the loop); the servo core and the stats are modules of their own.
 """
 
 from __future__ import annotations

@@ -41,6 +41,10 @@ that has one logs one line naming the running one and exits 2, leaving its segme
 Statistics windows (``stats_path``, ``rtdom sim --stats FILE``): each SIGUSR1 asks for a mark
 (a snapshot of the counters on the loop thread); at exit the marks and a final block go to
 the file as JSON (see :class:`SimStats`).
+
+Length: over 500 lines: one process with two modes (shared memory, EGM) that share the
+render worker, the outputs and the stats marks; each part is a class or function of its own
+below.
 """
 
 from __future__ import annotations

@@ -100,6 +100,10 @@ iterations × 1500 samples) is within 0.95–1.05× of the single-task errors.
 
 Runs single-threaded, off-line (not in the control loop). Entry points :func:`main_train`
 (``rtdom train forest``) and :func:`main_eval` (``rtdom eval forest``).
+
+Length: over 500 lines: the DAgger loop, its sampler, the evaluation on held-out problems
+and their two command lines (``rtdom train forest``, ``rtdom eval forest``) read the same
+parameters and results; the command lines are the seam if it grows.
 """
 
 from __future__ import annotations
