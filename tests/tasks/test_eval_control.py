@@ -155,3 +155,20 @@ def test_gp_analysis_compares_the_three_regressors_on_one_stream(tmp_path: Path)
     assert set(summary(doc)) == {"fogpr", "fifo", "standard"}
     for path in plot_gp_analysis(doc, tmp_path):
         assert path.stat().st_size > 1000
+
+
+@pytest.mark.timeout(600)
+def test_ray_gives_the_same_episodes_as_one_process() -> None:
+    """With Ray installed (the optional extra), a local Ray cluster runs the same specs to
+    the same episodes, in spec order."""
+    pytest.importorskip("ray")
+    import ray
+
+    task = dataclasses.replace(TASKS["towel_bend"], time_limit_s=0.5)
+    specs = episode_specs([task], [CONTROLLERS["fogpr"], CONTROLLERS["linear"]], [1000, 1001])
+    try:
+        on_ray = [r.to_dict() for r in run_specs(specs, ray_address="local")]
+    finally:
+        ray.shutdown()
+    in_process = [r.to_dict() for r in run_specs(specs, workers=1)]
+    assert on_ray == in_process
