@@ -410,12 +410,18 @@ def test_policy_demo_starts_the_forest_in_the_real_deployment(
     """``rtdom demo`` with a goal-free controller: the four real processes, ``start`` instead
     of a goal, the daemon running the policy (it commands motion, never faults), every process
     exiting 0. Holds from deadline misses are allowed: how many there are depends on the
-    machine (a 3x slower one missed 48 in 4 s), not on the feature under test."""
+    machine (a 3x slower one missed 48 in 4 s), not on the feature under test. So is the age
+    of the HOW features: on a machine 5x slower than the development one (render 20 ms, HOW
+    25 ms) every frame arrived over the 0.1 s staleness limit and the daemon held all 4 s, so
+    this test allows features up to 2 s old (the staleness hold has its own tests)."""
     from rtdom.tasks.demo import run_closed_loop_demo
     from rtdom.transport.session import free_tcp_port
 
     cfg = dataclasses.replace(
-        bent_config, zenoh=bent_config.zenoh.replace(hub_port=free_tcp_port()), robot="fdemo"
+        bent_config,
+        zenoh=bent_config.zenoh.replace(hub_port=free_tcp_port()),
+        loop=dataclasses.replace(bent_config.loop, feature_max_age_s=2.0),
+        robot="fdemo",
     )
     assert run_closed_loop_demo(cfg, seconds=4.0, out_dir=tmp_path) == 0
     summary = json.loads((tmp_path / "summary.json").read_text())
