@@ -119,9 +119,11 @@ def test_latest_value_keeps_only_the_newest_and_decodes_in_the_consumer() -> Non
         sub = LatestValue(hub, keys.features("centroid"), CountingFeature)
         pub = MsgPublisher(peer, keys.features("centroid"))
         assert wait_until(lambda: pub.matching, TIMEOUT_S)  # route known: no put is lost
+        # One put at a time: the publisher drops under congestion (by design), so a burst of
+        # twenty on a loaded machine may lose some; paced, every one arrives.
         for seq in range(1, 21):
             assert pub.put(_feature(seq))
-        assert wait_until(lambda: sub.arrivals == 20, TIMEOUT_S)
+            assert wait_until(lambda n=seq: sub.arrivals == n, TIMEOUT_S)
         assert CountingFeature.decodes == 0  # twenty arrivals, nothing decoded yet
         got = sub.take()
         assert got is not None and got.msg.seq == 20 and got.count == sub.arrivals
