@@ -203,6 +203,8 @@ class ControllerLoop:
         self._servo_ok = False
         self._fresh = False
         self._sample: FeatureSample | None = None
+        #: seq of the newest sample a tick has read (used or held); -1 before any.
+        self._read_seq = -1
         self._moved = False
         self._res: EnvelopeResult | None = None
 
@@ -432,19 +434,26 @@ class ControllerLoop:
         self._hold = hold
 
     def _newest_sample(self) -> FeatureSample | None:
-        """The newest feature sample; waits (bounded) for one that is due (daemon only)."""
+        """The newest feature sample; waits (bounded) for one that is due (daemon only).
+
+        "Due" means newer than the last sample a tick *read*, whether that tick used it or
+        held on it (stale, invalid): a held sample is not waited on as if it were new, and
+        the tick after it waits for the next frame like any other.
+        """
         sample = self.features.latest()
-        last_seq = self.pairs.last_seq
-        if self.feature_wait_ns > 0 and self.started and (sample is None or sample.seq == last_seq):
+        seen = self._read_seq
+        if self.feature_wait_ns > 0 and self.started and (sample is None or sample.seq == seen):
             # The phase lock places the tick just after the frame is due; a frame that is
             # a little late is waited for (bounded, inside the read budget) rather than
             # left for the next tick, a whole period later.
             t_wait = self._now_ns()
-            sample = self.features.wait_newer(last_seq, self.feature_wait_ns)
+            sample = self.features.wait_newer(seen, self.feature_wait_ns)
             self._now = self._now_ns()
             self.out.wait_ns = self._now - t_wait
         else:
             self.out.wait_ns = 0
+        if sample is not None:
+            self._read_seq = sample.seq
         return sample
 
     def _act(self) -> None:

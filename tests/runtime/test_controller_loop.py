@@ -223,6 +223,69 @@ def test_a_late_frame_is_waited_for_and_the_wait_is_not_compute() -> None:
     assert loop.monitor.last_slack_ns <= loop.monitor.period_ns - 3_000_000
 
 
+class FrameQueue(Features):
+    """Frames handed out one at a time: :meth:`latest` is the newest arrived frame;
+    :meth:`wait_newer` records the wait and, if a frame is ``pending``, lets it arrive
+    ``delay_ns`` into the wait (on the wall and the work clock)."""
+
+    def __init__(self, now: FakeTime, perf: FakeTime) -> None:
+        super().__init__(now)
+        self.perf = perf
+        self.frozen = True
+        self.pending: int | None = None  # capture age [ns] of the next frame to arrive
+        self.delay_ns = 2_000_000
+        self.waits: list[int] = []
+
+    def arrive(self, age_ns: int = 0) -> None:
+        self.sample.seq += 1
+        self.sample.recv_ns = self.now.now_ns()
+        self.sample.stamp_ns = self.sample.recv_ns - age_ns
+
+    def wait_newer(self, seq: int, timeout_ns: int) -> FeatureSample:
+        self.waits.append(seq)
+        if self.pending is not None:
+            self.now.advance(self.delay_ns)
+            self.perf.advance(self.delay_ns)
+            self.arrive(self.pending)
+            self.pending = None
+        return self.sample
+
+
+def test_after_a_held_stale_frame_the_next_tick_waits_for_a_newer_one() -> None:
+    # A tick that held on a stale frame has read it: the next tick must wait for a newer
+    # frame, not take the same stale one as if it were new and hold again at once (with a
+    # slow camera that turned every other tick into a stale hold without a wait).
+    now, perf = FakeTime(), FakeTime()
+    features, link = FrameQueue(now, perf), Link(now)
+    cfg = Config()
+    loop = ControllerLoop(
+        cfg,
+        Scripted(np.full(6, 0.001), perf),
+        features,
+        link,
+        now_ns=now.now_ns,
+        perf_ns=perf.now_ns,
+        wait_for_features=True,
+    )
+    clock = LoopClock(ClockMode.SIM_STEPPED, 1 / 30, pace=lambda: now.advance(33_333_333))
+    features.arrive()
+    loop.tick(clock.tick())
+    assert loop.set_goal(Goal.single(np.ones(DIM), 0.01)) is None
+    features.arrive()
+    assert loop.tick(clock.tick()).hold is HoldReason.NONE
+    # A frame arrives already older than feature_max_age_s (a camera pipeline far behind).
+    features.arrive(age_ns=2 * round(cfg.loop.feature_max_age_s * 1e9))
+    stale_seq = features.sample.seq
+    assert loop.tick(clock.tick()).hold is HoldReason.STALE_FEATURES
+    # Next tick: the stale frame is still the newest. The loop waits for one newer than it
+    # and acts on that one.
+    features.waits.clear()
+    features.pending = 0
+    out = loop.tick(clock.tick())
+    assert features.waits == [stale_seq]
+    assert out.wait_ns == features.delay_ns and out.hold is HoldReason.NONE
+
+
 def test_events_and_modes_are_the_shared_enums_end_to_end() -> None:
     # One vocabulary (rtdom.vocabulary): the loop queues EventKind members and reports
     # DaemonMode members; the daemon's messages carry them unchanged (no string mapping that
