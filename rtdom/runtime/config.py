@@ -67,6 +67,14 @@ class RealtimeConfig:
     gc_slack_ms: float = param(
         1.0, "slack a tick must have left to run a young-generation GC pass [ms]", gt=0.0
     )
+    blas_threads: int = param(
+        1,
+        "threads of the BLAS/LAPACK and OpenMP pools in this process; 0 = leave the "
+        "library default (one per core). 1: the loop thread never waits for a pool worker "
+        "that runs at normal priority",
+        ge=0,
+        le=256,
+    )
 
     def validate(self) -> None:
         if len(set(self.cpu_affinity)) != len(self.cpu_affinity):

@@ -1,4 +1,5 @@
-"""Real-time discipline for the loop thread: GC control, SCHED_FIFO, CPU affinity, mlockall.
+"""Real-time discipline for the loop thread: GC control, SCHED_FIFO, CPU affinity, mlockall,
+BLAS threads.
 
 :func:`apply_realtime` is called once, on the loop thread, after every long-lived object
 and buffer has been allocated (after ``configure()``), and before the first tick. Each
@@ -12,6 +13,17 @@ generation the collector never scans again, and ``gc.disable()`` stops automatic
 collections, whose pauses (ms for a large heap) would land at random points of a tick.
 Reference counting still frees acyclic garbage at once; cyclic garbage is collected by
 :func:`collect_in_slack`, which the loop calls after its work when the slack allows.
+
+BLAS threads (``blas_threads``, default 1): numpy's OpenBLAS starts one worker thread per
+core and splits a large enough call (FO-GPR's O(M³) refresh, a 300 × 300 Cholesky) across
+them; the calling thread then waits for its workers. The workers run at normal priority,
+so under SCHED_FIFO the loop waits for threads that the simulator, the renderer or
+perception can keep off the CPU: measured on the 2-core machine with the four processes
+running (``tools/bench_loop.py --rt-priority 50``), the learn stage took up to 40-230 ms a
+few times in 30 s, every tick over 10 ms of compute was that stage, and giving the Zenoh
+callback threads SCHED_FIFO as well changed nothing. With one BLAS thread the call runs on
+the loop thread at its priority. ``threadpoolctl`` (scikit-learn's dependency) sets the
+limit at run time, so it holds however the process was started.
 """
 
 from __future__ import annotations
@@ -46,6 +58,7 @@ class RealtimeState:
     cpu_affinity: tuple[int, ...] = ()  #: () when not pinned
     memory_locked: bool = False
     gc_frozen: bool = False
+    blas_threads: int = 0  #: 0 when the BLAS pools keep their default size
 
 
 def _mlockall(flags: int) -> int:
@@ -135,6 +148,18 @@ def _apply_fifo(priority: int, state: RealtimeState) -> tuple[str, int]:
     return f"SCHED_FIFO priority {priority} set", logging.INFO
 
 
+def _apply_blas_threads(n: int, state: RealtimeState) -> tuple[str, int]:
+    if n == 0:
+        return "BLAS threads: library default (blas_threads = 0)", logging.INFO
+    try:
+        from threadpoolctl import threadpool_limits
+    except ImportError:
+        return f"BLAS threads: {n} refused: threadpoolctl is not installed", logging.WARNING
+    threadpool_limits(limits=n)
+    state.blas_threads = n
+    return f"BLAS threads limited to {n}", logging.INFO
+
+
 def _apply_gc(enabled: bool, state: RealtimeState) -> tuple[str, int]:
     if not enabled:
         return "garbage collector left automatic (gc_freeze = false)", logging.INFO
@@ -159,7 +184,7 @@ def apply_realtime(
     """Apply the real-time options of ``cfg`` to the calling (loop) thread; never raises.
 
     Order: CPU affinity first (so later allocations are local to the pinned CPU), then
-    memory locking, then SCHED_FIFO, and last the GC freeze (everything allocated by then
+    memory locking, then SCHED_FIFO, the BLAS thread limit, and last the GC freeze (everything allocated by then
     is frozen). Returns the log lines, each also logged (refusals at WARNING). Pass a
     :class:`RealtimeState` to learn what was achieved.
     """
@@ -170,6 +195,7 @@ def apply_realtime(
         _apply_affinity(tuple(cfg.cpu_affinity), st),
         _apply_mlock(cfg.mlock, st),
         _apply_fifo(cfg.sched_fifo_priority, st),
+        _apply_blas_threads(cfg.blas_threads, st),
         _apply_gc(cfg.gc_freeze, st),
     ):
         log.log(level, "%s", line)

@@ -9,7 +9,9 @@ import os
 import weakref
 from collections.abc import Iterator
 
+import numpy as np
 import pytest
+from threadpoolctl import ThreadpoolController, threadpool_info
 
 from rtdom.runtime import rt
 from rtdom.runtime.config import RealtimeConfig
@@ -18,20 +20,36 @@ from rtdom.runtime.config import RealtimeConfig
 @pytest.fixture(autouse=True)
 def _keep_gc_and_affinity() -> Iterator[None]:
     cpus = os.sched_getaffinity(0)
+    blas = ThreadpoolController().info()
     yield
     rt.restore_gc()
     os.sched_setaffinity(0, cpus)
+    for pool in blas:  # the pools' sizes as they were (apply_realtime limits them for good)
+        ThreadpoolController().select(filepath=pool["filepath"]).limit(limits=pool["num_threads"])
 
 
 def test_everything_off_says_so() -> None:
-    lines = rt.apply_realtime(RealtimeConfig(gc_freeze=False))
+    lines = rt.apply_realtime(RealtimeConfig(gc_freeze=False, blas_threads=0))
     assert lines == [
         "CPU affinity off (cpu_affinity = [])",
         "memory locking off (mlock = false)",
         "SCHED_FIFO off (sched_fifo_priority = 0)",
+        "BLAS threads: library default (blas_threads = 0)",
         "garbage collector left automatic (gc_freeze = false)",
     ]
     assert gc.isenabled()
+
+
+def test_blas_pools_are_limited_to_one_thread_by_default() -> None:
+    # numpy's BLAS pool (one thread per core by default) runs its workers at normal
+    # priority; the real-time processes keep every BLAS call on the loop thread.
+    assert np.dot(np.ones(2), np.ones(2)) == 2.0  # numpy's BLAS is loaded
+    state = rt.RealtimeState()
+    lines = rt.apply_realtime(RealtimeConfig(gc_freeze=False), state=state)
+    assert "BLAS threads limited to 1" in lines
+    pools = [p for p in threadpool_info() if p["user_api"] == "blas"]
+    assert pools and all(p["num_threads"] == 1 for p in pools)
+    assert state.blas_threads == 1
 
 
 def test_affinity_to_the_current_cpu_set_works() -> None:
@@ -133,7 +151,7 @@ def test_gc_freeze_then_collect_only_in_the_slack() -> None:
     assert state.gc_frozen
     assert not gc.isenabled()
     assert gc.get_freeze_count() > 0
-    assert lines[3].startswith("garbage collector frozen (")
+    assert lines[-1].startswith("garbage collector frozen (")
 
     class Node:
         other: object = None
