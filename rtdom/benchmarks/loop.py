@@ -24,6 +24,15 @@ degrades: ``held_ticks`` (ticks a watchdog or the deadline monitor held), ``feat
 or invalid features, and for a stage over budget); ``hold_<reason>`` counts the held ticks
 per hold reason (``hold_no_features``, ``hold_stale_features`` …) in every run.
 
+``--camera markers`` takes the simulated camera out of the measurement: the world renders no
+frames and the perception process computes the features from the world's ground-truth marker
+positions (``[perception.source] kind = "markers"``, published from the physics thread at
+the camera rate), so features arrive at 30 Hz even on a machine that cannot render and
+detect markers at that rate. ``feature_rate`` (distinct frames the loop read, per second)
+says which case a run was: below the loop's rate, ticks without a new frame do not count in
+``feature_to_command`` and a frame waits up to a period for the next tick whatever the phase
+lock does.
+
 ``--flood HZ``: the second half of the measured window floods the daemon with goal queries at
 ``HZ`` (three in four good, one malformed) and malformed feature messages (from the
 deployment's perception user) at ``HZ / 10``, and the run reports ``tick_jitter`` over the
@@ -71,6 +80,26 @@ def bench_config(rt_priority: int, base: Config | None = None) -> Config:
     return dataclasses.replace(
         cfg, zenoh=zenoh, loop=loop, servo=servo, robot=f"bench{int(time.time()) % 100000}"
     )
+
+
+def markers_camera(cfg: Config) -> Config:
+    """``cfg`` without the simulated camera: no rendered frames, features from the world's
+    ground-truth markers (``--camera markers``, the module docstring)."""
+    source = dataclasses.replace(cfg.perception.source, kind="markers")
+    return dataclasses.replace(
+        cfg,
+        perception=dataclasses.replace(cfg.perception, source=source),
+        sim=dataclasses.replace(cfg.sim, publish_frames=False, publish_ground_truth=True),
+    )
+
+
+def feature_rate_hz(rows: np.ndarray) -> float:
+    """Distinct frames (capture stamps) the loop's ticks read, per second of the rows' span."""
+    ok = rows["feature_age_ns"] >= 0
+    if rows.size < 2 or not ok.any():
+        return 0.0
+    frames = np.unique(rows["start_ns"][ok] - rows["feature_age_ns"][ok]).size
+    return frames / ((int(rows["start_ns"][-1]) - int(rows["start_ns"][0])) * 1e-9)
 
 
 def _restrict_cpus(n: int) -> set[int]:
@@ -167,6 +196,13 @@ def main(argv: list[str] | None = None) -> int:
         help="run every process on the first N CPUs only (degraded machine; 0: all)",
     )
     p.add_argument(
+        "--camera",
+        choices=("rendered", "markers"),
+        default="rendered",
+        help="rendered: the simulated RGB-D camera and marker detection (default); markers: "
+        "features from the world's ground-truth markers, no render",
+    )
+    p.add_argument(
         "--flood",
         type=float,
         default=0.0,
@@ -176,6 +212,8 @@ def main(argv: list[str] | None = None) -> int:
     cpus = _restrict_cpus(args.cpus)
     seconds = 20.0 if args.smoke else args.seconds
     cfg = bench_config(args.rt_priority, None if args.config is None else load_config(args.config))
+    if args.camera == "markers":
+        cfg = markers_camera(cfg)
     with tempfile.TemporaryDirectory(prefix="rtdom-bench-loop-") as tmp:
         out = Path(args.out) if args.out else Path(tmp)
         report = Report(
@@ -188,6 +226,7 @@ def main(argv: list[str] | None = None) -> int:
                 "object": cfg.world.object,
                 "sched_fifo": args.rt_priority or "off",
                 "phase_lock": cfg.loop.phase_lock,
+                "camera": args.camera,
                 "cpus": ",".join(str(c) for c in sorted(cpus)),
             },
         )
@@ -249,6 +288,7 @@ def main(argv: list[str] | None = None) -> int:
                 report.value("flood_jitter_p99_ratio", ratio, "x")
         age = measured["feature_age_ns"]
         report.latency("feature_age", age[age >= 0] / 1e6, "ms")
+        report.value("feature_rate", feature_rate_hz(measured), "Hz")
         report.value("stale_holds", _holds(measured, "stale"), "count")
         report.value("late_holds", _holds(measured, "late"), "count")
         for reason, n in _holds_by_reason(measured).items():

@@ -177,13 +177,19 @@ class SourceConfig:
     from the simulated world's process or a camera driver, with intrinsics and the camera
     pose in every frame. ``opencv``: a ``cv2.VideoCapture`` device; ``video``: a recorded
     file. Both of these are RGB only: point features (markers to 3-D) are invalid, image
-    features work.
+    features work. ``markers``: no camera at all: the simulated world's ground-truth marker
+    positions (the feature ``gt_markers``, robot base frame, published by ``rtdom sim`` at the
+    camera rate from its physics thread) stand in for the located markers; point features
+    work, image features are invalid. It measures the loop without the simulated camera's
+    render and marker detection (``tools/bench_loop.py --camera markers``), on a machine
+    too slow to render at 30 Hz; it is not a sensor a robot has.
     """
 
-    kind: Literal["zenoh", "sim", "opencv", "video"] = param(
+    kind: Literal["zenoh", "sim", "opencv", "video", "markers"] = param(
         "zenoh",
-        "zenoh / sim (RGB-D frames over Zenoh), opencv (a capture device, RGB only) or "
-        "video (a recorded file, RGB only)",
+        "zenoh / sim (RGB-D frames over Zenoh), opencv (a capture device, RGB only), "
+        "video (a recorded file, RGB only) or markers (the simulated world's ground-truth "
+        "marker positions, no camera: point features only)",
     )
     device: int = param(0, "opencv: cv2.VideoCapture device index", ge=0, le=255)
     path: str = param("", "video: path of the recorded file (.mp4, .avi, …)")

@@ -9,7 +9,8 @@ Per frame, on the main thread:
 1. take the **newest** frame from the source (:class:`ZenohFrameSource`: ``RgbdFrameMsg`` on
    ``rtdom/{robot}/camera/rgbd`` through a latest-value subscriber;
    :class:`~rtdom.runtime.capture_source.CaptureFrameSource`: an OpenCV device or a recorded
-   video, RGB only). Frames that were overwritten before the loop took them are counted as
+   video, RGB only; :class:`GroundTruthMarkerSource`: no camera, the simulated world's
+   ground-truth marker positions as :class:`MarkerPoints`). Frames that were overwritten before the loop took them are counted as
    ``dropped``; the loop never works through a backlog;
 2. turn it into the configured feature vector with
    :class:`~rtdom.perception.pipeline.FramePipeline` (markers to 3-D points in the **robot
@@ -91,6 +92,8 @@ from rtdom.world.objects import sim_marker_radius_m
 
 __all__ = [
     "FrameSource",
+    "GroundTruthMarkerSource",
+    "MarkerPoints",
     "PerceptionStats",
     "ZenohFrameSource",
     "main",
@@ -167,9 +170,77 @@ class FrameSource(Protocol):
     @property
     def end_reason(self) -> str: ...
 
-    def poll(self, timeout_s: float) -> Frame | str | None: ...
+    def poll(self, timeout_s: float) -> Frame | MarkerPoints | str | None: ...
 
     def close(self) -> None: ...
+
+
+@dataclass(frozen=True)
+class MarkerPoints:
+    """The feedback points of one capture instant, known without a camera: ``points_base_m``
+    (N, 3) [m] in the robot base frame, ``stamp_ns`` the capture stamp (the physics state's
+    ``time.monotonic_ns()``), ``seq`` the publisher's counter."""
+
+    points_base_m: np.ndarray
+    stamp_ns: int
+    seq: int
+
+
+class GroundTruthMarkerSource:
+    """``[perception.source] kind = "markers"``: the simulated world's ground-truth marker
+    positions (``FeatureMsg`` ``gt_markers`` on ``key``: N markers → 3N values [m], robot
+    base frame, the world's marker order) instead of camera frames.
+
+    What it is for: measuring the loop with features that arrive at the camera rate on a
+    machine that cannot render the simulated camera at that rate (the simulated world's
+    physics thread publishes these at 30 Hz of simulated time whatever the renderer does).
+    Point features work; image features are invalid (there is no image). Not a sensor: a
+    robot has no ground truth.
+    """
+
+    kind = "markers"
+
+    def __init__(self, session: zenoh.Session, key: str) -> None:
+        self.key = key
+        self._sub = LatestValue(session, key, FeatureMsg)
+        self._last_count = 0
+        self.dropped = 0
+        self.decode_errors = 0
+
+    @property
+    def finished(self) -> bool:
+        return False  # the simulated world may come back at any time
+
+    @property
+    def failed(self) -> bool:
+        return False
+
+    @property
+    def end_reason(self) -> str:
+        return ""
+
+    def poll(self, timeout_s: float) -> Frame | MarkerPoints | str | None:
+        if not self._sub.wait(timeout_s):
+            return None
+        errors_before = self._sub.decode_errors
+        got = self._sub.take()
+        if got is None:
+            if self._sub.decode_errors == errors_before:
+                return None
+            self.decode_errors += self._sub.decode_errors - errors_before
+            self._last_count = self._sub.arrivals
+            return f"ground-truth markers could not be decoded: {self._sub.last_error}"
+        self.dropped += max(0, got.count - self._last_count - 1)
+        self._last_count = got.count
+        m = got.msg
+        if not m.valid:
+            return f"the simulated world's markers are invalid: {m.reason}"
+        if m.values.size == 0 or m.values.size % 3:
+            return f"ground-truth markers: {m.values.size} values is not 3 per marker"
+        return MarkerPoints(m.values.reshape(-1, 3), m.stamp_ns, m.seq)
+
+    def close(self) -> None:
+        self._sub.close()
 
 
 class ZenohFrameSource:
@@ -250,6 +321,8 @@ def _make_source(cfg: Config, session: zenoh.Session) -> FrameSource:
     src = cfg.perception.source
     if src.kind in ("zenoh", "sim"):
         return ZenohFrameSource(session, keys.camera_rgbd(cfg.robot))
+    if src.kind == "markers":
+        return GroundTruthMarkerSource(session, keys.features(keys.GROUND_TRUTH_FEATURE, cfg.robot))
     return CaptureFrameSource(
         src.kind,
         device=src.device,
@@ -318,8 +391,9 @@ def run_perception(
     at the end of a non-looping video. Exit status 0 after a stop; 1 when the Zenoh session
     or the frame source cannot be opened, or a camera device stops delivering; 2 when the
     robot already has a perception process on this host (all logged, one line).
-    Raises ValueError (before anything starts) when ``seconds`` is not positive or the
-    composed feature vector is longer than a feature message carries. Runs the loop on the
+    Raises ValueError (before anything starts) when ``seconds`` is not positive, the
+    composed feature vector is longer than a feature message carries, or the ``markers``
+    source is given features that need an image. Runs the loop on the
     calling thread.
     """
     if seconds is not None and not (seconds > 0.0 and math.isfinite(seconds)):
@@ -330,6 +404,12 @@ def run_perception(
     pipeline = FramePipeline(
         pcfg, T_world_base_from_config(cfg), marker_radius_m=marker_radius_m(cfg)
     )
+    if pcfg.source.kind == "markers" and pipeline.features.needs_image:
+        raise ValueError(
+            f"perception.features: {list(pcfg.features)} need camera images, which the "
+            "'markers' source (the world's ground-truth markers, no camera) does not give; "
+            "use point features (centroid, distance, points) or a camera source"
+        )
     if pipeline.dim > MAX_FEATURE_DIM:
         raise ValueError(
             f"perception.features: the composed vector has {pipeline.dim} values, more than a "
@@ -403,7 +483,10 @@ def run_perception(
                 publisher.publish(FeatureResult.invalid(future), last_frame_ns)
                 continue
             try:
-                result = pipeline.process(item)
+                if isinstance(item, MarkerPoints):
+                    result = pipeline.process(None, points_base_m=item.points_base_m)
+                else:
+                    result = pipeline.process(item)
             except Exception as exc:  # a bug in an extractor must not stop the camera loop
                 stats.errors += 1
                 if stats.errors == 1 or stats.errors % 100 == 0:

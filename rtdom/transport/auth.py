@@ -55,6 +55,8 @@ Who may command the robot
     daemon      ``sim``        put ``rtdom/{robot}/features/gt_markers``
     daemon      ``client``     query ``rtdom/{robot}/goal`` and ``rtdom/{robot}/cmd``
     perception  ``sim``        put ``rtdom/{robot}/camera/rgbd``
+    perception  ``sim``        put ``rtdom/{robot}/features/gt_markers`` (the
+                               ``markers`` source: no camera)
     ==========  =============  ===================================================
 
     Zenoh drops everything else on arrival, before rtdom sees it: a client's features, a
@@ -382,6 +384,9 @@ class SessionAuth:
             grant("requests", Role.CLIENT, "query", [keys.goal(robot), keys.cmd(robot)])
         else:
             grant("frames", Role.SIM, "put", [keys.camera_rgbd(robot)])
+            grant(  # [perception.source] kind = "markers" (no camera: the world's markers)
+                "ground truth", Role.SIM, "put", [keys.features(keys.GROUND_TRUTH_FEATURE, robot)]
+            )
         return {
             "enabled": True,
             "default_permission": "deny",
