@@ -30,7 +30,8 @@ class BudgetsConfig:
 
     read_ms: float = param(
         6.0,
-        "read features, goal and robot state [ms] (includes the bounded wait for a due frame)",
+        "read features, goal and robot state [ms] (the bounded wait for a due frame, "
+        "loop.feature_wait_ms, is not counted)",
         gt=0.0,
         le=1000.0,
     )
@@ -123,7 +124,8 @@ class LoopConfig:
     feature_wait_ms: float = param(
         5.0,
         "when the phase-locked frame is not in yet at tick start, wait this long for it [ms] "
-        "(0: never wait); must fit in the read budget",
+        "(0: never wait); not counted in the read budget, so the wait plus the stage budgets "
+        "must fit in the period",
         ge=0.0,
         le=20.0,
     )
@@ -161,10 +163,11 @@ class LoopConfig:
             raise ValueError(
                 f"spin_us: {self.spin_us:g} us must be < the period ({period_ms:.3f} ms)"
             )
-        if self.feature_wait_ms >= self.budgets.read_ms:
+        if self.feature_wait_ms + total >= period_ms:
             raise ValueError(
-                f"feature_wait_ms: {self.feature_wait_ms:g} ms must be < the read budget "
-                f"({self.budgets.read_ms:g} ms)"
+                f"feature_wait_ms: {self.feature_wait_ms:g} ms plus the stage budgets "
+                f"({total:g} ms) must be < the period ({period_ms:.3f} ms): the wait is "
+                "not part of any stage's budget"
             )
         if self.phase_lead_ms >= period_ms:
             raise ValueError(

@@ -209,10 +209,12 @@ class DeadlineMonitor:
         """Mark the start of ``stage``."""
         self._begin_ns[stage] = self._now_ns()
 
-    def end(self, stage: Stage) -> bool:
+    def end(self, stage: Stage, idle_ns: int = 0) -> bool:
         """Mark the end of ``stage``; True when it met its budget, False on a miss (counted;
-        apply :meth:`fallback`)."""
-        dur = self._now_ns() - self._begin_ns[stage]
+        apply :meth:`fallback`). ``idle_ns``: time the stage spent waiting, not working (the
+        read stage's bounded wait for a due frame, which has its own bound,
+        ``loop.feature_wait_ms``); it is left out of the stage's time and budget [ns]."""
+        dur = self._now_ns() - self._begin_ns[stage] - max(int(idle_ns), 0)
         self._last_ns[stage] = dur
         if self._col >= 0:
             self._ring[stage, self._col] = dur

@@ -429,7 +429,7 @@ class ControllerLoop:
                 self._fresh = sample.seq != self.pairs.last_seq
         out.feature_age_ns = self.feature_gate.age_ns
         hold = self.modes.gate(hold)
-        if not mon.end(Stage.READ) and hold is HoldReason.NONE:
+        if not mon.end(Stage.READ, idle_ns=self.out.wait_ns) and hold is HoldReason.NONE:
             hold = HoldReason.ACT_LATE
         self._hold = hold
 

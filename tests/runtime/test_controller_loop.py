@@ -223,6 +223,42 @@ def test_a_late_frame_is_waited_for_and_the_wait_is_not_compute() -> None:
     assert loop.monitor.last_slack_ns <= loop.monitor.period_ns - 3_000_000
 
 
+def test_the_frame_wait_is_not_counted_in_the_read_budget() -> None:
+    # The wait for a due frame has its own bound (loop.feature_wait_ms); the read budget is
+    # for the read's work. A 4 ms wait with a 1 ms read budget is on time.
+    from rtdom.config import loads
+
+    now, perf = FakeTime(), FakeTime()
+    features, link = LateFeatures(now, perf, late_ns=4_000_000), Link(now)
+    cfg = loads("[loop]\nfeature_wait_ms = 5.0\n[loop.budgets]\nread_ms = 1.0\n")
+    loop = ControllerLoop(
+        cfg,
+        Scripted(np.full(6, 0.001), perf),
+        features,
+        link,
+        now_ns=now.now_ns,
+        perf_ns=perf.now_ns,
+        wait_for_features=True,
+    )
+    clock = LoopClock(ClockMode.SIM_STEPPED, 1 / 30, pace=lambda: now.advance(33_333_333))
+    loop.tick(clock.tick())
+    assert loop.set_goal(Goal.single(np.ones(DIM), 0.01)) is None
+    loop.tick(clock.tick())
+    features.late = True
+    out = loop.tick(clock.tick())
+    assert out.wait_ns == 4_000_000
+    assert out.hold is HoldReason.NONE and loop.monitor.misses(Stage.READ) == 0
+
+
+def test_a_frame_wait_that_does_not_fit_the_period_is_refused() -> None:
+    import pytest
+
+    from rtdom.config import ConfigError, loads
+
+    with pytest.raises(ConfigError, match="plus the stage budgets"):
+        loads("[loop]\nfeature_wait_ms = 10.0\n")  # 10 ms + 26 ms of budgets > 33.3 ms
+
+
 class FrameQueue(Features):
     """Frames handed out one at a time: :meth:`latest` is the newest arrived frame;
     :meth:`wait_newer` records the wait and, if a frame is ``pending``, lets it arrive
