@@ -8,7 +8,8 @@ start → publish done, minus ``frame_wait``, the read stage's bounded wait for 
 which is reported on its own), ``feature_to_command`` (feature message received → joint targets
 written, ticks that commanded motion) in ms, ``deadline_misses`` (ticks with a stage over
 budget) and ``overruns`` (ticks that skipped cycles) as counts. The first ``--warmup`` seconds
-after the goal (phase lock settling) are left out and reported separately as a count.
+after the goal (phase lock settling) are left out and reported separately as a count, and so
+are the ticks after the benchmark stops the deployment (goal cancelled, arms brought to rest).
 
     .venv/bin/python tools/bench_loop.py --seconds 600 --json out/bench_loop.json
 
@@ -264,9 +265,11 @@ def main(argv: list[str] | None = None) -> int:
                     last_print = time.monotonic()
                     left = deadline - time.monotonic()
                     print(f"  bench loop: {left:5.0f} s left", flush=True)
+            t_stop = time.monotonic_ns()  # the ticks after this bring the arms to rest
             codes = dep.stop()
         _, rows = read_run(out / "daemon")
-        measured = rows[rows["start_ns"] >= t_goal + round(args.warmup * 1e9)]
+        start = rows["start_ns"]
+        measured = rows[(start >= t_goal + round(args.warmup * 1e9)) & (start < t_stop)]
         m = latency_metrics(measured)
         for name in ("tick_jitter", "tick_compute", "feature_to_command", "frame_wait"):
             report.metrics[name] = m[name]
@@ -293,7 +296,9 @@ def main(argv: list[str] | None = None) -> int:
         report.value("late_holds", _holds(measured, "late"), "count")
         for reason, n in _holds_by_reason(measured).items():
             report.value(f"hold_{reason}", n, "count")
-        report.value("warmup_ticks_left_out", int(rows.size - measured.size), "count")
+        report.value(
+            "warmup_ticks_left_out", int((start < t_goal + round(args.warmup * 1e9)).sum()), "count"
+        )
         period_ms = 1e3 / cfg.loop.rate_hz
         dt = np.diff(measured["start_ns"]) / 1e6 if measured.size > 1 else np.zeros(0)
         report.value(
