@@ -163,16 +163,30 @@ def test_killing_perception_makes_the_daemon_hold_and_publish_an_event(
         t_kill = time.monotonic_ns()
         perception.send_signal(signal.SIGKILL)
         perception.wait(timeout=10.0)
-        # Events are rate-limited (one per kind per second, the newest coalesced): wait for it.
-        assert wait_until(lambda: bool(stale_after(t_kill)), 10.0), (
-            f"no stale_features event after the kill; events: {[e.kind for _, e in events]}"
-        )
-        st = dep.status()
-        assert st["mode"] == "holding" and str(st["hold"]).startswith("stale"), st
+
+        def holding_stale() -> bool:
+            st = dep.status()
+            return st["mode"] == "holding" and str(st["hold"]).startswith("stale")
+
+        assert wait_until(holding_stale, 10.0), dep.status()
+        t_seen = time.monotonic_ns()
+        # Events are rate-limited (one per kind per second, the newest coalesced): let the
+        # last one out before the subscriber goes.
+        time.sleep(1.5)
     finally:
         sub.undeclare()
     dep.stop()
     _, rows = read_run(dep.run_dir)
+    # The event that says so: the one sent when the current hold began. On a loaded
+    # machine that can be before the kill (frames already over the limit, the hold
+    # continuing through it), so it is found from the telemetry, not from the kill's time.
+    upto = rows[rows["start_ns"] <= t_seen]
+    not_stale = np.flatnonzero(upto["hold_reason"] != int(HoldReason.STALE_FEATURES))
+    first = not_stale[-1] + 1 if not_stale.size else 0  # first tick of the current hold
+    hold_start = int(upto["start_ns"][first]) if first < upto.size else t_seen
+    assert stale_after(hold_start - 1), (
+        f"no stale_features event when the hold began; events: {[e.kind for _, e in events]}"
+    )
     after = rows[rows["start_ns"] > t_kill]
     max_age_ns = round(dep.cfg.loop.feature_max_age_s * 1e9)
     moved = after[after["held"] == 0]
