@@ -17,6 +17,7 @@ from typing import Any
 
 from rtdom.control.config import ControllerConfig
 from rtdom.hal.egm_config import EgmConfig, EgmEmulatorConfig
+from rtdom.hal.rws_config import RwsConfig
 from rtdom.motion.config import EnvelopeConfig, IKConfig
 from rtdom.perception.config import PerceptionConfig
 from rtdom.runtime.config import DaemonConfig, LoopConfig
@@ -50,6 +51,7 @@ class Config:
     egm_emulator: EgmEmulatorConfig = param(
         EgmEmulatorConfig(), "EGM robot emulator (rtdom sim --egm, hardware-in-the-loop)"
     )
+    rws: RwsConfig = param(RwsConfig(), "the controller's Robot Web Services (rtdom robot ...)")
     zenoh: ZenohConfig = param(ZenohConfig(), "Zenoh session: endpoints, scouting, security file")
     loop: LoopConfig = param(LoopConfig(), "controller loop: rate, clock mode, budgets, watchdogs")
     daemon: DaemonConfig = param(DaemonConfig(), "the controller daemon process")
