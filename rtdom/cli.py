@@ -30,6 +30,7 @@ BENCHMARKS: dict[str, str] = {
 EXIT_OK = 0
 EXIT_FAILURE = 1
 EXIT_CONFIG = 2
+EXIT_REFUSED = 2  # rtdom robot: the controller refused, or did not answer
 
 
 def _load_or_exit(path: str | None) -> Config:
@@ -193,6 +194,23 @@ def _cmd_credentials(args: argparse.Namespace) -> int:
         print(f"rtdom credentials: {exc}", file=sys.stderr)
         return EXIT_CONFIG
     print(f"wrote {path} (Zenoh users daemon, perception, sim and client; mode 0600)")
+    return EXIT_OK
+
+
+def _cmd_robot(args: argparse.Namespace) -> int:
+    """``rtdom robot status|start|stop``: the YuMi controller over RWS (rtdom.hal.rws)."""
+    cfg = _load_or_exit(args.config)
+    from rtdom.hal.rws import RobotController, RobotRefused
+
+    robot = RobotController(cfg.rws, cfg.egm.arms)
+    try:
+        if args.action == "status":
+            print("\n".join(robot.status().lines()))
+        else:
+            print(robot.start() if args.action == "start" else robot.stop())
+    except RobotRefused as exc:
+        print(f"rtdom robot {args.action}: {exc}", file=sys.stderr)
+        return EXIT_REFUSED
     return EXIT_OK
 
 
@@ -378,6 +396,14 @@ def build_parser() -> argparse.ArgumentParser:
         "--force", action="store_true", help="init: replace an existing file (new passwords)"
     )
     creds.set_defaults(func=_cmd_credentials)
+
+    robot = sub.add_parser(
+        "robot",
+        help="the YuMi controller over RWS: status, start or stop the EGM routine (robot/rapid/)",
+    )
+    robot.add_argument("action", choices=("status", "start", "stop"))
+    robot.add_argument("--config", help="TOML config ([rws] address and credentials)")
+    robot.set_defaults(func=_cmd_robot)
 
     model = sub.add_parser("model", help="robot and scene models")
     msub = model.add_subparsers(dest="model_command", required=True)
