@@ -188,6 +188,17 @@ def test_unreachable_controller_is_one_line() -> None:
     )
 
 
+def test_a_controller_that_never_answers_times_out() -> None:
+    # The client sets no timeout; the adapter rtdom mounts must end the wait after timeout_s.
+    with socket.socket() as silent:
+        silent.bind(("127.0.0.1", 0))
+        silent.listen(1)  # the kernel accepts the connection; nobody ever replies
+        port = silent.getsockname()[1]
+        robot = RobotController(RwsConfig(port=port, timeout_s=0.3), ARMS)
+        with pytest.raises(RobotRefused, match=r"\(no answer while reading the controller state\)"):
+            robot.status()
+
+
 def test_cli_status_start_stop_exit_codes(
     tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
