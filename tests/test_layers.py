@@ -81,7 +81,7 @@ LAYERS: tuple[Row, ...] = (
     Row(
         2,
         ("rtdom.hal",),
-        "the MuJoCo world built from the world's facts (scene, camera, physics), arm-backend interface and fake, sim backend, EGM sensor side and robot emulator",
+        "the MuJoCo world built from the world's facts (scene, camera, physics), arm-backend interface and fake, sim backend, EGM sensor side and robot emulator, the controller over RWS (rtdom robot)",
     ),
     Row(
         3,

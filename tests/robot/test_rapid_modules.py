@@ -15,10 +15,12 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from rtdom.config import load
 from rtdom.hal.egm_config import EgmConfig, EgmEmulatorConfig
 from rtdom.motion.description import YUMI
 
-RAPID_DIR = Path(__file__).resolve().parents[2] / "robot" / "rapid"
+ROOT = Path(__file__).resolve().parents[2]
+RAPID_DIR = ROOT / "robot" / "rapid"
 MODULES = {"left": RAPID_DIR / "EgmJointL.mod", "right": RAPID_DIR / "EgmJointR.mod"}
 #: The module prints limits with one decimal [deg]; rtdom's are exact radians.
 LIMIT_ATOL_DEG = 0.05
@@ -123,3 +125,15 @@ def test_udpuc_devices_match_the_modules_and_ports() -> None:
     )
     egm = EgmConfig()
     assert devices == {egm.mech_unit(a).upper(): str(egm.port(a)) for a in ("left", "right")}
+
+
+def test_the_real_robot_config_uses_the_same_ports_units_and_tasks() -> None:
+    # configs/yumi.toml is what runs against these files on the robot.
+    cfg = load(ROOT / "configs" / "yumi.toml")
+    for arm in ("left", "right"):
+        src = _source(arm)
+        assert _num(src, "EGM_PORT") == cfg.egm.port(arm)
+        assert _const(src, "EGM_DEVICE") == f'"{cfg.egm.mech_unit(arm).upper()}"'
+        assert re.search(rf"T_ROB_{arm[0].upper()}\b", MODULES[arm].read_text(encoding="utf-8"))
+        assert cfg.rws.task(arm) == f"T_ROB_{arm[0].upper()}"
+    assert _num(_source("left"), "SAMPLE_RATE_MS") == pytest.approx(cfg.egm.cycle_s * 1000.0)
