@@ -13,6 +13,12 @@ that is off the network fails in seconds instead of hanging on the TCP connect.
 Starting follows what RWS allows: RAPID starts only in AUTO; the motors may be switched on by
 RWS in AUTO only; the program pointer is reset to ``main`` so the routine starts a fresh EGM
 session; then the arms' motion tasks are started (the client activates exactly those tasks).
+This is the sequence abb-motion-program-exec uses with the same client (``resetpp`` then
+``start(cycle="once", tasks=...)``), without a mastership request.
+
+Errors: the client exposes the event log, not which errors are still active, so ``status()``
+shows the newest error entries of the main log, and a start that does not leave RAPID running
+names the newest one.
 """
 
 from __future__ import annotations
