@@ -20,7 +20,7 @@ from rtdom.hal.egm_config import EgmConfig, EgmEmulatorConfig
 from rtdom.motion.config import EnvelopeConfig, IKConfig
 from rtdom.perception.config import PerceptionConfig
 from rtdom.runtime.config import DaemonConfig, LoopConfig
-from rtdom.runtime.proc_config import ServoConfig, SimConfig
+from rtdom.runtime.proc_config import CameraConfig, ServoConfig, SimConfig
 from rtdom.schema import ConfigError, build, param
 from rtdom.transport.config import ZenohConfig
 from rtdom.world.config import HumanConfig, WorldConfig
@@ -55,6 +55,7 @@ class Config:
     daemon: DaemonConfig = param(DaemonConfig(), "the controller daemon process")
     servo: ServoConfig = param(ServoConfig(), "the servo process (Ruckig at the backend's rate)")
     sim: SimConfig = param(SimConfig(), "the simulated world process (rtdom sim)")
+    camera: CameraConfig = param(CameraConfig(), "the RealSense camera process (rtdom camera)")
     envelope: EnvelopeConfig = param(EnvelopeConfig(), "safety envelope applied to every δr")
 
     def validate(self) -> None:

@@ -105,6 +105,7 @@ class ProcessRole(enum.Enum):
     SIM = "sim"
     PERCEPTION = "perception"
     SUPERVISOR = "supervisor"
+    CAMERA = "camera"
 
 
 class IdentityError(RuntimeError):

@@ -1,4 +1,5 @@
-"""Config sections of the servo process (``[servo]``) and the simulated-world process (``[sim]``).
+"""Config sections of the servo (``[servo]``), simulated-world (``[sim]``) and camera
+(``[camera]``) processes.
 
 The servo (:mod:`rtdom.runtime.servo`) takes the controller daemon's joint targets from the
 ``joint_targets`` shared-memory channel, smooths them with Ruckig and drives either the MuJoCo
@@ -6,11 +7,14 @@ world (backend ``mujoco``, through the ``sim_reference`` / ``sim_feedback`` chan
 the monotonic clock at ``rate_hz``) or the YuMi over EGM (backend ``egm``, clocked by the
 robot's 4 ms messages; the sockets and EGM timeouts are in ``[egm]``). The world process
 (:mod:`rtdom.runtime.sim_process`) advances the physics in real time, renders the camera and
-publishes frames and ground truth over Zenoh.
+publishes frames and ground truth over Zenoh. The camera process
+(:mod:`rtdom.runtime.camera_process`) takes the world's place on a real cell: a RealSense
+D4xx (or a recorded ``.bag``) publishing the same frames on the same key.
 """
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from typing import Literal
 
@@ -18,7 +22,7 @@ from rtdom.motion.smoothing import SmootherConfig
 from rtdom.runtime.config import RealtimeConfig
 from rtdom.schema import param
 
-__all__ = ["ServoBackendName", "ServoConfig", "SimConfig"]
+__all__ = ["CameraConfig", "ServoBackendName", "ServoConfig", "SimConfig"]
 
 ServoBackendName = Literal["mujoco", "egm"]
 
@@ -147,3 +151,50 @@ class SimConfig:
     warn_interval_s: float = param(
         1.0, "at most one falling-behind warning per this interval [s]", gt=0.0
     )
+
+
+#: Frame rates a RealSense D4xx offers for 640×480 colour and depth together [FPS].
+REALSENSE_FPS = (6, 15, 30, 60)
+
+
+@dataclass(frozen=True)
+class CameraConfig:
+    """The camera process (``rtdom camera``): which RealSense, its streams, where it sits.
+
+    ``position_base_m`` and ``quat_base_wxyz`` are T_base_camera, the pose of the colour
+    camera's optical frame (OpenCV convention: x right, y down, z forward) in the robot base
+    frame, from a hand-eye calibration.
+    """
+
+    serial: str = param("", "serial number of the RealSense to open; empty = the first one found")
+    width_px: int = param(640, "colour and depth width [px] (paper: 640)", ge=16, le=1920)
+    height_px: int = param(480, "colour and depth height [px] (paper: 480)", ge=16, le=1080)
+    fps: int = param(30, "frame rate [FPS] (paper: 30); one of 6, 15, 30, 60", ge=1, le=60)
+    bag_path: str = param(
+        "",
+        "play this recorded .bag file (pyrealsense2 playback) instead of opening a device; "
+        "empty = a live camera",
+    )
+    bag_repeat: bool = param(True, "start the .bag over at its end; false stops the process there")
+    position_base_m: tuple[float, float, float] = param(
+        (0.0, 0.0, 0.0), "camera optical centre in the robot base frame [m]", length=3
+    )
+    quat_base_wxyz: tuple[float, float, float, float] = param(
+        (1.0, 0.0, 0.0, 0.0),
+        "camera orientation in the robot base frame, unit quaternion (w, x, y, z)",
+        length=4,
+    )
+    frame_timeout_s: float = param(
+        1.0,
+        "no frame for this long means the camera is gone: log one line, close it and reopen [s]",
+        gt=0.0,
+        le=30.0,
+    )
+    retry_s: float = param(1.0, "interval between attempts to reopen a lost camera [s]", gt=0.0)
+
+    def validate(self) -> None:
+        if self.fps not in REALSENSE_FPS:
+            raise ValueError(f"fps: must be one of {list(REALSENSE_FPS)} (got {self.fps})")
+        n = math.sqrt(sum(q * q for q in self.quat_base_wxyz))
+        if not abs(n - 1.0) <= 1e-3:
+            raise ValueError(f"quat_base_wxyz: must be a unit quaternion (norm {n:.6g})")
