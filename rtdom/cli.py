@@ -161,6 +161,14 @@ def _cmd_perception(args: argparse.Namespace) -> int:
     return run_perception(cfg, seconds=args.seconds)
 
 
+def _cmd_camera(args: argparse.Namespace) -> int:
+    cfg = _load_or_exit(args.config)
+    _setup_logging(args.verbose)
+    from rtdom.runtime.camera_process import run_camera
+
+    return run_camera(cfg, seconds=args.seconds)
+
+
 def _cmd_credentials(args: argparse.Namespace) -> int:
     """``rtdom credentials init|path``: the deployment's Zenoh users file (rtdom.transport.auth)."""
     cfg = _load_or_exit(args.config)
@@ -334,6 +342,14 @@ def build_parser() -> argparse.ArgumentParser:
     perc.add_argument("--seconds", type=float, default=None)
     perc.add_argument("-v", "--verbose", action="store_true")
     perc.set_defaults(func=_cmd_perception)
+
+    camera = sub.add_parser(
+        "camera", help="a RealSense D4xx (or a .bag recording) as the camera: frames over Zenoh"
+    )
+    camera.add_argument("--config", required=True, help="TOML config ([camera] section)")
+    camera.add_argument("--seconds", type=float, default=None)
+    camera.add_argument("-v", "--verbose", action="store_true")
+    camera.set_defaults(func=_cmd_camera)
 
     goal = sub.add_parser("goal", help="send a goal to the daemon and print the reply")
     goal.add_argument(

@@ -109,9 +109,7 @@ __all__ = [
 
 _log = logging.getLogger("rtdom.camera")
 
-INSTALL_HINT = (
-    "pyrealsense2 (the realsense extra) cannot be imported: pip install 'rtdom[realsense]'"
-)
+INSTALL_HINT = "pyrealsense2 is not installed (the realsense extra): pip install 'rtdom[realsense]'"
 
 
 class PipelineError(RuntimeError):
@@ -149,11 +147,13 @@ class Pipeline(Protocol):
 
 
 def _rs_module() -> Any:
-    """``pyrealsense2``, or PipelineError with one line when the extra is missing."""
+    """``pyrealsense2``, or PipelineError with one line when the extra is missing or broken."""
     try:
         import pyrealsense2 as rs  # the optional extra: only a real camera needs it
-    except ImportError as exc:
-        raise PipelineError(f"{INSTALL_HINT} ({exc})") from None
+    except ModuleNotFoundError:
+        raise PipelineError(INSTALL_HINT) from None
+    except ImportError as exc:  # installed, but a library it links is missing (libusb)
+        raise PipelineError(f"pyrealsense2 is installed but does not import: {exc}") from None
     return rs
 
 

@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import logging
 import os
+import sys
 import threading
 import time
 from collections.abc import Callable, Iterator
@@ -191,11 +192,19 @@ def test_unplug_logs_one_line_reconnects_and_frames_resume(
     assert len(outage_lines) == 1  # one warning for the whole outage, not one per attempt
 
 
-def test_without_pyrealsense2_the_real_pipeline_says_how_to_install_it() -> None:
-    try:
-        import pyrealsense2  # noqa: F401
-    except ImportError:
-        with pytest.raises(PipelineError, match=r"pip install 'rtdom\[realsense\]'"):
-            RealSensePipeline(loads("").camera)
-    else:
-        pytest.skip("pyrealsense2 imports here")
+def test_without_pyrealsense2_the_real_pipeline_says_how_to_install_it(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    monkeypatch.setitem(sys.modules, "pyrealsense2", None)  # import fails: not installed
+    with pytest.raises(PipelineError, match=r"pip install 'rtdom\[realsense\]'"):
+        RealSensePipeline(loads("").camera)
+    cfg = loads('robot = "camtest-norealsense"\n')
+    assert run_camera(cfg) == 1  # one line logged, nothing started
+
+
+def test_rtdom_camera_command_exits_1_on_a_missing_recording(tmp_path: Path) -> None:
+    from rtdom.cli import main
+
+    config = tmp_path / "camera.toml"
+    config.write_text(f'[camera]\nbag_path = "{tmp_path / "none.bag"}"\n', encoding="utf-8")
+    assert main(["camera", "--config", str(config)]) == 1
