@@ -51,7 +51,9 @@ Unplug and reconnect
 Playback
     ``[camera].bag_path`` plays a recording through pyrealsense2's playback device, in real
     time, with the streams it holds (colour is converted to RGB when recorded as BGR); at its
-    end it starts over (``bag_repeat``) or the process exits 0.
+    end it starts over (``bag_repeat``) or the process exits 0. librealsense 2.59's recorder
+    writes ``.db3`` (rosbag2) files; tests/runtime/test_camera_process.py records one from a
+    software device and plays it through this module with pyrealsense2 2.59.1.
 
 pyrealsense2 is an optional extra (``pip install 'rtdom[realsense]'``), imported only when a
 :class:`RealSensePipeline` is made; without it the process exits 1 with one line saying so.

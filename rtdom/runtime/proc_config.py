@@ -172,8 +172,8 @@ class CameraConfig:
     fps: int = param(30, "frame rate [FPS] (paper: 30); one of 6, 15, 30, 60", ge=1, le=60)
     bag_path: str = param(
         "",
-        "play this recorded .bag file (pyrealsense2 playback) instead of opening a device; "
-        "empty = a live camera",
+        "play this recording (pyrealsense2 playback: a .bag, or the .db3 that librealsense "
+        "2.59 records) instead of opening a device; empty = a live camera",
     )
     bag_repeat: bool = param(True, "start the .bag over at its end; false stops the process there")
     position_base_m: tuple[float, float, float] = param(

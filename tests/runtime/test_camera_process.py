@@ -54,7 +54,7 @@ POSITION_ATOL_M = 0.01  # marker centre from a disc of 8 px at 0.9 m: well under
 CAMERA_TOML = "[camera]\nposition_base_m = [0.4, 0.0, 0.9]\nquat_base_wxyz = [0.0, 1.0, 0.0, 0.0]\n"
 
 
-def _config(port: int, robot: str, credentials_dir: str) -> Config:
+def _config(port: int, robot: str, credentials_dir: str, camera_extra: str = "") -> Config:
     toml = perception_config_toml(
         port,
         ["positions"],
@@ -64,7 +64,7 @@ def _config(port: int, robot: str, credentials_dir: str) -> Config:
         credentials_dir=credentials_dir,
     )
     # Flat disc markers on a real object: no sphere fit.
-    return loads(toml + "[perception.markers]\nradius_m = 0.0\n" + CAMERA_TOML)
+    return loads(toml + "[perception.markers]\nradius_m = 0.0\n" + CAMERA_TOML + camera_extra)
 
 
 def _frame(cfg: Config) -> tuple[CameraFrame, np.ndarray]:
@@ -86,7 +86,7 @@ def _frame(cfg: Config) -> tuple[CameraFrame, np.ndarray]:
 class _Deployment:
     """Hub, perception thread and camera thread of one test; features collected."""
 
-    def __init__(self, tmp_path: Path) -> None:
+    def __init__(self, tmp_path: Path, *, recording: bool = False) -> None:
         self.robot = f"camtest{os.getpid()}"  # its own locks: other runs on this host do not clash
         users = make_users(tmp_path / "users")
         self.hub, port = open_loopback_hub(
@@ -94,7 +94,13 @@ class _Deployment:
         )
         self.cfg = _config(port, self.robot, str(users.path.parent))
         self.frame, self.expected_base_m = _frame(self.cfg)
-        self.pipeline = StandInPipeline(self.frame, fps=30.0)
+        self.pipeline: StandInPipeline | None = StandInPipeline(self.frame, fps=30.0)
+        if recording:  # the real pipeline (pyrealsense2 playback) over a recorded file
+            path = tmp_path / "cloth.db3"
+            _record(path, self.frame)
+            extra = f'bag_path = "{path}"\n'
+            self.cfg = _config(port, self.robot, str(users.path.parent), extra)
+            self.pipeline = None
         self.stop = threading.Event()
         self.codes: dict[str, int] = {}
         self._threads = [
@@ -170,11 +176,89 @@ def test_stand_in_frames_become_valid_marker_positions_in_the_base_frame(
     assert tuple(frame.msg.intrinsics) == INTRINSICS
 
 
+def _record(path: Path, frame: CameraFrame, n: int = 30) -> None:
+    """A pyrealsense2 recording of ``n`` copies of ``frame`` from a software device (no
+    camera needed): colour RGB8 and depth Z16 (1 mm units) at 30 FPS, depth and colour
+    sensors at the same place (identity extrinsics). librealsense 2.59 records ``.db3``."""
+    rs = pytest.importorskip("pyrealsense2")
+    h, w = frame.depth_m.shape
+    fx, fy, cx, cy = frame.intrinsics
+    dev = rs.software_device()
+    sensors, profiles = [], []
+    for uid, (name, stype, fmt, bpp) in enumerate(
+        (
+            ("Depth", rs.stream.depth, rs.format.z16, 2),
+            ("Color", rs.stream.color, rs.format.rgb8, 3),
+        )
+    ):
+        vs = rs.video_stream()
+        vs.type, vs.index, vs.uid, vs.width, vs.height, vs.fps, vs.bpp, vs.fmt = (
+            stype,
+            0,
+            uid,
+            w,
+            h,
+            30,
+            bpp,
+            fmt,
+        )
+        k = rs.intrinsics()
+        k.width, k.height, k.fx, k.fy, k.ppx, k.ppy = w, h, fx, fy, cx, cy
+        k.model, k.coeffs = rs.distortion.none, [0.0] * 5
+        vs.intrinsics = k
+        sensor = dev.add_sensor(name)
+        sensors.append(sensor)
+        profiles.append(sensor.add_video_stream(vs))
+    sensors[0].add_read_only_option(rs.option.depth_units, 0.001)
+    same_place = rs.extrinsics()
+    same_place.rotation, same_place.translation = [1, 0, 0, 0, 1, 0, 0, 0, 1], [0, 0, 0]
+    profiles[0].register_extrinsics_to(profiles[1], same_place)
+    dev.create_matcher(rs.matchers.dlr_c)
+    recorder = rs.recorder(str(path), dev)
+    sink = rs.syncer()
+    for sensor, profile in zip(sensors, profiles, strict=True):
+        sensor.open(profile)
+        sensor.start(sink)
+    depth_mm = np.rint(frame.depth_m * 1000.0).astype(np.uint16)
+    for i in range(n):
+        for sensor, profile, pixels, bpp in zip(
+            sensors, profiles, (depth_mm, frame.rgb), (2, 3), strict=True
+        ):
+            f = rs.software_video_frame()
+            f.pixels, f.bpp, f.stride = pixels, bpp, bpp * w
+            f.timestamp, f.frame_number = i * 1000.0 / 30.0, i
+            f.domain = rs.timestamp_domain.hardware_clock
+            f.profile = profile.as_video_stream_profile()
+            if bpp == 2:
+                f.depth_units = 0.001
+            sensor.on_video_frame(f)
+    for sensor in sensors:
+        sensor.stop()
+        sensor.close()
+    del recorder  # writes the file
+
+
+def test_a_recording_plays_through_pyrealsense2_into_valid_features(tmp_path: Path) -> None:
+    pytest.importorskip("pyrealsense2")
+    d = _Deployment(tmp_path, recording=True)
+    try:
+        msg = d.next_feature(lambda m: m.valid)
+        np.testing.assert_allclose(
+            msg.values.reshape(-1, 3), d.expected_base_m, atol=POSITION_ATOL_M
+        )
+        frame = d.frames.take()
+        assert frame is not None and tuple(frame.msg.intrinsics) == INTRINSICS  # from the file
+    finally:
+        d.close()
+    assert d.codes == {"perception": 0, "camera": 0}
+
+
 def test_unplug_logs_one_line_reconnects_and_frames_resume(
     deployment: _Deployment, caplog: pytest.LogCaptureFixture
 ) -> None:
     caplog.set_level(logging.INFO, logger="rtdom.camera")
     first = deployment.next_feature(lambda m: m.valid)
+    assert deployment.pipeline is not None
     deployment.pipeline.unplug()
     unplugged_ns = time.monotonic_ns()
     time.sleep(3.5)  # the 1 s frame timeout, then about two failed reopen attempts
