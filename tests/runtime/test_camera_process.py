@@ -27,6 +27,7 @@ from rtdom.config import Config, loads
 from rtdom.perception.synthetic import SyntheticScene, default_markers, render
 from rtdom.runtime.camera_process import (
     CameraFrame,
+    PipelineEnded,
     PipelineError,
     RealSensePipeline,
     StandInPipeline,
@@ -292,3 +293,30 @@ def test_rtdom_camera_command_exits_1_on_a_missing_recording(tmp_path: Path) -> 
     config = tmp_path / "camera.toml"
     config.write_text(f'[camera]\nbag_path = "{tmp_path / "none.bag"}"\n', encoding="utf-8")
     assert main(["camera", "--config", str(config)]) == 1
+
+
+def test_the_real_pipeline_reads_a_recording_to_its_end(tmp_path: Path) -> None:
+    """RealSensePipeline alone: depth in metres aligned to colour, the recorded intrinsics,
+    every frame once, then PipelineEnded (``bag_repeat = false``)."""
+    pytest.importorskip("pyrealsense2")
+    cfg = _config(1, "camtest-bag", "")  # the port is never used: no session here
+    frame, _ = _frame(cfg)
+    path = tmp_path / "cloth.db3"
+    _record(path, frame, n=10)
+    pipe = RealSensePipeline(loads(f'[camera]\nbag_path = "{path}"\nbag_repeat = false\n').camera)
+    pipe.start()
+    got: list[CameraFrame] = []
+    try:
+        with pytest.raises(PipelineEnded, match="end of"):
+            for _ in range(100):
+                got.append(pipe.wait_for_frames(1.0))
+    finally:
+        pipe.stop()
+    assert 1 <= len(got) <= 10  # playback may skip a frame on a loaded machine, never repeat
+    assert got[0].intrinsics == INTRINSICS
+    np.testing.assert_array_equal(got[0].rgb, frame.rgb)
+    cloth = frame.depth_m == np.float32(CLOTH_DEPTH_M)
+    on_cloth = got[0].depth_m[cloth]
+    seen = on_cloth > 0.0  # alignment leaves a few holes (0 = no depth), e.g. at the edges
+    assert seen.mean() > 0.95
+    np.testing.assert_allclose(on_cloth[seen], CLOTH_DEPTH_M, atol=0.0015)  # 1 mm units
