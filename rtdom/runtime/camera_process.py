@@ -243,20 +243,22 @@ class RealSensePipeline:
 class StandInPipeline:
     """Stand-in for the device pipeline (tests, and a camera-less dry run of the process).
 
-    Delivers ``frame`` at ``fps`` until :meth:`unplug`; then ``wait_for_frames`` waits its
+    Delivers ``frame`` at ``fps`` until :meth:`unplug` (from the start unless
+    ``plugged_in`` is False); then ``wait_for_frames`` waits its
     timeout and raises PipelineError with pyrealsense2's words ("Frame didn't arrive within
     ..."), and ``start`` raises as for an absent device, until :meth:`plug_in`. Counts
     ``starts`` (successful) and ``failed_starts``. Thread-safe: a test unplugs from its own
     thread while the camera loop runs.
     """
 
-    def __init__(self, frame: CameraFrame, *, fps: float = 30.0) -> None:
+    def __init__(self, frame: CameraFrame, *, fps: float = 30.0, plugged_in: bool = True) -> None:
         self.frame = frame
         self.period_s = 1.0 / fps
         self.starts = 0
         self.failed_starts = 0
         self._present = threading.Event()
-        self._present.set()
+        if plugged_in:
+            self._present.set()
         self._running = False
         self._next_s = 0.0
 

@@ -44,6 +44,7 @@ from rtdom.transport.testing import (
     make_users,
     open_loopback_hub,
     open_loopback_peer,
+    wait_until,
 )
 
 FEATURE = "shape"
@@ -87,7 +88,7 @@ def _frame(cfg: Config) -> tuple[CameraFrame, np.ndarray]:
 class _Deployment:
     """Hub, perception thread and camera thread of one test; features collected."""
 
-    def __init__(self, tmp_path: Path, *, recording: bool = False) -> None:
+    def __init__(self, tmp_path: Path, *, recording: bool = False, plugged_in: bool = True) -> None:
         self.robot = f"camtest{os.getpid()}"  # its own locks: other runs on this host do not clash
         users = make_users(tmp_path / "users")
         self.hub, port = open_loopback_hub(
@@ -95,7 +96,9 @@ class _Deployment:
         )
         self.cfg = _config(port, self.robot, str(users.path.parent))
         self.frame, self.expected_base_m = _frame(self.cfg)
-        self.pipeline: StandInPipeline | None = StandInPipeline(self.frame, fps=30.0)
+        self.pipeline: StandInPipeline | None = StandInPipeline(
+            self.frame, fps=30.0, plugged_in=plugged_in
+        )
         if recording:  # the real pipeline (pyrealsense2 playback) over a recorded file
             path = tmp_path / "cloth.db3"
             _record(path, self.frame)
@@ -275,6 +278,27 @@ def test_unplug_logs_one_line_reconnects_and_frames_resume(
     assert len(resumed) == 1
     outage_lines = [r for r in caplog.records if r.name == "rtdom.camera" and r.levelno >= 30]
     assert len(outage_lines) == 1  # one warning for the whole outage, not one per attempt
+
+
+def test_a_camera_absent_at_start_is_waited_for(
+    tmp_path: Path, caplog: pytest.LogCaptureFixture
+) -> None:
+    caplog.set_level(logging.INFO, logger="rtdom.camera")
+    d = _Deployment(tmp_path, plugged_in=False)
+    try:
+        assert d.pipeline is not None
+        assert wait_until(lambda: d.pipeline is not None and d.pipeline.failed_starts >= 2, WAIT_S)
+        d.pipeline.plug_in()
+        msg = d.next_feature(lambda m: m.valid)
+        np.testing.assert_allclose(
+            msg.values.reshape(-1, 3), d.expected_base_m, atol=POSITION_ATOL_M
+        )
+    finally:
+        d.close()
+    assert d.codes == {"perception": 0, "camera": 0}
+    lines = [r.getMessage() for r in caplog.records if r.name == "rtdom.camera"]
+    assert sum("cannot open the camera" in line for line in lines) == 1, lines
+    assert sum("frames again" in line for line in lines) == 1, lines
 
 
 def test_without_pyrealsense2_the_real_pipeline_says_how_to_install_it(
