@@ -291,7 +291,9 @@ def build_parser() -> argparse.ArgumentParser:
     )
     run.add_argument("--config", help="TOML config (default: embedded simulated world)")
     run.add_argument("--seconds", type=float, default=None, help="stop after this long [s]")
-    run.add_argument("--run-dir", default=None, help="telemetry folder (default: runs/run-<time>)")
+    run.add_argument(
+        "--run-dir", default=None, help="run folder for recording.mcap (default: runs/run-<time>)"
+    )
     run.add_argument("-v", "--verbose", action="store_true")
     run.set_defaults(func=_cmd_run)
 
@@ -399,7 +401,7 @@ def build_parser() -> argparse.ArgumentParser:
     report = sub.add_parser("report", help="reports from recorded runs")
     rsub = report.add_subparsers(dest="report_command", required=True)
     lat = rsub.add_parser("latency", help="HTML page, PNG plots and p50/p99/max table of a run")
-    lat.add_argument("run", help="run folder (holds telemetry.json and telemetry.bin)")
+    lat.add_argument("run", help="run folder (holds recording.mcap)")
     lat.add_argument("--out", help="output folder (default: the run folder)")
     lat.set_defaults(func=_cmd_report_latency)
 

@@ -281,10 +281,10 @@ def run_deployment(
     seconds: float, *, warmup_s: float = 5.0, rt_priority: int = 0, out: Path | None = None
 ) -> Report:
     """The HIL deployment with FO-GPR in the daemon (module docstring)."""
+    from rtdom.runtime.recording import read_run
     from rtdom.runtime.report import latency_metrics
     from rtdom.runtime.servo_stats import read_servo_stats
     from rtdom.runtime.supervisor import Deployment
-    from rtdom.runtime.telemetry import read_run
     from rtdom.tasks.shapes import DEFAULT_OFFSETS_M, goal_from_offsets
 
     cfg = deployment_config(seconds + warmup_s, rt_priority)

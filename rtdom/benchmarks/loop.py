@@ -45,9 +45,9 @@ import numpy as np
 from rtdom.benchmarks.common import parser
 from rtdom.config import Config
 from rtdom.config import load as load_config
+from rtdom.runtime.recording import read_run
 from rtdom.runtime.report import latency_metrics
 from rtdom.runtime.supervisor import Deployment
-from rtdom.runtime.telemetry import read_run
 from rtdom.stats import Report
 from rtdom.tasks.shapes import DEFAULT_OFFSETS_M, goal_from_offsets
 from rtdom.transport.messages import Command

@@ -174,8 +174,18 @@ class LoopConfig:
 class DaemonConfig:
     """The controller daemon process (``rtdom run``)."""
 
-    runs_dir: str = param("runs", "folder for per-run telemetry (one sub-folder per run)")
-    telemetry: bool = param(True, "record per-tick telemetry to the run folder")
+    runs_dir: str = param("runs", "folder for per-run recordings (one sub-folder per run)")
+    telemetry: bool = param(
+        True,
+        "record the run to recording.mcap in the run folder (ticks, state, features, goals, "
+        "commands, events)",
+    )
+    record_chunk_kb: int = param(
+        64, "MCAP chunk size, uncompressed [kB]; a killed daemon loses at most one", ge=4, le=65536
+    )
+    record_queue_len: int = param(
+        1024, "records handed to the recorder's thread before it drops (counted)", ge=16, le=1000000
+    )
     stop_timeout_s: float = param(
         0.8, "on SIGTERM, time allowed for the servo to bring the arms to rest [s]", gt=0.0, le=0.95
     )

@@ -1,7 +1,7 @@
 """``rtdom run``: the controller daemon (the process a robot PC runs under systemd).
 
 Start-up allocates everything (Zenoh session, subscribers, queryables, the shared-memory
-channels to the servo, the controller, IK, telemetry) and then runs the 30 Hz
+channels to the servo, the controller, IK, the run's recording) and then runs the 30 Hz
 :class:`~rtdom.runtime.loop.ControllerLoop` on the wall-periodic :class:`LoopClock`. After each
 tick, in the slack, it answers queued goal and command queries, publishes events, pets the
 systemd watchdog and lets the garbage collector run if there is time (the collector is
@@ -84,11 +84,11 @@ from rtdom.runtime.daemon_messages import (
 from rtdom.runtime.identity import IdentityError, ProcessRole, claim, open_role_session
 from rtdom.runtime.loop import ControllerLoop
 from rtdom.runtime.phase import ArrivalPhaseLock
+from rtdom.runtime.recording import RunRecorder
 from rtdom.runtime.rt import apply_realtime, collect_in_slack, restore_gc
 from rtdom.runtime.sdnotify import SdNotify
 from rtdom.runtime.servo_link import ShmServoLink
 from rtdom.runtime.signals import stop_signals
-from rtdom.runtime.telemetry import TelemetryRecorder
 from rtdom.transport import keys
 from rtdom.transport.auth import Role
 from rtdom.transport.base import MessageError, TransportError
@@ -174,21 +174,30 @@ class Daemon:
         self.state_pub = MsgPublisher(self.session, keys.state(robot))
         self.events_pub = MsgPublisher(self.session, keys.events(robot))
         self.link = ShmServoLink(robot)
-        self.telemetry = (
-            TelemetryRecorder(
+        #: The run's MCAP recording (:mod:`rtdom.runtime.recording`); None without a run folder.
+        self.recorder = (
+            RunRecorder(
                 run_dir,
-                {"rate_hz": cfg.loop.rate_hz, "controller": cfg.controller.name, "robot": robot},
+                {
+                    "rate_hz": cfg.loop.rate_hz,
+                    "controller": cfg.controller.name,
+                    "robot": robot,
+                    "feature": cfg.perception.name,
+                },
+                queue_len=cfg.daemon.record_queue_len,
+                chunk_kb=cfg.daemon.record_chunk_kb,
             )
             if run_dir is not None
             else None
         )
+        self._recorded_feature: FeatureMsg | None = None
         self.loop = ControllerLoop(
             cfg,
             controller,
             self.features,
             self.link,
             publish=self._publish,
-            telemetry=self.telemetry,
+            telemetry=self.recorder,
             wait_for_features=True,
         )
         self.clock = LoopClock.from_config(cfg.loop)
@@ -236,6 +245,8 @@ class Daemon:
             self._publish_failed(f"state message: {exc}")
         else:
             self.state_pub.put(msg)
+            if self.recorder is not None:
+                self.recorder.put("state", msg)
         while loop.events:
             ev = loop.events.popleft()
             try:
@@ -244,6 +255,8 @@ class Daemon:
                 self._publish_failed(f"event {ev.kind.value}: {exc}")
                 continue
             self.events_pub.put(event)
+            if self.recorder is not None:
+                self.recorder.put("events", event)
             log.info("event %s: %s", ev.kind.value, ev.text)
 
     def _publish_failed(self, what: str) -> None:
@@ -301,8 +314,33 @@ class Daemon:
         return CmdReply(ok=True, reason="", status=self.status_map())
 
     def slack_work(self) -> None:
-        self.goal_server.poll(self._guarded_goal, max_requests=4)
-        self.cmd_server.poll(self._guarded_cmd, max_requests=4)
+        self.goal_server.poll(self._recorded_goal, max_requests=4)
+        self.cmd_server.poll(self._recorded_cmd, max_requests=4)
+        self._record_feature()
+
+    # -- the recording (module docstring of rtdom.runtime.recording) -------------------------
+
+    def _record_feature(self) -> None:
+        """Hand the feature message this tick took to the recorder (once per message)."""
+        msg = self.features.last_msg
+        if self.recorder is not None and msg is not None and msg is not self._recorded_feature:
+            self._recorded_feature = msg
+            recv_ns = self.features.sample.recv_ns
+            self.recorder.put("features", msg, recv_ns or None)
+
+    def _recorded_goal(self, req: GoalRequest) -> GoalReply:
+        reply = self._guarded_goal(req)
+        if self.recorder is not None:
+            self.recorder.put("goal", req)
+            self.recorder.put("goal_reply", reply)
+        return reply
+
+    def _recorded_cmd(self, req: CmdRequest) -> CmdReply:
+        reply = self._guarded_cmd(req)
+        if self.recorder is not None:
+            self.recorder.put("cmd", req)
+            self.recorder.put("cmd_reply", reply)
+        return reply
 
     # -- the last-resort guard (module docstring) --------------------------------------------
 
@@ -426,8 +464,10 @@ class Daemon:
         return 0
 
     def close(self) -> None:
-        if self.telemetry is not None:
-            self.telemetry.close()
+        if self.recorder is not None:
+            self.recorder.close()
+            if self.recorder.dropped:
+                log.warning("recording: %d records dropped (queue full)", self.recorder.dropped)
         for closer in (
             self.feature_sub,
             self.goal_server,

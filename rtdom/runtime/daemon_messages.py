@@ -56,6 +56,8 @@ class ZenohFeatures:
         self.sample = FeatureSample(values=np.zeros(dim))
         self._have = False
         self.dimension_errors = 0
+        #: The newest message taken, as received (the recorder's copy; None before one).
+        self.last_msg: FeatureMsg | None = None
 
     def wait_newer(self, seq: int, timeout_ns: int) -> FeatureSample | None:
         """The newest sample, waiting up to ``timeout_ns`` [ns] for one newer than ``seq``.
@@ -76,7 +78,7 @@ class ZenohFeatures:
     def latest(self) -> FeatureSample | None:
         rec = self.sub.take()
         if rec is not None:
-            msg = rec.msg
+            msg = self.last_msg = rec.msg
             s = self.sample
             s.seq = msg.seq
             s.stamp_ns = msg.stamp_ns

@@ -37,7 +37,7 @@ from rtdom.perception.spec import FeatureSet, build_feature_set
 from rtdom.runtime.clock import ClockMode, LoopClock
 from rtdom.runtime.loop import ControllerLoop
 from rtdom.runtime.loop_io import FeatureSample
-from rtdom.runtime.telemetry import TelemetryRecorder
+from rtdom.runtime.recording import RunRecorder
 from rtdom.transport.channels import ServoCommand
 
 
@@ -220,7 +220,7 @@ def make_lockstep(
     *,
     controller: Controller | None = None,
     tracked: bool = False,
-    telemetry: TelemetryRecorder | None = None,
+    telemetry: RunRecorder | None = None,
     seed: int | None = None,
 ) -> LockstepRun:
     """Build the lockstep pipeline from a config (world reset with ``seed``).

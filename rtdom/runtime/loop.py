@@ -90,7 +90,7 @@ from rtdom.runtime.loop_events import EventQueue, Transitions
 from rtdom.runtime.loop_inputs import FeatureGate, JointGate, clamp_i64
 from rtdom.runtime.loop_io import FeatureSample, FeatureSource, ServoLink, TickOutput
 from rtdom.runtime.modes import SERVO_LOSS_S, HoldReason, ModeMachine
-from rtdom.runtime.telemetry import TelemetryRecorder
+from rtdom.runtime.recording import RunRecorder
 from rtdom.transport.channels import ServoCommand
 from rtdom.vocabulary import DaemonMode, EventKind
 
@@ -110,7 +110,8 @@ class ControllerLoop:
         features: the feature source.
         link: the servo link.
         publish: called in the publish stage with the loop (state message, events).
-        telemetry: optional per-tick recorder (flushed in the slack).
+        telemetry: optional run recorder; each tick fills one of its preallocated rows and
+            hands it to its writer thread (:mod:`rtdom.runtime.recording`).
         now_ns: monotonic clock for staleness and goal timeouts [ns].
         perf_ns: clock for stage timing [ns].
         wait_for_features: let the read stage wait ``loop.feature_wait_ms`` for a due frame
@@ -127,7 +128,7 @@ class ControllerLoop:
         link: ServoLink,
         *,
         publish: Callable[[ControllerLoop], None] | None = None,
-        telemetry: TelemetryRecorder | None = None,
+        telemetry: RunRecorder | None = None,
         kinematics: YumiKinematics | None = None,
         now_ns: Callable[[], int] = time.monotonic_ns,
         perf_ns: Callable[[], int] = time.perf_counter_ns,
@@ -394,9 +395,7 @@ class ControllerLoop:
         compute_ns = mon.end_tick(idle_ns=self.out.wait_ns)
         if row is not None and self.telemetry is not None:
             self._fill_row(row, info, compute_ns)
-            self.telemetry.commit()
-            # After the tick's work: one ~40 kB write every CHUNK_ROWS ticks, in the slack.
-            self.telemetry.flush_if_due()
+            self.telemetry.commit()  # to the writer thread; a full ring drops, never blocks
         self.ticks += 1
         return self.out
 
@@ -655,6 +654,8 @@ class ControllerLoop:
         row["hold_reason"] = int(out.hold)
         row["envelope_flags"] = out.envelope_flags
         row["variance"] = out.variance
+        row["q_target_rad"] = self.q_target
+        row["tcp_cmd_m"] = self.r_cmd
 
 
 __all__ = ["MAX_LEAD_M", "ControllerLoop"]

@@ -1,4 +1,4 @@
-"""``rtdom report latency RUN``: an HTML page and PNG plots from a run's telemetry.
+"""``rtdom report latency RUN``: an HTML page and PNG plots from a run's recording (MCAP).
 
 Plots: tick-start jitter histogram, per-stage latency (box plot, p50/p99/max), compute per
 tick and feature error over time. Prints a table of p50/p99/max for the same figures and
@@ -15,7 +15,7 @@ from typing import Any
 
 import numpy as np
 
-from rtdom.runtime.telemetry import STAGE_NAMES, read_run
+from rtdom.runtime.recording import STAGE_NAMES, read_run
 from rtdom.stats import latency_stats
 
 

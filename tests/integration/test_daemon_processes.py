@@ -24,8 +24,8 @@ import zenoh
 from rtdom.config import Config
 from rtdom.runtime.identity import open_role_session
 from rtdom.runtime.modes import HoldReason
+from rtdom.runtime.recording import read_run
 from rtdom.runtime.supervisor import Child, Deployment
-from rtdom.runtime.telemetry import read_run
 from rtdom.tasks.shapes import DEFAULT_OFFSETS_M, goal_from_offsets
 from rtdom.transport import channels, keys
 from rtdom.transport.auth import Role

@@ -38,7 +38,7 @@ from rtdom.runtime.daemon_messages import event_message, goal_reply, run_command
 from rtdom.runtime.doubles import ScriptedFeatures, ScriptedServoLink, home_q_rad
 from rtdom.runtime.loop import ControllerLoop
 from rtdom.runtime.loop_inputs import MEASURED_LIMIT_MARGIN_RAD
-from rtdom.runtime.telemetry import TelemetryRecorder
+from rtdom.runtime.recording import RunRecorder
 from rtdom.transport.base import MessageError
 from rtdom.transport.messages import CmdRequest, GoalReply, GoalRequest
 
@@ -134,7 +134,7 @@ class _Rig:
         self.now = FakeTime(start_ns=10**12)
         self.features = ScriptedFeatures(DIM, self.now.now_ns)
         self.link = ScriptedServoLink(self.now.now_ns)
-        self.telemetry = TelemetryRecorder(run_dir / controller_name, {"rate_hz": 30.0})
+        self.telemetry = RunRecorder(run_dir / controller_name, {"rate_hz": 30.0})
         self.published = 0
         self.loop = ControllerLoop(
             cfg,

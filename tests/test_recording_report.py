@@ -1,4 +1,4 @@
-"""Telemetry files and the latency report built from them."""
+"""Run recordings (MCAP) and the latency report built from them."""
 
 from __future__ import annotations
 
@@ -8,13 +8,14 @@ import numpy as np
 
 from rtdom.cli import main
 from rtdom.runtime.deadline import Stage
+from rtdom.runtime.recording import RECORDING_FILE, RunRecorder, read_run
 from rtdom.runtime.report import latency_metrics
-from rtdom.runtime.telemetry import CHUNK_ROWS, TICK_DTYPE, TelemetryRecorder, read_run
 
 
-def _record(run: Path, n: int) -> None:
+def _record(run: Path, n: int, *, chunk_kb: int = 64) -> None:
     rng = np.random.default_rng(3)
-    with TelemetryRecorder(run, {"rate_hz": 30.0, "config": "test"}) as rec:
+    meta = {"rate_hz": 30.0, "config": "test"}
+    with RunRecorder(run, meta, queue_len=n + 1, chunk_kb=chunk_kb) as rec:
         for k in range(n):
             r = rec.row()
             r["tick"] = k
@@ -26,12 +27,12 @@ def _record(run: Path, n: int) -> None:
             r["feature_to_command_ns"] = 2_000_000
             r["feature_error"] = 1.0 / (k + 1)
             r["miss_mask"] = 1 if k == 7 else 0
+            r["q_target_rad"][1, 3] = 0.25
             rec.commit()
-            rec.flush_if_due()
 
 
 def test_rows_round_trip_across_chunks(tmp_path: Path) -> None:
-    n = CHUNK_ROWS * 2 + 17
+    n = 700  # about 500 B of JSON a row: several 64 kB chunks
     _record(tmp_path, n)
     header, rows = read_run(tmp_path)
     assert header["rate_hz"] == 30.0 and header["stages"][Stage.ACT] == "act"
@@ -39,14 +40,19 @@ def test_rows_round_trip_across_chunks(tmp_path: Path) -> None:
     assert np.array_equal(rows["tick"], np.arange(n))
     assert rows["stage_ns"][0, Stage.IK] == -1  # a stage that did not run
     assert rows["stage_ns"][0, Stage.ACT] == 500_000
+    assert rows["feature_error"][3] == 0.25 and np.isnan(rows["variance"][0])  # NaN as null
+    assert rows["q_target_rad"][5, 1, 3] == 0.25
 
 
-def test_partial_trailing_record_is_ignored(tmp_path: Path) -> None:
-    _record(tmp_path, 10)
-    with open(tmp_path / "telemetry.bin", "ab") as f:
-        f.write(b"\x00" * (TICK_DTYPE.itemsize // 2))  # a daemon killed mid-write
+def test_a_recording_cut_short_reads_back_to_its_last_whole_chunk(tmp_path: Path) -> None:
+    _record(tmp_path, 600, chunk_kb=8)
+    path = tmp_path / RECORDING_FILE
+    whole = path.read_bytes()
+    # No footer, no summary, and half of the last chunk: what a killed daemon leaves.
+    path.write_bytes(whole[: len(whole) * 2 // 3])
     _, rows = read_run(tmp_path)
-    assert rows.size == 10
+    assert 100 < rows.size < 600
+    assert np.array_equal(rows["tick"], np.arange(rows.size))  # a prefix, in order
 
 
 def test_metrics_count_misses_and_compute_latency(tmp_path: Path) -> None:
@@ -75,6 +81,6 @@ def test_cli_report_writes_html_and_plots(tmp_path: Path, capsys) -> None:  # ty
     assert "<table>" in (tmp_path / "latency.html").read_text(encoding="utf-8")
 
 
-def test_cli_report_on_a_folder_without_telemetry_fails_cleanly(tmp_path: Path, capsys) -> None:  # type: ignore[no-untyped-def]
+def test_cli_report_on_a_folder_without_a_recording_fails_cleanly(tmp_path: Path, capsys) -> None:  # type: ignore[no-untyped-def]
     assert main(["report", "latency", str(tmp_path)]) == 1
-    assert "no telemetry.json" in capsys.readouterr().err
+    assert "no recording.mcap" in capsys.readouterr().err

@@ -1,0 +1,293 @@
+"""JSON for a run's messages: the same topics, payloads and schemas in a recording and live.
+
+Recordings (:mod:`rtdom.runtime.recording`, MCAP) and the live view
+(:mod:`rtdom.runtime.viewer`, Foxglove WebSocket) both carry each message as JSON
+(``json`` message encoding) with a JSON Schema (``jsonschema``), so Foxglove shows every
+topic without a plugin and one layout (``configs/foxglove/rtdom.json``) fits both.
+
+Payloads: a message dataclass becomes an object of its fields; arrays become lists of
+numbers (the joint targets ``left_q_target_rad[0]`` … are plottable); enums become their
+value; a number that is not finite becomes ``null`` (JSON has no NaN, and Foxglove's
+parser refuses it). The tick row (:data:`TICK_DTYPE`) becomes an object of its columns, the
+per-stage durations keyed by stage name. Everything here allocates: it runs on the recorder's
+writer thread and the viewer's thread, never in the loop.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import enum
+import json
+import math
+import types
+import typing
+from collections.abc import Mapping
+from typing import Any
+
+import numpy as np
+
+from rtdom.runtime.deadline import N_STAGES, Stage
+from rtdom.transport import keys
+from rtdom.transport.messages import (
+    CmdReply,
+    CmdRequest,
+    EventMsg,
+    FeatureMsg,
+    GoalReply,
+    GoalRequest,
+    StateMsg,
+)
+from rtdom.vocabulary import DaemonMode
+
+#: One row per controller tick, the loop's preallocated record. Times are ns on the
+#: monotonic clock unless noted; joint targets and TCPs are left arm then right arm.
+TICK_DTYPE = np.dtype(
+    [
+        ("tick", "<i8"),  # tick index
+        ("scheduled_ns", "<i8"),  # slot start on the absolute schedule
+        ("start_ns", "<i8"),  # actual start
+        ("jitter_ns", "<i8"),  # start - scheduled
+        ("missed", "<i4"),  # cycles skipped before this tick (overrun)
+        ("compute_ns", "<i8"),  # start → end of publish, minus the wait for a due frame
+        ("wait_ns", "<i8"),  # read stage waiting for a due frame (phase-locked input)
+        ("stage_ns", "<i8", (N_STAGES,)),  # per stage, order of Stage; -1 = did not run
+        ("miss_mask", "<u2"),  # bit i = stage i missed its budget
+        ("feature_age_ns", "<i8"),  # capture stamp → tick start; -1 = no features
+        ("feature_to_command_ns", "<i8"),  # feature received → joint targets written; -1 = none
+        ("feature_error", "<f8"),  # ‖s* − s‖ of the active target; NaN = no goal/features
+        ("mode", "<u1"),  # DaemonMode index
+        ("held", "<u1"),  # 1 = this tick commanded hold (zero δr)
+        ("hold_reason", "<u1"),  # rtdom.runtime.modes.HoldReason value (0 = none)
+        ("envelope_flags", "<u2"),  # EnvelopeFlag bits
+        ("variance", "<f8"),  # controller's predictive variance (NaN if none)
+        ("q_target_rad", "<f8", (2, 7)),  # joint targets written this tick [rad]
+        ("tcp_cmd_m", "<f8", (2, 3)),  # commanded TCP positions, robot base frame [m]
+    ]
+)
+STAGE_NAMES = [s.label for s in Stage]
+_MODES = list(DaemonMode)
+_ARMS = ("left", "right")
+
+
+def topics(robot: str, feature: str) -> dict[str, str]:
+    """Topic names by what they carry, for ``robot`` and the feature ``feature``: the Zenoh
+    key with a leading ``/`` (Foxglove's convention); the tick row, not on Zenoh, is
+    ``/rtdom/{robot}/tick``; a query's request and reply are ``…/request`` and ``…/reply``."""
+    return {
+        "tick": f"/rtdom/{robot}/tick",
+        "state": "/" + keys.state(robot),
+        "events": "/" + keys.events(robot),
+        "features": "/" + keys.features(feature, robot),
+        "goal": "/" + keys.goal(robot) + "/request",
+        "goal_reply": "/" + keys.goal(robot) + "/reply",
+        "cmd": "/" + keys.cmd(robot) + "/request",
+        "cmd_reply": "/" + keys.cmd(robot) + "/reply",
+    }
+
+
+#: The message type each topic (the keys of :func:`topics` but ``tick``) carries.
+TOPIC_TYPES: dict[str, type] = {
+    "state": StateMsg,
+    "events": EventMsg,
+    "features": FeatureMsg,
+    "goal": GoalRequest,
+    "goal_reply": GoalReply,
+    "cmd": CmdRequest,
+    "cmd_reply": CmdReply,
+}
+
+
+def _num(x: float) -> float | None:
+    return x if math.isfinite(x) else None
+
+
+def _value(v: Any) -> Any:
+    if isinstance(v, np.ndarray):
+        if v.dtype.kind == "f":
+            return [_value(x) for x in v.tolist()] if v.ndim > 1 else _floats(v)
+        return v.tolist()
+    if isinstance(v, float):
+        return _num(v)
+    if isinstance(v, bool | int | str) or v is None:
+        return v
+    if isinstance(v, enum.Enum):
+        return v.value
+    if dataclasses.is_dataclass(v) and not isinstance(v, type):
+        return message_dict(v)
+    if isinstance(v, Mapping):
+        return {str(k): _value(x) for k, x in v.items()}
+    if isinstance(v, list | tuple):
+        return [_value(x) for x in v]
+    if isinstance(v, np.generic):
+        return _value(v.item())
+    return str(v)
+
+
+def _floats(a: np.ndarray) -> list[float | None]:
+    if np.isfinite(a).all():
+        return a.tolist()  # type: ignore[no-any-return]
+    return [_num(x) for x in a.tolist()]
+
+
+def message_dict(msg: Any) -> dict[str, Any]:
+    """A message dataclass as a JSON-ready dict (module docstring)."""
+    return {f.name: _value(getattr(msg, f.name)) for f in dataclasses.fields(msg)}
+
+
+def encode(obj: dict[str, Any]) -> bytes:
+    """Compact JSON bytes (no NaN: callers pass finite numbers or None)."""
+    return json.dumps(obj, separators=(",", ":"), allow_nan=False).encode("utf-8")
+
+
+def tick_dict(row: np.void) -> dict[str, Any]:
+    """A :data:`TICK_DTYPE` row as a JSON-ready dict; the per-stage durations by stage name,
+    joint targets and TCPs by arm, ``mode`` the mode's name (``mode_code`` its index)."""
+    mode = int(row["mode"])
+    d: dict[str, Any] = {
+        name: int(row[name])
+        for name in (
+            "tick",
+            "scheduled_ns",
+            "start_ns",
+            "jitter_ns",
+            "missed",
+            "compute_ns",
+            "wait_ns",
+            "miss_mask",
+            "feature_age_ns",
+            "feature_to_command_ns",
+            "held",
+            "hold_reason",
+            "envelope_flags",
+        )
+    }
+    d["compute_ms"] = int(row["compute_ns"]) / 1e6
+    d["stage_ns"] = dict(zip(STAGE_NAMES, row["stage_ns"].tolist(), strict=True))
+    d["feature_error"] = _num(float(row["feature_error"]))
+    d["variance"] = _num(float(row["variance"]))
+    d["mode_code"] = mode
+    d["mode"] = _MODES[mode].value if mode < len(_MODES) else str(mode)
+    for i, arm in enumerate(_ARMS):
+        d[f"{arm}_q_target_rad"] = _floats(row["q_target_rad"][i])
+        d[f"{arm}_tcp_cmd_m"] = _floats(row["tcp_cmd_m"][i])
+    return d
+
+
+def tick_row(d: Mapping[str, Any], row: np.void) -> None:
+    """Fill ``row`` from a dict made by :func:`tick_dict` (the reader's inverse)."""
+    for name in TICK_DTYPE.names or ():
+        if name in ("stage_ns", "q_target_rad", "tcp_cmd_m", "mode"):
+            continue
+        v = d.get(name)
+        row[name] = np.nan if v is None else v
+    row["mode"] = d.get("mode_code", 0)
+    stages = d.get("stage_ns", {})
+    row["stage_ns"][:] = [stages.get(n, -1) for n in STAGE_NAMES]
+    for i, arm in enumerate(_ARMS):
+        for col, key in (
+            ("q_target_rad", f"{arm}_q_target_rad"),
+            ("tcp_cmd_m", f"{arm}_tcp_cmd_m"),
+        ):
+            vals = d.get(key)
+            if vals is not None:
+                row[col][i] = [np.nan if x is None else x for x in vals]
+
+
+# -- JSON Schemas --------------------------------------------------------------------------
+
+_NUMBER: dict[str, Any] = {"type": ["number", "null"]}
+# Items are numbers, or rows of numbers for a 2-D array (a goal's targets).
+_ARRAY: dict[str, Any] = {"type": "array", "items": {"type": ["number", "null", "array"]}}
+
+
+def _schema_of(tp: Any) -> dict[str, Any]:
+    origin = typing.get_origin(tp)
+    if origin in (typing.Union, types.UnionType):
+        parts = [a for a in typing.get_args(tp) if a is not type(None)]
+        if len(parts) == 1 and parts[0] is float:
+            return dict(_NUMBER)
+        return {}
+    if origin is not None and isinstance(origin, type) and issubclass(origin, Mapping):
+        return {"type": "object"}
+    if origin in (tuple, list):
+        return {"type": "array"}
+    if tp is bool:
+        return {"type": "boolean"}
+    if tp is int:
+        return {"type": "integer"}
+    if tp is float:
+        return dict(_NUMBER)
+    if tp is str:
+        return {"type": "string"}
+    if tp is np.ndarray:
+        return dict(_ARRAY)
+    if isinstance(tp, type) and issubclass(tp, enum.Enum):
+        return {"type": "string", "enum": [m.value for m in tp]}
+    if isinstance(tp, type) and dataclasses.is_dataclass(tp):
+        return dataclass_schema(tp)
+    return {}
+
+
+def dataclass_schema(cls: type) -> dict[str, Any]:
+    """The JSON Schema of :func:`message_dict` for a message dataclass, from its type hints."""
+    hints = typing.get_type_hints(cls)
+    props = {f.name: _schema_of(hints[f.name]) for f in dataclasses.fields(cls)}
+    return {"type": "object", "title": cls.__name__, "properties": props}
+
+
+def tick_schema() -> dict[str, Any]:
+    """The JSON Schema of :func:`tick_dict`."""
+    props: dict[str, Any] = {
+        name: {"type": "integer"}
+        for name in (
+            "tick",
+            "scheduled_ns",
+            "start_ns",
+            "jitter_ns",
+            "missed",
+            "compute_ns",
+            "wait_ns",
+            "miss_mask",
+            "feature_age_ns",
+            "feature_to_command_ns",
+            "held",
+            "hold_reason",
+            "envelope_flags",
+            "mode_code",
+        )
+    }
+    props["compute_ms"] = {"type": "number"}
+    props["stage_ns"] = {
+        "type": "object",
+        "properties": {n: {"type": "integer"} for n in STAGE_NAMES},
+    }
+    props["feature_error"] = dict(_NUMBER)
+    props["variance"] = dict(_NUMBER)
+    props["mode"] = {"type": "string", "enum": [m.value for m in DaemonMode]}
+    for arm in _ARMS:
+        props[f"{arm}_q_target_rad"] = dict(_ARRAY)
+        props[f"{arm}_tcp_cmd_m"] = dict(_ARRAY)
+    return {"type": "object", "title": "rtdom.Tick", "properties": props}
+
+
+def schema_of_topic(kind: str) -> tuple[str, dict[str, Any]]:
+    """(schema name, JSON Schema) for a topic kind (a key of :func:`topics`)."""
+    if kind == "tick":
+        return "rtdom.Tick", tick_schema()
+    cls = TOPIC_TYPES[kind]
+    return f"rtdom.{cls.__name__}", dataclass_schema(cls)
+
+
+__all__ = [
+    "STAGE_NAMES",
+    "TICK_DTYPE",
+    "TOPIC_TYPES",
+    "dataclass_schema",
+    "encode",
+    "message_dict",
+    "schema_of_topic",
+    "tick_dict",
+    "tick_row",
+    "tick_schema",
+    "topics",
+]

@@ -1,0 +1,302 @@
+"""A run's recording: one MCAP file per daemon run, written by a thread of its own.
+
+A run folder holds ``recording.mcap`` (MCAP, zstd-compressed chunks): the per-tick row
+(``/rtdom/{robot}/tick``, :data:`~rtdom.runtime.record_json.TICK_DTYPE`), the state at the
+loop rate, feature messages, goals and commands with their replies, and events, each as JSON
+with a JSON Schema (:mod:`rtdom.runtime.record_json`), so Foxglove opens it without a plugin.
+The run's description (rate, controller, robot, start time) is the MCAP metadata record
+``rtdom.run``, written first.
+
+Threading: the loop thread hands records over and never waits. A tick row is a slot of a
+preallocated ring (:meth:`RunRecorder.row` then :meth:`RunRecorder.commit`); a message is a
+reference to the message object the daemon built or received anyway (:meth:`RunRecorder.put`).
+The writer thread wakes every ``flush_s``, turns what was handed over into JSON and MCAP
+records and flushes the file. Both rings are bounded (``queue_len``); when one is full the
+record is dropped and counted (:attr:`RunRecorder.dropped`), the loop never blocks. One
+producer (the loop thread) and one consumer (the writer): each index is written by one
+thread only, so the hand-off needs no lock.
+
+A killed daemon (SIGKILL, power loss) leaves a file without its summary and footer; every
+chunk written before the kill reads back (:func:`read_messages` stops at the truncation),
+so at most the open chunk (``chunk_kb`` of JSON, about a second at 30 Hz) is lost.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import threading
+import time
+from collections.abc import Iterator
+from pathlib import Path
+from typing import IO, Any
+
+import numpy as np
+from mcap.exceptions import EndOfFile, McapError
+from mcap.records import Channel, Message, Metadata, Schema
+from mcap.stream_reader import StreamReader
+from mcap.writer import CompressionType, Writer
+
+from rtdom.runtime.record_json import (
+    STAGE_NAMES,
+    TICK_DTYPE,
+    encode,
+    message_dict,
+    schema_of_topic,
+    tick_dict,
+    tick_row,
+    topics,
+)
+
+log = logging.getLogger("rtdom.recording")
+
+RECORDING_FILE = "recording.mcap"
+META_NAME = "rtdom.run"
+#: Records each ring holds (about 34 s of ticks at 30 Hz).
+QUEUE_LEN = 1024
+
+
+class RunRecorder:
+    """Records a run to ``<run_dir>/recording.mcap`` (module docstring).
+
+    Args:
+        run_dir: the run folder (created).
+        meta: the run's description (JSON-able), stored as the ``rtdom.run`` metadata;
+            ``robot`` and ``feature`` name the topics.
+        queue_len: records each ring holds before it drops.
+        chunk_kb: uncompressed size of an MCAP chunk [kB]; a killed run loses at most one.
+        flush_s: how often the writer thread drains the rings and flushes the file [s].
+    """
+
+    def __init__(
+        self,
+        run_dir: Path | str,
+        meta: dict[str, Any],
+        *,
+        queue_len: int = QUEUE_LEN,
+        chunk_kb: int = 64,
+        flush_s: float = 0.1,
+    ) -> None:
+        if queue_len < 1 or chunk_kb < 1 or not flush_s > 0:
+            raise ValueError(
+                f"RunRecorder: queue_len, chunk_kb, flush_s must be > 0 (got {queue_len}, "
+                f"{chunk_kb}, {flush_s})"
+            )
+        self.run_dir = Path(run_dir)
+        self.run_dir.mkdir(parents=True, exist_ok=True)
+        self.path = self.run_dir / RECORDING_FILE
+        self.topics = topics(str(meta.get("robot", "yumi")), str(meta.get("feature", "points")))
+        header = {
+            "format": "rtdom-recording",
+            "version": 1,
+            "stages": STAGE_NAMES,
+            "started_unix_s": time.time(),  # wall clock for humans only, never for control
+            **meta,
+        }
+        self._file: IO[bytes] = open(self.path, "wb")  # noqa: SIM115 (closed in close())
+        self._writer = Writer(
+            self._file, chunk_size=chunk_kb * 1024, compression=CompressionType.ZSTD
+        )
+        self._writer.start(profile="", library="rtdom")
+        self._writer.add_metadata(META_NAME, {"json": json.dumps(header)})
+        self._channels: dict[str, int] = {}
+        for kind, topic in self.topics.items():
+            name, schema = schema_of_topic(kind)
+            sid = self._writer.register_schema(
+                name=name, encoding="jsonschema", data=json.dumps(schema).encode("utf-8")
+            )
+            self._channels[kind] = self._writer.register_channel(
+                topic=topic, message_encoding="json", schema_id=sid
+            )
+        self._file.flush()
+        self.capacity = queue_len
+        # Tick rows: slot i % capacity; the loop advances _row_head, the writer _row_tail.
+        self._rows = np.zeros(queue_len, dtype=TICK_DTYPE)
+        self._scratch = np.zeros(1, dtype=TICK_DTYPE)  # filled and dropped when full
+        self._row_head = 0
+        self._row_tail = 0
+        self._row_full = False
+        # Messages: (topic kind, log time [ns], message) by slot, the same discipline.
+        self._msgs: list[tuple[str, int, Any] | None] = [None] * queue_len
+        self._msg_head = 0
+        self._msg_tail = 0
+        #: Records dropped because a ring was full (tick rows and messages).
+        self.dropped = 0
+        #: Records written to the file; messages that could not be encoded (logged once).
+        self.written = 0
+        self.encode_errors = 0
+        self.rows_written = 0
+        self._flush_s = flush_s
+        # MCAP log times are wall-clock ns (Foxglove shows dates); rows and messages carry
+        # monotonic stamps, shifted by this offset taken once at start-up.
+        self._epoch_offset_ns = time.time_ns() - time.monotonic_ns()
+        self._stop = threading.Event()
+        self._closed = False
+        self._thread = threading.Thread(target=self._run, name="rtdom-recorder", daemon=True)
+        self._thread.start()
+
+    # -- loop thread -----------------------------------------------------------------------
+
+    def row(self) -> np.void:
+        """The next tick row to fill (a preallocated slot; loop thread). Reset to "nothing
+        measured" (-1 durations, NaN errors). With the ring full it is a scratch row that
+        :meth:`commit` drops and counts."""
+        full = self._row_head - self._row_tail >= self.capacity
+        self._row_full = full
+        r = self._scratch[0] if full else self._rows[self._row_head % self.capacity]
+        r["stage_ns"][:] = -1
+        r["feature_age_ns"] = -1
+        r["feature_to_command_ns"] = -1
+        r["feature_error"] = np.nan
+        r["variance"] = np.nan
+        r["miss_mask"] = 0
+        r["envelope_flags"] = 0
+        r["held"] = 0
+        r["hold_reason"] = 0
+        r["missed"] = 0
+        return r  # type: ignore[no-any-return]
+
+    def commit(self) -> None:
+        """Hand the row returned by :meth:`row` to the writer (loop thread; never blocks)."""
+        if self._row_full:
+            self.dropped += 1
+        else:
+            self._row_head += 1
+
+    def put(self, kind: str, msg: Any, log_time_ns: int | None = None) -> bool:
+        """Hand a message to the writer under the topic ``kind`` (a key of
+        :func:`~rtdom.runtime.record_json.topics`; loop thread; never blocks). The message
+        must not change afterwards (rtdom's messages are frozen). ``log_time_ns``: when it
+        was received or sent, monotonic clock [ns] (default now). False: dropped, counted."""
+        if self._msg_head - self._msg_tail >= self.capacity:
+            self.dropped += 1
+            return False
+        t = time.monotonic_ns() if log_time_ns is None else log_time_ns  # monotonic [ns]
+        self._msgs[self._msg_head % self.capacity] = (kind, t, msg)
+        self._msg_head += 1
+        return True
+
+    # -- writer thread ---------------------------------------------------------------------
+
+    def _run(self) -> None:
+        while not self._stop.wait(self._flush_s):
+            self._drain()
+
+    def _drain(self) -> None:
+        w, cap = self._writer, self.capacity
+        head = self._row_head
+        ch = self._channels["tick"]
+        for i in range(self._row_tail, head):
+            row = self._rows[i % cap]
+            t = int(row["start_ns"]) + self._epoch_offset_ns
+            w.add_message(ch, log_time=t, data=encode(tick_dict(row)), publish_time=t, sequence=i)
+        self.rows_written += head - self._row_tail
+        self._row_tail = head  # the slots are the loop's again
+        head = self._msg_head
+        for i in range(self._msg_tail, head):
+            slot = self._msgs[i % cap]
+            self._msgs[i % cap] = None
+            if slot is None:
+                continue
+            kind, t, msg = slot
+            t += self._epoch_offset_ns
+            try:
+                data = encode(message_dict(msg))
+            except (TypeError, ValueError) as exc:  # a bug in a converter: count, log once
+                self.encode_errors += 1
+                if self.encode_errors == 1:
+                    log.error("recording: cannot encode a %s message: %s", kind, exc)
+                continue
+            w.add_message(self._channels[kind], log_time=t, data=data, publish_time=t)
+            self.written += 1
+        self._msg_tail = head
+        self._file.flush()
+
+    def close(self) -> None:
+        """Stop the writer, write what is left, the summary and the footer (once)."""
+        if self._closed:
+            return
+        self._closed = True
+        self._stop.set()
+        self._thread.join()
+        self._drain()
+        self._writer.finish()
+        self._file.close()
+
+    def __enter__(self) -> RunRecorder:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+
+# -- reading ---------------------------------------------------------------------------------
+
+
+def read_messages(path: Path | str) -> Iterator[tuple[Schema | None, Channel, Message]]:
+    """Every message of an MCAP file in file order, as ``(schema, channel, message)``.
+
+    Tolerates a file cut short (a killed writer): reading stops at the first record that
+    is not complete, so every chunk written before the cut is returned.
+    """
+    schemas: dict[int, Schema] = {}
+    channels: dict[int, Channel] = {}
+    with open(path, "rb") as f:
+        try:
+            for record in StreamReader(f).records:
+                if isinstance(record, Schema):
+                    schemas[record.id] = record
+                elif isinstance(record, Channel):
+                    channels[record.id] = record
+                elif isinstance(record, Message):
+                    chan = channels.get(record.channel_id)
+                    if chan is not None:
+                        yield schemas.get(chan.schema_id), chan, record
+        except (EndOfFile, McapError):
+            return
+
+
+def read_metadata(path: Path | str) -> dict[str, Any]:
+    """The run's description (the ``rtdom.run`` metadata record); {} if there is none."""
+    with open(path, "rb") as f:
+        try:
+            for record in StreamReader(f).records:
+                if isinstance(record, Metadata) and record.name == META_NAME:
+                    return json.loads(record.metadata["json"])  # type: ignore[no-any-return]
+        except (EndOfFile, McapError):
+            pass
+    return {}
+
+
+def read_run(run_dir: Path | str) -> tuple[dict[str, Any], np.ndarray]:
+    """A run's description and its tick rows (:data:`TICK_DTYPE`, in tick order).
+
+    Reads ``<run_dir>/recording.mcap``, whole or cut short by a kill (:func:`read_messages`).
+    Raises FileNotFoundError, naming the folder, when it holds no recording.
+    """
+    path = Path(run_dir) / RECORDING_FILE
+    if not path.exists():
+        raise FileNotFoundError(f"{run_dir}: no {RECORDING_FILE} (is this an rtdom run folder?)")
+    header = read_metadata(path)
+    dicts = [
+        json.loads(m.data)
+        for _, ch, m in read_messages(path)
+        if ch.topic.endswith("/tick") and ch.message_encoding == "json"
+    ]
+    rows = np.zeros(len(dicts), dtype=TICK_DTYPE)
+    for i, d in enumerate(dicts):
+        tick_row(d, rows[i])
+    return header, rows
+
+
+__all__ = [
+    "META_NAME",
+    "QUEUE_LEN",
+    "RECORDING_FILE",
+    "STAGE_NAMES",
+    "TICK_DTYPE",
+    "RunRecorder",
+    "read_messages",
+    "read_metadata",
+    "read_run",
+]
