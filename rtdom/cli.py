@@ -231,6 +231,13 @@ def _cmd_command(args: argparse.Namespace) -> int:
     return send_command(cfg, args.name, request_timeout_s=args.request_timeout)
 
 
+def _cmd_view(args: argparse.Namespace) -> int:
+    cfg = _load_or_exit(args.config)
+    from rtdom.runtime.client import view
+
+    return view(cfg, host=args.host, port=args.port, seconds=args.seconds)
+
+
 def _cmd_train(args: argparse.Namespace) -> int:
     if args.kind == "dictionary":
         from rtdom.tasks.recorder import main_build_dictionary
@@ -369,6 +376,19 @@ def build_parser() -> argparse.ArgumentParser:
     cmd.add_argument("--config", help="TOML config")
     cmd.add_argument("--request-timeout", type=float, default=3.0, help="reply timeout [s]")
     cmd.set_defaults(func=_cmd_command)
+
+    viewp = sub.add_parser(
+        "view",
+        help="live Foxglove view of the deployment (WebSocket server; read-only: never "
+        "sends goals or commands)",
+    )
+    viewp.add_argument("--config", help="TOML config")
+    viewp.add_argument(
+        "--host", default="127.0.0.1", help="address to serve on (default: loopback only)"
+    )
+    viewp.add_argument("--port", type=int, default=8765, help="port (Foxglove's default 8765)")
+    viewp.add_argument("--seconds", type=float, default=None, help="stop after S seconds")
+    viewp.set_defaults(func=_cmd_view)
 
     creds = sub.add_parser(
         "credentials",

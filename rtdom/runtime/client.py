@@ -187,3 +187,36 @@ def send_command(cfg: Config, name: str, *, request_timeout_s: float = 3.0) -> i
     for k, v in reply.status.items():
         print(f"{k:<{width}}  {v}")
     return EXIT_OK
+
+
+def view(cfg: Config, *, host: str, port: int, seconds: float | None = None) -> int:
+    """``rtdom view``: serve the deployment to Foxglove until SIGINT/SIGTERM (or ``seconds``).
+
+    Connects as the deployment's client user, as ``rtdom status`` does, and only subscribes
+    (:mod:`rtdom.runtime.viewer`). Exit status as for the other clients.
+    """
+    import threading
+
+    from rtdom.runtime.signals import stop_signals
+    from rtdom.runtime.viewer import Viewer, describe
+
+    session = _open(cfg, "rtdom view")
+    if isinstance(session, int):
+        return session
+    try:
+        try:
+            viewer = Viewer(cfg, session, host=host, port=port)
+        except RuntimeError as exc:  # foxglove: the address is taken or cannot be bound
+            print(f"rtdom view: cannot serve on {host}:{port}: {exc}", file=sys.stderr)
+            return EXIT_NO_DAEMON
+        with viewer, stop_signals(viewer.stop_requested, "view"):
+            print(describe(viewer, host), flush=True)
+            if seconds is not None:
+                timer = threading.Timer(seconds, viewer.stop_requested.set)
+                timer.daemon = True  # a signal that stops the view earlier ends the process
+                timer.start()
+            viewer.run()
+            print(f"rtdom view: served {viewer.served} messages", flush=True)
+    finally:
+        session.close()
+    return EXIT_OK
