@@ -180,6 +180,11 @@ class DaemonConfig:
         "record the run to recording.mcap in the run folder (ticks, state, features, goals, "
         "commands, events)",
     )
+    record_messages: bool = param(
+        True,
+        "with telemetry on, record the messages too (state, features, goals, commands, "
+        "events); false: the tick rows only",
+    )
     record_chunk_kb: int = param(
         64, "MCAP chunk size, uncompressed [kB]; a killed daemon loses at most one", ge=4, le=65536
     )

@@ -190,6 +190,9 @@ class Daemon:
             if run_dir is not None
             else None
         )
+        #: Where messages are recorded: the recorder, or None (``daemon.record_messages``
+        #: off: the tick rows only).
+        self.messages_rec = self.recorder if cfg.daemon.record_messages else None
         self._recorded_feature: FeatureMsg | None = None
         self.loop = ControllerLoop(
             cfg,
@@ -245,8 +248,8 @@ class Daemon:
             self._publish_failed(f"state message: {exc}")
         else:
             self.state_pub.put(msg)
-            if self.recorder is not None:
-                self.recorder.put("state", msg)
+            if self.messages_rec is not None:
+                self.messages_rec.put("state", msg)
         while loop.events:
             ev = loop.events.popleft()
             try:
@@ -255,8 +258,8 @@ class Daemon:
                 self._publish_failed(f"event {ev.kind.value}: {exc}")
                 continue
             self.events_pub.put(event)
-            if self.recorder is not None:
-                self.recorder.put("events", event)
+            if self.messages_rec is not None:
+                self.messages_rec.put("events", event)
             log.info("event %s: %s", ev.kind.value, ev.text)
 
     def _publish_failed(self, what: str) -> None:
@@ -323,23 +326,23 @@ class Daemon:
     def _record_feature(self) -> None:
         """Hand the feature message this tick took to the recorder (once per message)."""
         msg = self.features.last_msg
-        if self.recorder is not None and msg is not None and msg is not self._recorded_feature:
+        rec = self.messages_rec
+        if rec is not None and msg is not None and msg is not self._recorded_feature:
             self._recorded_feature = msg
-            recv_ns = self.features.sample.recv_ns
-            self.recorder.put("features", msg, recv_ns or None)
+            rec.put("features", msg, self.features.sample.recv_ns or None)
 
     def _recorded_goal(self, req: GoalRequest) -> GoalReply:
         reply = self._guarded_goal(req)
-        if self.recorder is not None:
-            self.recorder.put("goal", req)
-            self.recorder.put("goal_reply", reply)
+        if self.messages_rec is not None:
+            self.messages_rec.put("goal", req)
+            self.messages_rec.put("goal_reply", reply)
         return reply
 
     def _recorded_cmd(self, req: CmdRequest) -> CmdReply:
         reply = self._guarded_cmd(req)
-        if self.recorder is not None:
-            self.recorder.put("cmd", req)
-            self.recorder.put("cmd_reply", reply)
+        if self.messages_rec is not None:
+            self.messages_rec.put("cmd", req)
+            self.messages_rec.put("cmd_reply", reply)
         return reply
 
     # -- the last-resort guard (module docstring) --------------------------------------------

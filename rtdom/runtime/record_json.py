@@ -85,6 +85,12 @@ def topics(robot: str, feature: str) -> dict[str, str]:
     }
 
 
+def camera_topic(robot: str) -> str:
+    """The camera's RGB images (Foxglove ``CompressedImage``), beside the Zenoh key of the
+    RGB-D frames they are taken from."""
+    return "/" + keys.camera_rgbd(robot).rsplit("/", 1)[0] + "/rgb"
+
+
 #: The message type each topic (the keys of :func:`topics` but ``tick``) carries.
 TOPIC_TYPES: dict[str, type] = {
     "state": StateMsg,
@@ -282,6 +288,7 @@ __all__ = [
     "STAGE_NAMES",
     "TICK_DTYPE",
     "TOPIC_TYPES",
+    "camera_topic",
     "dataclass_schema",
     "encode",
     "message_dict",
