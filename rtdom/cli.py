@@ -235,7 +235,7 @@ def _cmd_view(args: argparse.Namespace) -> int:
     cfg = _load_or_exit(args.config)
     from rtdom.runtime.client import view
 
-    return view(cfg, host=args.host, port=args.port, seconds=args.seconds)
+    return view(cfg, host=args.host, port=args.port, record=args.record, seconds=args.seconds)
 
 
 def _cmd_train(args: argparse.Namespace) -> int:
@@ -384,9 +384,12 @@ def build_parser() -> argparse.ArgumentParser:
     )
     viewp.add_argument("--config", help="TOML config")
     viewp.add_argument(
-        "--host", default="127.0.0.1", help="address to serve on (default: loopback only)"
+        "--host", default=None, help="address to serve on (default: [view] host, loopback)"
     )
-    viewp.add_argument("--port", type=int, default=8765, help="port (Foxglove's default 8765)")
+    viewp.add_argument("--port", type=int, default=None, help="port (default: [view] port, 8765)")
+    viewp.add_argument(
+        "--record", default=None, help="also write what is served (camera included) to this MCAP"
+    )
     viewp.add_argument("--seconds", type=float, default=None, help="stop after S seconds")
     viewp.set_defaults(func=_cmd_view)
 

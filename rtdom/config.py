@@ -19,7 +19,7 @@ from rtdom.control.config import ControllerConfig
 from rtdom.hal.egm_config import EgmConfig, EgmEmulatorConfig
 from rtdom.motion.config import EnvelopeConfig, IKConfig
 from rtdom.perception.config import PerceptionConfig
-from rtdom.runtime.config import DaemonConfig, LoopConfig
+from rtdom.runtime.config import DaemonConfig, LoopConfig, ViewConfig
 from rtdom.runtime.proc_config import ServoConfig, SimConfig
 from rtdom.schema import ConfigError, build, param
 from rtdom.transport.config import ZenohConfig
@@ -56,6 +56,7 @@ class Config:
     servo: ServoConfig = param(ServoConfig(), "the servo process (Ruckig at the backend's rate)")
     sim: SimConfig = param(SimConfig(), "the simulated world process (rtdom sim)")
     envelope: EnvelopeConfig = param(EnvelopeConfig(), "safety envelope applied to every δr")
+    view: ViewConfig = param(ViewConfig(), "rtdom view: the live Foxglove server (read-only)")
 
     def validate(self) -> None:
         if not self.robot or not self.robot.replace("_", "").replace("-", "").isalnum():

@@ -189,23 +189,34 @@ def send_command(cfg: Config, name: str, *, request_timeout_s: float = 3.0) -> i
     return EXIT_OK
 
 
-def view(cfg: Config, *, host: str, port: int, seconds: float | None = None) -> int:
+def view(
+    cfg: Config,
+    *,
+    host: str | None = None,
+    port: int | None = None,
+    record: str | None = None,
+    seconds: float | None = None,
+) -> int:
     """``rtdom view``: serve the deployment to Foxglove until SIGINT/SIGTERM (or ``seconds``).
 
     Connects as the deployment's client user, as ``rtdom status`` does, and only subscribes
-    (:mod:`rtdom.runtime.viewer`). Exit status as for the other clients.
+    (:mod:`rtdom.runtime.viewer`). ``host`` / ``port`` default to ``[view]``; ``record``: an
+    MCAP file for what is served (camera images included). Exit status as for the other
+    clients.
     """
     import threading
 
     from rtdom.runtime.signals import stop_signals
     from rtdom.runtime.viewer import Viewer, describe
 
+    host = cfg.view.host if host is None else host
+    port = cfg.view.port if port is None else port
     session = _open(cfg, "rtdom view")
     if isinstance(session, int):
         return session
     try:
         try:
-            viewer = Viewer(cfg, session, host=host, port=port)
+            viewer = Viewer(cfg, session, host=host, port=port, record=record)
         except RuntimeError as exc:  # foxglove: the address is taken or cannot be bound
             print(f"rtdom view: cannot serve on {host}:{port}: {exc}", file=sys.stderr)
             return EXIT_NO_DAEMON

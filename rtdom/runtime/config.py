@@ -194,3 +194,24 @@ class DaemonConfig:
     stop_timeout_s: float = param(
         0.8, "on SIGTERM, time allowed for the servo to bring the arms to rest [s]", gt=0.0, le=0.95
     )
+
+
+@dataclass(frozen=True)
+class ViewConfig:
+    """``rtdom view``: the live Foxglove WebSocket server (read-only)."""
+
+    host: str = param(
+        "127.0.0.1", "address the server listens on (loopback; another one is an explicit choice)"
+    )
+    port: int = param(8765, "server port (Foxglove's default)", ge=0, le=65535)
+    camera_hz: float = param(
+        5.0,
+        "camera RGB images served (and recorded with --record) as JPEG [Hz]; 0 = off",
+        ge=0.0,
+        le=30.0,
+    )
+    jpeg_quality: int = param(80, "JPEG quality of the camera images", ge=10, le=100)
+
+    def validate(self) -> None:
+        if not self.host:
+            raise ValueError("host: must not be empty")

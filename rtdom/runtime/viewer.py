@@ -8,8 +8,16 @@ recordings (:mod:`rtdom.runtime.record_json`), so one Foxglove layout
 (``configs/foxglove/rtdom.json``) shows a recording and a live deployment alike. The tick
 rows and the goal and command replies are not on Zenoh; they are in the recording only.
 
-Server address: loopback (``127.0.0.1``) and port 8765, Foxglove's default, unless
-``--host`` / ``--port`` say otherwise; serving beyond loopback is an explicit choice, as
+Camera: every ``1 / view.camera_hz`` the newest RGB-D frame on ``rtdom/{robot}/camera/rgbd``
+(the frames perception reads; they never reach the daemon) is encoded as JPEG and served
+on ``/rtdom/{robot}/camera/rgb`` as Foxglove's ``CompressedImage``. Off with
+``camera_hz = 0`` (``configs/yumi.toml``: encoding JPEG costs a core share on the robot PC).
+This is where camera images are recorded too: ``rtdom view --record FILE`` writes everything
+it serves, images included, to an MCAP file beside the daemon's ``recording.mcap`` (same
+topics, wall-clock log times, so Foxglove opens both together).
+
+Server address: ``[view]`` ``host`` and ``port``, loopback (``127.0.0.1``) and 8765
+(Foxglove's default) unless the config or ``--host`` / ``--port`` say otherwise; serving beyond loopback is an explicit choice, as
 for Zenoh.
 
 Threads: the Zenoh callbacks only append the payload to a bounded queue per topic (full:
@@ -28,11 +36,22 @@ from typing import Any
 
 import foxglove
 import zenoh
+from foxglove.channels import CompressedImageChannel
+from foxglove.messages import CompressedImage, Timestamp
 
 from rtdom.config import Config
-from rtdom.runtime.record_json import TOPIC_TYPES, encode, message_dict, schema_of_topic, topics
+from rtdom.runtime.record_json import (
+    TOPIC_TYPES,
+    camera_topic,
+    encode,
+    message_dict,
+    schema_of_topic,
+    topics,
+)
 from rtdom.transport import keys
 from rtdom.transport.base import MessageError
+from rtdom.transport.messages import RgbdFrameMsg
+from rtdom.transport.session import LatestValue
 
 log = logging.getLogger("rtdom.view")
 
@@ -76,6 +95,7 @@ class Viewer:
         *,
         host: str = DEFAULT_HOST,
         port: int = DEFAULT_PORT,
+        record: str | None = None,
     ) -> None:
         self.cfg = cfg
         names = topics(cfg.robot, cfg.perception.name)
@@ -101,6 +121,17 @@ class Viewer:
             "features": keys.features(cfg.perception.name, robot),
         }
         self.feeds = [_Feed(session, zkeys[k], k) for k in LIVE]
+        view = cfg.view
+        self.camera: LatestValue[RgbdFrameMsg] | None = None
+        self.camera_channel: CompressedImageChannel | None = None
+        self.images = 0
+        if view.camera_hz > 0:
+            self.camera = LatestValue(session, keys.camera_rgbd(robot), RgbdFrameMsg)
+            self.camera_channel = CompressedImageChannel(camera_topic(robot), context=self.context)
+        self._camera_period_ns = round(1e9 / view.camera_hz) if view.camera_hz > 0 else 0
+        self._next_image_ns = 0
+        #: The MCAP file of ``--record`` (foxglove-sdk writes what the server serves).
+        self.mcap = foxglove.open_mcap(record, context=self.context) if record else None
         #: Messages served, and payloads that did not decode (counted, skipped).
         self.served = 0
         self.decode_errors = 0
@@ -129,8 +160,35 @@ class Viewer:
                     continue
                 channel.log(data, log_time=t_ns)
                 n += 1
+        n += self._pump_camera()
         self.served += n
         return n
+
+    def _pump_camera(self) -> int:
+        """The newest camera frame as JPEG, at most every ``1 / view.camera_hz``."""
+        if self.camera is None or self.camera_channel is None:
+            return 0
+        now = time.monotonic_ns()
+        if now < self._next_image_ns:
+            return 0
+        rec = self.camera.take()
+        if rec is None:
+            return 0
+        self._next_image_ns = now + self._camera_period_ns
+        jpeg = camera_jpeg(rec.msg, self.cfg.view.jpeg_quality)
+        if jpeg is None:
+            self.decode_errors += 1
+            return 0
+        # Stamped with the wall-clock time of the encoding: the frame's stamp is monotonic.
+        image = CompressedImage(
+            timestamp=Timestamp.from_epoch_secs(time.time()),
+            frame_id="camera",
+            data=jpeg,
+            format="jpeg",
+        )
+        self.camera_channel.log(image, log_time=time.time_ns())
+        self.images += 1
+        return 1
 
     def run(self, period_s: float = 0.02) -> None:
         """Pump every ``period_s`` [s] until :attr:`stop_requested` is set."""
@@ -148,6 +206,10 @@ class Viewer:
     def close(self) -> None:
         for feed in self.feeds:
             feed.close()
+        if self.camera is not None:
+            self.camera.close()
+        if self.mcap is not None:
+            self.mcap.close()
         self.server.stop()
 
     def __enter__(self) -> Viewer:
@@ -155,6 +217,15 @@ class Viewer:
 
     def __exit__(self, *exc: object) -> None:
         self.close()
+
+
+def camera_jpeg(frame: RgbdFrameMsg, quality: int) -> bytes | None:
+    """The frame's RGB image as JPEG bytes; None if OpenCV cannot encode it."""
+    import cv2
+
+    bgr = cv2.cvtColor(frame.rgb, cv2.COLOR_RGB2BGR)
+    ok, jpeg = cv2.imencode(".jpg", bgr, [cv2.IMWRITE_JPEG_QUALITY, int(quality)])
+    return jpeg.tobytes() if ok else None
 
 
 def describe(viewer: Viewer, host: str) -> str:
@@ -165,4 +236,4 @@ def describe(viewer: Viewer, host: str) -> str:
     )
 
 
-__all__ = ["DEFAULT_HOST", "DEFAULT_PORT", "Viewer", "describe"]
+__all__ = ["DEFAULT_HOST", "DEFAULT_PORT", "Viewer", "camera_jpeg", "describe"]
