@@ -86,7 +86,7 @@ LAYERS: tuple[Row, ...] = (
     Row(
         3,
         ("rtdom.runtime", "rtdom.config"),
-        "loop clock, deadline monitor, controller loop, daemon, servo, sim and perception processes, lockstep, goals, telemetry, reports; the top-level config composing every section",
+        "loop clock, deadline monitor, controller loop, daemon, servo, sim and perception processes, lockstep, goals, run recordings (MCAP), reports, the live Foxglove view; the top-level config composing every section",
     ),
     Row(
         4,

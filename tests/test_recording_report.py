@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import time
 from pathlib import Path
 
 import numpy as np
@@ -84,3 +85,23 @@ def test_cli_report_writes_html_and_plots(tmp_path: Path, capsys) -> None:  # ty
 def test_cli_report_on_a_folder_without_a_recording_fails_cleanly(tmp_path: Path, capsys) -> None:  # type: ignore[no-untyped-def]
     assert main(["report", "latency", str(tmp_path)]) == 1
     assert "no recording.mcap" in capsys.readouterr().err
+
+
+def test_a_failing_disk_stops_the_writer_and_the_loop_drops_and_counts(tmp_path: Path) -> None:
+    rec = RunRecorder(tmp_path, {"rate_hz": 30.0}, queue_len=16, flush_s=0.01)
+
+    def full(*_: object) -> None:
+        raise OSError(28, "No space left on device")
+
+    rec._file.flush = full  # type: ignore[method-assign]
+    rec.row()
+    rec.commit()
+    deadline = time.monotonic() + 10.0
+    while not rec.failed and time.monotonic() < deadline:
+        time.sleep(0.01)
+    assert "No space left" in rec.failed
+    for _ in range(40):  # the ring fills (nobody drains it) and then drops; never blocks
+        rec.row()
+        rec.commit()
+    assert rec.dropped == 40 - 16  # the first row was taken before the flush failed
+    rec.close()  # does not raise

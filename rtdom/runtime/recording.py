@@ -130,6 +130,8 @@ class RunRecorder:
         # MCAP log times are wall-clock ns (Foxglove shows dates); rows and messages carry
         # monotonic stamps, shifted by this offset taken once at start-up.
         self._epoch_offset_ns = time.time_ns() - time.monotonic_ns()
+        #: Why the writer stopped (a write failed: disk full, …); "" while it writes.
+        self.failed = ""
         self._stop = threading.Event()
         self._closed = False
         self._thread = threading.Thread(target=self._run, name="rtdom-recorder", daemon=True)
@@ -179,8 +181,15 @@ class RunRecorder:
     # -- writer thread ---------------------------------------------------------------------
 
     def _run(self) -> None:
-        while not self._stop.wait(self._flush_s):
-            self._drain()
+        try:
+            while not self._stop.wait(self._flush_s):
+                self._drain()
+        except OSError as exc:  # the disk: stop writing, the loop goes on (and drops, counted)
+            self._fail(exc)
+
+    def _fail(self, exc: OSError) -> None:
+        self.failed = f"{self.path}: {exc}"
+        log.error("recording stopped: %s; records from now on are dropped", self.failed)
 
     def _drain(self) -> None:
         w, cap = self._writer, self.capacity
@@ -219,9 +228,14 @@ class RunRecorder:
         self._closed = True
         self._stop.set()
         self._thread.join()
-        self._drain()
-        self._writer.finish()
-        self._file.close()
+        try:
+            if not self.failed:
+                self._drain()
+                self._writer.finish()
+        except OSError as exc:
+            self._fail(exc)
+        finally:
+            self._file.close()
 
     def __enter__(self) -> RunRecorder:
         return self
