@@ -234,8 +234,11 @@ class RunRecorder:
                 self._writer.finish()
         except OSError as exc:
             self._fail(exc)
-        finally:
-            self._file.close()
+        try:
+            self._file.close()  # flushes: fails again on a full disk, already reported
+        except OSError as exc:
+            if not self.failed:
+                self._fail(exc)
 
     def __enter__(self) -> RunRecorder:
         return self
