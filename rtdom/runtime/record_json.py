@@ -65,6 +65,12 @@ TICK_DTYPE = np.dtype(
     ]
 )
 STAGE_NAMES = [s.label for s in Stage]
+#: The integer columns, written as they are.
+_INT_COLUMNS = tuple(
+    n
+    for n in TICK_DTYPE.names or ()
+    if TICK_DTYPE[n].kind in "iu" and TICK_DTYPE[n].ndim == 0 and n != "mode"
+)
 _MODES = list(DaemonMode)
 _ARMS = ("left", "right")
 
@@ -149,24 +155,7 @@ def tick_dict(row: np.void) -> dict[str, Any]:
     """A :data:`TICK_DTYPE` row as a JSON-ready dict; the per-stage durations by stage name,
     joint targets and TCPs by arm, ``mode`` the mode's name (``mode_code`` its index)."""
     mode = int(row["mode"])
-    d: dict[str, Any] = {
-        name: int(row[name])
-        for name in (
-            "tick",
-            "scheduled_ns",
-            "start_ns",
-            "jitter_ns",
-            "missed",
-            "compute_ns",
-            "wait_ns",
-            "miss_mask",
-            "feature_age_ns",
-            "feature_to_command_ns",
-            "held",
-            "hold_reason",
-            "envelope_flags",
-        )
-    }
+    d: dict[str, Any] = {name: int(row[name]) for name in _INT_COLUMNS}
     d["compute_ms"] = int(row["compute_ns"]) / 1e6
     d["stage_ns"] = dict(zip(STAGE_NAMES, row["stage_ns"].tolist(), strict=True))
     d["feature_error"] = _num(float(row["feature_error"]))
@@ -243,25 +232,7 @@ def dataclass_schema(cls: type) -> dict[str, Any]:
 
 def tick_schema() -> dict[str, Any]:
     """The JSON Schema of :func:`tick_dict`."""
-    props: dict[str, Any] = {
-        name: {"type": "integer"}
-        for name in (
-            "tick",
-            "scheduled_ns",
-            "start_ns",
-            "jitter_ns",
-            "missed",
-            "compute_ns",
-            "wait_ns",
-            "miss_mask",
-            "feature_age_ns",
-            "feature_to_command_ns",
-            "held",
-            "hold_reason",
-            "envelope_flags",
-            "mode_code",
-        )
-    }
+    props: dict[str, Any] = {name: {"type": "integer"} for name in (*_INT_COLUMNS, "mode_code")}
     props["compute_ms"] = {"type": "number"}
     props["stage_ns"] = {
         "type": "object",
