@@ -257,6 +257,13 @@ def _cmd_command(args: argparse.Namespace) -> int:
     return send_command(cfg, args.name, request_timeout_s=args.request_timeout)
 
 
+def _cmd_view(args: argparse.Namespace) -> int:
+    cfg = _load_or_exit(args.config)
+    from rtdom.runtime.client import view
+
+    return view(cfg, host=args.host, port=args.port, record=args.record, seconds=args.seconds)
+
+
 def _cmd_train(args: argparse.Namespace) -> int:
     if args.kind == "dictionary":
         from rtdom.tasks.recorder import main_build_dictionary
@@ -317,7 +324,9 @@ def build_parser() -> argparse.ArgumentParser:
     )
     run.add_argument("--config", help="TOML config (default: embedded simulated world)")
     run.add_argument("--seconds", type=float, default=None, help="stop after this long [s]")
-    run.add_argument("--run-dir", default=None, help="telemetry folder (default: runs/run-<time>)")
+    run.add_argument(
+        "--run-dir", default=None, help="run folder for recording.mcap (default: runs/run-<time>)"
+    )
     run.add_argument("-v", "--verbose", action="store_true")
     run.set_defaults(func=_cmd_run)
 
@@ -402,6 +411,22 @@ def build_parser() -> argparse.ArgumentParser:
     cmd.add_argument("--request-timeout", type=float, default=3.0, help="reply timeout [s]")
     cmd.set_defaults(func=_cmd_command)
 
+    viewp = sub.add_parser(
+        "view",
+        help="live Foxglove view of the deployment (WebSocket server; read-only: never "
+        "sends goals or commands)",
+    )
+    viewp.add_argument("--config", help="TOML config")
+    viewp.add_argument(
+        "--host", default=None, help="address to serve on (default: [view] host, loopback)"
+    )
+    viewp.add_argument("--port", type=int, default=None, help="port (default: [view] port, 8765)")
+    viewp.add_argument(
+        "--record", default=None, help="also write what is served (camera included) to this MCAP"
+    )
+    viewp.add_argument("--seconds", type=float, default=None, help="stop after S seconds")
+    viewp.set_defaults(func=_cmd_view)
+
     creds = sub.add_parser(
         "credentials",
         help="the deployment's Zenoh users file: init makes it (mode 0600), path prints where",
@@ -441,7 +466,7 @@ def build_parser() -> argparse.ArgumentParser:
     report = sub.add_parser("report", help="reports from recorded runs")
     rsub = report.add_subparsers(dest="report_command", required=True)
     lat = rsub.add_parser("latency", help="HTML page, PNG plots and p50/p99/max table of a run")
-    lat.add_argument("run", help="run folder (holds telemetry.json and telemetry.bin)")
+    lat.add_argument("run", help="run folder (holds recording.mcap)")
     lat.add_argument("--out", help="output folder (default: the run folder)")
     lat.set_defaults(func=_cmd_report_latency)
 

@@ -20,7 +20,7 @@ from rtdom.hal.egm_config import EgmConfig, EgmEmulatorConfig
 from rtdom.hal.rws_config import RwsConfig
 from rtdom.motion.config import EnvelopeConfig, IKConfig
 from rtdom.perception.config import PerceptionConfig
-from rtdom.runtime.config import DaemonConfig, LoopConfig
+from rtdom.runtime.config import DaemonConfig, LoopConfig, ViewConfig
 from rtdom.runtime.proc_config import CameraConfig, ServoConfig, SimConfig
 from rtdom.schema import ConfigError, build, param
 from rtdom.transport.config import ZenohConfig
@@ -59,6 +59,7 @@ class Config:
     sim: SimConfig = param(SimConfig(), "the simulated world process (rtdom sim)")
     camera: CameraConfig = param(CameraConfig(), "the RealSense camera process (rtdom camera)")
     envelope: EnvelopeConfig = param(EnvelopeConfig(), "safety envelope applied to every δr")
+    view: ViewConfig = param(ViewConfig(), "rtdom view: the live Foxglove server (read-only)")
 
     def validate(self) -> None:
         if not self.robot or not self.robot.replace("_", "").replace("-", "").isalnum():

@@ -185,8 +185,44 @@ class LoopConfig:
 class DaemonConfig:
     """The controller daemon process (``rtdom run``)."""
 
-    runs_dir: str = param("runs", "folder for per-run telemetry (one sub-folder per run)")
-    telemetry: bool = param(True, "record per-tick telemetry to the run folder")
+    runs_dir: str = param("runs", "folder for per-run recordings (one sub-folder per run)")
+    telemetry: bool = param(
+        True,
+        "record the run to recording.mcap in the run folder (ticks, state, features, goals, "
+        "commands, events)",
+    )
+    record_messages: bool = param(
+        True,
+        "with telemetry on, record the messages too (state, features, goals, commands, "
+        "events); false: the tick rows only",
+    )
+    record_chunk_kb: int = param(
+        64, "MCAP chunk size, uncompressed [kB]; a killed daemon loses at most one", ge=4, le=65536
+    )
+    record_queue_len: int = param(
+        1024, "records handed to the recorder's thread before it drops (counted)", ge=16, le=1000000
+    )
     stop_timeout_s: float = param(
         0.8, "on SIGTERM, time allowed for the servo to bring the arms to rest [s]", gt=0.0, le=0.95
     )
+
+
+@dataclass(frozen=True)
+class ViewConfig:
+    """``rtdom view``: the live Foxglove WebSocket server (read-only)."""
+
+    host: str = param(
+        "127.0.0.1", "address the server listens on (loopback; another one is an explicit choice)"
+    )
+    port: int = param(8765, "server port (Foxglove's default)", ge=0, le=65535)
+    camera_hz: float = param(
+        5.0,
+        "camera RGB images served (and recorded with --record) as JPEG [Hz]; 0 = off",
+        ge=0.0,
+        le=30.0,
+    )
+    jpeg_quality: int = param(80, "JPEG quality of the camera images", ge=10, le=100)
+
+    def validate(self) -> None:
+        if not self.host:
+            raise ValueError("host: must not be empty")

@@ -41,7 +41,7 @@ def test_feature_rate_counts_distinct_frames_per_second() -> None:
     import numpy as np
 
     from rtdom.benchmarks.loop import feature_rate_hz
-    from rtdom.runtime.telemetry import TICK_DTYPE
+    from rtdom.runtime.recording import TICK_DTYPE
 
     rows = np.zeros(31, dtype=TICK_DTYPE)
     rows["start_ns"] = np.arange(31) * 33_333_333
