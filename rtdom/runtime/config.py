@@ -68,6 +68,14 @@ class RealtimeConfig:
     gc_slack_ms: float = param(
         1.0, "slack a tick must have left to run a young-generation GC pass [ms]", gt=0.0
     )
+    gil_switch_ms: float = param(
+        0.5,
+        "Python's GIL switch interval in this process [ms] (sys.setswitchinterval; Python's "
+        "default is 5): the longest another thread of the process (the recorder's writer, a "
+        "Zenoh callback) keeps the loop thread waiting for the GIL; 0 = leave the default",
+        ge=0.0,
+        le=100.0,
+    )
     blas_threads: int = param(
         1,
         "threads of the BLAS/LAPACK and OpenMP pools in this process; 0 = leave the "

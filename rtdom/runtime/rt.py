@@ -24,6 +24,15 @@ few times in 30 s, every tick over 10 ms of compute was that stage, and giving t
 callback threads SCHED_FIFO as well changed nothing. With one BLAS thread the call runs on
 the loop thread at its priority. ``threadpoolctl`` (scikit-learn's dependency) sets the
 limit at run time, so it holds however the process was started.
+
+GIL switch interval (``gil_switch_ms``, default 0.5 ms): SCHED_FIFO does not reach the GIL.
+When another thread of the process holds it (the recorder's writer encoding a batch, a Zenoh
+callback), the loop thread asks for it and waits until the holder gives it up, which Python
+forces only after the switch interval (5 ms by default: a whole stage budget). Measured
+with the recorder's writer thread (``tools/bench_loop.py --seconds 60 --rt-priority 50
+--camera markers``, two pairs back to back): 6 and 5 deadline misses in the measured window
+with Python's 5 ms, every miss of those runs in the publish stage (where the loop hands its
+records to the recorder), against 0 and 2 with 0.5 ms.
 """
 
 from __future__ import annotations
@@ -34,6 +43,7 @@ import gc
 import logging
 import os
 import platform
+import sys
 from collections.abc import Callable
 from dataclasses import dataclass
 
@@ -59,6 +69,7 @@ class RealtimeState:
     memory_locked: bool = False
     gc_frozen: bool = False
     blas_threads: int = 0  #: 0 when the BLAS pools keep their default size
+    gil_switch_ms: float = 0.0  #: 0 when Python's default switch interval is kept
 
 
 def _mlockall(flags: int) -> int:
@@ -160,6 +171,14 @@ def _apply_blas_threads(n: int, state: RealtimeState) -> tuple[str, int]:
     return f"BLAS threads limited to {n}", logging.INFO
 
 
+def _apply_gil_switch(ms: float, state: RealtimeState) -> tuple[str, int]:
+    if ms == 0:
+        return "GIL switch interval: Python's default (gil_switch_ms = 0)", logging.INFO
+    sys.setswitchinterval(ms * 1e-3)
+    state.gil_switch_ms = ms
+    return f"GIL switch interval set to {ms:g} ms", logging.INFO
+
+
 def _apply_gc(enabled: bool, state: RealtimeState) -> tuple[str, int]:
     if not enabled:
         return "garbage collector left automatic (gc_freeze = false)", logging.INFO
@@ -184,8 +203,8 @@ def apply_realtime(
     """Apply the real-time options of ``cfg`` to the calling (loop) thread; never raises.
 
     Order: CPU affinity first (so later allocations are local to the pinned CPU), then
-    memory locking, then SCHED_FIFO, the BLAS thread limit, and last the GC freeze (everything allocated by then
-    is frozen). Returns the log lines, each also logged (refusals at WARNING). Pass a
+    memory locking, then SCHED_FIFO, the BLAS thread limit, the GIL switch interval, and last
+    the GC freeze (everything allocated by then is frozen). Returns the log lines, each also logged (refusals at WARNING). Pass a
     :class:`RealtimeState` to learn what was achieved.
     """
     log = logger or _log
@@ -196,6 +215,7 @@ def apply_realtime(
         _apply_mlock(cfg.mlock, st),
         _apply_fifo(cfg.sched_fifo_priority, st),
         _apply_blas_threads(cfg.blas_threads, st),
+        _apply_gil_switch(cfg.gil_switch_ms, st),
         _apply_gc(cfg.gc_freeze, st),
     ):
         log.log(level, "%s", line)

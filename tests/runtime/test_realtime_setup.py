@@ -6,6 +6,7 @@ import errno
 import gc
 import logging
 import os
+import sys
 import weakref
 from collections.abc import Iterator
 
@@ -21,7 +22,9 @@ from rtdom.runtime.config import RealtimeConfig
 def _keep_gc_and_affinity() -> Iterator[None]:
     cpus = os.sched_getaffinity(0)
     blas = ThreadpoolController().info()
+    switch_s = sys.getswitchinterval()
     yield
+    sys.setswitchinterval(switch_s)
     rt.restore_gc()
     os.sched_setaffinity(0, cpus)
     for pool in blas:  # the pools' sizes as they were (apply_realtime limits them for good)
@@ -29,12 +32,13 @@ def _keep_gc_and_affinity() -> Iterator[None]:
 
 
 def test_everything_off_says_so() -> None:
-    lines = rt.apply_realtime(RealtimeConfig(gc_freeze=False, blas_threads=0))
+    lines = rt.apply_realtime(RealtimeConfig(gc_freeze=False, blas_threads=0, gil_switch_ms=0.0))
     assert lines == [
         "CPU affinity off (cpu_affinity = [])",
         "memory locking off (mlock = false)",
         "SCHED_FIFO off (sched_fifo_priority = 0)",
         "BLAS threads: library default (blas_threads = 0)",
+        "GIL switch interval: Python's default (gil_switch_ms = 0)",
         "garbage collector left automatic (gc_freeze = false)",
     ]
     assert gc.isenabled()
@@ -50,6 +54,14 @@ def test_blas_pools_are_limited_to_one_thread_by_default() -> None:
     pools = [p for p in threadpool_info() if p["user_api"] == "blas"]
     assert pools and all(p["num_threads"] == 1 for p in pools)
     assert state.blas_threads == 1
+
+
+def test_the_gil_switch_interval_is_shortened_by_default() -> None:
+    # Another thread holding the GIL keeps the SCHED_FIFO loop waiting up to the interval.
+    state = rt.RealtimeState()
+    lines = rt.apply_realtime(RealtimeConfig(gc_freeze=False), state=state)
+    assert "GIL switch interval set to 0.5 ms" in lines
+    assert abs(sys.getswitchinterval() - 0.0005) < 1e-9 and state.gil_switch_ms == 0.5
 
 
 def test_affinity_to_the_current_cpu_set_works() -> None:
