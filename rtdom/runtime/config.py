@@ -69,7 +69,7 @@ class RealtimeConfig:
         1.0, "slack a tick must have left to run a young-generation GC pass [ms]", gt=0.0
     )
     gil_switch_ms: float = param(
-        0.5,
+        0.1,
         "Python's GIL switch interval in this process [ms] (sys.setswitchinterval; Python's "
         "default is 5): the longest another thread of the process (the recorder's writer, a "
         "Zenoh callback) keeps the loop thread waiting for the GIL; 0 = leave the default",

@@ -25,14 +25,16 @@ callback threads SCHED_FIFO as well changed nothing. With one BLAS thread the ca
 the loop thread at its priority. ``threadpoolctl`` (scikit-learn's dependency) sets the
 limit at run time, so it holds however the process was started.
 
-GIL switch interval (``gil_switch_ms``, default 0.5 ms): SCHED_FIFO does not reach the GIL.
+GIL switch interval (``gil_switch_ms``, default 0.1 ms): SCHED_FIFO does not reach the GIL.
 When another thread of the process holds it (the recorder's writer encoding a batch, a Zenoh
 callback), the loop thread asks for it and waits until the holder gives it up, which Python
 forces only after the switch interval (5 ms by default: a whole stage budget). Measured
 with the recorder's writer thread (``tools/bench_loop.py --seconds 60 --rt-priority 50
 --camera markers``, two pairs back to back): 6 and 5 deadline misses in the measured window
 with Python's 5 ms, every miss of those runs in the publish stage (where the loop hands its
-records to the recorder), against 0 and 2 with 0.5 ms.
+records to the recorder), against 0 and 2 with 0.5 ms; then 0.5 ms against 0.1 ms (60 s
+each): 4 misses and ``tick_jitter`` p99 0.37 ms, against 0 misses and p99 0.012 ms (the
+loop thread waking at its slot waits for the GIL too).
 """
 
 from __future__ import annotations

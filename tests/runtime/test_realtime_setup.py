@@ -60,8 +60,8 @@ def test_the_gil_switch_interval_is_shortened_by_default() -> None:
     # Another thread holding the GIL keeps the SCHED_FIFO loop waiting up to the interval.
     state = rt.RealtimeState()
     lines = rt.apply_realtime(RealtimeConfig(gc_freeze=False), state=state)
-    assert "GIL switch interval set to 0.5 ms" in lines
-    assert abs(sys.getswitchinterval() - 0.0005) < 1e-9 and state.gil_switch_ms == 0.5
+    assert "GIL switch interval set to 0.1 ms" in lines
+    assert abs(sys.getswitchinterval() - 0.0001) < 1e-9 and state.gil_switch_ms == 0.1
 
 
 def test_affinity_to_the_current_cpu_set_works() -> None:
