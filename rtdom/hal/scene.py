@@ -68,6 +68,11 @@ Physics (why these settings)
 
 The scripted human's two mocap bodies ``human/hand_v2`` and ``human/hand_v3`` exist for the
 cloth only; the other objects are held by the robot alone.
+
+The occluder (``cfg.occluder.enabled``, off by default) is one mocap body
+:data:`OCCLUDER_BODY` with an opaque grey box geom, visual only (``contype = conaffinity =
+0``: it never touches the object or the robot); the world moves it along its scripted path
+(:mod:`rtdom.world.occluder`). It is built out of view, at the path's start.
 """
 
 from __future__ import annotations
@@ -98,6 +103,7 @@ __all__ = [
     "HOME_TCP_POS_BASE_M",
     "HOME_TCP_RPY_BASE_RAD",
     "HUMAN_MOCAP_BODIES",
+    "OCCLUDER_BODY",
     "TABLE_TOP_Z_M",
     "GraspPoint",
     "SceneLayout",
@@ -147,6 +153,8 @@ CAMERA_NAME = "camera"
 #: Holder name (world.objects) → mocap body of the scripted human.
 HUMAN_MOCAP_BODIES: dict[str, str] = {"human_v2": "human/hand_v2", "human_v3": "human/hand_v3"}
 _HAND_RADIUS_M = 0.03
+#: The occluder's mocap body (and its geom).
+OCCLUDER_BODY = "occluder"
 _SITE_GROUP_HIDDEN = 5  # sites the camera must not see (grasp anchors)
 
 
@@ -334,6 +342,15 @@ def _base_xml(cfg: WorldConfig, layout: SceneLayout) -> str:
             f'pos="{p[0]:.10g} {p[1]:.10g} {TABLE_TOP_Z_M + peg.height_m / 2:.10g}" '
             'rgba="0.25 0.25 0.28 1"/>'
         )
+    occluder = ""
+    if cfg.occluder.enabled:
+        occ = cfg.occluder
+        start = np.asarray(occ.centre_m) + np.array([0.0, occ.away_offset_m, 0.0])
+        occluder = (
+            f'<body name="{OCCLUDER_BODY}" mocap="true" pos="{_f(start)}">'
+            f'<geom name="{OCCLUDER_BODY}" type="box" size="{_f(occ.half_size_m)}" '
+            'rgba="0.55 0.55 0.58 1" contype="0" conaffinity="0" mass="0"/></body>'
+        )
     dt = cfg.physics_dt_s
     return f"""<mujoco model="rtdom_{cfg.object}">
   <compiler angle="radian" autolimits="true"/>
@@ -362,6 +379,7 @@ def _base_xml(cfg: WorldConfig, layout: SceneLayout) -> str:
             fovy="{cam.fovy_deg}" resolution="{cam.width_px} {cam.height_px}"/>
     {robot_body}
     {human}
+    {occluder}
     {_object_xml(layout, cfg)}
   </worldbody>
   <actuator>

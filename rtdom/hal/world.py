@@ -47,6 +47,7 @@ from rtdom.hal.scene import (
     CAMERA_NAME,
     HOME_Q_RAD,
     HUMAN_MOCAP_BODIES,
+    OCCLUDER_BODY,
     GraspPoint,
     SceneLayout,
     build_scene_xml,
@@ -56,6 +57,7 @@ from rtdom.hal.scene import (
 from rtdom.motion.description import ARMS, N_ARM_JOINTS, YUMI
 from rtdom.world.config import WorldConfig
 from rtdom.world.human import ScriptedHuman
+from rtdom.world.occluder import OccluderPath
 
 __all__ = ["RgbdRenderer", "World"]
 
@@ -129,6 +131,11 @@ class World:
             for i, holder in enumerate(("human_v2", "human_v3")):
                 body = m.body(HUMAN_MOCAP_BODIES[holder])
                 self._mocap_rows[i] = m.body_mocapid[body.id]
+        # Occluder (when configured): its mocap row; the path is drawn per seed in reset().
+        self._occluder: OccluderPath | None = None
+        self._occluder_row = -1
+        if cfg.occluder.enabled:
+            self._occluder_row = int(m.body_mocapid[m.body(OCCLUDER_BODY).id])
         # Camera.
         self._cam_id = m.camera(CAMERA_NAME).id
         self._width = cfg.camera.width_px
@@ -148,8 +155,9 @@ class World:
     def reset(self, seed: int | None = None) -> None:
         """Start an episode: arms at home (targets = home), object at rest, human at rest.
 
-        ``seed`` (default ``cfg.seed``) seeds the scripted human. The object then settles for
-        ``cfg.settle_s`` simulated seconds with the human idle, and :attr:`time_s` restarts at 0.
+        ``seed`` (default ``cfg.seed``) seeds the scripted human and the occluder's path. The
+        object then settles for ``cfg.settle_s`` simulated seconds with the human idle, and
+        :attr:`time_s` restarts at 0 (the occluder's clock).
         """
         if seed is None:
             seed = self.cfg.seed
@@ -170,6 +178,10 @@ class World:
             mujoco.mj_step(m, d, nstep=n_settle)
             self._sync_positions()
         self._time0_s = float(d.time)
+        if self.cfg.occluder.enabled:
+            self._occluder = OccluderPath(self.cfg.occluder, int(seed))
+            d.mocap_pos[self._occluder_row] = self._occluder.position_m(0.0)
+            self._sync_positions()
         # The camera is fixed in the world; record its pose once per reset.
         R_mj = d.cam_xmat[self._cam_id].reshape(3, 3)
         self._T_world_camera[:3, :3] = R_mj @ np.diag([1.0, -1.0, -1.0])
@@ -218,6 +230,9 @@ class World:
             for _ in range(n_steps):
                 d.mocap_pos[rows] = human.step(dt)
                 mujoco.mj_step(m, d)
+        if self._occluder is not None:
+            # Visual only: placing it once per call (not per physics step) changes no physics.
+            d.mocap_pos[self._occluder_row] = self._occluder.position_m(self.time_s)
         self._sync_positions()
 
     def _sync_positions(self) -> None:
@@ -381,6 +396,17 @@ class World:
         if self._human is None:
             return None
         return self.data.mocap_pos[self._mocap_rows].copy()
+
+    @property
+    def occluder(self) -> OccluderPath | None:
+        """The occluder's path of this episode (None without an occluder)."""
+        return self._occluder
+
+    def occluder_position(self) -> np.ndarray | None:
+        """The occluder's centre in the world frame [m] (a copy), or None without one."""
+        if self._occluder is None:
+            return None
+        return self.data.mocap_pos[self._occluder_row].copy()
 
     def is_finite(self) -> bool:
         """True if the physics state (qpos, qvel, qacc) has no NaN or infinity."""

@@ -1,4 +1,4 @@
-"""Config sections of the simulated world: physics, object, camera, scripted human.
+"""Config sections of the simulated world: physics, object, camera, scripted human, occluder.
 
 They live with the world's facts rather than with the HAL that builds MuJoCo from them: they
 say what the world *is* (which object, its grid, the rates, the camera, how the human moves),
@@ -62,6 +62,55 @@ class HumanConfig:
 
 
 @dataclass(frozen=True)
+class OccluderConfig:
+    """An opaque plate that slides between the camera and the object for part of an episode.
+
+    It only blocks the view (no contact). Its path and timing (:mod:`rtdom.world.occluder`)
+    are drawn per world seed; off by default (the occluded-sheet task turns it on).
+    """
+
+    enabled: bool = param(False, "put the occluder in the scene")
+    centre_m: tuple[float, float, float] = param(
+        (0.745, 0.0, 0.485),
+        "world position [m] of the plate's centre when parked over the object's middle "
+        "(default: halfway along the camera's ray to the sheet); it slides along world y",
+        length=3,
+    )
+    half_size_m: tuple[float, float, float] = param(
+        (0.005, 0.03, 0.1),
+        "half sizes of the plate along world x, y, z [m] (default: 6 cm wide, 20 cm tall)",
+        length=3,
+        gt=0.0,
+        le=0.5,
+    )
+    park_offset_m: float = param(
+        0.0375,
+        "lateral distance [m] of the parked plate from centre_m (toward the drawn side)",
+        ge=0.0,
+        le=0.5,
+    )
+    away_offset_m: float = param(
+        0.3, "lateral distance [m] of the plate from centre_m when out of view", gt=0.0, le=2.0
+    )
+    speed_m_s: float = param(0.15, "sliding speed in and out [m/s]", gt=0.0, le=2.0)
+    enter_s: tuple[float, float] = param(
+        (0.3, 1.5),
+        "interval the start of the slide-in is drawn from [s after reset]",
+        length=2,
+        ge=0.0,
+    )
+    dwell_s: tuple[float, float] = param(
+        (1.0, 3.0), "interval the time parked is drawn from [s]", length=2, ge=0.0
+    )
+
+    def validate(self) -> None:
+        if self.enter_s[0] > self.enter_s[1] or self.dwell_s[0] > self.dwell_s[1]:
+            raise ValueError("enter_s, dwell_s: each interval must be (low, high) with low <= high")
+        if self.park_offset_m >= self.away_offset_m:
+            raise ValueError("park_offset_m: must be < away_offset_m")
+
+
+@dataclass(frozen=True)
 class WorldConfig:
     """The MuJoCo world: the YuMi on a table holding one deformable object."""
 
@@ -90,6 +139,7 @@ class WorldConfig:
     )
     camera: CameraConfig = param(CameraConfig(), "RGB-D camera")
     human: HumanConfig = param(HumanConfig(), "scripted human holding v2, v3")
+    occluder: OccluderConfig = param(OccluderConfig(), "plate that hides part of the object")
 
     @property
     def physics_dt_s(self) -> float:
