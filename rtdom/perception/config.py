@@ -126,6 +126,11 @@ class PointFeaturesConfig:
         "normals turn toward this point: the camera position in the base frame [m]",
         length=3,
     )
+    require_all: bool = param(
+        False,
+        "a hidden marked point makes the point features invalid (the loop holds) instead of "
+        "computing them from the visible points",
+    )
 
 
 @dataclass(frozen=True)

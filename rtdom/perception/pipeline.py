@@ -14,6 +14,12 @@ frame. Per frame (:meth:`FramePipeline.process`):
 3. the composed vector (:class:`~rtdom.perception.spec.FeatureSet`), or an invalid result
    whose reason says why (and, for markers, which ones failed).
 
+Hidden markers: a point feature is computed from the markers found in the frame (a marker
+partly hidden is still found, and the sphere fit places its centre from the visible part).
+A marker not found at all is left out by default; with ``[perception.points] require_all``
+any marker not found makes the point features invalid, so the loop holds until it is seen
+again (a centroid of three of four markers is a different feature, not a noisy one).
+
 Frames: ``T_base_camera = inv(T_world_base) · T_world_camera``. A frame carries
 ``T_world_camera``; the pipeline is given ``T_world_base``, the robot base in the same world
 frame (a camera calibrated against the robot base gives ``T_world_camera = T_base_camera``
@@ -321,6 +327,12 @@ class FramePipeline:
                 obs = locator.locate(frame.rgb, frame.depth_m)
                 self.last_observation = obs
                 points, valid = obs.points_base_m, obs.valid
+                if self.cfg.points.require_all and not obs.all_valid:
+                    # A centroid or a surface variation of the visible subset is another
+                    # feature: one marker of the sheet's four moves c by centimetres and
+                    # makes σ of the other three exactly 0. The loop holds instead.
+                    hidden = "; ".join(dict.fromkeys(r for r in obs.reasons if r))
+                    return FeatureResult.invalid(f"not every marked point is visible ({hidden})")
         rgb = depth = None
         if frame is not None and fs.needs_image:
             rgb, depth = frame.rgb, frame.depth_m
