@@ -15,8 +15,16 @@ Seeds. Seeds 0–7 and 100–105 (and 200–209, the check of the shipped FO-GPR
 used while tuning FO-GPR (issue 12's study, ``tools/fogpr_study.py``); the README's table is
 measured on :data:`HELD_OUT_FIRST_SEED` onwards, which no tuning run ever used.
 
-Not built yet (named in :data:`NOT_BUILT`, refused with the reason): the occluded sheet (c)
-needs an occluder in the scene and features from the rendered frame; the peg-in-hole tasks
+The occluded sheet (c) is the sheet of (b) with an opaque plate that slides between the
+camera and the sheet for part of the episode (:mod:`rtdom.world.occluder`: in after 0.3–1.5 s,
+parked over one half of the sheet, both marked points of that side included, for 1–3 s, then
+out; drawn per seed), and its features come from the rendered RGB-D frame through the
+perception pipeline (``tracked``), not from the world's marker positions. A marker hidden
+from the camera makes the features invalid (``[perception.points] require_all``) and the loop
+holds until it is seen again; a partly hidden marker is still placed by the sphere fit. The
+goal is taught in full view. The time to converge includes the time held.
+
+Not built yet (named in :data:`NOT_BUILT`, refused with the reason): the peg-in-hole tasks
 (d, e) need pegs, holes and a lowering phase in the world; the towel folding task (f) needs
 the 135-D extended-FPFH feature.
 """
@@ -56,7 +64,8 @@ class Task:
     is simulated time at the control rate (30 Hz). ``explore_ticks`` is the exploration phase
     the offline GP is fitted on before it is frozen. A goal closer than ``min_start_error``
     to the start shape is redrawn (twice the tolerance: a goal the object nearly meets
-    already measures nothing).
+    already measures nothing). ``tracked``: the features come from the rendered frame
+    (:class:`~rtdom.tasks.study.EpisodeSpec`), not the world's marker positions.
     """
 
     name: str
@@ -69,6 +78,7 @@ class Task:
     time_limit_s: float = 20.0
     explore_ticks: int = 150
     min_start_error: float = 0.006
+    tracked: bool = False
 
     def max_ticks(self, control_rate_hz: float = 30.0) -> int:
         """The time limit in control ticks."""
@@ -107,6 +117,15 @@ TASKS: dict[str, Task] = {
             success=_BEND,
         ),
         Task(
+            name="sheet_occluded",
+            paper="(c) plastic sheet bending with occlusion",
+            obj="sheet_occluded",
+            features="s = [c, σ] as (b), from the rendered RGB-D frame (tracked markers); "
+            "invalid while a marker is hidden by the occluder (the loop holds)",
+            success=_BEND,
+            tracked=True,
+        ),
+        Task(
             name="cloth_corners",
             paper="4-corner cloth (the random forest's object)",
             obj="cloth",
@@ -119,8 +138,6 @@ TASKS: dict[str, Task] = {
 
 #: The paper's tasks rtdom does not build yet, with what each needs.
 NOT_BUILT: dict[str, str] = {
-    "sheet_occluded": "(c) sheet bending under occlusion: needs an occluder in the scene and "
-    "features from the rendered frame",
     "peg_in_hole": "(d) peg-in-hole, unstretchable fabric: needs pegs, holes and a lowering "
     "phase in the world",
     "peg_in_hole_stretch": "(e) peg-in-hole, stretchable fabric: as (d), with a stretchable fabric",

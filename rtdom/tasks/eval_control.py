@@ -158,6 +158,7 @@ def episode_specs(
                         explore_ticks=explore if ctl.offline else 0,
                         freeze_after_exploration=ctl.offline,
                         min_start_error=task.min_start_error,
+                        tracked=task.tracked,
                     )
                 )
     return specs

@@ -68,6 +68,12 @@ OBJECTS: dict[str, tuple[str, dict[str, Any]]] = {
     "towel": ("towel.toml", {}),
     "cloth": ("cloth.toml", {"world": {"human": {"enabled": False}}}),
     "sheet": ("sheet.toml", {}),
+    # Task (c): the sheet with the occluder sliding in and out of the camera's view; a hidden
+    # marker makes the features invalid (the loop holds) rather than a centroid of three.
+    "sheet_occluded": (
+        "sheet.toml",
+        {"world": {"occluder": {"enabled": True}}, "perception": {"points": {"require_all": True}}},
+    ),
     "fabric": ("fabric.toml", {}),
 }
 
@@ -173,7 +179,8 @@ class EpisodeSpec:
     """One episode: object, controller variant (label + config overrides), seed, and setup.
 
     ``seed`` picks the goal (:meth:`GoalRange.offsets`), the FO-GPR exploration generator
-    (unless the overrides set it) and the emulated feature noise. ``explore_ticks`` > 0 runs
+    (unless the overrides set it), the emulated feature noise and the world's own randomness
+    (the occluder's path). ``explore_ticks`` > 0 runs
     an open-loop exploration phase (:func:`explore_pairs`) on a separate world first and
     hands its pairs to the controller's ``learn`` before the goal is set (the offline GP's
     training data; an online controller keeps learning after it);
@@ -181,7 +188,11 @@ class EpisodeSpec:
     are in (the offline GP: fitted once, then frozen). ``min_start_error`` > 0: a goal whose
     error at the start is below it (the object already meets it: nothing to servo) is
     redrawn (:meth:`GoalRange.offsets` ``redraw`` 1, 2, … of the same seed, at most
-    :data:`MAX_GOAL_DRAWS`).
+    :data:`MAX_GOAL_DRAWS`). ``tracked``: the features come from the rendered RGB-D frame
+    (markers tracked by the perception pipeline) instead of the world's marker positions, in
+    the episode, its goal and its exploration. The world is reset with ``seed`` (the
+    occluder's path, when the object has one); the goal is taught on a world without the
+    occluder (a user shows the goal shape in full view).
     """
 
     obj: str
@@ -196,6 +207,7 @@ class EpisodeSpec:
     explore_ticks: int = 0
     freeze_after_exploration: bool = False
     min_start_error: float = 0.0
+    tracked: bool = False
 
 
 @dataclass
@@ -272,20 +284,28 @@ class FaultyFeatures:
 
 
 def explore_pairs(
-    cfg: Config, seed: int, ticks: int, *, radius_m: float = 0.04, step_m: float = 0.002
+    cfg: Config,
+    seed: int,
+    ticks: int,
+    *,
+    radius_m: float = 0.04,
+    step_m: float = 0.002,
+    tracked: bool = False,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Pairs ``(δs, δr)`` of an open-loop exploration phase: a random walk of the grippers.
 
     From home on a fresh world, each gripper walks in random directions of ``step_m`` per
     tick (a new direction every 15 ticks, turned back toward home beyond ``radius_m``);
     ``δs`` is the measured feature change per tick and ``δr`` the measured TCP displacement
-    (FK of the joints), as the loop forms its learning pairs. Returns arrays (n, d), (n, 6).
+    (FK of the joints), as the loop forms its learning pairs; ticks with invalid features make
+    no pair (the next pair spans the gap). ``tracked``: features from the rendered frame; the
+    world is reset with ``seed``. Returns arrays (n, d), (n, 6).
     """
     from rtdom.runtime.lockstep import make_lockstep
 
     rng = np.random.default_rng([56, int(seed)])
     S, R = [], []
-    with make_lockstep(cfg) as run:
+    with make_lockstep(cfg, tracked=tracked, seed=seed) as run:
         world, kin = run.world, run.loop.kin
         arms = ("left", "right")
         T0 = {arm: kin.fk(arm, world.joint_state(arm)[0]) for arm in arms}
@@ -310,11 +330,11 @@ def explore_pairs(
             world.step()
             sample = run.features.capture()
             r_now = np.stack([kin.fk(a, world.joint_state(a)[0])[:3, 3] for a in arms])
-            if sample.valid:
+            if sample.valid:  # a pair spans the ticks since the last valid sample
                 S.append(sample.values - s_prev)
                 R.append((r_now - r_prev).reshape(-1))
                 s_prev = sample.values.copy()
-            r_prev = r_now
+                r_prev = r_now
     return np.array(S), np.array(R)
 
 
@@ -334,8 +354,15 @@ def run_episode(spec: EpisodeSpec) -> EpisodeResult:
         | EnvelopeFlag.SEPARATION_MIN
     )
     step_mask = int(EnvelopeFlag.STEP_LEFT | EnvelopeFlag.STEP_RIGHT)
-    pairs = explore_pairs(cfg, spec.seed, spec.explore_ticks) if spec.explore_ticks else None
-    with make_lockstep(cfg) as run:
+    pairs = (
+        explore_pairs(cfg, spec.seed, spec.explore_ticks, tracked=spec.tracked)
+        if spec.explore_ticks
+        else None
+    )
+    goal_cfg = study_config(
+        spec.obj, _merge(overrides, {"world": {"occluder": {"enabled": False}}})
+    )
+    with make_lockstep(cfg, tracked=spec.tracked, seed=spec.seed) as run:
         loop = run.loop
         home = np.stack(
             [loop.kin.fk(a, run.world.joint_state(a)[0])[:3, 3] for a in ("left", "right")]
@@ -343,7 +370,7 @@ def run_episode(spec: EpisodeSpec) -> EpisodeResult:
         s_home = run.features.latest().values.copy()
         for redraw in range(MAX_GOAL_DRAWS):
             offsets = spec.goal_range.offsets(spec.seed, home, redraw)
-            goal = goal_from_offsets(cfg, offsets)
+            goal = goal_from_offsets(goal_cfg, offsets, tracked=spec.tracked)
             if float(np.linalg.norm(goal - s_home)) >= spec.min_start_error:
                 break
         else:
