@@ -44,7 +44,9 @@ ZERO_RANGE = GoalRange(
 def test_bad_task_and_controller_names_are_refused_with_the_valid_ones(
     capsys: pytest.CaptureFixture[str],
 ) -> None:
-    with pytest.raises(UnknownTask, match="valid tasks: cloth_corners, sheet_bend, towel_bend"):
+    with pytest.raises(
+        UnknownTask, match="valid tasks: cloth_corners, sheet_bend, sheet_occluded, towel_bend"
+    ):
         get_task("towl_bend")
     with pytest.raises(UnknownTask, match="not built yet.*peg"):
         get_task("peg_in_hole")
