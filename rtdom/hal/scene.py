@@ -46,6 +46,12 @@ Physics (why these settings)
   about three times longer. MuJoCo 4.0 integrates flex elasticity only under ``discrete`` (it
   refuses ``young`` under implicit/implicitfast), and edge constraints make elasticity
   unnecessary for cloth.
+- fabric, ``fabric_material`` "unstretchable" / "stretchable" (the peg-in-hole tasks): an
+  elastic shell with stretching and bending (:data:`FABRIC_MATERIALS`), ``integrator=
+  "discrete"``, clamped corners. The limp fabric hangs 105 mm below the grasp line; edge
+  equality constraints yield to the arms (17–18 mm of a 20 mm pull), so neither fabric uses
+  them (measurements in :mod:`rtdom.tasks.peg_in_hole`). The pegs stand where
+  :func:`~rtdom.world.objects.peg_positions_world` puts them (``peg_offset``).
 - towel: 1-D discrete elastic rod (bending, ``young`` 2e5 Pa, radius 2 cm) with edge equality
   (rods have no stretching elasticity), ``integrator="discrete"``, ``CG``. Each end is clamped:
   the end vertex and its neighbour are both connected to the gripper, so turning a gripper
@@ -90,10 +96,12 @@ from rtdom.motion.description import (
     mjcf_robot_xml,
 )
 from rtdom.world.config import WorldConfig
-from rtdom.world.objects import ObjectSpec, object_spec
+from rtdom.world.objects import ObjectSpec, object_spec, peg_positions_world
 
 __all__ = [
     "CAMERA_NAME",
+    "FABRIC_MATERIALS",
+    "FabricMaterial",
     "HOME_Q_RAD",
     "HOME_TCP_POS_BASE_M",
     "HOME_TCP_RPY_BASE_RAD",
@@ -233,7 +241,8 @@ def scene_layout(cfg: WorldConfig) -> SceneLayout:
             )
         )
     has_human = any(g.holder in HUMAN_MOCAP_BODIES for g in obj.grasps)
-    integrator = "implicitfast" if obj.name in ("cloth", "fabric") else "discrete"
+    edge_only = obj.name == "cloth" or (obj.name == "fabric" and cfg.fabric_material == "limp")
+    integrator = "implicitfast" if edge_only else "discrete"
     return SceneLayout(
         object=obj,
         T_world_base=T_world_base,
@@ -245,6 +254,41 @@ def scene_layout(cfg: WorldConfig) -> SceneLayout:
         integrator=integrator,
         solver="CG",
     )
+
+
+@dataclass(frozen=True)
+class FabricMaterial:
+    """Flex physics of a peg-in-hole fabric (``WorldConfig.fabric_material``).
+
+    An elastic shell with stretching and bending (``elastic2d="both"``): ``young_pa`` [Pa],
+    ``poisson``, ``thickness_m`` [m] (the shell thickness in its stiffness, not the collision
+    radius), ``damping_s`` [s] (MuJoCo's flex elasticity damping). MuJoCo takes one Young's
+    modulus for both, so the in-plane stiffness E·t and the bending stiffness E·t³/12 are
+    set through E and t together: both fabrics bend alike (E·t³/12 ≈ 0.068 N·m) and differ
+    in stretch by 100× (E·t 1e5 against 900 N/m). Measurements: :mod:`rtdom.tasks.peg_in_hole`.
+    """
+
+    young_pa: float
+    poisson: float
+    thickness_m: float
+    damping_s: float
+
+    @property
+    def stretch_n_per_m(self) -> float:
+        """In-plane stiffness E·t [N/m]."""
+        return self.young_pa * self.thickness_m
+
+    @property
+    def bending_n_m(self) -> float:
+        """Bending stiffness E·t³/12 [N·m]."""
+        return self.young_pa * self.thickness_m**3 / 12.0
+
+
+#: The peg-in-hole fabrics (chosen and measured in :mod:`rtdom.tasks.peg_in_hole`).
+FABRIC_MATERIALS: dict[str, FabricMaterial] = {
+    "unstretchable": FabricMaterial(3.5e7, 0.3, 0.00285, 0.002),
+    "stretchable": FabricMaterial(3.0e4, 0.3, 0.03, 0.002),
+}
 
 
 def _f(v: np.ndarray | tuple[float, ...] | list[float]) -> str:
@@ -280,7 +324,13 @@ def _object_xml(layout: SceneLayout, cfg: WorldConfig) -> str:
         f'element="{elements}" radius="{obj.radius_m}" mass="{obj.mass_kg}" rgba="{rgba}">'
     )
     contact = '<contact selfcollide="none" condim="3" friction="0.6"/>'
-    if obj.name in ("cloth", "fabric"):
+    if obj.name == "fabric" and cfg.fabric_material != "limp":
+        m = FABRIC_MATERIALS[cfg.fabric_material]
+        body = (
+            f'<elasticity young="{m.young_pa:g}" poisson="{m.poisson:g}" '
+            f'thickness="{m.thickness_m:g}" damping="{m.damping_s:g}" elastic2d="both"/>'
+        )
+    elif obj.name in ("cloth", "fabric"):
         body = (
             f'<edge equality="true" damping="0.002" solref="{tc:.6g} 1"/>'
             # A flat, inextensible cloth held at its corners: no elasticity (see module doc).
@@ -327,8 +377,8 @@ def _base_xml(cfg: WorldConfig, layout: SceneLayout) -> str:
                 'rgba="0.85 0.65 0.55 1" contype="0" conaffinity="0" mass="0"/></body>'
             )
     pegs = ""
-    for peg in layout.object.pegs:
-        p = layout.T_world_object @ np.array([peg.xy_m[0], peg.xy_m[1], 0.0, 1.0])
+    peg_xy = peg_positions_world(layout.object, layout.T_world_object, cfg.peg_offset)
+    for peg, p in zip(layout.object.pegs, peg_xy, strict=True):
         pegs += (
             f'<geom name="{peg.name}" type="cylinder" size="{peg.radius_m} {peg.height_m / 2}" '
             f'pos="{p[0]:.10g} {p[1]:.10g} {TABLE_TOP_Z_M + peg.height_m / 2:.10g}" '

@@ -4,6 +4,8 @@ All points are (N, 3) float [m] in one frame (the robot base frame in rtdom); a 
 ``valid`` mask (an occluded marker is invalid) selects the observed ones. The features:
 
 * :class:`Centroid` c = (p_1 + … + p_K) / K over the observed points, 3-D [m];
+* :class:`Midpoints` ρ = [(p_1 + p_2)ᵀ/2 … ], 3N/2-D [m]: the centres of consecutive pairs
+  of points (a hole marked at two diagonal corners); needs every point observed;
 * :class:`Positions` ρ = [p_1ᵀ … p_Nᵀ], 3N-D [m]; needs every point observed;
 * :class:`Distance` d = ‖p_i − p_j‖² [m²] (the paper's squared distance) and
   :class:`Distances` for every pair i < j, in the order (0,1), (0,2), …, (1,2), …;
@@ -38,6 +40,7 @@ __all__ = [
     "Distance",
     "Distances",
     "ExtendedFpfh",
+    "Midpoints",
     "Positions",
     "SurfaceVariation",
     "estimate_normals",
@@ -280,6 +283,31 @@ class Positions:
         if p is None:
             return FeatureResult.invalid(f"positions: {why}")
         return FeatureResult.ok(p.reshape(-1))
+
+
+class Midpoints:
+    """ρ = the midpoints of feedback points (1, 2), (3, 4), …, 3N/2-D [m].
+
+    The paper's peg-in-hole feature is the hole centres' positions; a hole's centre is no
+    point of the fabric, so each hole carries markers on two diagonal corners and its centre
+    is their midpoint. Every point must be observed; N must be even.
+    """
+
+    name = "midpoints"
+
+    def __init__(self, n_points: int) -> None:
+        if n_points < 2 or n_points % 2:
+            raise ValueError(
+                f"n_points: midpoints needs an even number of feedback points (got {n_points})"
+            )
+        self.n_points = n_points
+        self.dim = 3 * (n_points // 2)
+
+    def __call__(self, points: np.ndarray, valid: np.ndarray | None = None) -> FeatureResult:
+        p, why = _select_all(points, valid, self.n_points)
+        if p is None:
+            return FeatureResult.invalid(f"midpoints: {why}")
+        return FeatureResult.ok(0.5 * (p[0::2] + p[1::2]).reshape(-1))
 
 
 class Distance:

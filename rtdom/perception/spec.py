@@ -8,6 +8,7 @@ spec                     kind   vector
 =======================  =====  =====================================================
 ``centroid``             point  3 [m]
 ``positions``            point  3N [m]
+``midpoints``            point  3N/2 [m], centres of points (1, 2), (3, 4), …
 ``distance(i, j)``       point  1 [m²], ‖p_i − p_j‖²
 ``distances``            point  N(N−1)/2 [m²]
 ``surface_variation``    point  1 (mean σ) or N (``per_point=true``); ``k=``, ``radius=``
@@ -40,6 +41,7 @@ from rtdom.perception.points import (
     Distance,
     Distances,
     ExtendedFpfh,
+    Midpoints,
     Positions,
     SurfaceVariation,
 )
@@ -171,6 +173,11 @@ def _b_positions(spec: Spec, cfg: PerceptionConfig, n: int | None) -> PointFeatu
     return Positions(_need_n(spec, n))
 
 
+def _b_midpoints(spec: Spec, cfg: PerceptionConfig, n: int | None) -> PointFeature:
+    _take(spec, (), ())
+    return Midpoints(_need_n(spec, n))
+
+
 def _b_distance(spec: Spec, cfg: PerceptionConfig, n: int | None) -> PointFeature:
     a = _take(spec, ("i", "j"), ())
     i, j = _int(spec, "i", a["i"]), _int(spec, "j", a["j"])
@@ -260,6 +267,7 @@ def _b_color_hist(spec: Spec, cfg: PerceptionConfig, n: int | None) -> ImageFeat
 FEATURES: dict[str, _Entry] = {
     "centroid": _Entry("point", _b_centroid),
     "positions": _Entry("point", _b_positions),
+    "midpoints": _Entry("point", _b_midpoints),
     "distance": _Entry("point", _b_distance),
     "distances": _Entry("point", _b_distances),
     "surface_variation": _Entry("point", _b_surface_variation),

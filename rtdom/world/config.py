@@ -15,6 +15,8 @@ from typing import Literal
 from rtdom.schema import param
 
 ObjectName = Literal["cloth", "towel", "sheet", "fabric"]
+#: The fabric's material (the scene's physics for each: :mod:`rtdom.hal.scene`).
+FabricMaterial = Literal["limp", "unstretchable", "stretchable"]
 
 
 @dataclass(frozen=True)
@@ -73,6 +75,20 @@ class WorldConfig:
     seed: int = param(0, "seed of the scripted human and any world randomness", ge=0)
     cloth_grid: tuple[int, int] = param(
         (13, 15), "cloth vertices along its 0.30 m and 0.35 m edges", length=2, ge=5, le=60
+    )
+    fabric_material: FabricMaterial = param(
+        "limp",
+        "the fabric's material: limp (inextensible, no bending stiffness), unstretchable "
+        "(inextensible with bending stiffness: peg-in-hole (d)), stretchable (elastic "
+        "membrane with bending: peg-in-hole (e))",
+    )
+    peg_offset: tuple[float, float, float] = param(
+        (0.0, 0.0, 0.0),
+        "the fabric's pegs moved as a pair from their nominal place: (dx [m], dy [m], "
+        "yaw [deg] about the pair's midpoint), world frame (peg-in-hole goals, per seed)",
+        length=3,
+        ge=-45.0,
+        le=45.0,
     )
     joint_kp: float = param(400.0, "position actuator gain of every arm joint [N·m/rad]", gt=0.0)
     robot_base_pos_m: tuple[float, float, float] = param(

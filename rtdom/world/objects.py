@@ -29,7 +29,7 @@ object     size [m]      grid   grasps (holder)
 cloth      0.30 × 0.35   13×15  v0=0 (left), v1=12 (right), v2=182 (human), v3=194 (human)
 towel      0.30 long     16     v0=0 + 1 (left), v1=15 + 14 (right): clamped ends
 sheet      0.30 × 0.20   9×7    v0=0 + 9 (left), v1=8 + 17 (right): clamped corners
-fabric     0.30 × 0.20   13×9   v0=0 (left), v1=12 (right); holes at cells (3,5) and (8,5)
+fabric     0.30 × 0.20   13×9   v0=0 + 13 (left), v1=12 + 25 (right); holes (3,5), (8,5)
 =========  ============  =====  ================================================================
 
 Marked feedback points (four per object, colours red, green, blue, yellow in that order:
@@ -43,8 +43,9 @@ config):
 - fabric 13×9: two diagonal corners per hole, so each hole's centre is the midpoint of its
   pair: hole ``left`` (3,5)=68 and (4,6)=82, hole ``right`` (8,5)=73 and (9,6)=87.
 
-The fabric's pegs stand on the table under the hole centres of the flat rest layout, object
-coordinates (0.0875, 0.1375) and (0.2125, 0.1375).
+The fabric's pegs (0.10 m tall, 6 mm radius) stand on the table under the hole centres of the
+flat rest layout, object coordinates (0.0875, 0.1375) and (0.2125, 0.1375), moved as a pair by
+``WorldConfig.peg_offset`` (:func:`peg_positions_world`).
 """
 
 from __future__ import annotations
@@ -67,6 +68,7 @@ __all__ = [
     "PegSpec",
     "grid_index",
     "object_spec",
+    "peg_positions_world",
     "sim_marker_radius_m",
 ]
 
@@ -300,9 +302,13 @@ def _fabric() -> ObjectSpec:
     nx, ny, lx, ly = 13, 9, 0.30, 0.20
     holes = ((3, 5), (8, 5))
     dx, dy = lx / (nx - 1), ly / (ny - 1)
+    # Clamped corners, as the sheet's: each gripper holds a strip of the near edge's side, so
+    # a fabric with bending stiffness is carried out level rather than pivoting on a point.
     grasps = (
         GraspSpec("v0", grid_index(0, 0, nx), "left"),
+        GraspSpec("v0_clamp", grid_index(0, 1, nx), "left", primary=False),
         GraspSpec("v1", grid_index(nx - 1, 0, nx), "right"),
+        GraspSpec("v1_clamp", grid_index(nx - 1, 1, nx), "right", primary=False),
     )
     (ax, ay), (bx, by) = holes
     markers = _markers(
@@ -315,7 +321,7 @@ def _fabric() -> ObjectSpec:
         ),
     )
     pegs = tuple(
-        PegSpec(f"peg_{side}", ((hx + 0.5) * dx, (hy + 0.5) * dy), 0.006, 0.05)
+        PegSpec(f"peg_{side}", ((hx + 0.5) * dx, (hy + 0.5) * dy), 0.006, 0.10)
         for side, (hx, hy) in zip(("left", "right"), holes, strict=True)
     )
     return ObjectSpec(
@@ -349,6 +355,23 @@ def object_spec(name: str, cloth_grid: tuple[int, int] = (13, 15)) -> ObjectSpec
     if name == "fabric":
         return _fabric()
     raise ValueError(f"object: unknown object {name!r}; valid: {', '.join(OBJECT_NAMES)}")
+
+
+def peg_positions_world(
+    obj: ObjectSpec, T_world_object: np.ndarray, offset: tuple[float, float, float]
+) -> np.ndarray:
+    """The (P, 2) world x, y [m] of ``obj``'s peg axes: the nominal places (under the flat
+    rest layout's hole centres, ``T_world_object`` placing the object frame) turned by
+    ``offset[2]`` [deg] about their midpoint and moved by ``offset[:2]`` [m]."""
+    if not obj.pegs:
+        return np.zeros((0, 2))
+    xy = np.array([peg.xy_m for peg in obj.pegs])
+    p = np.column_stack([xy, np.zeros(len(xy)), np.ones(len(xy))]) @ T_world_object.T
+    p = p[:, :2]
+    mid = p.mean(axis=0)
+    a = np.radians(offset[2])
+    R = np.array([[np.cos(a), -np.sin(a)], [np.sin(a), np.cos(a)]])
+    return (p - mid) @ R.T + mid + np.array(offset[:2])
 
 
 def sim_marker_radius_m(world: WorldConfig) -> float:

@@ -13,6 +13,7 @@ from rtdom.perception.points import (
     Distance,
     Distances,
     ExtendedFpfh,
+    Midpoints,
     Positions,
     SurfaceVariation,
     estimate_normals,
@@ -84,6 +85,16 @@ def test_positions_and_distances_on_known_points() -> None:
     r = Distances(3)(p)
     assert Distances(3).dim == 3
     np.testing.assert_allclose(r.values, [25.0, 4.0, 29.0])  # (0,1), (0,2), (1,2)
+
+
+def test_midpoints_are_the_centres_of_consecutive_pairs() -> None:
+    p = np.array([[0.0, 0.0, 0.0], [2.0, 2.0, 0.0], [1.0, 0.0, 1.0], [3.0, 0.0, 3.0]])
+    m = Midpoints(4)
+    assert m.dim == 6
+    np.testing.assert_array_equal(m(p).values, [1.0, 1.0, 0.0, 2.0, 0.0, 2.0])
+    assert not m(p, np.array([True, True, False, True])).valid
+    with pytest.raises(ValueError, match="even"):
+        Midpoints(3)
 
 
 def test_distance_needs_both_points_observed() -> None:
