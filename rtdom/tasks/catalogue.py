@@ -7,29 +7,37 @@ the object and its configuration file, the feature vector, how goals are made (a
 :class:`~rtdom.tasks.study.GoalRange` of gripper-pair motions, drawn per seed), the success
 criterion, the time limit, and which seeds were used for tuning.
 
-Success (every task built so far): the loop's goal manager reports the goal *reached* — the
+Success (the bending tasks): the loop's goal manager reports the goal *reached* — the
 feature error ``‖s* − s‖`` at or below the task's tolerance — within the time limit
-(:meth:`Task.succeeded`). The time to converge is the time of the tick that reached it.
+(:meth:`Task.succeeded`). The time to converge is the time of the tick that reached it. The
+peg-in-hole tasks (d, e) have their own test, on the episode's last feature vector: both holes
+on their pegs (:class:`PegInHoleTask`, :mod:`rtdom.tasks.peg_in_hole`), and their goal is a
+sequence (over the pegs, then lowered) made from the seed's peg placement.
 
 Seeds. Seeds 0–7 and 100–105 (and 200–209, the check of the shipped FO-GPR settings) were
 used while tuning FO-GPR (issue 12's study, ``tools/fogpr_study.py``); the README's table is
 measured on :data:`HELD_OUT_FIRST_SEED` onwards, which no tuning run ever used.
 
 Not built yet (named in :data:`NOT_BUILT`, refused with the reason): the occluded sheet (c)
-needs an occluder in the scene and features from the rendered frame; the peg-in-hole tasks
-(d, e) need pegs, holes and a lowering phase in the world; the towel folding task (f) needs
-the 135-D extended-FPFH feature.
+needs an occluder in the scene and features from the rendered frame; the towel folding task
+(f) needs the 135-D extended-FPFH feature.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import Any
 
-from rtdom.tasks.study import EpisodeResult, GoalRange
+import numpy as np
+
+from rtdom.config import Config
+from rtdom.tasks import peg_in_hole
+from rtdom.tasks.study import EpisodeResult, GoalRange, study_config
 
 __all__ = [
     "HELD_OUT_FIRST_SEED",
     "NOT_BUILT",
+    "PegInHoleTask",
     "TASKS",
     "TUNING_SEEDS",
     "Task",
@@ -74,6 +82,16 @@ class Task:
         """The time limit in control ticks."""
         return round(self.time_limit_s * control_rate_hz)
 
+    def episode_overrides(self, seed: int) -> dict[str, Any]:
+        """Config overrides of episode ``seed`` on top of the object's (none for a task whose
+        world is the same for every seed)."""
+        return {}
+
+    def goal_targets(self, seed: int) -> tuple[tuple[float, ...], ...]:
+        """Explicit feature targets of episode ``seed`` (empty: the goal is drawn from
+        ``goal_range``; see :attr:`~rtdom.tasks.study.EpisodeSpec.goal_targets`)."""
+        return ()
+
     def succeeded(self, result: EpisodeResult, control_rate_hz: float = 30.0) -> bool:
         """The task's success criterion on one episode: the goal reached (error ≤
         ``tolerance``) within the time limit."""
@@ -84,6 +102,39 @@ class Task:
             and result.final_error <= self.tolerance
         )
 
+
+@dataclass(frozen=True)
+class PegInHoleTask(Task):
+    """A peg-in-hole task (:mod:`rtdom.tasks.peg_in_hole`): per seed a placement of the pegs,
+    the goal over them then lowered, and success when both holes are on their pegs."""
+
+    def config(self, seed: int) -> Config:
+        """The world of episode ``seed``: the task's object with the seed's peg placement."""
+        return study_config(self.obj, self.episode_overrides(seed))
+
+    def episode_overrides(self, seed: int) -> dict[str, Any]:
+        return {"world": {"peg_offset": list(peg_in_hole.peg_offset(seed))}}
+
+    def goal_targets(self, seed: int) -> tuple[tuple[float, ...], ...]:
+        targets = peg_in_hole.goal_targets(self.config(seed))
+        return tuple(tuple(float(v) for v in row) for row in targets)
+
+    def succeeded(self, result: EpisodeResult, control_rate_hz: float = 30.0) -> bool:
+        """Both hole centres within the pegs' clearance and lowered onto them at the episode's
+        last tick, within the time limit (:func:`rtdom.tasks.peg_in_hole.inserted`)."""
+        return bool(
+            result.ticks <= self.max_ticks(control_rate_hz)
+            and peg_in_hole.inserted(np.array(result.final_features), self.config(result.seed))
+        )
+
+
+_PEG = (
+    "both hole centres within the pegs' clearance (4.5 mm horizontally) and lowered onto them "
+    "(≥ 4 mm below the peg tops, ≥ 2 cm above the table) at the episode's end"
+)
+_PEG_FEATURES = (
+    "s = ρ: the two hole centres' positions (midpoints of the holes' marked corners), 6-D, m"
+)
 
 _BEND = "goal reached: the feature error ‖s* − s‖ at or below the tolerance within the time limit"
 
@@ -114,6 +165,20 @@ TASKS: dict[str, Task] = {
             "points (1); v2, v3 held still by the scripted human",
             success=_BEND,
         ),
+        PegInHoleTask(
+            name="peg_in_hole",
+            paper="(d) peg-in-hole, unstretchable fabric",
+            obj="fabric_unstretchable",
+            features=_PEG_FEATURES,
+            success=_PEG,
+        ),
+        PegInHoleTask(
+            name="peg_in_hole_stretch",
+            paper="(e) peg-in-hole, stretchable fabric",
+            obj="fabric_stretchable",
+            features=_PEG_FEATURES,
+            success=_PEG,
+        ),
     )
 }
 
@@ -121,9 +186,6 @@ TASKS: dict[str, Task] = {
 NOT_BUILT: dict[str, str] = {
     "sheet_occluded": "(c) sheet bending under occlusion: needs an occluder in the scene and "
     "features from the rendered frame",
-    "peg_in_hole": "(d) peg-in-hole, unstretchable fabric: needs pegs, holes and a lowering "
-    "phase in the world",
-    "peg_in_hole_stretch": "(e) peg-in-hole, stretchable fabric: as (d), with a stretchable fabric",
     "towel_fold": "(f) towel folding: needs the 135-D extended-FPFH feature and its "
     "exploration phase",
 }

@@ -48,7 +48,7 @@ from typing import Any
 import numpy as np
 
 from rtdom.tasks.catalogue import HELD_OUT_FIRST_SEED, NOT_BUILT, TASKS, Task, get_task
-from rtdom.tasks.study import EpisodeResult, EpisodeSpec, summarise
+from rtdom.tasks.study import EpisodeResult, EpisodeSpec, merge_overrides, summarise
 
 __all__ = [
     "CONTROLLERS",
@@ -150,7 +150,7 @@ def episode_specs(
                     EpisodeSpec(
                         task.obj,
                         f"{task.name}/{ctl.name}",
-                        overrides,
+                        merge_overrides(task.episode_overrides(int(seed)), overrides),
                         int(seed),
                         goal_range=task.goal_range,
                         tolerance=task.tolerance,
@@ -158,6 +158,7 @@ def episode_specs(
                         explore_ticks=explore if ctl.offline else 0,
                         freeze_after_exploration=ctl.offline,
                         min_start_error=task.min_start_error,
+                        goal_targets=task.goal_targets(int(seed)),
                     )
                 )
     return specs

@@ -52,6 +52,7 @@ __all__ = [
     "HOME_SEPARATION_M",
     "OBJECTS",
     "explore_pairs",
+    "merge_overrides",
     "parse_overrides",
     "run_episode",
     "study_config",
@@ -69,6 +70,15 @@ OBJECTS: dict[str, tuple[str, dict[str, Any]]] = {
     "cloth": ("cloth.toml", {"world": {"human": {"enabled": False}}}),
     "sheet": ("sheet.toml", {}),
     "fabric": ("fabric.toml", {}),
+    # The peg-in-hole fabrics (rtdom.tasks.peg_in_hole): the feature is the two hole centres.
+    "fabric_unstretchable": (
+        "fabric.toml",
+        {"world": {"fabric_material": "unstretchable"}, "perception": {"features": ["midpoints"]}},
+    ),
+    "fabric_stretchable": (
+        "fabric.toml",
+        {"world": {"fabric_material": "stretchable"}, "perception": {"features": ["midpoints"]}},
+    ),
 }
 
 #: Draws of one seed's goal before :func:`run_episode` gives up on ``min_start_error``.
@@ -150,10 +160,15 @@ def parse_overrides(text: str) -> dict[str, Any]:
     return out
 
 
-def _merge(base: dict[str, Any], extra: dict[str, Any]) -> dict[str, Any]:
+def merge_overrides(base: dict[str, Any], extra: dict[str, Any]) -> dict[str, Any]:
+    """``extra`` merged into ``base`` (nested dicts merged, other values replaced; new dicts)."""
     out = dict(base)
     for k, v in extra.items():
-        out[k] = _merge(out[k], v) if isinstance(v, dict) and isinstance(out.get(k), dict) else v
+        out[k] = (
+            merge_overrides(out[k], v)
+            if isinstance(v, dict) and isinstance(out.get(k), dict)
+            else v
+        )
     return out
 
 
@@ -164,7 +179,7 @@ def study_config(obj: str, overrides: dict[str, Any] | None = None) -> Config:
     fname, extra = OBJECTS[obj]
     path = CONFIG_DIR / fname
     data = tomllib.loads(path.read_text())
-    data = _merge(_merge(data, extra), overrides or {})
+    data = merge_overrides(merge_overrides(data, extra), overrides or {})
     return build(Config, data, source=str(path))
 
 
@@ -196,6 +211,9 @@ class EpisodeSpec:
     explore_ticks: int = 0
     freeze_after_exploration: bool = False
     min_start_error: float = 0.0
+    #: Explicit feature targets (K rows of D), replacing the goal drawn from ``goal_range``:
+    #: one row is a single goal, several a sequence taken in row order (costs 0, 1, …).
+    goal_targets: tuple[tuple[float, ...], ...] = ()
 
 
 @dataclass
@@ -221,6 +239,8 @@ class EpisodeResult:
     #: Pairs FO-GPR's model took in (exploration + episode; a frozen model takes none); −1
     #: for the other controllers.
     model_pairs: int = -1
+    #: The feature vector at the episode's last tick (a task's own success test reads it).
+    final_features: list[float] = field(default_factory=list)
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)
@@ -324,8 +344,9 @@ def run_episode(spec: EpisodeSpec) -> EpisodeResult:
     from rtdom.runtime.goals import Goal, GoalStatus
     from rtdom.runtime.lockstep import make_lockstep
     from rtdom.tasks.shapes import goal_from_offsets
+    from rtdom.vocabulary import GoalMode
 
-    overrides = _merge({"controller": {"fogpr": {"seed": spec.seed}}}, spec.overrides)
+    overrides = merge_overrides({"controller": {"fogpr": {"seed": spec.seed}}}, spec.overrides)
     cfg = study_config(spec.obj, overrides)
     clamp_mask = int(
         EnvelopeFlag.BOX_LEFT
@@ -341,12 +362,16 @@ def run_episode(spec: EpisodeSpec) -> EpisodeResult:
             [loop.kin.fk(a, run.world.joint_state(a)[0])[:3, 3] for a in ("left", "right")]
         )
         s_home = run.features.latest().values.copy()
-        for redraw in range(MAX_GOAL_DRAWS):
+        if spec.goal_targets:
+            targets = np.array(spec.goal_targets, dtype=float)
+            offsets = np.zeros((2, 3))
+            goal = targets[-1]
+        for redraw in range(0 if spec.goal_targets else MAX_GOAL_DRAWS):
             offsets = spec.goal_range.offsets(spec.seed, home, redraw)
             goal = goal_from_offsets(cfg, offsets)
             if float(np.linalg.norm(goal - s_home)) >= spec.min_start_error:
                 break
-        else:
+        if not spec.goal_targets and float(np.linalg.norm(goal - s_home)) < spec.min_start_error:
             raise RuntimeError(
                 f"seed {spec.seed}: no goal of {MAX_GOAL_DRAWS} draws is {spec.min_start_error:g} "
                 "from the start shape (the goal range is too narrow)"
@@ -360,7 +385,17 @@ def run_episode(spec: EpisodeSpec) -> EpisodeResult:
             loop.features = FaultyFeatures(run.features, spec.lag_ticks, spec.noise_std, spec.seed)
         run.step()
         start_error = float(np.linalg.norm(goal - run.features.latest().values))
-        reason = loop.set_goal(Goal.single(goal, spec.tolerance, timeout_s=math.inf))
+        if len(spec.goal_targets) > 1:
+            the_goal = Goal(
+                GoalMode.SEQUENCE,
+                targets,
+                spec.tolerance,
+                timeout_s=math.inf,
+                costs=np.arange(len(targets), dtype=float),
+            )
+        else:
+            the_goal = Goal.single(goal, spec.tolerance, timeout_s=math.inf)
+        reason = loop.set_goal(the_goal)
         if reason is not None:
             raise RuntimeError(f"goal refused: {reason}")
         errors: list[float] = []
@@ -396,6 +431,7 @@ def run_episode(spec: EpisodeSpec) -> EpisodeResult:
             offsets_m=offsets.round(5).tolist(),
             errors=[round(e, 6) for e in errors],
             model_pairs=int(getattr(loop.controller, "pairs", -1)),
+            final_features=[round(float(v), 6) for v in run.features.latest().values],
         )
 
 

@@ -44,10 +44,13 @@ ZERO_RANGE = GoalRange(
 def test_bad_task_and_controller_names_are_refused_with_the_valid_ones(
     capsys: pytest.CaptureFixture[str],
 ) -> None:
-    with pytest.raises(UnknownTask, match="valid tasks: cloth_corners, sheet_bend, towel_bend"):
+    with pytest.raises(
+        UnknownTask,
+        match="valid tasks: cloth_corners, peg_in_hole, peg_in_hole_stretch, sheet_bend, towel_bend",
+    ):
         get_task("towl_bend")
-    with pytest.raises(UnknownTask, match="not built yet.*peg"):
-        get_task("peg_in_hole")
+    with pytest.raises(UnknownTask, match="not built yet.*FPFH"):
+        get_task("towel_fold")
     with pytest.raises(UnknownController, match="valid controllers: fogpr, gpr, offline"):
         resolve_controllers("fogpr,gp")
     assert main(["--task", "towl_bend"]) == 2
