@@ -33,7 +33,7 @@ The materials (what MuJoCo can make, measured)
 ----------------------------------------------
 MuJoCo 4.0.1, 480 Hz, ``integrator="discrete"``, 13×9 fabric, clamped corners, settled 3 s at
 home; then both grippers commanded 10 mm outward each (+20 mm separation) over 1 s and held
-1 s (``/tmp`` script in the report of the branch that built this; every run finite):
+1 s (``tools/fabric_materials.py --materials …``; every run finite):
 
 ===========================================  =========  =========  ===========  ==========
 setting                                      hole sag   far-edge   separation   hole
@@ -65,8 +65,8 @@ run read the separation wrongly.) What this says:
 - MuJoCo's shell takes one Young's modulus for stretch (E·t) and bending (E·t³/12); the
   thickness is a stiffness parameter, not the collision radius (2 mm here). Holding the
   bending at ≈ 0.068 N·m (hole sag 23–27 mm, a canvas-like fabric that stays out level),
-  the unstretchable fabric (d) has E·t = 1e5 N/m (the arms reach 2.8 of 20 mm: < 1 %
-  strain of the near edge), the stretchable one (e) E·t = 900 N/m (15.1 of 20 mm: 5 %).
+  the unstretchable fabric (d) has E·t = 1e5 N/m (the arms reach 2.8 of 20 mm; largest
+  edge strain 0.5 %), the stretchable one (e) E·t = 900 N/m (15.1 of 20 mm; 6.1 %).
   These are the closest stable settings found to the paper's two fabrics; the paper gives
   no numbers for its materials.
 """
