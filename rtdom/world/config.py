@@ -78,9 +78,9 @@ class WorldConfig:
     )
     fabric_material: FabricMaterial = param(
         "limp",
-        "the fabric's material: limp (inextensible, no bending stiffness), unstretchable "
-        "(inextensible with bending stiffness: peg-in-hole (d)), stretchable (elastic "
-        "membrane with bending: peg-in-hole (e))",
+        "the fabric's material: limp (inextensible edges, no bending: hangs from its grasps), "
+        "unstretchable (stiff elastic shell, E·t 1e5 N/m: peg-in-hole (d)), stretchable "
+        "(soft elastic shell, E·t 900 N/m: peg-in-hole (e)); both shells bend alike",
     )
     peg_offset: tuple[float, float, float] = param(
         (0.0, 0.0, 0.0),
