@@ -66,7 +66,7 @@ def test_unknown_names_and_keywords_list_the_valid_ones() -> None:
         build_feature_set(cfg, ["distance(0,4)"])
     assert sorted(FEATURES) == [
         "centroid", "color_hist", "distance", "distances", "fpfh", "hog", "how",
-        "positions", "surface_variation",
+        "midpoints", "positions", "surface_variation",
     ]  # fmt: skip
 
 
