@@ -58,7 +58,7 @@ import threading
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import Protocol
+from typing import Any, Protocol
 
 import cv2
 import numpy as np
@@ -186,78 +186,26 @@ class MarkerPoints:
     seq: int
 
 
-class GroundTruthMarkerSource:
-    """``[perception.source] kind = "markers"``: the simulated world's ground-truth marker
-    positions (``FeatureMsg`` ``gt_markers`` on ``key``: N markers → 3N values [m], robot
-    base frame, the world's marker order) instead of camera frames.
-
-    What it is for: measuring the loop with features that arrive at the camera rate on a
-    machine that cannot render the simulated camera at that rate (the simulated world's
-    physics thread publishes these at 30 Hz of simulated time whatever the renderer does).
-    Point features work; image features are invalid (there is no image). Not a sensor: a
-    robot has no ground truth.
-    """
-
-    kind = "markers"
-
-    def __init__(self, session: zenoh.Session, key: str) -> None:
-        self.key = key
-        self._sub = LatestValue(session, key, FeatureMsg)
-        self._last_count = 0
-        self.dropped = 0
-        self.decode_errors = 0
-
-    @property
-    def finished(self) -> bool:
-        return False  # the simulated world may come back at any time
-
-    @property
-    def failed(self) -> bool:
-        return False
-
-    @property
-    def end_reason(self) -> str:
-        return ""
-
-    def poll(self, timeout_s: float) -> Frame | MarkerPoints | str | None:
-        if not self._sub.wait(timeout_s):
-            return None
-        errors_before = self._sub.decode_errors
-        got = self._sub.take()
-        if got is None:
-            if self._sub.decode_errors == errors_before:
-                return None
-            self.decode_errors += self._sub.decode_errors - errors_before
-            self._last_count = self._sub.arrivals
-            return f"ground-truth markers could not be decoded: {self._sub.last_error}"
-        self.dropped += max(0, got.count - self._last_count - 1)
-        self._last_count = got.count
-        m = got.msg
-        if not m.valid:
-            return f"the simulated world's markers are invalid: {m.reason}"
-        if m.values.size == 0 or m.values.size % 3:
-            return f"ground-truth markers: {m.values.size} values is not 3 per marker"
-        return MarkerPoints(m.values.reshape(-1, 3), m.stamp_ns, m.seq)
-
-    def close(self) -> None:
-        self._sub.close()
-
-
-class ZenohFrameSource:
-    """RGB-D frames (``RgbdFrameMsg``) on ``key`` through a latest-value subscriber."""
+class _LatestSource:
+    """A source on one Zenoh key through a latest-value subscriber (the two Zenoh sources
+    below): waits for the newest message, counts the ones overwritten before it was taken
+    (``dropped``) and the payloads that did not decode (``decode_errors``). Never finishes:
+    a publisher may come back at any time."""
 
     kind = "zenoh"
+    #: What the messages are, for the decode-error reason ("camera frame", …).
+    what = "message"
 
-    def __init__(self, session: zenoh.Session, key: str) -> None:
+    def __init__(self, session: zenoh.Session, key: str, msg_type: type[Any]) -> None:
         self.key = key
-        self._sub = LatestValue(session, key, RgbdFrameMsg)
+        self._sub: LatestValue[Any] = LatestValue(session, key, msg_type)
         self._last_count = 0
         self.dropped = 0
         self.decode_errors = 0
 
     @property
     def finished(self) -> bool:
-        return False  # a publisher may come back at any time
+        return False
 
     @property
     def failed(self) -> bool:
@@ -272,7 +220,8 @@ class ZenohFrameSource:
         """Payloads received so far, including dropped and undecodable ones."""
         return self._sub.arrivals
 
-    def poll(self, timeout_s: float) -> Frame | str | None:
+    def _take(self, timeout_s: float) -> Any | str | None:
+        """The newest message, a reason string for a payload that did not decode, or None."""
         if not self._sub.wait(timeout_s):  # woken by the subscriber's callback
             return None
         errors_before = self._sub.decode_errors
@@ -284,14 +233,57 @@ class ZenohFrameSource:
             arrivals = self._sub.arrivals  # the bad payload and any newer one stored since
             self.dropped += max(0, arrivals - self._last_count - 1)
             self._last_count = arrivals
-            return f"camera frame could not be decoded: {self._sub.last_error}"
+            return f"{self.what} could not be decoded: {self._sub.last_error}"
         self.dropped += max(0, got.count - self._last_count - 1)
         self._last_count = got.count
-        m = got.msg
-        return Frame(m.rgb, m.depth_m, m.intrinsics, m.T_world_camera, m.stamp_ns, m.seq)
+        return got.msg
 
     def close(self) -> None:
         self._sub.close()
+
+
+class GroundTruthMarkerSource(_LatestSource):
+    """``[perception.source] kind = "markers"``: the simulated world's ground-truth marker
+    positions (``FeatureMsg`` ``gt_markers`` on ``key``: N markers → 3N values [m], robot
+    base frame, the world's marker order) instead of camera frames.
+
+    What it is for: measuring the loop with features that arrive at the camera rate on a
+    machine that cannot render the simulated camera at that rate (the simulated world's
+    physics thread publishes these at 30 Hz of simulated time whatever the renderer does).
+    Point features work; image features are invalid (there is no image). Not a sensor: a
+    robot has no ground truth.
+    """
+
+    kind = "markers"
+    what = "ground-truth markers"
+
+    def __init__(self, session: zenoh.Session, key: str) -> None:
+        super().__init__(session, key, FeatureMsg)
+
+    def poll(self, timeout_s: float) -> Frame | MarkerPoints | str | None:
+        m = self._take(timeout_s)
+        if m is None or isinstance(m, str):
+            return m
+        if not m.valid:
+            return f"the simulated world's markers are invalid: {m.reason}"
+        if m.values.size == 0 or m.values.size % 3:
+            return f"ground-truth markers: {m.values.size} values is not 3 per marker"
+        return MarkerPoints(m.values.reshape(-1, 3), m.stamp_ns, m.seq)
+
+
+class ZenohFrameSource(_LatestSource):
+    """RGB-D frames (``RgbdFrameMsg``) on ``key`` through a latest-value subscriber."""
+
+    what = "camera frame"
+
+    def __init__(self, session: zenoh.Session, key: str) -> None:
+        super().__init__(session, key, RgbdFrameMsg)
+
+    def poll(self, timeout_s: float) -> Frame | MarkerPoints | str | None:
+        m = self._take(timeout_s)
+        if m is None or isinstance(m, str):
+            return m
+        return Frame(m.rgb, m.depth_m, m.intrinsics, m.T_world_camera, m.stamp_ns, m.seq)
 
 
 # ---------------------------------------------------------------------------------- process

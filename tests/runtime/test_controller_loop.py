@@ -192,10 +192,10 @@ class LateFeatures(Features):
         return self.sample
 
 
-def test_a_late_frame_is_waited_for_and_the_wait_is_not_compute() -> None:
-    now, perf = FakeTime(), FakeTime()
-    features, link = LateFeatures(now, perf, late_ns=3_000_000), Link(now)
-    cfg = Config()
+def waiting_loop(
+    cfg: Config, features: Features, link: Link, now: FakeTime, perf: FakeTime
+) -> tuple[ControllerLoop, LoopClock]:
+    """A daemon-style loop (it waits for due frames) with a fixed δr, on fake time."""
     loop = ControllerLoop(
         cfg,
         Scripted(np.full(6, 0.001), perf),
@@ -206,6 +206,14 @@ def test_a_late_frame_is_waited_for_and_the_wait_is_not_compute() -> None:
         wait_for_features=True,
     )
     clock = LoopClock(ClockMode.SIM_STEPPED, 1 / 30, pace=lambda: now.advance(33_333_333))
+    return loop, clock
+
+
+def test_a_late_frame_is_waited_for_and_the_wait_is_not_compute() -> None:
+    now, perf = FakeTime(), FakeTime()
+    features, link = LateFeatures(now, perf, late_ns=3_000_000), Link(now)
+    cfg = Config()
+    loop, clock = waiting_loop(cfg, features, link, now, perf)
     loop.tick(clock.tick())
     assert loop.set_goal(Goal.single(np.ones(DIM), 0.01)) is None
     loop.tick(clock.tick())  # frames on time: no wait
@@ -231,16 +239,7 @@ def test_the_frame_wait_is_not_counted_in_the_read_budget() -> None:
     now, perf = FakeTime(), FakeTime()
     features, link = LateFeatures(now, perf, late_ns=4_000_000), Link(now)
     cfg = loads("[loop]\nfeature_wait_ms = 5.0\n[loop.budgets]\nread_ms = 1.0\n")
-    loop = ControllerLoop(
-        cfg,
-        Scripted(np.full(6, 0.001), perf),
-        features,
-        link,
-        now_ns=now.now_ns,
-        perf_ns=perf.now_ns,
-        wait_for_features=True,
-    )
-    clock = LoopClock(ClockMode.SIM_STEPPED, 1 / 30, pace=lambda: now.advance(33_333_333))
+    loop, clock = waiting_loop(cfg, features, link, now, perf)
     loop.tick(clock.tick())
     assert loop.set_goal(Goal.single(np.ones(DIM), 0.01)) is None
     loop.tick(clock.tick())
@@ -294,16 +293,7 @@ def test_after_a_held_stale_frame_the_next_tick_waits_for_a_newer_one() -> None:
     now, perf = FakeTime(), FakeTime()
     features, link = FrameQueue(now, perf), Link(now)
     cfg = Config()
-    loop = ControllerLoop(
-        cfg,
-        Scripted(np.full(6, 0.001), perf),
-        features,
-        link,
-        now_ns=now.now_ns,
-        perf_ns=perf.now_ns,
-        wait_for_features=True,
-    )
-    clock = LoopClock(ClockMode.SIM_STEPPED, 1 / 30, pace=lambda: now.advance(33_333_333))
+    loop, clock = waiting_loop(cfg, features, link, now, perf)
     features.arrive()
     loop.tick(clock.tick())
     assert loop.set_goal(Goal.single(np.ones(DIM), 0.01)) is None
