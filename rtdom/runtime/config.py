@@ -26,10 +26,16 @@ class BudgetsConfig:
     applies (see :mod:`rtdom.runtime.deadline`). ``learn_ms`` is the slack a tick must have
     left after the write and publish for learning to start; without it, learning is
     skipped and counted. The sum of all budgets must leave room in the period.
+
+    The defaults are set from the largest stage times measured on the 2-core development
+    machine (``tools/bench_loop.py --seconds 40 --rt-priority 50 --camera markers``, eleven
+    runs, 2026-12-18): read ≤ 2.0 ms on a quiet machine (budget 4), act ≤ 1.5 (5), IK ≤ 3.5
+    (5), publish ≤ 1.8 (2), learn ≤ 6.6 (7: FO-GPR's input rescale rebuilds its factor,
+    O(M³), about 3 ms of it; with the earlier 5 ms that rebuild was a miss in most runs).
     """
 
     read_ms: float = param(
-        6.0,
+        4.0,
         "read features, goal and robot state [ms] (the bounded wait for a due frame, "
         "loop.feature_wait_ms, is not counted)",
         gt=0.0,
@@ -43,7 +49,7 @@ class BudgetsConfig:
     write_ms: float = param(2.0, "write joint targets to the servo [ms]", gt=0.0, le=1000.0)
     publish_ms: float = param(2.0, "publish the state message [ms]", gt=0.0, le=1000.0)
     learn_ms: float = param(
-        5.0, "slack needed to start learn() after the write (FO-GPR update) [ms]", gt=0.0, le=1000.0
+        7.0, "slack needed to start learn() after the write (FO-GPR update) [ms]", gt=0.0, le=1000.0
     )
 
     def total_ms(self) -> float:
@@ -117,20 +123,22 @@ class LoopConfig:
         "period to about the arrival jitter)",
     )
     phase_quantile: float = param(
-        0.95,
+        0.99,
         "phase lock: start ticks after this fraction of the recent feature arrivals (the rest "
         "are waited for up to feature_wait_ms)",
         gt=0.0,
         le=1.0,
     )
     phase_lead_ms: float = param(
-        0.5,
-        "phase lock: start the tick this long after the phase_quantile of the arrivals [ms]",
-        ge=0.0,
+        -3.0,
+        "phase lock: start the tick this long after the phase_quantile of the arrivals [ms]; "
+        "negative: that long before it, and the read stage waits for the frame (must be "
+        "> -feature_wait_ms)",
+        ge=-20.0,
         le=20.0,
     )
     feature_wait_ms: float = param(
-        5.0,
+        7.0,
         "when the phase-locked frame is not in yet at tick start, wait this long for it [ms] "
         "(0: never wait); not counted in the read budget, so the wait plus the stage budgets "
         "must fit in the period",
@@ -176,6 +184,13 @@ class LoopConfig:
                 f"feature_wait_ms: {self.feature_wait_ms:g} ms plus the stage budgets "
                 f"({total:g} ms) must be < the period ({period_ms:.3f} ms): the wait is "
                 "not part of any stage's budget"
+            )
+        lead_ms = self.phase_lead_ms
+        if self.phase_lock and lead_ms < 0 and -lead_ms >= self.feature_wait_ms:
+            raise ValueError(
+                f"phase_lead_ms: {self.phase_lead_ms:g} ms starts ticks so early that the "
+                f"{self.feature_wait_ms:g} ms feature wait ends before the phase_quantile's "
+                "frames arrive; make it > -feature_wait_ms"
             )
         if self.phase_lead_ms >= period_ms:
             raise ValueError(

@@ -9,10 +9,21 @@ frame, a whole period (33 ms) late; one that starts long after wastes the differ
 :class:`ArrivalPhaseLock` keeps the arrival *phases* of the last ``window`` feature messages
 (receive time modulo the period, in the fixed frame of the monotonic clock, so shifting the
 schedule does not move the samples) and places the tick ``margin_ns`` after the ``quantile``
-of those phases: with the default 0.95, 19 frames in 20 are in before the tick starts and
-need no wait, and the read stage's bounded wait (``loop.feature_wait_ms``) catches most of
-the late tail. The quantile is taken on the circle, unwrapped around the samples' circular
-mean, so a distribution that straddles the period boundary is handled like any other.
+of those phases (a negative margin: before it). The quantile is taken on the circle,
+unwrapped around the samples' circular mean, so a distribution that straddles the period
+boundary is handled like any other.
+
+Where in the spread to start (the daemon's ``loop.phase_quantile``, ``loop.phase_lead_ms``,
+``loop.feature_wait_ms``): a frame that is in before the tick waits for the tick's start; one
+that comes during the read stage's bounded wait is taken the moment it arrives; one later
+than the wait is a period late. So the tick starts *before* most arrivals and the wait spans
+the late tail: the shipped 0.99 quantile, −3 ms and a 7 ms wait cover arrivals up to 4 ms
+after the 99 % point, and frames in the bulk are waited for, not waited on. Measured on the
+2-core machine (``tools/bench_loop.py --seconds 40 --rt-priority 50 --camera markers``,
+alternated on an idle machine, 2026-12-18): ``feature_to_command`` p50 2.2 / 3.6 ms and p99
+5.5 / 5.3 ms, against 4.3 / 5.2 ms and 8.5 / 8.5 ms with the earlier setting (0.95, +0.5 ms
+after it, 5 ms wait), which started every tick after nearly every frame and so added the
+whole spread of the arrivals (about 6 ms) to the typical frame.
 
 Why learned rather than a fixed lead: the spread of the arrival phase is a property of the
 machine and its load (measured on the 2-core development machine: with the daemon under
@@ -39,7 +50,8 @@ class ArrivalPhaseLock:
     Args:
         period_ns: the loop period [ns].
         quantile: fraction of arrivals the tick should start after, in (0, 1].
-        margin_ns: start this long after that quantile [ns], >= 0.
+        margin_ns: start this long after that quantile [ns]; negative: that long before it
+            (the caller then waits for the frame), |margin_ns| < period_ns / 2.
         window: arrivals kept (the newest ``window``).
         min_samples: no correction before this many arrivals.
         max_step_ns: largest shift per call [ns] (no bunching of ticks; the lock settles in a
@@ -62,8 +74,10 @@ class ArrivalPhaseLock:
             raise ValueError(f"period_ns: must be > 0 (got {period_ns})")
         if not 0.0 < quantile <= 1.0:
             raise ValueError(f"quantile: must be in (0, 1] (got {quantile})")
-        if margin_ns < 0 or margin_ns >= period_ns:
-            raise ValueError(f"margin_ns: must be in [0, period_ns) (got {margin_ns})")
+        if not -period_ns / 2 < margin_ns < period_ns / 2:
+            raise ValueError(
+                f"margin_ns: must be in (-period_ns/2, period_ns/2) (got {margin_ns})"
+            )
         if window < 2 or not 1 <= min_samples <= window:
             raise ValueError(
                 f"window, min_samples: need window >= 2 and 1 <= min_samples <= window "

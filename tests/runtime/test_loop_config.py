@@ -65,6 +65,11 @@ def test_every_mode_name_is_a_clock_mode() -> None:
         ({"realtime": {"cpu_affinity": [-1]}}, "loop.realtime.cpu_affinity[0]", ">= 0"),
         ({"feature_max_age_s": 0.01}, "loop.feature_max_age_s", "shorter than one tick"),
         (
+            {"phase_lead_ms": -7.0},  # the 7 ms wait would end before the quantile's frames
+            "loop.phase_lead_ms",
+            "starts ticks so early that the 7 ms feature wait ends",
+        ),
+        (
             {"rate_hz": 250.0, "spin_us": 5000.0, "budgets": TINY_BUDGETS},
             "loop.spin_us",
             "must be < the period (4.000 ms)",

@@ -22,11 +22,12 @@ def run_lock(
     slot0_ns: int = 0,
     drift_ns_per_frame: float = 0.0,
     quantile: float = 0.95,
+    margin_ns: int = MARGIN_NS,
 ) -> tuple[ArrivalPhaseLock, np.ndarray, np.ndarray]:
     """Drive the lock like the daemon does: each period one frame arrives (base phase plus
     jitter), the lock observes it and shifts the next slot. Returns the lock, the arrival
     times and the slot starts [ns]."""
-    lock = ArrivalPhaseLock(PERIOD_NS, quantile=quantile, margin_ns=MARGIN_NS)
+    lock = ArrivalPhaseLock(PERIOD_NS, quantile=quantile, margin_ns=margin_ns)
     slot = slot0_ns
     arrivals, slots = [], []
     for k, jitter in enumerate(jitter_ns):
@@ -74,6 +75,30 @@ def test_a_fixed_lead_would_miss_the_late_tail_the_learned_phase_catches() -> No
     assert learned < 0.10 < 0.25 < fixed
 
 
+def waited_latency_ns(arrivals: np.ndarray, slots: np.ndarray, wait_ns: float) -> np.ndarray:
+    """The daemon's read stage: a frame in before the tick waits for the tick start; one that
+    comes within ``wait_ns`` after it is taken on arrival; a later one waits for the next
+    tick (a period later)."""
+    late = (arrivals % PERIOD_NS - slots % PERIOD_NS + PERIOD_NS / 2) % PERIOD_NS - PERIOD_NS / 2
+    return np.where(late <= 0, -late, np.where(late <= wait_ns, 0.0, PERIOD_NS - late))
+
+
+def test_a_negative_lead_with_a_longer_wait_takes_frames_on_arrival() -> None:
+    """The shipped setting (0.99, −3 ms, 7 ms wait) against the one before (0.95, +0.5 ms,
+    5 ms), on arrivals spread like the 2-core machine's (about 6 ms from p1 to p99): a third
+    of the frames are taken the moment they arrive, the rest wait less, and the late tail
+    stays inside the wait, so both the typical and the p99 latency drop."""
+    rng = np.random.default_rng(4)
+    jitter = rng.normal(0.0, 1.5e6, size=1800)
+    _, a_new, s_new = run_lock(12e6, jitter, quantile=0.99, margin_ns=-3_000_000)
+    _, a_old, s_old = run_lock(12e6, jitter, quantile=0.95, margin_ns=500_000)
+    new = waited_latency_ns(a_new[300:], s_new[300:], 7e6)
+    old = waited_latency_ns(a_old[300:], s_old[300:], 5e6)
+    assert np.mean(new == 0.0) > 0.25 > 0.05 > np.mean(old == 0.0)
+    assert np.percentile(new, 99) < 0.8 * np.percentile(old, 99)
+    assert np.percentile(new, 50) < 0.5 * np.percentile(old, 50)
+
+
 def test_follows_a_camera_whose_clock_drifts() -> None:
     rng = np.random.default_rng(3)
     jitter = rng.uniform(0.0, 1e6, size=1800)
@@ -97,7 +122,7 @@ def test_no_correction_before_enough_arrivals_and_each_step_is_bounded() -> None
     [
         {"quantile": 0.0},
         {"quantile": 1.5},
-        {"margin_ns": -1},
+        {"margin_ns": -PERIOD_NS // 2},
         {"margin_ns": PERIOD_NS},
         {"window": 1},
         {"min_samples": 200},
