@@ -16,6 +16,13 @@ record is dropped and counted (:attr:`RunRecorder.dropped`), the loop never bloc
 producer (the loop thread) and one consumer (the writer): each index is written by one
 thread only, so the hand-off needs no lock.
 
+Offline writers (``rtdom record``, the evaluation suite's episode traces) use the same class
+with ``block_when_full=True``: a lockstep loop runs faster than real time and must not lose
+a record, so a full ring wakes the writer and waits for room instead of dropping. They may
+also add topics of their own (``extra_topics``: a frozen message dataclass each, its JSON
+Schema from its type hints, :func:`~rtdom.runtime.record_json.dataclass_schema`) and name
+the file (``file_name``).
+
 A killed daemon (SIGKILL, power loss) leaves a file without its summary and footer; every
 chunk written before the kill reads back (:func:`read_messages` stops at the truncation),
 so at most the open chunk (``chunk_kb`` of JSON, about a second at 30 Hz) is lost.
@@ -27,7 +34,7 @@ import json
 import logging
 import threading
 import time
-from collections.abc import Iterator
+from collections.abc import Iterator, Mapping
 from pathlib import Path
 from typing import IO, Any
 
@@ -40,6 +47,7 @@ from mcap.writer import CompressionType, Writer
 from rtdom.runtime.record_json import (
     STAGE_NAMES,
     TICK_DTYPE,
+    dataclass_schema,
     encode,
     message_dict,
     schema_of_topic,
@@ -66,6 +74,12 @@ class RunRecorder:
         queue_len: records each ring holds before it drops.
         chunk_kb: uncompressed size of an MCAP chunk [kB]; a killed run loses at most one.
         flush_s: how often the writer thread drains the rings and flushes the file [s].
+        file_name: the file in ``run_dir`` (offline writers name their own).
+        block_when_full: a full ring waits for the writer instead of dropping (offline
+            writers only: the daemon's loop must never wait).
+        extra_topics: more topics, ``{kind: (topic, message dataclass)}``, for :meth:`put`.
+        message_topics: register the daemon's message topics (state, features, goals,
+            commands, events); False: the tick rows and ``extra_topics`` only (lockstep).
     """
 
     def __init__(
@@ -76,6 +90,10 @@ class RunRecorder:
         queue_len: int = QUEUE_LEN,
         chunk_kb: int = 64,
         flush_s: float = 0.1,
+        file_name: str = RECORDING_FILE,
+        block_when_full: bool = False,
+        extra_topics: Mapping[str, tuple[str, type]] | None = None,
+        message_topics: bool = True,
     ) -> None:
         if queue_len < 1 or chunk_kb < 1 or not flush_s > 0:
             raise ValueError(
@@ -84,8 +102,17 @@ class RunRecorder:
             )
         self.run_dir = Path(run_dir)
         self.run_dir.mkdir(parents=True, exist_ok=True)
-        self.path = self.run_dir / RECORDING_FILE
+        self.path = self.run_dir / file_name
         self.topics = topics(str(meta.get("robot", "yumi")), str(meta.get("feature", "points")))
+        if not message_topics:
+            self.topics = {"tick": self.topics["tick"]}
+        schemas = {kind: schema_of_topic(kind) for kind in self.topics}
+        for kind, (topic, cls) in (extra_topics or {}).items():
+            if kind in self.topics:
+                raise ValueError(f"extra_topics: {kind!r} is already a topic of the run")
+            self.topics[kind] = topic
+            schemas[kind] = (f"rtdom.{cls.__name__}", dataclass_schema(cls))
+        self._block = block_when_full
         header = {
             "format": "rtdom-recording",
             "version": 1,
@@ -101,7 +128,7 @@ class RunRecorder:
         self._writer.add_metadata(META_NAME, {"json": json.dumps(header)})
         self._channels: dict[str, int] = {}
         for kind, topic in self.topics.items():
-            name, schema = schema_of_topic(kind)
+            name, schema = schemas[kind]
             sid = self._writer.register_schema(
                 name=name, encoding="jsonschema", data=json.dumps(schema).encode("utf-8")
             )
@@ -133,6 +160,7 @@ class RunRecorder:
         #: Why the writer stopped (a write failed: disk full, …); "" while it writes.
         self.failed = ""
         self._stop = threading.Event()
+        self._wake = threading.Event()  # set: drain now (a blocked offline writer, close)
         self._closed = False
         self._thread = threading.Thread(target=self._run, name="rtdom-recorder", daemon=True)
         self._thread.start()
@@ -144,6 +172,8 @@ class RunRecorder:
         measured" (-1 durations, NaN errors). With the ring full it is a scratch row that
         :meth:`commit` drops and counts."""
         full = self._row_head - self._row_tail >= self.capacity
+        if full and self._block:
+            full = not self._wait_for_room(lambda: self._row_head - self._row_tail)
         self._row_full = full
         r = self._scratch[0] if full else self._rows[self._row_head % self.capacity]
         r["stage_ns"][:] = -1
@@ -170,7 +200,9 @@ class RunRecorder:
         :func:`~rtdom.runtime.record_json.topics`; loop thread; never blocks). The message
         must not change afterwards (rtdom's messages are frozen). ``log_time_ns``: when it
         was received or sent, monotonic clock [ns] (default now). False: dropped, counted."""
-        if self._msg_head - self._msg_tail >= self.capacity:
+        if self._msg_head - self._msg_tail >= self.capacity and not (
+            self._block and self._wait_for_room(lambda: self._msg_head - self._msg_tail)
+        ):
             self.dropped += 1
             return False
         t = time.monotonic_ns() if log_time_ns is None else log_time_ns  # monotonic [ns]
@@ -178,11 +210,25 @@ class RunRecorder:
         self._msg_head += 1
         return True
 
+    def _wait_for_room(self, used: Any) -> bool:
+        """Offline writers only: wake the writer and wait until ``used()`` < capacity.
+        False if the writer stopped (a write failed, or closed) and there is no room."""
+        while used() >= self.capacity:
+            if self.failed or self._stop.is_set() or not self._thread.is_alive():
+                return False
+            self._wake.set()
+            time.sleep(0.001)
+        return True
+
     # -- writer thread ---------------------------------------------------------------------
 
     def _run(self) -> None:
         try:
-            while not self._stop.wait(self._flush_s):
+            while True:
+                self._wake.wait(self._flush_s)
+                self._wake.clear()
+                if self._stop.is_set():
+                    return
                 self._drain()
         except OSError as exc:  # the disk: stop writing, the loop goes on (and drops, counted)
             self._fail(exc)
@@ -227,6 +273,7 @@ class RunRecorder:
             return
         self._closed = True
         self._stop.set()
+        self._wake.set()
         self._thread.join()
         try:
             if not self.failed:
