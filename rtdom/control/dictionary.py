@@ -6,7 +6,7 @@ configuration change that went with it.
 
 Building (:meth:`VisualFeedbackDictionary.build`, the paper's Algorithm "Building the visual
 feedback dictionary"), from a recorded stream of features ``s⁽ᵗ⁾`` and configurations
-``r⁽ᵗ⁾`` (:func:`rtdom.control.modelfile.read_recording`):
+``r⁽ᵗ⁾`` (an MCAP recording of ``rtdom record``, :func:`rtdom.tasks.recorder.read_recording`):
 
 1. draw ``2n`` random frame indices ``l``; word ``i`` is ``Δs⁽ⁱ⁾ = s(l_i) − s(l_{i+n})``,
    ``Δr⁽ⁱ⁾ = r(l_i) − r(l_{i+n})`` (pairs with ``l_i = l_{i+n}`` carry nothing and are

@@ -1,8 +1,10 @@
 """The versioned model file: arrays plus JSON metadata, written atomically, read with checks.
 
-One format serves every offline artefact of :mod:`rtdom.control`: the random-forest
-controller (kind ``"forest"``), the visual feedback dictionary (``"dictionary"``) and the
-recorded ``(s, r)`` streams the dictionary is built from (``"recording"``).
+One format serves every offline model of :mod:`rtdom.control`: the random-forest
+controller (kind ``"forest"``) and the visual feedback dictionary (``"dictionary"``). The
+recorded ``(s, r)`` streams the dictionary is built from are MCAP files
+(:mod:`rtdom.tasks.recorder`); their old kind ``"recording"`` here is gone, and the recorder's
+reader refuses such a file with a line saying to record it again.
 
 File layout (``.npz``: an uncompressed zip of ``.npy`` members, read with
 ``allow_pickle=False``, so loading a file never executes code):
@@ -14,19 +16,6 @@ File layout (``.npz``: an uncompressed zip of ``.npy`` members, read with
   parameters, units); the ``arrays`` manifest lets the reader tell a missing or reshaped
   member from a corrupt one.
 - one member per named array: numeric dtypes only (bool, integer, float), no object arrays.
-
-Kind ``"recording"`` (:func:`write_recording` / :func:`read_recording`):
-
-===========  ==========  ==================================================================
-array        shape       meaning
-===========  ==========  ==================================================================
-``S``        (N, D)      feature vector ``s`` of each frame [feature units]
-``R``        (N, A)      end-effector configuration ``r`` at that frame [m, stacked points]
-``stamps``   (N,)        monotonic time of the frame [s], non-decreasing
-===========  ==========  ==================================================================
-
-with ``meta`` holding at least ``features`` (the feature spec) and ``frame``/``units`` of
-``R`` as the recorder chose.
 
 Atomicity: :func:`write_model_file` writes to a temporary file in the destination's
 directory, ``fsync``\\ s it, renames it over the destination with ``os.replace`` (atomic on
@@ -65,12 +54,9 @@ __all__ = [
     "ModelFile",
     "ModelFileError",
     "ModelKind",
-    "Recording",
     "ShapeSpec",
     "read_model_file",
-    "read_recording",
     "write_model_file",
-    "write_recording",
 ]
 
 #: Value of the ``format`` field; anything else is not an rtdom model file.
@@ -81,8 +67,8 @@ FORMAT_VERSION = 1
 #: Name of the metadata member.
 META_KEY = "__meta__"
 
-ModelKind = Literal["forest", "dictionary", "recording"]
-_KINDS: tuple[str, ...] = ("forest", "dictionary", "recording")
+ModelKind = Literal["forest", "dictionary"]
+_KINDS: tuple[str, ...] = ("forest", "dictionary")
 
 #: A shape contract: one entry per axis, an int (that exact length) or a str (a symbol that
 #: must take the same length wherever it appears in one file, e.g. ``"N"`` rows of S and R).
@@ -90,8 +76,6 @@ ShapeSpec = tuple[int | str, ...]
 
 #: Largest metadata JSON accepted [bytes]; a larger ``__meta__`` means a damaged file.
 MAX_META_BYTES = 16 * 1024 * 1024
-
-_RECORDING_SHAPES: dict[str, ShapeSpec] = {"S": ("N", "D"), "R": ("N", "A"), "stamps": ("N",)}
 
 
 class ModelFileError(ValueError):
@@ -108,7 +92,7 @@ class ModelFile:
     """A model file's contents after all checks.
 
     Attributes:
-        kind: ``"forest"``, ``"dictionary"`` or ``"recording"``.
+        kind: ``"forest"`` or ``"dictionary"``.
         version: the format version (always :data:`FORMAT_VERSION` once read).
         created_at: ISO-8601 UTC time of writing.
         arrays: the named arrays (read-only views are not enforced; callers copy if they
@@ -120,17 +104,6 @@ class ModelFile:
     version: int
     created_at: str
     arrays: dict[str, np.ndarray]
-    meta: dict[str, Any]
-
-
-@dataclass(frozen=True)
-class Recording:
-    """A recorded stream of frames: features ``S`` (N × D), configurations ``R`` (N × A) [m],
-    monotonic stamps (N,) [s], and the recorder's metadata."""
-
-    S: np.ndarray
-    R: np.ndarray
-    stamps: np.ndarray
     meta: dict[str, Any]
 
 
@@ -360,47 +333,3 @@ def _check_header(path: str, header: Mapping[str, Any], kind: str) -> None:
         raise ModelFileError(path, "metadata has no array manifest")
     if not isinstance(header.get("meta"), dict):
         raise ModelFileError(path, "metadata has no 'meta' object")
-
-
-def write_recording(
-    path: str | os.PathLike[str],
-    S: np.ndarray,
-    R: np.ndarray,
-    stamps_s: np.ndarray,
-    meta: Mapping[str, Any],
-    *,
-    compress: bool = False,
-) -> Path:
-    """Write a recorded stream atomically (kind ``"recording"``, layout in the module doc).
-
-    Args:
-        S: features, shape (N, D) [feature units].
-        R: end-effector configurations, shape (N, A) [m].
-        stamps_s: monotonic frame times, shape (N,) [s], non-decreasing.
-        meta: the recorder's metadata (feature spec, frame of ``R``, task, seed, ...).
-    """
-    S_a = np.asarray(S, dtype=np.float64)
-    R_a = np.asarray(R, dtype=np.float64)
-    t_a = np.asarray(stamps_s, dtype=np.float64)
-    if S_a.ndim != 2 or S_a.shape[0] < 1 or S_a.shape[1] < 1:
-        raise ValueError(f"S: expected shape (N, D) with N, D >= 1, got {S_a.shape}")
-    if R_a.ndim != 2 or R_a.shape[0] != S_a.shape[0] or R_a.shape[1] < 1:
-        raise ValueError(f"R: expected shape ({S_a.shape[0]}, A), got {R_a.shape}")
-    if t_a.shape != (S_a.shape[0],):
-        raise ValueError(f"stamps_s: expected shape ({S_a.shape[0]},), got {t_a.shape}")
-    if t_a.size > 1 and not bool(np.all(np.diff(t_a) >= 0.0)):
-        raise ValueError("stamps_s: must be non-decreasing")
-    return write_model_file(
-        path, "recording", {"S": S_a, "R": R_a, "stamps": t_a}, meta, compress=compress
-    )
-
-
-def read_recording(path: str | os.PathLike[str]) -> Recording:
-    """Read a recording written by :func:`write_recording`; :class:`ModelFileError` if unusable."""
-    mf = read_model_file(path, "recording", _RECORDING_SHAPES)
-    stamps = mf.arrays["stamps"]
-    if stamps.size > 1 and not bool(np.all(np.diff(stamps) >= 0.0)):
-        raise ModelFileError(str(path), "array 'stamps': not non-decreasing")
-    if mf.arrays["S"].shape[0] < 1:
-        raise ModelFileError(str(path), "recording holds no frames")
-    return Recording(mf.arrays["S"], mf.arrays["R"], stamps, mf.meta)

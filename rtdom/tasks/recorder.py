@@ -18,38 +18,57 @@ marked points, or tracked from the rendered frame with ``tracked=True``, or imag
 ``r`` = the measured TCP positions [left xyz, right xyz] in the robot base frame [m], and the
 sim time [s]. Ticks whose features are invalid are skipped (counted).
 
-File: :func:`rtdom.control.modelfile.write_recording` (kind ``"recording"``: arrays ``S``,
-``R``, ``stamps``; metadata: features, frame, task, seed, config). The file is rewritten
-atomically (temporary file, fsync, rename) every ``checkpoint_every`` recorded frames and at
-the end, so a recorder that is killed leaves the last complete checkpoint, never a torn
-file. A checkpoint rewrites the whole file (simple, and the file is always one valid
-``.rtdom``); with 768-D image features that is ~6 kB per frame, so long HOW recordings
-should use a larger ``checkpoint_every``. Entry point :func:`main_record` (``rtdom record``); the dictionary is built from the
+File: MCAP (zstd chunks), written by the run recorder of every daemon run
+(:class:`~rtdom.runtime.recording.RunRecorder`, its writer thread, in the mode that waits for
+room instead of dropping: the lockstep loop runs faster than real time). It holds
+
+- ``/rtdom/{robot}/record/sample`` (:class:`RecordedSample`, JSON with a JSON Schema): one
+  message per valid frame, ``stamp_s``, ``s``, ``r_m``; log time = the frame's capture time;
+- ``/rtdom/{robot}/tick``: the loop's tick row of every tick (joint targets, commanded TCPs,
+  mode, envelope flags), as in a daemon run, so a recording opens in Foxglove with the
+  layout ``configs/foxglove/rtdom.json`` and in ``tools/plot_run.py``;
+- the metadata record ``rtdom.run``: ``kind = "dictionary_recording"``, features, frame, object,
+  seed, step, the config.
+
+A recorder that is killed leaves every chunk written before the kill readable (the MCAP
+chunked layout, :func:`~rtdom.runtime.recording.read_messages`): at most the open chunk
+(``chunk_kb``, 64 kB of JSON by default: a few dozen frames) is lost. :func:`read_recording` reads it back; an old
+``.rtdom`` recording (the zip format before MCAP) is refused with a line saying to record it
+again. Entry point :func:`main_record` (``rtdom record``); the dictionary is built from the
 file by :func:`main_build_dictionary` (``rtdom train dictionary``).
 """
 
 from __future__ import annotations
 
 import argparse
+import json
 import math
+import os
 import sys
 import time
 from collections.abc import Sequence
+from dataclasses import dataclass
 from pathlib import Path
-from typing import ClassVar
+from typing import Any, ClassVar
 
 import numpy as np
 
 from rtdom.config import Config
 from rtdom.config import load as load_config
 from rtdom.control.base import ActionSource, Controller, check_vector
-from rtdom.control.modelfile import ModelFileError, read_recording, write_recording
+from rtdom.control.modelfile import ModelFileError
+from rtdom.runtime.recording import RunRecorder, read_messages, read_metadata
 
 __all__ = [
     "BOX_MARGIN_M",
     "STALL_TICKS",
+    "RECORDING_KIND",
     "RandomMotionController",
     "RecordResult",
+    "RecordedSample",
+    "Recording",
+    "RecordingError",
+    "read_recording",
     "main_build_dictionary",
     "add_record_arguments",
     "main_record",
@@ -146,14 +165,118 @@ class RandomMotionController(Controller):
         """Nothing to learn: the motion is random by design."""
 
 
-class RecordResult:
-    """What a recording run produced."""
+#: The ``kind`` of an ``rtdom record`` file in its ``rtdom.run`` metadata.
+RECORDING_KIND = "dictionary_recording"
+#: The first bytes of an MCAP file, and of the zip an old ``.rtdom`` recording was.
+_MCAP_MAGIC = b"\x89MCAP0\r\n"
+_ZIP_MAGIC = b"PK\x03\x04"
 
-    def __init__(self, path: Path, frames: int, invalid: int, targets: int) -> None:
+
+@dataclass(frozen=True)
+class RecordedSample:
+    """One recorded frame: sim time [s], features ``s`` [feature units], measured TCPs
+    ``r_m`` = [left xyz, right xyz] in the robot base frame [m]."""
+
+    stamp_s: float
+    s: np.ndarray
+    r_m: np.ndarray
+
+
+def sample_topic(robot: str) -> str:
+    """The topic of the recorded frames (:class:`RecordedSample`)."""
+    return f"/rtdom/{robot}/record/sample"
+
+
+class RecordResult:
+    """What a recording run produced: the file, valid frames, invalid ticks skipped, random
+    targets drawn, ticks recorded (every tick's row, valid or not)."""
+
+    def __init__(self, path: Path, frames: int, invalid: int, targets: int, ticks: int = 0) -> None:
         self.path = path
         self.frames = frames
         self.invalid = invalid
         self.targets = targets
+        self.ticks = ticks
+
+
+class RecordingError(ValueError):
+    """A recording that cannot be used; ``str()`` is ``"<path>: <reason>"``."""
+
+    def __init__(self, path: str | os.PathLike[str], reason: str) -> None:
+        self.path = str(path)
+        self.reason = reason
+        super().__init__(f"{self.path}: {reason}")
+
+
+@dataclass(frozen=True)
+class Recording:
+    """A recording read back: features ``S`` (N × D), measured TCPs ``R`` (N × 6) [m], sim
+    stamps (N,) [s], the recorder's metadata, and the tick rows the file holds."""
+
+    S: np.ndarray
+    R: np.ndarray
+    stamps: np.ndarray
+    meta: dict[str, Any]
+    ticks: int
+
+
+def read_recording(path: str | os.PathLike[str]) -> Recording:
+    """Read a file written by ``rtdom record`` (whole, or cut short by a kill).
+
+    Raises :class:`RecordingError` naming the file: no such file, an old ``.rtdom``
+    recording (record it again), not MCAP, not a recording of ``rtdom record``, no frames,
+    frames of different sizes, non-finite values or decreasing stamps.
+    """
+    p = Path(path)
+    if not p.is_file():
+        raise RecordingError(p, "no such file")
+    with open(p, "rb") as f:
+        magic = f.read(len(_MCAP_MAGIC))
+    if magic.startswith(_ZIP_MAGIC):
+        raise RecordingError(
+            p,
+            "an old .rtdom recording (the format before MCAP); rtdom reads MCAP recordings "
+            "only: record it again with rtdom record -o FILE.mcap",
+        )
+    if magic != _MCAP_MAGIC:
+        raise RecordingError(p, "not an MCAP file (not written by rtdom record)")
+    meta = read_metadata(p)
+    if meta.get("kind") != RECORDING_KIND:
+        raise RecordingError(
+            p, f"not a recording of rtdom record (metadata kind {meta.get('kind')!r})"
+        )
+    topic = str(meta.get("sample_topic", sample_topic(str(meta.get("robot", "yumi")))))
+    S: list[list[float]] = []
+    R: list[list[float]] = []
+    T: list[float] = []
+    ticks = 0
+    for _, ch, m in read_messages(p):
+        if ch.topic == topic:
+            d = json.loads(m.data)
+            S.append(d["s"])
+            R.append(d["r_m"])
+            T.append(d["stamp_s"])
+        elif ch.topic.endswith("/tick"):
+            ticks += 1
+    if not S:
+        raise RecordingError(p, "holds no frames")
+    try:
+        S_a = np.array(S, dtype=np.float64)
+        R_a = np.array(R, dtype=np.float64)
+        t_a = np.array(T, dtype=np.float64)
+    except (TypeError, ValueError) as exc:  # ragged rows or null values
+        raise RecordingError(
+            p, f"frames of different sizes or with missing values ({exc})"
+        ) from None
+    if S_a.ndim != 2 or R_a.ndim != 2 or R_a.shape[1] != 6:
+        raise RecordingError(
+            p, f"frames of shape s {S_a.shape}, r {R_a.shape}; expected (N, D), (N, 6)"
+        )
+    if not (np.isfinite(S_a).all() and np.isfinite(R_a).all() and np.isfinite(t_a).all()):
+        raise RecordingError(p, "frames with NaN or inf")
+    if t_a.size > 1 and not bool(np.all(np.diff(t_a) >= 0.0)):
+        raise RecordingError(p, "stamps are not non-decreasing")
+    return Recording(S_a, R_a, t_a, meta, ticks)
 
 
 def _target_boxes(cfg: Config) -> tuple[np.ndarray, np.ndarray]:
@@ -171,14 +294,14 @@ def record_random_motion(
     seed: int = 0,
     step_m: float = 0.003,
     tracked: bool = False,
-    checkpoint_every: int = 200,
+    chunk_kb: int = 64,
     progress: bool = False,
 ) -> RecordResult:
-    """Record ``frames`` valid frames of random motion (module docstring) to ``path``.
+    """Record ``frames`` valid frames of random motion (module docstring) to ``path`` (MCAP).
 
     ``cfg``: world, perception (the features), envelope (the target boxes), loop and servo
     sections as the daemon uses them. Raises ValueError for bad arguments before anything
-    runs; the file is rewritten atomically every ``checkpoint_every`` frames and at the end.
+    runs. ``chunk_kb``: uncompressed MCAP chunk size [kB], what a killed recorder can lose.
     """
     from rtdom.runtime.lockstep import make_lockstep
     from rtdom.schema import to_dict
@@ -187,8 +310,8 @@ def record_random_motion(
         raise ValueError(f"frames: must be an integer >= 2 (got {frames!r})")
     if not (step_m > 0.0 and math.isfinite(step_m)):
         raise ValueError(f"step_m: must be a positive number [m] (got {step_m!r})")
-    if checkpoint_every < 1:
-        raise ValueError(f"checkpoint_every: must be >= 1 (got {checkpoint_every})")
+    if chunk_kb < 1:
+        raise ValueError(f"chunk_kb: must be >= 1 (got {chunk_kb})")
     out = Path(path)
     if not out.parent.is_dir():
         raise ValueError(f"path: folder {out.parent} does not exist")
@@ -201,9 +324,16 @@ def record_random_motion(
     env = cfg.envelope
     band = (env.min_separation_m + BOX_MARGIN_M, env.max_separation_m - BOX_MARGIN_M)
     ctrl = RandomMotionController(dim, lo, hi, step_m=step_m, seed=seed, separation_m=band)
+    topic = sample_topic(cfg.robot)
     meta = {
+        "kind": RECORDING_KIND,
+        "robot": cfg.robot,
+        "feature": cfg.perception.name,
+        "rate_hz": cfg.loop.rate_hz,
+        "controller": RandomMotionController.name,
+        "sample_topic": topic,
         "features": list(cfg.perception.features),
-        "frame": "robot base (yumi_base_link) [m]; R = [left TCP; right TCP] measured",
+        "frame": "robot base (yumi_base_link) [m]; r_m = [left TCP; right TCP] measured",
         "object": cfg.world.object,
         "seed": seed,
         "step_m": step_m,
@@ -211,40 +341,48 @@ def record_random_motion(
         "motion": "random targets in the envelope box",
         "config": to_dict(cfg),
     }
-    S: list[np.ndarray] = []
-    R: list[np.ndarray] = []
-    T: list[float] = []
-    invalid = 0
-    run = make_lockstep(cfg, controller=ctrl, tracked=tracked, seed=seed)
+    recorder = RunRecorder(
+        out.parent,
+        meta,
+        chunk_kb=chunk_kb,
+        file_name=out.name,
+        block_when_full=True,
+        extra_topics={"sample": (topic, RecordedSample)},
+        message_topics=False,
+    )
+    n = invalid = 0
+    # The lockstep run closes the recorder (summary and footer) with the world.
+    run = make_lockstep(cfg, controller=ctrl, tracked=tracked, seed=seed, telemetry=recorder)
     t_print = time.monotonic()
     try:
         run.loop.start_command()
         max_ticks = 4 * frames + 100
         for _ in range(max_ticks):
-            if len(S) >= frames:
+            if n >= frames:
                 break
             run.step()
             sample = run.features.latest()
             if not sample.valid:
                 invalid += 1
                 continue
-            S.append(sample.values.copy())
-            R.append(run.world.tcp_positions_base())
-            T.append(run.world.time_s)
-            if len(S) % checkpoint_every == 0:
-                write_recording(out, np.array(S), np.array(R), np.array(T), meta)
+            # A new message per frame (the writer thread encodes it later): copies, frozen.
+            msg = RecordedSample(
+                run.world.time_s, sample.values.copy(), run.world.tcp_positions_base()
+            )
+            recorder.put("sample", msg, sample.stamp_ns)
+            n += 1
             if progress and time.monotonic() - t_print > 2.0:
                 t_print = time.monotonic()
-                print(f"\r  recorded {len(S)}/{frames}", end="", file=sys.stderr, flush=True)
+                print(f"\r  recorded {n}/{frames}", end="", file=sys.stderr, flush=True)
     finally:
         run.close()
-    if len(S) < 2:
-        raise RuntimeError(f"recorded {len(S)} valid frames ({invalid} invalid)")
-    if len(S) % checkpoint_every:  # else the last checkpoint holds exactly these frames
-        write_recording(out, np.array(S), np.array(R), np.array(T), meta)
+    if recorder.failed:
+        raise OSError(recorder.failed)
+    if n < 2:
+        raise RuntimeError(f"recorded {n} valid frames ({invalid} invalid)")
     if progress:
         print(file=sys.stderr)
-    return RecordResult(out, len(S), invalid, ctrl.targets_drawn)
+    return RecordResult(out, n, invalid, ctrl.targets_drawn, recorder.rows_written)
 
 
 #: ``rtdom record``'s description (the CLI's subparser and :func:`main_record`).
@@ -256,13 +394,13 @@ RECORD_DESCRIPTION = (
 
 def add_record_arguments(p: argparse.ArgumentParser) -> None:
     """``rtdom record``'s flags (shared by the CLI's subparser and :func:`main_record`)."""
-    p.add_argument("-o", "--output", required=True, help="recording file to write")
+    p.add_argument("-o", "--output", required=True, help="recording to write (MCAP, *.mcap)")
     p.add_argument("--config", default=None, help="TOML config (default: the embedded default)")
     p.add_argument("--frames", type=int, default=2000, help="valid frames to record")
     p.add_argument("--seed", type=int, default=0, help="world and motion seed")
     p.add_argument("--step-mm", type=float, default=3.0, help="largest TCP step per tick [mm]")
     p.add_argument("--tracked", action="store_true", help="features from the rendered frame")
-    p.add_argument("--checkpoint-every", type=int, default=200, help="frames per checkpoint")
+    p.add_argument("--chunk-kb", type=int, default=64, help="MCAP chunk [kB]: what a kill can lose")
 
 
 def main_record(argv: Sequence[str]) -> int:
@@ -283,7 +421,7 @@ def run_record(a: argparse.Namespace) -> int:
             seed=a.seed,
             step_m=a.step_mm * 1e-3,
             tracked=a.tracked,
-            checkpoint_every=a.checkpoint_every,
+            chunk_kb=a.chunk_kb,
             progress=True,
         )
     except ValueError as exc:
@@ -291,7 +429,7 @@ def run_record(a: argparse.Namespace) -> int:
         return 2
     print(
         f"wrote {res.path}: {res.frames} frames ({res.invalid} invalid skipped), "
-        f"{res.targets} random targets"
+        f"{res.ticks} tick rows, {res.targets} random targets"
     )
     return 0
 
@@ -305,7 +443,7 @@ def main_build_dictionary(argv: Sequence[str]) -> int:
         description="Build the visual feedback dictionary from a recording (paper, Algorithm "
         "'Building the visual feedback dictionary').",
     )
-    p.add_argument("recording", help="file written by rtdom record")
+    p.add_argument("recording", help="MCAP file written by rtdom record")
     p.add_argument("-o", "--output", required=True, help="dictionary model file to write")
     p.add_argument("--size", type=int, default=100, help="N_dic: dictionary words")
     p.add_argument("--pairs", type=int, default=5000, help="random index pairs sampled")
@@ -323,7 +461,7 @@ def main_build_dictionary(argv: Sequence[str]) -> int:
             meta={"recording": str(a.recording), "object": rec.meta.get("object")},
         )
         path = d.save(a.output)
-    except (ValueError, ModelFileError) as exc:
+    except (ValueError, ModelFileError) as exc:  # RecordingError is a ValueError
         print(f"rtdom train dictionary: {exc}", file=sys.stderr)
         return 2
     print(f"wrote {path}: {d.size} words of {d.feature_dim}-D Δs → {d.action_dim}-D Δr")

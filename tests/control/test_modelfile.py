@@ -15,9 +15,7 @@ from rtdom.control.modelfile import (
     META_KEY,
     ModelFileError,
     read_model_file,
-    read_recording,
     write_model_file,
-    write_recording,
 )
 
 SHAPES = {"W": ("N", "D"), "b": ("N",)}
@@ -98,7 +96,7 @@ def test_killed_writer_never_exposes_a_partial_file(tmp_path: Path) -> None:
     import sys
 
     p = tmp_path / "m.npz"
-    write_model_file(p, "recording", {"S": np.zeros((2, 2))}, {"v": 1})
+    write_model_file(p, "dictionary", {"S": np.zeros((2, 2))}, {"v": 1})
     code = (
         "import os, numpy as np\n"
         "from rtdom.control import modelfile\n"
@@ -108,11 +106,11 @@ def test_killed_writer_never_exposes_a_partial_file(tmp_path: Path) -> None:
         "    fh.flush()\n"
         "    os._exit(9)\n"
         "np.savez = dying\n"
-        f"modelfile.write_model_file({str(p)!r}, 'recording', {{'S': np.ones((50, 50))}}, {{}})\n"
+        f"modelfile.write_model_file({str(p)!r}, 'dictionary', {{'S': np.ones((50, 50))}}, {{}})\n"
     )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, timeout=60)
     assert out.returncode == 9
-    assert read_model_file(p, "recording").meta == {"v": 1}
+    assert read_model_file(p, "dictionary").meta == {"v": 1}
     # the stale temporary is beside it and is not the model
     assert any(n.startswith(".m.npz.") and n.endswith(".tmp") for n in os.listdir(tmp_path))
 
@@ -265,28 +263,7 @@ def test_invalid_kind_and_names_on_write(tmp_path: Path) -> None:
         write_model_file(tmp_path / "m.npz", "forest", {META_KEY: np.zeros(1)}, {})
 
 
-def test_recording_round_trip_and_checks(tmp_path: Path) -> None:
-    rng = np.random.default_rng(2)
-    S, R = rng.normal(size=(40, 7)), rng.normal(size=(40, 6))
-    t = np.cumsum(np.full(40, 1.0 / 30.0))
-    p = tmp_path / "rec.npz"
-    write_recording(p, S, R, t, {"features": "how", "frame": "base", "units": "m"})
-    rec = read_recording(p)
-    np.testing.assert_array_equal(rec.S, S)
-    np.testing.assert_array_equal(rec.R, R)
-    np.testing.assert_array_equal(rec.stamps, t)
-    assert rec.meta["features"] == "how"
-    with pytest.raises(ValueError, match="stamps_s: must be non-decreasing"):
-        write_recording(p, S, R, t[::-1], {})
-    with pytest.raises(ValueError, match="R: expected shape"):
-        write_recording(p, S, R[:-1], t, {})
-    # a forest file is not a recording
-    f = tmp_path / "f.npz"
-    write_model_file(f, "forest", {"S": S, "R": R, "stamps": t}, {})
-    with pytest.raises(ModelFileError, match="expected 'recording'"):
-        read_recording(f)
-    # rows of S and R must agree
-    g = tmp_path / "g.npz"
-    write_model_file(g, "recording", {"S": S, "R": R[:-1], "stamps": t}, {})
-    with pytest.raises(ModelFileError, match="N = 40 elsewhere"):
-        read_recording(g)
+def test_the_old_recording_kind_is_gone(tmp_path: Path) -> None:
+    """Recordings are MCAP files now (rtdom.tasks.recorder); the model file refuses the kind."""
+    with pytest.raises(ValueError, match="kind"):
+        write_model_file(tmp_path / "r.npz", "recording", {"S": np.zeros((2, 2))}, {})  # type: ignore[arg-type]
