@@ -40,11 +40,14 @@ from rtdom.runtime.loop_io import FeatureSample
 from rtdom.runtime.recording import RunRecorder
 from rtdom.transport.channels import ServoCommand
 
+#: The lockstep clock's reading at world time 0 [ns] (not 0: "never" stamps stay apart).
+SIM_T0_NS = 1_000_000_000
+
 
 class SimTime:
     """The lockstep clock [ns]: world time, so feature stamps and goal timeouts use it."""
 
-    def __init__(self, world: World, t0_ns: int = 1_000_000_000) -> None:
+    def __init__(self, world: World, t0_ns: int = SIM_T0_NS) -> None:
         self.world = world
         self.t0_ns = t0_ns
 
@@ -255,5 +258,8 @@ def make_lockstep(
         world.step()
         features.capture()
 
-    clock = LoopClock(ClockMode.SIM_STEPPED, cfg.world.control_period_s, pace=pace)
+    # Slot 0 at SIM_T0_NS: tick rows and feature stamps (SimTime) on one time base.
+    clock = LoopClock(
+        ClockMode.SIM_STEPPED, cfg.world.control_period_s, pace=pace, sim_start_ns=SIM_T0_NS
+    )
     return LockstepRun(cfg, world, loop, clock, features, servo)

@@ -80,6 +80,9 @@ class RunRecorder:
         extra_topics: more topics, ``{kind: (topic, message dataclass)}``, for :meth:`put`.
         message_topics: register the daemon's message topics (state, features, goals,
             commands, events); False: the tick rows and ``extra_topics`` only (lockstep).
+        epoch_offset_ns: added to the stamps of rows and messages to make MCAP log times
+            (wall clock [ns]); default: wall clock minus monotonic clock now. A lockstep
+            writer passes ``time.time_ns() - SIM_T0_NS`` (sim time 0 = when it started).
     """
 
     def __init__(
@@ -94,6 +97,7 @@ class RunRecorder:
         block_when_full: bool = False,
         extra_topics: Mapping[str, tuple[str, type]] | None = None,
         message_topics: bool = True,
+        epoch_offset_ns: int | None = None,
     ) -> None:
         if queue_len < 1 or chunk_kb < 1 or not flush_s > 0:
             raise ValueError(
@@ -156,7 +160,9 @@ class RunRecorder:
         self._flush_s = flush_s
         # MCAP log times are wall-clock ns (Foxglove shows dates); rows and messages carry
         # monotonic stamps, shifted by this offset taken once at start-up.
-        self._epoch_offset_ns = time.time_ns() - time.monotonic_ns()
+        self._epoch_offset_ns = (
+            time.time_ns() - time.monotonic_ns() if epoch_offset_ns is None else epoch_offset_ns
+        )
         #: Why the writer stopped (a write failed: disk full, …); "" while it writes.
         self.failed = ""
         self._stop = threading.Event()
@@ -335,10 +341,14 @@ def read_metadata(path: Path | str) -> dict[str, Any]:
 def read_run(run_dir: Path | str) -> tuple[dict[str, Any], np.ndarray]:
     """A run's description and its tick rows (:data:`TICK_DTYPE`, in tick order).
 
-    Reads ``<run_dir>/recording.mcap``, whole or cut short by a kill (:func:`read_messages`).
-    Raises FileNotFoundError, naming the folder, when it holds no recording.
+    Reads ``<run_dir>/recording.mcap`` (or ``run_dir`` itself when it is a file: a recording
+    of ``rtdom record``, an episode trace), whole or cut short by a kill
+    (:func:`read_messages`). Raises FileNotFoundError, naming the folder, when it holds no
+    recording.
     """
-    path = Path(run_dir) / RECORDING_FILE
+    path = Path(run_dir)
+    if not path.is_file():
+        path = path / RECORDING_FILE
     if not path.exists():
         raise FileNotFoundError(f"{run_dir}: no {RECORDING_FILE} (is this an rtdom run folder?)")
     header = read_metadata(path)

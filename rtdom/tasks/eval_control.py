@@ -28,6 +28,20 @@ its last error), and the paper's two analysis figures on a stream of ``--analysi
 pairs of the first task's object (:mod:`rtdom.tasks.gp_analysis`: update time of FO-GPR
 against standard GPR; one-step prediction error under selective forgetting, no forgetting and
 FIFO forgetting).
+
+Traces (``--traces DIR``): every episode as an MCAP file of its own,
+``DIR/<task>/<controller>/seed-<seed>.mcap`` (:func:`trace_name`; written by
+:func:`rtdom.tasks.study.run_episode`, read by :func:`rtdom.tasks.study.read_trace`): the
+loop's tick row of every tick (feature error, joint targets, commanded TCPs, mode, envelope
+flags) as in a daemon run's ``recording.mcap``, the episode's result as one message at the
+end, its spec in the metadata. One file per episode rather than one per suite run: an episode
+is one run of the loop with its own clock from sim time 0, so each file is a run that
+Foxglove (with ``configs/foxglove/rtdom.json``), ``tools/plot_run.py`` and
+:func:`~rtdom.runtime.recording.read_run` open as they open a daemon run, and one episode can
+be looked at without reading the suite. A worker writes its trace to a temporary file and
+hands the bytes back with the result, so the traces land in ``DIR`` on the machine that runs
+the suite, also on a Ray cluster. The ``--json`` document is unchanged (its per-tick errors
+stay).
 """
 
 from __future__ import annotations
@@ -39,6 +53,7 @@ import math
 import multiprocessing
 import platform
 import sys
+import tempfile
 import time
 from collections.abc import Callable, Iterable, Iterator, Sequence
 from dataclasses import dataclass
@@ -58,6 +73,7 @@ __all__ = [
     "main",
     "run_specs",
     "summary_table",
+    "trace_name",
 ]
 
 
@@ -171,34 +187,72 @@ def _run_one(spec: EpisodeSpec) -> EpisodeResult:
     return run_episode(spec)
 
 
+def _run_traced(spec: EpisodeSpec) -> tuple[EpisodeResult, bytes]:
+    """The episode and its MCAP trace's bytes (written to a temporary file by the worker)."""
+    from rtdom.tasks.study import run_episode
+
+    with tempfile.TemporaryDirectory(prefix="rtdom-trace-") as d:
+        path = Path(d) / "trace.mcap"
+        result = run_episode(spec, trace=path)
+        return result, path.read_bytes()
+
+
+def trace_name(spec: EpisodeSpec) -> str:
+    """The trace of ``spec`` under ``--traces DIR``: ``<task>/<controller>/seed-<seed>.mcap``."""
+    return f"{spec.variant}/seed-{spec.seed}.mcap"
+
+
 def run_specs(
     specs: Sequence[EpisodeSpec],
     *,
     workers: int = 1,
     ray_address: str | None = None,
+    trace_dir: Path | None = None,
 ) -> Iterator[EpisodeResult]:
     """The episodes of ``specs``, yielded in the order of ``specs`` as they complete.
 
     ``workers`` > 1: a local pool of that many spawned processes (a fresh interpreter each:
     MuJoCo and OpenCV are not fork-safe once used). ``ray_address``: remote tasks on that
-    Ray cluster (``"auto"``, ``"local"`` or ``host:port``); Ray must be installed."""
+    Ray cluster (``"auto"``, ``"local"`` or ``host:port``); Ray must be installed.
+    ``trace_dir``: write each episode's MCAP trace there (:func:`trace_name`) before
+    yielding it."""
+    if trace_dir is None:
+        yield from _backend(_run_one, specs, workers, ray_address)
+        return
+    for spec, (result, data) in zip(
+        specs, _backend(_run_traced, specs, workers, ray_address), strict=True
+    ):
+        path = trace_dir / trace_name(spec)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        path.write_bytes(data)
+        yield result
+
+
+def _backend(
+    fn: Callable[[EpisodeSpec], Any],
+    specs: Sequence[EpisodeSpec],
+    workers: int,
+    ray_address: str | None,
+) -> Iterator[Any]:
     if ray_address is not None:
-        yield from _run_ray(specs, ray_address)
+        yield from _run_ray(fn, specs, ray_address)
         return
     if workers <= 1:
-        yield from map(_run_one, specs)
+        yield from map(fn, specs)
         return
     with multiprocessing.get_context("spawn").Pool(workers) as pool:
-        yield from pool.imap(_run_one, specs, chunksize=1)  # ordered: same output every run
+        yield from pool.imap(fn, specs, chunksize=1)  # ordered: same output every run
 
 
-def _run_ray(specs: Sequence[EpisodeSpec], address: str) -> Iterator[EpisodeResult]:
+def _run_ray(
+    fn: Callable[[EpisodeSpec], Any], specs: Sequence[EpisodeSpec], address: str
+) -> Iterator[Any]:
     try:
         import ray  # type: ignore[import-not-found]
     except ImportError as exc:
         raise RuntimeError("--ray needs Ray, an optional extra: pip install 'rtdom[ray]'") from exc
     ray.init(address=None if address == "local" else address, ignore_reinit_error=True)
-    remote = ray.remote(_run_one)
+    remote = ray.remote(fn)
     refs = [remote.remote(s) for s in specs]
     for ref in refs:  # in spec order, whatever order the cluster finishes them in
         yield ray.get(ref)
@@ -318,6 +372,12 @@ def parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--json", default=None, help="write summaries and episodes here")
     p.add_argument("--plots", default=None, help="write the PNG plots into this folder")
+    p.add_argument(
+        "--traces",
+        default=None,
+        metavar="DIR",
+        help="write each episode's MCAP trace to DIR/<task>/<controller>/seed-<seed>.mcap",
+    )
     p.add_argument("--workers", type=int, default=2, help="local worker processes (1: in process)")
     p.add_argument("--ray", default=None, metavar="ADDRESS", help="run on this Ray cluster")
     p.add_argument(
@@ -354,7 +414,8 @@ def main(argv: list[str] | None = None, *, progress: Callable[..., None] | None 
     t0 = time.perf_counter()
     results: list[EpisodeResult] = []
     with contextlib.suppress(KeyboardInterrupt):
-        for r in run_specs(specs, workers=a.workers, ray_address=a.ray):
+        traces = Path(a.traces) if a.traces else None
+        for r in run_specs(specs, workers=a.workers, ray_address=a.ray, trace_dir=traces):
             results.append(r)
             if progress is not None:
                 progress(len(results), len(specs), r, t0)
@@ -369,6 +430,8 @@ def main(argv: list[str] | None = None, *, progress: Callable[..., None] | None 
     print(format_table(summaries))
     if NOT_BUILT and a.task == "all":
         print("not built: " + "; ".join(NOT_BUILT.values()))
+    if a.traces:
+        print(f"wrote {len(results)} episode traces under {a.traces}")
     if a.json:
         doc: dict[str, Any] = {
             "machine": {"node": platform.node(), "python": platform.python_version()},

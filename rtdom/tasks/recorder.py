@@ -303,7 +303,7 @@ def record_random_motion(
     sections as the daemon uses them. Raises ValueError for bad arguments before anything
     runs. ``chunk_kb``: uncompressed MCAP chunk size [kB], what a killed recorder can lose.
     """
-    from rtdom.runtime.lockstep import make_lockstep
+    from rtdom.runtime.lockstep import SIM_T0_NS, make_lockstep
     from rtdom.schema import to_dict
 
     if isinstance(frames, bool) or not isinstance(frames, int) or frames < 2:
@@ -349,10 +349,14 @@ def record_random_motion(
         block_when_full=True,
         extra_topics={"sample": (topic, RecordedSample)},
         message_topics=False,
+        epoch_offset_ns=time.time_ns() - SIM_T0_NS,  # log times: now + sim time
     )
     n = invalid = 0
-    # The lockstep run closes the recorder (summary and footer) with the world.
-    run = make_lockstep(cfg, controller=ctrl, tracked=tracked, seed=seed, telemetry=recorder)
+    try:  # from here the lockstep run closes the recorder (summary, footer) with the world
+        run = make_lockstep(cfg, controller=ctrl, tracked=tracked, seed=seed, telemetry=recorder)
+    except BaseException:
+        recorder.close()
+        raise
     t_print = time.monotonic()
     try:
         run.loop.start_command()

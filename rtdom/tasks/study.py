@@ -28,6 +28,14 @@ without touching the loop.
 
 Runs in the study tool's process or its worker processes (one episode per call, no shared
 state), so the same seeds give the same results whatever the pool.
+
+Traces: :func:`run_episode` with ``trace=PATH`` also writes the episode as an MCAP file
+(the run recorder of every daemon run, :class:`~rtdom.runtime.recording.RunRecorder`, in its
+offline mode that never drops): the loop's tick row of every tick on ``/rtdom/{robot}/tick``
+(feature error, joint targets, commanded TCPs, mode, envelope flags), the
+:class:`EpisodeResult` as one message on :data:`EPISODE_TOPIC` at the end, and the spec in
+the ``rtdom.run`` metadata (``kind = "eval_episode"``); log times are the wall clock when the
+episode started plus sim time. :func:`read_trace` reads it back.
 """
 
 from __future__ import annotations
@@ -45,6 +53,8 @@ from rtdom.schema import build
 
 __all__ = [
     "CONFIG_DIR",
+    "EPISODE_TOPIC",
+    "TRACE_KIND",
     "EpisodeResult",
     "EpisodeSpec",
     "FaultyFeatures",
@@ -54,6 +64,7 @@ __all__ = [
     "explore_pairs",
     "merge_overrides",
     "parse_overrides",
+    "read_trace",
     "run_episode",
     "study_config",
     "summarise",
@@ -358,11 +369,12 @@ def explore_pairs(
     return np.array(S), np.array(R)
 
 
-def run_episode(spec: EpisodeSpec) -> EpisodeResult:
-    """Run one episode (see :class:`EpisodeSpec`); deterministic for the spec."""
+def run_episode(spec: EpisodeSpec, trace: Path | str | None = None) -> EpisodeResult:
+    """Run one episode (see :class:`EpisodeSpec`); deterministic for the spec. ``trace``:
+    also write its MCAP trace to this file (module docstring; the folder must exist)."""
     from rtdom.motion.envelope import EnvelopeFlag
     from rtdom.runtime.goals import Goal, GoalStatus
-    from rtdom.runtime.lockstep import make_lockstep
+    from rtdom.runtime.lockstep import SimTime, make_lockstep
     from rtdom.tasks.shapes import goal_from_offsets
     from rtdom.vocabulary import GoalMode
 
@@ -383,7 +395,14 @@ def run_episode(spec: EpisodeSpec) -> EpisodeResult:
     goal_cfg = study_config(
         spec.obj, merge_overrides(overrides, {"world": {"occluder": {"enabled": False}}})
     )
-    with make_lockstep(cfg, tracked=spec.tracked, seed=spec.seed) as run:
+    recorder = _trace_recorder(trace, cfg, spec) if trace is not None else None
+    try:  # from here the lockstep run closes the recorder
+        run = make_lockstep(cfg, tracked=spec.tracked, seed=spec.seed, telemetry=recorder)
+    except BaseException:
+        if recorder is not None:
+            recorder.close()
+        raise
+    with run:
         loop = run.loop
         home = np.stack(
             [loop.kin.fk(a, run.world.joint_state(a)[0])[:3, 3] for a in ("left", "right")]
@@ -440,7 +459,7 @@ def run_episode(spec: EpisodeSpec) -> EpisodeResult:
                 break
         reached = loop.goals.status is GoalStatus.REACHED
         period_s = cfg.world.control_period_s
-        return EpisodeResult(
+        result = EpisodeResult(
             obj=spec.obj,
             variant=spec.variant,
             seed=spec.seed,
@@ -460,6 +479,67 @@ def run_episode(spec: EpisodeSpec) -> EpisodeResult:
             model_pairs=int(getattr(loop.controller, "pairs", -1)),
             final_features=[round(float(v), 6) for v in run.features.latest().values],
         )
+        if recorder is not None:
+            recorder.put("episode", result, SimTime(run.world).now_ns())
+    if recorder is not None and recorder.failed:  # closed with the lockstep run
+        raise OSError(f"trace: {recorder.failed}")
+    return result
+
+
+#: The topic of a trace's :class:`EpisodeResult` (one message, at the episode's end).
+EPISODE_TOPIC = "/rtdom/eval/episode"
+#: The ``kind`` of a trace in its ``rtdom.run`` metadata.
+TRACE_KIND = "eval_episode"
+
+
+def _trace_recorder(path: Path | str, cfg: Config, spec: EpisodeSpec) -> Any:
+    import time
+
+    from rtdom.runtime.lockstep import SIM_T0_NS
+    from rtdom.runtime.record_json import message_dict
+    from rtdom.runtime.recording import RunRecorder
+
+    out = Path(path)
+    meta = {
+        "kind": TRACE_KIND,
+        "robot": cfg.robot,
+        "feature": cfg.perception.name,
+        "rate_hz": cfg.loop.rate_hz,
+        "controller": cfg.controller.name,
+        "variant": spec.variant,
+        "object": spec.obj,
+        "seed": spec.seed,
+        "spec": message_dict(spec),
+    }
+    return RunRecorder(
+        out.parent,
+        meta,
+        file_name=out.name,
+        block_when_full=True,
+        message_topics=False,
+        extra_topics={"episode": (EPISODE_TOPIC, EpisodeResult)},
+        epoch_offset_ns=time.time_ns() - SIM_T0_NS,
+    )
+
+
+def read_trace(path: Path | str) -> tuple[dict[str, Any], np.ndarray, dict[str, Any] | None]:
+    """An episode trace written by :func:`run_episode`: its metadata (``spec`` among it), its
+    tick rows (:data:`~rtdom.runtime.record_json.TICK_DTYPE`, in tick order) and the
+    :class:`EpisodeResult` as a dict (None if the file was cut short before the end).
+    Raises ValueError naming the file when it is not an episode trace."""
+    import json
+
+    from rtdom.runtime.recording import read_messages, read_metadata, read_run
+
+    meta = read_metadata(path)
+    if meta.get("kind") != TRACE_KIND:
+        raise ValueError(f"{path}: not an episode trace (metadata kind {meta.get('kind')!r})")
+    _, rows = read_run(path)
+    result = None
+    for _, ch, m in read_messages(path):
+        if ch.topic == EPISODE_TOPIC:
+            result = json.loads(m.data)
+    return meta, rows, result
 
 
 def _freeze(controller: Any) -> None:

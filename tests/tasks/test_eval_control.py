@@ -11,7 +11,9 @@ import json
 import math
 from pathlib import Path
 
+import numpy as np
 import pytest
+from mcap.reader import make_reader
 
 from rtdom.tasks.catalogue import (
     HELD_OUT_FIRST_SEED,
@@ -29,7 +31,7 @@ from rtdom.tasks.eval_control import (
     resolve_controllers,
     run_specs,
 )
-from rtdom.tasks.study import OBJECTS, GoalRange, run_episode
+from rtdom.tasks.study import EPISODE_TOPIC, OBJECTS, GoalRange, read_trace, run_episode
 
 ZERO_RANGE = GoalRange(
     forward_m=(0.0, 0.0),
@@ -126,6 +128,39 @@ def test_smoke_suite_gives_the_same_table_in_a_pool_and_in_one_process(tmp_path:
         assert a["errors"] == b["errors"]
         assert a["reached"] == b["reached"] and a["ticks"] == b["ticks"]
         assert math.isclose(a["final_error"], b["final_error"], rel_tol=0, abs_tol=0)
+
+
+@pytest.mark.timeout(600)
+def test_episode_traces_are_mcap_files_that_read_back(tmp_path: Path) -> None:
+    """``--traces DIR``: one MCAP per episode, written by pool workers; every channel has a
+    JSON Schema, one tick row per tick (the goal's ticks and the one before the goal), the
+    result at the end equal to the episode in the JSON, the same per-tick errors."""
+    out, traces = tmp_path / "eval.json", tmp_path / "traces"
+    args = ["--task", "towel_bend", "--controller", "linear,fogpr", "--seeds", "1"]
+    args += ["--time-limit", "0.5", "--workers", "2", "--traces", str(traces)]
+    assert main([*args, "--json", str(out)]) == 0
+    doc = json.loads(out.read_text())
+    assert set(doc) >= {"summaries", "episodes"}  # the --json document as before
+    names = sorted(p.relative_to(traces).as_posix() for p in traces.rglob("*.mcap"))
+    assert names == [f"towel_bend/{c}/seed-{HELD_OUT_FIRST_SEED}.mcap" for c in ("fogpr", "linear")]
+    for ep in doc["episodes"]:
+        path = traces / ep["variant"] / f"seed-{ep['seed']}.mcap"
+        with open(path, "rb") as f:
+            summary = make_reader(f).get_summary()
+        assert summary is not None and summary.statistics is not None
+        counts = {
+            c.topic: summary.statistics.channel_message_counts.get(c.id, 0)
+            for c in summary.channels.values()
+        }
+        assert counts == {"/rtdom/yumi/tick": ep["ticks"] + 1, EPISODE_TOPIC: 1}
+        for c in summary.channels.values():
+            assert summary.schemas[c.schema_id].encoding == "jsonschema"
+        meta, rows, result = read_trace(path)
+        assert meta["variant"] == ep["variant"] and meta["spec"]["seed"] == ep["seed"]
+        assert result == ep
+        errors = rows["feature_error"][np.isfinite(rows["feature_error"])]
+        assert np.round(errors, 6).tolist() == ep["errors"]
+        assert bool(np.all(np.diff(rows["tick"]) == 1))
 
 
 def test_a_goal_the_object_already_meets_is_redrawn() -> None:
