@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import dataclasses
+import json
 import time
 from pathlib import Path
 
@@ -9,7 +11,7 @@ import numpy as np
 
 from rtdom.cli import main
 from rtdom.runtime.deadline import Stage
-from rtdom.runtime.recording import RECORDING_FILE, RunRecorder, read_run
+from rtdom.runtime.recording import RECORDING_FILE, RunRecorder, read_messages, read_run
 from rtdom.runtime.report import latency_metrics
 
 
@@ -105,3 +107,39 @@ def test_a_failing_disk_stops_the_writer_and_the_loop_drops_and_counts(tmp_path:
         rec.commit()
     assert rec.dropped == 40 - 16  # the first row was taken before the flush failed
     rec.close()  # does not raise
+
+
+@dataclasses.dataclass(frozen=True)
+class _Sample:
+    stamp_s: float
+    s: np.ndarray
+
+
+def test_an_offline_writer_waits_for_room_and_loses_nothing(tmp_path: Path) -> None:
+    """``block_when_full``: a producer far faster than the writer (a ring of 4, a writer that
+    would wake every 10 s) waits instead of dropping; its own topic has its schema."""
+    with RunRecorder(
+        tmp_path,
+        {"robot": "r"},
+        queue_len=4,
+        flush_s=10.0,
+        file_name="offline.mcap",
+        block_when_full=True,
+        extra_topics={"sample": ("/r/sample", _Sample)},
+        message_topics=False,
+    ) as rec:
+        for k in range(200):
+            r = rec.row()
+            r["tick"] = k
+            rec.commit()
+            assert rec.put("sample", _Sample(k / 30.0, np.full(3, float(k))), k)
+    assert rec.dropped == 0 and rec.rows_written == 200 and rec.written == 200
+    got: dict[str, list[bytes]] = {}
+    schemas = {}
+    for schema, ch, m in read_messages(tmp_path / "offline.mcap"):
+        got.setdefault(ch.topic, []).append(m.data)
+        schemas[ch.topic] = schema.name if schema is not None else ""
+    assert schemas == {"/rtdom/r/tick": "rtdom.Tick", "/r/sample": "rtdom._Sample"}
+    assert [json.loads(d)["s"][0] for d in got["/r/sample"]] == [float(k) for k in range(200)]
+    _, rows = read_run(tmp_path / "offline.mcap")  # a file, not a run folder
+    assert rows["tick"].tolist() == list(range(200))
