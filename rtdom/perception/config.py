@@ -23,6 +23,8 @@ from rtdom.world.markers import MARKER_COLOURS_RGB
 
 __all__ = [
     "ColorHistConfig",
+    "CalibrationConfig",
+    "CharucoBoardConfig",
     "HogConfig",
     "HowConfig",
     "MarkerConfig",
@@ -264,3 +266,97 @@ class PerceptionConfig:
             build_feature_set(self)
         except ValueError as exc:
             raise ValueError(f"features: {exc}") from None
+
+
+#: The ArUco dictionaries a calibration board may use (OpenCV's predefined names).
+ArucoDictionary = Literal[
+    "DICT_4X4_50", "DICT_4X4_100", "DICT_5X5_50", "DICT_5X5_100", "DICT_6X6_250", "DICT_7X7_250"
+]
+
+
+@dataclass(frozen=True)
+class CharucoBoardConfig:
+    """The ChArUco board of ``rtdom calibrate camera`` (OpenCV's ``cv2.aruco.CharucoBoard``).
+
+    Print it (or let the simulated scene render it) with the squares and markers at exactly
+    these sizes: the calibration's scale comes from ``square_m``. The default, 7 × 5 squares
+    of 30 mm with 22 mm markers, is 0.21 × 0.15 m inside a ``margin_m`` white border; at the
+    simulated camera's 0.8 m a square spans about 22 px.
+    """
+
+    squares_x: int = param(7, "squares along the board's x (its long side)", ge=3, le=20)
+    squares_y: int = param(5, "squares along the board's y", ge=3, le=20)
+    square_m: float = param(0.030, "side of one chessboard square [m]", gt=0.001, le=0.2)
+    marker_m: float = param(0.022, "side of one ArUco marker inside a white square [m]", gt=0.0)
+    dictionary: ArucoDictionary = param("DICT_5X5_100", "OpenCV predefined ArUco dictionary")
+    margin_m: float = param(0.010, "white border around the squares [m]", ge=0.0, le=0.1)
+
+    def validate(self) -> None:
+        if not self.marker_m < self.square_m:
+            raise ValueError(
+                f"marker_m: {self.marker_m:g} m must be smaller than square_m ({self.square_m:g} m)"
+            )
+
+    @property
+    def size_m(self) -> tuple[float, float]:
+        """Outer (width, height) of the board including the margin [m]."""
+        return (
+            self.squares_x * self.square_m + 2.0 * self.margin_m,
+            self.squares_y * self.square_m + 2.0 * self.margin_m,
+        )
+
+
+@dataclass(frozen=True)
+class CalibrationConfig:
+    """``rtdom calibrate camera``: eye-to-hand calibration with a ChArUco board in a gripper.
+
+    Mount (the convention the pose sampler assumes; the exact board-in-gripper pose is solved,
+    not configured): the fingers pinch the board's long edge at its middle, so the board lies
+    in the TCP's x–z plane, hangs ``hang_m`` (gap plus border) beyond the TCP along the tool's
+    z axis, and its printed face looks along the tool's +y axis.
+    """
+
+    arm: Literal["left", "right"] = param("left", "the arm that holds the board")
+    poses: int = param(20, "poses the arm visits (each one image)", ge=1, le=200)
+    min_views: int = param(
+        8, "fewest poses in which the board must be found, else the calibration refuses", ge=3
+    )
+    min_corners: int = param(
+        10, "a pose counts as a view when at least this many ChArUco corners are found", ge=4
+    )
+    camera_guess_base_m: tuple[float, float, float] = param(
+        (0.98, 0.0, 0.80),
+        "roughly where the camera is, robot base frame [m] (10 cm is close enough): the board "
+        "is turned toward it. Default: the simulated camera",
+        length=3,
+    )
+    half_range_m: tuple[float, float, float] = param(
+        (0.08, 0.06, 0.05),
+        "TCP positions are drawn within this of (0.40, ±0.15, 0.30), base frame [m], and "
+        "inside the arm's [envelope] box",
+        length=3,
+        ge=0.0,
+        le=0.3,
+    )
+    tilt_deg: float = param(
+        25.0, "largest random turn of the board away from facing the camera [deg]", ge=0.0, le=60.0
+    )
+    hang_m: float = param(
+        0.015, "gap between the TCP and the board's top edge along the tool z axis [m]", ge=0.0
+    )
+    table_clearance_m: float = param(
+        0.04, "the board's lowest corner stays this far above the table top [m]", ge=0.0
+    )
+    settle_s: float = param(
+        0.3, "wait this long at each pose, arm at rest, before the image [s]", ge=0.0, le=10.0
+    )
+    seed: int = param(0, "seed of the pose sampler", ge=0)
+    method: Literal["park", "tsai", "horaud", "andreff", "daniilidis"] = param(
+        "park", "cv2.calibrateHandEye method (eye-to-hand form)"
+    )
+    fragment: str = param(
+        "camera_calibration.toml",
+        "where the result is written, relative to the config file's folder (or the current "
+        "folder without a config file); include it with include = [...]",
+    )
+    board: CharucoBoardConfig = param(CharucoBoardConfig(), "the ChArUco board")
