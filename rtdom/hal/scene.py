@@ -75,6 +75,14 @@ Physics (why these settings)
 The scripted human's two mocap bodies ``human/hand_v2`` and ``human/hand_v3`` exist for the
 cloth only; the other objects are held by the robot alone.
 
+The calibration board (:class:`BoardMount`, only when a caller passes one: ``rtdom calibrate
+camera``; never from a config file, so the default world never has it) is a thin box with the
+ChArUco texture of :func:`rtdom.perception.charuco.board_texture`, visual only, fixed to the
+holding arm's last link where :meth:`BoardMount.T_tcp_board` puts it. The texture is written
+as a PNG into a folder the caller gives (a temporary one: nothing binary is in the repository)
+and compiled into the model. The arms then hold the board instead of the object: the scene has
+no grasp constraints and the object lies where it falls.
+
 The occluder (``cfg.occluder.enabled``, off by default) is one mocap body
 :data:`OCCLUDER_BODY` with an opaque grey box geom, visual only (``contype = conaffinity =
 0``: it never touches the object or the robot); the world moves it along its scripted path
@@ -87,10 +95,12 @@ import math
 import os
 import re
 from dataclasses import dataclass
+from pathlib import Path
 
 # mujoco picks its GL backend when first imported; the world renders headless (EGL).
 os.environ.setdefault("MUJOCO_GL", "egl")
 
+import cv2
 import mujoco
 import numpy as np
 
@@ -100,10 +110,13 @@ from rtdom.motion.description import (
     flange_to_tcp,
     mjcf_robot_xml,
 )
+from rtdom.perception.charuco import board_texture
+from rtdom.perception.config import CharucoBoardConfig
 from rtdom.world.config import WorldConfig
 from rtdom.world.objects import ObjectSpec, object_spec, peg_positions_world
 
 __all__ = [
+    "BOARD_GEOM",
     "CAMERA_NAME",
     "FABRIC_MATERIALS",
     "FabricMaterial",
@@ -113,6 +126,7 @@ __all__ = [
     "HUMAN_MOCAP_BODIES",
     "OCCLUDER_BODY",
     "TABLE_TOP_Z_M",
+    "BoardMount",
     "GraspPoint",
     "SceneLayout",
     "build_scene_xml",
@@ -164,6 +178,42 @@ _HAND_RADIUS_M = 0.03
 #: The occluder's mocap body (and its geom).
 OCCLUDER_BODY = "occluder"
 _SITE_GROUP_HIDDEN = 5  # sites the camera must not see (grasp anchors)
+#: The calibration board's geom (scenes built with a :class:`BoardMount` only).
+BOARD_GEOM = "calibration_board"
+_BOARD_THICKNESS_M = 0.003
+#: Resolution of the board's texture [px/m]: 0.25 mm per texel, finer than a pixel at 0.3 m.
+_BOARD_PX_PER_M = 4000.0
+
+
+@dataclass(frozen=True)
+class BoardMount:
+    """A ChArUco ``board`` held by ``arm``'s gripper, ``hang_m`` [m] beyond the TCP.
+
+    The mount of :class:`~rtdom.perception.config.CalibrationConfig`: the board lies in the
+    TCP's x–z plane, its long side along the tool x axis, centred on the TCP's z axis, its
+    top edge (the margin's outer edge) ``hang_m`` along tool z; the printed face looks along
+    tool +y. :meth:`T_tcp_board` is that pose of the board frame of
+    :mod:`rtdom.perception.charuco` (the truth a simulated calibration is checked against).
+    """
+
+    board: CharucoBoardConfig
+    arm: str = "left"
+    hang_m: float = 0.015
+
+    def __post_init__(self) -> None:
+        if self.arm not in ARMS:
+            raise ValueError(f"arm: unknown arm {self.arm!r}; valid arms: {', '.join(ARMS)}")
+        if not self.hang_m >= 0.0:
+            raise ValueError(f"hang_m: must be >= 0 (got {self.hang_m!r})")
+
+    def T_tcp_board(self) -> np.ndarray:
+        """Pose of the board frame in the TCP frame (4×4 [m]): x_b = tool x, y_b = tool z,
+        z_b = −tool y (into the board, away from the printed face)."""
+        b = self.board
+        T = np.eye(4)
+        T[:3, :3] = [[1.0, 0.0, 0.0], [0.0, 0.0, -1.0], [0.0, 1.0, 0.0]]
+        T[:3, 3] = (-0.5 * b.squares_x * b.square_m, 0.0, self.hang_m + b.margin_m)
+        return T
 
 
 @dataclass(frozen=True)
@@ -439,12 +489,18 @@ def _base_xml(cfg: WorldConfig, layout: SceneLayout) -> str:
 """
 
 
-def build_spec(cfg: WorldConfig) -> tuple[mujoco.MjSpec, SceneLayout]:
+def build_spec(
+    cfg: WorldConfig, board: BoardMount | None = None, texture_dir: str | Path | None = None
+) -> tuple[mujoco.MjSpec, SceneLayout]:
     """The scene as an editable :class:`mujoco.MjSpec` plus its layout.
 
     The flexcomp is expanded by the parser, so its vertex bodies ``<name>_<i>`` exist here and
-    receive the grasp sites, marker geoms and grasp equality constraints.
+    receive the grasp sites, marker geoms and grasp equality constraints. With ``board`` the
+    gripper holds a calibration board (module docstring) instead of the object; its texture
+    PNG is written into ``texture_dir``, which must exist until the model is compiled.
     """
+    if board is not None and texture_dir is None:
+        raise ValueError("texture_dir: a scene with a board needs a folder for its texture")
     layout = scene_layout(cfg)
     spec = mujoco.MjSpec.from_string(_base_xml(cfg, layout))
     obj = layout.object
@@ -479,6 +535,8 @@ def build_spec(cfg: WorldConfig) -> tuple[mujoco.MjSpec, SceneLayout]:
                 size=[0.003, 0.0, 0.0],
                 group=_SITE_GROUP_HIDDEN,
             )
+        if board is not None:
+            continue  # the gripper holds the board, not the object
         spec.add_equality(
             type=mujoco.mjtEq.mjEQ_CONNECT,
             name=f"grasp/{g.name}",
@@ -488,7 +546,54 @@ def build_spec(cfg: WorldConfig) -> tuple[mujoco.MjSpec, SceneLayout]:
             solref=[tc, 1.0],
             solimp=[0.99, 0.999, 0.001, 0.5, 2.0],
         )
+    if board is not None:
+        _add_board(spec, board, Path(texture_dir).resolve())  # type: ignore[arg-type]
     return spec, layout
+
+
+def _add_board(spec: mujoco.MjSpec, mount: BoardMount, texture_dir: Path) -> None:
+    """The board's texture, material and geom on the holding arm's last link."""
+    b = mount.board
+    path = texture_dir / "charuco_board.png"
+    # Seen from outside the box's -z face, MuJoCo's 2-D texture runs with the image's rows
+    # along the geom's -y: pre-flip it top-bottom so the camera sees the board as printed,
+    # in the board frame (a mirrored ChArUco board does not decode; tests/hal/
+    # test_calibration_board.py checks the detected pose against the mount).
+    if not cv2.imwrite(str(path), cv2.flip(board_texture(b, _BOARD_PX_PER_M), 0)):
+        raise OSError(f"texture_dir: cannot write {path}")
+    spec.add_texture(name=BOARD_GEOM, type=mujoco.mjtTexture.mjTEXTURE_2D, file=str(path))
+    mat = spec.add_material(name=BOARD_GEOM)
+    mat.textures[mujoco.mjtTextureRole.mjTEXROLE_RGB] = BOARD_GEOM
+    mat.texuniform = False
+    mat.texrepeat = [1.0, 1.0]
+    # Matte and self-lit like the markers: black squares stay black, white stays white.
+    mat.emission = 0.6
+    mat.specular = 0.0
+    mat.shininess = 0.0
+    tcp = spec.site(f"{mount.arm}/tcp")
+    T_link_tcp = np.eye(4)
+    T_link_tcp[:3, :3] = _quat_to_matrix(np.asarray(tcp.quat))
+    T_link_tcp[:3, 3] = tcp.pos
+    w_m, h_m = b.size_m
+    # Geom frame = board frame, moved to the board's centre and half a thickness behind the
+    # printed face (the face is the box's -z side, at the board frame's z = 0).
+    centre_board = np.array(
+        [0.5 * b.squares_x * b.square_m, 0.5 * b.squares_y * b.square_m, 0.5 * _BOARD_THICKNESS_M]
+    )
+    T_link_board = T_link_tcp @ mount.T_tcp_board()
+    quat = np.zeros(4)
+    mujoco.mju_mat2Quat(quat, T_link_board[:3, :3].ravel())
+    tcp.parent.add_geom(
+        name=BOARD_GEOM,
+        type=mujoco.mjtGeom.mjGEOM_BOX,
+        size=[0.5 * w_m, 0.5 * h_m, 0.5 * _BOARD_THICKNESS_M],
+        pos=list(T_link_board[:3, :3] @ centre_board + T_link_board[:3, 3]),
+        quat=list(quat),
+        material=BOARD_GEOM,
+        contype=0,
+        conaffinity=0,
+        mass=0.0,
+    )
 
 
 def _quat_to_matrix(quat_wxyz: np.ndarray) -> np.ndarray:
@@ -497,14 +602,18 @@ def _quat_to_matrix(quat_wxyz: np.ndarray) -> np.ndarray:
     return m.reshape(3, 3)
 
 
-def build_scene_xml(cfg: WorldConfig) -> str:
+def build_scene_xml(
+    cfg: WorldConfig, board: BoardMount | None = None, texture_dir: str | Path | None = None
+) -> str:
     """A complete MJCF document of the world for ``cfg`` (see the module docstring).
 
     The document is self-contained (no includes, no assets on disk): the flexcomp is written
     out as explicit vertex bodies and a flex, with the marker geoms, grasp sites and grasp
-    ``connect`` constraints attached. ``mujoco.MjModel.from_xml_string`` compiles it.
+    ``connect`` constraints attached. ``mujoco.MjModel.from_xml_string`` compiles it. The one
+    exception is a scene with a calibration ``board``: its texture is the PNG written into
+    ``texture_dir`` (absolute path in the document), needed until the model is compiled.
     """
-    spec, _ = build_spec(cfg)
+    spec, _ = build_spec(cfg, board, texture_dir)
     spec.compile()  # surfaces model errors here, with the spec's own message
     xml = str(spec.to_xml())
     # to_xml writes 6 significant digits; the physics step must be exact so that

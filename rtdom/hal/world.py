@@ -35,6 +35,7 @@ from __future__ import annotations
 
 import math
 import os
+import tempfile
 
 os.environ.setdefault("MUJOCO_GL", "egl")  # before mujoco's GL backend is chosen (headless)
 
@@ -48,6 +49,7 @@ from rtdom.hal.scene import (
     HOME_Q_RAD,
     HUMAN_MOCAP_BODIES,
     OCCLUDER_BODY,
+    BoardMount,
     GraspPoint,
     SceneLayout,
     build_scene_xml,
@@ -72,13 +74,23 @@ class World:
     Attributes: ``cfg``; ``layout`` (:class:`~rtdom.hal.scene.SceneLayout`: frames, grasps,
     object facts); ``xml`` (the compiled MJCF); ``model`` / ``data`` (MuJoCo's, for reading —
     writing to them bypasses the checks of this API). The constructor ends with ``reset(cfg.seed)``.
+
+    ``board`` (calibration only, :class:`~rtdom.hal.scene.BoardMount`): a ChArUco board in
+    that arm's gripper and no grasps, the object left to fall (:mod:`rtdom.hal.scene`). Its
+    texture goes through a temporary folder that is gone once the model is compiled.
     """
 
-    def __init__(self, cfg: WorldConfig) -> None:
+    def __init__(self, cfg: WorldConfig, board: BoardMount | None = None) -> None:
         self.cfg = cfg
+        self.board = board
         self.layout: SceneLayout = scene_layout(cfg)
-        self.xml = build_scene_xml(cfg)
-        self.model = mujoco.MjModel.from_xml_string(self.xml)
+        if board is None:
+            self.xml = build_scene_xml(cfg)
+            self.model = mujoco.MjModel.from_xml_string(self.xml)
+        else:
+            with tempfile.TemporaryDirectory(prefix="rtdom-board-") as texture_dir:
+                self.xml = build_scene_xml(cfg, board, texture_dir)
+                self.model = mujoco.MjModel.from_xml_string(self.xml)
         self.data = mujoco.MjData(self.model)
         m = self.model
         obj = self.layout.object
