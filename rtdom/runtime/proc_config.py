@@ -22,7 +22,13 @@ from rtdom.motion.smoothing import SmootherConfig
 from rtdom.runtime.config import RealtimeConfig
 from rtdom.schema import param
 
-__all__ = ["CameraConfig", "ServoBackendName", "ServoConfig", "SimConfig"]
+__all__ = [
+    "CameraCalibrationRecord",
+    "CameraConfig",
+    "ServoBackendName",
+    "ServoConfig",
+    "SimConfig",
+]
 
 ServoBackendName = Literal["mujoco", "egm"]
 
@@ -158,6 +164,40 @@ REALSENSE_FPS = (6, 15, 30, 60)
 
 
 @dataclass(frozen=True)
+class CameraCalibrationRecord:
+    """How ``[camera]``'s pose was measured: written by ``rtdom calibrate camera`` into its
+    fragment beside the pose, read by nobody at run time (it is the pose's provenance).
+
+    Residuals are per view, of ``T_base_camera · T_camera_board`` against FK ·
+    ``T_tcp_board`` (:mod:`rtdom.perception.charuco`); empty/zero until a calibration ran.
+    """
+
+    stamp: str = param("", "when the calibration ran (UTC, ISO 8601)")
+    arm: str = param("", "the arm that held the board")
+    method: str = param("", "cv2.calibrateHandEye method, then the joint reprojection fit")
+    views: int = param(0, "poses in which the board was found and used", ge=0)
+    poses_visited: int = param(0, "poses the arm visited", ge=0)
+    position_residual_rms_mm: float = param(
+        0.0, "rms position residual over the views [mm]", ge=0.0
+    )
+    position_residual_max_mm: float = param(0.0, "largest position residual [mm]", ge=0.0)
+    angle_residual_rms_deg: float = param(0.0, "rms angle residual over the views [deg]", ge=0.0)
+    angle_residual_max_deg: float = param(0.0, "largest angle residual [deg]", ge=0.0)
+    reprojection_rms_px: float = param(0.0, "rms corner reprojection error of the fit [px]", ge=0.0)
+    board_position_tcp_m: tuple[float, float, float] = param(
+        (0.0, 0.0, 0.0), "the board frame's origin in the TCP frame, as solved [m]", length=3
+    )
+    board_quat_tcp_wxyz: tuple[float, float, float, float] = param(
+        (1.0, 0.0, 0.0, 0.0),
+        "the board frame's orientation in the TCP frame (w, x, y, z)",
+        length=4,
+    )
+    views_q_rad: tuple[tuple[float, ...], ...] = param(
+        (), "joints of every view used, ABB order [rad]"
+    )
+
+
+@dataclass(frozen=True)
 class CameraConfig:
     """The camera process (``rtdom camera``): which RealSense, its streams, where it sits.
 
@@ -191,6 +231,10 @@ class CameraConfig:
         le=30.0,
     )
     retry_s: float = param(1.0, "interval between attempts to reopen a lost camera [s]", gt=0.0)
+    calibration: CameraCalibrationRecord = param(
+        CameraCalibrationRecord(),
+        "provenance of position_base_m / quat_base_wxyz (written by rtdom calibrate camera)",
+    )
 
     def validate(self) -> None:
         if self.fps not in REALSENSE_FPS:
