@@ -222,6 +222,55 @@ def _cmd_robot(args: argparse.Namespace) -> int:
     return EXIT_OK
 
 
+def _cmd_calibrate_camera(args: argparse.Namespace) -> int:
+    """``rtdom calibrate camera``: eye-to-hand calibration on the simulated cell
+    (rtdom.tasks.calibration; its docstring says what the real robot still needs)."""
+    cfg = _load_or_exit(args.config)
+    import datetime
+
+    import numpy as np
+
+    from rtdom.hal.scene import BoardMount
+    from rtdom.tasks.calibration import (
+        CalibrationRefused,
+        SimRig,
+        calibrate_camera,
+        pose_error,
+        with_overrides,
+        write_fragment,
+    )
+
+    try:
+        cal = with_overrides(cfg.calibration, arm=args.arm, poses=args.poses)
+    except ConfigError as exc:
+        print(f"rtdom: config error: {exc}", file=sys.stderr)
+        return EXIT_CONFIG
+    base = Path(args.config).parent if args.config else Path()
+    out = Path(args.out) if args.out else base / cal.fragment
+    mount = BoardMount(cal.board, cal.arm, cal.hang_m)
+    rig = SimRig(cfg.world, mount, cfg.servo.smoother, settle_s=cal.settle_s)
+    try:
+        result = calibrate_camera(rig, cal, envelope=cfg.envelope, ik=cfg.ik)
+    except CalibrationRefused as exc:
+        print(f"rtdom calibrate camera: refused: {exc}", file=sys.stderr)
+        return EXIT_FAILURE
+    finally:
+        rig.close()
+    stamp = datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds")
+    write_fragment(result, out, stamp=stamp)
+    dp, da = pose_error(result.T_base_camera, rig.T_base_camera_truth)
+    p = result.T_base_camera[:3, 3]
+    print(f"rtdom calibrate camera: simulated cell, {cal.arm} arm holds the board")
+    print(f"  {result.summary()}")
+    print(f"  T_base_camera position [m]: {np.array2string(p, precision=4)}")
+    print(
+        f"  against the simulated camera's known pose: position error {1000.0 * dp:.3f} mm, "
+        f"angle error {np.degrees(da):.4f} deg"
+    )
+    print(f'  wrote {out}; add  include = ["{out.name}"]  to the config')
+    return EXIT_OK
+
+
 def _parse_target(text: str) -> list[float]:
     try:
         values = [float(v) for v in text.replace(" ", "").split(",") if v]
@@ -445,6 +494,21 @@ def build_parser() -> argparse.ArgumentParser:
     robot.add_argument("action", choices=("status", "start", "stop"))
     robot.add_argument("--config", help="TOML config ([rws] address and credentials)")
     robot.set_defaults(func=_cmd_robot)
+
+    calib = sub.add_parser("calibrate", help="calibrations: the camera against the robot base")
+    calsub = calib.add_subparsers(dest="calibrate_command", required=True)
+    calcam = calsub.add_parser(
+        "camera",
+        help="eye-to-hand: a gripper shows a ChArUco board in N poses; writes a TOML fragment "
+        "with [camera] position_base_m / quat_base_wxyz (simulated cell)",
+    )
+    calcam.add_argument("--config", help="TOML config ([calibration], [envelope], [ik], [world])")
+    calcam.add_argument("--arm", choices=("left", "right"), help="the arm holding the board")
+    calcam.add_argument("--poses", type=int, help="poses to visit ([calibration].poses)")
+    calcam.add_argument(
+        "--out", help="fragment to write (default: [calibration].fragment beside the config)"
+    )
+    calcam.set_defaults(func=_cmd_calibrate_camera)
 
     model = sub.add_parser("model", help="robot and scene models")
     msub = model.add_subparsers(dest="model_command", required=True)
