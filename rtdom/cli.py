@@ -262,7 +262,7 @@ def _cmd_calibrate_camera(args: argparse.Namespace) -> int:
     p = result.T_base_camera[:3, 3]
     print(f"rtdom calibrate camera: simulated cell, {cal.arm} arm holds the board")
     print(f"  {result.summary()}")
-    print(f"  T_base_camera position [m]: {np.array2string(p, precision=4)}")
+    print(f"  T_base_camera position [m]: ({', '.join(f'{v:.4f}' for v in p)})")
     print(
         f"  against the simulated camera's known pose: position error {1000.0 * dp:.3f} mm, "
         f"angle error {np.degrees(da):.4f} deg"

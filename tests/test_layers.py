@@ -60,7 +60,7 @@ LAYERS: tuple[Row, ...] = (
     Row(
         1,
         ("rtdom.perception",),
-        "manual point features, HOW (768-D), HOG, colour histograms, marker tracking; composable feature specs",
+        "manual point features, HOW (768-D), HOG, colour histograms, marker tracking; composable feature specs; the ChArUco board, its detection and the eye-to-hand solve",
         peers=("rtdom.world",),
     ),
     Row(
@@ -81,7 +81,7 @@ LAYERS: tuple[Row, ...] = (
     Row(
         2,
         ("rtdom.hal",),
-        "the MuJoCo world built from the world's facts (scene, camera, physics), arm-backend interface and fake, sim backend, EGM sensor side and robot emulator, the controller over RWS (rtdom robot)",
+        "the MuJoCo world built from the world's facts (scene, camera, physics, the calibration board on a gripper), arm-backend interface and fake, sim backend, EGM sensor side and robot emulator, the controller over RWS (rtdom robot)",
     ),
     Row(
         3,
@@ -91,7 +91,7 @@ LAYERS: tuple[Row, ...] = (
     Row(
         4,
         ("rtdom.tasks",),
-        "the paper's online-control task catalogue and its suite (`rtdom eval control`), the three cloth tasks and their expert, goal shapes, DAgger, closed-loop tracking of the trained forest, recordings, the demo",
+        "the paper's online-control task catalogue and its suite (`rtdom eval control`), the three cloth tasks and their expert, goal shapes, DAgger, closed-loop tracking of the trained forest, recordings, the demo, the camera calibration (`rtdom calibrate camera`)",
     ),
     Row(
         4,
