@@ -230,7 +230,7 @@ def _cmd_calibrate_camera(args: argparse.Namespace) -> int:
 
     import numpy as np
 
-    from rtdom.hal.scene import BoardMount
+    from rtdom.hal.scene import TABLE_TOP_Z_M, BoardMount
     from rtdom.tasks.calibration import (
         CalibrationRefused,
         SimRig,
@@ -250,7 +250,13 @@ def _cmd_calibrate_camera(args: argparse.Namespace) -> int:
     mount = BoardMount(cal.board, cal.arm, cal.hang_m)
     rig = SimRig(cfg.world, mount, cfg.servo.smoother, settle_s=cal.settle_s)
     try:
-        result = calibrate_camera(rig, cal, envelope=cfg.envelope, ik=cfg.ik)
+        result = calibrate_camera(
+            rig,
+            cal,
+            envelope=cfg.envelope,
+            ik=cfg.ik,
+            table_z_base_m=TABLE_TOP_Z_M - cfg.world.robot_base_pos_m[2],
+        )
     except CalibrationRefused as exc:
         print(f"rtdom calibrate camera: refused: {exc}", file=sys.stderr)
         return EXIT_FAILURE

@@ -301,17 +301,24 @@ def calibrate_camera(
     envelope: EnvelopeConfig,
     ik: IKConfig,
     poses: Sequence[np.ndarray] | None = None,
+    table_z_base_m: float = TABLE_TOP_Z_M,
 ) -> CalibrationResult:
-    """Drive ``rig`` through the poses (``poses``, joint targets, or :func:`sample_poses`),
-    detect the board, solve the camera (module docstring). Raises :class:`CalibrationRefused`
-    with the reason when it cannot."""
-    if cal.poses < cal.min_views:
+    """Drive ``rig`` through the poses (``poses``, joint targets, or :func:`sample_poses` with
+    the table top at ``table_z_base_m`` in the base frame [m]), detect the board, solve the
+    camera (module docstring). Raises :class:`CalibrationRefused` with the reason when it
+    cannot."""
+    n_asked = cal.poses if poses is None else len(poses)
+    if n_asked < cal.min_views:
         raise CalibrationRefused(
-            f"{cal.poses} poses asked, but the board must be seen in at least "
+            f"{n_asked} poses asked, but the board must be seen in at least "
             f"[calibration].min_views = {cal.min_views}"
         )
     kin = YumiKinematics(ik)
-    targets = list(poses) if poses is not None else sample_poses(cal, envelope, kin, rig.joints())
+    targets = (
+        list(poses)
+        if poses is not None
+        else sample_poses(cal, envelope, kin, rig.joints(), table_z_base_m=table_z_base_m)
+    )
     board = make_board(cal.board)
     T_base_tcp: list[np.ndarray] = []
     views: list[BoardView] = []
