@@ -113,3 +113,21 @@ def test_cli_calibrates_with_the_right_arm_and_prints_the_figure(
     assert "residuals: position rms" in text
     (tmp_path / "robot.toml").write_text('include = ["cal.toml"]\n', encoding="utf-8")
     assert load(tmp_path / "robot.toml").camera.calibration.arm == "right"
+
+
+def test_a_camera_away_from_the_guess_is_found_where_it_is() -> None:
+    """The guess only turns the board; a camera moved 10 cm and re-aimed is recovered."""
+    cfg = Config()
+    camera = dataclasses.replace(
+        cfg.world.camera, pos_m=(0.93, 0.08, 0.76), lookat_m=(0.5, 0.05, 0.12)
+    )
+    cfg = dataclasses.replace(cfg, world=dataclasses.replace(cfg.world, camera=camera))
+    cal = dataclasses.replace(cfg.calibration, poses=12)
+    rig = _rig(cfg, cal)
+    try:
+        result = calibrate_camera(rig, cal, envelope=cfg.envelope, ik=cfg.ik)
+    finally:
+        rig.close()
+    assert np.linalg.norm(rig.T_base_camera_truth[:3, 3] - cal.camera_guess_base_m) > 0.09
+    dp, da = pose_error(result.T_base_camera, rig.T_base_camera_truth)
+    assert dp < CAMERA_POS_TOL_M and da < CAMERA_ANGLE_TOL_RAD
