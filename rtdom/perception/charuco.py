@@ -28,7 +28,7 @@ Eye-to-hand
     Why the refinement: the closed-form solve weighs each view's PnP pose equally, and a
     PnP pose is least certain along the line of sight (a board 0.8 m away, 22 px squares:
     about 0.5 mm per view, correlated with the board's tilt). On the simulated cell the
-    closed form alone lands 3.2 mm from the true camera position with 20 views; the joint
+    closed form alone lands 2-4 mm from the true camera position with 20 views; the joint
     reprojection fit, which trusts the FK and weighs each corner by what the image says,
     lands well under 1 mm (README, "Camera calibration").
 """

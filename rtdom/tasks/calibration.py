@@ -170,8 +170,7 @@ def _facing_rotation(p_tcp: np.ndarray, cal: CalibrationConfig, mount: BoardMoun
     """R_base_tcp whose board (hanging below the TCP) faces ``camera_guess_base_m``."""
     guess = np.asarray(cal.camera_guess_base_m, dtype=float)
     hang = mount.hang_m + 0.5 * mount.board.size_m[1]
-    R = np.eye(3)
-    z = np.array([0.0, 0.0, -1.0])
+    R = np.diag([1.0, -1.0, -1.0])  # start with the tool pointing down (the IK's default)
     for _ in range(2):  # the board centre depends on the rotation: refine once
         c = p_tcp + R[:, 2] * hang
         y = guess - c
@@ -220,7 +219,7 @@ def sample_poses(
             f"the sampling region {centre.tolist()} ± {half.tolist()} m does not meet the "
             f"{arm} arm's [envelope] box {box_lo.tolist()} .. {box_hi.tolist()}"
         )
-    w_m, h_m = cal.board.size_m
+    h_m = cal.board.size_m[1]
     b = cal.board
     m = b.margin_m
     corners_board = np.array(
