@@ -75,9 +75,7 @@ class ArrivalPhaseLock:
         if not 0.0 < quantile <= 1.0:
             raise ValueError(f"quantile: must be in (0, 1] (got {quantile})")
         if not -period_ns / 2 < margin_ns < period_ns / 2:
-            raise ValueError(
-                f"margin_ns: must be in (-period_ns/2, period_ns/2) (got {margin_ns})"
-            )
+            raise ValueError(f"margin_ns: must be in (-period_ns/2, period_ns/2) (got {margin_ns})")
         if window < 2 or not 1 <= min_samples <= window:
             raise ValueError(
                 f"window, min_samples: need window >= 2 and 1 <= min_samples <= window "

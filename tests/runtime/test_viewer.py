@@ -64,6 +64,7 @@ def test_the_viewer_records_what_it_serves_camera_included(tmp_path: Path) -> No
             event = EventMsg(kind=EventKind.FAULT, text="x", stamp_ns=1, data={"stage": "act"})
             session.put(keys.events(cfg.robot), event.encode())
             session.put(keys.events(cfg.robot), b"\xc1 not a message")  # skipped, counted
+
             # Pump until the image and the bad event are through; Zenoh delivers one key's
             # puts in order, so the good event came before the bad one.
             def through() -> bool:
