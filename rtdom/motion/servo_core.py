@@ -114,7 +114,7 @@ class ServoCore:
         if target_timeout_s is not None and not (target_timeout_s > 0.0):
             raise ValueError(f"target_timeout_s: must be > 0 or None (got {target_timeout_s!r})")
         self._timeout_ns = None if target_timeout_s is None else round(target_timeout_s * 1e9)
-        v_max = np.asarray(smoother.max_velocity_rad_s)
+        v_max = smoother.scaled_limits()[0]  # the guard follows the bring-up speed scale
         self.smoothers: list[JointSmoother] = []
         self.guards: list[ReferenceGuard] = []
         for arm in self.arms:

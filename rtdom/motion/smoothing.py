@@ -94,6 +94,24 @@ class SmootherConfig:
     synchronization: SynchronizationName = param(
         "time", "Ruckig synchronisation of the joints: time, phase (straight line) or none"
     )
+    speed_scale: float = param(
+        1.0,
+        "bring-up speed scale in (0, 1]: every velocity, acceleration and jerk limit above is "
+        "multiplied by it, and the daemon's envelope max_step_m too (first motions on a new "
+        "cell at 0.1-0.25; README 'On the robot')",
+        gt=0.0,
+        le=1.0,
+    )
+
+    def scaled_limits(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The velocity [rad/s], acceleration [rad/s²] and jerk [rad/s³] limits the smoother
+        and the servo's reference guard use: the configured ones times ``speed_scale``."""
+        k = self.speed_scale
+        return (
+            k * np.asarray(self.max_velocity_rad_s, dtype=np.float64),
+            k * np.asarray(self.max_acceleration_rad_s2, dtype=np.float64),
+            k * np.asarray(self.max_jerk_rad_s3, dtype=np.float64),
+        )
 
     def validate(self) -> None:
         for i, (v, v_max) in enumerate(
@@ -288,14 +306,16 @@ class JointSmoother:
     def from_config(
         cls, cfg: SmootherConfig, arm: str, *, dt_s: float, q0: ArrayLike
     ) -> JointSmoother:
-        """A smoother for one YuMi arm (``"left"``/``"right"``) with the table's joint limits."""
+        """A smoother for one YuMi arm (``"left"``/``"right"``) with the table's joint limits
+        and ``cfg``'s Ruckig limits times its ``speed_scale``."""
         spec = YUMI.arm(arm)
+        v_max, a_max, j_max = cfg.scaled_limits()
         return cls(
             N_ARM_JOINTS,
             dt_s=dt_s,
-            v_max=cfg.max_velocity_rad_s,
-            a_max=cfg.max_acceleration_rad_s2,
-            j_max=cfg.max_jerk_rad_s3,
+            v_max=v_max,
+            a_max=a_max,
+            j_max=j_max,
             q0=q0,
             q_min=spec.lower_rad,
             q_max=spec.upper_rad,

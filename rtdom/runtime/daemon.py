@@ -427,6 +427,15 @@ class Daemon:
         for line in apply_realtime(self.cfg.loop.realtime, logger=log):
             log.info("%s", line)
         end_ns = None if seconds is None else time.monotonic_ns() + round(seconds * 1e9)
+        scale = self.cfg.servo.smoother.speed_scale
+        if scale < 1.0:
+            log.warning(
+                "bring-up speed scale %g: steps of at most %.2f mm per tick (servo: joint "
+                "limits x%g); set [servo.smoother] speed_scale = 1 when the cell is proven",
+                scale,
+                self.cfg.envelope.max_step_m * scale * 1e3,
+                scale,
+            )
         notify.ready(status=f"rtdom daemon: {self.cfg.robot}, {self.cfg.controller.name}")
         log.info(
             "daemon running: robot %s, controller %s, feature %s (%d-D), %g Hz",

@@ -68,6 +68,7 @@ from __future__ import annotations
 import math
 import time
 from collections.abc import Callable
+from dataclasses import replace
 
 import numpy as np
 
@@ -151,7 +152,13 @@ class ControllerLoop:
         self.kin = kinematics or YumiKinematics(cfg.ik)
         self.goals = GoalManager(self.feature_dim, cfg.loop.goal_max_targets)
         self.monitor = DeadlineMonitor.from_config(cfg.loop, now_ns=perf_ns)
-        self.envelope = SafetyEnvelope(cfg.envelope)
+        # The bring-up speed scale slows the commanded steps as the servo slows the joints.
+        scale = cfg.servo.smoother.speed_scale
+        self.envelope = SafetyEnvelope(
+            replace(cfg.envelope, max_step_m=cfg.envelope.max_step_m * scale)
+            if scale != 1.0
+            else cfg.envelope
+        )
         self._now_ns = now_ns
         self._perf_ns = perf_ns
         self.max_feature_age_ns = round(cfg.loop.feature_max_age_s * 1e9)

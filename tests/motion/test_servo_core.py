@@ -118,3 +118,11 @@ def test_a_backend_can_own_the_counters() -> None:
         ServoCore(ARMS, SmootherConfig(), DT_S, counters=mine[:1])
     with pytest.raises(ValueError, match="target_timeout_s"):
         ServoCore(ARMS, SmootherConfig(), DT_S, target_timeout_s=0.0)
+
+
+def test_the_reference_guard_follows_the_bring_up_speed_scale() -> None:
+    # The guard refuses a reference step no scaled joint can make in one cycle.
+    full = ServoCore(ARMS, SmootherConfig(), DT_S)
+    slow = ServoCore(ARMS, SmootherConfig(speed_scale=0.1), DT_S)
+    for g_full, g_slow in zip(full.guards, slow.guards, strict=True):
+        np.testing.assert_allclose(g_slow.max_step, 0.1 * g_full.max_step)

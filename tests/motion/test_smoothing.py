@@ -256,3 +256,30 @@ def test_constructor_rejects_bad_limits_naming_the_argument() -> None:
         JointSmoother(7, dt_s=DT_S, v_max=[1] * 7, a_max=[1] * 7, j_max=[1] * 7, q0=[0] * 6)
     with pytest.raises(ValueError, match="dt_s"):
         JointSmoother(7, dt_s=0.0, v_max=[1] * 7, a_max=[1] * 7, j_max=[1] * 7, q0=[0] * 7)
+
+
+@pytest.mark.parametrize("scale", [1.0, 0.25])
+def test_the_bring_up_speed_scale_slows_every_joint_to_its_share(scale: float) -> None:
+    cfg = SmootherConfig(speed_scale=scale)
+    v_max, a_max, _ = cfg.scaled_limits()
+    np.testing.assert_allclose(v_max, scale * np.asarray(cfg.max_velocity_rad_s))
+    sm = JointSmoother.from_config(cfg, "left", dt_s=DT_S, q0=np.zeros(7))
+    sm.set_target(np.array([1.5, -1.5, 1.5, 1.5, -1.5, 1.5, -1.5]))  # far: cruises at v_max
+    peak_v = np.zeros(7)
+    peak_a = np.zeros(7)
+    for _ in range(3000):
+        sm.step()
+        peak_v = np.maximum(peak_v, np.abs(sm.qd_rad_s))
+        peak_a = np.maximum(peak_a, np.abs(sm.qdd_rad_s2))
+    assert np.all(peak_v <= v_max * (1 + REL_TOL))
+    assert np.all(peak_a <= a_max * (1 + REL_TOL))
+    # The slowest-to-arrive joint cruises at its (scaled) limit: the scale is the speed.
+    assert np.max(peak_v / v_max) > 0.99
+    if scale < 1.0:
+        assert np.all(peak_v <= scale * np.asarray(cfg.max_velocity_rad_s) * (1 + REL_TOL))
+
+
+def test_a_speed_scale_outside_0_1_is_refused() -> None:
+    for bad in (0.0, 1.5):
+        with pytest.raises(ConfigError, match="speed_scale"):
+            build(SmootherConfig, {"speed_scale": bad})

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from rtdom.config import Config
+from rtdom.config import Config, loads
 from rtdom.control.base import ActionSource, Controller
 from rtdom.hal.scene import HOME_Q_RAD
 from rtdom.runtime.clock import ClockMode, FakeTime, LoopClock
@@ -76,11 +76,18 @@ class Scripted(Controller):
         pass
 
 
-def build(dr: np.ndarray, act_ns: int = 0) -> tuple[ControllerLoop, LoopClock, Features, Link]:
+def build(
+    dr: np.ndarray, act_ns: int = 0, cfg: Config | None = None
+) -> tuple[ControllerLoop, LoopClock, Features, Link]:
     now, perf = FakeTime(), FakeTime()
     features, link = Features(now), Link(now)
     loop = ControllerLoop(
-        Config(), Scripted(dr, perf, act_ns), features, link, now_ns=now.now_ns, perf_ns=perf.now_ns
+        cfg or Config(),
+        Scripted(dr, perf, act_ns),
+        features,
+        link,
+        now_ns=now.now_ns,
+        perf_ns=perf.now_ns,
     )
     clock = LoopClock(ClockMode.SIM_STEPPED, 1 / 30, pace=lambda: now.advance(33_333_333))
     return loop, clock, features, link
@@ -144,6 +151,21 @@ def test_envelope_holds_whatever_the_controller_outputs() -> None:
             assert np.all(np.isfinite(loop.q_target))
         if not np.all(np.isfinite(dr)):
             assert np.array_equal(loop.r_cmd, r0)  # a NaN action commands nothing
+
+
+def test_the_bring_up_speed_scale_shortens_every_commanded_step() -> None:
+    cfg = loads("[servo.smoother]\nspeed_scale = 0.25\n")
+    loop, clock, _, _ = build(np.full(6, 1.0), cfg=cfg)  # asks for far more than a step
+    loop.tick(clock.tick())
+    loop.set_goal(Goal.single(np.ones(DIM), 0.01))
+    steps = []
+    for _ in range(10):
+        prev = loop.r_cmd.copy()
+        loop.tick(clock.tick())
+        steps.append(np.linalg.norm(loop.r_cmd - prev, axis=1))
+    quarter = 0.25 * cfg.envelope.max_step_m
+    assert np.max(steps) <= quarter + 1e-12
+    assert np.max(steps) > 0.9 * quarter  # it moves, at the scaled step
 
 
 def test_stale_features_hold_then_resume() -> None:
@@ -234,7 +256,6 @@ def test_a_late_frame_is_waited_for_and_the_wait_is_not_compute() -> None:
 def test_the_frame_wait_is_not_counted_in_the_read_budget() -> None:
     # The wait for a due frame has its own bound (loop.feature_wait_ms); the read budget is
     # for the read's work. A 4 ms wait with a 1 ms read budget is on time.
-    from rtdom.config import loads
 
     now, perf = FakeTime(), FakeTime()
     features, link = LateFeatures(now, perf, late_ns=4_000_000), Link(now)
@@ -252,7 +273,7 @@ def test_the_frame_wait_is_not_counted_in_the_read_budget() -> None:
 def test_a_frame_wait_that_does_not_fit_the_period_is_refused() -> None:
     import pytest
 
-    from rtdom.config import ConfigError, loads
+    from rtdom.config import ConfigError
 
     with pytest.raises(ConfigError, match="plus the stage budgets"):
         loads("[loop]\nfeature_wait_ms = 10.0\n")  # 10 ms + 26 ms of budgets > 33.3 ms
