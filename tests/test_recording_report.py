@@ -143,3 +143,25 @@ def test_an_offline_writer_waits_for_room_and_loses_nothing(tmp_path: Path) -> N
     assert [json.loads(d)["s"][0] for d in got["/r/sample"]] == [float(k) for k in range(200)]
     _, rows = read_run(tmp_path / "offline.mcap")  # a file, not a run folder
     assert rows["tick"].tolist() == list(range(200))
+
+
+def test_the_writer_holds_off_while_the_loop_is_in_a_tick(tmp_path: Path) -> None:
+    # The writer's JSON encoding takes the GIL: it must run in the loop's slack only.
+    rec = RunRecorder(tmp_path, {"rate_hz": 30.0}, queue_len=16, flush_s=0.01)
+    rec.gate_timeout_s = 10.0  # longer than the test: only idle() can release the writer
+    try:
+        rec.busy()
+        row = rec.row()
+        row["tick"] = 1
+        rec.commit()
+        time.sleep(0.3)  # thirty flush intervals
+        assert rec.rows_written == 0
+        rec.idle()
+        deadline = time.monotonic() + 5.0
+        while rec.rows_written == 0 and time.monotonic() < deadline:
+            time.sleep(0.01)
+        assert rec.rows_written == 1
+    finally:
+        rec.close()
+    _, rows = read_run(tmp_path)
+    assert rows["tick"].tolist() == [1]

@@ -447,8 +447,11 @@ class Daemon:
         )
         self.clock.start()
         mon = self.loop.monitor
+        rec = self.recorder
         while not self.stop_requested.is_set():
             info = self.clock.tick()
+            if rec is not None:
+                rec.busy()  # the recorder's writer waits for the slack (recording docstring)
             self.tick_guarded(info)
             try:
                 self.slack_work()
@@ -457,6 +460,8 @@ class Daemon:
                 self._internal_error(exc, "slack work")
             notify.watchdog_if_due(time.monotonic_ns())
             collect_in_slack(mon.slack_ns())
+            if rec is not None:
+                rec.idle()
             if end_ns is not None and time.monotonic_ns() >= end_ns:
                 break
         return self._shutdown(notify)

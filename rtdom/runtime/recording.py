@@ -11,7 +11,18 @@ Threading: the loop thread hands records over and never waits. A tick row is a s
 preallocated ring (:meth:`RunRecorder.row` then :meth:`RunRecorder.commit`); a message is a
 reference to the message object the daemon built or received anyway (:meth:`RunRecorder.put`).
 The writer thread wakes every ``flush_s``, turns what was handed over into JSON and MCAP
-records and flushes the file. Both rings are bounded (``queue_len``); when one is full the
+records and flushes the file, but only in the loop's slack: the loop marks its tick's work
+(:meth:`RunRecorder.busy` at the tick's start, :meth:`RunRecorder.idle` when its work is
+done) and the writer waits before each record while the loop is busy. Why: the writer's
+JSON encoding is Python, so it takes the GIL, and with the loop's short switch interval
+(``gil_switch_ms``) the two threads would interleave every 0.1 ms through the whole tick.
+Measured on the 2-core machine (``tools/bench_loop.py --seconds 40 --rt-priority 50
+--camera markers``, alternated, 2026-12-18), before this gate: ``tick_compute`` p99 8.4,
+8.1, 9.5 ms with the messages recorded against 4.6, 5.7, 5.7 ms with the tick rows only,
+every stage slower alike; then, messages recorded, with the gate against without it (three
+pairs, the machine slower that hour): p99 9.5, 6.7, 6.3 ms against 10.0, 9.5, 6.5 ms, and
+3, 0, 0 deadline misses against 6, 14, 2. Records wait at most ``gate_timeout_s`` for the loop (a loop that
+never idles cannot stop the recording). Both rings are bounded (``queue_len``); when one is full the
 record is dropped and counted (:attr:`RunRecorder.dropped`), the loop never blocks. One
 producer (the loop thread) and one consumer (the writer): each index is written by one
 thread only, so the hand-off needs no lock.
@@ -167,11 +178,27 @@ class RunRecorder:
         self.failed = ""
         self._stop = threading.Event()
         self._wake = threading.Event()  # set: drain now (a blocked offline writer, close)
+        self._slack = threading.Event()  # set: the loop is not in a tick's work (module doc)
+        self._slack.set()
+        self.gate_timeout_s = 0.1
         self._closed = False
         self._thread = threading.Thread(target=self._run, name="rtdom-recorder", daemon=True)
         self._thread.start()
 
     # -- loop thread -----------------------------------------------------------------------
+
+    def busy(self) -> None:
+        """The loop starts a tick's work: the writer holds off (loop thread)."""
+        self._slack.clear()
+
+    def idle(self) -> None:
+        """The loop's tick work is done: the writer may run until the next :meth:`busy`."""
+        self._slack.set()
+
+    def _in_slack(self) -> None:
+        """Writer thread: wait (bounded) while the loop is in a tick's work."""
+        if not self._slack.is_set():
+            self._slack.wait(self.gate_timeout_s)
 
     def row(self) -> np.void:
         """The next tick row to fill (a preallocated slot; loop thread). Reset to "nothing
@@ -248,6 +275,7 @@ class RunRecorder:
         head = self._row_head
         ch = self._channels["tick"]
         for i in range(self._row_tail, head):
+            self._in_slack()
             row = self._rows[i % cap]
             t = int(row["start_ns"]) + self._epoch_offset_ns
             w.add_message(ch, log_time=t, data=encode(tick_dict(row)), publish_time=t, sequence=i)
@@ -261,6 +289,7 @@ class RunRecorder:
                 continue
             kind, t, msg = slot
             t += self._epoch_offset_ns
+            self._in_slack()
             try:
                 data = encode(message_dict(msg))
             except (TypeError, ValueError) as exc:  # a bug in a converter: count, log once
@@ -278,6 +307,7 @@ class RunRecorder:
         if self._closed:
             return
         self._closed = True
+        self._slack.set()
         self._stop.set()
         self._wake.set()
         self._thread.join()
