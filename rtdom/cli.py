@@ -151,6 +151,7 @@ def _cmd_sim(args: argparse.Namespace) -> int:
         left_port=args.left_port,
         right_port=args.right_port,
         stats_path=args.stats,
+        board_arm=args.board,
     )
 
 
@@ -223,9 +224,11 @@ def _cmd_robot(args: argparse.Namespace) -> int:
 
 
 def _cmd_calibrate_camera(args: argparse.Namespace) -> int:
-    """``rtdom calibrate camera``: eye-to-hand calibration on the simulated cell
-    (rtdom.tasks.calibration; its docstring says what the real robot still needs)."""
+    """``rtdom calibrate camera``: eye-to-hand calibration, in-process on the simulated cell,
+    or with ``--live`` on the running servo and camera (rtdom.tasks.calibration and
+    rtdom.tasks.calibration_live)."""
     cfg = _load_or_exit(args.config)
+    _setup_logging(False)
     import datetime
 
     import numpy as np
@@ -233,12 +236,14 @@ def _cmd_calibrate_camera(args: argparse.Namespace) -> int:
     from rtdom.hal.scene import TABLE_TOP_Z_M, BoardMount
     from rtdom.tasks.calibration import (
         CalibrationRefused,
+        Rig,
         SimRig,
         calibrate_camera,
         pose_error,
         with_overrides,
         write_fragment,
     )
+    from rtdom.tasks.calibration_live import LiveRig
 
     try:
         cal = with_overrides(cfg.calibration, arm=args.arm, poses=args.poses)
@@ -247,32 +252,45 @@ def _cmd_calibrate_camera(args: argparse.Namespace) -> int:
         return EXIT_CONFIG
     base = Path(args.config).parent if args.config else Path()
     out = Path(args.out) if args.out else base / cal.fragment
-    mount = BoardMount(cal.board, cal.arm, cal.hang_m)
-    rig = SimRig(cfg.world, mount, cfg.servo.smoother, settle_s=cal.settle_s)
+    rig: Rig
+    truth: np.ndarray | None = None
     try:
-        result = calibrate_camera(
-            rig,
-            cal,
-            envelope=cfg.envelope,
-            ik=cfg.ik,
-            table_z_base_m=TABLE_TOP_Z_M - cfg.world.robot_base_pos_m[2],
-        )
+        if args.live:
+            rig = LiveRig(cfg, cal.arm, settle_s=cal.settle_s)
+        else:
+            sim = SimRig(
+                cfg.world,
+                BoardMount(cal.board, cal.arm, cal.hang_m),
+                cfg.servo.smoother,
+                settle_s=cal.settle_s,
+            )
+            rig, truth = sim, sim.T_base_camera_truth
+        try:
+            result = calibrate_camera(
+                rig,
+                cal,
+                envelope=cfg.envelope,
+                ik=cfg.ik,
+                table_z_base_m=TABLE_TOP_Z_M - cfg.world.robot_base_pos_m[2],
+            )
+        finally:
+            rig.close()
     except CalibrationRefused as exc:
         print(f"rtdom calibrate camera: refused: {exc}", file=sys.stderr)
         return EXIT_FAILURE
-    finally:
-        rig.close()
     stamp = datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds")
     write_fragment(result, out, stamp=stamp)
-    dp, da = pose_error(result.T_base_camera, rig.T_base_camera_truth)
     p = result.T_base_camera[:3, 3]
-    print(f"rtdom calibrate camera: simulated cell, {cal.arm} arm holds the board")
+    where = "the running servo and camera" if args.live else "simulated cell"
+    print(f"rtdom calibrate camera: {where}, {cal.arm} arm holds the board")
     print(f"  {result.summary()}")
     print(f"  T_base_camera position [m]: ({', '.join(f'{v:.4f}' for v in p)})")
-    print(
-        f"  against the simulated camera's known pose: position error {1000.0 * dp:.3f} mm, "
-        f"angle error {np.degrees(da):.4f} deg"
-    )
+    if truth is not None:
+        dp, da = pose_error(result.T_base_camera, truth)
+        print(
+            f"  against the simulated camera's known pose: position error {1000.0 * dp:.3f} "
+            f"mm, angle error {np.degrees(da):.4f} deg"
+        )
     print(f'  wrote {out}; add  include = ["{out.name}"]  to the config')
     return EXIT_OK
 
@@ -416,6 +434,13 @@ def build_parser() -> argparse.ArgumentParser:
         help="record statistics windows: each SIGUSR1 takes a mark of the counters; at exit "
         "the marks and the final counters are written to FILE as JSON",
     )
+    sim.add_argument(
+        "--board",
+        choices=("left", "right"),
+        default=None,
+        help="that gripper holds the [calibration.board] ChArUco board (to try `rtdom "
+        "calibrate camera --live` on the simulated cell; the object is not grasped)",
+    )
     sim.add_argument("-v", "--verbose", action="store_true")
     sim.set_defaults(func=_cmd_sim)
 
@@ -513,6 +538,12 @@ def build_parser() -> argparse.ArgumentParser:
     calcam.add_argument("--poses", type=int, help="poses to visit ([calibration].poses)")
     calcam.add_argument(
         "--out", help="fragment to write (default: [calibration].fragment beside the config)"
+    )
+    calcam.add_argument(
+        "--live",
+        action="store_true",
+        help="on the running deployment: the servo moves the arm, the camera process (or "
+        "`rtdom sim --board ARM`) gives the images; the daemon must be stopped",
     )
     calcam.set_defaults(func=_cmd_calibrate_camera)
 

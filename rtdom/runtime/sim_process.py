@@ -65,6 +65,7 @@ import numpy as np
 from rtdom.hal.egm_config import EgmEmulatorConfig
 from rtdom.hal.egm_emulator import EgmEmulator, EmulatorArmStats
 from rtdom.hal.mujoco_plant import MuJoCoPlant
+from rtdom.hal.scene import BoardMount
 from rtdom.hal.world import RgbdRenderer, World
 from rtdom.motion.description import ARMS, N_ARM_JOINTS
 from rtdom.runtime.identity import (
@@ -532,6 +533,7 @@ def run_sim(
     right_port: int | None = None,
     sim_cfg: SimConfig | None = None,
     stats_path: str | Path | None = None,
+    board_arm: str | None = None,
 ) -> int:
     """Run the world process until SIGTERM/SIGINT, ``stop_event``, or ``seconds`` [s] of wall time.
 
@@ -542,6 +544,8 @@ def run_sim(
     when frames or ground truth are published. ``stats_path``: record statistics windows
     (:class:`SimStats`): while running, each SIGUSR1 takes a mark (handler installed only when
     called from the main thread); at exit the file gets the marks and the final counters.
+    ``board_arm``: that arm's gripper holds the ``[calibration.board]`` ChArUco board (the
+    scene of ``rtdom calibrate camera --live`` in simulation; the object then has no grasps).
 
     Returns 0 after a requested stop (or the end of ``seconds``), 1 when something needed
     could not start (GL context, Zenoh session, the channels, the emulator's sockets) or the
@@ -573,6 +577,11 @@ def run_sim(
     if overrides:
         emu_cfg = dataclasses.replace(emu_cfg, **overrides)  # type: ignore[arg-type]
         emu_cfg.validate()
+    board = (
+        None
+        if board_arm is None
+        else BoardMount(cfg.calibration.board, board_arm, cfg.calibration.hang_m)
+    )
     stop: StopFlag = stop_event if stop_event is not None else threading.Event()
     try:
         place = claim(cfg, ProcessRole.SIM)  # before the session and any segment exist
@@ -580,7 +589,7 @@ def run_sim(
         log.error("sim: %s", exc)
         return EXIT_CONFLICT
     with place, stop_signals(stop, "sim"), mark_signal(stats, log):
-        return _run(cfg, sim_cfg, emu_cfg if egm else None, stop, seconds, stats)
+        return _run(cfg, sim_cfg, emu_cfg if egm else None, stop, seconds, stats, board)
 
 
 def _run(
@@ -590,8 +599,11 @@ def _run(
     stop: StopFlag,
     seconds: float | None,
     stats: SimStats | None,
+    board: BoardMount | None = None,
 ) -> int:
-    world = World(cfg.world)
+    world = World(cfg.world, board=board)
+    if board is not None:
+        log.info("sim: the %s gripper holds the calibration board", board.arm)
     session: zenoh.Session | None = None
     outputs: SimOutputs | None = None
     try:

@@ -91,6 +91,7 @@ class Deployment:
         *,
         processes: tuple[str, ...] = PROCESSES,
         stats: bool = False,
+        sim_args: tuple[str, ...] = (),
     ) -> None:
         import tomli_w
 
@@ -113,6 +114,7 @@ class Deployment:
         self.run_dir = self.out_dir / "daemon"
         self.processes = processes
         self.stats = stats
+        self.sim_args = tuple(sim_args)  # extra `rtdom sim` flags (e.g. --board left)
         self.servo_stats_path = self.out_dir / "servo_stats.npz"
         self.sim_stats_path = self.out_dir / "sim_stats.json"
         self.children: dict[str, Child] = {}
@@ -136,6 +138,8 @@ class Deployment:
             extra = ["--stats", str(self.servo_stats_path)]
         elif self.stats and name == "sim":
             extra = ["--stats", str(self.sim_stats_path)]
+        if name == "sim":
+            extra = [*extra, *self.sim_args]
         if name == "sim" and self.cfg.servo.backend == "egm":
             # The world behind the EGM emulator (hardware-in-the-loop).
             return [*base, "sim", "--egm", *cfg, *extra]

@@ -32,13 +32,11 @@ Where it runs: :class:`SimRig` — the simulated world with the board on the gri
 servo loop stepping the physics. That is what the command runs today, and what the test
 checks against the simulated camera's known pose (3 mm, 0.3°).
 
-What is missing for the real robot: a ``Rig`` on the live deployment — ``move_joints`` as
-joint targets on the daemon's ``joint_targets`` channel (or a goal mode that takes joint
-targets) with the servo's EGM backend doing the Ruckig steps, ``joints`` from the servo's
-state, and ``capture`` from a frame subscriber on ``rtdom/{robot}/camera/rgbd`` (the camera
-process's frames carry the device's intrinsics). The sampler, detection, solve and fragment
-are the same code. The camera process must be started with a placeholder pose (the frames'
-pose is not used here), and the gripper must hold the board by the mount convention.
+On the live deployment (``--live``): :class:`~rtdom.tasks.calibration_live.LiveRig` — the
+daemon stopped, the running servo (EGM, or the simulated world's) moves the arm through the
+``joint_targets`` channel, the camera process gives the frames. The sampler, detection, solve
+and fragment are this module's. The camera process may run with a placeholder pose (the
+frames' pose is not used here); the gripper must hold the board by the mount convention.
 """
 
 from __future__ import annotations
@@ -107,6 +105,8 @@ class Rig(Protocol):
     def move_joints(self, q_rad: np.ndarray) -> np.ndarray | None: ...
 
     def capture(self) -> tuple[np.ndarray, tuple[float, float, float, float]]: ...
+
+    def close(self) -> None: ...
 
 
 class SimRig:
