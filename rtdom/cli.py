@@ -285,6 +285,10 @@ def _cmd_eval(args: argparse.Namespace) -> int:
         from rtdom.tasks.eval_control import main as main_control
 
         return main_control(list(args.rest))
+    if args.kind == "dictionary":
+        from rtdom.tasks.eval_dictionary import main as main_dictionary
+
+        return main_dictionary(list(args.rest))
     from rtdom.tasks.dagger import main_eval
 
     return main_eval(list(args.rest))
@@ -494,13 +498,15 @@ def build_parser() -> argparse.ArgumentParser:
     evaluate = sub.add_parser(
         "eval",
         help="evaluate: 'control' runs the paper's online-control suite; 'forest' a saved "
-        "forest on fresh problems",
+        "forest on fresh problems; 'dictionary' the visual-feedback-dictionary experiments "
+        "(features table, sparsity figure)",
     )
-    evaluate.add_argument("kind", choices=("control", "forest"))
+    evaluate.add_argument("kind", choices=("control", "forest", "dictionary"))
     evaluate.add_argument(
         "rest",
         nargs=argparse.REMAINDER,
-        help="control: --task T --controller C --seeds N ...; forest: MODEL --task T ...",
+        help="control: --task T --controller C --seeds N ...; forest: MODEL --task T ...; "
+        "dictionary: --task T --features F --seeds N ...",
     )
     evaluate.set_defaults(func=_cmd_eval)
 

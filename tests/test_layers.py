@@ -91,7 +91,7 @@ LAYERS: tuple[Row, ...] = (
     Row(
         4,
         ("rtdom.tasks",),
-        "the paper's online-control task catalogue and its suite (`rtdom eval control`), the three cloth tasks and their expert, goal shapes, DAgger, closed-loop tracking of the trained forest, recordings, the demo",
+        "the paper's online-control task catalogue and its suite (`rtdom eval control`), the visual-feedback-dictionary experiments (`rtdom eval dictionary`), the three cloth tasks and their expert, goal shapes, DAgger, closed-loop tracking of the trained forest, recordings, the demo",
     ),
     Row(
         4,
