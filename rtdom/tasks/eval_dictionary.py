@@ -106,10 +106,12 @@ TUNING_SEEDS: tuple[int, ...] = tuple(range(400, 410))
 GOAL_LAG_TICKS: tuple[int, int] = (5, 30)
 #: Goals nearer than this in configuration (6-D TCP positions) are not scored [m].
 MIN_GOAL_DISTANCE_M = 0.005
-#: Defaults of the table: dictionary size and relative sparsity weight (chosen on the
-#: tuning seeds with the sparsity figure).
+#: Defaults of the table: dictionary size and relative sparsity weight, chosen on the tuning
+#: seeds with the sparsity figure (towel, HOW+HOG, seeds 400-401: the lowest median velocity
+#: error, 27.19 mm, at N_dic = 200 and α = 0.005; success 95.5 % there, 97.5 % at 999 words
+#: for five times the words). The controller's shipped ρ = 0.05 was the value before tuning.
 DEFAULT_SIZE = 200
-DEFAULT_ALPHA = 0.05
+DEFAULT_ALPHA = 0.005
 #: The sparsity figure's dictionary sizes and α values.
 SIZES: tuple[int, ...] = (10, 20, 50, 100, 200, 500, 1000)
 ALPHAS: tuple[float, ...] = (0.005, 0.02, 0.1, 0.3)
