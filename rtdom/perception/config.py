@@ -5,7 +5,9 @@
 rolled-towel feature), ``["centroid", "surface_variation"]`` (the plastic sheet),
 ``["positions"]`` (peg-in-hole), ``["fpfh(bins=135)"]`` (towel folding),
 ``["how", "hog"]`` (HOW + HOG). Point features read the markers' 3-D positions; their
-number is the number of marker colours.
+number is the number of marker colours. In lockstep, ``[perception.points] cloud =
+"object_vertices"`` gives them every vertex of the simulated object instead (towel folding's
+FPFH of the whole surface).
 
 The perception process (:mod:`rtdom.runtime.perception_process`) publishes that vector as
 the feature ``name`` and reads its frames from ``source`` (:class:`SourceConfig`).
@@ -130,6 +132,12 @@ class PointFeaturesConfig:
         False,
         "a hidden marked point makes the point features invalid (the loop holds) instead of "
         "computing them from the visible points",
+    )
+    cloud: Literal["markers", "object_vertices"] = param(
+        "markers",
+        "the point features' input: the marked feedback points, or every vertex of the "
+        "simulated object (the surface a depth camera sees, for cloud features such as fpfh; "
+        "lockstep only: the daemon's perception refuses it)",
     )
 
 

@@ -144,6 +144,13 @@ class Daemon:
     def __init__(self, cfg: Config, run_dir: Path | None) -> None:
         self.cfg = cfg
         self.stop_requested = threading.Event()
+        if cfg.perception.points.cloud != "markers":
+            # The perception process finds markers in the frame; the object's vertices are
+            # the simulated world's ground truth, which only lockstep has.
+            raise ValueError(
+                f"perception.points.cloud: {cfg.perception.points.cloud!r} is lockstep only; "
+                "the daemon's perception reads the markers (cloud = 'markers')"
+            )
         n_markers = len(cfg.perception.markers.colours_rgb)
         self.feature_dim = build_feature_set(cfg.perception, n_points=n_markers).dim
         # First, before any session or channel exists: a controller that cannot be built

@@ -70,6 +70,11 @@ class WorldFeatures:
         tracked: point features from markers tracked in the rendered frame rather than the
             ground-truth marker positions.
 
+    ``[perception.points] cloud = "object_vertices"``: the point features read every vertex
+    of the object (ground truth, base frame) instead of the marked points: the surface a
+    depth camera would see, for cloud features (towel folding's FPFH). Not with ``tracked``
+    (the tracker finds markers, not a surface): ValueError.
+
     Raises ValueError when the perception image size differs from the world's camera while
     a frame is needed, tracked markers included (the daemon's perception would refuse every
     frame; lockstep used to track at the camera's size whatever ``[perception]`` said).
@@ -90,8 +95,14 @@ class WorldFeatures:
         self.sample = FeatureSample(values=np.zeros(features.dim))
         self._seq = 0
         self._points: np.ndarray | None = None
+        self._vertices = cfg.perception.points.cloud == "object_vertices"
+        if self._vertices and tracked:
+            raise ValueError(
+                "perception.points.cloud: 'object_vertices' is ground truth; tracked features "
+                "come from the markers in the rendered frame (use cloud = 'markers')"
+            )
         if features.needs_points and not tracked:
-            self._points = np.zeros((len(world.marker_names), 3))
+            self._points = np.zeros((_n_points(world, cfg), 3))
         radius_m = resolve_marker_radius_m(
             cfg.perception.markers.radius_m, world.layout.object.marker_radius_m
         )
@@ -133,7 +144,10 @@ class WorldFeatures:
             rgb, depth = self.world.render_rgbd(self._rgb, self._depth)
             frame = Frame(rgb, depth, self._intrinsics, self._T_world_camera, now, self._seq + 1)
         if self._points is not None:
-            self._points[:] = self.world.to_base(self.world.marker_positions())
+            world_m = (
+                self.world.vertex_positions() if self._vertices else self.world.marker_positions()
+            )
+            self._points[:] = self.world.to_base(world_m)
         result = self.pipeline.process(frame, points_base_m=self._points)
         s = self.sample
         s.valid = bool(result.valid and result.values is not None)
@@ -145,6 +159,13 @@ class WorldFeatures:
         s.stamp_ns = now
         s.recv_ns = now
         return s
+
+
+def _n_points(world: World, cfg: Config) -> int:
+    """The point features' input size: the object's vertices or its marked points."""
+    if cfg.perception.points.cloud == "object_vertices":
+        return world.layout.object.n_vertices
+    return len(world.marker_names)
 
 
 class LocalServo:
@@ -233,7 +254,7 @@ def make_lockstep(
     world = World(cfg.world)
     world.reset(cfg.world.seed if seed is None else seed)
     simtime = SimTime(world)
-    fs = build_feature_set(cfg.perception, n_points=len(world.marker_names))
+    fs = build_feature_set(cfg.perception, n_points=_n_points(world, cfg))
     if controller is None:
         controller = make_controller(cfg.controller, fs.dim, 6)
     features = WorldFeatures(world, fs, simtime, cfg=cfg, tracked=tracked)
