@@ -27,8 +27,20 @@ from the camera makes the features invalid (``[perception.points] require_all``)
 holds until it is seen again; a partly hidden marker is still placed by the sphere fit. The
 goal is taught in full view. The time to converge includes the time held.
 
-Not built yet (named in :data:`NOT_BUILT`, refused with the reason): the towel folding task
-(f) needs the 135-D extended-FPFH feature.
+Towel folding (f) is the 2-D cloth as the towel (rtdom's rolled "towel" is a line of
+points, with no surface for normals), held at its near corners by the grippers and at its far
+corners by the scripted human's still hands, and s is the 135-D extended FPFH of all its
+vertices (``[perception.points] cloud = "object_vertices"``: the surface a depth camera sees,
+ground truth). Its goals move the grippers toward the far edge (4–12 cm) and together (0–8 cm),
+so the towel's slack gathers into a deep fold hanging between the two held edges (lowest point
+~6 cm below the flat sag). The tolerance, 0.15, is the FPFH's own resolution, measured on
+tuning seeds 0–7 (``tools/towel_fold_tolerance.py``): at the goal shape itself the feature
+jitters by 0.07–0.11 (median over its last 30 ticks; up to 0.19), back at the same gripper
+offsets after a 2 cm detour it is 0.05–0.11 away, and 2 cm from the offsets 0.11–0.24
+(median 0.17); the start is 0.86–0.90 away. As in the paper ("we need to manually move the
+robot in the beginning to explore sufficient data"), every controller first takes in the
+pairs of a scripted exploration (``explore_online``: :attr:`Task.explore_ticks` ticks of a
+random walk of the grippers, :func:`~rtdom.tasks.study.explore_pairs`) before it servos.
 """
 
 from __future__ import annotations
@@ -47,6 +59,7 @@ __all__ = [
     "NOT_BUILT",
     "PegInHoleTask",
     "TASKS",
+    "TOWEL_FOLD_TIME_LIMIT_S",
     "TUNING_SEEDS",
     "Task",
     "UnknownTask",
@@ -57,6 +70,10 @@ __all__ = [
 TUNING_SEEDS: tuple[int, ...] = (*range(0, 8), *range(100, 106), *range(200, 210))
 #: The held-out seeds start here (the README's table: 20 seeds from it).
 HELD_OUT_FIRST_SEED = 1000
+#: Towel folding's time limit [s]: longer than the bending tasks' 20 s because the 135-D
+#: feature is learned from the exploration and the episode (tuning seeds: FO-GPR's error had
+#: fallen from 0.90 to 0.30 at 20 s, still falling).
+TOWEL_FOLD_TIME_LIMIT_S = 30.0
 
 
 class UnknownTask(ValueError):
@@ -74,6 +91,9 @@ class Task:
     to the start shape is redrawn (twice the tolerance: a goal the object nearly meets
     already measures nothing). ``tracked``: the features come from the rendered frame
     (:class:`~rtdom.tasks.study.EpisodeSpec`), not the world's marker positions.
+    ``explore_online``: the online controllers (FO-GPR, the standard GPR, the Jacobian; the
+    linear servo learns nothing) also take in the ``explore_ticks`` exploration pairs before
+    the goal, and then keep learning (the paper's initial exploration of towel folding).
     """
 
     name: str
@@ -87,6 +107,7 @@ class Task:
     explore_ticks: int = 150
     min_start_error: float = 0.006
     tracked: bool = False
+    explore_online: bool = False
 
     def max_ticks(self, control_rate_hz: float = 30.0) -> int:
         """The time limit in control ticks."""
@@ -184,6 +205,28 @@ TASKS: dict[str, Task] = {
             "points (1); v2, v3 held still by the scripted human",
             success=_BEND,
         ),
+        Task(
+            name="towel_fold",
+            paper="(f) towel folding",
+            obj="towel_fold",
+            features="s = the extended FPFH of the towel's 195 vertices: three 45-bin angle "
+            "histograms, each summing to 1 (135-D)",
+            success=_BEND,
+            # Toward the far edge and together: the slack folds down between the held edges.
+            # Inside the workspace boxes (x <= 0.56 m: 0.40 + 0.12 + a 10° yaw's 2.6 cm).
+            goal_range=GoalRange(
+                forward_m=(0.04, 0.12),
+                lateral_m=(-0.01, 0.01),
+                lift_m=(-0.02, 0.06),
+                separation_m=(-0.08, 0.0),
+                yaw_deg=(-10.0, 10.0),
+                tilt_m=(-0.02, 0.02),
+            ),
+            tolerance=0.15,  # the FPFH's resolution (module docstring)
+            min_start_error=0.3,
+            time_limit_s=TOWEL_FOLD_TIME_LIMIT_S,
+            explore_online=True,
+        ),
         PegInHoleTask(
             name="peg_in_hole",
             paper="(d) peg-in-hole, unstretchable fabric",
@@ -202,10 +245,7 @@ TASKS: dict[str, Task] = {
 }
 
 #: The paper's tasks rtdom does not build yet, with what each needs.
-NOT_BUILT: dict[str, str] = {
-    "towel_fold": "(f) towel folding: needs the 135-D extended-FPFH feature and its "
-    "exploration phase",
-}
+NOT_BUILT: dict[str, str] = {}
 
 
 def get_task(name: str) -> Task:

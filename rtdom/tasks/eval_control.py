@@ -10,7 +10,9 @@ time, so an episode is deterministic for its spec). The tasks are the catalogue'
 - ``gpr``: standard GPR, unbounded: the same GP with no forgetting within an episode (its
   ``max_size`` set to more pairs than the episode can make: one per tick);
 - ``offline``: the same GP fitted once on the task's open-loop exploration phase, then frozen
-  (the paper's online-versus-offline comparison);
+  (the paper's online-versus-offline comparison); on a task with ``explore_online`` (towel
+  folding) every controller takes in that exploration first, and the online ones keep
+  learning;
 - ``jacobian``: the adaptive-Jacobian baseline (Broyden update, damped inverse);
 - ``linear``: the fixed linear servo.
 
@@ -142,8 +144,11 @@ def episode_specs(
         max_ticks = round(limit * 30.0)
         for ctl in controllers:
             overrides = ctl.overrides
+            # The offline GP's training data; with the task's ``explore_online`` also the
+            # online controllers' initial exploration (the paper's towel folding).
+            ctl_explore = explore if (ctl.offline or task.explore_online) else 0
             if ctl.unbounded:
-                size = max_ticks + (explore if ctl.offline else 0) + 1
+                size = max_ticks + ctl_explore + 1
                 overrides = {"controller": {**overrides["controller"], "fogpr": {"max_size": size}}}
             for seed in seeds:
                 specs.append(
@@ -155,7 +160,7 @@ def episode_specs(
                         goal_range=task.goal_range,
                         tolerance=task.tolerance,
                         max_ticks=max_ticks,
-                        explore_ticks=explore if ctl.offline else 0,
+                        explore_ticks=ctl_explore,
                         freeze_after_exploration=ctl.offline,
                         min_start_error=task.min_start_error,
                         tracked=task.tracked,
@@ -324,7 +329,10 @@ def parser() -> argparse.ArgumentParser:
         "--time-limit", type=float, default=None, help="replace the tasks' time limit [s]"
     )
     p.add_argument(
-        "--explore-ticks", type=int, default=None, help="replace the offline GP's exploration"
+        "--explore-ticks",
+        type=int,
+        default=None,
+        help="replace the tasks' exploration (the offline GP's; every controller's on towel_fold)",
     )
     p.add_argument(
         "--analysis-ticks",

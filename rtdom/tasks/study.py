@@ -76,6 +76,18 @@ OBJECTS: dict[str, tuple[str, dict[str, Any]]] = {
         {"world": {"occluder": {"enabled": True}}, "perception": {"points": {"require_all": True}}},
     ),
     "fabric": ("fabric.toml", {}),
+    # Task (f), towel folding: the 2-D cloth as the towel (the rolled "towel" is a line of
+    # points: no surface, no normals), held at its near corners by the grippers and at its far
+    # corners by the human's still hands; s = the 135-D extended FPFH of all 195 vertices (the
+    # surface a depth camera sees). A 2 s settle: the default 0.5 s leaves the cloth's sag
+    # still moving its FPFH by ~0.07 a second later (more than the per-tick jitter).
+    "towel_fold": (
+        "cloth.toml",
+        {
+            "world": {"human": {"enabled": False}, "settle_s": 2.0},
+            "perception": {"features": ["fpfh(bins=135)"], "points": {"cloud": "object_vertices"}},
+        },
+    ),
     # The peg-in-hole fabrics (rtdom.tasks.peg_in_hole): the feature is the two hole centres.
     "fabric_unstretchable": (
         "fabric.toml",

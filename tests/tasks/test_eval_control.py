@@ -42,16 +42,18 @@ ZERO_RANGE = GoalRange(
 
 
 def test_bad_task_and_controller_names_are_refused_with_the_valid_ones(
-    capsys: pytest.CaptureFixture[str],
+    capsys: pytest.CaptureFixture[str], monkeypatch: pytest.MonkeyPatch
 ) -> None:
     with pytest.raises(
         UnknownTask,
         match="valid tasks: cloth_corners, peg_in_hole, peg_in_hole_stretch, sheet_bend, "
-        "sheet_occluded, towel_bend",
+        "sheet_occluded, towel_bend, towel_fold",
     ):
         get_task("towl_bend")
-    with pytest.raises(UnknownTask, match="not built yet.*FPFH"):
-        get_task("towel_fold")
+    # Every paper task is built now; a named gap would be refused with its reason.
+    monkeypatch.setitem(NOT_BUILT, "rope_knot", "needs a rope")
+    with pytest.raises(UnknownTask, match="not built yet.*needs a rope"):
+        get_task("rope_knot")
     with pytest.raises(UnknownController, match="valid controllers: fogpr, gpr, offline"):
         resolve_controllers("fogpr,gp")
     assert main(["--task", "towl_bend"]) == 2
