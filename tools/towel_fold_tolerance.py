@@ -49,7 +49,7 @@ def measure(seed: int) -> dict[str, float]:
         A = move(np.zeros((2, 3)), goal_off)
         g = A[-1]
         jitter = np.linalg.norm(A[-30:] - g, axis=1)
-        rng = np.random.default_rng([77, seed])
+        rng = np.random.default_rng(seed)
         detour = goal_off + rng.normal(0.0, 0.02, (2, 3))
         move(goal_off, detour)
         back = move(detour, goal_off)[-1]

@@ -35,9 +35,11 @@ ground truth). Its goals move the grippers toward the far edge (4–12 cm) and t
 so the towel's slack gathers into a deep fold hanging between the two held edges (lowest point
 ~6 cm below the flat sag). The tolerance, 0.15, is the FPFH's own resolution, measured on
 tuning seeds 0–7 (``tools/towel_fold_tolerance.py``): at the goal shape itself the feature
-jitters by 0.07–0.11 (median over its last 30 ticks; up to 0.19), back at the same gripper
-offsets after a 2 cm detour it is 0.05–0.11 away, and 2 cm from the offsets 0.11–0.24
-(median 0.17); the start is 0.86–0.90 away. As in the paper ("we need to manually move the
+jitters by 0.067–0.109 (median over its last 30 ticks; up to 0.185), back at the same gripper
+offsets after a 2 cm detour it is 0.045–0.109 away, ~1 cm from the offsets 0.077–0.186, and
+~2 cm from them 0.109–0.238 (median 0.17); the start is 0.855–0.902 away. So 0.15 admits the
+goal shape on most ticks and about half of the shapes 2 cm off: the feature resolves the
+fold to 1–2 cm of gripper placement, and no tighter tolerance is meaningful. As in the paper ("we need to manually move the
 robot in the beginning to explore sufficient data"), every controller first takes in the
 pairs of a scripted exploration (``explore_online``: :attr:`Task.explore_ticks` ticks of a
 random walk of the grippers, :func:`~rtdom.tasks.study.explore_pairs`) before it servos.

@@ -79,8 +79,9 @@ OBJECTS: dict[str, tuple[str, dict[str, Any]]] = {
     # Task (f), towel folding: the 2-D cloth as the towel (the rolled "towel" is a line of
     # points: no surface, no normals), held at its near corners by the grippers and at its far
     # corners by the human's still hands; s = the 135-D extended FPFH of all 195 vertices (the
-    # surface a depth camera sees). A 2 s settle: the default 0.5 s leaves the cloth's sag
-    # still moving its FPFH by ~0.07 a second later (more than the per-tick jitter).
+    # surface a depth camera sees). A 2 s settle: after the default 0.5 s the sag is still
+    # forming and the FPFH moves 0.23 in the next second (per tick 0.14); after 2 s, 0.045
+    # (per tick 0.040, the feature's jitter at rest).
     "towel_fold": (
         "cloth.toml",
         {
