@@ -32,16 +32,17 @@ points, with no surface for normals), held at its near corners by the grippers a
 corners by the scripted human's still hands, and s is the 135-D extended FPFH of all its
 vertices (``[perception.points] cloud = "object_vertices"``: the surface a depth camera sees,
 ground truth). Its goals move the grippers toward the far edge (4–12 cm) and together (0–8 cm),
-so the towel's slack gathers into a deep fold hanging between the two held edges (lowest point
-~6 cm below the flat sag). The tolerance, 0.15, is the FPFH's own resolution, measured on
+so the towel's slack gathers into a deep fold hanging between the two held edges (8 cm
+forward, 6 cm together and 2 cm up put its lowest point at z = 0.092 m against the flat sag's
+0.154 m). The tolerance, 0.15, is the FPFH's own resolution, measured on
 tuning seeds 0–7 (``tools/towel_fold_tolerance.py``): at the goal shape itself the feature
 jitters by 0.067–0.109 (median over its last 30 ticks; up to 0.185), back at the same gripper
 offsets after a 2 cm detour it is 0.045–0.109 away, ~1 cm from the offsets 0.077–0.186, and
 ~2 cm from them 0.109–0.238 (median 0.17); the start is 0.855–0.902 away. So 0.15 admits the
 goal shape on most ticks and about half of the shapes 2 cm off: the feature resolves the
-fold to 1–2 cm of gripper placement, and no tighter tolerance is meaningful. As in the paper ("we need to manually move the
-robot in the beginning to explore sufficient data"), every controller first takes in the
-pairs of a scripted exploration (``explore_online``: :attr:`Task.explore_ticks` ticks of a
+fold to 1–2 cm of gripper placement, and no tighter tolerance is meaningful. As in the paper
+("we need to manually move the robot in the beginning to explore sufficient data"), every
+controller first takes in the pairs of a scripted exploration (``explore_online``: :attr:`Task.explore_ticks` ticks of a
 random walk of the grippers, :func:`~rtdom.tasks.study.explore_pairs`) before it servos.
 """
 
