@@ -23,7 +23,10 @@ after the 99 % point, and frames in the bulk are waited for, not waited on. Meas
 alternated on an idle machine, 2026-12-18): ``feature_to_command`` p50 2.2 / 3.6 ms and p99
 5.5 / 5.3 ms, against 4.3 / 5.2 ms and 8.5 / 8.5 ms with the earlier setting (0.95, +0.5 ms
 after it, 5 ms wait), which started every tick after nearly every frame and so added the
-whole spread of the arrivals (about 6 ms) to the typical frame.
+whole spread of the arrivals (about 6 ms) to the typical frame; 120 s back to back: p99 8.3
+against 10.3 ms. The cost: a frame later than the wait's end (4 ms after the 99 % point of the
+last 3 s) waits a whole period. In one 120 s run with the machine disturbed, frames came 5-13 ms
+early for 20 s and the lock, at 0.5 ms per tick, lagged: p99 16.6 ms that run.
 
 Why learned rather than a fixed lead: the spread of the arrival phase is a property of the
 machine and its load (measured on the 2-core development machine: with the daemon under
