@@ -149,37 +149,29 @@ def record(task: str, seed: int, frames: int, *, step_m: float = 0.003) -> Recor
     ``seed`` (module docstring). Runs in lockstep, one render per tick."""
     from rtdom.perception.spec import build_feature_set
     from rtdom.runtime.lockstep import make_lockstep
-    from rtdom.tasks.recorder import BOX_MARGIN_M, RandomMotionController
+    from rtdom.tasks.recorder import FrameTally, random_motion_controller, valid_frames
 
     if frames < 2:
         raise ValueError(f"frames: must be >= 2 (got {frames})")
     cfg = _record_config(task)
     fs = build_feature_set(cfg.perception, n_points=None)
-    env = cfg.envelope
-    lo = np.array([env.left_box_min_m, env.right_box_min_m]) + BOX_MARGIN_M
-    hi = np.array([env.left_box_max_m, env.right_box_max_m]) - BOX_MARGIN_M
-    band = (env.min_separation_m + BOX_MARGIN_M, env.max_separation_m - BOX_MARGIN_M)
-    ctrl = RandomMotionController(fs.dim, lo, hi, step_m=step_m, seed=seed, separation_m=band)
+    ctrl = random_motion_controller(cfg, fs.dim, step_m=step_m, seed=seed)
     S: list[np.ndarray] = []
     R: list[np.ndarray] = []
-    invalid = 0
+    tally = FrameTally()
     with make_lockstep(cfg, controller=ctrl, seed=seed) as run:
         run.loop.start_command()
-        for _ in range(4 * frames + 100):
-            if len(S) >= frames:
-                break
-            run.step()
-            sample = run.features.latest()
-            if not sample.valid:
-                invalid += 1
-                continue
+        for sample in valid_frames(run, frames, tally):
             S.append(sample.values.copy())
             R.append(run.world.tcp_positions_base().reshape(6))
         slices = {b: run.features.features.slices[b] for b in BLOCKS}
     if len(S) < 2:
-        raise RuntimeError(f"task {task} seed {seed}: {len(S)} valid frames ({invalid} invalid)")
+        raise RuntimeError(
+            f"task {task} seed {seed}: {len(S)} valid frames ({tally.invalid} invalid)"
+        )
     S_a = np.array(S)
-    return Recording(task, seed, {b: S_a[:, sl] for b, sl in slices.items()}, np.array(R), invalid)
+    blocks = {b: S_a[:, sl] for b, sl in slices.items()}
+    return Recording(task, seed, blocks, np.array(R), tally.invalid)
 
 
 def _record_job(job: tuple[str, int, int, float, str | None]) -> Recording:

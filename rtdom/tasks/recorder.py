@@ -46,10 +46,10 @@ import math
 import os
 import sys
 import time
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, ClassVar
+from typing import TYPE_CHECKING, Any, ClassVar
 
 import numpy as np
 
@@ -58,6 +58,10 @@ from rtdom.config import load as load_config
 from rtdom.control.base import ActionSource, Controller, check_vector
 from rtdom.control.modelfile import ModelFileError
 from rtdom.runtime.recording import RunRecorder, read_messages, read_metadata
+
+if TYPE_CHECKING:
+    from rtdom.runtime.lockstep import LockstepRun
+    from rtdom.runtime.loop_io import FeatureSample
 
 __all__ = [
     "BOX_MARGIN_M",
@@ -286,6 +290,44 @@ def _target_boxes(cfg: Config) -> tuple[np.ndarray, np.ndarray]:
     return lo, hi
 
 
+def random_motion_controller(
+    cfg: Config, dim: int, *, step_m: float, seed: int
+) -> RandomMotionController:
+    """The recorder's random-target controller for ``cfg``'s envelope: targets in the boxes
+    and the separation band, each shrunk by :data:`BOX_MARGIN_M`."""
+    lo, hi = _target_boxes(cfg)
+    env = cfg.envelope
+    band = (env.min_separation_m + BOX_MARGIN_M, env.max_separation_m - BOX_MARGIN_M)
+    return RandomMotionController(dim, lo, hi, step_m=step_m, seed=seed, separation_m=band)
+
+
+@dataclass
+class FrameTally:
+    """What :func:`valid_frames` saw: valid samples yielded, invalid ones skipped."""
+
+    valid: int = 0
+    invalid: int = 0
+
+
+def valid_frames(
+    run: LockstepRun, frames: int, tally: FrameTally | None = None
+) -> Iterator[FeatureSample]:
+    """Step the started lockstep ``run`` and yield each valid feature sample, until
+    ``frames`` were yielded or ``4·frames + 100`` ticks passed, counting in ``tally`` (the
+    recorder's and the dictionary evaluation's collection loop)."""
+    t = FrameTally() if tally is None else tally
+    for _ in range(4 * frames + 100):
+        if t.valid >= frames:
+            return
+        run.step()
+        sample = run.features.latest()
+        if not sample.valid:
+            t.invalid += 1
+            continue
+        t.valid += 1
+        yield sample
+
+
 def record_random_motion(
     cfg: Config,
     path: str | Path,
@@ -320,10 +362,7 @@ def record_random_motion(
     # The feature dimension as the daemon computes it (points: one per configured marker).
     n_markers = len(cfg.perception.markers.colours_rgb)
     dim = build_feature_set(cfg.perception, n_points=n_markers).dim
-    lo, hi = _target_boxes(cfg)
-    env = cfg.envelope
-    band = (env.min_separation_m + BOX_MARGIN_M, env.max_separation_m - BOX_MARGIN_M)
-    ctrl = RandomMotionController(dim, lo, hi, step_m=step_m, seed=seed, separation_m=band)
+    ctrl = random_motion_controller(cfg, dim, step_m=step_m, seed=seed)
     topic = sample_topic(cfg.robot)
     meta = {
         "kind": RECORDING_KIND,
@@ -351,7 +390,8 @@ def record_random_motion(
         message_topics=False,
         epoch_offset_ns=time.time_ns() - SIM_T0_NS,  # log times: now + sim time
     )
-    n = invalid = 0
+    n = 0
+    tally = FrameTally()
     try:  # from here the lockstep run closes the recorder (summary, footer) with the world
         run = make_lockstep(cfg, controller=ctrl, tracked=tracked, seed=seed, telemetry=recorder)
     except BaseException:
@@ -360,15 +400,7 @@ def record_random_motion(
     t_print = time.monotonic()
     try:
         run.loop.start_command()
-        max_ticks = 4 * frames + 100
-        for _ in range(max_ticks):
-            if n >= frames:
-                break
-            run.step()
-            sample = run.features.latest()
-            if not sample.valid:
-                invalid += 1
-                continue
+        for sample in valid_frames(run, frames, tally):
             # A new message per frame (the writer thread encodes it later): copies, frozen.
             msg = RecordedSample(
                 run.world.time_s, sample.values.copy(), run.world.tcp_positions_base()
@@ -383,10 +415,10 @@ def record_random_motion(
     if recorder.failed:
         raise OSError(recorder.failed)
     if n < 2:
-        raise RuntimeError(f"recorded {n} valid frames ({invalid} invalid)")
+        raise RuntimeError(f"recorded {n} valid frames ({tally.invalid} invalid)")
     if progress:
         print(file=sys.stderr)
-    return RecordResult(out, n, invalid, ctrl.targets_drawn, recorder.rows_written)
+    return RecordResult(out, n, tally.invalid, ctrl.targets_drawn, recorder.rows_written)
 
 
 #: ``rtdom record``'s description (the CLI's subparser and :func:`main_record`).

@@ -82,7 +82,8 @@ def test_evaluate_frames_on_a_linear_object() -> None:
 def test_bad_arguments_exit_2(capsys: pytest.CaptureFixture[str]) -> None:
     assert main(["--features", "sift"]) == 2
     assert "unknown feature 'sift'" in capsys.readouterr().err
-    assert main(["--task", "towel_fold"]) == 2
+    assert main(["--task", "no_such_task"]) == 2
+    assert "no_such_task" in capsys.readouterr().err
     assert main(["--seed", "300", "--seeds", "1"]) == 2  # a test seed that trains the dictionary
 
 
