@@ -326,14 +326,37 @@ class SessionAuth:
         }
 
     def gossip(self) -> dict[str, Any]:
-        """``scouting/gossip``: the receivers never open links by gossip (module docstring),
-        the others always do (so they connect to the receivers, whatever the two zids)."""
+        """``scouting/gossip``: the receivers never open links by gossip (module docstring);
+        of two other peers, only the one with the greater Zenoh id opens it.
+
+        Two peers that both open a link to each other at once ("always") can both lose it:
+        Zenoh 1.10 refuses each side's link as a duplicate of the other's and never tries
+        again, so a loaded machine left a session without its peer (1 mesh in 8 with two
+        cores busy). With "greater-zid" one side opens it. A receiver opens nothing, so every
+        other session must be the greater one: :meth:`zid` gives the receivers ids that
+        Zenoh orders below every other role's.
+        """
         if self.role.accepts_only:
             return {"autoconnect": []}
         return {
             "autoconnect": ["router", "peer"],
-            "autoconnect_strategy": {"to_router": "always", "to_peer": "always"},
+            "autoconnect_strategy": {"to_router": "greater-zid", "to_peer": "greater-zid"},
         }
+
+    def zid(self) -> str:
+        """``id``: a random Zenoh id (120 random bits) in this role's class.
+
+        Zenoh orders ids by their little-endian bytes from the first (uhlc's ``ID`` derives
+        its order on ``u128::to_le_bytes``), so the first byte decides between the classes:
+        below 0x80 for the receivers, 0x80 and above for the others. Every other session is
+        then greater than a receiver and opens the link to it (:meth:`gossip`);
+        ``tests/transport/test_transport_auth.py`` checks that order against Zenoh with the
+        closest ids the two classes allow.
+        """
+        raw = bytearray(secrets.token_bytes(16))
+        raw[0] = (raw[0] & 0x7F) | (0x00 if self.role.accepts_only else 0x80)
+        raw[15] |= 0x01  # never zero, which Zenoh refuses
+        return format(int.from_bytes(raw, "little"), "x")
 
     def access_control(self) -> dict[str, Any] | None:
         """``access_control`` of this role's session (module docstring's table), or None
@@ -397,7 +420,7 @@ class SessionAuth:
 
     def settings(self) -> dict[str, Any]:
         """Every Zenoh config path this sets, with its value (``zenoh.Config`` keys)."""
-        out: dict[str, Any] = {"transport/auth/usrpwd": self.usrpwd()}
+        out: dict[str, Any] = {"id": self.zid(), "transport/auth/usrpwd": self.usrpwd()}
         for k, v in self.gossip().items():
             out[f"scouting/gossip/{k}"] = v
         acl = self.access_control()

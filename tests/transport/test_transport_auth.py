@@ -152,6 +152,34 @@ def test_the_daemon_and_perception_deny_by_default_and_never_connect_by_gossip()
         SessionAuth(Role.DAEMON, daemon.users, "lab-1", "")
 
 
+def _zid(first: int, fill: int) -> str:
+    """A Zenoh id whose little-endian bytes are ``first`` then fifteen ``fill`` bytes."""
+    return format(int.from_bytes(bytes([first] + [fill] * 15), "little"), "x")
+
+
+def test_zids_put_every_receiver_below_every_other_role() -> None:
+    for role in Role:
+        for _ in range(50):
+            first = int(loopback_auth(role).zid(), 16) & 0xFF  # the byte Zenoh compares first
+            assert (first < 0x80) == role.accepts_only
+
+
+def test_a_sim_with_the_least_id_of_its_class_opens_the_link_to_the_greatest_perception(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    """The order :meth:`SessionAuth.zid` relies on, checked against Zenoh: the closest ids
+    the classes allow. Were Zenoh to order ids by value (most significant byte first), the
+    perception id here would be the greater and the sim would never open the link, which
+    perception never opens (it only accepts)."""
+    ids = {Role.DAEMON: _zid(0x01, 0x00), Role.PERCEPTION: _zid(0x7F, 0xFF)}
+    ids[Role.SIM] = _zid(0x80, 0x00)
+    monkeypatch.setattr(SessionAuth, "zid", lambda self: ids[self.role])
+    with loopback_sessions(3, roles=(Role.DAEMON, Role.PERCEPTION, Role.SIM)) as sessions:
+        perception, sim = sessions[1], sessions[2]
+        assert str(perception.info.zid()) == ids[Role.PERCEPTION]
+        assert str(sim.info.zid()) in {str(z) for z in perception.info.peers_zid()}
+
+
 # ------------------------------------------------------------- who gets what through
 
 
