@@ -20,6 +20,7 @@ raises either). Example counts are small and derandomized: the file runs in seco
 from __future__ import annotations
 
 import dataclasses
+import time
 from pathlib import Path
 from typing import Any
 
@@ -125,13 +126,24 @@ _steps = st.lists(
 )
 
 
+def _fake_start_ns() -> int:
+    """Where each example's fake clock starts: a minute in this host's past.
+
+    The publish path builds the daemon's messages, which refuse a stamp more than the skew
+    ahead of the host's ``time.monotonic_ns()``; an example's few dozen ticks run its fake
+    clock a few seconds ahead of the real one, so it starts behind it. A fixed start (it was
+    1000 s) was in the future on a host up for less than that, and the test failed there.
+    """
+    return max(time.monotonic_ns() - 60 * 10**9, 10**9)
+
+
 class _Rig:
     def __init__(self, controller_name: str, run_dir: Path) -> None:
         cfg = Config()
         cfg = dataclasses.replace(
             cfg, controller=dataclasses.replace(cfg.controller, name=controller_name)
         )
-        self.now = FakeTime(start_ns=10**12)
+        self.now = FakeTime(start_ns=_fake_start_ns())
         self.features = ScriptedFeatures(DIM, self.now.now_ns)
         self.link = ScriptedServoLink(self.now.now_ns)
         self.telemetry = RunRecorder(run_dir / controller_name, {"rate_hz": 30.0})
