@@ -3,7 +3,7 @@
 See :mod:`rtdom.benchmarks.loop`.
 
 .venv/bin/python tools/bench_loop.py --seconds 600 --json out/bench_loop.json   # reported
-.venv/bin/python tools/bench_loop.py --smoke                                   # CI, 20 s
+.venv/bin/python tools/bench_loop.py --smoke                                   # CI, 10 s
 """
 
 from __future__ import annotations

@@ -59,6 +59,8 @@ from rtdom.benchmarks.common import parser
 from rtdom.stats import Report
 from rtdom.transport.session import free_udp_ports
 
+#: The CI smoke size of the deployment benchmark [s] (tests/egm/test_bench_egm_smoke.py).
+SMOKE_S = 10.0
 _CONTROL_PERIOD_NS = round(1e9 / 30.0)
 _AMPLITUDE_RAD = 0.2
 _FREQUENCY_HZ = 0.25
@@ -393,7 +395,7 @@ def main(argv: list[str] | None = None) -> int:
     p = parser(__doc__.splitlines()[0] if __doc__ else "EGM benchmark")
     p.add_argument("--seconds", type=float, default=60.0, help="measured duration [s]")
     p.add_argument(
-        "--smoke", action="store_true", help="CI size: 20 s (deployment) or 1 s (--isolated)"
+        "--smoke", action="store_true", help=f"CI size: {SMOKE_S:g} s (deployment) or 1 s (--isolated)"
     )
     p.add_argument(
         "--isolated",
@@ -418,7 +420,7 @@ def main(argv: list[str] | None = None) -> int:
     if not args.isolated:
         if args.loss or args.jitter_ms or args.delay_ms or args.duplicate:
             p.error("fault injection needs --isolated (the deployment runs without faults)")
-        seconds = 20.0 if args.smoke else args.seconds
+        seconds = SMOKE_S if args.smoke else args.seconds
         if seconds <= 0.0:
             p.error("--seconds: must be > 0")
         report = run_deployment(

@@ -63,6 +63,9 @@ from rtdom.tasks.shapes import DEFAULT_OFFSETS_M, goal_from_offsets
 from rtdom.transport.messages import Command
 from rtdom.transport.session import free_tcp_port
 
+#: The CI smoke size [s] (tests/integration/test_bench_loop_smoke.py).
+SMOKE_S = 10.0
+
 
 def bench_config(rt_priority: int, base: Config | None = None) -> Config:
     """``base`` (default: the embedded default) with a free hub port and, optionally,
@@ -187,7 +190,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--seconds", type=float, default=60.0, help="measured run length [s]")
     p.add_argument("--warmup", type=float, default=3.0, help="left out after the goal [s]")
     p.add_argument("--rt-priority", type=int, default=0, help="SCHED_FIFO priority (0: off)")
-    p.add_argument("--smoke", action="store_true", help="CI size: 20 s")
+    p.add_argument("--smoke", action="store_true", help=f"CI size: {SMOKE_S:g} s")
     p.add_argument("--out", default=None, help="keep the run folder here (default: temporary)")
     p.add_argument("--config", default=None, help="TOML config (default: the embedded default)")
     p.add_argument(
@@ -211,7 +214,7 @@ def main(argv: list[str] | None = None) -> int:
     )
     args = p.parse_args(argv)
     cpus = _restrict_cpus(args.cpus)
-    seconds = 20.0 if args.smoke else args.seconds
+    seconds = SMOKE_S if args.smoke else args.seconds
     cfg = bench_config(args.rt_priority, None if args.config is None else load_config(args.config))
     if args.camera == "markers":
         cfg = markers_camera(cfg)

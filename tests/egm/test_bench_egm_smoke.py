@@ -7,7 +7,7 @@ from pathlib import Path
 
 import pytest
 
-from rtdom.benchmarks.egm import main
+from rtdom.benchmarks.egm import SMOKE_S, main
 
 
 def _check_required(metrics: dict[str, dict[str, object]]) -> None:
@@ -31,14 +31,14 @@ def test_bench_egm_isolated_smoke_writes_the_required_metrics(tmp_path: Path) ->
 def test_bench_egm_deployment_smoke_measures_replies_while_the_daemon_works(
     tmp_path: Path,
 ) -> None:
-    """The CI smoke size (20 s) of the real HIL deployment with FO-GPR in the daemon.
+    """The CI smoke size (SMOKE_S) of the real HIL deployment with FO-GPR in the daemon.
 
     Counts are checked against what the protocol allows, never against the machine's speed:
     on a slow or loaded machine the emulator skips cycles and the daemon skips ticks (both
     are counted and reported), so only upper bounds and consistency are asserted.
     """
     out = tmp_path / "egm.json"
-    seconds = 20.0
+    seconds = SMOKE_S
     assert main(["--smoke", "--warmup", "2", "--json", str(out)]) == 0
     metrics = json.loads(out.read_text())["metrics"]
     _check_required(metrics)

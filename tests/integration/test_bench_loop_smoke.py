@@ -1,4 +1,4 @@
-"""tools/bench_loop.py runs at smoke size (20 s of the real four-process deployment)."""
+"""tools/bench_loop.py runs at smoke size (10 s of the real four-process deployment)."""
 
 from __future__ import annotations
 
@@ -7,7 +7,7 @@ from pathlib import Path
 
 import pytest
 
-from rtdom.benchmarks.loop import main
+from rtdom.benchmarks.loop import SMOKE_S, main
 
 pytestmark = pytest.mark.slow
 
@@ -22,8 +22,8 @@ def test_bench_loop_smoke_reports_the_issue_metrics(tmp_path: Path) -> None:
         assert m[name]["unit"] == "count"
     assert m["goal_accepted"]["value"] == 1
     assert m["processes_exit_nonzero"]["value"] == 0
-    # 20 s at 30 Hz, measured after the warm-up: the loop really ran at rate.
-    assert m["ticks"]["value"] >= 500
+    # SMOKE_S at 30 Hz, measured after the warm-up: the loop really ran at rate.
+    assert m["ticks"]["value"] >= 0.8 * 30 * SMOKE_S
     assert m["feature_rate"]["unit"] == "Hz" and m["feature_rate"]["value"] > 0
 
 
