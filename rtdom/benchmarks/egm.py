@@ -395,7 +395,9 @@ def main(argv: list[str] | None = None) -> int:
     p = parser(__doc__.splitlines()[0] if __doc__ else "EGM benchmark")
     p.add_argument("--seconds", type=float, default=60.0, help="measured duration [s]")
     p.add_argument(
-        "--smoke", action="store_true", help=f"CI size: {SMOKE_S:g} s (deployment) or 1 s (--isolated)"
+        "--smoke",
+        action="store_true",
+        help=f"CI size: {SMOKE_S:g} s (deployment) or 1 s (--isolated)",
     )
     p.add_argument(
         "--isolated",
