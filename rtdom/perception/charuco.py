@@ -142,7 +142,7 @@ def detect_board(
     n = 0 if ids is None else len(ids)
     if n < max(4, min_corners):
         return None, f"{n} ChArUco corners found ({markers} markers), {max(4, min_corners)} needed"
-    obj = np.asarray(board.getChessboardCorners(), dtype=np.float64)[ids.ravel()]
+    obj = np.asarray(board.getChessboardCorners(), dtype=np.float64)[ids.ravel().astype(np.intp)]
     img = corners.reshape(-1, 2).astype(np.float64)
     K = _camera_matrix(intrinsics)
     dist = np.zeros(5)
