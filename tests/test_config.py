@@ -83,7 +83,7 @@ def test_cli_exits_2_with_one_line_for_a_bad_config(tmp_path: Path) -> None:
         [sys.executable, "-m", "rtdom.cli", "demo", "--config", str(bad)],
         capture_output=True,
         text=True,
-        timeout=60,
+        timeout=300,  # only stops a hang: the CLI answers in seconds
     )
     assert proc.returncode == 2
     lines = proc.stderr.strip().splitlines()
@@ -108,7 +108,7 @@ def test_cli_exits_2_with_one_line_for_a_config_that_is_not_utf8(
         [sys.executable, "-m", "rtdom.cli", *args],
         capture_output=True,
         text=True,
-        timeout=60,
+        timeout=300,  # only stops a hang: the CLI answers in seconds
     )
     assert proc.returncode == 2
     lines = proc.stderr.strip().splitlines()
@@ -121,7 +121,7 @@ def test_cli_config_check_accepts_shipped_files() -> None:
         [sys.executable, "-m", "rtdom.cli", "config", "check", *map(str, SHIPPED)],
         capture_output=True,
         text=True,
-        timeout=60,
+        timeout=300,  # only stops a hang: the CLI answers in seconds
     )
     assert proc.returncode == 0, proc.stderr
     assert proc.stdout.count(": ok") == len(SHIPPED)
@@ -140,7 +140,7 @@ def test_config_show_round_trips(tmp_path: Path) -> None:
         ],
         capture_output=True,
         text=True,
-        timeout=60,
+        timeout=300,  # only stops a hang: the CLI answers in seconds
     )
     assert proc.returncode == 0, proc.stderr
     again = loads(proc.stdout, source="shown.toml")

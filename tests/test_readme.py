@@ -20,6 +20,6 @@ def test_config_reference_is_current() -> None:
         [sys.executable, str(ROOT / "tools" / "gen_config_reference.py"), "--check"],
         capture_output=True,
         text=True,
-        timeout=60,
+        timeout=300,  # 1.3 s here; the limit only stops a hang (it once took 61 s under load)
     )
     assert proc.returncode == 0, proc.stdout + proc.stderr
