@@ -30,6 +30,7 @@ the calibration over this rig within 3 mm and 0.3° of the simulated camera
 from __future__ import annotations
 
 import time
+from collections.abc import Callable
 
 import numpy as np
 
@@ -99,7 +100,9 @@ class LiveRig:
             self._frames = LatestValue(client, keys.camera_rgbd(cfg.robot), RgbdFrameMsg)
             self._link = ShmServoLink(cfg.robot)
             self._q = np.zeros((len(ARMS), 7))
-            if not self._wait_for(lambda: self._link is not None and self._link.read(self._q)):
+            link = self._link
+            # No targets before the joints are known: the servo holds until the first one.
+            if not self._wait_for(lambda: link.read(self._q), hold=False):
                 raise CalibrationRefused(
                     f"the servo of robot {cfg.robot!r} reports no joints "
                     f"({self._link.down_reason()}); start it (rtdom servo, rtdom-servo.service)"
@@ -114,13 +117,14 @@ class LiveRig:
             self.close()
             raise
 
-    def _wait_for(self, ready: object) -> bool:
-        """Write the present targets at the loop rate until ``ready()`` or the timeout."""
+    def _wait_for(self, ready: Callable[[], bool], *, hold: bool = True) -> bool:
+        """Poll ``ready()`` at the loop rate until it is true or the timeout; with ``hold``,
+        write the present targets meanwhile (the servo's targets must stay fresh)."""
         end = time.monotonic() + ATTACH_TIMEOUT_S
         while time.monotonic() < end:
-            if ready():  # type: ignore[operator]
+            if ready():
                 return True
-            if self._link is not None and hasattr(self, "_target"):
+            if hold and self._link is not None:
                 self._link.write(self._target, ServoCommand.TRACK)
             time.sleep(self.period_s)
         return False

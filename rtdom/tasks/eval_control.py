@@ -290,15 +290,18 @@ def format_table(summaries: dict[str, dict[str, Any]]) -> str:
     def f(x: float) -> str:
         return "-" if math.isnan(x) else f"{x:.2f}"
 
+    names = [key.split("/") for key in summaries]
+    tw = max([len("task"), *(len(t) for t, _ in names)])  # the longest name sets the column
+    cw = max([len("controller"), *(len(c) for _, c in names)])
     lines = [
-        f"{'task':14} {'controller':10} {'success':>12} {'t50 [s]':>8} {'t90 [s]':>8} "
+        f"{'task':{tw}} {'controller':{cw}} {'success':>12} {'t50 [s]':>8} {'t90 [s]':>8} "
         f"{'final50':>8} {'ik':>4} {'clamps':>6}  failed seeds"
     ]
     for key, s in summaries.items():
         task, ctl = key.split("/")
         rate = f"{s['reached']}/{s['episodes']} {100 * s['success']:3.0f}%"
         lines.append(
-            f"{task:14} {ctl:10} {rate:>12} {f(s['time_p50_s']):>8} {f(s['time_p90_s']):>8} "
+            f"{task:{tw}} {ctl:{cw}} {rate:>12} {f(s['time_p50_s']):>8} {f(s['time_p90_s']):>8} "
             f"{s['final_error_p50']:8.4f} {s['ik_failures']:>4} {s['envelope_clamps']:>6}  "
             f"{s['failed_seeds']}"
         )
@@ -440,7 +443,19 @@ def main(argv: list[str] | None = None, *, progress: Callable[..., None] | None 
         print("not built: " + "; ".join(NOT_BUILT.values()))
     if a.traces:
         print(f"wrote {len(results)} episode traces under {a.traces}")
-    if a.json:
+    analysis: dict[str, Any] | None = None  # the paper's two GP figures, on one stream
+    if a.plots and a.analysis_ticks > 0:
+        from rtdom.tasks import gp_analysis
+
+        an = gp_analysis.gp_analysis(tasks[0].obj, seeds[0], a.analysis_ticks)
+        analysis = {**an, "summary": gp_analysis.summary(an)}
+        print(f"GP analysis ({an['object']}, {an['pairs']} pairs, M = {an['max_size']}):")
+        for name, row in analysis["summary"].items():
+            print(
+                f"  {name:9} update p50 (last 100 steps) {row['update_us_last100_p50']:9.1f} us"
+                f"   one-step error after M {row['error_mm_after_M']:.3f} mm"
+            )
+    if a.json:  # once, before any plot is drawn: a failed plot loses no run
         doc: dict[str, Any] = {
             "machine": {"node": platform.node(), "python": platform.python_version()},
             "args": vars(a),
@@ -450,24 +465,16 @@ def main(argv: list[str] | None = None, *, progress: Callable[..., None] | None 
             "summaries": summaries,
             "episodes": [r.to_dict() for r in results],
         }
+        if analysis is not None:
+            doc["gp_analysis"] = analysis
         Path(a.json).write_text(json.dumps(doc, indent=1) + "\n", encoding="utf-8")
         print(f"wrote {a.json}")
     if a.plots:
         for path in write_plots(results, tasks, controllers, Path(a.plots)):
             print(f"wrote {path}")
-    if a.plots and a.analysis_ticks > 0:
+    if analysis is not None:
         from rtdom.tasks import gp_analysis
 
-        an = gp_analysis.gp_analysis(tasks[0].obj, seeds[0], a.analysis_ticks)
-        print(f"GP analysis ({an['object']}, {an['pairs']} pairs, M = {an['max_size']}):")
-        for name, row in gp_analysis.summary(an).items():
-            print(
-                f"  {name:9} update p50 (last 100 steps) {row['update_us_last100_p50']:9.1f} us"
-                f"   one-step error after M {row['error_mm_after_M']:.3f} mm"
-            )
-        for path in gp_analysis.plot_gp_analysis(an, Path(a.plots)):
+        for path in gp_analysis.plot_gp_analysis(analysis, Path(a.plots)):
             print(f"wrote {path}")
-        if a.json:
-            doc["gp_analysis"] = {**an, "summary": gp_analysis.summary(an)}
-            Path(a.json).write_text(json.dumps(doc, indent=1) + "\n", encoding="utf-8")
     return 0

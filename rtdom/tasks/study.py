@@ -135,6 +135,12 @@ class GoalRange:
     yaw_deg: tuple[float, float] = (-30.0, 30.0)
     tilt_m: tuple[float, float] = (-0.04, 0.04)
 
+    @classmethod
+    def home(cls) -> GoalRange:
+        """Every interval zero: each goal is the home pose (tests, constructed episodes)."""
+        zero = (0.0, 0.0)
+        return cls(zero, zero, zero, zero, zero, zero)
+
     def offsets(self, seed: int, home_m: np.ndarray, redraw: int = 0) -> np.ndarray:
         """The (2, 3) gripper offsets [m] of goal ``seed`` from the home TCPs ``home_m``
         (rows left, right; robot base frame). ``redraw`` > 0 gives the seed's further

@@ -33,14 +33,7 @@ from rtdom.tasks.eval_control import (
 )
 from rtdom.tasks.study import EPISODE_TOPIC, OBJECTS, GoalRange, read_trace, run_episode
 
-ZERO_RANGE = GoalRange(
-    forward_m=(0.0, 0.0),
-    lateral_m=(0.0, 0.0),
-    lift_m=(0.0, 0.0),
-    separation_m=(0.0, 0.0),
-    yaw_deg=(0.0, 0.0),
-    tilt_m=(0.0, 0.0),
-)
+ZERO_RANGE = GoalRange.home()
 
 
 def test_bad_task_and_controller_names_are_refused_with_the_valid_ones(

@@ -14,14 +14,7 @@ from rtdom.tasks.eval_control import CONTROLLERS, episode_specs
 from rtdom.tasks.study import GoalRange, run_episode, study_config
 
 FOLD = TASKS["towel_fold"]
-HOME_GOAL = GoalRange(
-    forward_m=(0.0, 0.0),
-    lateral_m=(0.0, 0.0),
-    lift_m=(0.0, 0.0),
-    separation_m=(0.0, 0.0),
-    yaw_deg=(0.0, 0.0),
-    tilt_m=(0.0, 0.0),
-)
+HOME_GOAL = GoalRange.home()
 
 
 def test_the_feature_is_the_135_d_fpfh_of_every_vertex_of_the_simulated_towel() -> None:
