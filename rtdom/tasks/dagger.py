@@ -46,18 +46,10 @@ of reach for the arms with the gripper pointing down: IK misses them by ~18 mm.)
 
 Action error
 ------------
-``relative_action_error`` [%] = 100 · mean_i ‖π(s_i) − r*_i‖ / ‖r*_i‖, with ``r*`` in the
-robot base frame: how far the action is off, relative to its size. The paper's Eq. ``err``
-is ``Σ ‖r* − π(s)‖² / (|r*| |D|)``, which does not say whether ``|r*|`` is the dimension
-(then ``err`` is a mean square in m², not a percentage) or a norm; its "relative action error
-of 0.4954 %" is read here as the ratio of norms above. The squared reading,
-``squared_relative_action_error`` = 100 · Σ‖π(s) − r*‖² / Σ‖r*‖², is printed too but is not
-the target figure: it is so forgiving that always predicting the mean action scores 0.54 %
-on held-out "bent" frames (measured, 200 frames). Because both ratios depend on the frame
-origin, two frame-free figures are reported beside them: ``mean_action_error_mm`` (mean
-‖π(s) − r*‖) and ``task_scale_error_percent`` = 100 · RMS‖π(s) − r*‖ / RMS‖r* − mean r*‖
-(error relative to how much the expert's action varies; 100 % = no better than always
-predicting the mean).
+Three readings of the action error (the norm ratio ``relative_action_error``, the target;
+the paper's Eq. ``err`` as written, in both readings of its ``|r*|``; the squared ratio),
+each beside two yardsticks on the same problems (the constant predictor: the training set's
+mean action; the expert one sample late), all defined in :mod:`rtdom.tasks.action_error`.
 During training the error of iteration ``i`` is the *on-policy* error of ``π̂_{i−1}`` on the
 frames collected in iteration ``i`` (before retraining; none for iteration 1), plus the fit
 on the aggregated data after retraining.
@@ -127,6 +119,7 @@ from rtdom.motion.kinematics import YumiKinematics
 from rtdom.perception.pipeline import Frame, FramePipeline
 from rtdom.perception.spec import FeatureSet, build_feature_set
 from rtdom.schema import param
+from rtdom.tasks.action_error import READINGS, action_errors, constant_errors, readings_table
 from rtdom.tasks.cloth_tasks import ClothTask, expert_action, get_task, task_names
 from rtdom.world.config import WorldConfig
 
@@ -354,27 +347,6 @@ class ClothSampler:
         return ExecInfo(clamped=clamped, crossed=crossed, ik_ok=ik_ok)
 
 
-def action_errors(pred: np.ndarray, expert: np.ndarray) -> dict[str, float]:
-    """The error figures of predictions ``pred`` against ``expert`` (both (N, 6) [m], base
-    frame): ``relative_action_error`` [%], ``squared_relative_action_error`` [%],
-    ``mean_action_error_mm``, ``task_scale_error_percent`` (definitions in the module
-    docstring)."""
-    P = np.asarray(pred, dtype=np.float64)
-    Y = np.asarray(expert, dtype=np.float64)
-    if P.shape != Y.shape or P.ndim != 2 or P.shape[0] < 1:
-        raise ValueError(f"pred, expert: need equal (N, A) shapes, got {P.shape}, {Y.shape}")
-    e = np.linalg.norm(P - Y, axis=1)
-    spread = float(np.sqrt(np.mean(np.sum((Y - Y.mean(axis=0)) ** 2, axis=1))))
-    rms = float(np.sqrt(np.mean(e**2)))
-    norms = np.linalg.norm(Y, axis=1)
-    return {
-        "relative_action_error": 100.0 * float(np.mean(e / norms)),
-        "squared_relative_action_error": 100.0 * float(np.sum(e**2) / np.sum(norms**2)),
-        "mean_action_error_mm": 1000.0 * float(np.mean(e)),
-        "task_scale_error_percent": 100.0 * rms / spread if spread > 0.0 else math.inf,
-    }
-
-
 class _Progress:
     """One stderr line per iteration, rewritten in place: ``label [####....] k/n t s``."""
 
@@ -596,6 +568,9 @@ def run_dagger(
             "resolution_px": [w, h],
             "dagger": {k: v for k, v in asdict(params).items() if k != "forest"},
             "dagger_iterations": history,
+            # The constant-predictor yardstick of the evaluation: the mean label of the
+            # aggregated training set, per task, (T, 6) [m] base frame.
+            "train_action_mean": np.array(Y_all).mean(axis=0).tolist(),
         }
     )
     return DaggerResult(model=model, iterations=history)
@@ -622,6 +597,10 @@ class EvalResult:
     #: there were none; ``at_rest_samples`` counts them.
     at_rest: dict[str, float] = field(default_factory=dict)
     at_rest_samples: int = 0
+    #: The same figures for the *constant predictor*: the model's training-set mean action
+    #: (``train_action_mean`` in its metadata) predicted at every sample the forest was
+    #: scored on. Empty for a model file without that mean (written before it was stored).
+    constant: dict[str, float] = field(default_factory=dict)
 
 
 def evaluate(
@@ -704,6 +683,8 @@ def evaluate(
         sampler.close()
     rest = np.array(rest_all, dtype=bool)
     P_arr, Y_arr = np.array(P_all), np.array(Y_all)
+    mean = model.meta.get("train_action_mean")
+    mean = None if mean is None else np.asarray(mean, dtype=np.float64)
     return EvalResult(
         metrics=action_errors(P_arr, Y_arr),
         per_problem=per,
@@ -713,6 +694,7 @@ def evaluate(
         expert_lag=action_errors(np.array(lag_prev), np.array(lag_now)) if lag_now else {},
         at_rest=action_errors(P_arr[rest], Y_arr[rest]) if rest.any() else {},
         at_rest_samples=int(rest.sum()),
+        constant=constant_errors(mean[ti], Y_arr) if mean is not None else {},
     )
 
 
@@ -836,22 +818,28 @@ def main_eval(argv: list[str]) -> int:
         f"forest evaluation ({task.name})",
         {"model": a.model, "problems": a.problems, "seed": a.seed, "samples": res.samples},
     )
-    rep.value("relative_action_error", res.metrics["relative_action_error"], "percent")
-    rep.value(
-        "squared_relative_action_error", res.metrics["squared_relative_action_error"], "percent"
-    )
-    rep.value("mean_action_error", res.metrics["mean_action_error_mm"], "mm")
+    # The readings side by side (forest, constant predictor, expert one sample late); the
+    # JSON holds each under its key, the yardsticks' with a "constant_" / "expert_lag_" prefix.
+    for prefix, figures in (
+        ("", res.metrics),
+        ("constant_", res.constant),
+        ("expert_lag_", res.expert_lag),
+    ):
+        for r in READINGS:
+            if r.key in figures:
+                rep.value(prefix + r.key, figures[r.key], r.unit)
+        if "mean_action_error_mm" in figures:
+            rep.value(prefix + "mean_action_error", figures["mean_action_error_mm"], "mm")
     rep.value("task_scale_error", res.metrics["task_scale_error_percent"], "percent")
-    for key, unit in (("relative_action_error", "percent"), ("mean_action_error_mm", "mm")):
-        if key in res.expert_lag:
-            name = "expert_lag_" + key.removesuffix("_mm")
-            rep.value(name, res.expert_lag[key], unit)
     if res.at_rest:
         rep.value("relative_action_error_at_rest", res.at_rest["relative_action_error"], "percent")
         rep.value("mean_action_error_at_rest", res.at_rest["mean_action_error_mm"], "mm")
     rep.value("at_rest_samples", res.at_rest_samples, "count")
     rep.value("clamped_samples", res.clamped, "count")
     rep.value("ik_failed_samples", res.ik_failed, "count")
+    print(readings_table(res.metrics, res.constant, res.expert_lag))
+    if not res.constant:
+        print("(no constant predictor: the model file has no train_action_mean)")
     for k, e in enumerate(res.per_problem):
         print(
             f"problem {k}: relative_action_error {e['relative_action_error']:.4f} % "

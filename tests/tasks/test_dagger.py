@@ -14,13 +14,13 @@ from rtdom.config import Config, load
 from rtdom.control.forest import ForestModel, ForestTrainParams, train_forest
 from rtdom.perception.pipeline import Frame, FramePipeline
 from rtdom.runtime.perception_process import T_world_base_from_config
+from rtdom.tasks.action_error import READINGS
 from rtdom.tasks.cloth_tasks import get_task
 from rtdom.tasks.dagger import (
     DAGGER_BANDWIDTH_M,
     ClothSampler,
     DaggerParams,
     DaggerResult,
-    action_errors,
     default_config,
     evaluate,
     main_eval,
@@ -105,25 +105,6 @@ def test_twisted_targets_are_clamped_to_each_arms_side() -> None:
         sampler.close()
 
 
-def test_action_errors_definitions() -> None:
-    Y = np.array([[3.0, 4.0, 0.0, 0.0, 0.0, 0.0], [0.0, 0.0, 0.0, 0.0, 0.0, 10.0]])
-    P = Y.copy()
-    P[0, 0] += 0.05  # 5 cm off on ||r*|| = 5 m -> 1 %
-    P[1, 5] -= 0.3  # 30 cm off on 10 m -> 3 %
-    e = action_errors(P, Y)
-    assert e["relative_action_error"] == pytest.approx(2.0)
-    assert e["squared_relative_action_error"] == pytest.approx(
-        100 * (0.05**2 + 0.3**2) / (5.0**2 + 10.0**2)
-    )
-    assert e["mean_action_error_mm"] == pytest.approx(175.0)
-    spread = math.sqrt(np.mean(np.sum((Y - Y.mean(axis=0)) ** 2, axis=1)))
-    assert e["task_scale_error_percent"] == pytest.approx(
-        100 * math.sqrt((0.05**2 + 0.3**2) / 2) / spread
-    )
-    with pytest.raises(ValueError, match="pred, expert"):
-        action_errors(P[:, :3], Y)
-
-
 def test_eval_writes_the_relative_action_error_json(
     tiny_run: tuple[DaggerResult, Path], tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
@@ -140,7 +121,30 @@ def test_eval_writes_the_relative_action_error_json(
     assert lag["unit"] == "percent" and lag["value"] > 0.0
     assert data["metrics"]["expert_lag_mean_action_error"]["unit"] == "mm"
     assert data["metrics"]["at_rest_samples"]["unit"] == "count"
-    assert "problem 0: relative_action_error" in capsys.readouterr().out
+    # Every reading for the forest and both yardsticks, each with its own unit.
+    units = {r.key: r.unit for r in READINGS}
+    for prefix in ("", "constant_", "expert_lag_"):
+        for key, unit in units.items():
+            got = data["metrics"][prefix + key]
+            assert got["unit"] == unit and math.isfinite(got["value"]), prefix + key
+    # The yardsticks are other predictors than the forest (the closed forms are checked in
+    # tests/tasks/test_action_error.py).
+    m = data["metrics"]
+    for prefix in ("constant_", "expert_lag_"):
+        assert m[prefix + "paper_err"]["value"] != m["paper_err"]["value"]
+    out_text = capsys.readouterr().out
+    assert "problem 0: relative_action_error" in out_text
+    for r in READINGS:
+        assert r.label in out_text
+
+
+def test_the_model_stores_its_training_mean_action(tiny_run: tuple[DaggerResult, Path]) -> None:
+    """The constant yardstick's prediction: the mean label of the aggregated training set,
+    one 6-vector per task, inside the reachable region of the bent task's actions."""
+    mean = np.array(ForestModel.load(tiny_run[1]).meta["train_action_mean"])
+    assert mean.shape == (1, 6)
+    assert mean[0, 1] > 0.0 > mean[0, 4]  # left TCP on the left, right on the right
+    assert np.all((mean[0, [0, 3]] > 0.2) & (mean[0, [0, 3]] < 0.7))
 
 
 def test_train_cli_writes_a_loadable_model(
