@@ -772,6 +772,7 @@ def train_forest(
     target: TargetKind = "absolute",
     features: str = "how",
     meta: Mapping[str, Any] | None = None,
+    n_jobs: int = 1,
 ) -> ForestModel:
     """Train the random-forest policy on features ``S`` and expert actions ``targets``.
 
@@ -784,6 +785,10 @@ def train_forest(
         target: ``"absolute"`` (the paper's ``r*``) or ``"displacement"`` (``r* − r``).
         features: the feature spec the ``S`` came from (stored in the model's metadata).
         meta: extra metadata to store (e.g. the DAgger iteration).
+        n_jobs: cores that grow the trees (scikit-learn's ``n_jobs``). An execution choice,
+            not a model parameter: each tree's random state is drawn from ``params.seed``
+            before the trees are spread over the cores, so the model is the same for any
+            ``n_jobs``, and it is not stored.
 
     Returns the model; ``model.meta["metrics"]`` holds the training figures: leaf count,
     label count, the paper's mean action error ``err`` (mean over samples and action
@@ -824,7 +829,7 @@ def train_forest(
         bootstrap=True,
         max_samples=None if p.max_samples >= 1.0 else p.max_samples,
         random_state=p.seed,
-        n_jobs=1,
+        n_jobs=int(n_jobs),
     )
     with warnings.catch_warnings():
         # Mean shift on continuous actions gives many classes by design; scikit-learn warns

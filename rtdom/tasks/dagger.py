@@ -102,6 +102,7 @@ from __future__ import annotations
 
 import argparse
 import math
+import pickle
 import sys
 import time
 from collections.abc import Sequence
@@ -121,6 +122,7 @@ from rtdom.perception.spec import FeatureSet, build_feature_set
 from rtdom.schema import param
 from rtdom.tasks.action_error import READINGS, action_errors, constant_errors, readings_table
 from rtdom.tasks.cloth_tasks import ClothTask, expert_action, get_task, task_names
+from rtdom.tasks.pool import WorkerPool, check_workers
 from rtdom.world.config import WorldConfig
 
 __all__ = [
@@ -134,6 +136,8 @@ __all__ = [
     "EvalResult",
     "ExecInfo",
     "action_errors",
+    "check_cloth_config",
+    "close_worker_sampler",
     "default_config",
     "evaluate",
     "main_eval",
@@ -164,6 +168,9 @@ DAGGER_BANDWIDTH_M = 0.01
 EVAL_TARGETS = 10
 #: Cap on the samples of one evaluation problem (a human that stalls must not hang it).
 _EVAL_MAX_SAMPLES = 600
+#: Per-iteration figures that are wall times: printed and returned, not stored in the model
+#: (a model file depends only on its seed and parameters).
+_TIMING_KEYS = ("sample_ms_p50", "train_s")
 #: SeedSequence keys separating training episodes from evaluation problems.
 _TRAIN_KEY = 0
 _EVAL_KEY = 1
@@ -234,6 +241,14 @@ class ExecInfo:
     ik_ok: bool
 
 
+def check_cloth_config(cfg: Config) -> None:
+    """Raise ``ValueError`` unless ``cfg``'s world is the cloth held by the scripted human."""
+    if cfg.world.object != "cloth" or not cfg.world.human.enabled:
+        raise ValueError(
+            "cfg: the cloth tasks need world.object = 'cloth' with world.human.enabled"
+        )
+
+
 class ClothSampler:
     """The cloth world as a DAgger environment: observe (HOW of the rendered frame), the
     expert's label, execute an action (clamp → IK → interpolated joint targets → step).
@@ -245,10 +260,7 @@ class ClothSampler:
     def __init__(
         self, cfg: Config, task: ClothTask, *, ticks_per_sample: int = 10, move_ticks: int = 6
     ) -> None:
-        if cfg.world.object != "cloth" or not cfg.world.human.enabled:
-            raise ValueError(
-                "cfg: the cloth tasks need world.object = 'cloth' with world.human.enabled"
-            )
+        check_cloth_config(cfg)
         if not 1 <= move_ticks <= ticks_per_sample:
             raise ValueError("move_ticks: must be in [1, ticks_per_sample]")
         self.cfg = cfg
@@ -274,6 +286,7 @@ class ClothSampler:
         self._lo = {a: np.array([r[0] for r in REACH_BOX_M[a]]) for a in ARMS}
         self._hi = {a: np.array([r[1] for r in REACH_BOX_M[a]]) for a in ARMS}
         self._prev_vertices = self.world.vertex_positions()
+        self._ik_rng = np.random.default_rng(0)
 
     def close(self) -> None:
         self.world.close()
@@ -282,6 +295,9 @@ class ClothSampler:
         """New episode: arms home, cloth settled, human at rest with a new trajectory."""
         self.world.reset(seed)
         self._prev_vertices = self.world.vertex_positions()
+        # IK's restart draws come from the episode's seed, not from a generator that lives
+        # across episodes: an episode then moves the same in any process, after any other.
+        self._ik_rng = np.random.default_rng(seed)
 
     def observe(self) -> np.ndarray | None:
         """The HOW feature of the current frame (D,), or None when perception refused it."""
@@ -336,7 +352,9 @@ class ClothSampler:
             pc = np.clip(p, self._lo[arm], self._hi[arm])
             clamped |= bool(np.any(pc != p))
             q_from[arm] = self.world.joint_targets(arm)
-            res = self.kin.ik(arm, pc, self.world.joint_state(arm)[0], self._R_home[arm])
+            res = self.kin.ik(
+                arm, pc, self.world.joint_state(arm)[0], self._R_home[arm], rng=self._ik_rng
+            )
             ik_ok &= res.converged
             q_to[arm] = res.q_rad
         for k in range(self.ticks_per_sample):
@@ -384,58 +402,106 @@ class _Batch:
     speeds: list[float] = field(default_factory=list)
     sample_s: list[float] = field(default_factory=list)
 
+    def extend(self, other: _Batch) -> None:
+        """Append ``other``'s samples and add its counts (batches merge in episode order)."""
+        for name in ("S", "Y", "P", "Y_exec", "speeds", "sample_s"):
+            getattr(self, name).extend(getattr(other, name))
+        for name in ("expert_steps", "clamped", "crossed", "ik_failed", "invalid", "resets"):
+            setattr(self, name, getattr(self, name) + getattr(other, name))
 
-def _collect(
-    sampler: ClothSampler,
-    model: ForestModel | None,
-    beta: float,
-    n: int,
-    rng: np.random.Generator,
-    seeds: Sequence[int],
-    episode_samples: int,
-    progress: _Progress,
-    tasks: Sequence[ClothTask] | None = None,
-    task_offset: int = 0,
-) -> _Batch:
-    """Roll out the β-mixed policy for ``n`` valid samples; episodes from ``seeds``.
 
-    ``tasks`` (default: the sampler's task): episode ``e`` runs task
-    ``(e + task_offset) mod T`` (expert and forest of that task); every sample is labelled
-    with all ``T`` experts.
+@dataclass(frozen=True)
+class _EpisodeJob:
+    """One DAgger rollout episode, everything it depends on (a pool job: it is pickled to
+    the worker). Episode ``episode`` of iteration ``iteration`` of run ``run_seed`` runs task
+    ``task_index`` of ``tasks`` for ``samples`` valid samples under the β-mixed policy."""
+
+    cfg: Config
+    tasks: tuple[str, ...]
+    task_index: int
+    model: ForestModel | None
+    beta: float
+    samples: int
+    run_seed: int
+    iteration: int
+    episode: int
+    ticks_per_sample: int
+    move_ticks: int
+
+
+#: The worker process's sampler, built by its first job and reused by the next ones with
+#: the same world (building the MuJoCo world and its renderer takes about a second; an
+#: episode resets it). One entry: ``(key, sampler)``.
+_WORKER_SAMPLER: tuple[bytes, ClothSampler] | None = None
+
+
+def _sampler_for(
+    cfg: Config, task: ClothTask, ticks_per_sample: int, move_ticks: int
+) -> ClothSampler:
+    """This process's cached :class:`ClothSampler` for the world of ``cfg`` (built on first
+    use or when the world differs from the cached one's)."""
+    global _WORKER_SAMPLER
+    key = pickle.dumps((cfg, ticks_per_sample, move_ticks))
+    if _WORKER_SAMPLER is not None and _WORKER_SAMPLER[0] == key:
+        _WORKER_SAMPLER[1].task = task
+        return _WORKER_SAMPLER[1]
+    close_worker_sampler()
+    sampler = ClothSampler(cfg, task, ticks_per_sample=ticks_per_sample, move_ticks=move_ticks)
+    _WORKER_SAMPLER = (key, sampler)
+    return sampler
+
+
+def close_worker_sampler() -> None:
+    """Close this process's cached sampler, if any (the in-process backend's cleanup)."""
+    global _WORKER_SAMPLER
+    if _WORKER_SAMPLER is not None:
+        _WORKER_SAMPLER[1].close()
+        _WORKER_SAMPLER = None
+
+
+def _run_episode(job: _EpisodeJob) -> _Batch:
+    """Roll out one episode (:class:`_EpisodeJob`) and return its samples.
+
+    Deterministic in the job alone, whichever process runs it and whatever it ran before:
+    the world is reset from the episode's seed, the mixing draws come from the episode's own
+    generator, and the sampler carries no state across a reset. A world that blows up
+    (non-finite) is reset from the episode's next restart seed and the episode goes on.
+    Every sample is labelled with all the job's tasks' experts.
     """
-    ts = tuple(tasks) if tasks is not None else (sampler.task,)
-    ti = 0
+    ts = tuple(get_task(n) for n in job.tasks)
+    sampler = _sampler_for(job.cfg, ts[job.task_index], job.ticks_per_sample, job.move_ticks)
+    rng = np.random.default_rng(
+        np.random.SeedSequence([job.run_seed, _TRAIN_KEY, 99, job.iteration, job.episode])
+    )
     b = _Batch()
-    episode = 0
-    in_episode = episode_samples  # forces a reset first
+    restarts = 0
+    sampler.reset(_world_seed(job.run_seed, _TRAIN_KEY, job.iteration, job.episode))
+    b.resets = 1
     attempts = 0
-    while len(b.S) < n:
+    while len(b.S) < job.samples:
         attempts += 1
-        if attempts > 4 * n + 10:
+        if attempts > 4 * job.samples + 10:
             raise RuntimeError(
-                f"perception refused {b.invalid} frames; collected {len(b.S)} of {n} samples"
+                f"perception refused {b.invalid} frames; collected {len(b.S)} of "
+                f"{job.samples} samples"
             )
-        if in_episode >= episode_samples or not sampler.world.is_finite():
-            if episode >= len(seeds):
-                raise RuntimeError("ran out of episode seeds")
-            sampler.reset(seeds[episode])
-            ti = (episode + task_offset) % len(ts)
+        if not sampler.world.is_finite():
+            restarts += 1
+            seq = [job.run_seed, _TRAIN_KEY, job.iteration, job.episode, restarts]
+            sampler.reset(int(np.random.SeedSequence(seq).generate_state(1)[0]))
             b.resets += 1
-            episode += 1
-            in_episode = 0
         t0 = time.perf_counter()
         s = sampler.observe()
         labels = sampler.experts(ts)
-        r_star = labels[ti]
-        in_episode += 1
+        r_star = labels[job.task_index]
         if s is None:
             # No state to label or to act on: let the expert move (keeps the episode going)
             # and count the frame; it is not a sample.
             b.invalid += 1
             sampler.execute(r_star)
             continue
-        pred = model.predict(s, task=ti) if model is not None else None
-        use_expert = pred is None or bool(rng.random() < beta)
+        pred = job.model.predict(s, task=job.task_index) if job.model is not None else None
+        use_expert = pred is None or bool(rng.random() < job.beta)
         action = r_star if use_expert or pred is None else pred
         info = sampler.execute(action)
         b.S.append(s.copy())
@@ -449,13 +515,37 @@ def _collect(
         b.ik_failed += int(not info.ik_ok)
         b.speeds.append(sampler.vertex_speed_m_s())
         b.sample_s.append(time.perf_counter() - t0)
-        progress.update(len(b.S))
     return b
+
+
+def _episode_jobs(
+    cfg: Config, ts: Sequence[ClothTask], params: DaggerParams, i: int, model: ForestModel | None
+) -> list[_EpisodeJob]:
+    """Iteration ``i``'s episodes: ``E = ⌈samples / episode_samples⌉`` of ``episode_samples``
+    samples (the last one the remainder); episode ``e`` runs task ``(e + i·E) mod T``."""
+    n_ep = math.ceil(params.samples / params.episode_samples)
+    return [
+        _EpisodeJob(
+            cfg=cfg,
+            tasks=tuple(t.name for t in ts),
+            task_index=(e + i * n_ep) % len(ts),
+            model=model,
+            beta=params.mixing**i,
+            samples=min(params.episode_samples, params.samples - e * params.episode_samples),
+            run_seed=params.seed,
+            iteration=i,
+            episode=e,
+            ticks_per_sample=params.ticks_per_sample,
+            move_ticks=params.move_ticks,
+        )
+        for e in range(n_ep)
+    ]
 
 
 @dataclass
 class DaggerResult:
-    """The trained model and one metrics dict per iteration (also in ``model.meta``)."""
+    """The trained model and one metrics dict per iteration (also in ``model.meta``, less the
+    wall times :data:`_TIMING_KEYS`)."""
 
     model: ForestModel
     iterations: list[dict[str, Any]]
@@ -475,8 +565,15 @@ def run_dagger(
     params: DaggerParams,
     *,
     progress: TextIO | None = sys.stderr,
+    workers: int = 1,
+    ray_address: str | None = None,
 ) -> DaggerResult:
     """Train the forest for ``task`` by DAgger (module docstring); returns the last model.
+
+    ``workers`` / ``ray_address``: where the rollout episodes run
+    (:class:`~rtdom.tasks.pool.WorkerPool`: in this process, ``workers`` local processes, or
+    a Ray cluster); with local workers the forest's trees are also grown on ``workers``
+    cores. The model is the same for the same ``params`` whatever the backend.
 
     ``task`` may be several tasks: the paper's joint multi-task controller, one forest with
     an action per task on every leaf. Episodes then rotate through the tasks (episode ``e``
@@ -489,85 +586,77 @@ def run_dagger(
     resolution, the DAgger parameters and ``dagger_iterations`` (per-iteration metrics).
     """
     ts = _as_tasks(task)
-    t = ts[0]
     params.validate()
-    sampler = ClothSampler(
-        cfg, t, ticks_per_sample=params.ticks_per_sample, move_ticks=params.move_ticks
-    )
-    rng = np.random.default_rng(np.random.SeedSequence([params.seed, _TRAIN_KEY, 99]))
+    check_cloth_config(cfg)
     S_all: list[np.ndarray] = []
     Y_all: list[np.ndarray] = []
     history: list[dict[str, Any]] = []
     model: ForestModel | None = None
-    w, h = sampler.world.camera_resolution
-    try:
-        n_episodes = 4 * math.ceil(params.samples / params.episode_samples) + 4
-        for i in range(params.iterations):
-            beta = params.mixing**i
-            seeds = [_world_seed(params.seed, _TRAIN_KEY, i, e) for e in range(n_episodes)]
-            bar = _Progress(f"iteration {i + 1}/{params.iterations}", params.samples, progress)
-            b = _collect(
-                sampler,
-                model,
-                beta,
-                params.samples,
-                rng,
-                seeds,
-                params.episode_samples,
-                bar,
-                tasks=ts,
-                task_offset=i * math.ceil(params.samples / params.episode_samples),
-            )
-            row: dict[str, Any] = {
-                "iteration": i + 1,
-                "beta": beta,
-                "samples": len(b.S),
-                "expert_fraction": b.expert_steps / len(b.S),
-                "clamped": b.clamped,
-                "crossed": b.crossed,
-                "ik_failed": b.ik_failed,
-                "invalid_frames": b.invalid,
-                "episodes": b.resets,
-                "sample_ms_p50": 1000.0 * float(np.median(b.sample_s)),
-                "vertex_speed_p50_m_s": float(np.median(b.speeds)),
-            }
-            if model is not None and b.P:
-                on = action_errors(np.array(b.P), np.array(b.Y_exec))
-                row.update({f"on_policy_{k}": v for k, v in on.items()})
-            S_all.extend(b.S)
-            Y_all.extend(b.Y)
-            S_arr, Y_arr = np.array(S_all), np.array(Y_all)
-            t0 = time.perf_counter()
-            fp = replace(params.forest, seed=params.forest.seed + params.seed)
-            model = train_forest(
-                S_arr,
-                Y_arr.transpose(1, 0, 2),  # (T, N, 6)
-                params=fp,
-                tasks=tuple(x.name for x in ts),
-                target="absolute",
-                features="how",
-            )
-            row["train_s"] = time.perf_counter() - t0
-            fits = [
-                action_errors(model.predict_batch(S_arr, task=k), Y_arr[:, k])
-                for k in range(len(ts))
-            ]
-            row.update({f"train_{k}": float(np.mean([f[k] for f in fits])) for k in fits[0]})
-            row["n_leaves"] = model.n_leaves
-            row["n_labels"] = int(model.meta["metrics"]["n_labels"])  # mean-shift classes
-            row["dataset"] = len(S_all)
-            history.append(row)
-    finally:
-        sampler.close()
+    cam = cfg.world.camera
+    with WorkerPool(workers, ray_address) as pool:
+        try:
+            for i in range(params.iterations):
+                beta = params.mixing**i
+                bar = _Progress(f"iteration {i + 1}/{params.iterations}", params.samples, progress)
+                b = _Batch()
+                for ep in pool.map(_run_episode, _episode_jobs(cfg, ts, params, i, model)):
+                    b.extend(ep)
+                    bar.update(len(b.S))
+                row: dict[str, Any] = {
+                    "iteration": i + 1,
+                    "beta": beta,
+                    "samples": len(b.S),
+                    "expert_fraction": b.expert_steps / len(b.S),
+                    "clamped": b.clamped,
+                    "crossed": b.crossed,
+                    "ik_failed": b.ik_failed,
+                    "invalid_frames": b.invalid,
+                    "episodes": b.resets,
+                    "sample_ms_p50": 1000.0 * float(np.median(b.sample_s)),
+                    "vertex_speed_p50_m_s": float(np.median(b.speeds)),
+                }
+                if model is not None and b.P:
+                    on = action_errors(np.array(b.P), np.array(b.Y_exec))
+                    row.update({f"on_policy_{k}": v for k, v in on.items()})
+                S_all.extend(b.S)
+                Y_all.extend(b.Y)
+                S_arr, Y_arr = np.array(S_all), np.array(Y_all)
+                t0 = time.perf_counter()
+                fp = replace(params.forest, seed=params.forest.seed + params.seed)
+                model = train_forest(
+                    S_arr,
+                    Y_arr.transpose(1, 0, 2),  # (T, N, 6)
+                    params=fp,
+                    tasks=tuple(x.name for x in ts),
+                    target="absolute",
+                    features="how",
+                    n_jobs=pool.workers if pool.backend == "local" else 1,
+                )
+                row["train_s"] = time.perf_counter() - t0
+                fits = [
+                    action_errors(model.predict_batch(S_arr, task=k), Y_arr[:, k])
+                    for k in range(len(ts))
+                ]
+                row.update({f"train_{k}": float(np.mean([f[k] for f in fits])) for k in fits[0]})
+                row["n_leaves"] = model.n_leaves
+                row["n_labels"] = int(model.meta["metrics"]["n_labels"])  # mean-shift classes
+                row["dataset"] = len(S_all)
+                history.append(row)
+        finally:
+            close_worker_sampler()  # the in-process backend's world
     assert model is not None  # iterations >= 1
     model.meta.update(
         {
             "task": ",".join(x.name for x in ts),
             "frame": "robot base (yumi_base_link) [m]; action = [left TCP; right TCP]",
             "seed": params.seed,
-            "resolution_px": [w, h],
+            "resolution_px": [cam.width_px, cam.height_px],
             "dagger": {k: v for k, v in asdict(params).items() if k != "forest"},
-            "dagger_iterations": history,
+            # Without the wall times: the same seed writes the same model, in one process or
+            # in many (the times are in the result and the printed table).
+            "dagger_iterations": [
+                {k: v for k, v in r.items() if k not in _TIMING_KEYS} for r in history
+            ],
             # The constant-predictor yardstick of the evaluation: the mean label of the
             # aggregated training set, per task, (T, 6) [m] base frame.
             "train_action_mean": np.array(Y_all).mean(axis=0).tolist(),
@@ -603,6 +692,81 @@ class EvalResult:
     constant: dict[str, float] = field(default_factory=dict)
 
 
+@dataclass(frozen=True)
+class _ProblemJob:
+    """One held-out evaluation problem (a pool job): problem ``problem`` of evaluation seed
+    ``seed``, the forest closed loop until the human reached ``targets`` targets."""
+
+    cfg: Config
+    task: str
+    model: ForestModel
+    seed: int
+    problem: int
+    ticks_per_sample: int
+    move_ticks: int
+    targets: int
+
+
+@dataclass
+class _ProblemRun:
+    """What one problem returns: the scored samples (forest's prediction, the expert's
+    ``r*``, at rest or not), the one-sample-late expert pairs and the counts."""
+
+    P: list[np.ndarray]
+    Y: list[np.ndarray]
+    rest: list[bool]
+    lag_prev: list[np.ndarray]
+    lag_now: list[np.ndarray]
+    clamped: int
+    ik_failed: int
+    reached: int
+
+
+def _run_problem(job: _ProblemJob) -> _ProblemRun:
+    """Drive the cloth with the forest alone (no expert) on one problem; deterministic in the
+    job (the world is reset from the problem's seed)."""
+    t = get_task(job.task)
+    ti = job.model.task_index(t.name)
+    sampler = _sampler_for(job.cfg, t, job.ticks_per_sample, job.move_ticks)
+    if job.model.feature_dim != sampler.features.dim:
+        raise ValueError(
+            f"model: feature_dim {job.model.feature_dim} != this world's HOW dim "
+            f"{sampler.features.dim} (trained at another resolution?)"
+        )
+    sampler.reset(_world_seed(job.seed, _EVAL_KEY, job.problem, 0))
+    human = sampler.world.human
+    assert human is not None
+    run = _ProblemRun([], [], [], [], [], 0, 0, 0)
+    was_moving = human.moving
+    hold = sampler.robot_r()
+    prev_star: np.ndarray | None = None
+    for _ in range(_EVAL_MAX_SAMPLES):
+        s = sampler.observe()
+        r_star = sampler.expert()
+        at_rest = prev_star is not None and bool(np.array_equal(prev_star, r_star))
+        if prev_star is not None:
+            run.lag_prev.append(prev_star)
+            run.lag_now.append(r_star)
+        prev_star = r_star
+        if s is not None:
+            pred = job.model.predict(s, task=ti).copy()
+            run.P.append(pred)
+            run.Y.append(r_star)
+            run.rest.append(at_rest)
+            hold = pred
+        info = sampler.execute(hold)
+        run.clamped += int(info.clamped)
+        run.ik_failed += int(not info.ik_ok)
+        if was_moving and not human.moving:
+            run.reached += 1
+        was_moving = human.moving
+        if run.reached >= job.targets:
+            break
+    if not run.P:
+        raise RuntimeError(f"problem {job.problem}: perception refused every frame")
+    return run
+
+
 def evaluate(
     cfg: Config,
     model: ForestModel,
@@ -614,21 +778,30 @@ def evaluate(
     move_ticks: int = 6,
     targets: int = EVAL_TARGETS,
     progress: TextIO | None = sys.stderr,
+    workers: int = 1,
+    ray_address: str | None = None,
 ) -> EvalResult:
-    """Run the forest closed loop on ``problems`` held-out problems (module docstring)."""
+    """Run the forest closed loop on ``problems`` held-out problems (module docstring); the
+    problems run on a :class:`~rtdom.tasks.pool.WorkerPool` (``workers`` local processes or
+    ``ray_address``), the figures are the same whichever."""
     t = get_task(task) if isinstance(task, str) else task
     if problems < 1:
         raise ValueError(f"problems: must be >= 1 (got {problems})")
     if targets < 1:
         raise ValueError(f"targets: must be >= 1 (got {targets})")
-    ti = model.task_index(t.name)  # ValueError listing the model's tasks if it lacks it
-    sampler = ClothSampler(cfg, t, ticks_per_sample=ticks_per_sample, move_ticks=move_ticks)
-    if model.feature_dim != sampler.features.dim:
-        sampler.close()
+    model.task_index(t.name)  # ValueError listing the model's tasks if it lacks it
+    check_cloth_config(cfg)
+    mean = model.meta.get("train_action_mean")
+    mean = None if mean is None else np.asarray(mean, dtype=np.float64)
+    if mean is not None and mean.shape != (model.n_tasks, model.action_dim):
         raise ValueError(
-            f"model: feature_dim {model.feature_dim} != this world's HOW dim "
-            f"{sampler.features.dim} (trained at another resolution?)"
+            f"model: train_action_mean has shape {mean.shape}, expected "
+            f"({model.n_tasks}, {model.action_dim})"
         )
+    jobs = [
+        _ProblemJob(cfg, t.name, model, seed, k, ticks_per_sample, move_ticks, targets)
+        for k in range(problems)
+    ]
     P_all: list[np.ndarray] = []
     Y_all: list[np.ndarray] = []
     lag_prev: list[np.ndarray] = []
@@ -637,54 +810,26 @@ def evaluate(
     per: list[dict[str, float]] = []
     clamped = ik_failed = 0
     bar = _Progress("evaluation", problems, progress)
-    try:
-        for k in range(problems):
-            sampler.reset(_world_seed(seed, _EVAL_KEY, k, 0))
-            human = sampler.world.human
-            assert human is not None
-            P: list[np.ndarray] = []
-            Y: list[np.ndarray] = []
-            reached = 0
-            was_moving = human.moving
-            hold = sampler.robot_r()
-            prev_star: np.ndarray | None = None
-            for _ in range(_EVAL_MAX_SAMPLES):
-                s = sampler.observe()
-                r_star = sampler.expert()
-                at_rest = prev_star is not None and bool(np.array_equal(prev_star, r_star))
-                if prev_star is not None:
-                    lag_prev.append(prev_star)
-                    lag_now.append(r_star)
-                prev_star = r_star
-                if s is not None:
-                    pred = model.predict(s, task=ti).copy()
-                    P.append(pred)
-                    Y.append(r_star)
-                    rest_all.append(at_rest)
-                    hold = pred
-                info = sampler.execute(hold)
-                clamped += int(info.clamped)
-                ik_failed += int(not info.ik_ok)
-                if was_moving and not human.moving:
-                    reached += 1
-                was_moving = human.moving
-                if reached >= targets:
-                    break
-            if not P:
-                raise RuntimeError(f"problem {k}: perception refused every frame")
-            e = action_errors(np.array(P), np.array(Y))
-            e["samples"] = float(len(P))
-            e["targets_reached"] = float(reached)
-            per.append(e)
-            P_all.extend(P)
-            Y_all.extend(Y)
-            bar.update(k + 1)
-    finally:
-        sampler.close()
+    with WorkerPool(workers, ray_address) as pool:
+        try:
+            for k, run in enumerate(pool.map(_run_problem, jobs)):
+                e = action_errors(np.array(run.P), np.array(run.Y))
+                e["samples"] = float(len(run.P))
+                e["targets_reached"] = float(run.reached)
+                per.append(e)
+                P_all.extend(run.P)
+                Y_all.extend(run.Y)
+                rest_all.extend(run.rest)
+                lag_prev.extend(run.lag_prev)
+                lag_now.extend(run.lag_now)
+                clamped += run.clamped
+                ik_failed += run.ik_failed
+                bar.update(k + 1)
+        finally:
+            close_worker_sampler()  # the in-process backend's world
     rest = np.array(rest_all, dtype=bool)
     P_arr, Y_arr = np.array(P_all), np.array(Y_all)
-    mean = model.meta.get("train_action_mean")
-    mean = None if mean is None else np.asarray(mean, dtype=np.float64)
+    ti = model.task_index(t.name)
     return EvalResult(
         metrics=action_errors(P_arr, Y_arr),
         per_problem=per,
@@ -736,6 +881,12 @@ def _print_table(rows: Sequence[dict[str, Any]], file: TextIO) -> None:
         )
 
 
+def _flag(exc: ValueError) -> str:
+    """The error's message with a ``workers:`` field named as its flag ``--workers``."""
+    text = str(exc)
+    return "--" + text if text.startswith("workers:") else text
+
+
 def _common_args(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--task",
@@ -747,11 +898,18 @@ def _common_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--config", default=None, help="TOML config (default: the cloth world)")
     p.add_argument("--width", type=int, default=None, help="camera width [px] (default 640)")
     p.add_argument("--height", type=int, default=None, help="camera height [px] (default 480)")
+    p.add_argument(
+        "--workers",
+        type=int,
+        default=2,
+        help="local worker processes for the episodes (1: in this process; default 2)",
+    )
+    p.add_argument("--ray", default=None, metavar="ADDRESS", help="run on this Ray cluster")
 
 
 def main_train(argv: list[str]) -> int:
     """``rtdom train forest --task T --seed S -o MODEL [--iterations N] [--samples N] [--trees K]
-    [--bandwidth M]``."""
+    [--bandwidth M] [--workers N | --ray ADDRESS]``."""
     p = argparse.ArgumentParser(
         prog="rtdom train forest", description="Train the random-forest controller by DAgger."
     )
@@ -782,11 +940,12 @@ def main_train(argv: list[str]) -> int:
             iterations=a.iterations, samples=a.samples, seed=a.seed, forest=forest
         )
         params.validate()
+        check_workers(a.workers)
     except ValueError as exc:
-        print(f"rtdom train forest: {exc}", file=sys.stderr)
+        print(f"rtdom train forest: {_flag(exc)}", file=sys.stderr)
         return 2
     t0 = time.perf_counter()
-    res = run_dagger(cfg, tasks, params)
+    res = run_dagger(cfg, tasks, params, workers=a.workers, ray_address=a.ray)
     path = res.model.save(a.output)
     _print_table(res.iterations, sys.stdout)
     print(f"wrote {path} ({time.perf_counter() - t0:.1f} s)")
@@ -794,7 +953,8 @@ def main_train(argv: list[str]) -> int:
 
 
 def main_eval(argv: list[str]) -> int:
-    """``rtdom eval forest MODEL --task T --problems N --seed S --json OUT``."""
+    """``rtdom eval forest MODEL --task T --problems N --seed S --json OUT [--workers N |
+    --ray ADDRESS]``."""
     from rtdom.stats import Report
 
     p = argparse.ArgumentParser(
@@ -809,10 +969,20 @@ def main_eval(argv: list[str]) -> int:
     try:
         task = get_task(a.task)
         cfg = _with_resolution(_load_cfg(a.config), a.width, a.height)
+        check_workers(a.workers)
         model = ForestModel.load(a.model)
-        res = evaluate(cfg, model, task, a.problems, a.seed, targets=a.targets)
+        res = evaluate(
+            cfg,
+            model,
+            task,
+            a.problems,
+            a.seed,
+            targets=a.targets,
+            workers=a.workers,
+            ray_address=a.ray,
+        )
     except ValueError as exc:  # ModelFileError is a ValueError
-        print(f"rtdom eval forest: {exc}", file=sys.stderr)
+        print(f"rtdom eval forest: {_flag(exc)}", file=sys.stderr)
         return 2
     rep = Report(
         f"forest evaluation ({task.name})",

@@ -16,8 +16,9 @@ time, so an episode is deterministic for its spec). The tasks are the catalogue'
 - ``jacobian``: the adaptive-Jacobian baseline (Broyden update, damped inverse);
 - ``linear``: the fixed linear servo.
 
-Runs are independent, so they go to a pool: local worker processes by default (``--workers``,
-one per core), or an existing Ray cluster with ``--ray ADDRESS`` (Ray is an optional extra:
+Runs are independent, so they go to a pool (:class:`rtdom.tasks.pool.WorkerPool`, shared with
+``rtdom train forest`` and ``rtdom eval forest``): local worker processes by default
+(``--workers``, one per core), or an existing Ray cluster with ``--ray ADDRESS`` (Ray is an optional extra:
 ``pip install rtdom[ray]``). Results come back in the order of the specs whatever the backend,
 so the same seeds give the same table in one process, in a local pool or on Ray.
 
@@ -52,7 +53,6 @@ import argparse
 import contextlib
 import json
 import math
-import multiprocessing
 import platform
 import sys
 import tempfile
@@ -65,6 +65,7 @@ from typing import Any
 import numpy as np
 
 from rtdom.tasks.catalogue import HELD_OUT_FIRST_SEED, NOT_BUILT, TASKS, Task, get_task
+from rtdom.tasks.pool import WorkerPool, check_workers
 from rtdom.tasks.study import EpisodeResult, EpisodeSpec, merge_overrides, summarise
 
 __all__ = [
@@ -239,28 +240,8 @@ def _backend(
     workers: int,
     ray_address: str | None,
 ) -> Iterator[Any]:
-    if ray_address is not None:
-        yield from _run_ray(fn, specs, ray_address)
-        return
-    if workers <= 1:
-        yield from map(fn, specs)
-        return
-    with multiprocessing.get_context("spawn").Pool(workers) as pool:
-        yield from pool.imap(fn, specs, chunksize=1)  # ordered: same output every run
-
-
-def _run_ray(
-    fn: Callable[[EpisodeSpec], Any], specs: Sequence[EpisodeSpec], address: str
-) -> Iterator[Any]:
-    try:
-        import ray  # type: ignore[import-not-found]
-    except ImportError as exc:
-        raise RuntimeError("--ray needs Ray, an optional extra: pip install 'rtdom[ray]'") from exc
-    ray.init(address=None if address == "local" else address, ignore_reinit_error=True)
-    remote = ray.remote(fn)
-    refs = [remote.remote(s) for s in specs]
-    for ref in refs:  # in spec order, whatever order the cluster finishes them in
-        yield ray.get(ref)
+    with WorkerPool(workers, ray_address) as pool:
+        yield from pool.map(fn, specs)
 
 
 def summary_table(
@@ -414,6 +395,11 @@ def main(argv: list[str] | None = None, *, progress: Callable[..., None] | None 
         return 2
     if a.seeds < 1:
         print("rtdom eval control: --seeds must be >= 1", file=sys.stderr)
+        return 2
+    try:
+        check_workers(a.workers)
+    except ValueError as exc:
+        print(f"rtdom eval control: --{exc}", file=sys.stderr)
         return 2
     seeds = list(range(a.seed, a.seed + a.seeds))
     specs = episode_specs(

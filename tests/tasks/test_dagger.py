@@ -6,12 +6,14 @@ import dataclasses
 import json
 import math
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
 
 from rtdom.config import Config, load
 from rtdom.control.forest import ForestModel, ForestTrainParams, train_forest
+from rtdom.control.modelfile import read_model_file
 from rtdom.perception.pipeline import Frame, FramePipeline
 from rtdom.runtime.perception_process import T_world_base_from_config
 from rtdom.tasks.action_error import READINGS
@@ -109,7 +111,17 @@ def test_eval_writes_the_relative_action_error_json(
     tiny_run: tuple[DaggerResult, Path], tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
     out = tmp_path / "eval.json"
-    argv = [str(tiny_run[1]), "--task", "bent", "--problems", "1", "--targets", "1"]
+    argv = [
+        str(tiny_run[1]),
+        "--task",
+        "bent",
+        "--problems",
+        "1",
+        "--targets",
+        "1",
+        "--workers",
+        "1",
+    ]
     assert main_eval([*argv, "--seed", "5", "--json", str(out)]) == 0
     data = json.loads(out.read_text())
     assert "machine" in data
@@ -151,7 +163,18 @@ def test_train_cli_writes_a_loadable_model(
     tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
     out = tmp_path / "m.rtdom"
-    argv = ["--task", "straight", "--seed", "1", "-o", str(out), "--iterations", "1"]
+    argv = [
+        "--task",
+        "straight",
+        "--seed",
+        "1",
+        "-o",
+        str(out),
+        "--iterations",
+        "1",
+        "--workers",
+        "1",
+    ]
     assert main_train([*argv, "--samples", "8", "--trees", "2"]) == 0
     m = ForestModel.load(out)
     assert m.meta["task"] == "straight" and len(m.meta["dagger_iterations"]) == 1
@@ -165,7 +188,18 @@ def test_train_cli_takes_the_bandwidth_and_refuses_a_bad_one(
     tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
     out = tmp_path / "m.rtdom"
-    argv = ["--task", "bent", "-o", str(out), "--iterations", "1", "--samples", "8"]
+    argv = [
+        "--task",
+        "bent",
+        "-o",
+        str(out),
+        "--iterations",
+        "1",
+        "--samples",
+        "8",
+        "--workers",
+        "1",
+    ]
     assert main_train([*argv, "--trees", "2", "--bandwidth", "0.03"]) == 0
     assert ForestModel.load(out).meta["params"]["bandwidth"] == 0.03
     out.unlink()
@@ -196,7 +230,10 @@ def test_dagger_params_are_validated() -> None:
 def test_eval_refuses_a_model_trained_for_another_task(
     tiny_run: tuple[DaggerResult, Path], capsys: pytest.CaptureFixture[str]
 ) -> None:
-    assert main_eval([str(tiny_run[1]), "--task", "straight", "--problems", "1"]) == 2
+    assert (
+        main_eval([str(tiny_run[1]), "--task", "straight", "--problems", "1", "--workers", "1"])
+        == 2
+    )
     assert "model tasks: bent" in capsys.readouterr().err
 
 
@@ -234,7 +271,7 @@ def test_multi_task_dagger_trains_one_forest_with_an_action_per_task() -> None:
 
 def test_train_cli_accepts_all_tasks(tmp_path: Path) -> None:
     out = tmp_path / "all.rtdom"
-    argv = ["--task", "all", "--seed", "2", "-o", str(out), "--iterations", "1"]
+    argv = ["--task", "all", "--seed", "2", "-o", str(out), "--iterations", "1", "--workers", "1"]
     assert main_train([*argv, "--samples", "9", "--trees", "2"]) == 0
     assert ForestModel.load(out).tasks == ("straight", "bent", "twisted")
 
@@ -282,3 +319,63 @@ def test_the_sampler_observes_what_the_perception_process_computes() -> None:
     assert s is not None and r.valid and r.values is not None
     assert s.shape == (768,)
     np.testing.assert_array_equal(s, r.values)
+
+
+# Two episodes per iteration, so two workers each run one and then the serial and parallel
+# runs merge episodes from different processes.
+PAIR = DaggerParams(
+    iterations=2,
+    samples=8,
+    episode_samples=4,
+    mixing=0.5,  # iteration 2 executes the forest on about half the samples
+    seed=5,
+    forest=ForestTrainParams(n_trees=3, max_depth=6, bandwidth=0.01),
+)
+
+
+def _model_content(path: Path) -> tuple[dict[str, bytes], dict[str, Any]]:
+    """A model file's arrays (as bytes) and metadata; the file's write time is left out (it
+    is the only thing two writes of the same model differ in)."""
+    mf = read_model_file(path, "forest")
+    return {k: v.tobytes() for k, v in mf.arrays.items()}, mf.meta
+
+
+def test_parallel_and_serial_dagger_write_the_same_model(tmp_path: Path) -> None:
+    """Same seed, episodes in two spawned worker processes (and the trees grown on two
+    cores) or all in this process: the same model file, array for array, byte for byte."""
+    serial = run_dagger(default_config(), "bent", PAIR, progress=None, workers=1)
+    parallel = run_dagger(default_config(), "bent", PAIR, progress=None, workers=2)
+    a = serial.model.save(tmp_path / "serial.rtdom")
+    b = parallel.model.save(tmp_path / "parallel.rtdom")
+    arrays_a, meta_a = _model_content(a)
+    arrays_b, meta_b = _model_content(b)
+    assert arrays_a == arrays_b
+    assert meta_a == meta_b
+    # Not a trivially equal pair: the second iteration executed the forest on some samples,
+    # and the model saw both iterations' frames.
+    rows = meta_a["dagger_iterations"]
+    assert rows[1]["expert_fraction"] < 1.0 and rows[1]["dataset"] == 16
+    assert "train_s" not in rows[0] and "train_s" in serial.iterations[0]  # times: not stored
+
+
+def test_parallel_evaluation_gives_the_same_figures(tiny_run: tuple[DaggerResult, Path]) -> None:
+    model = tiny_run[0].model
+    kw: dict[str, Any] = {"targets": 1, "progress": None}
+    one = evaluate(default_config(), model, "bent", 2, 6, workers=1, **kw)
+    two = evaluate(default_config(), model, "bent", 2, 6, workers=2, **kw)
+    assert one == two
+    assert len(one.per_problem) == 2 and one.per_problem[0] != one.per_problem[1]
+
+
+def test_a_bad_worker_count_is_refused_naming_the_choices(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    out = tmp_path / "m.rtdom"
+    assert main_train(["--task", "bent", "-o", str(out), "--workers", "0"]) == 2
+    err = capsys.readouterr().err
+    assert "--workers: must be an integer >= 1" in err and "--ray ADDRESS" in err
+    assert not out.exists()
+    assert main_eval([str(out), "--task", "bent", "--workers", "-1"]) == 2
+    assert "--workers: must be an integer >= 1" in capsys.readouterr().err
+    with pytest.raises(ValueError, match="workers: must be an integer >= 1"):
+        run_dagger(default_config(), "bent", PAIR, progress=None, workers=0)
