@@ -90,8 +90,22 @@ the mean action). 100 trees instead of 10: 28.2 mm instead of 30.2 mm on the fra
 The 3-task forest (``--task all``, 5
 iterations × 1500 samples) is within 0.95–1.05× of the single-task errors.
 
-Runs single-threaded, off-line (not in the control loop). Entry points :func:`main_train`
-(``rtdom train forest``) and :func:`main_eval` (``rtdom eval forest``).
+Parallel runs
+-------------
+Off-line (not in the control loop). An iteration's episodes are independent jobs, and so
+are the evaluation's problems: they run on :class:`rtdom.tasks.pool.WorkerPool`, the pool of
+``rtdom eval control`` (``--workers N`` local processes, default 2; ``--ray ADDRESS``).
+Each episode depends on its job alone: its world seed, its own generator for the β draws
+(keyed by run seed, iteration and episode) and for IK's restarts (the episode's seed), so
+the same seed gives the same model file in one process, in a local pool or on Ray (a test
+compares the two files' arrays and metadata). The forest is retrained in the main process
+between iterations (with local workers its trees grow on that many cores); the wall times
+(``sample_ms_p50``, ``train_s``) are printed but kept out of the model file. Before issue 13
+one β generator ran through all episodes of a run, so a model trained now differs from one
+of the same seed trained before (the figures above are from that code). Each worker keeps
+one MuJoCo world and renderer for all its jobs (:func:`close_worker_sampler` ends it).
+Entry points :func:`main_train` (``rtdom train forest``) and :func:`main_eval`
+(``rtdom eval forest``).
 
 Length: over 500 lines: the DAgger loop, its sampler, the evaluation on held-out problems
 and their two command lines (``rtdom train forest``, ``rtdom eval forest``) read the same
