@@ -136,7 +136,7 @@ from rtdom.perception.spec import FeatureSet, build_feature_set
 from rtdom.schema import param
 from rtdom.tasks.action_error import READINGS, action_errors, constant_errors, readings_table
 from rtdom.tasks.cloth_tasks import ClothTask, expert_action, get_task, task_names
-from rtdom.tasks.pool import WorkerPool, check_workers
+from rtdom.tasks.pool import WorkerPool, check_ray, check_workers
 from rtdom.world.config import WorldConfig
 
 __all__ = [
@@ -896,9 +896,9 @@ def _print_table(rows: Sequence[dict[str, Any]], file: TextIO) -> None:
 
 
 def _flag(exc: ValueError) -> str:
-    """The error's message with a ``workers:`` field named as its flag ``--workers``."""
+    """The error's message with a ``workers:`` / ``ray:`` field named as its flag."""
     text = str(exc)
-    return "--" + text if text.startswith("workers:") else text
+    return "--" + text if text.startswith(("workers:", "ray:")) else text
 
 
 def _common_args(p: argparse.ArgumentParser) -> None:
@@ -955,6 +955,7 @@ def main_train(argv: list[str]) -> int:
         )
         params.validate()
         check_workers(a.workers)
+        check_ray(a.ray)
     except ValueError as exc:
         print(f"rtdom train forest: {_flag(exc)}", file=sys.stderr)
         return 2
@@ -984,6 +985,7 @@ def main_eval(argv: list[str]) -> int:
         task = get_task(a.task)
         cfg = _with_resolution(_load_cfg(a.config), a.width, a.height)
         check_workers(a.workers)
+        check_ray(a.ray)
         model = ForestModel.load(a.model)
         res = evaluate(
             cfg,

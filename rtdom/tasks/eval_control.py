@@ -65,7 +65,7 @@ from typing import Any
 import numpy as np
 
 from rtdom.tasks.catalogue import HELD_OUT_FIRST_SEED, NOT_BUILT, TASKS, Task, get_task
-from rtdom.tasks.pool import WorkerPool, check_workers
+from rtdom.tasks.pool import WorkerPool, check_ray, check_workers
 from rtdom.tasks.study import EpisodeResult, EpisodeSpec, merge_overrides, summarise
 
 __all__ = [
@@ -398,6 +398,7 @@ def main(argv: list[str] | None = None, *, progress: Callable[..., None] | None 
         return 2
     try:
         check_workers(a.workers)
+        check_ray(a.ray)
     except ValueError as exc:
         print(f"rtdom eval control: --{exc}", file=sys.stderr)
         return 2

@@ -22,13 +22,14 @@ Runs in the experiment's main thread; the jobs run wherever the backend puts the
 
 from __future__ import annotations
 
+import importlib.util
 import multiprocessing
 import multiprocessing.pool
 from collections.abc import Callable, Iterable, Iterator
 from types import TracebackType
 from typing import Any, TypeVar
 
-__all__ = ["WorkerPool", "check_workers"]
+__all__ = ["WorkerPool", "check_ray", "check_workers"]
 
 J = TypeVar("J")
 R = TypeVar("R")
@@ -45,6 +46,20 @@ def check_workers(workers: object) -> int:
     return workers
 
 
+def check_ray(ray_address: object) -> str | None:
+    """``ray_address`` (None: no Ray) checked before anything starts: a non-empty string, and
+    Ray importable; ``ValueError("ray: …")`` saying how to install the optional extra."""
+    if ray_address is None:
+        return None
+    if not isinstance(ray_address, str) or not ray_address:
+        raise ValueError(f"ray: an address 'auto', 'local' or host:port (got {ray_address!r})")
+    if importlib.util.find_spec("ray") is None:
+        raise ValueError(
+            "ray: Ray is not installed; it is an optional extra: pip install 'rtdom[ray]'"
+        )
+    return ray_address
+
+
 class WorkerPool:
     """An ordered map over independent jobs on one of three backends (module docstring).
 
@@ -55,9 +70,7 @@ class WorkerPool:
 
     def __init__(self, workers: int = 1, ray_address: str | None = None) -> None:
         self.workers = check_workers(workers)
-        if ray_address is not None and (not isinstance(ray_address, str) or not ray_address):
-            raise ValueError(f"ray_address: 'auto', 'local' or host:port (got {ray_address!r})")
-        self.ray_address = ray_address
+        self.ray_address = check_ray(ray_address)
         self._pool: multiprocessing.pool.Pool | None = None
         self._ray: Any = None
 
@@ -101,12 +114,8 @@ class WorkerPool:
 
     def _map_ray(self, fn: Callable[[J], R], items: list[J]) -> Iterator[R]:
         if self._ray is None:
-            try:
-                import ray  # type: ignore[import-not-found]
-            except ImportError as exc:
-                raise RuntimeError(
-                    "--ray needs Ray, an optional extra: pip install 'rtdom[ray]'"
-                ) from exc
+            import ray  # type: ignore[import-not-found]  # importable: check_ray
+
             address = None if self.ray_address == "local" else self.ray_address
             ray.init(address=address, ignore_reinit_error=True)
             self._ray = ray

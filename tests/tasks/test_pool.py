@@ -7,8 +7,9 @@ import operator
 
 import pytest
 
+from rtdom.tasks.dagger import main_train as dagger_main_train
 from rtdom.tasks.eval_control import main as eval_control_main
-from rtdom.tasks.pool import WorkerPool, check_workers
+from rtdom.tasks.pool import WorkerPool, check_ray, check_workers
 
 
 @pytest.mark.parametrize("workers", [1, 2])
@@ -35,8 +36,18 @@ def test_eval_control_refuses_a_bad_worker_count(capsys: pytest.CaptureFixture[s
 
 
 @pytest.mark.skipif(importlib.util.find_spec("ray") is not None, reason="Ray is installed")
-def test_without_ray_the_ray_backend_says_how_to_install_it() -> None:
-    with WorkerPool(ray_address="local") as pool:
-        assert pool.backend == "ray"
-        with pytest.raises(RuntimeError, match=r"rtdom\[ray\]"):
-            list(pool.map(abs, [1]))
+def test_without_ray_the_ray_backend_is_refused_saying_how_to_install_it(
+    capsys: pytest.CaptureFixture[str],
+) -> None:
+    with pytest.raises(ValueError, match=r"ray: Ray is not installed.*rtdom\[ray\]"):
+        WorkerPool(ray_address="local")
+    # Refused before anything runs, by each command that takes --ray.
+    assert eval_control_main(["--task", "towel_bend", "--ray", "auto"]) == 2
+    assert "--ray: Ray is not installed" in capsys.readouterr().err
+    assert dagger_main_train(["--task", "bent", "-o", "unused.rtdom", "--ray", "auto"]) == 2
+    assert "--ray: Ray is not installed" in capsys.readouterr().err
+
+
+def test_an_empty_ray_address_is_refused() -> None:
+    with pytest.raises(ValueError, match="ray: an address"):
+        check_ray("")
