@@ -158,6 +158,24 @@ DEFAULT_BANDWIDTH_QUANTILE = 0.05
 #: leaf's "left child" (itself) is always taken. Finite so the model file can require finite
 #: floats everywhere.
 _LEAF_THRESHOLD = float(np.finfo(np.float64).max)
+#: The constructor fields of a :class:`ForestModel`: what it pickles (its buffers are remade).
+_MODEL_FIELDS = frozenset(
+    (
+        "node_feature",
+        "node_threshold",
+        "node_left",
+        "node_right",
+        "node_leaf",
+        "roots",
+        "leaf_actions",
+        "leaf_gamma",
+        "feature_dim",
+        "tasks",
+        "target",
+        "features",
+        "meta",
+    )
+)
 
 _MODEL_SHAPES: dict[str, ShapeSpec] = {
     "node_feature": ("n_nodes",),
@@ -514,6 +532,16 @@ class ForestModel:
         self._leaves = np.empty(K, dtype=np.int32)
         self._w = np.empty(K, dtype=np.float64)
         self._acts = np.empty((K, A), dtype=np.float64)
+
+    def __getstate__(self) -> dict[str, Any]:
+        """The model without its per-call buffers (pickled to worker processes)."""
+        return {k: v for k, v in self.__dict__.items() if k in _MODEL_FIELDS}
+
+    def __setstate__(self, state: dict[str, Any]) -> None:
+        """Rebuilt through ``__init__``: fresh, writable buffers. Ray hands a worker
+        read-only arrays (zero-copy from its object store), and ``apply`` writes into the
+        buffers, so buffers pickled with the model failed there."""
+        self.__init__(**state)  # type: ignore[misc]
 
     @property
     def n_tasks(self) -> int:

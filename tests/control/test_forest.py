@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import pickle
 import tracemalloc
 from pathlib import Path
 
@@ -315,6 +316,19 @@ def test_save_and_load_round_trip(tmp_path: Path, trained) -> None:
     assert back.meta["metrics"] == model.meta["metrics"]
     assert back.meta["seed"] == 2 and back.meta["task_spec"] == "cloth"
     assert back.meta["params"]["theta"] == PAPER_THETA
+
+
+def test_a_model_unpickled_onto_read_only_arrays_predicts_as_before(trained) -> None:
+    """What a Ray worker gets: pickle 5 with out-of-band buffers backed by ``bytes``, so
+    every array of the model is read-only. Its per-call buffers must be its own."""
+    model, X, _ = trained
+    buffers: list[pickle.PickleBuffer] = []
+    data = pickle.dumps(model, protocol=5, buffer_callback=buffers.append)
+    back = pickle.loads(data, buffers=[bytes(b.raw()) for b in buffers])
+    assert not back.leaf_actions.flags.writeable  # the read-only case, really
+    np.testing.assert_array_equal(back.predict_batch(X), model.predict_batch(X))
+    np.testing.assert_array_equal(back.predict(X[0]), model.predict(X[0]))
+    assert back.meta == model.meta and back.tasks == model.tasks
 
 
 def _tampered(tmp_path: Path, model: ForestModel, **changes: np.ndarray) -> Path:
