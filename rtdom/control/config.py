@@ -26,6 +26,7 @@ from rtdom.control.fogpr import (
     PAPER_SIGMA_RBF,
     MeanName,
     MethodName,
+    ProgressName,
     ScalingName,
 )
 from rtdom.schema import param
@@ -156,6 +157,23 @@ class FOGPRConfig:
         "the goal below this fraction of the mean's own (0 = off, 1 = never against it)",
         ge=0.0,
         le=1.0,
+    )
+    #: Issue 12, round 3 (``tools/fogpr_attenuation.py``, sheet tuning seeds): with the
+    #: query in the data the residual shrank the sheet's command to a median 0.54–0.56 of
+    #: the mean's and the 0.5 guard fired on 60–85 % of those ticks; the pairs' inverse
+    #: residual along the mean was −0.70 and −0.28 of it (seeds 206, 200), and Ĵ_fwd·H_inv
+    #: had eigenvalues down to 0.04 and 0.00 instead of 1: the inverse regression is
+    #: attenuated by the part of δs that the tick's δr does not explain (the sheet responds
+    #: over about three ticks: forward R² 0.39 → 0.88 on one feature with δr of t−2..t).
+    #: 'neutral' keeps the mean's (forward, unattenuated) progress and the GP's redirection.
+    #: It stays off: held out, it took the sheet from 19/20 to 20/20 but its median time
+    #: went 3.13 → 3.15 s, still behind the Jacobian's 2.22 s (README, "What made FO-GPR win
+    #: where it lost"), so it did not fix what it was made for.
+    residual_progress: ProgressName = param(
+        "limit",
+        "'jacobian' mean: 'limit' applies min_progress; 'neutral' removes the GP residual's "
+        "component along the Jacobian-predicted progress (the step's progress is the mean's, "
+        "the GP only redirects it; min_progress unused)",
     )
     residual: bool = param(
         True,

@@ -124,6 +124,7 @@ __all__ = [
     "PAPER_MAX_SIZE",
     "PAPER_SIGMA_N",
     "PAPER_SIGMA_RBF",
+    "ProgressName",
     "SCALE_FLOOR",
     "ScalingName",
     "rbf_row",
@@ -133,6 +134,7 @@ MeanName = Literal["zero", "linear", "jacobian"]
 MethodName = Literal["cholesky", "inverse"]
 ForgettingName = Literal["selective", "fifo"]
 ScalingName = Literal["none", "isotropic", "per_feature"]
+ProgressName = Literal["limit", "neutral"]
 
 #: Paper, "Nonlinear DOM controller based on GPR": maximum Gram size M.
 PAPER_MAX_SIZE = 300
@@ -592,6 +594,42 @@ class FOGPR:
         np.add(m, r, out=mu)
         return True
 
+    def neutralise_residual(self, ds: np.ndarray, mu: np.ndarray) -> bool:
+        """Jacobian mean: take the step's progress from the mean, its redirection from the GP.
+
+        With ``m = W·ds`` the mean's command, ``ρ = mu − m`` the GP's residual and
+        ``P(δr) = g·δr``, ``g = Ĵ_sᵀ(ds/c)``, the Jacobian's first-order prediction of the
+        progress toward ``ds`` (as :meth:`limit_residual`), ``mu`` is replaced by
+        ``m + ρ − (g·ρ / g·g)·g``: the residual keeps every component that leaves ``P``
+        unchanged and loses the one that would raise or lower it, so ``P(mu) = P(m)``.
+        Why (issue 12, ``tools/fogpr_attenuation.py``): the GP fits the *inverse* map
+        ``δs ↦ δr`` from per-tick pairs whose ``δs`` also holds the object's delayed response
+        to earlier ticks; regressed on a noisy input, the fit is attenuated toward zero
+        motion (regression dilution), so the residual's progress component is a bias, not
+        information. The Broyden ``Ĵ`` regresses ``δs`` on the commanded ``δr`` (the forward
+        map, not attenuated by noise in ``δs``), so its prediction of progress is the one to
+        keep. True when the residual had a progress component (``mu`` changed); no-op
+        (False) for other means or when ``P(m) ≤ 0``. Allocation-free; runs in ``act``.
+        """
+        J = self.jacobian_model
+        if J is None:
+            return False
+        x = np.divide(ds, self._scale, out=self._xs)
+        m = self._mp
+        np.dot(self._W, x, out=m)
+        g = self._g
+        np.dot(J.JT, x, out=g)
+        if not float(np.dot(g, m)) > 0.0:
+            return False
+        r = self._resid
+        np.subtract(mu, m, out=r)
+        p1 = float(np.dot(g, r))
+        if p1 == 0.0:
+            return False
+        np.multiply(g, p1 / float(np.dot(g, g)), out=r)
+        mu -= r  # mu = m + ρ − (g·ρ / g·g)·g
+        return True
+
     def refresh(self) -> None:
         """Rebuild the Gram representation (and the row sums) from the retained points.
 
@@ -853,6 +891,11 @@ class FOGPRController(Controller):
       then ignore pairs (the offline GP of the paper's online-vs-offline comparison: fitted
       on an exploration phase, then frozen).
 
+    - ``residual_progress``: what keeps the GP's residual from undoing the Jacobian mean's
+      progress. ``"limit"``: :meth:`FOGPR.limit_residual` with ``min_progress``;
+      ``"neutral"``: :meth:`FOGPR.neutralise_residual`, the step's predicted
+      progress is the mean's and the residual only redirects it (``min_progress`` unused).
+
     ``zero_anchor``: command ``μ(q) − μ(0)`` instead of ``μ(q)``. For a quasi-static object
     no feature change needs no motion, H(0) = 0; the GP's mean at 0 is not exactly zero once
     it has data (a residual of the fit), and without the anchor that bias is commanded every
@@ -881,6 +924,7 @@ class FOGPRController(Controller):
         freeze_after: int = 0,
         rescale_ratio: float = DEFAULT_RESCALE_RATIO,
         min_progress: float = 0.0,
+        residual_progress: ProgressName = "limit",
     ) -> None:
         super().__init__(feature_dim, action_dim, max_step_m=max_step_m)
         check_positive("eta", eta)
@@ -898,6 +942,10 @@ class FOGPRController(Controller):
             raise ValueError(f"rescale_ratio: must be > 1 (got {rescale_ratio})")
         if not 0.0 <= min_progress <= 1.0:
             raise ValueError(f"min_progress: must be in [0, 1] (got {min_progress})")
+        if residual_progress not in ("limit", "neutral"):
+            raise ValueError(
+                f"residual_progress: must be 'limit' or 'neutral' (got {residual_progress!r})"
+            )
         if gp is None:
             gp = FOGPR(feature_dim, action_dim)
         if (gp.input_dim, gp.output_dim) != (feature_dim, action_dim):
@@ -918,7 +966,9 @@ class FOGPRController(Controller):
         self.freeze_after = int(freeze_after)
         self.rescale_ratio = float(rescale_ratio)
         self.min_progress = float(min_progress)
-        #: Ticks on which ``min_progress`` limited the GP's residual (since construction).
+        self.residual_progress: ProgressName = residual_progress
+        #: Ticks on which ``min_progress`` limited the GP's residual, or (``"neutral"``) on
+        #: which its progress component was removed (since construction).
         self.limited = 0
         self._zero = np.zeros(feature_dim)
         self._mu0 = np.zeros(action_dim)
@@ -968,7 +1018,10 @@ class FOGPRController(Controller):
         _, var = self.gp.predict(q, out=out)
         if self.zero_anchor:
             out -= self._mu0
-        if self.min_progress > 0.0 and self.gp.limit_residual(q, out, self.min_progress):
+        if self.residual_progress == "neutral":
+            if self.gp.neutralise_residual(q, out):
+                self.limited += 1
+        elif self.min_progress > 0.0 and self.gp.limit_residual(q, out, self.min_progress):
             self.limited += 1
         if self.exploration_scale_m == 0.0:
             return var, ActionSource.MEAN

@@ -62,6 +62,7 @@ def _make_fogpr(cfg: ControllerConfig, feature_dim: int, action_dim: int) -> Con
         query_clip=c.query_clip,
         freeze_after=c.freeze_after,
         min_progress=c.min_progress,
+        residual_progress=c.residual_progress,
     )
 
 

@@ -13,7 +13,7 @@ import tracemalloc
 import numpy as np
 import pytest
 
-from rtdom.control.fogpr import FOGPR, MeanName
+from rtdom.control.fogpr import FOGPR, MeanName, ProgressName
 from rtdom.control.synthetic import clustered_stream
 
 M = 300
@@ -115,10 +115,15 @@ def _measure(step, n: int) -> tuple[int, int]:  # type: ignore[no-untyped-def]
     return after - before, peak - before
 
 
-@pytest.mark.parametrize("residual", [True, False])
-def test_controller_with_the_jacobian_mean_does_not_allocate(residual: bool) -> None:
+@pytest.mark.parametrize(
+    ("residual", "progress"), [(True, "limit"), (False, "limit"), (True, "neutral")]
+)
+def test_controller_with_the_jacobian_mean_does_not_allocate(
+    residual: bool, progress: ProgressName
+) -> None:
     """act and learn with mean = "jacobian" (Broyden step, the p × p solve of W after every
-    pair, rescales that re-express Ĵ) and per-feature scaling, GP on and off."""
+    pair, rescales that re-express Ĵ) and per-feature scaling, GP on and off, with the
+    residual's progress guard (min_progress = 0.5) or its progress-neutral projection."""
     from rtdom.control.fogpr import FOGPRController
 
     d, p = 4, 6
@@ -137,6 +142,8 @@ def test_controller_with_the_jacobian_mean_does_not_allocate(residual: bool) -> 
         zero_anchor=True,
         input_scaling="per_feature",
         rescale_ratio=1.01,
+        min_progress=0.5,
+        residual_progress=progress,
     )
     s, goal = np.zeros(d), np.full(d, 0.05)
     for i in range(M + 100):

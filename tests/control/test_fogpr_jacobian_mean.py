@@ -328,3 +328,62 @@ def test_min_progress_is_counted_and_validated() -> None:
         build(ControllerConfig, {"fogpr": {"min_progress": 1.5}}, prefix="controller")
     with pytest.raises(ValueError, match="min_progress"):
         FOGPRController(D, P, eta=ETA, max_step_m=MAX_STEP_M, min_progress=-0.1)
+
+
+def test_neutral_residual_keeps_the_means_progress_and_the_gps_redirection() -> None:
+    """Issue 12, round 3: 'neutral' removes exactly the residual's component along the
+    Jacobian-predicted progress g = Ĵᵀq, whether it cuts the progress (the attenuated inverse
+    fit cancelling the mean) or adds to it; every component orthogonal to g is kept."""
+    gp = FOGPR(D, P, mean="jacobian", sigma_rbf=0.01)
+    S, R = random_pairs(20, seed=7)
+    for ds, dr in zip(S, R, strict=True):
+        gp.update(ds, dr)
+    q = np.array([0.002, -0.001, 0.001, 0.0005])
+    J, W = gp.jacobian, gp.weights
+    assert J is not None
+    m, g = W @ q, J.T @ q
+    progress = lambda dr: float(g @ dr)  # noqa: E731  (unscaled units: scale is 1 here)
+    assert progress(m) > 0.0
+    side = np.array([1e-3, -2e-3, 0.0, 5e-4, 0.0, 1e-3])
+    side -= (g @ side) / (g @ g) * g  # progress-neutral: the GP's redirection
+    for along in (-0.9, -1.5, 0.3):
+        mu = m + along * m + side
+        assert gp.neutralise_residual(q, mu)
+        assert progress(mu) == pytest.approx(progress(m), rel=1e-9)
+        np.testing.assert_allclose(mu - m, side + along * (m - (g @ m) / (g @ g) * g), atol=1e-15)
+    mu = m + side  # no progress component: unchanged (to rounding)
+    gp.neutralise_residual(q, mu)
+    np.testing.assert_allclose(mu, m + side, atol=1e-15)
+    assert not FOGPR(D, P, mean="linear").neutralise_residual(q, mu)  # Jacobian mean only
+
+
+def test_the_neutral_controller_commands_the_means_progress() -> None:
+    """FO-GPR from the config (input scaling on) with residual_progress = 'neutral': learning
+    pairs whose δs carries a response the tick's δr does not explain (noise), the inverse GP
+    is attenuated and its residual cuts the command; the 'neutral' command has the Jacobian
+    mean's predicted progress exactly, the shipped 'limit' (min_progress = 0.5) less."""
+    S, R = random_pairs(80, seed=3)
+    noise = np.random.default_rng(5).normal(0.0, 2.0 * S.std(axis=0), S.shape)
+    s, goal = np.zeros(D), 0.01 * S.std(axis=0) / 0.1 * np.array([1.0, -1.0, 0.5, 1.0])
+    made = {}
+    for mode in ("neutral", "limit"):
+        table = {} if mode == "limit" else {"fogpr": {"residual_progress": mode}}
+        c = make_controller(build(ControllerConfig, table), D, P)
+        assert isinstance(c, FOGPRController) and c.residual_progress == mode
+        c.exploration_scale_m = 0.0
+        for ds, dr in zip(S + noise, R, strict=True):
+            c.learn(ds, dr)
+        dr = c.act(s, goal).dr
+        q = c.eta * (goal - s)
+        J, scale = c.gp.jacobian, c.gp.input_scale
+        assert J is not None
+        g = (J / scale[:, None] ** 2).T @ q  # progress in the GP's scaled units
+        made[mode] = (float(g @ dr), float(g @ (c.gp.weights @ q)))
+    got, want = made["neutral"]
+    assert want > 0.0 and got == pytest.approx(want, rel=1e-6)
+    got, want = made["limit"]
+    assert got < 0.9 * want  # the attenuated residual cut the progress there
+    with pytest.raises(ValueError, match="residual_progress"):
+        FOGPRController(D, P, eta=ETA, max_step_m=MAX_STEP_M, residual_progress="half")  # type: ignore[arg-type]
+    with pytest.raises(ConfigError, match=r"controller\.fogpr\.residual_progress"):
+        build(ControllerConfig, {"fogpr": {"residual_progress": "half"}}, prefix="controller")
