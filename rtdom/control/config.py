@@ -27,6 +27,7 @@ from rtdom.control.fogpr import (
     MeanName,
     MethodName,
     ProgressName,
+    ResidualMapName,
     ScalingName,
 )
 from rtdom.schema import param
@@ -175,6 +176,17 @@ class FOGPRConfig:
         "component along the Jacobian-predicted progress (the step's progress is the mean's, "
         "the GP only redirects it; min_progress unused)",
     )
+    #: Issue 12, round 4: 'forward' fits the residual on δr ↦ δs (the direction Broyden's Ĵ
+    #: is fitted in, not attenuated by the sheet's lagged response) and inverts Ĵ·δr + g(δr)
+    #: by one Newton step. Tuning seeds (tools/eval_tuning.py): sheet 24/24 t50 2.23 s (the
+    #: default 2.15 s), towel 24/24 1.25 s (1.30 s), cloth 23/24 7.77 s (5.33 s), so it stays
+    #: an option and was not run on the held-out seeds (README, "What made FO-GPR win ...").
+    residual_map: ResidualMapName = param(
+        "inverse",
+        "'jacobian' mean: which map the GP's residual is fitted on: 'inverse' (δs ↦ δr, the "
+        "paper's H; residual δr − W·δs) or 'forward' (δr ↦ δs; residual δs − Ĵ·δr, the "
+        "command one Newton step on Ĵ·δr + g(δr) = η·(s* − s) from the Jacobian's)",
+    )
     residual: bool = param(
         True,
         "false: the GP keeps no points and FO-GPR is its mean function alone (with mean = "
@@ -315,6 +327,11 @@ class ControllerConfig:
             raise ValueError(
                 f"fogpr.sigma_n: must be >= {MIN_SIGMA_N}·signal_std_m "
                 f"({self.fogpr.sigma_n} with signal_std_m {self.fogpr.signal_std_m})"
+            )
+        if self.fogpr.residual_map == "forward" and self.fogpr.mean != "jacobian":
+            raise ValueError(
+                "fogpr.residual_map: 'forward' needs mean = 'jacobian' (the forward map's "
+                f"linear part is its Broyden Ĵ; got mean = {self.fogpr.mean!r})"
             )
         if self.fogpr.mean == "jacobian" and self.fogpr.mean_init_gain == 0.0:
             raise ValueError(

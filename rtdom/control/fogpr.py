@@ -63,6 +63,18 @@ exactly the raw Broyden estimate because the update is linear in ``δs``.
 ``residual = False`` keeps no points: the regressor is its mean function alone (the "GP
 off" arm of the study; with ``mean = "jacobian"`` the adaptive Jacobian servo exactly).
 
+Residual on the forward map (the controller's ``residual_map = "forward"``, issue 12, round
+4; an option, not the default): the inverse GP above regresses ``δr`` on ``δs``, and when
+``δs`` carries motion the tick's ``δr`` does not explain (the sheet answers a command over
+about three ticks) that fit is attenuated toward no motion (regression dilution). The
+forward variant keeps the Jacobian mean's Broyden ``Ĵ`` and fits a second FO-GPR on
+``δr ↦ δs`` with ``Ĵ`` (raw units) as its fixed linear mean (``mean = "linear"``,
+``learn_mean = False``, :meth:`FOGPR.set_weights` after every pair), so it models
+``g(δr) = δs − Ĵ·δr`` with the unexplained motion in its output, where least squares
+averages it out. The command is one Newton step on ``Ĵ·δr + g(δr) = q`` from the
+Jacobian's ``δr₀ = W·q``: ``δr = δr₀ + W·(q − f(δr₀))`` (``∂g`` not formed). Measured on
+the tuning seeds it was not better (README, "What made FO-GPR win where it lost").
+
 Kernel amplitude (``signal_std`` σ_f, issue 12): the kernel is ``σ_f²·k`` and the noise
 ``σ_n²``, both in δr units², so the regularisation of the fit is the ratio ``(σ_n/σ_f)²``.
 The class default σ_f = 1 is the paper's unit amplitude; the daemon's config sets σ_f to the
@@ -125,6 +137,7 @@ __all__ = [
     "PAPER_SIGMA_N",
     "PAPER_SIGMA_RBF",
     "ProgressName",
+    "ResidualMapName",
     "SCALE_FLOOR",
     "ScalingName",
     "rbf_row",
@@ -135,6 +148,7 @@ MethodName = Literal["cholesky", "inverse"]
 ForgettingName = Literal["selective", "fifo"]
 ScalingName = Literal["none", "isotropic", "per_feature"]
 ProgressName = Literal["limit", "neutral"]
+ResidualMapName = Literal["inverse", "forward"]
 
 #: Paper, "Nonlinear DOM controller based on GPR": maximum Gram size M.
 PAPER_MAX_SIZE = 300
@@ -242,6 +256,8 @@ class FOGPR:
             ``argmax_i Σ_j A[i, j]``) or ``"fifo"`` (the oldest; the baseline of the paper's
             selective-forgetting figure). FIFO needs ``method = "cholesky"``, whose rows are
             kept in arrival order.
+        learn_mean: False: ``"linear"``'s ``W`` is held as set by :meth:`set_weights`
+            instead of learned by LMS.
     """
 
     def __init__(
@@ -265,6 +281,7 @@ class FOGPR:
         drift_tol: float = DEFAULT_DRIFT_TOL,
         inverse_drift_tol: float = DEFAULT_INVERSE_DRIFT_TOL,
         forgetting: ForgettingName = "selective",
+        learn_mean: bool = True,
     ) -> None:
         if forgetting not in ("selective", "fifo"):
             raise ValueError(f"forgetting: must be 'selective' or 'fifo' (got {forgetting!r})")
@@ -313,6 +330,9 @@ class FOGPR:
         self.mean: MeanName = mean
         self.mean_rate = float(mean_rate)
         self.residual = bool(residual)
+        #: False: the ``"linear"`` mean's ``W`` is not learned; the caller sets it
+        #: (:meth:`set_weights`; the controller's forward residual map sets it to ``Ĵ``).
+        self.learn_mean = bool(learn_mean)
         #: The Jacobian mean's Broyden estimate, in the scaled input units (None otherwise).
         self.jacobian_model: BroydenJacobian | None = None
         if mean == "jacobian":
@@ -431,6 +451,14 @@ class FOGPR:
         self._scale[:] = c
         self.refresh()
 
+    def set_weights(self, weights: np.ndarray) -> None:
+        """Set the linear mean's ``W`` in raw units, ``m(δs) = W·δs`` (``output_dim ×
+        input_dim``); held internally in the scaled units. Allocation-free (the controller's
+        forward residual map calls it after every pair). No check: a caller's own array."""
+        W = self._W
+        W[...] = weights
+        W *= self._scale  # m = W_raw·x_raw = (W_raw·diag(c))·(x_raw / c)
+
     @property
     def stats(self) -> GPStats:
         """Update, forgetting, refresh and drift-check counters, and the drift seen."""
@@ -495,7 +523,8 @@ class FOGPR:
         y = check_vector("dr", dr, self.output_dim)
         x = np.divide(x, self._scale, out=self._xs)
         if self.mean == "linear":
-            self._update_mean(x, y)
+            if self.learn_mean:
+                self._update_mean(x, y)
         elif self.jacobian_model is not None and self.jacobian_model.update(x, y):
             self.jacobian_model.solve(self._W)  # zero W if singular: the GP alone then
         if not self.residual:
@@ -896,6 +925,12 @@ class FOGPRController(Controller):
       ``"neutral"``: :meth:`FOGPR.neutralise_residual`, the step's predicted
       progress is the mean's and the residual only redirects it (``min_progress`` unused).
 
+    - ``residual_map``: ``"inverse"`` (the paper's ``H``: the GP's residual is
+      ``δr − W·δs``) or ``"forward"``: a second FO-GPR (:attr:`forward_gp`, its inputs
+      scaled per action by the same ``input_scaling`` rule) models ``δs − Ĵ·δr`` and the
+      command is one Newton step on the forward model (module docstring); needs the
+      Jacobian mean and a ``gp`` built with ``residual = False`` (the registry does that).
+
     ``zero_anchor``: command ``μ(q) − μ(0)`` instead of ``μ(q)``. For a quasi-static object
     no feature change needs no motion, H(0) = 0; the GP's mean at 0 is not exactly zero once
     it has data (a residual of the fit), and without the anchor that bias is commanded every
@@ -925,8 +960,11 @@ class FOGPRController(Controller):
         rescale_ratio: float = DEFAULT_RESCALE_RATIO,
         min_progress: float = 0.0,
         residual_progress: ProgressName = "limit",
+        residual_map: ResidualMapName = "inverse",
     ) -> None:
         super().__init__(feature_dim, action_dim, max_step_m=max_step_m)
+        if residual_map not in ("inverse", "forward"):
+            raise ValueError(f"residual_map: must be 'inverse' or 'forward' (got {residual_map!r})")
         check_positive("eta", eta)
         if not (exploration_scale_m >= 0.0 and math.isfinite(exploration_scale_m)):
             raise ValueError(f"exploration_scale_m: must be >= 0 (got {exploration_scale_m})")
@@ -953,6 +991,41 @@ class FOGPRController(Controller):
                 f"gp: dimensions ({gp.input_dim}, {gp.output_dim}) do not match "
                 f"(feature_dim, action_dim) = ({feature_dim}, {action_dim})"
             )
+        self.residual_map: ResidualMapName = residual_map
+        #: ``residual_map = "forward"``: the GP of the forward map ``δr ↦ δs`` with the
+        #: Broyden ``Ĵ`` (raw units) as its fixed linear mean, so it models ``δs − Ĵ·δr``.
+        self.forward_gp: FOGPR | None = None
+        if residual_map == "forward":
+            if gp.jacobian_model is None:
+                raise ValueError("residual_map: 'forward' needs a gp with mean = 'jacobian'")
+            if gp.residual:
+                raise ValueError(
+                    "residual_map: 'forward' needs a gp built with residual=False (its Broyden "
+                    "Ĵ is the mean; the forward GP holds the points)"
+                )
+            self.forward_gp = FOGPR(
+                action_dim,
+                feature_dim,
+                max_size=gp.max_size,
+                sigma_rbf=gp.sigma_rbf,
+                sigma_n=gp.sigma_n,
+                signal_std=gp.signal_std,
+                mean="linear",
+                learn_mean=False,
+                method=gp.method,
+                refresh_every=gp.refresh_every,
+                check_every=gp.check_every,
+                drift_tol=gp.drift_tol,
+                inverse_drift_tol=gp.inverse_drift_tol,
+                forgetting=gp.forgetting,
+            )
+        self._jraw = np.zeros((feature_dim, action_dim))  # Ĵ in raw units (forward map)
+        self._scale_col = gp._scale[:, None]  # live view of the inverse GP's input scale
+        self._f = np.zeros(feature_dim)  # forward prediction f(δr₀) [feature units]
+        self._dr1 = np.zeros(action_dim)
+        self._m2r = np.zeros(action_dim)  # running mean of δr² per action [m²]
+        self._cr = np.zeros(action_dim)
+        self._zr = np.zeros(action_dim)
         self.gp = gp
         self.eta = float(eta)
         self.exploration_scale_m = float(exploration_scale_m)
@@ -982,7 +1055,26 @@ class FOGPRController(Controller):
     def _refresh_anchor(self) -> None:
         """μ(0) of the current GP, for the zero anchor (kept at 0 without it)."""
         if self.zero_anchor:
-            self.gp.predict(self._zero, out=self._mu0)
+            self._mean_command(self._zero, self._mu0)
+
+    def _mean_command(self, q: np.ndarray, out: np.ndarray) -> float:
+        """The GP's command for the desired change ``q`` into ``out``; returns the variance.
+
+        ``"inverse"``: the inverse GP's mean at ``q``. ``"forward"``: one Newton step on the
+        forward model ``f(δr) = Ĵ·δr + g(δr)`` from the Jacobian's command ``δr₀ = W·q``,
+        ``δr = δr₀ + W·(q − f(δr₀))`` (``W`` the same damped inverse of ``Ĵ``, the model's
+        derivative without ``∂g``); the variance is the forward GP's at ``δr₀``.
+        """
+        fwd = self.forward_gp
+        if fwd is None:
+            return self.gp.predict(q, out=out)[1]
+        self.gp.predict(q, out=out)  # δr₀ = W·q (the inverse GP keeps no points)
+        f = self._f
+        _, var = fwd.predict(out, out=f)
+        np.subtract(q, f, out=f)
+        self.gp.predict(f, out=self._dr1)
+        out += self._dr1
+        return var
 
     @property
     def pairs(self) -> int:
@@ -999,6 +1091,9 @@ class FOGPRController(Controller):
         exploration generator from ``seed``."""
         self.gp.reset()
         self._m2.fill(0.0)
+        self._m2r.fill(0.0)
+        if self.forward_gp is not None:
+            self.forward_gp.reset()
         self._pairs = 0
         self._data_radius = 0.0
         self._refresh_anchor()
@@ -1015,7 +1110,7 @@ class FOGPRController(Controller):
             limit = self.query_clip * self._data_radius
             if nz > limit:
                 q *= limit / nz
-        _, var = self.gp.predict(q, out=out)
+        var = self._mean_command(q, out)
         if self.zero_anchor:
             out -= self._mu0
         if self.residual_progress == "neutral":
@@ -1042,29 +1137,44 @@ class FOGPRController(Controller):
         c *= w
         self._m2 += c
         if self.input_scaling != "none":
-            self._rescale_if_moved()
+            self._rescale_if_moved(self._m2, self.gp, c, self._z)
         np.divide(self._m2, self.gp._scale, out=c)
         c /= self.gp._scale
         self._data_radius = math.sqrt(float(c.sum()))
         self.gp.update(ds, dr)
+        fwd = self.forward_gp
+        if fwd is not None:
+            cr = self._cr
+            np.multiply(dr, dr, out=cr)
+            cr -= self._m2r
+            cr *= w
+            self._m2r += cr
+            if self.input_scaling != "none":
+                self._rescale_if_moved(self._m2r, fwd, cr, self._zr)
+            J = self.gp.jacobian_model
+            assert J is not None  # checked at construction
+            np.multiply(J.J, self._scale_col, out=self._jraw)  # Ĵ in raw feature units
+            fwd.set_weights(self._jraw)
+            fwd.update(dr, ds)
         self._refresh_anchor()
 
-    def _rescale_if_moved(self) -> None:
-        """Set the GP's input scale from the running δs statistics when it has moved by more
-        than ``rescale_ratio`` in any feature (or for the first pair)."""
-        c = self._c
+    def _rescale_if_moved(
+        self, m2: np.ndarray, gp: FOGPR, c: np.ndarray, scratch: np.ndarray
+    ) -> None:
+        """Set ``gp``'s input scale from the running mean square ``m2`` of its inputs when it
+        has moved by more than ``rescale_ratio`` in any entry (or for the first pair)."""
         if self.input_scaling == "isotropic":
-            c.fill(math.sqrt(float(self._m2.sum())))
+            c.fill(math.sqrt(float(m2.sum())))
         else:
-            np.sqrt(self._m2, out=c)
+            np.sqrt(m2, out=c)
         top = float(c.max())
         if not top > 0.0:
-            return  # no feature has moved yet: nothing to scale by
+            return  # no input has moved yet: nothing to scale by
         np.maximum(c, SCALE_FLOOR * top, out=c)
-        cur = self.gp._scale
+        cur = gp._scale
         if self._pairs > 1:
-            ratio = np.divide(c, cur, out=self._z)
+            ratio = np.divide(c, cur, out=scratch)
             hi, lo = float(ratio.max()), float(ratio.min())
             if hi <= self.rescale_ratio and lo >= 1.0 / self.rescale_ratio:
                 return
-        self.gp.set_input_scale(c)
+        gp.set_input_scale(c)

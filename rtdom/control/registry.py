@@ -43,7 +43,7 @@ def _make_fogpr(cfg: ControllerConfig, feature_dim: int, action_dim: int) -> Con
         mean_rate=c.mean_rate,
         mean_damping=c.mean_damping,
         mean_init_gain=c.mean_init_gain,
-        residual=c.residual,
+        residual=c.residual and c.residual_map == "inverse",
         method=c.method,
         refresh_every=c.refresh_every,
         check_every=c.check_every,
@@ -63,6 +63,7 @@ def _make_fogpr(cfg: ControllerConfig, feature_dim: int, action_dim: int) -> Con
         freeze_after=c.freeze_after,
         min_progress=c.min_progress,
         residual_progress=c.residual_progress,
+        residual_map=c.residual_map if c.residual else "inverse",
     )
 
 
