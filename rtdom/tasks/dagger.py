@@ -149,6 +149,7 @@ __all__ = [
     "DaggerResult",
     "EvalResult",
     "ExecInfo",
+    "PerceptionRefused",
     "action_errors",
     "check_cloth_config",
     "close_worker_sampler",
@@ -204,6 +205,11 @@ def default_config() -> Config:
 def _world_seed(seed: int, key: int, a: int, b: int) -> int:
     """A world seed from (run seed, purpose key, index, index); disjoint streams per key."""
     return int(np.random.SeedSequence([seed, key, a, b]).generate_state(1)[0])
+
+
+class PerceptionRefused(RuntimeError):
+    """Perception refused the frames an episode or problem needed (one line for the user:
+    typically a camera too small or a world that hides the cloth's markers)."""
 
 
 @dataclass(frozen=True)
@@ -495,9 +501,9 @@ def _run_episode(job: _EpisodeJob) -> _Batch:
     while len(b.S) < job.samples:
         attempts += 1
         if attempts > 4 * job.samples + 10:
-            raise RuntimeError(
+            raise PerceptionRefused(
                 f"perception refused {b.invalid} frames; collected {len(b.S)} of "
-                f"{job.samples} samples"
+                f"{job.samples} samples (is the camera large enough? --width/--height)"
             )
         if not sampler.world.is_finite():
             restarts += 1
@@ -777,7 +783,10 @@ def _run_problem(job: _ProblemJob) -> _ProblemRun:
         if run.reached >= job.targets:
             break
     if not run.P:
-        raise RuntimeError(f"problem {job.problem}: perception refused every frame")
+        raise PerceptionRefused(
+            f"problem {job.problem}: perception refused every frame "
+            "(is the camera large enough? --width/--height)"
+        )
     return run
 
 
@@ -960,7 +969,11 @@ def main_train(argv: list[str]) -> int:
         print(f"rtdom train forest: {_flag(exc)}", file=sys.stderr)
         return 2
     t0 = time.perf_counter()
-    res = run_dagger(cfg, tasks, params, workers=a.workers, ray_address=a.ray)
+    try:
+        res = run_dagger(cfg, tasks, params, workers=a.workers, ray_address=a.ray)
+    except PerceptionRefused as exc:
+        print(f"rtdom train forest: {exc}", file=sys.stderr)
+        return 1
     path = res.model.save(a.output)
     _print_table(res.iterations, sys.stdout)
     print(f"wrote {path} ({time.perf_counter() - t0:.1f} s)")
@@ -1000,6 +1013,9 @@ def main_eval(argv: list[str]) -> int:
     except ValueError as exc:  # ModelFileError is a ValueError
         print(f"rtdom eval forest: {_flag(exc)}", file=sys.stderr)
         return 2
+    except PerceptionRefused as exc:
+        print(f"rtdom eval forest: {exc}", file=sys.stderr)
+        return 1
     rep = Report(
         f"forest evaluation ({task.name})",
         {"model": a.model, "problems": a.problems, "seed": a.seed, "samples": res.samples},

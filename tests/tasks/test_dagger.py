@@ -208,6 +208,19 @@ def test_train_cli_takes_the_bandwidth_and_refuses_a_bad_one(
     assert not out.exists()
 
 
+def test_a_camera_too_small_for_perception_ends_training_with_one_line(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """At 160 × 120 px perception refuses every frame: one line naming the flags, exit 1,
+    no model file (it was a traceback)."""
+    out = tmp_path / "m.rtdom"
+    argv = ["--task", "bent", "-o", str(out), "--iterations", "1", "--samples", "4"]
+    assert main_train([*argv, "--width", "160", "--height", "120", "--workers", "1"]) == 1
+    err = capsys.readouterr().err
+    assert err.startswith("rtdom train forest: perception refused") and "--width" in err
+    assert len(err.strip().splitlines()) == 1 and not out.exists()
+
+
 def test_cli_refuses_a_bad_task_listing_the_valid_names(
     tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
