@@ -591,6 +591,19 @@ class FOGPR:
             out += self._mp
         return out, max(var, 0.0)
 
+    def _mean_progress(self, ds: np.ndarray) -> float:
+        """The Jacobian mean's command ``m = W·ds`` into ``_mp`` and the progress gradient
+        ``g = Ĵ_sᵀ(ds/c)`` into ``_g`` (``P(δr) = g·δr``); returns ``P(m)``, or 0 for other
+        means (then neither is written). Shared by :meth:`limit_residual` and
+        :meth:`neutralise_residual`; allocation-free."""
+        J = self.jacobian_model
+        if J is None:
+            return 0.0
+        x = np.divide(ds, self._scale, out=self._xs)
+        np.dot(self._W, x, out=self._mp)
+        np.dot(J.JT, x, out=self._g)
+        return float(np.dot(self._g, self._mp))
+
     def limit_residual(self, ds: np.ndarray, mu: np.ndarray, min_progress: float) -> bool:
         """Jacobian mean: keep the residual part of ``mu`` from undoing the mean's progress.
 
@@ -603,18 +616,10 @@ class FOGPR:
         True is returned; otherwise ``mu`` is unchanged (False). No-op for other means.
         Allocation-free; runs in ``act``.
         """
-        J = self.jacobian_model
-        if J is None:
-            return False
-        x = np.divide(ds, self._scale, out=self._xs)
-        m = self._mp
-        np.dot(self._W, x, out=m)
-        g = self._g
-        np.dot(J.JT, x, out=g)  # Ĵ_sᵀ x: P(δr) = g·δr
-        p0 = float(np.dot(g, m))
+        p0 = self._mean_progress(ds)
         if not p0 > 0.0:
             return False
-        r = self._resid
+        m, g, r = self._mp, self._g, self._resid
         np.subtract(mu, m, out=r)
         p1 = float(np.dot(g, r))
         if p0 + p1 >= min_progress * p0:
@@ -640,17 +645,9 @@ class FOGPR:
         keep. True when the residual had a progress component (``mu`` changed); no-op
         (False) for other means or when ``P(m) ≤ 0``. Allocation-free; runs in ``act``.
         """
-        J = self.jacobian_model
-        if J is None:
+        if not self._mean_progress(ds) > 0.0:
             return False
-        x = np.divide(ds, self._scale, out=self._xs)
-        m = self._mp
-        np.dot(self._W, x, out=m)
-        g = self._g
-        np.dot(J.JT, x, out=g)
-        if not float(np.dot(g, m)) > 0.0:
-            return False
-        r = self._resid
+        m, g, r = self._mp, self._g, self._resid
         np.subtract(mu, m, out=r)
         p1 = float(np.dot(g, r))
         if p1 == 0.0:

@@ -290,14 +290,20 @@ def test_constructor_names_bad_arguments() -> None:
         AdaptiveJacobianController(D, P, eta=ETA, max_step_m=MAX_STEP_M, relative_damping=-1.0)
 
 
-def test_min_progress_keeps_the_residual_from_undoing_the_mean() -> None:
-    """A residual that cancels the Jacobian's command (the near-goal stall: the GP learned
-    that small feature changes need no motion) is cut back until the Jacobian-predicted
-    progress is min_progress of the mean's own; a residual that helps is left alone."""
+def _jacobian_gp_of_20_pairs() -> FOGPR:
+    """A Jacobian-mean FOGPR that has learned 20 pairs of the plant (the residual tests)."""
     gp = FOGPR(D, P, mean="jacobian", sigma_rbf=0.01)
     S, R = random_pairs(20, seed=7)
     for ds, dr in zip(S, R, strict=True):
         gp.update(ds, dr)
+    return gp
+
+
+def test_min_progress_keeps_the_residual_from_undoing_the_mean() -> None:
+    """A residual that cancels the Jacobian's command (the near-goal stall: the GP learned
+    that small feature changes need no motion) is cut back until the Jacobian-predicted
+    progress is min_progress of the mean's own; a residual that helps is left alone."""
+    gp = _jacobian_gp_of_20_pairs()
     q = np.array([0.002, -0.001, 0.001, 0.0005])
     J, W = gp.jacobian, gp.weights
     assert J is not None
@@ -334,10 +340,7 @@ def test_neutral_residual_keeps_the_means_progress_and_the_gps_redirection() -> 
     """Issue 12, round 3: 'neutral' removes exactly the residual's component along the
     Jacobian-predicted progress g = Ĵᵀq, whether it cuts the progress (the attenuated inverse
     fit cancelling the mean) or adds to it; every component orthogonal to g is kept."""
-    gp = FOGPR(D, P, mean="jacobian", sigma_rbf=0.01)
-    S, R = random_pairs(20, seed=7)
-    for ds, dr in zip(S, R, strict=True):
-        gp.update(ds, dr)
+    gp = _jacobian_gp_of_20_pairs()
     q = np.array([0.002, -0.001, 0.001, 0.0005])
     J, W = gp.jacobian, gp.weights
     assert J is not None
