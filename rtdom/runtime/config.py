@@ -123,9 +123,10 @@ class LoopConfig:
         "period to about the arrival jitter)",
     )
     phase_quantile: float = param(
-        0.99,
+        0.95,
         "phase lock: start ticks after this fraction of the recent feature arrivals (the rest "
-        "are waited for up to feature_wait_ms)",
+        "are waited for up to feature_wait_ms); of the 90 kept, 0.99 is the latest, so one "
+        "late frame would move every tick for 3 s",
         gt=0.0,
         le=1.0,
     )

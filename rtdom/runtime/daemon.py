@@ -241,6 +241,9 @@ class Daemon:
         self._phase_seq = s.seq
         self.phase.observe(s.recv_ns)
         self.clock.shift_phase(self.phase.correction_ns(self.clock.next_slot_ns()))
+        # Periodic: most arrivals within the frame wait of each other (a steady camera; a
+        # stream slower than the loop or irregular spreads over the period).
+        self.loop.frames_periodic = self.phase.spread_ns < self.loop.feature_wait_ns
 
     # -- slack work ------------------------------------------------------------------------
 

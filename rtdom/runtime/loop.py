@@ -164,6 +164,12 @@ class ControllerLoop:
         self.max_feature_age_ns = round(cfg.loop.feature_max_age_s * 1e9)
         self.servo_loss_ns = round(servo_loss_s * 1e9)
         self.feature_wait_ns = round(cfg.loop.feature_wait_ms * 1e6) if wait_for_features else 0
+        #: An unread frame older than this at tick start is last period's (half a period)
+        #: [ns]; the read stage then waits for the due one (:meth:`_newest_sample`).
+        self.stale_frame_ns = cfg.loop.period_ns // 2
+        #: Frames arrive once per period at a steady phase (set each tick by the daemon's
+        #: phase lock); only then does the read stage wait past last period's frame.
+        self.frames_periodic = False
         #: The mode machine: enabled / stopped, hold command, fault latch, servo command.
         self.modes = ModeMachine(
             goal_free=bool(controller.goal_free), servo_loss_ns=self.servo_loss_ns
@@ -448,7 +454,23 @@ class ControllerLoop:
         """
         sample = self.features.latest()
         seen = self._read_seq
-        if self.feature_wait_ns > 0 and self.started and (sample is None or sample.seq == seen):
+        wait = self.feature_wait_ns > 0 and self.started
+        if wait and sample is not None and sample.seq != seen:
+            # With frames at the loop's rate, an unread frame received more than half a
+            # period ago came after the last tick's read: it is last period's frame, and
+            # this period's is due now. Taking the old one would leave the new one for the
+            # next tick, and every tick after would do the same (a chain of frames each a
+            # period late that the phase lock cannot see: they arrive where it expects
+            # them). So wait for the due one too. Not with irregular frames: none may be due.
+            wait = (
+                self.frames_periodic
+                and sample.recv_ns > 0
+                and self._now - sample.recv_ns > self.stale_frame_ns
+            )
+            seen = sample.seq
+        elif wait:
+            wait = sample is None or sample.seq == seen
+        if wait:
             # The phase lock places the tick just after the frame is due; a frame that is
             # a little late is waited for (bounded, inside the read budget) rather than
             # left for the next tick, a whole period later.

@@ -17,16 +17,25 @@ Where in the spread to start (the daemon's ``loop.phase_quantile``, ``loop.phase
 ``loop.feature_wait_ms``): a frame that is in before the tick waits for the tick's start; one
 that comes during the read stage's bounded wait is taken the moment it arrives; one later
 than the wait is a period late. So the tick starts *before* most arrivals and the wait spans
-the late tail: the shipped 0.99 quantile, −3 ms and a 7 ms wait cover arrivals up to 4 ms
-after the 99 % point, and frames in the bulk are waited for, not waited on. Measured on the
+the late tail: the shipped 0.95 quantile, −3 ms and a 7 ms wait cover arrivals up to 4 ms
+after the 95 % point, and frames in the bulk are waited for, not waited on. Measured on the
 2-core machine (``tools/bench_loop.py --seconds 40 --rt-priority 50 --camera markers``,
 alternated on an idle machine, 2026-12-18): ``feature_to_command`` p50 2.2 / 3.6 ms and p99
 5.5 / 5.3 ms, against 4.3 / 5.2 ms and 8.5 / 8.5 ms with the earlier setting (0.95, +0.5 ms
 after it, 5 ms wait), which started every tick after nearly every frame and so added the
-whole spread of the arrivals (about 6 ms) to the typical frame; 120 s back to back: p99 8.3
-against 10.3 ms. The cost: a frame later than the wait's end (4 ms after the 99 % point of the
-last 3 s) waits a whole period. In one 120 s run with the machine disturbed, frames came 5-13 ms
-early for 20 s and the lock, at 0.5 ms per tick, lagged: p99 16.6 ms that run.
+whole spread of the arrivals (about 6 ms) to the typical frame.
+
+Why 0.95 and not the 0.99 of 2026-12-18 to 12-25: with the 90-sample window the 0.99
+quantile is the latest arrival of the last 3 s, and the simulated camera sends a few frames
+7-13 ms late (a long physics chunk; 4-9 in a 40 s run). Each of them put the ticks ~7 ms after
+the bulk for 3 s, so every other frame waited for the tick. The 0.95 quantile ignores up to
+four such frames per window. Five 40 s runs each, alternated (2026-12-25):
+``feature_to_command`` p99 5.9-7.6 ms against 8.1-10.9 ms. With it goes the read stage's rule
+for last period's frame (:meth:`rtdom.runtime.loop.ControllerLoop._newest_sample`), without
+which a late frame can start a chain of frames each taken a period late; the daemon enables
+the rule while :attr:`spread_ns` is under the frame wait (``frames_periodic``), so an
+irregular stream is not waited on. Five more runs of that build: p99 2.3-2.9 ms, 0 misses.
+The cost of any setting: a frame later than the wait's end waits a whole period.
 
 Why learned rather than a fixed lead: the spread of the arrival phase is a property of the
 machine and its load (measured on the 2-core development machine: with the daemon under

@@ -350,3 +350,46 @@ def test_events_and_modes_are_the_shared_enums_end_to_end() -> None:
     assert EventKind.GOAL_ACCEPTED in kinds and EventKind.DEADLINE_MISS in kinds
     assert all(isinstance(k, EventKind) for k in kinds), kinds
     assert [event_message(e).kind for e in loop.events] == kinds
+
+
+def test_last_periods_frame_is_skipped_for_the_due_one_that_follows_it() -> None:
+    # A frame that came just after the last tick's read is unread at the next tick but a
+    # period old. Taking it would leave the frame due now to the tick after, and so on: every
+    # tick a period late, while the frames arrive where the phase lock expects them (measured
+    # on the 2-core machine: `feature_to_command` p50 ~10 ms for 10-15 s stretches). The loop
+    # waits for the due frame and takes that one; if none comes, it takes the old one. Only
+    # with periodic frames (the daemon's phase lock says so): with an irregular stream the
+    # old frame is taken at once, since no frame may be due.
+    now, perf = FakeTime(), FakeTime()
+    features, link = FrameQueue(now, perf), Link(now)
+    cfg = Config()
+    loop, clock = waiting_loop(cfg, features, link, now, perf)
+    loop.frames_periodic = True
+    features.arrive()
+    loop.tick(clock.tick())
+    assert loop.set_goal(Goal.single(np.ones(DIM), 0.01)) is None
+    features.arrive()
+    loop.tick(clock.tick())
+    features.arrive()  # after that tick's read: a period old at the next tick's start
+    old_seq = features.sample.seq
+    features.waits.clear()
+    features.pending = 0  # this period's frame comes 2 ms into the wait
+    out = loop.tick(clock.tick())
+    assert features.waits == [old_seq]
+    assert features.sample.seq == old_seq + 1 and out.wait_ns == features.delay_ns
+    assert out.hold is HoldReason.NONE and loop.pairs.last_seq == old_seq + 1
+    # The camera dropped the due frame: after the bounded wait the old one is still used.
+    features.arrive()
+    old_seq = features.sample.seq
+    features.waits.clear()
+    out = loop.tick(clock.tick())
+    assert features.waits == [old_seq] and out.hold is HoldReason.NONE
+    assert loop.pairs.last_seq == old_seq
+    # Irregular frames: last period's frame is taken without a wait.
+    loop.frames_periodic = False
+    features.arrive()
+    old_seq = features.sample.seq
+    features.waits.clear()
+    features.pending = 0
+    out = loop.tick(clock.tick())
+    assert features.waits == [] and loop.pairs.last_seq == old_seq

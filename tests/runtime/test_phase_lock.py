@@ -9,6 +9,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from rtdom.runtime.config import LoopConfig
 from rtdom.runtime.phase import ArrivalPhaseLock
 
 PERIOD_NS = 33_333_333
@@ -83,20 +84,46 @@ def waited_latency_ns(arrivals: np.ndarray, slots: np.ndarray, wait_ns: float) -
     return np.where(late <= 0, -late, np.where(late <= wait_ns, 0.0, PERIOD_NS - late))
 
 
+def shipped() -> tuple[float, int, float]:
+    """The daemon's shipped phase-lock setting: quantile, lead [ns], frame wait [ns]."""
+    loop = LoopConfig()
+    return loop.phase_quantile, round(loop.phase_lead_ms * 1e6), loop.feature_wait_ms * 1e6
+
+
 def test_a_negative_lead_with_a_longer_wait_takes_frames_on_arrival() -> None:
-    """The shipped setting (0.99, −3 ms, 7 ms wait) against the one before (0.95, +0.5 ms,
-    5 ms), on arrivals spread like the 2-core machine's (about 6 ms from p1 to p99): a third
-    of the frames are taken the moment they arrive, the rest wait less, and the late tail
-    stays inside the wait, so both the typical and the p99 latency drop."""
+    """The shipped setting (0.95, −3 ms, 7 ms wait) against the one of session 3 (0.95,
+    +0.5 ms, 5 ms), on arrivals spread like the 2-core machine's (about 6 ms from p1 to p99):
+    a third of the frames are taken the moment they arrive, the rest wait less, and the late
+    tail stays inside the wait, so both the typical and the p99 latency drop."""
+    quantile, lead_ns, wait_ns = shipped()
     rng = np.random.default_rng(4)
     jitter = rng.normal(0.0, 1.5e6, size=1800)
-    _, a_new, s_new = run_lock(12e6, jitter, quantile=0.99, margin_ns=-3_000_000)
+    _, a_new, s_new = run_lock(12e6, jitter, quantile=quantile, margin_ns=lead_ns)
     _, a_old, s_old = run_lock(12e6, jitter, quantile=0.95, margin_ns=500_000)
-    new = waited_latency_ns(a_new[300:], s_new[300:], 7e6)
+    new = waited_latency_ns(a_new[300:], s_new[300:], wait_ns)
     old = waited_latency_ns(a_old[300:], s_old[300:], 5e6)
     assert np.mean(new == 0.0) > 0.25 > 0.05 > np.mean(old == 0.0)
     assert np.percentile(new, 99) < 0.8 * np.percentile(old, 99)
     assert np.percentile(new, 50) < 0.5 * np.percentile(old, 50)
+
+
+def test_a_few_late_frames_do_not_move_the_ticks_of_all_the_others() -> None:
+    """One frame in 150 comes 10 ms late (the simulated camera does this when its physics
+    chunk runs long; measured: 4-9 such frames in a 40 s run). With a 90-frame window the
+    0.99 quantile is the latest arrival, so each late frame put the tick 7 ms after the
+    bulk for 3 s and every other frame waited for it; the shipped 0.95 quantile ignores the
+    few and keeps the bulk taken on arrival (session 6's change, measured on recorded runs:
+    `tools/phase_replay.py`)."""
+    quantile, lead_ns, wait_ns = shipped()
+    rng = np.random.default_rng(5)
+    jitter = rng.normal(0.0, 0.5e6, size=1800)
+    jitter[::150] += 10e6
+    _, a_new, s_new = run_lock(12e6, jitter, quantile=quantile, margin_ns=lead_ns)
+    _, a_max, s_max = run_lock(12e6, jitter, quantile=0.99, margin_ns=lead_ns)
+    new = waited_latency_ns(a_new[300:], s_new[300:], wait_ns)
+    old = waited_latency_ns(a_max[300:], s_max[300:], wait_ns)
+    assert np.percentile(new, 99) < 2e6 < 6e6 < np.percentile(old, 99)
+    assert np.median(new) < 0.5e6 and np.median(old) > 2e6
 
 
 def test_follows_a_camera_whose_clock_drifts() -> None:
