@@ -5,11 +5,12 @@ from __future__ import annotations
 
 import collections
 import dataclasses
-import importlib.util
 import json
 import logging
 import math
+from collections.abc import Callable
 from pathlib import Path
+from types import ModuleType
 
 import numpy as np
 import pytest
@@ -36,7 +37,6 @@ from rtdom.transport.channels import ServoCommand
 from rtdom.vocabulary import DaemonMode, EventKind
 
 CONFIG = Path(__file__).resolve().parents[2] / "configs" / "forest_bent.toml"
-TRACKING_TOOL = Path(__file__).resolve().parents[2] / "tools" / "forest_tracking.py"
 D = 8  # synthetic feature dimension of the pure-loop tests
 GAIN = 0.3
 #: Offsets of the synthetic policy's targets from the home TCPs [m]: inside the envelope,
@@ -387,12 +387,9 @@ def test_forest_keeps_the_cloth_bent_while_the_human_moves(bent_config: Config) 
 
 
 def test_forest_tracking_tool_reports_the_policy_against_holding(
-    bent_config: Config, tmp_path: Path
+    bent_config: Config, tmp_path: Path, load_tool: Callable[[str], ModuleType]
 ) -> None:
-    spec = importlib.util.spec_from_file_location("forest_tracking", TRACKING_TOOL)
-    assert spec is not None and spec.loader is not None
-    tool = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(tool)
+    tool = load_tool("forest_tracking")
     out = tmp_path / "tracking.json"
     model = bent_config.controller.forest.model_path
     argv = [model, "--ticks", "30", "--transit", "5", "--json", str(out)]

@@ -8,25 +8,16 @@ a period late; the shipped rule takes them on arrival.
 
 from __future__ import annotations
 
-import importlib.util
-from pathlib import Path
+from collections.abc import Callable
 from types import ModuleType
 
 import numpy as np
 
-TOOL = Path(__file__).resolve().parents[2] / "tools" / "phase_replay.py"
 
-
-def load_tool() -> ModuleType:
-    spec = importlib.util.spec_from_file_location("phase_replay", TOOL)
-    assert spec is not None and spec.loader is not None
-    tool = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(tool)
-    return tool
-
-
-def test_one_late_frame_starts_a_chain_only_without_the_skip() -> None:
-    tool = load_tool()
+def test_one_late_frame_starts_a_chain_only_without_the_skip(
+    load_tool: Callable[[str], ModuleType],
+) -> None:
+    tool = load_tool("phase_replay")
     rng = np.random.default_rng(0)
     k = np.arange(1200)
     recv = (k * tool.PERIOD_NS + 12_000_000 + rng.normal(0.0, 0.3e6, k.size)).astype(np.int64)

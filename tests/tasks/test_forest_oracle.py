@@ -2,21 +2,10 @@
 
 from __future__ import annotations
 
-import importlib.util
-from pathlib import Path
+from collections.abc import Callable
 from types import ModuleType
 
 import pytest
-
-TOOL = Path(__file__).resolve().parents[2] / "tools" / "forest_oracle.py"
-
-
-def _tool() -> ModuleType:
-    spec = importlib.util.spec_from_file_location("forest_oracle", TOOL)
-    assert spec is not None and spec.loader is not None
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
 
 
 def _table(out: str) -> list[list[str]]:
@@ -24,9 +13,14 @@ def _table(out: str) -> list[list[str]]:
 
 
 def test_oracle_study_prints_errors_for_each_training_size(
-    capsys: pytest.CaptureFixture[str],
+    capsys: pytest.CaptureFixture[str], load_tool: Callable[[str], ModuleType]
 ) -> None:
-    assert _tool().main(["--episodes", "2", "--test-episodes", "1", "--samples", "8"]) == 0
+    assert (
+        load_tool("forest_oracle").main(
+            ["--episodes", "2", "--test-episodes", "1", "--samples", "8"]
+        )
+        == 0
+    )
     table = _table(capsys.readouterr().out)
     fitted = [r for r in table if r[0] == "2"]
     assert {(r[1], r[2]) for r in fitted} == {("forest", "hands"), ("knn5", "hands")}
@@ -37,10 +31,10 @@ def test_oracle_study_prints_errors_for_each_training_size(
 
 
 def test_how_study_adds_the_paper_forest_and_the_linear_fit_on_the_feature(
-    capsys: pytest.CaptureFixture[str],
+    capsys: pytest.CaptureFixture[str], load_tool: Callable[[str], ModuleType]
 ) -> None:
     argv = ["--episodes", "2", "--test-episodes", "1", "--samples", "6", "--how"]
-    assert _tool().main(argv) == 0
+    assert load_tool("forest_oracle").main(argv) == 0
     fitted = {(r[1], r[2]): float(r[3]) for r in _table(capsys.readouterr().out) if r[0] == "2"}
     assert set(fitted) == {
         ("forest", "hands"),
