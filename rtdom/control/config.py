@@ -18,6 +18,7 @@ from rtdom.control.dictionary import DEFAULT_MAX_ITER, DEFAULT_SPARSITY, DEFAULT
 from rtdom.control.fogpr import (
     DEFAULT_CHECK_EVERY,
     DEFAULT_DRIFT_TOL,
+    DEFAULT_LAG_TICKS,
     DEFAULT_MEAN_DAMPING,
     DEFAULT_REFRESH_EVERY,
     MIN_SIGMA_N,
@@ -29,6 +30,7 @@ from rtdom.control.fogpr import (
     ProgressName,
     ResidualMapName,
     ScalingName,
+    TargetName,
 )
 from rtdom.schema import param
 
@@ -187,6 +189,27 @@ class FOGPRConfig:
         "paper's H; residual δr − W·δs) or 'forward' (δr ↦ δs; residual δs − Ĵ·δr, the "
         "command one Newton step on Ĵ·δr + g(δr) = η·(s* − s) from the Jacobian's)",
     )
+    #: Issue 12, round 5: the round-3 cause is that δs_t holds the sheet's delayed answer to
+    #: earlier commands, which δr_t does not explain; 'lag_filtered' pairs δs_t with the
+    #: command it answers, Σ a_k δr_{t−k}, the weights fitted online on δs ≈ Σ a_k Ĵ·δr_{t−k}
+    #: (clipped ≥ 0, sum 1: a weighted average of recent commands; ≈ the tick's own command
+    #: for an object that answers within the tick). The mean keeps the tick's own pair.
+    #: Not the default: on the sheet's tuning seeds (tools/eval_tuning.py) it made 22/24, t50
+    #: 2.77 s (the default 24/24, 2.15 s): in closed loop the commands are nearly collinear,
+    #: so the weights are poorly identified and land on corners (README, round 5).
+    residual_target: TargetName = param(
+        "command",
+        "'jacobian' mean, inverse map: the δr the residual GP pairs with δs_t: 'command' (the "
+        "tick's δr_t, the paper's pair) or 'lag_filtered' (Σ a_k δr_{t−k} over lag_ticks "
+        "commands, weights fitted online from δs ≈ Σ a_k Ĵ·δr_{t−k}, clipped at 0, sum 1)",
+    )
+    lag_ticks: int = param(
+        DEFAULT_LAG_TICKS,
+        "residual_target = 'lag_filtered': commands in the lag filter (the tick's and the "
+        "lag_ticks − 1 before it; the sheet answers over about 3 ticks)",
+        ge=1,
+        le=30,
+    )
     residual: bool = param(
         True,
         "false: the GP keeps no points and FO-GPR is its mean function alone (with mean = "
@@ -332,6 +355,13 @@ class ControllerConfig:
             raise ValueError(
                 "fogpr.residual_map: 'forward' needs mean = 'jacobian' (the forward map's "
                 f"linear part is its Broyden Ĵ; got mean = {self.fogpr.mean!r})"
+            )
+        if self.fogpr.residual_target == "lag_filtered" and (
+            self.fogpr.mean != "jacobian" or self.fogpr.residual_map != "inverse"
+        ):
+            raise ValueError(
+                "fogpr.residual_target: 'lag_filtered' needs mean = 'jacobian' (its weights are "
+                "fitted through the Broyden Ĵ) and residual_map = 'inverse'"
             )
         if self.fogpr.mean == "jacobian" and self.fogpr.mean_init_gain == 0.0:
             raise ValueError(

@@ -140,6 +140,9 @@ __all__ = [
     "ResidualMapName",
     "SCALE_FLOOR",
     "ScalingName",
+    "TargetName",
+    "DEFAULT_LAG_TICKS",
+    "LAG_RIDGE",
     "rbf_row",
 ]
 
@@ -149,6 +152,7 @@ ForgettingName = Literal["selective", "fifo"]
 ScalingName = Literal["none", "isotropic", "per_feature"]
 ProgressName = Literal["limit", "neutral"]
 ResidualMapName = Literal["inverse", "forward"]
+TargetName = Literal["command", "lag_filtered"]
 
 #: Paper, "Nonlinear DOM controller based on GPR": maximum Gram size M.
 PAPER_MAX_SIZE = 300
@@ -191,6 +195,15 @@ JACOBIAN_MIN_STEP_M = 1e-6
 #: Controller: re-standardise the GP's inputs when a feature's running scale has moved by
 #: more than this factor since the last rescale (each rescale rebuilds the factor, O(M³)).
 DEFAULT_RESCALE_RATIO = 1.25
+#: Controller, ``residual_target = "lag_filtered"``: commands in the lag filter (the sheet
+#: answers a command over about three ticks: forward R² of one feature 0.39 from the tick's
+#: δr, 0.88 from δr of t−2..t; issue 12, round 3). The weights are fitted, so an object that
+#: answers within the tick gets weight ≈ 1 on the tick's own command whatever this is.
+DEFAULT_LAG_TICKS = 3
+#: Controller, lag filter: ridge of the weights' normal equations toward "all on the tick's
+#: own command", relative to their mean diagonal (only decides directions the data leave
+#: open, as at the first pairs).
+LAG_RIDGE = 1e-3
 #: Controller: a feature's scale is at least this fraction of the largest one, so a feature
 #: that (almost) never moves does not blow up the scaled distances.
 SCALE_FLOOR = 1e-6
@@ -513,19 +526,23 @@ class FOGPR:
             return 0
         return int(np.argmax(self._rowsum[self._cur][: self._n]))
 
-    def update(self, ds: np.ndarray, dr: np.ndarray) -> None:
+    def update(self, ds: np.ndarray, dr: np.ndarray, mean_dr: np.ndarray | None = None) -> None:
         """Add the pair (``ds`` [feature units], ``dr`` [δr units]); forget one point if full.
 
+        ``mean_dr``: the target of the mean's update (LMS or Broyden) when it differs from the
+        GP's ``dr`` (the controller's ``residual_target = "lag_filtered"`` fits the residual
+        on a lag-filtered command and keeps the mean on the tick's own); default ``dr``.
         Runs after the control tick's write. Raises :class:`ControllerInputError` (state
         unchanged) on a wrong shape or a non-finite value.
         """
         x = check_vector("ds", ds, self.input_dim)
         y = check_vector("dr", dr, self.output_dim)
+        ym = y if mean_dr is None else check_vector("mean_dr", mean_dr, self.output_dim)
         x = np.divide(x, self._scale, out=self._xs)
         if self.mean == "linear":
             if self.learn_mean:
-                self._update_mean(x, y)
-        elif self.jacobian_model is not None and self.jacobian_model.update(x, y):
+                self._update_mean(x, ym)
+        elif self.jacobian_model is not None and self.jacobian_model.update(x, ym):
             self.jacobian_model.solve(self._W)  # zero W if singular: the GP alone then
         if not self.residual:
             self._updates += 1
@@ -928,6 +945,32 @@ class FOGPRController(Controller):
       command is one Newton step on the forward model (module docstring); needs the
       Jacobian mean and a ``gp`` built with ``residual = False`` (the registry does that).
 
+    - ``residual_target`` (issue 12, round 5): the output the residual GP is paired with.
+      ``"command"``: the tick's commanded ``δr`` (the paper's pair). ``"lag_filtered"``: the
+      lag-filtered command ``δr̄_t = Σ_k a_k δr_{t−k}`` (``k < lag_ticks``), the effective
+      motion that produced ``δs_t``. Why: an object that answers a command over several ticks
+      makes ``δs_t`` carry motion that ``δr_t`` does not explain, and the inverse regression
+      of ``δr`` on ``δs`` is attenuated toward no motion (regression dilution; the sheet's
+      residual shrank the command to ~0.55 of the mean's). The weights ``a`` are the least
+      squares fit of ``δs_t ≈ Σ_k a_k Ĵ·δr_{t−k}`` (Broyden's ``Ĵ`` before the pair's update,
+      scaled units; normal equations with forgetting over about ``M`` pairs, a
+      :data:`LAG_RIDGE` toward ``a = e₀``), clipped at 0 and normalised to sum 1, so ``δr̄`` is
+      a weighted average of recent commands, equal to the command in a steady motion (the
+      GP's answer is then still the command to give), and an object that answers within the
+      tick gets ``a ≈ e₀``, the paper's pair. The ``Ĵ`` of the fit is the one from before
+      pair ``t − K + 1`` (a ring of ``K − 1`` copies): Broyden's step fits each new pair by
+      half, so a ``Ĵ`` that has seen ``δr_{t−k}`` carries ``δs_{t−k}`` into ``Ĵ·δr_{t−k}``
+      and, through a lagged object's autocorrelation, gives lag ``k`` a spurious weight
+      (white commands, response (0.2, 0.5, 0.3): fitted (0.14, 0.86, 0) with the current
+      ``Ĵ``, (0.26, 0.49, 0.25) with the delayed one). The Jacobian mean keeps learning from
+      the tick's own pair (it is the Jacobian servo's law; fitted on ``δr̄`` too it made the
+      sheet's tuning seeds 22/24, t50 7.75 s). Needs ``residual_map = "inverse"``. Not the
+      default: in closed loop the commands are nearly collinear from tick to tick (cosine
+      0.82–0.99), so only the weights' sum is well identified; the fit lands on corners
+      (all weight on lag 1 or 2 on the sheet, and drifted to 0.64 on lag 2 late in a towel
+      episode that answers within the tick), and the sheet's tuning seeds got slower (README,
+      "What made FO-GPR win where it lost", round 5).
+
     ``zero_anchor``: command ``μ(q) − μ(0)`` instead of ``μ(q)``. For a quasi-static object
     no feature change needs no motion, H(0) = 0; the GP's mean at 0 is not exactly zero once
     it has data (a residual of the fit), and without the anchor that bias is commanded every
@@ -958,8 +1001,18 @@ class FOGPRController(Controller):
         min_progress: float = 0.0,
         residual_progress: ProgressName = "limit",
         residual_map: ResidualMapName = "inverse",
+        residual_target: TargetName = "command",
+        lag_ticks: int = DEFAULT_LAG_TICKS,
     ) -> None:
         super().__init__(feature_dim, action_dim, max_step_m=max_step_m)
+        if residual_target not in ("command", "lag_filtered"):
+            raise ValueError(
+                f"residual_target: must be 'command' or 'lag_filtered' (got {residual_target!r})"
+            )
+        if not 1 <= lag_ticks <= 30:
+            raise ValueError(f"lag_ticks: must be in [1, 30] (got {lag_ticks})")
+        if residual_target == "lag_filtered" and residual_map != "inverse":
+            raise ValueError("residual_target: 'lag_filtered' needs residual_map = 'inverse'")
         if residual_map not in ("inverse", "forward"):
             raise ValueError(f"residual_map: must be 'inverse' or 'forward' (got {residual_map!r})")
         check_positive("eta", eta)
@@ -989,6 +1042,28 @@ class FOGPRController(Controller):
                 f"(feature_dim, action_dim) = ({feature_dim}, {action_dim})"
             )
         self.residual_map: ResidualMapName = residual_map
+        self.residual_target: TargetName = residual_target
+        self.lag_ticks = int(lag_ticks)
+        if residual_target == "lag_filtered" and gp.jacobian_model is None:
+            raise ValueError("residual_target: 'lag_filtered' needs a gp with mean = 'jacobian'")
+        K = self.lag_ticks
+        self._hist = np.zeros((K, action_dim))  # ring of the last K commands [m]
+        self._hist_at = 0  # row of the newest command
+        self._lag_u = np.zeros((K, feature_dim))  # Ĵ·δr_{t−k}, scaled units
+        # Ĵ (scaled) before each of the last K − 1 pairs: the weights are fitted through the
+        # oldest, which has seen none of the pairs in the filter (module docstring).
+        self._lag_J = np.zeros((max(K - 1, 1), feature_dim, action_dim))
+        self._lag_J_at = 0
+        self._lag_J_n = 0
+        self._lag_G = np.zeros((K, K))  # normal equations of the weights, with forgetting
+        self._lag_h = np.zeros(K)
+        self._lag_gg = np.zeros((K, K))
+        self._lag_hh = np.zeros(K)
+        self._lag_L = np.zeros((K, K))  # Cholesky scratch
+        self._lag_a = np.zeros(K)  # the weights a_k
+        self._lag_a[0] = 1.0
+        self._ys = np.zeros(feature_dim)
+        self._drbar = np.zeros(action_dim)
         #: ``residual_map = "forward"``: the GP of the forward map ``δr ↦ δs`` with the
         #: Broyden ``Ĵ`` (raw units) as its fixed linear mean, so it models ``δs − Ĵ·δr``.
         self.forward_gp: FOGPR | None = None
@@ -1091,6 +1166,13 @@ class FOGPRController(Controller):
         self._m2r.fill(0.0)
         if self.forward_gp is not None:
             self.forward_gp.reset()
+        self._hist.fill(0.0)
+        self._hist_at = 0
+        self._lag_J_n = 0
+        self._lag_G.fill(0.0)
+        self._lag_h.fill(0.0)
+        self._lag_a.fill(0.0)
+        self._lag_a[0] = 1.0
         self._pairs = 0
         self._data_radius = 0.0
         self._refresh_anchor()
@@ -1138,7 +1220,10 @@ class FOGPRController(Controller):
         np.divide(self._m2, self.gp._scale, out=c)
         c /= self.gp._scale
         self._data_radius = math.sqrt(float(c.sum()))
-        self.gp.update(ds, dr)
+        if self.residual_target == "lag_filtered":
+            self.gp.update(ds, self._lag_filter(ds, dr), mean_dr=dr)
+        else:
+            self.gp.update(ds, dr)
         fwd = self.forward_gp
         if fwd is not None:
             cr = self._cr
@@ -1154,6 +1239,79 @@ class FOGPRController(Controller):
             fwd.set_weights(self._jraw)
             fwd.update(dr, ds)
         self._refresh_anchor()
+
+    @property
+    def lag_weights(self) -> np.ndarray:
+        """The lag filter's weights ``a_k`` (a copy; ``a₀`` on the tick's own command; ``e₀``
+        unless ``residual_target = "lag_filtered"`` has learned pairs)."""
+        return self._lag_a.copy()
+
+    def _lag_filter(self, ds: np.ndarray, dr: np.ndarray) -> np.ndarray:
+        """Push ``dr``, refit the weights on the pair and return ``δr̄ = Σ a_k δr_{t−k}``.
+
+        Allocation-free (K ≤ 30: the K × K solve is a Python Cholesky on preallocated
+        arrays). Runs in :meth:`_learn` before the GP's update (so with Ĵ before this pair).
+        """
+        K = self.lag_ticks
+        H, U = self._hist, self._lag_u
+        self._hist_at = at = (self._hist_at - 1) % K
+        H[at] = dr
+        J = self.gp.jacobian_model
+        assert J is not None  # checked at construction
+        a = self._lag_a
+        if K == 1:
+            return dr
+        # Ĵ before pair t−K+1: Broyden's normalised step fits each new pair by half, so a Ĵ
+        # that has seen δr_{t−k} would carry that pair's own δs_{t−k} into Ĵ·δr_{t−k}, and
+        # through the lagged plant's autocorrelation give lag k a spurious weight.
+        ring = self._lag_J
+        slots = ring.shape[0]
+        oldest = ring[self._lag_J_at] if self._lag_J_n >= slots else J.J
+        for k in range(K):
+            np.dot(oldest, H[(at + k) % K], out=U[k])
+        ring[self._lag_J_at] = J.J  # J.J: Ĵ before this pair's update
+        self._lag_J_at = (self._lag_J_at + 1) % slots
+        self._lag_J_n += 1
+        y = np.divide(ds, self.gp._scale, out=self._ys)
+        beta = 1.0 - 1.0 / self.gp.max_size  # forget over about M pairs, as the scale
+        G, h = self._lag_G, self._lag_h
+        G *= beta
+        np.dot(U, U.T, out=self._lag_gg)
+        G += self._lag_gg
+        h *= beta
+        np.dot(U, y, out=self._lag_hh)
+        h += self._lag_hh
+        ridge = LAG_RIDGE * float(np.trace(G)) / K
+        if ridge > 0.0:
+            # (G + ridge·I) a = h + ridge·e₀ by Cholesky, in place
+            L = self._lag_L
+            L[...] = G
+            for i in range(K):
+                L[i, i] += ridge
+            for j in range(K):
+                v = float(L[j, j]) - sum(float(L[j, m]) ** 2 for m in range(j))
+                L[j, j] = v = math.sqrt(v)
+                for i in range(j + 1, K):
+                    L[i, j] = (float(L[i, j]) - sum(float(L[i, m] * L[j, m]) for m in range(j))) / v
+            for i in range(K):
+                b = float(h[i]) + (ridge if i == 0 else 0.0)
+                a[i] = (b - sum(float(L[i, m] * a[m]) for m in range(i))) / float(L[i, i])
+            for i in range(K - 1, -1, -1):
+                a[i] = (float(a[i]) - sum(float(L[m, i] * a[m]) for m in range(i + 1, K))) / float(
+                    L[i, i]
+                )
+            np.maximum(a, 0.0, out=a)
+            total = float(a.sum())
+            if total > 0.0:
+                a *= 1.0 / total
+            else:
+                a.fill(0.0)
+                a[0] = 1.0
+        out = self._drbar
+        out.fill(0.0)
+        for k in range(K):
+            blas.daxpy(H[(at + k) % K], out, a=float(a[k]))
+        return out
 
     def _rescale_if_moved(
         self, m2: np.ndarray, gp: FOGPR, c: np.ndarray, scratch: np.ndarray

@@ -64,6 +64,8 @@ def _make_fogpr(cfg: ControllerConfig, feature_dim: int, action_dim: int) -> Con
         min_progress=c.min_progress,
         residual_progress=c.residual_progress,
         residual_map=c.residual_map if c.residual else "inverse",
+        residual_target=c.residual_target,
+        lag_ticks=c.lag_ticks,
     )
 
 

@@ -13,7 +13,7 @@ import tracemalloc
 import numpy as np
 import pytest
 
-from rtdom.control.fogpr import FOGPR, MeanName, ProgressName, ResidualMapName
+from rtdom.control.fogpr import FOGPR, MeanName, ProgressName, ResidualMapName, TargetName
 from rtdom.control.synthetic import clustered_stream
 
 M = 300
@@ -116,22 +116,27 @@ def _measure(step, n: int) -> tuple[int, int]:  # type: ignore[no-untyped-def]
 
 
 @pytest.mark.parametrize(
-    ("residual", "progress", "residual_map"),
+    ("residual", "progress", "residual_map", "target"),
     [
-        (True, "limit", "inverse"),
-        (False, "limit", "inverse"),
-        (True, "neutral", "inverse"),
-        (False, "limit", "forward"),
+        (True, "limit", "inverse", "command"),
+        (False, "limit", "inverse", "command"),
+        (True, "neutral", "inverse", "command"),
+        (False, "limit", "forward", "command"),
+        (True, "limit", "inverse", "lag_filtered"),
     ],
 )
 def test_controller_with_the_jacobian_mean_does_not_allocate(
-    residual: bool, progress: ProgressName, residual_map: ResidualMapName
+    residual: bool,
+    progress: ProgressName,
+    residual_map: ResidualMapName,
+    target: TargetName,
 ) -> None:
     """act and learn with mean = "jacobian" (Broyden step, the p × p solve of W after every
     pair, rescales that re-express Ĵ) and per-feature scaling, GP on and off, with the
     residual's progress guard (min_progress = 0.5) or its progress-neutral projection, and
     with the residual fitted on the forward map (a second GP δr ↦ δs with Ĵ as its mean,
-    its own input scale, and the Newton step of the command)."""
+    its own input scale, and the Newton step of the command), and with the residual paired
+    with the lag-filtered command (the weights' K × K solve after every pair)."""
     from rtdom.control.fogpr import FOGPRController
 
     d, p = 4, 6
@@ -153,6 +158,7 @@ def test_controller_with_the_jacobian_mean_does_not_allocate(
         min_progress=0.5,
         residual_progress=progress,
         residual_map=residual_map,
+        residual_target=target,
     )
     s, goal = np.zeros(d), np.full(d, 0.05)
     for i in range(M + 100):
@@ -168,6 +174,8 @@ def test_controller_with_the_jacobian_mean_does_not_allocate(
     retained, transient = _measure(step, 500)
     assert gp.stats.refreshes > refreshes  # rescales (with their W solve) ran in the window
     assert not np.array_equal(gp.weights, W)  # and the mean kept learning
+    if target == "lag_filtered":
+        assert float(np.trace(c._lag_G)) > 0.0  # the weights' normal equations were fitted
     if residual_map == "forward":
         assert c.forward_gp is not None and c.forward_gp.size == M  # full: forgetting ran
     assert retained <= MAX_RETAINED_B
