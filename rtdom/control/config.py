@@ -195,8 +195,9 @@ class FOGPRConfig:
     #: (clipped ≥ 0, sum 1: a weighted average of recent commands; ≈ the tick's own command
     #: for an object that answers within the tick). The mean keeps the tick's own pair.
     #: Not the default: on the sheet's tuning seeds (tools/eval_tuning.py) it made 22/24, t50
-    #: 2.77 s (the default 24/24, 2.15 s): in closed loop the commands are nearly collinear,
-    #: so the weights are poorly identified and land on corners (README, round 5).
+    #: 2.77 s (the default 24/24, 2.15 s, and 22–24/24, 2.15–2.80 s over exploration draws),
+    #: cloth 21/24 (23/24): in closed loop the commands are nearly collinear, so the weights
+    #: are poorly identified and land on corners (README, round 5).
     residual_target: TargetName = param(
         "command",
         "'jacobian' mean, inverse map: the δr the residual GP pairs with δs_t: 'command' (the "

@@ -968,8 +968,8 @@ class FOGPRController(Controller):
       default: in closed loop the commands are nearly collinear from tick to tick (cosine
       0.82–0.99), so only the weights' sum is well identified; the fit lands on corners
       (all weight on lag 1 or 2 on the sheet, and drifted to 0.64 on lag 2 late in a towel
-      episode that answers within the tick), and the sheet's tuning seeds got slower (README,
-      "What made FO-GPR win where it lost", round 5).
+      episode that answers within the tick), and the sheet's tuning seeds were not faster
+      (README, "What made FO-GPR win where it lost", round 5).
 
     ``zero_anchor``: command ``μ(q) − μ(0)`` instead of ``μ(q)``. For a quasi-static object
     no feature change needs no motion, H(0) = 0; the GP's mean at 0 is not exactly zero once
