@@ -8,9 +8,14 @@ again from home and has to find its own way there.
 
 from __future__ import annotations
 
+from typing import TYPE_CHECKING
+
 import numpy as np
 
 from rtdom.config import Config
+
+if TYPE_CHECKING:
+    from rtdom.runtime.lockstep import LockstepRun
 
 #: Default gripper offsets from home, base frame [m]: lift and push the left gripper, push
 #: the right one. The grippers' separation grows by about 1 cm, well inside the safety
@@ -34,24 +39,35 @@ def goal_from_offsets(
     """
     from rtdom.runtime.lockstep import make_lockstep
 
+    with make_lockstep(cfg, tracked=tracked) as run:
+        return move_by_offsets(run, offsets_m, ramp_ticks=ramp_ticks, settle_ticks=settle_ticks)
+
+
+def move_by_offsets(
+    run: LockstepRun, offsets_m: np.ndarray, *, ramp_ticks: int = 45, settle_ticks: int = 45
+) -> np.ndarray:
+    """Move the grippers of lockstep ``run`` open loop by ``offsets_m`` (2, 3) [m] from where
+    they are (IK, orientation held; a linear ramp over ``ramp_ticks``, then ``settle_ticks``
+    still), and return the features of the settled state (ValueError for bad offsets,
+    RuntimeError when the features are invalid there). The loop's controller is not ticked.
+    """
     offsets = np.asarray(offsets_m, dtype=float)
     if offsets.shape != (2, 3) or not np.all(np.isfinite(offsets)):
         raise ValueError(
             f"offsets_m: expected finite (2, 3) offsets [m], got shape {offsets.shape}"
         )
-    with make_lockstep(cfg, tracked=tracked) as run:
-        world, kin = run.world, run.loop.kin
-        start = {arm: kin.fk(arm, world.joint_state(arm)[0]) for arm in ("left", "right")}
-        for k in range(ramp_ticks + settle_ticks):
-            a = min(1.0, (k + 1) / ramp_ticks)
-            for i, arm in enumerate(("left", "right")):
-                T = start[arm]
-                r = kin.ik(
-                    arm, T[:3, 3] + a * offsets[i], world.joint_state(arm)[0], R_target=T[:3, :3]
-                )
-                world.set_joint_targets(arm, r.q_rad)
-            world.step()
-        sample = run.features.latest()
-        if not sample.valid:
-            raise RuntimeError(f"goal shape has no valid features: {sample.reason}")
-        return sample.values.copy()
+    world, kin = run.world, run.loop.kin
+    start = {arm: kin.fk(arm, world.joint_state(arm)[0]) for arm in ("left", "right")}
+    for k in range(ramp_ticks + settle_ticks):
+        a = min(1.0, (k + 1) / ramp_ticks)
+        for i, arm in enumerate(("left", "right")):
+            T = start[arm]
+            r = kin.ik(
+                arm, T[:3, 3] + a * offsets[i], world.joint_state(arm)[0], R_target=T[:3, :3]
+            )
+            world.set_joint_targets(arm, r.q_rad)
+        world.step()
+    sample = run.features.capture()
+    if not sample.valid:
+        raise RuntimeError(f"goal shape has no valid features: {sample.reason}")
+    return sample.values.copy()
