@@ -454,6 +454,25 @@ def parser() -> argparse.ArgumentParser:
         help="instead of the table: velocity error against N_dic for several α (first "
         "task and feature; test seeds from --seed)",
     )
+    p.add_argument(
+        "--episodes",
+        type=int,
+        default=0,
+        help="instead of the per-frame table: this many closed-loop episodes per feature "
+        "(seeds from --seed; rtdom.tasks.eval_dictionary_loop)",
+    )
+    p.add_argument(
+        "--time-limit-s",
+        type=float,
+        default=None,
+        help="episodes: time limit [s] (default: the tuned one, 10 s)",
+    )
+    p.add_argument(
+        "--tolerance-mm",
+        type=float,
+        default=None,
+        help="episodes: configuration tolerance of success, 6-D [mm] (default: the tuned one, 10)",
+    )
     p.add_argument("--sizes", default=",".join(map(str, SIZES)), help="figure: N_dic values")
     p.add_argument("--alphas", default=",".join(map(str, ALPHAS)), help="figure: α values")
     return p
@@ -479,8 +498,18 @@ def main(argv: list[str] | None = None) -> int:
         return _fail(f"unknown feature {bad[0]!r}; valid: {', '.join(FEATURE_SETS)}, all")
     if not tasks or a.seeds < 1 or a.train_seeds < 1 or a.frames < 2 or a.test_frames < 2:
         return _fail("need a task, --seeds >= 1, --train-seeds >= 1, frames >= 2")
+    from rtdom.tasks import eval_dictionary_loop as cl
+
+    time_limit_s = cl.DEFAULT_TIME_LIMIT_S if a.time_limit_s is None else a.time_limit_s
+    tol_m = cl.DEFAULT_TOLERANCE_M if a.tolerance_mm is None else a.tolerance_mm * 1e-3
+    if a.episodes < 0 or not (time_limit_s > 0.0 and math.isfinite(time_limit_s)):
+        return _fail("need --episodes >= 0 and a positive, finite --time-limit-s")
+    if not (tol_m > 0.0 and math.isfinite(tol_m)):
+        return _fail("--tolerance-mm: must be a positive, finite length")
+    if a.episodes and a.sparsity_figure:
+        return _fail("--episodes and --sparsity-figure are separate runs: give one")
     train_seeds = [TRAIN_SEEDS[0] + k for k in range(a.train_seeds)]
-    test_seeds = list(range(a.seed, a.seed + a.seeds))
+    test_seeds = list(range(a.seed, a.seed + (a.episodes or a.seeds)))
     if set(train_seeds) & set(test_seeds):
         return _fail("the test seeds overlap the training seeds")
     step_m = a.step_mm * 1e-3
@@ -496,7 +525,8 @@ def main(argv: list[str] | None = None) -> int:
         tasks = tasks[:1]
     for task in tasks:
         jobs = [(task, s, a.frames, step_m, a.cache) for s in train_seeds]
-        jobs += [(task, s, a.test_frames, step_m, a.cache) for s in test_seeds]
+        if not a.episodes:  # the episodes make their own goals: no test recordings
+            jobs += [(task, s, a.test_frames, step_m, a.cache) for s in test_seeds]
         recs = record_many(jobs, a.workers)
         train, tests = recs[: len(train_seeds)], recs[len(train_seeds) :]
         invalid = sum(r.invalid for r in recs)
@@ -505,7 +535,42 @@ def main(argv: list[str] | None = None) -> int:
             f"{a.test_frames} frames ({invalid} invalid skipped), {time.perf_counter() - t0:.0f} s",
             flush=True,
         )
-        if a.sparsity_figure:
+        if a.episodes:
+            cl_table = cl.closed_loop_table(
+                task,
+                train,
+                feats,
+                test_seeds,
+                size=a.size,
+                alpha=a.alpha,
+                n_pairs=a.pairs,
+                time_limit_s=time_limit_s,
+                tolerance_m=tol_m,
+                workers=a.workers,
+            )
+            print(
+                f"closed loop: {a.episodes} episodes per feature, seeds {test_seeds[0]}.."
+                f"{test_seeds[-1]}, success = within {tol_m * 1e3:g} mm of r* for "
+                f"{cl.HOLD_TICKS} ticks within {time_limit_s:g} s"
+            )
+            print(
+                f"{'feature':11} {'words':>5} {'success':>14} {'time p50 [s]':>12} "
+                f"{'final err p50 [mm]':>18} {'start p50 [mm]':>14} {'feat err p50':>12}"
+            )
+            for f, row in cl_table.items():
+                print(
+                    f"{f:11} {row['words']:5d} {row['converged']:>5}/{row['episodes']:<3} "
+                    f"{100 * row['success']:5.1f}% {row['time_p50_s']:12.2f} "
+                    f"{row['final_config_error_p50_mm']:18.2f} "
+                    f"{row['start_config_error_p50_mm']:14.2f} {row['final_feature_error_p50']:12.3f}"
+                )
+            doc["tasks"][task] = {
+                "closed_loop": cl_table,
+                "tolerance_m": tol_m,
+                "time_limit_s": time_limit_s,
+                "hold_ticks": cl.HOLD_TICKS,
+            }
+        elif a.sparsity_figure:
             sizes = [int(x) for x in a.sizes.split(",")]
             alphas = [float(x) for x in a.alphas.split(",")]
             sw = sparsity_sweep(train, tests, feats[0], sizes, alphas, n_pairs=a.pairs)

@@ -1,0 +1,315 @@
+"""Closed-loop episodes of the visual-feedback-dictionary controller (``rtdom eval dictionary --episodes N``).
+
+Issue 17's second measure, beside the per-frame table of :mod:`rtdom.tasks.eval_dictionary`:
+does the dictionary controller, built per feature from the training recordings, drive the
+object from its start to a goal through the daemon's own loop?
+
+Goal (the suite's goal maker). Per episode seed, on a fresh world reset with the seed, the
+grippers move open loop from home by offsets drawn from the task's
+:class:`~rtdom.tasks.study.GoalRange` (:meth:`~rtdom.tasks.study.GoalRange.offsets`, the same
+draw ``rtdom eval control`` makes for that seed; a draw whose offsets are shorter than twice
+the tolerance is redrawn), the object settles (:func:`~rtdom.tasks.shapes.move_by_offsets`),
+and that state gives both the goal features ``s*`` (HOW, HOG and the colour histogram of the
+rendered frame, one render) and the goal configuration ``r*`` (the measured TCPs, robot base
+frame [m]). The episode then starts again from home on a fresh world.
+
+Episode. :func:`~rtdom.runtime.lockstep.make_lockstep` with a
+:class:`~rtdom.control.dictionary.DictionaryController` on the dictionary of one feature
+(:func:`~rtdom.tasks.eval_dictionary._build`, the per-frame table's dictionary: same
+training recordings, N_dic, α), the task's η and saturation; the world renders the frame
+every tick and the perception pipeline computes that feature's blocks only, each divided by
+its RMS change over the training pairs (:class:`ScaledFeatures`, so the loop sees the units the
+dictionary was built in); the loop runs the goal ``s*`` with the envelope, IK and the servo
+as ``rtdom eval control`` does. The goal's feature tolerance is set so small that the goal
+manager never declares it reached: image features at the goal shape do not come back to
+``s*`` exactly, and the command shrinks with the feature error by itself (the sparse code is
+homogeneous), so the loop keeps servoing and the success test is on the configuration.
+
+Success (:func:`converged_tick`): the measured configuration is within ``tolerance_m`` of
+``r*`` (6-D Euclidean, both TCPs) on :data:`HOLD_TICKS` consecutive ticks within the time limit
+(the episode then stops); the time to converge is the first of those ticks. The final
+configuration error is the one at the episode's last tick; the final feature error is in the
+scaled units (1 = a typical random-pair change of the training data). The tolerance and the
+time limit were chosen on the tuning seeds (:data:`~rtdom.tasks.eval_dictionary.TUNING_SEEDS`,
+see :data:`DEFAULT_TOLERANCE_M`), never on the held-out seeds.
+
+Episodes run in a local pool of spawned processes (``--workers``); same seeds, same table.
+"""
+
+from __future__ import annotations
+
+import math
+import multiprocessing
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from typing import Any, TypeVar
+
+import numpy as np
+
+from rtdom.tasks.catalogue import get_task
+from rtdom.tasks.eval_dictionary import BLOCKS, FEATURE_SETS
+from rtdom.tasks.study import MAX_GOAL_DRAWS, GoalRange, study_config
+
+__all__ = [
+    "DEFAULT_TIME_LIMIT_S",
+    "DEFAULT_TOLERANCE_M",
+    "HOLD_TICKS",
+    "GoalState",
+    "ScaledFeatures",
+    "converged_tick",
+    "goal_state",
+    "run_dictionary_episode",
+    "summarise_episodes",
+]
+
+#: Configuration tolerance of success [m], 6-D (both TCPs): chosen on the tuning seeds.
+DEFAULT_TOLERANCE_M = 0.01
+#: Time limit of an episode [s] (simulated, 30 Hz ticks): chosen on the tuning seeds.
+DEFAULT_TIME_LIMIT_S = 10.0
+#: Consecutive ticks within the tolerance that count as converged (0.5 s at 30 Hz): a pass
+#: through the tolerance on the way elsewhere is not a success.
+HOLD_TICKS = 15
+#: The goal manager's feature tolerance: never met (module docstring) [scaled units].
+NEVER_REACHED = 1e-12
+
+T = TypeVar("T")
+R = TypeVar("R")
+
+
+@dataclass(frozen=True)
+class GoalState:
+    """The goal of one episode: ``blocks[name]`` the raw features of each of
+    :data:`~rtdom.tasks.eval_dictionary.BLOCKS` at the goal shape, ``r_m`` (6,) the measured
+    TCPs there [m] (base frame), ``offsets_m`` the gripper offsets that made it (2, 3) [m]."""
+
+    task: str
+    seed: int
+    blocks: dict[str, np.ndarray]
+    r_m: np.ndarray
+    offsets_m: np.ndarray
+
+
+def goal_state(
+    task: str, seed: int, tolerance_m: float, goal_range: GoalRange | None = None
+) -> GoalState:
+    """The goal of episode ``seed`` of ``task`` (module docstring); ``goal_range`` defaults to
+    the task's. Offsets shorter than ``2·tolerance_m`` (6-D) are redrawn."""
+    from rtdom.runtime.lockstep import make_lockstep
+    from rtdom.tasks.eval_dictionary import _record_config
+    from rtdom.tasks.shapes import move_by_offsets
+
+    gr = get_task(task).goal_range if goal_range is None else goal_range
+    cfg = _record_config(task)
+    with make_lockstep(cfg, seed=seed) as run:
+        kin, world = run.loop.kin, run.world
+        home = np.stack([kin.fk(a, world.joint_state(a)[0])[:3, 3] for a in ("left", "right")])
+        offsets = gr.offsets(seed, home)
+        for redraw in range(1, MAX_GOAL_DRAWS):
+            if float(np.linalg.norm(offsets)) >= 2.0 * tolerance_m:
+                break
+            offsets = gr.offsets(seed, home, redraw)
+        s = move_by_offsets(run, offsets)
+        r = world.tcp_positions_base().reshape(6)
+        slices = run.features.features.slices
+        blocks = {b: s[slices[b]].copy() for b in BLOCKS}
+    return GoalState(task, seed, blocks, r, offsets)
+
+
+class ScaledFeatures:
+    """A :class:`~rtdom.runtime.loop_io.FeatureSource` that serves the wrapped source's
+    samples with every value divided by ``scale`` (D,): the dictionary's units."""
+
+    def __init__(self, inner: Any, scale: np.ndarray) -> None:
+        from rtdom.runtime.loop_io import FeatureSample
+
+        self.inner = inner
+        self.scale = np.asarray(scale, dtype=np.float64)
+        self.sample = FeatureSample(values=np.zeros(self.scale.size))
+        self._seq = -2
+
+    def latest(self) -> Any:
+        s = self.inner.latest()
+        if s is None:
+            return None
+        out = self.sample
+        if s.seq != self._seq:
+            self._seq = s.seq
+            np.divide(s.values, self.scale, out=out.values)
+            out.valid, out.reason = s.valid, s.reason
+            out.seq, out.stamp_ns, out.recv_ns = s.seq, s.stamp_ns, s.recv_ns
+        return out
+
+    def wait_newer(self, seq: int, timeout_ns: int) -> Any:
+        return self.latest()
+
+
+def converged_tick(errors_m: Sequence[float], tolerance_m: float, hold: int) -> int | None:
+    """The index of the first tick of the first ``hold`` consecutive errors at or below
+    ``tolerance_m`` (the success test), or None."""
+    run = 0
+    for k, e in enumerate(errors_m):
+        run = run + 1 if e <= tolerance_m else 0
+        if run >= hold:
+            return k - hold + 1
+    return None
+
+
+def run_dictionary_episode(
+    task: str,
+    feature: str,
+    goal: GoalState,
+    Ds: np.ndarray,
+    Dr: np.ndarray,
+    scales: dict[str, float],
+    *,
+    alpha: float,
+    time_limit_s: float = DEFAULT_TIME_LIMIT_S,
+    tolerance_m: float = DEFAULT_TOLERANCE_M,
+    hold_ticks: int = HOLD_TICKS,
+) -> dict[str, Any]:
+    """One closed-loop episode of the dictionary ``(Ds, Dr)`` of ``feature`` toward ``goal``
+    (module docstring); a JSON-ready dict. Deterministic for its arguments."""
+    from rtdom.control.dictionary import DictionaryController, VisualFeedbackDictionary
+    from rtdom.runtime.goals import Goal
+    from rtdom.runtime.lockstep import make_lockstep
+
+    blocks = FEATURE_SETS[feature]
+    cfg = study_config(get_task(task).obj, {"perception": {"features": list(blocks)}})
+    ctrl = DictionaryController(
+        VisualFeedbackDictionary(Ds, Dr),
+        eta=cfg.controller.eta,
+        max_step_m=cfg.controller.max_step_m,
+        sparsity=alpha,
+    )
+    s_goal = np.concatenate([goal.blocks[b] / scales[b] for b in blocks])
+    period_s = cfg.world.control_period_s
+    max_ticks = round(time_limit_s / period_s)
+    with make_lockstep(cfg, controller=ctrl, seed=goal.seed) as run:
+        loop = run.loop
+        scale = np.empty(run.features.features.dim)
+        for b in blocks:
+            scale[run.features.features.slices[b]] = scales[b]
+        loop.features = ScaledFeatures(run.features, scale)
+        r0 = run.world.tcp_positions_base().reshape(6)
+        s0 = loop.features.latest()
+        start_feature_error = float(np.linalg.norm(s0.values - s_goal))
+        reason = loop.set_goal(Goal.single(s_goal, NEVER_REACHED, timeout_s=math.inf))
+        if reason is not None:
+            raise RuntimeError(f"goal refused: {reason}")
+        errors: list[float] = []
+        feat_err = math.nan
+        at = None
+        for _ in range(max_ticks):
+            run.step()
+            errors.append(float(np.linalg.norm(run.world.tcp_positions_base() - goal.r_m)))
+            feat_err = float(loop.out.feature_error)
+            last = errors[-hold_ticks:]
+            if len(last) == hold_ticks and converged_tick(last, tolerance_m, hold_ticks) == 0:
+                at = len(errors) - hold_ticks  # the first tick of the run that held
+                break
+        ik_failures = loop.ik_failures
+    return {
+        "task": task,
+        "feature": feature,
+        "seed": goal.seed,
+        "converged": at is not None,
+        "time_s": (at + 1) * period_s if at is not None else None,
+        "ticks": len(errors),
+        "start_config_error_mm": float(np.linalg.norm(r0 - goal.r_m) * 1e3),
+        "final_config_error_mm": errors[-1] * 1e3 if errors else math.nan,
+        "min_config_error_mm": min(errors) * 1e3 if errors else math.nan,
+        "start_feature_error": start_feature_error,
+        "final_feature_error": feat_err,
+        "ik_failures": ik_failures,
+        "offsets_m": np.round(goal.offsets_m, 5).tolist(),
+        "config_errors_mm": [round(e * 1e3, 2) for e in errors],
+    }
+
+
+def summarise_episodes(episodes: Sequence[dict[str, Any]]) -> dict[str, Any]:
+    """Success rate, median time to converge (converged episodes), median final
+    configuration and feature errors, and the seeds that failed, over one feature's episodes."""
+    n = len(episodes)
+    ok = [e for e in episodes if e["converged"]]
+    times = [e["time_s"] for e in ok]
+    finals = [e["final_config_error_mm"] for e in episodes]
+    return {
+        "episodes": n,
+        "converged": len(ok),
+        "success": len(ok) / n if n else math.nan,
+        "time_p50_s": float(np.median(times)) if times else math.nan,
+        "final_config_error_p50_mm": float(np.median(finals)) if finals else math.nan,
+        "final_config_error_max_mm": float(max(finals)) if finals else math.nan,
+        "start_config_error_p50_mm": float(
+            np.median([e["start_config_error_mm"] for e in episodes])
+        )
+        if episodes
+        else math.nan,
+        "final_feature_error_p50": float(np.median([e["final_feature_error"] for e in episodes]))
+        if episodes
+        else math.nan,
+        "ik_failures": sum(e["ik_failures"] for e in episodes),
+        "failed_seeds": [e["seed"] for e in episodes if not e["converged"]],
+    }
+
+
+def _goal_job(job: tuple[str, int, float]) -> GoalState:
+    return goal_state(*job)
+
+
+def _episode_job(job: tuple[Any, ...]) -> dict[str, Any]:
+    task, feature, goal, Ds, Dr, scales, alpha, time_limit_s, tolerance_m = job
+    return run_dictionary_episode(
+        task,
+        feature,
+        goal,
+        Ds,
+        Dr,
+        scales,
+        alpha=alpha,
+        time_limit_s=time_limit_s,
+        tolerance_m=tolerance_m,
+    )
+
+
+def _pool_map(fn: Callable[[T], R], jobs: Sequence[T], workers: int) -> list[R]:
+    """``fn`` over ``jobs`` in job order; ``workers`` > 1: spawned processes (MuJoCo and
+    OpenCV are not fork-safe)."""
+    if workers <= 1 or len(jobs) <= 1:
+        return [fn(j) for j in jobs]
+    with multiprocessing.get_context("spawn").Pool(min(workers, len(jobs))) as pool:
+        return list(pool.imap(fn, jobs, chunksize=1))
+
+
+def closed_loop_table(
+    task: str,
+    train: Sequence[Any],
+    features: Sequence[str],
+    seeds: Sequence[int],
+    *,
+    size: int,
+    alpha: float,
+    n_pairs: int,
+    time_limit_s: float,
+    tolerance_m: float,
+    workers: int,
+    seed: int = 0,
+) -> dict[str, Any]:
+    """Per feature: the summary and the episodes of the dictionary built from ``train`` (the
+    per-frame table's dictionary) toward the goals of ``seeds``."""
+    from rtdom.tasks.eval_dictionary import _build, block_scales
+
+    scales = block_scales(train, seed)
+    goals = _pool_map(_goal_job, [(task, s, tolerance_m) for s in seeds], workers)
+    jobs = []
+    words = {}
+    for f in features:
+        Ds, Dr = _build(train, f, scales, size, seed, n_pairs)
+        words[f] = int(Ds.shape[0])
+        jobs += [(task, f, g, Ds, Dr, scales, alpha, time_limit_s, tolerance_m) for g in goals]
+    episodes = _pool_map(_episode_job, jobs, workers)
+    out: dict[str, Any] = {}
+    for f in features:
+        eps = [e for e in episodes if e["feature"] == f]
+        out[f] = {"words": words[f], **summarise_episodes(eps), "per_episode": eps}
+    return out
