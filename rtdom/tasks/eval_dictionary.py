@@ -46,6 +46,12 @@ at η = 1 (``δr = H(s* − s_t)``) and ``δr* = r* − r_t``, the configuration
 that feature change; the median over the held-out frames, per dictionary size and α. α here is
 the coder's relative weight ``ρ`` (``λ = ρ·‖D_s q‖_∞``, see :mod:`rtdom.control.dictionary`).
 
+Closed loop (``--episodes N``, instead of the table): N episodes per feature of the
+dictionary controller driving the object through the daemon's loop in lockstep toward the
+suite's goals, seeds from ``--seed``; success = the measured configuration within
+``--tolerance-mm`` of the goal's for 15 ticks within ``--time-limit-s``
+(:mod:`rtdom.tasks.eval_dictionary_loop`).
+
 Recordings of several seeds run in a local pool of spawned worker processes (``--workers``),
 as ``rtdom eval control`` does; ``--cache DIR`` keeps them as ``.npz`` so a second run (the
 figure after the table) does not record again. Results are deterministic for the arguments.
@@ -60,10 +66,10 @@ import multiprocessing
 import platform
 import sys
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, TypeVar
 
 import numpy as np
 
@@ -80,6 +86,7 @@ __all__ = [
     "TUNING_SEEDS",
     "Recording",
     "block_scales",
+    "closed_loop_table",
     "evaluate_frames",
     "feature_matrix",
     "goal_frames",
@@ -88,6 +95,9 @@ __all__ = [
     "record",
     "sparsity_sweep",
 ]
+
+_J = TypeVar("_J")
+_R = TypeVar("_R")
 
 #: The image features extracted from every frame (one render, one pass).
 BLOCKS: tuple[str, ...] = ("how", "hog", "color_hist")
@@ -193,15 +203,21 @@ def _record_job(job: tuple[str, int, int, float, str | None]) -> Recording:
     return rec
 
 
+def _pool_map(fn: Callable[[_J], _R], jobs: Sequence[_J], workers: int) -> list[_R]:
+    """``fn`` over ``jobs``, in job order; ``workers`` > 1: a pool of spawned processes
+    (MuJoCo and OpenCV are not fork-safe)."""
+    if workers <= 1 or len(jobs) <= 1:
+        return [fn(j) for j in jobs]
+    with multiprocessing.get_context("spawn").Pool(min(workers, len(jobs))) as pool:
+        return list(pool.imap(fn, jobs, chunksize=1))
+
+
 def record_many(
     jobs: Sequence[tuple[str, int, int, float, str | None]], workers: int
 ) -> list[Recording]:
     """The recordings of ``jobs`` ((task, seed, frames, step_m, cache)), in job order;
-    ``workers`` > 1: a pool of spawned processes (MuJoCo and OpenCV are not fork-safe)."""
-    if workers <= 1 or len(jobs) <= 1:
-        return [_record_job(j) for j in jobs]
-    with multiprocessing.get_context("spawn").Pool(min(workers, len(jobs))) as pool:
-        return list(pool.imap(_record_job, jobs, chunksize=1))
+    ``workers`` > 1: a pool of spawned processes."""
+    return _pool_map(_record_job, jobs, workers)
 
 
 def block_scales(
@@ -396,6 +412,66 @@ def sparsity_sweep(
     }
 
 
+def _goal_job(job: tuple[str, int, float]) -> Any:
+    from rtdom.tasks.eval_dictionary_loop import goal_state
+
+    task, seed, tolerance_m = job
+    return goal_state(task, seed, tolerance_m, BLOCKS)
+
+
+def _episode_job(job: tuple[Any, ...]) -> dict[str, Any]:
+    from rtdom.tasks.eval_dictionary_loop import run_dictionary_episode
+
+    task, feature, goal, Ds, Dr, scales, alpha, time_limit_s, tolerance_m = job
+    return run_dictionary_episode(
+        task,
+        feature,
+        FEATURE_SETS[feature],
+        goal,
+        Ds,
+        Dr,
+        scales,
+        alpha=alpha,
+        time_limit_s=time_limit_s,
+        tolerance_m=tolerance_m,
+    )
+
+
+def closed_loop_table(
+    task: str,
+    train: Sequence[Recording],
+    features: Sequence[str],
+    seeds: Sequence[int],
+    *,
+    size: int,
+    alpha: float,
+    n_pairs: int,
+    time_limit_s: float,
+    tolerance_m: float,
+    workers: int,
+    seed: int = 0,
+) -> dict[str, Any]:
+    """Per feature: the closed-loop summary and episodes (:mod:`rtdom.tasks.eval_dictionary_loop`)
+    of the per-frame table's dictionary (built from ``train``) toward the goals of ``seeds``;
+    one goal per seed (one render, every block), shared by the features."""
+    from rtdom.tasks.eval_dictionary_loop import summarise_episodes
+
+    scales = block_scales(train, seed)
+    goals = _pool_map(_goal_job, [(task, s, tolerance_m) for s in seeds], workers)
+    jobs: list[tuple[Any, ...]] = []
+    words = {}
+    for f in features:
+        Ds, Dr = _build(train, f, scales, size, seed, n_pairs)
+        words[f] = int(Ds.shape[0])
+        jobs += [(task, f, g, Ds, Dr, scales, alpha, time_limit_s, tolerance_m) for g in goals]
+    episodes = _pool_map(_episode_job, jobs, workers)
+    out: dict[str, Any] = {}
+    for f in features:
+        eps = [e for e in episodes if e["feature"] == f]
+        out[f] = {"words": words[f], **summarise_episodes(eps), "per_episode": eps}
+    return out
+
+
 def plot_sweep(sweep: dict[str, Any], title: str, path: Path) -> Path:
     """The sparsity figure: median ‖δr − δr*‖ against the dictionary size, one line per α."""
     import matplotlib
@@ -536,7 +612,7 @@ def main(argv: list[str] | None = None) -> int:
             flush=True,
         )
         if a.episodes:
-            cl_table = cl.closed_loop_table(
+            cl_table = closed_loop_table(
                 task,
                 train,
                 feats,

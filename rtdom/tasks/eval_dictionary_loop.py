@@ -33,21 +33,21 @@ scaled units (1 = a typical random-pair change of the training data). The tolera
 time limit were chosen on the tuning seeds (:data:`~rtdom.tasks.eval_dictionary.TUNING_SEEDS`,
 see :data:`DEFAULT_TOLERANCE_M`), never on the held-out seeds.
 
-Episodes run in a local pool of spawned processes (``--workers``); same seeds, same table.
+:func:`rtdom.tasks.eval_dictionary.closed_loop_table` builds the dictionaries and runs the
+episodes in a local pool of spawned processes (``--workers``); same seeds, same table.
 """
 
 from __future__ import annotations
 
 import math
-import multiprocessing
-from collections.abc import Callable, Sequence
+from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import Any, TypeVar
+from typing import Any
 
 import numpy as np
 
+from rtdom.config import Config
 from rtdom.tasks.catalogue import get_task
-from rtdom.tasks.eval_dictionary import BLOCKS, FEATURE_SETS
 from rtdom.tasks.study import MAX_GOAL_DRAWS, GoalRange, study_config
 
 __all__ = [
@@ -57,6 +57,7 @@ __all__ = [
     "GoalState",
     "ScaledFeatures",
     "converged_tick",
+    "feature_config",
     "goal_state",
     "run_dictionary_episode",
     "summarise_episodes",
@@ -72,14 +73,11 @@ HOLD_TICKS = 15
 #: The goal manager's feature tolerance: never met (module docstring) [scaled units].
 NEVER_REACHED = 1e-12
 
-T = TypeVar("T")
-R = TypeVar("R")
-
 
 @dataclass(frozen=True)
 class GoalState:
-    """The goal of one episode: ``blocks[name]`` the raw features of each of
-    :data:`~rtdom.tasks.eval_dictionary.BLOCKS` at the goal shape, ``r_m`` (6,) the measured
+    """The goal of one episode: ``blocks[name]`` the raw features of each image feature at
+    the goal shape, ``r_m`` (6,) the measured
     TCPs there [m] (base frame), ``offsets_m`` the gripper offsets that made it (2, 3) [m]."""
 
     task: str
@@ -89,17 +87,26 @@ class GoalState:
     offsets_m: np.ndarray
 
 
+def feature_config(task: str, blocks: Sequence[str]) -> Config:
+    """The config of ``task``'s world with the image features ``blocks`` (in this order)."""
+    return study_config(get_task(task).obj, {"perception": {"features": list(blocks)}})
+
+
 def goal_state(
-    task: str, seed: int, tolerance_m: float, goal_range: GoalRange | None = None
+    task: str,
+    seed: int,
+    tolerance_m: float,
+    blocks: Sequence[str],
+    goal_range: GoalRange | None = None,
 ) -> GoalState:
-    """The goal of episode ``seed`` of ``task`` (module docstring); ``goal_range`` defaults to
-    the task's. Offsets shorter than ``2·tolerance_m`` (6-D) are redrawn."""
+    """The goal of episode ``seed`` of ``task`` (module docstring) with the features
+    ``blocks`` of one render; ``goal_range`` defaults to the task's. Offsets shorter than
+    ``2·tolerance_m`` (6-D) are redrawn."""
     from rtdom.runtime.lockstep import make_lockstep
-    from rtdom.tasks.eval_dictionary import _record_config
     from rtdom.tasks.shapes import move_by_offsets
 
     gr = get_task(task).goal_range if goal_range is None else goal_range
-    cfg = _record_config(task)
+    cfg = feature_config(task, blocks)
     with make_lockstep(cfg, seed=seed) as run:
         kin, world = run.loop.kin, run.world
         home = np.stack([kin.fk(a, world.joint_state(a)[0])[:3, 3] for a in ("left", "right")])
@@ -111,8 +118,8 @@ def goal_state(
         s = move_by_offsets(run, offsets)
         r = world.tcp_positions_base().reshape(6)
         slices = run.features.features.slices
-        blocks = {b: s[slices[b]].copy() for b in BLOCKS}
-    return GoalState(task, seed, blocks, r, offsets)
+        values = {b: s[slices[b]].copy() for b in blocks}
+    return GoalState(task, seed, values, r, offsets)
 
 
 class ScaledFeatures:
@@ -157,6 +164,7 @@ def converged_tick(errors_m: Sequence[float], tolerance_m: float, hold: int) -> 
 def run_dictionary_episode(
     task: str,
     feature: str,
+    blocks: Sequence[str],
     goal: GoalState,
     Ds: np.ndarray,
     Dr: np.ndarray,
@@ -167,14 +175,14 @@ def run_dictionary_episode(
     tolerance_m: float = DEFAULT_TOLERANCE_M,
     hold_ticks: int = HOLD_TICKS,
 ) -> dict[str, Any]:
-    """One closed-loop episode of the dictionary ``(Ds, Dr)`` of ``feature`` toward ``goal``
-    (module docstring); a JSON-ready dict. Deterministic for its arguments."""
+    """One closed-loop episode of the dictionary ``(Ds, Dr)`` of ``feature`` (the image
+    features ``blocks``, each divided by ``scales[block]``, as the dictionary was built)
+    toward ``goal`` (module docstring); a JSON-ready dict. Deterministic for its arguments."""
     from rtdom.control.dictionary import DictionaryController, VisualFeedbackDictionary
     from rtdom.runtime.goals import Goal
     from rtdom.runtime.lockstep import make_lockstep
 
-    blocks = FEATURE_SETS[feature]
-    cfg = study_config(get_task(task).obj, {"perception": {"features": list(blocks)}})
+    cfg = feature_config(task, blocks)
     ctrl = DictionaryController(
         VisualFeedbackDictionary(Ds, Dr),
         eta=cfg.controller.eta,
@@ -251,65 +259,3 @@ def summarise_episodes(episodes: Sequence[dict[str, Any]]) -> dict[str, Any]:
         "ik_failures": sum(e["ik_failures"] for e in episodes),
         "failed_seeds": [e["seed"] for e in episodes if not e["converged"]],
     }
-
-
-def _goal_job(job: tuple[str, int, float]) -> GoalState:
-    return goal_state(*job)
-
-
-def _episode_job(job: tuple[Any, ...]) -> dict[str, Any]:
-    task, feature, goal, Ds, Dr, scales, alpha, time_limit_s, tolerance_m = job
-    return run_dictionary_episode(
-        task,
-        feature,
-        goal,
-        Ds,
-        Dr,
-        scales,
-        alpha=alpha,
-        time_limit_s=time_limit_s,
-        tolerance_m=tolerance_m,
-    )
-
-
-def _pool_map(fn: Callable[[T], R], jobs: Sequence[T], workers: int) -> list[R]:
-    """``fn`` over ``jobs`` in job order; ``workers`` > 1: spawned processes (MuJoCo and
-    OpenCV are not fork-safe)."""
-    if workers <= 1 or len(jobs) <= 1:
-        return [fn(j) for j in jobs]
-    with multiprocessing.get_context("spawn").Pool(min(workers, len(jobs))) as pool:
-        return list(pool.imap(fn, jobs, chunksize=1))
-
-
-def closed_loop_table(
-    task: str,
-    train: Sequence[Any],
-    features: Sequence[str],
-    seeds: Sequence[int],
-    *,
-    size: int,
-    alpha: float,
-    n_pairs: int,
-    time_limit_s: float,
-    tolerance_m: float,
-    workers: int,
-    seed: int = 0,
-) -> dict[str, Any]:
-    """Per feature: the summary and the episodes of the dictionary built from ``train`` (the
-    per-frame table's dictionary) toward the goals of ``seeds``."""
-    from rtdom.tasks.eval_dictionary import _build, block_scales
-
-    scales = block_scales(train, seed)
-    goals = _pool_map(_goal_job, [(task, s, tolerance_m) for s in seeds], workers)
-    jobs = []
-    words = {}
-    for f in features:
-        Ds, Dr = _build(train, f, scales, size, seed, n_pairs)
-        words[f] = int(Ds.shape[0])
-        jobs += [(task, f, g, Ds, Dr, scales, alpha, time_limit_s, tolerance_m) for g in goals]
-    episodes = _pool_map(_episode_job, jobs, workers)
-    out: dict[str, Any] = {}
-    for f in features:
-        eps = [e for e in episodes if e["feature"] == f]
-        out[f] = {"words": words[f], **summarise_episodes(eps), "per_episode": eps}
-    return out

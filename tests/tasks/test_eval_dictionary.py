@@ -1,8 +1,9 @@
-"""``rtdom eval dictionary``: the per-frame success criterion, the goal frames, and a smoke run.
+"""``rtdom eval dictionary``: the per-frame success criterion, the goal frames, the closed-loop
+episodes' success test, and a smoke run.
 
 The criterion and the frame evaluation are pure math (constructed velocities and a linear
-"object"); the smoke test records in the real MuJoCo world with the real HOW extractor, at a
-size that keeps it to a few tens of seconds.
+"object"); the closed-loop test and the smoke test run in the real MuJoCo world with the real
+extractors, at sizes that keep them to a few tens of seconds.
 """
 
 from __future__ import annotations
@@ -17,10 +18,20 @@ from rtdom.cli import main as cli_main
 from rtdom.tasks.eval_dictionary import (
     GOAL_LAG_TICKS,
     MIN_GOAL_DISTANCE_M,
+    _build,
+    _record_config,
+    block_scales,
     evaluate_frames,
     goal_frames,
     main,
     moves_toward,
+    record,
+)
+from rtdom.tasks.eval_dictionary_loop import (
+    GoalState,
+    converged_tick,
+    run_dictionary_episode,
+    summarise_episodes,
 )
 
 
@@ -85,6 +96,49 @@ def test_bad_arguments_exit_2(capsys: pytest.CaptureFixture[str]) -> None:
     assert main(["--task", "no_such_task"]) == 2
     assert "no_such_task" in capsys.readouterr().err
     assert main(["--seed", "300", "--seeds", "1"]) == 2  # a test seed that trains the dictionary
+    assert main(["--seed", "301", "--episodes", "1"]) == 2  # an episode seed that trains it
+    assert main(["--episodes", "-1"]) == 2
+    assert main(["--episodes", "1", "--time-limit-s", "0"]) == 2
+    assert main(["--episodes", "1", "--tolerance-mm", "0"]) == 2
+    assert "--tolerance-mm" in capsys.readouterr().err
+    assert main(["--episodes", "1", "--sparsity-figure", "x.png"]) == 2
+
+
+def test_converged_tick_needs_the_tolerance_held() -> None:
+    tol = 0.01
+    assert converged_tick([0.05, 0.02, 0.009, 0.008, 0.007], tol, 3) == 2
+    assert converged_tick([0.05, 0.009, 0.02, 0.009, 0.009], tol, 3) is None  # a pass through
+    assert converged_tick([0.01, 0.01], tol, 2) == 0  # at the tolerance counts
+    assert converged_tick([], tol, 1) is None
+
+
+def test_closed_loop_counts_a_constructed_success_and_failure() -> None:
+    """Real world, real HOG, the daemon's loop: a goal at the start state is a success on the
+    first tick; a goal configuration 10 cm away whose features are the start's (nothing to
+    servo on: the dictionary commands nothing) is a failure at the time limit."""
+    from rtdom.runtime.lockstep import make_lockstep
+
+    train = [record("towel_bend", 300, 40)]
+    scales = block_scales(train)
+    Ds, Dr = _build(train, "hog", scales, 8, 0, 300, n_init=1)
+    with make_lockstep(_record_config("towel_bend"), seed=1000) as run:
+        sample = run.features.latest()
+        blocks = {b: sample.values[sl].copy() for b, sl in run.features.features.slices.items()}
+        r0 = run.world.tcp_positions_base().reshape(6)
+    zero = np.zeros((2, 3))
+    at_start = GoalState("towel_bend", 1000, blocks, r0, zero)
+    far = GoalState("towel_bend", 1000, blocks, r0 + np.array([0.05, 0, 0.05, 0.05, 0, 0.05]), zero)
+    kw = {"alpha": 0.005, "time_limit_s": 1.0, "tolerance_m": 0.01, "hold_ticks": 5}
+    ok = run_dictionary_episode("towel_bend", "hog", ("hog",), at_start, Ds, Dr, scales, **kw)
+    bad = run_dictionary_episode("towel_bend", "hog", ("hog",), far, Ds, Dr, scales, **kw)
+    assert ok["converged"] and ok["time_s"] == pytest.approx(1 / 30) and ok["ticks"] == 5
+    assert ok["final_config_error_mm"] <= 10.0 and ok["start_config_error_mm"] < 1e-6
+    assert not bad["converged"] and bad["time_s"] is None and bad["ticks"] == 30
+    assert bad["start_config_error_mm"] == pytest.approx(100.0)
+    assert bad["final_config_error_mm"] > 90.0  # no feature error: the loop did not move
+    summary = summarise_episodes([ok, bad])
+    assert summary["converged"] == 1 and summary["success"] == 0.5
+    assert summary["failed_seeds"] == [1000] and summary["time_p50_s"] == pytest.approx(1 / 30)
 
 
 def test_eval_dictionary_smoke(tmp_path: Path) -> None:
@@ -103,6 +157,19 @@ def test_eval_dictionary_smoke(tmp_path: Path) -> None:
     assert row["dim"] == 768 and row["words"] <= 8
     assert row["frames"] + row["skipped"] == 40 and row["frames"] > 0
     assert 0.0 <= row["success"] <= 1.0
+    # Closed loop: one short episode from the same cached training recording.
+    out2 = tmp_path / "loop.json"
+    rc = main(
+        [*common, "--features", "hog", "--size", "8", "--pairs", "300", "--episodes", "1"]
+        + ["--time-limit-s", "0.5", "--json", str(out2)]
+    )
+    assert rc == 0
+    loop = json.loads(out2.read_text())["tasks"]["towel_bend"]["closed_loop"]
+    row = loop["hog"]
+    ep = row["per_episode"][0]
+    assert set(loop) == {"hog"} and row["episodes"] == 1
+    assert ep["seed"] == 1000 and ep["ticks"] == 15  # 0.5 s at 30 Hz, not converged
+    assert ep["start_config_error_mm"] > 20.0  # the suite's goal is not the start
     png = tmp_path / "fig.png"
     rc = main(
         [*common, "--features", "how", "--pairs", "300", "--sizes", "4,8"]
