@@ -46,6 +46,12 @@ at η = 1 (``δr = H(s* − s_t)``) and ``δr* = r* − r_t``, the configuration
 that feature change; the median over the held-out frames, per dictionary size and α. α here is
 the coder's relative weight ``ρ`` (``λ = ρ·‖D_s q‖_∞``, see :mod:`rtdom.control.dictionary`).
 
+Closed loop (``--episodes N``, instead of the table): N episodes per feature of the
+dictionary controller driving the object through the daemon's loop in lockstep toward the
+suite's goals, seeds from ``--seed``; success = the measured configuration within
+``--tolerance-mm`` of the goal's for 15 ticks within ``--time-limit-s``
+(:mod:`rtdom.tasks.eval_dictionary_loop`).
+
 Recordings of several seeds run in a local pool of spawned worker processes (``--workers``),
 as ``rtdom eval control`` does; ``--cache DIR`` keeps them as ``.npz`` so a second run (the
 figure after the table) does not record again. Results are deterministic for the arguments.
@@ -60,10 +66,10 @@ import multiprocessing
 import platform
 import sys
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, TypeVar
 
 import numpy as np
 
@@ -80,6 +86,7 @@ __all__ = [
     "TUNING_SEEDS",
     "Recording",
     "block_scales",
+    "closed_loop_table",
     "evaluate_frames",
     "feature_matrix",
     "goal_frames",
@@ -88,6 +95,9 @@ __all__ = [
     "record",
     "sparsity_sweep",
 ]
+
+_J = TypeVar("_J")
+_R = TypeVar("_R")
 
 #: The image features extracted from every frame (one render, one pass).
 BLOCKS: tuple[str, ...] = ("how", "hog", "color_hist")
@@ -193,15 +203,21 @@ def _record_job(job: tuple[str, int, int, float, str | None]) -> Recording:
     return rec
 
 
+def _pool_map(fn: Callable[[_J], _R], jobs: Sequence[_J], workers: int) -> list[_R]:
+    """``fn`` over ``jobs``, in job order; ``workers`` > 1: a pool of spawned processes
+    (MuJoCo and OpenCV are not fork-safe)."""
+    if workers <= 1 or len(jobs) <= 1:
+        return [fn(j) for j in jobs]
+    with multiprocessing.get_context("spawn").Pool(min(workers, len(jobs))) as pool:
+        return list(pool.imap(fn, jobs, chunksize=1))
+
+
 def record_many(
     jobs: Sequence[tuple[str, int, int, float, str | None]], workers: int
 ) -> list[Recording]:
     """The recordings of ``jobs`` ((task, seed, frames, step_m, cache)), in job order;
-    ``workers`` > 1: a pool of spawned processes (MuJoCo and OpenCV are not fork-safe)."""
-    if workers <= 1 or len(jobs) <= 1:
-        return [_record_job(j) for j in jobs]
-    with multiprocessing.get_context("spawn").Pool(min(workers, len(jobs))) as pool:
-        return list(pool.imap(_record_job, jobs, chunksize=1))
+    ``workers`` > 1: a pool of spawned processes."""
+    return _pool_map(_record_job, jobs, workers)
 
 
 def block_scales(
@@ -396,6 +412,66 @@ def sparsity_sweep(
     }
 
 
+def _goal_job(job: tuple[str, int, float]) -> Any:
+    from rtdom.tasks.eval_dictionary_loop import goal_state
+
+    task, seed, tolerance_m = job
+    return goal_state(task, seed, tolerance_m, BLOCKS)
+
+
+def _episode_job(job: tuple[Any, ...]) -> dict[str, Any]:
+    from rtdom.tasks.eval_dictionary_loop import run_dictionary_episode
+
+    task, feature, goal, Ds, Dr, scales, alpha, time_limit_s, tolerance_m = job
+    return run_dictionary_episode(
+        task,
+        feature,
+        FEATURE_SETS[feature],
+        goal,
+        Ds,
+        Dr,
+        scales,
+        alpha=alpha,
+        time_limit_s=time_limit_s,
+        tolerance_m=tolerance_m,
+    )
+
+
+def closed_loop_table(
+    task: str,
+    train: Sequence[Recording],
+    features: Sequence[str],
+    seeds: Sequence[int],
+    *,
+    size: int,
+    alpha: float,
+    n_pairs: int,
+    time_limit_s: float,
+    tolerance_m: float,
+    workers: int,
+    seed: int = 0,
+) -> dict[str, Any]:
+    """Per feature: the closed-loop summary and episodes (:mod:`rtdom.tasks.eval_dictionary_loop`)
+    of the per-frame table's dictionary (built from ``train``) toward the goals of ``seeds``;
+    one goal per seed (one render, every block), shared by the features."""
+    from rtdom.tasks.eval_dictionary_loop import summarise_episodes
+
+    scales = block_scales(train, seed)
+    goals = _pool_map(_goal_job, [(task, s, tolerance_m) for s in seeds], workers)
+    jobs: list[tuple[Any, ...]] = []
+    words = {}
+    for f in features:
+        Ds, Dr = _build(train, f, scales, size, seed, n_pairs)
+        words[f] = int(Ds.shape[0])
+        jobs += [(task, f, g, Ds, Dr, scales, alpha, time_limit_s, tolerance_m) for g in goals]
+    episodes = _pool_map(_episode_job, jobs, workers)
+    out: dict[str, Any] = {}
+    for f in features:
+        eps = [e for e in episodes if e["feature"] == f]
+        out[f] = {"words": words[f], **summarise_episodes(eps), "per_episode": eps}
+    return out
+
+
 def plot_sweep(sweep: dict[str, Any], title: str, path: Path) -> Path:
     """The sparsity figure: median ‖δr − δr*‖ against the dictionary size, one line per α."""
     import matplotlib
@@ -454,6 +530,25 @@ def parser() -> argparse.ArgumentParser:
         help="instead of the table: velocity error against N_dic for several α (first "
         "task and feature; test seeds from --seed)",
     )
+    p.add_argument(
+        "--episodes",
+        type=int,
+        default=0,
+        help="instead of the per-frame table: this many closed-loop episodes per feature "
+        "(seeds from --seed; rtdom.tasks.eval_dictionary_loop)",
+    )
+    p.add_argument(
+        "--time-limit-s",
+        type=float,
+        default=None,
+        help="episodes: time limit [s] (default: the tuned one, 10 s)",
+    )
+    p.add_argument(
+        "--tolerance-mm",
+        type=float,
+        default=None,
+        help="episodes: configuration tolerance of success, 6-D [mm] (default: the tuned one, 10)",
+    )
     p.add_argument("--sizes", default=",".join(map(str, SIZES)), help="figure: N_dic values")
     p.add_argument("--alphas", default=",".join(map(str, ALPHAS)), help="figure: α values")
     return p
@@ -479,8 +574,18 @@ def main(argv: list[str] | None = None) -> int:
         return _fail(f"unknown feature {bad[0]!r}; valid: {', '.join(FEATURE_SETS)}, all")
     if not tasks or a.seeds < 1 or a.train_seeds < 1 or a.frames < 2 or a.test_frames < 2:
         return _fail("need a task, --seeds >= 1, --train-seeds >= 1, frames >= 2")
+    from rtdom.tasks import eval_dictionary_loop as cl
+
+    time_limit_s = cl.DEFAULT_TIME_LIMIT_S if a.time_limit_s is None else a.time_limit_s
+    tol_m = cl.DEFAULT_TOLERANCE_M if a.tolerance_mm is None else a.tolerance_mm * 1e-3
+    if a.episodes < 0 or not (time_limit_s > 0.0 and math.isfinite(time_limit_s)):
+        return _fail("need --episodes >= 0 and a positive, finite --time-limit-s")
+    if not (tol_m > 0.0 and math.isfinite(tol_m)):
+        return _fail("--tolerance-mm: must be a positive, finite length")
+    if a.episodes and a.sparsity_figure:
+        return _fail("--episodes and --sparsity-figure are separate runs: give one")
     train_seeds = [TRAIN_SEEDS[0] + k for k in range(a.train_seeds)]
-    test_seeds = list(range(a.seed, a.seed + a.seeds))
+    test_seeds = list(range(a.seed, a.seed + (a.episodes or a.seeds)))
     if set(train_seeds) & set(test_seeds):
         return _fail("the test seeds overlap the training seeds")
     step_m = a.step_mm * 1e-3
@@ -496,7 +601,8 @@ def main(argv: list[str] | None = None) -> int:
         tasks = tasks[:1]
     for task in tasks:
         jobs = [(task, s, a.frames, step_m, a.cache) for s in train_seeds]
-        jobs += [(task, s, a.test_frames, step_m, a.cache) for s in test_seeds]
+        if not a.episodes:  # the episodes make their own goals: no test recordings
+            jobs += [(task, s, a.test_frames, step_m, a.cache) for s in test_seeds]
         recs = record_many(jobs, a.workers)
         train, tests = recs[: len(train_seeds)], recs[len(train_seeds) :]
         invalid = sum(r.invalid for r in recs)
@@ -505,7 +611,42 @@ def main(argv: list[str] | None = None) -> int:
             f"{a.test_frames} frames ({invalid} invalid skipped), {time.perf_counter() - t0:.0f} s",
             flush=True,
         )
-        if a.sparsity_figure:
+        if a.episodes:
+            cl_table = closed_loop_table(
+                task,
+                train,
+                feats,
+                test_seeds,
+                size=a.size,
+                alpha=a.alpha,
+                n_pairs=a.pairs,
+                time_limit_s=time_limit_s,
+                tolerance_m=tol_m,
+                workers=a.workers,
+            )
+            print(
+                f"closed loop: {a.episodes} episodes per feature, seeds {test_seeds[0]}.."
+                f"{test_seeds[-1]}, success = within {tol_m * 1e3:g} mm of r* for "
+                f"{cl.HOLD_TICKS} ticks within {time_limit_s:g} s"
+            )
+            print(
+                f"{'feature':11} {'words':>5} {'success':>14} {'time p50 [s]':>12} "
+                f"{'final err p50 [mm]':>18} {'start p50 [mm]':>14} {'feat err p50':>12}"
+            )
+            for f, row in cl_table.items():
+                print(
+                    f"{f:11} {row['words']:5d} {row['converged']:>5}/{row['episodes']:<3} "
+                    f"{100 * row['success']:5.1f}% {row['time_p50_s']:12.2f} "
+                    f"{row['final_config_error_p50_mm']:18.2f} "
+                    f"{row['start_config_error_p50_mm']:14.2f} {row['final_feature_error_p50']:12.3f}"
+                )
+            doc["tasks"][task] = {
+                "closed_loop": cl_table,
+                "tolerance_m": tol_m,
+                "time_limit_s": time_limit_s,
+                "hold_ticks": cl.HOLD_TICKS,
+            }
+        elif a.sparsity_figure:
             sizes = [int(x) for x in a.sizes.split(",")]
             alphas = [float(x) for x in a.alphas.split(",")]
             sw = sparsity_sweep(train, tests, feats[0], sizes, alphas, n_pairs=a.pairs)
