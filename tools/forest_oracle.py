@@ -35,7 +35,7 @@ def main(argv: list[str] | None = None) -> int:
     from sklearn.linear_model import Ridge
     from sklearn.neighbors import KNeighborsRegressor
 
-    from rtdom.control.forest import train_forest
+    from rtdom.control.forest import PolicyForm, train_forest
     from rtdom.tasks.cloth_tasks import get_task
     from rtdom.tasks.dagger import (
         ClothSampler,
@@ -124,6 +124,12 @@ def main(argv: list[str] | None = None) -> int:
         sd = np.maximum(sd, 0.1 * float(np.median(sd)) + 1e-12)
         ridge = Ridge(alpha=10.0).fit((Sa[train] - mu) / sd, Ya[train])
         row(n, "ridge", "how", ridge.predict((Sa[test] - mu) / sd), Ya[test])
+        # The controller's own policy forms (ForestTrainParams.policy): the ridge map with
+        # its cross-validated λ, alone and with the forest on its residual.
+        forms: tuple[tuple[PolicyForm, str], ...] = (("ridge", "rd-cv"), ("ridge+forest", "rd+f"))
+        for form, label in forms:
+            m = train_forest(Sa[train], Ya[train], params=replace(forest_params, policy=form))
+            row(n, label, "how", m.predict_batch(Sa[test]), Ya[test])
     return 0
 
 

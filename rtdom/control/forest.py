@@ -123,8 +123,12 @@ __all__ = [
     "LeafFit",
     "PAPER_MIN_IMPURITY_DECREASE",
     "PAPER_THETA",
+    "POLICY_FORMS",
+    "PolicyForm",
+    "RidgeMap",
     "TargetKind",
     "closed_form_leaf_actions",
+    "fit_ridge_map",
     "flatten_sklearn_trees",
     "load_forest_controller",
     "leaf_objective",
@@ -135,6 +139,9 @@ __all__ = [
 
 TargetKind = Literal["absolute", "displacement"]
 MaxFeatures = Literal["sqrt", "log2", "all"]
+PolicyForm = Literal["forest", "ridge+forest", "ridge"]
+#: The valid :attr:`ForestTrainParams.policy` values, in the order the docs list them.
+POLICY_FORMS: tuple[str, ...] = ("forest", "ridge+forest", "ridge")
 
 #: Paper, Table "Meta-parameters used for training": stop splitting below this impurity decrease.
 PAPER_MIN_IMPURITY_DECREASE = 1e-4
@@ -153,6 +160,12 @@ DEFAULT_MAX_DEPTH = 20
 
 #: Quantile for the mean-shift bandwidth estimate (see ForestTrainParams.bandwidth_quantile).
 DEFAULT_BANDWIDTH_QUANTILE = 0.05
+
+#: Folds of the ridge map's cross-validation (:func:`fit_ridge_map`).
+RIDGE_CV_FOLDS = 5
+#: Candidate ridge penalties λ, relative to the largest squared singular value of the
+#: standardised training features (so the grid does not depend on N or the feature scale).
+RIDGE_LAMBDA_GRID = tuple(float(x) for x in np.logspace(-7.0, 0.0, 15))
 
 #: Threshold stored on leaf nodes: every finite float32 input compares ``<=`` to it, so a
 #: leaf's "left child" (itself) is always taken. Finite so the model file can require finite
@@ -174,6 +187,8 @@ _MODEL_FIELDS = frozenset(
         "target",
         "features",
         "meta",
+        "base_weight",
+        "base_bias",
     )
 )
 
@@ -187,6 +202,11 @@ _MODEL_SHAPES: dict[str, ShapeSpec] = {
     "leaf_actions": ("T", "L", "A"),
     "leaf_gamma": ("L",),
 }
+
+
+#: Optional members of a forest model file: the linear base map (``policy`` "ridge+forest"
+#: or "ridge"); shapes are checked by :func:`_check_structure`.
+_BASE_ARRAYS = ("base_weight", "base_bias")
 
 
 @dataclass(frozen=True)
@@ -221,6 +241,26 @@ class ForestTrainParams:
     )
     max_iter: int = param(200, "L-BFGS-B iteration limit of the leaf fit", ge=0)
     seed: int = param(0, "seed of the bootstrap, the split features and the bandwidth", ge=0)
+    #: Not in the paper (issue 13). "forest" is the paper's policy. A piecewise-constant
+    #: forest generalises slowly to new hand configurations, while a linear map reads the
+    #: hands from HOW to about a centimetre (tools/forest_oracle.py: 10.2 mm against the
+    #: forest's 30.2 mm on expert frames), so "ridge+forest" fits a ridge map HOW → r* first
+    #: and grows the forest on its residual (mean-shift labels, trees and the paper's
+    #: γ-weighted leaves all on r* − ridge(s)); π(s) = ridge(s) + forest(s). "ridge" is the
+    #: map alone (one single-leaf tree holding the mean residual): the row that says whether
+    #: the forest adds anything.
+    policy: PolicyForm = param(
+        "forest",
+        "form of π(s): 'forest' (paper), 'ridge+forest' (ridge map + forest on its residual) "
+        "or 'ridge' (the ridge map alone)",
+    )
+
+    def __post_init__(self) -> None:
+        if self.policy not in POLICY_FORMS:
+            raise ValueError(
+                f"policy: must be one of {', '.join(repr(x) for x in POLICY_FORMS)} "
+                f"(got {self.policy!r})"
+            )
 
 
 @dataclass(frozen=True)
@@ -285,6 +325,93 @@ def mean_shift_labels(
     ms = MeanShift(bandwidth=bw, bin_seeding=U.shape[0] > 1000, cluster_all=True)
     unique_labels = np.asarray(ms.fit_predict(U), dtype=np.int64)
     return unique_labels[inverse]
+
+
+@dataclass(frozen=True)
+class RidgeMap:
+    """A linear map ``x ↦ x·W + b`` fitted by :func:`fit_ridge_map`.
+
+    Attributes:
+        weight: ``(D, C)``, already divided by the features' training scale (so it applies
+            to raw features) [target units per feature unit].
+        bias: ``(C,)`` [target units].
+        lam: the chosen penalty λ on the standardised features.
+        lam_relative: λ over the largest squared singular value of those features.
+        cv_rms: root-mean-square held-out error of each grid value (same order as
+            :data:`RIDGE_LAMBDA_GRID`) [target units].
+    """
+
+    weight: np.ndarray
+    bias: np.ndarray
+    lam: float
+    lam_relative: float
+    cv_rms: tuple[float, ...]
+
+    def predict(self, X: np.ndarray) -> np.ndarray:
+        return np.asarray(X, dtype=np.float64) @ self.weight + self.bias
+
+
+def _ridge_solutions(Xs: np.ndarray, Yc: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """SVD pieces of ridge on centred ``Xs`` (N, D), ``Yc`` (N, C): returns ``(Vt, s, UtY)``
+    so that the coefficients for λ are ``Vtᵀ · diag(s / (s² + λ)) · UtY``."""
+    U, sv, Vt = np.linalg.svd(Xs, full_matrices=False)
+    return Vt, sv, U.T @ Yc
+
+
+def fit_ridge_map(X: np.ndarray, Y: np.ndarray, *, folds: int = RIDGE_CV_FOLDS) -> RidgeMap:
+    """Ridge regression ``Y ≈ X·W + b`` with λ chosen by contiguous-block cross-validation.
+
+    The features are standardised with the training mean and standard deviation (a scale
+    below a tenth of the median scale is floored there: a HOW bin that hardly varied in
+    training would otherwise amplify any change on a new frame), the penalty is chosen from
+    :data:`RIDGE_LAMBDA_GRID` (relative to the largest squared singular value, so the grid
+    is scale-free) by the least squared error over ``folds`` *contiguous* blocks of rows,
+    and the map is refitted on all rows. Contiguous, not random, folds: DAgger's samples
+    arrive in episode order, 0.33 s apart, so neighbours are near-duplicates and a random
+    split would reward an under-regularised map; a block holds out whole episodes (for 500
+    samples per iteration and 5 folds, one iteration's worth). Training rows only: nothing
+    here sees the evaluation problems.
+    """
+    X = np.asarray(X, dtype=np.float64)
+    Y = np.asarray(Y, dtype=np.float64)
+    if X.ndim != 2 or Y.ndim != 2 or X.shape[0] != Y.shape[0] or X.shape[0] < 2:
+        raise ValueError(f"X, Y: expected (N, D) and (N, C) with N >= 2, got {X.shape}, {Y.shape}")
+    N = X.shape[0]
+    k = max(2, min(int(folds), N))
+    mu = X.mean(axis=0)
+    sd = X.std(axis=0)
+    sd = np.maximum(sd, 0.1 * float(np.median(sd)) + 1e-12)
+    Xs = (X - mu) / sd
+    y_mu = Y.mean(axis=0)
+    Vt, sv, UtY = _ridge_solutions(Xs, Y - y_mu)
+    smax2 = float(sv[0] ** 2) if sv.size and sv[0] > 0 else 1.0
+    grid = np.asarray(RIDGE_LAMBDA_GRID) * smax2
+    sse = np.zeros(grid.size)
+    bounds = np.linspace(0, N, k + 1).astype(int)
+    for f in range(k):
+        test = np.zeros(N, dtype=bool)
+        test[bounds[f] : bounds[f + 1]] = True
+        if test.all() or not test.any():
+            continue
+        Xtr, Ytr = Xs[~test], Y[~test]
+        xm, ym = Xtr.mean(axis=0), Ytr.mean(axis=0)
+        Vf, sf, UYf = _ridge_solutions(Xtr - xm, Ytr - ym)
+        Zte = (Xs[test] - xm) @ Vf.T  # (n_test, r)
+        for g, lam in enumerate(grid):
+            P = Zte @ ((sf / (sf**2 + lam))[:, None] * UYf) + ym
+            sse[g] += float(np.sum((P - Y[test]) ** 2))
+    best = int(np.argmin(sse))
+    lam = float(grid[best])
+    coef = Vt.T @ ((sv / (sv**2 + lam))[:, None] * UtY)  # (D, C) on standardised features
+    weight = coef / sd[:, None]
+    bias = y_mu - mu @ weight
+    return RidgeMap(
+        weight=weight,
+        bias=bias,
+        lam=lam,
+        lam_relative=float(RIDGE_LAMBDA_GRID[best]),
+        cv_rms=tuple(float(np.sqrt(x / Y.size)) for x in sse),
+    )
 
 
 def _indicator(
@@ -476,7 +603,12 @@ class ForestModel:
     - ``node_leaf`` (n_nodes,) int32: global leaf index of a leaf node, −1 for a split;
     - ``roots`` (K,) int32: root node of each tree;
     - ``leaf_actions`` (T, L, A) float64: action of each leaf per task [m];
-    - ``leaf_gamma`` (L,) float64: confidence of each leaf in ``[0.01, 1]``.
+    - ``leaf_gamma`` (L,) float64: confidence of each leaf in ``[0.01, 1]``;
+    - optional ``base_weight`` (T, D, A) and ``base_bias`` (T, A) float64: a linear base map
+      per task (``policy = "ridge+forest"`` or ``"ridge"``); the policy is then
+      ``x·W_t + b_t`` plus the forest's (residual) action. Absent (None): the paper's
+      forest alone. Model files written before the base map existed have neither and load
+      as before.
 
     ``predict`` runs at the control rate and allocates nothing: its buffers are made here.
     Not thread-safe (one set of buffers); one model per controller.
@@ -498,7 +630,17 @@ class ForestModel:
         target: TargetKind,
         features: str = "",
         meta: Mapping[str, Any] | None = None,
+        base_weight: np.ndarray | None = None,
+        base_bias: np.ndarray | None = None,
     ) -> None:
+        if (base_weight is None) != (base_bias is None):
+            raise ValueError("base_weight, base_bias: give both or neither")
+        self.base_weight = (
+            None if base_weight is None else np.ascontiguousarray(base_weight, dtype=np.float64)
+        )
+        self.base_bias = (
+            None if base_bias is None else np.ascontiguousarray(base_bias, dtype=np.float64)
+        )
         self.node_feature = np.ascontiguousarray(node_feature, dtype=np.int32)
         self.node_threshold = np.ascontiguousarray(node_threshold, dtype=np.float64)
         self.node_left = np.ascontiguousarray(node_left, dtype=np.int32)
@@ -532,6 +674,7 @@ class ForestModel:
         self._leaves = np.empty(K, dtype=np.int32)
         self._w = np.empty(K, dtype=np.float64)
         self._acts = np.empty((K, A), dtype=np.float64)
+        self._base = np.empty(A, dtype=np.float64)
 
     def __getstate__(self) -> dict[str, Any]:
         """The model without its per-call buffers (pickled to worker processes)."""
@@ -596,6 +739,12 @@ class ForestModel:
         res = np.empty(self.action_dim) if out is None else out
         np.dot(w, self._acts, out=res)
         res /= float(w.sum())
+        if self.base_weight is not None and self.base_bias is not None:
+            # The base map on the same float32-rounded input the trees compared (apply
+            # left it in _x64), so predict and predict_batch agree.
+            np.dot(self._x64, self.base_weight[task], out=self._base)
+            res += self._base
+            res += self.base_bias[task]
         return res
 
     def apply_batch(self, X: np.ndarray) -> np.ndarray:
@@ -615,7 +764,21 @@ class ForestModel:
         """Actions for a batch ``X`` (N, D); (N, A)."""
         J = self.apply_batch(X)
         G = self.leaf_gamma[J]
-        return np.einsum("nk,nka->na", G, self.leaf_actions[task][J]) / G.sum(axis=1)[:, None]
+        P = np.einsum("nk,nka->na", G, self.leaf_actions[task][J]) / G.sum(axis=1)[:, None]
+        if self.base_weight is not None and self.base_bias is not None:
+            X64 = np.asarray(X, dtype=np.float64).astype(np.float32).astype(np.float64)
+            P += X64 @ self.base_weight[task] + self.base_bias[task]
+        return P
+
+    @property
+    def policy(self) -> str:
+        """The form of the policy: ``"forest"`` without a base map, else the training's
+        ``"ridge+forest"`` or ``"ridge"``."""
+        if self.base_weight is None:
+            return "forest"
+        p = self.meta.get("params", {})
+        form = p.get("policy") if isinstance(p, dict) else None
+        return str(form) if form in POLICY_FORMS else "ridge+forest"
 
     def save(self, path: str | Path) -> Path:
         """Write the model atomically to ``path`` (kind ``"forest"``); return the path."""
@@ -640,12 +803,15 @@ class ForestModel:
             "leaf_actions": self.leaf_actions,
             "leaf_gamma": self.leaf_gamma,
         }
+        if self.base_weight is not None and self.base_bias is not None:
+            arrays["base_weight"] = self.base_weight
+            arrays["base_bias"] = self.base_bias
         return write_model_file(path, "forest", arrays, meta)
 
     @classmethod
     def load(cls, path: str | Path) -> ForestModel:
         """Read a model written by :meth:`save`; :class:`ModelFileError` with the reason if not."""
-        mf = read_model_file(path, "forest", _MODEL_SHAPES)
+        mf = read_model_file(path, "forest", _MODEL_SHAPES, optional=_BASE_ARRAYS)
         m = mf.meta
         p = str(path)
         for key in ("tasks", "feature_dim", "action_dim", "target"):
@@ -668,9 +834,13 @@ class ForestModel:
             if mf.arrays[key].dtype.kind not in "iu":
                 raise ModelFileError(p, f"array {key!r} is not an integer array")
         reserved = ("tasks", "feature_dim", "action_dim", "target", "features", "depth")
+        base = {k: mf.arrays[k] for k in _BASE_ARRAYS if k in mf.arrays}
+        if len(base) == 1:
+            raise ModelFileError(p, f"array {next(iter(base))!r} without its pair (base map)")
         try:
             return cls(
                 **{k: mf.arrays[k] for k in _MODEL_SHAPES},
+                **base,
                 feature_dim=fd,
                 tasks=tasks,
                 target=m["target"],
@@ -767,6 +937,15 @@ def _check_structure(m: ForestModel) -> int:
         raise ValueError(f"node_feature: split features must lie in [0, {m.feature_dim})")
     if np.any(m.node_threshold[is_leaf] != _LEAF_THRESHOLD):
         raise ValueError("node_threshold: a leaf must carry the always-true threshold")
+    if m.base_weight is not None and m.base_bias is not None:
+        A = m.leaf_actions.shape[2]
+        if m.base_weight.shape != (T, m.feature_dim, A):
+            raise ValueError(
+                f"base_weight: expected shape ({T}, {m.feature_dim}, {A}), "
+                f"got {m.base_weight.shape}"
+            )
+        if m.base_bias.shape != (T, A):
+            raise ValueError(f"base_bias: expected shape ({T}, {A}), got {m.base_bias.shape}")
     if not np.all((m.leaf_gamma >= GAMMA_MIN) & (m.leaf_gamma <= GAMMA_MAX)):
         raise ValueError(f"leaf_gamma: confidences must lie in [{GAMMA_MIN}, {GAMMA_MAX}]")
     # Breadth-first from the roots: every node exactly once, so the trees are disjoint trees.
@@ -823,8 +1002,6 @@ def train_forest(
     coordinates of the squared error) with the closed-form start and after L-BFGS-B, the
     relative error ``Σ‖e‖²/Σ‖r*‖²``, objective values and solver iterations.
     """
-    from sklearn.ensemble import RandomForestClassifier
-
     p = ForestTrainParams() if params is None else params
     X = np.asarray(S, dtype=np.float64)
     Yt = np.asarray(targets, dtype=np.float64)
@@ -845,6 +1022,84 @@ def train_forest(
     if target not in ("absolute", "displacement"):
         raise ValueError(f"target: must be 'absolute' or 'displacement' (got {target!r})")
     Y = np.concatenate(list(Yt), axis=1)  # (N, T·A): tasks side by side
+    ridge: RidgeMap | None = None
+    base = np.zeros_like(Y)
+    if p.policy != "forest":
+        ridge = fit_ridge_map(X, Y)
+        base = ridge.predict(X)
+    R = Y - base  # what the trees learn: r* itself, or the ridge map's residual
+    if p.policy == "ridge":
+        # The map alone: one tree of one leaf, holding the mean residual (zero up to
+        # rounding, the map has an intercept).
+        nodes_arrays = {
+            "node_feature": np.zeros(1, dtype=np.int32),
+            "node_threshold": np.full(1, _LEAF_THRESHOLD),
+            "node_left": np.zeros(1, dtype=np.int32),
+            "node_right": np.zeros(1, dtype=np.int32),
+            "node_leaf": np.zeros(1, dtype=np.int32),
+            "roots": np.zeros(1, dtype=np.int32),
+        }
+        J = np.zeros((N, 1), dtype=np.int64)
+        n_leaves = 1
+        labels = np.zeros(N, dtype=np.int64)
+        fit = optimise_leaves(J, R, 1, theta=p.theta, max_iter=0)
+    else:
+        nodes_arrays, J, n_leaves, labels, fit = _grow_forest(X, R, p, n_jobs)
+
+    def err(actions: np.ndarray, gamma: np.ndarray) -> tuple[float, float]:
+        G = gamma[J]
+        P = base + np.einsum("nk,nkc->nc", G, actions[J]) / G.sum(axis=1)[:, None]
+        e2 = float(np.sum((P - Y) ** 2))
+        ref = float(np.sum(Y**2))
+        return e2 / Y.size, (e2 / ref if ref > 0.0 else 0.0)
+
+    err0, rel0 = err(fit.closed_form, np.ones(n_leaves))
+    err1, rel1 = err(fit.actions, fit.gamma)
+    metrics: dict[str, Any] = {
+        "n_samples": int(N),
+        "n_labels": int(np.unique(labels).size),
+        "n_trees": int(nodes_arrays["roots"].size),
+        "n_leaves": n_leaves,
+        "err_closed_form": err0,
+        "err": err1,
+        "relative_err_closed_form": rel0,
+        "relative_err": rel1,
+        "objective_start": fit.objective_start,
+        "objective": fit.objective,
+        "lbfgsb_iterations": fit.iterations,
+        "lbfgsb_converged": fit.converged,
+        "gamma_min": float(fit.gamma.min()),
+        "gamma_max": float(fit.gamma.max()),
+    }
+    if ridge is not None:
+        metrics["ridge_lambda"] = ridge.lam
+        metrics["ridge_lambda_relative"] = ridge.lam_relative
+        metrics["ridge_cv_rms"] = list(ridge.cv_rms)
+        metrics["ridge_err"] = float(np.sum((base - Y) ** 2)) / Y.size
+    full_meta = dict(meta or {})
+    full_meta.update({"seed": p.seed, "params": asdict(p), "metrics": metrics})
+    D = X.shape[1]
+    return ForestModel(
+        **nodes_arrays,
+        leaf_actions=fit.actions.reshape(n_leaves, T, A).transpose(1, 0, 2),
+        leaf_gamma=fit.gamma,
+        feature_dim=D,
+        tasks=tasks,
+        target=target,
+        features=features,
+        meta=full_meta,
+        base_weight=None if ridge is None else ridge.weight.reshape(D, T, A).transpose(1, 0, 2),
+        base_bias=None if ridge is None else ridge.bias.reshape(T, A),
+    )
+
+
+def _grow_forest(
+    X: np.ndarray, Y: np.ndarray, p: ForestTrainParams, n_jobs: int
+) -> tuple[dict[str, np.ndarray], np.ndarray, int, np.ndarray, LeafFit]:
+    """The paper's steps 1-3 on features ``X`` and targets ``Y`` (N, C): returns the flat
+    node arrays, the training samples' leaves (N, K), the leaf count, the mean-shift labels
+    and the leaf fit."""
+    from sklearn.ensemble import RandomForestClassifier
 
     labels = mean_shift_labels(Y, bandwidth=p.bandwidth, quantile=p.bandwidth_quantile, seed=p.seed)
     max_features: str | None = None if p.max_features == "all" else p.max_features
@@ -870,44 +1125,7 @@ def train_forest(
     J = nodes_arrays["node_leaf"][nodes].astype(np.int64)
     n_leaves = int((nodes_arrays["node_leaf"] >= 0).sum())
     fit = optimise_leaves(J, Y, n_leaves, theta=p.theta, max_iter=p.max_iter)
-
-    def err(actions: np.ndarray, gamma: np.ndarray) -> tuple[float, float]:
-        G = gamma[J]
-        P = np.einsum("nk,nkc->nc", G, actions[J]) / G.sum(axis=1)[:, None]
-        e2 = float(np.sum((P - Y) ** 2))
-        ref = float(np.sum(Y**2))
-        return e2 / Y.size, (e2 / ref if ref > 0.0 else 0.0)
-
-    err0, rel0 = err(fit.closed_form, np.ones(n_leaves))
-    err1, rel1 = err(fit.actions, fit.gamma)
-    metrics = {
-        "n_samples": int(N),
-        "n_labels": int(np.unique(labels).size),
-        "n_trees": int(p.n_trees),
-        "n_leaves": n_leaves,
-        "err_closed_form": err0,
-        "err": err1,
-        "relative_err_closed_form": rel0,
-        "relative_err": rel1,
-        "objective_start": fit.objective_start,
-        "objective": fit.objective,
-        "lbfgsb_iterations": fit.iterations,
-        "lbfgsb_converged": fit.converged,
-        "gamma_min": float(fit.gamma.min()),
-        "gamma_max": float(fit.gamma.max()),
-    }
-    full_meta = dict(meta or {})
-    full_meta.update({"seed": p.seed, "params": asdict(p), "metrics": metrics})
-    return ForestModel(
-        **nodes_arrays,
-        leaf_actions=fit.actions.reshape(n_leaves, T, A).transpose(1, 0, 2),
-        leaf_gamma=fit.gamma,
-        feature_dim=X.shape[1],
-        tasks=tasks,
-        target=target,
-        features=features,
-        meta=full_meta,
-    )
+    return nodes_arrays, J, n_leaves, labels, fit
 
 
 class ForestController(Controller):

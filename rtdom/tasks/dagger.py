@@ -127,7 +127,7 @@ import numpy as np
 
 from rtdom.config import Config
 from rtdom.config import load as load_config
-from rtdom.control.forest import ForestModel, ForestTrainParams, train_forest
+from rtdom.control.forest import POLICY_FORMS, ForestModel, ForestTrainParams, train_forest
 from rtdom.hal.world import World
 from rtdom.motion.description import ARMS
 from rtdom.motion.kinematics import YumiKinematics
@@ -949,6 +949,14 @@ def main_train(argv: list[str]) -> int:
         default=DAGGER_BANDWIDTH_M,
         help=f"mean-shift bandwidth on the actions [m] (default {DAGGER_BANDWIDTH_M})",
     )
+    p.add_argument(
+        "--policy",
+        choices=POLICY_FORMS,
+        default=None,
+        help="form of the policy: 'forest' (the paper's), 'ridge+forest' (a ridge map HOW → "
+        "r* plus a forest on its residual) or 'ridge' (the map alone); default "
+        f"{DaggerParams().forest.policy!r}",
+    )
     a = p.parse_args(argv)
     try:
         names = task_names() if a.task == "all" else tuple(a.task.split(","))
@@ -959,6 +967,8 @@ def main_train(argv: list[str]) -> int:
         forest = replace(DaggerParams().forest, bandwidth=a.bandwidth)
         if a.trees is not None:
             forest = replace(forest, n_trees=a.trees)
+        if a.policy is not None:
+            forest = replace(forest, policy=a.policy)
         params = DaggerParams(
             iterations=a.iterations, samples=a.samples, seed=a.seed, forest=forest
         )

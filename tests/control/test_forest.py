@@ -19,10 +19,12 @@ from rtdom.control.forest import (
     GAMMA_MIN,
     PAPER_MIN_IMPURITY_DECREASE,
     PAPER_THETA,
+    RIDGE_LAMBDA_GRID,
     ForestController,
     ForestModel,
     ForestTrainParams,
     closed_form_leaf_actions,
+    fit_ridge_map,
     flatten_sklearn_trees,
     leaf_objective,
     load_forest_controller,
@@ -464,6 +466,114 @@ def test_registry_builds_the_forest_from_its_file(tmp_path: Path, trained) -> No
     missing = ControllerConfig(name="forest", forest=ForestConfig(model_path=str(tmp_path / "x")))
     with pytest.raises(ModelFileError, match="no such file"):
         make_controller(missing, D, A)
+
+
+# --- the ridge base map (policy "ridge+forest" / "ridge", issue 13) ---------------------
+
+
+def linear_plus_step(n: int, seed: int, dim: int = 20) -> tuple[np.ndarray, np.ndarray]:
+    """A known linear map plus a piecewise-constant residual: Y = X·W + b + step(|x₀| > 1).
+
+    The step is even in x₀, so no linear map takes any of it: it is exactly what is left
+    for the forest once the map is fitted."""
+    rng = np.random.default_rng(seed)
+    X = rng.normal(size=(n, dim))
+    W = np.random.default_rng(99).normal(size=(dim, A)) * 0.01
+    step = np.array([0.05, -0.04, 0.03, 0.0, 0.02, -0.05])
+    return X, X @ W + 0.3 + (np.abs(X[:, :1]) > 1.0) * step
+
+
+def test_ridge_map_recovers_a_noise_free_linear_map() -> None:
+    rng = np.random.default_rng(3)
+    X = rng.normal(size=(300, 30)) * rng.uniform(0.1, 5.0, 30) + 2.0
+    W = rng.normal(size=(30, A))
+    Y = X @ W - 0.7
+    m = fit_ridge_map(X, Y)
+    assert m.lam_relative == RIDGE_LAMBDA_GRID[0]  # no noise: the least penalty wins
+    np.testing.assert_allclose(m.weight, W, atol=1e-4)
+    np.testing.assert_allclose(m.predict(X), Y, atol=1e-4)
+    # Targets unrelated to the features: cross-validation picks a strong penalty instead.
+    noise = fit_ridge_map(X, rng.normal(size=(300, A)))
+    assert noise.lam_relative >= 1e-2
+
+
+def test_ridge_plus_forest_fits_the_map_and_the_forest_the_residual_step() -> None:
+    X, Y = linear_plus_step(300, seed=1)
+    Xt, Yt = linear_plus_step(200, seed=2)
+    err = {}
+    for form in ("forest", "ridge+forest", "ridge"):
+        p = ForestTrainParams(
+            n_trees=3, bandwidth=0.01, max_features="all", max_iter=30, policy=form
+        )
+        m = train_forest(X, Y, params=p)
+        assert m.policy == form and (m.base_weight is None) == (form == "forest")
+        err[form] = float(np.mean(np.linalg.norm(m.predict_batch(Xt) - Yt, axis=1)))
+        out = np.empty(A)
+        for i in range(5):  # the per-tick path is the batch path
+            np.testing.assert_allclose(m.predict(Xt[i], 0, out=out), m.predict_batch(Xt)[i])
+    # The map alone misses the step; the forest alone cannot follow a 20-D linear map;
+    # together the forest only has the step (a function of x₀) left to learn.
+    assert err["ridge+forest"] < 0.5 * err["ridge"]
+    assert err["ridge+forest"] < 0.5 * err["forest"]
+
+
+def test_the_ridge_only_policy_is_one_single_leaf_tree_on_the_map() -> None:
+    X, Y = linear_plus_step(200, seed=4)
+    m = train_forest(X, Y, params=ForestTrainParams(policy="ridge"))
+    assert (m.n_trees, m.n_leaves) == (1, 1)
+    assert np.abs(m.leaf_actions).max() < 1e-12  # the mean residual of a map with intercept
+    ridge = fit_ridge_map(X, Y)
+    np.testing.assert_allclose(m.predict_batch(X), ridge.predict(X), atol=1e-6)
+
+
+def test_a_base_map_model_round_trips_and_predicts_without_allocating(tmp_path: Path) -> None:
+    X, Y = linear_plus_step(80, seed=5, dim=D)
+    p = ForestTrainParams(n_trees=2, bandwidth=0.01, max_iter=10, policy="ridge+forest")
+    m = train_forest(X, Y, params=p)
+    back = ForestModel.load(m.save(tmp_path / "rf.rtdom"))
+    assert back.policy == "ridge+forest"
+    assert back.base_weight is not None and m.base_weight is not None
+    np.testing.assert_array_equal(back.base_weight, m.base_weight)
+    np.testing.assert_array_equal(back.predict_batch(X), m.predict_batch(X))
+    unpickled = pickle.loads(pickle.dumps(m))
+    np.testing.assert_array_equal(unpickled.predict(X[0]), m.predict(X[0]))
+    out = np.empty(A)
+    for i in range(20):
+        back.predict(X[i], 0, out=out)
+    tracemalloc.start()
+    try:
+        before, _ = tracemalloc.get_traced_memory()
+        for i in range(300):
+            back.predict(X[i % len(X)], 0, out=out)
+        after, _ = tracemalloc.get_traced_memory()
+    finally:
+        tracemalloc.stop()
+    assert after - before <= 2048
+    # A file carrying half of the map, or a map of the wrong shape, is refused.
+    mf = read_model_file(tmp_path / "rf.rtdom", "forest")
+    half = {k: v for k, v in mf.arrays.items() if k != "base_bias"}
+    write_model_file(tmp_path / "half.rtdom", "forest", half, mf.meta)
+    with pytest.raises(ModelFileError, match="without its pair"):
+        ForestModel.load(tmp_path / "half.rtdom")
+    bad = {**mf.arrays, "base_bias": np.zeros((1, A + 1))}
+    write_model_file(tmp_path / "bad.rtdom", "forest", bad, mf.meta)
+    with pytest.raises(ModelFileError, match="base_bias: expected shape"):
+        ForestModel.load(tmp_path / "bad.rtdom")
+
+
+def test_a_paper_forest_file_has_no_base_map(tmp_path: Path, trained) -> None:
+    """Files written before the base map existed are the paper's forest and load as one."""
+    p = trained[0].save(tmp_path / "old.rtdom")
+    assert "base_weight" not in read_model_file(p, "forest").arrays
+    back = ForestModel.load(p)
+    assert back.base_weight is None and back.policy == "forest"
+
+
+def test_an_unknown_policy_is_refused_naming_the_valid_ones() -> None:
+    with pytest.raises(
+        ValueError, match="policy: must be one of 'forest', 'ridge\\+forest', 'ridge'"
+    ):
+        ForestTrainParams(policy="linear")  # type: ignore[arg-type]
 
 
 # --- benchmark smoke -------------------------------------------------------------------
