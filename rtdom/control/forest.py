@@ -50,6 +50,17 @@ features, 768-D in the paper) and expert actions ``r*``:
    confidences toward the lower bound while keeping their ratios (the bound 0.01 caps a
    ratio at 100:1); the paper fixes θ very small for that reason.
 
+**Policy forms** (``ForestTrainParams.policy``; not in the paper, issue 13). ``"forest"``
+is the paper's policy above. ``"ridge+forest"`` first fits a ridge map ``x ↦ x·W + b``
+from the features to ``r*`` (:func:`fit_ridge_map`: standardised features, λ by
+cross-validation over contiguous blocks of the training rows) and then runs steps 1-3 on the
+map's residual ``r* − x·W − b``: mean-shift labels of the residuals, trees grown on them,
+leaf actions that are residual means under the paper's γ-weighting; the policy is
+``x·W + b + forest(x)``. ``"ridge"`` is the map alone (one single-leaf tree holding the mean
+residual). Why: the forest is piecewise constant and generalises slowly to new hand
+configurations, while HOW carries the hands' positions linearly to about a centimetre. The
+map costs one ``D × A`` dot product per call.
+
 Multi-task (paper, third experiment): one forest, one action per task on each leaf
 (``leaf_actions`` has shape ``(T, L, A)``), one confidence per leaf shared by the tasks (the
 paper's formula has a single ``γ_{l,k}``). Training labels, fits and the objective use all

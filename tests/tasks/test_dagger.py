@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 
 from rtdom.config import Config, load
-from rtdom.control.forest import ForestModel, ForestTrainParams, train_forest
+from rtdom.control.forest import POLICY_FORMS, ForestModel, ForestTrainParams, train_forest
 from rtdom.control.modelfile import read_model_file
 from rtdom.perception.pipeline import Frame, FramePipeline
 from rtdom.runtime.perception_process import T_world_base_from_config
@@ -205,6 +205,24 @@ def test_train_cli_takes_the_bandwidth_and_refuses_a_bad_one(
     out.unlink()
     assert main_train([*argv, "--bandwidth", "0"]) == 2
     assert "--bandwidth: must be a positive length" in capsys.readouterr().err
+    assert not out.exists()
+
+
+def test_train_cli_takes_the_policy_form_and_refuses_an_unknown_one(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    out = tmp_path / "m.rtdom"
+    argv = ["--task", "bent", "-o", str(out), "--iterations", "1", "--samples", "8"]
+    assert main_train([*argv, "--workers", "1", "--policy", "ridge"]) == 0
+    m = ForestModel.load(out)
+    assert m.policy == "ridge" and m.meta["params"]["policy"] == "ridge"
+    assert m.base_weight is not None and m.base_weight.shape == (1, m.feature_dim, 6)
+    out.unlink()
+    with pytest.raises(SystemExit) as info:
+        main_train([*argv, "--policy", "linear"])
+    assert info.value.code == 2
+    err = capsys.readouterr().err
+    assert "invalid choice: 'linear'" in err and all(f in err for f in POLICY_FORMS)
     assert not out.exists()
 
 
