@@ -56,7 +56,8 @@ def main(argv: list[str] | None = None) -> int:
     a = p.parse_args(argv)
     if a.episodes < 1 or a.test_episodes < 1 or a.samples < 2:
         p.error("--episodes, --test-episodes >= 1 and --samples >= 2")
-    forest_params = DaggerParams().forest
+    # The paper's forest (DAgger's parameters, its policy form whatever DAgger's default).
+    forest_params = replace(DaggerParams().forest, policy="forest")
     if a.trees is not None:
         if a.trees < 1:
             p.error("--trees >= 1")

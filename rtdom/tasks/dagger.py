@@ -90,6 +90,12 @@ the mean action). 100 trees instead of 10: 28.2 mm instead of 30.2 mm on the fra
 The 3-task forest (``--task all``, 5
 iterations × 1500 samples) is within 0.95–1.05× of the single-task errors.
 
+Since issue 13 the default policy form is a ridge map HOW → r* fitted on the aggregated data
+each iteration (:data:`DAGGER_POLICY`, ``ForestTrainParams.policy``): 2.11 % (17.9 mm) on the
+same bent problems after 5 iterations, against the paper's forest's 4.22 %; the paper's
+forest is ``--policy forest``, and a forest on the map's residual (``ridge+forest``) was
+2.95 %. The figures above are the paper's forest.
+
 Parallel runs
 -------------
 Off-line (not in the control loop). An iteration's episodes are independent jobs, and so
@@ -127,7 +133,13 @@ import numpy as np
 
 from rtdom.config import Config
 from rtdom.config import load as load_config
-from rtdom.control.forest import POLICY_FORMS, ForestModel, ForestTrainParams, train_forest
+from rtdom.control.forest import (
+    POLICY_FORMS,
+    ForestModel,
+    ForestTrainParams,
+    PolicyForm,
+    train_forest,
+)
 from rtdom.hal.world import World
 from rtdom.motion.description import ARMS
 from rtdom.motion.kinematics import YumiKinematics
@@ -141,6 +153,7 @@ from rtdom.world.config import WorldConfig
 
 __all__ = [
     "DAGGER_BANDWIDTH_M",
+    "DAGGER_POLICY",
     "PAPER_MIXING",
     "PAPER_SAMPLES_PER_ITERATION",
     "REACH_BOX_M",
@@ -179,6 +192,14 @@ REACH_BOX_M: dict[str, tuple[tuple[float, float], tuple[float, float], tuple[flo
 #: gave 226 labels and 77 % (0.5 cm: 79 %, 2 cm: 92 %, 4 cm: 173 %). Measured on held-out
 #: episodes, seed 0.
 DAGGER_BANDWIDTH_M = 0.01
+#: Policy form DAgger trains by default (``ForestTrainParams.policy``; issue 13). Measured on
+#: "bent" (5 iterations, seed 0; 10 held-out problems, evaluation seed 0): the paper's
+#: forest 4.22 % (35.7 mm), the ridge map with a forest on its residual 2.95 % (24.9 mm),
+#: the ridge map alone 2.11 % (17.9 mm). The forest on the residual adds error: with 1 cm
+#: mean-shift bandwidth the residuals give 1-13 labels, and leaves fitted to the map's
+#: in-sample residual do not carry over to new frames. ``--policy forest`` trains the
+#: paper's controller.
+DAGGER_POLICY: PolicyForm = "ridge"
 #: Human moves per evaluation problem (paper: "we move the hands to 10 random targets").
 EVAL_TARGETS = 10
 #: Cap on the samples of one evaluation problem (a human that stalls must not hang it).
@@ -225,9 +246,12 @@ class DaggerParams:
     move_ticks: int = param(6, "periods over which the joint targets are interpolated", ge=1)
     episode_samples: int = param(100, "samples per episode (world reset, new seed)", ge=1)
     seed: int = param(0, "run seed: episodes, mixing draws and the forest", ge=0)
-    #: The forest's parameters; the mean-shift bandwidth is fixed at 1 cm (:data:`DAGGER_BANDWIDTH_M`).
+    #: The forest's parameters; the mean-shift bandwidth is fixed at 1 cm (:data:`DAGGER_BANDWIDTH_M`)
+    #: and the policy form is :data:`DAGGER_POLICY`.
     forest: ForestTrainParams = field(
-        default_factory=lambda: ForestTrainParams(bandwidth=DAGGER_BANDWIDTH_M)
+        default_factory=lambda: ForestTrainParams(
+            bandwidth=DAGGER_BANDWIDTH_M, policy=DAGGER_POLICY
+        )
     )
 
     def validate(self) -> None:
