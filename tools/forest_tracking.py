@@ -6,7 +6,9 @@ human moves, against holding still (:mod:`rtdom.tasks.tracking`).
 Runs the shipped ``configs/forest_bent.toml`` (or ``--config``) with ``model_path`` replaced
 by MODEL, twice on the same world seed: policy started, then never started. Prints the mean
 and p95 of ``‖r_TCP − r*‖`` [mm] over all ticks and after the first ``--transit`` ticks (the
-robot's first move from its home pose to the task's configuration).
+robot's first move from its home pose to the task's configuration), and the part of it no
+policy can remove: the mean distance from r* to the envelope's boxes (nonzero for twisted,
+whose r* crosses the arms). ``--task`` sets both the expert and the controller's task.
 """
 
 from __future__ import annotations
@@ -37,9 +39,11 @@ def main(argv: list[str] | None = None) -> int:
     if a.ticks < 1 or not 0 <= a.transit < a.ticks:
         p.error("--ticks >= 1 and 0 <= --transit < --ticks")
     cfg = load(a.config)
-    forest = dataclasses.replace(cfg.controller.forest, model_path=a.model)
-    cfg = dataclasses.replace(cfg, controller=dataclasses.replace(cfg.controller, forest=forest))
     task = a.task or cfg.controller.forest.task
+    # The controller runs the same task the expert is scored on (a single-task straight or
+    # twisted model has no "bent", the shipped config's task).
+    forest = dataclasses.replace(cfg.controller.forest, model_path=a.model, task=task)
+    cfg = dataclasses.replace(cfg, controller=dataclasses.replace(cfg.controller, forest=forest))
     rep = Report(
         f"forest tracking ({task})",
         {"model": a.model, "ticks": a.ticks, "seed": a.seed, "transit": a.transit},
@@ -51,6 +55,13 @@ def main(argv: list[str] | None = None) -> int:
         rep.value(f"{name}_mean_error_after_transit", float(e[a.transit :].mean()), "mm")
         rep.value(f"{name}_p95_error_after_transit", float(np.percentile(e[a.transit :], 95)), "mm")
         if start:
+            # The part of the error no policy can remove: r* outside the envelope's boxes
+            # (twisted crosses the arms) is at least this far from any reachable TCP pair.
+            env = cfg.envelope
+            lo = np.r_[env.left_box_min_m, env.right_box_min_m]
+            hi = np.r_[env.left_box_max_m, env.right_box_max_m]
+            out = 1e3 * np.linalg.norm(res.r_star_m - np.clip(res.r_star_m, lo, hi), axis=1)
+            rep.value("unreachable_mean_error_after_transit", float(out[a.transit :].mean()), "mm")
             rep.value("forest_unheld_ticks", res.unheld_ticks, "count")
             rep.value("forest_ik_failures", res.ik_failures, "count")
             rep.value("forest_act_errors", res.act_errors, "count")
