@@ -9,7 +9,9 @@ the hands, evaluating on the last ``--test-episodes`` episodes. With ``--how`` e
 also renders the 640 × 480 frame and extracts the 768-D HOW feature, and two more models are
 fitted on it: ``rtdom`` (:func:`rtdom.control.forest.train_forest` with DAgger's parameters:
 the paper's forest; ``--trees`` sets K) and ``ridge`` (linear least squares on the
-standardised feature, α = 10: how much of r* the feature carries linearly). ``lag`` is the
+standardised feature, α = 10: how much of r* the feature carries linearly), then the
+controller's own ridge forms (``ForestTrainParams.policy``): ``rd-cv`` the map with its
+cross-validated λ, ``rd+f`` with the forest on its residual. ``lag`` is the
 one-sample-late expert on the test episodes (r* of the previous sample against r* now; see
 :class:`rtdom.tasks.dagger.EvalResult`). Prints the mean error [mm] and the
 ``relative_action_error`` of :mod:`rtdom.tasks.dagger` [%]. This is the study behind the

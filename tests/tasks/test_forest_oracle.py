@@ -47,5 +47,7 @@ def test_how_study_adds_the_paper_forest_and_the_linear_fit_on_the_feature(
         ("knn5", "hands"),
         ("rtdom", "how"),
         ("ridge", "how"),
+        ("rd-cv", "how"),  # the controller's ridge policy (cross-validated λ)
+        ("rd+f", "how"),  # and with the forest on its residual
     }
     assert all(0.0 < v < 1000.0 for v in fitted.values())
