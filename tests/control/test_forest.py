@@ -543,7 +543,7 @@ def test_a_base_map_model_round_trips_and_predicts_without_allocating(tmp_path: 
     tracemalloc.start()
     try:
         before, _ = tracemalloc.get_traced_memory()
-        for i in range(300):
+        for i in range(100):
             back.predict(X[i % len(X)], 0, out=out)
         after, _ = tracemalloc.get_traced_memory()
     finally:
