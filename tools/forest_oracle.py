@@ -9,7 +9,9 @@ the hands, evaluating on the last ``--test-episodes`` episodes. With ``--how`` e
 also renders the 640 × 480 frame and extracts the 768-D HOW feature, and two more models are
 fitted on it: ``rtdom`` (:func:`rtdom.control.forest.train_forest` with DAgger's parameters:
 the paper's forest; ``--trees`` sets K) and ``ridge`` (linear least squares on the
-standardised feature, α = 10: how much of r* the feature carries linearly). ``lag`` is the
+standardised feature, α = 10: how much of r* the feature carries linearly), then the
+controller's own ridge forms (``ForestTrainParams.policy``): ``rd-cv`` the map with its
+cross-validated λ, ``rd+f`` with the forest on its residual. ``lag`` is the
 one-sample-late expert on the test episodes (r* of the previous sample against r* now; see
 :class:`rtdom.tasks.dagger.EvalResult`). Prints the mean error [mm] and the
 ``relative_action_error`` of :mod:`rtdom.tasks.dagger` [%]. This is the study behind the
@@ -35,7 +37,7 @@ def main(argv: list[str] | None = None) -> int:
     from sklearn.linear_model import Ridge
     from sklearn.neighbors import KNeighborsRegressor
 
-    from rtdom.control.forest import train_forest
+    from rtdom.control.forest import PolicyForm, train_forest
     from rtdom.tasks.cloth_tasks import get_task
     from rtdom.tasks.dagger import (
         ClothSampler,
@@ -56,7 +58,8 @@ def main(argv: list[str] | None = None) -> int:
     a = p.parse_args(argv)
     if a.episodes < 1 or a.test_episodes < 1 or a.samples < 2:
         p.error("--episodes, --test-episodes >= 1 and --samples >= 2")
-    forest_params = DaggerParams().forest
+    # The paper's forest (DAgger's parameters, its policy form whatever DAgger's default).
+    forest_params = replace(DaggerParams().forest, policy="forest")
     if a.trees is not None:
         if a.trees < 1:
             p.error("--trees >= 1")
@@ -124,6 +127,12 @@ def main(argv: list[str] | None = None) -> int:
         sd = np.maximum(sd, 0.1 * float(np.median(sd)) + 1e-12)
         ridge = Ridge(alpha=10.0).fit((Sa[train] - mu) / sd, Ya[train])
         row(n, "ridge", "how", ridge.predict((Sa[test] - mu) / sd), Ya[test])
+        # The controller's own policy forms (ForestTrainParams.policy): the ridge map with
+        # its cross-validated λ, alone and with the forest on its residual.
+        forms: tuple[tuple[PolicyForm, str], ...] = (("ridge", "rd-cv"), ("ridge+forest", "rd+f"))
+        for form, label in forms:
+            m = train_forest(Sa[train], Ya[train], params=replace(forest_params, policy=form))
+            row(n, label, "how", m.predict_batch(Sa[test]), Ya[test])
     return 0
 
 
