@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from linear_plant import ETA, J_TRUE, MAX_STEP_M, D, P
 from scipy.spatial.distance import cdist
 
 from rtdom.control.config import ControllerConfig
@@ -19,18 +20,6 @@ from rtdom.control.jacobian import AdaptiveJacobianController, BroydenJacobian
 from rtdom.control.registry import make_controller
 from rtdom.control.standard_gpr import StandardGPR
 from rtdom.schema import ConfigError, build
-
-D, P = 4, 6
-ETA, MAX_STEP_M = 0.1, 0.005
-#: The plant's Jacobian at rest: centroid-like rows and one antisymmetric "shape" row.
-J_TRUE = np.array(
-    [
-        [0.5, 0.0, 0.0, 0.5, 0.0, 0.0],
-        [0.0, 0.5, 0.0, 0.0, 0.5, 0.0],
-        [0.0, 0.0, 0.5, 0.0, 0.0, 0.5],
-        [0.6, 0.0, 0.0, -0.6, 0.0, 0.0],
-    ]
-)
 
 
 def plant(r_m: np.ndarray, units: np.ndarray | None = None) -> np.ndarray:

@@ -11,22 +11,13 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from linear_plant import ETA, J_TRUE, MAX_STEP_M, D, P
 
 from rtdom.control.config import ControllerConfig
 from rtdom.control.fogpr import FOGPR, FOGPRController
 from rtdom.control.registry import make_controller
 from rtdom.schema import ConfigError, build
 
-D, P = 4, 6
-ETA, MAX_STEP_M = 0.1, 0.005
-J_TRUE = np.array(
-    [
-        [0.5, 0.0, 0.0, 0.5, 0.0, 0.0],
-        [0.0, 0.5, 0.0, 0.0, 0.5, 0.0],
-        [0.0, 0.0, 0.5, 0.0, 0.0, 0.5],
-        [0.6, 0.0, 0.0, -0.6, 0.0, 0.0],
-    ]
-)
 #: The lagged plant's response: a fifth of a command shows in its own tick, the rest later.
 LAG = (0.2, 0.5, 0.3)
 

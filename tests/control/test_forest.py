@@ -81,6 +81,25 @@ def predictions(J: np.ndarray, actions: np.ndarray, gamma: np.ndarray) -> np.nda
 # --- the leaf objective and its optimisation -------------------------------------------
 
 
+def predict_allocations(
+    model: ForestModel, X: np.ndarray, out: np.ndarray, calls: int
+) -> tuple[int, int]:
+    """Bytes ``calls`` predictions into ``out`` keep allocated, and their peak (tracemalloc;
+    numpy reports its buffers to it), after 20 warm-up calls."""
+    for i in range(20):
+        model.predict(X[i % len(X)], 0, out=out)
+    tracemalloc.start()
+    try:
+        before, _ = tracemalloc.get_traced_memory()
+        tracemalloc.reset_peak()
+        for i in range(calls):
+            model.predict(X[i % len(X)], 0, out=out)
+        after, peak = tracemalloc.get_traced_memory()
+    finally:
+        tracemalloc.stop()
+    return after - before, peak - before
+
+
 def test_paper_parameters() -> None:
     assert PAPER_MIN_IMPURITY_DECREASE == 1e-4 and PAPER_THETA == 1e-5
     assert (GAMMA_MIN, GAMMA_MAX) == (0.01, 1.0)
@@ -281,19 +300,9 @@ def test_predict_is_the_confidence_weighted_mean_and_does_not_allocate() -> None
     out = np.empty(A)
     assert model.predict(x, 0, out=out) is out
     np.testing.assert_allclose(out, expect, rtol=1e-12)
-    for i in range(50):
-        model.predict(X[i], 0, out=out)
-    tracemalloc.start()
-    try:
-        before, _ = tracemalloc.get_traced_memory()
-        tracemalloc.reset_peak()
-        for i in range(500):
-            model.predict(X[i % len(X)], 0, out=out)
-        after, peak = tracemalloc.get_traced_memory()
-    finally:
-        tracemalloc.stop()
-    assert after - before <= 2048
-    assert peak - before <= 16 * 1024  # far below one (K, A) copy per call summed up
+    kept, peak = predict_allocations(model, X, out, calls=500)
+    assert kept <= 2048
+    assert peak <= 16 * 1024  # far below one (K, A) copy per call summed up
 
 
 # --- model file ------------------------------------------------------------------------
@@ -537,18 +546,7 @@ def test_a_base_map_model_round_trips_and_predicts_without_allocating(tmp_path: 
     np.testing.assert_array_equal(back.predict_batch(X), m.predict_batch(X))
     unpickled = pickle.loads(pickle.dumps(m))
     np.testing.assert_array_equal(unpickled.predict(X[0]), m.predict(X[0]))
-    out = np.empty(A)
-    for i in range(20):
-        back.predict(X[i], 0, out=out)
-    tracemalloc.start()
-    try:
-        before, _ = tracemalloc.get_traced_memory()
-        for i in range(100):
-            back.predict(X[i % len(X)], 0, out=out)
-        after, _ = tracemalloc.get_traced_memory()
-    finally:
-        tracemalloc.stop()
-    assert after - before <= 2048
+    assert predict_allocations(back, X, np.empty(A), calls=100)[0] <= 2048
     # A file carrying half of the map, or a map of the wrong shape, is refused.
     mf = read_model_file(tmp_path / "rf.rtdom", "forest")
     half = {k: v for k, v in mf.arrays.items() if k != "base_bias"}
