@@ -182,6 +182,15 @@ RIDGE_LAMBDA_GRID = tuple(float(x) for x in np.logspace(-7.0, 0.0, 15))
 #: leaf's "left child" (itself) is always taken. Finite so the model file can require finite
 #: floats everywhere.
 _LEAF_THRESHOLD = float(np.finfo(np.float64).max)
+#: The flat trees of a :class:`ForestModel` (what a precluded refit keeps).
+NODE_ARRAY_NAMES = (
+    "node_feature",
+    "node_threshold",
+    "node_left",
+    "node_right",
+    "node_leaf",
+    "roots",
+)
 #: The constructor fields of a :class:`ForestModel`: what it pickles (its buffers are remade).
 _MODEL_FIELDS = frozenset(
     (
@@ -1101,6 +1110,70 @@ def train_forest(
         meta=full_meta,
         base_weight=None if ridge is None else ridge.weight.reshape(D, T, A).transpose(1, 0, 2),
         base_bias=None if ridge is None else ridge.bias.reshape(T, A),
+    )
+
+
+def refit_leaves(
+    model: ForestModel,
+    S: np.ndarray,
+    targets: np.ndarray,
+    *,
+    params: ForestTrainParams | None = None,
+) -> ForestModel:
+    """The paper's *precluded* variant: keep ``model``'s trees, re-learn only the leaf
+    actions and confidences on ``S`` and ``targets`` (as :func:`train_forest`'s step 3,
+    the same objective and L-BFGS-B). DAgger grows the forest in its first iteration and
+    then calls this on the aggregated data (``DaggerParams.precluded``), which is the
+    variant the paper sets against the integrated one. Only the paper's form (no base map).
+
+    Args:
+        model: a trained forest (``policy == "forest"``).
+        S: ``(N, D)`` features; targets: ``(N, A)`` or ``(T, N, A)`` expert actions [m].
+        params: ``theta`` and ``max_iter`` of the leaf fit (default: the model's).
+    """
+    if model.base_weight is not None:
+        raise ValueError("model: the precluded refit is for the paper's forest (no base map)")
+    p = ForestTrainParams() if params is None else params
+    X = np.asarray(S, dtype=np.float64)
+    Yt = np.asarray(targets, dtype=np.float64)
+    if Yt.ndim == 2:
+        Yt = Yt[None]
+    T, L, A = model.leaf_actions.shape
+    if X.ndim != 2 or Yt.shape != (T, X.shape[0], A):
+        raise ValueError(
+            f"S, targets: expected (N, {model.feature_dim}) and ({T}, N, {A}), got "
+            f"{X.shape} and {np.shape(targets)}"
+        )
+    J = model.apply_batch(X)
+    Y = np.concatenate(list(Yt), axis=1)  # (N, T·A), as train_forest
+    fit = optimise_leaves(J, Y, L, theta=p.theta, max_iter=p.max_iter)
+    G = fit.gamma[J]
+    P = np.einsum("nk,nkc->nc", G, fit.actions[J]) / G.sum(axis=1)[:, None]
+    e2, ref = float(np.sum((P - Y) ** 2)), float(np.sum(Y**2))
+    meta = dict(model.meta)
+    metrics = dict(meta.get("metrics", {}))
+    metrics.update(
+        {
+            "n_samples": int(X.shape[0]),
+            "err": e2 / Y.size,
+            "relative_err": e2 / ref if ref > 0.0 else 0.0,
+            "objective_start": fit.objective_start,
+            "objective": fit.objective,
+            "lbfgsb_iterations": fit.iterations,
+            "lbfgsb_converged": fit.converged,
+            "precluded_refit": True,
+        }
+    )
+    meta["metrics"] = metrics
+    return ForestModel(
+        **{k: getattr(model, k) for k in NODE_ARRAY_NAMES},
+        leaf_actions=fit.actions.reshape(L, T, A).transpose(1, 0, 2),
+        leaf_gamma=fit.gamma,
+        feature_dim=model.feature_dim,
+        tasks=model.tasks,
+        target=model.target,
+        features=model.features,
+        meta=meta,
     )
 
 

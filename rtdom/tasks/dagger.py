@@ -138,6 +138,7 @@ from rtdom.control.forest import (
     ForestModel,
     ForestTrainParams,
     PolicyForm,
+    refit_leaves,
     train_forest,
 )
 from rtdom.hal.world import World
@@ -246,6 +247,12 @@ class DaggerParams:
     move_ticks: int = param(6, "periods over which the joint targets are interpolated", ge=1)
     episode_samples: int = param(100, "samples per episode (world reset, new seed)", ge=1)
     seed: int = param(0, "run seed: episodes, mixing draws and the forest", ge=0)
+    precluded: bool = param(
+        False,
+        "the paper's precluded variant: grow the forest in the first iteration only, then "
+        "re-learn just its leaf actions and confidences on the aggregated data (paper's "
+        "forest form only)",
+    )
     #: The forest's parameters; the mean-shift bandwidth is fixed at 1 cm (:data:`DAGGER_BANDWIDTH_M`)
     #: and the policy form is :data:`DAGGER_POLICY`.
     forest: ForestTrainParams = field(
@@ -272,6 +279,11 @@ class DaggerParams:
             raise ValueError(f"mixing: must be in [0, 1] (got {self.mixing})")
         if self.move_ticks > self.ticks_per_sample:
             raise ValueError("move_ticks: must be <= ticks_per_sample")
+        if self.precluded and self.forest.policy != "forest":
+            raise ValueError(
+                f"precluded: the precluded variant is the paper's forest only (policy "
+                f"'forest', got {self.forest.policy!r}; add --policy forest)"
+            )
 
 
 @dataclass
@@ -667,15 +679,18 @@ def run_dagger(
                 S_arr, Y_arr = np.array(S_all), np.array(Y_all)
                 t0 = time.perf_counter()
                 fp = replace(params.forest, seed=params.forest.seed + params.seed)
-                model = train_forest(
-                    S_arr,
-                    Y_arr.transpose(1, 0, 2),  # (T, N, 6)
-                    params=fp,
-                    tasks=tuple(x.name for x in ts),
-                    target="absolute",
-                    features="how",
-                    n_jobs=pool.workers if pool.backend == "local" else 1,
-                )
+                if params.precluded and model is not None:
+                    model = refit_leaves(model, S_arr, Y_arr.transpose(1, 0, 2), params=fp)
+                else:
+                    model = train_forest(
+                        S_arr,
+                        Y_arr.transpose(1, 0, 2),  # (T, N, 6)
+                        params=fp,
+                        tasks=tuple(x.name for x in ts),
+                        target="absolute",
+                        features="how",
+                        n_jobs=pool.workers if pool.backend == "local" else 1,
+                    )
                 row["train_s"] = time.perf_counter() - t0
                 fits = [
                     action_errors(model.predict_batch(S_arr, task=k), Y_arr[:, k])
@@ -981,6 +996,12 @@ def main_train(argv: list[str]) -> int:
         "r* plus a forest on its residual) or 'ridge' (the map alone); default "
         f"{DaggerParams().forest.policy!r}",
     )
+    p.add_argument(
+        "--precluded",
+        action="store_true",
+        help="the paper's precluded variant: grow the forest in the first iteration only, "
+        "then re-learn only its leaf actions (with --policy forest)",
+    )
     a = p.parse_args(argv)
     try:
         names = task_names() if a.task == "all" else tuple(a.task.split(","))
@@ -994,7 +1015,11 @@ def main_train(argv: list[str]) -> int:
         if a.policy is not None:
             forest = replace(forest, policy=a.policy)
         params = DaggerParams(
-            iterations=a.iterations, samples=a.samples, seed=a.seed, forest=forest
+            iterations=a.iterations,
+            samples=a.samples,
+            seed=a.seed,
+            forest=forest,
+            precluded=a.precluded,
         )
         params.validate()
         check_workers(a.workers)

@@ -30,6 +30,7 @@ from rtdom.control.forest import (
     load_forest_controller,
     mean_shift_labels,
     optimise_leaves,
+    refit_leaves,
     train_forest,
 )
 from rtdom.control.modelfile import ModelFileError, read_model_file, write_model_file
@@ -607,3 +608,20 @@ def test_forest_benchmark_times_a_trained_model_file(tmp_path: Path) -> None:
     m = json.loads(out.read_text(encoding="utf-8"))["metrics"]
     assert m["forest_inference_model"]["unit"] == "ms" and m["forest_inference_model"]["n"] > 0
     assert m["model_leaves"]["value"] == model.n_leaves
+
+
+def test_the_precluded_refit_keeps_the_trees_and_relearns_the_leaves(trained) -> None:
+    """The paper's precluded variant: the same partition, leaf actions fitted to new data."""
+    model, X, Y = trained
+    Y2 = Y + np.array([0.02, -0.01, 0.0, 0.01, 0.0, -0.02])  # the experts moved
+    re = refit_leaves(model, X, Y2, params=ForestTrainParams(n_trees=6, seed=2))
+    for k in ("node_feature", "node_threshold", "node_left", "node_right", "node_leaf", "roots"):
+        np.testing.assert_array_equal(getattr(re, k), getattr(model, k))
+    assert re.leaf_actions.shape == model.leaf_actions.shape
+    before = np.abs(model.predict_batch(X) - Y2).mean()
+    after = np.abs(re.predict_batch(X) - Y2).mean()
+    assert after < 0.2 * before  # the shift is learned by the leaves, not by new trees
+    assert re.meta["metrics"]["precluded_refit"] is True
+    ridge = train_forest(*linear_plus_step(40, seed=1), params=ForestTrainParams(policy="ridge"))
+    with pytest.raises(ValueError, match="paper's forest"):
+        refit_leaves(ridge, *linear_plus_step(40, seed=1))

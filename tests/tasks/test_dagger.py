@@ -226,6 +226,18 @@ def test_train_cli_takes_the_policy_form_and_refuses_an_unknown_one(
     assert not out.exists()
 
 
+def test_the_precluded_variant_is_the_papers_forest_only(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    out = tmp_path / "m.rtdom"
+    argv = ["--task", "bent", "-o", str(out), "--iterations", "1", "--samples", "8"]
+    assert main_train([*argv, "--precluded", "--policy", "ridge"]) == 2
+    assert "precluded" in capsys.readouterr().err and not out.exists()
+    with pytest.raises(ValueError, match="precluded"):
+        DaggerParams(precluded=True).validate()  # the default policy is the ridge map
+    DaggerParams(precluded=True, forest=ForestTrainParams(policy="forest")).validate()
+
+
 def test_a_camera_too_small_for_perception_ends_training_with_one_line(
     tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
