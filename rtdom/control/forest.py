@@ -194,12 +194,7 @@ NODE_ARRAY_NAMES = (
 #: The constructor fields of a :class:`ForestModel`: what it pickles (its buffers are remade).
 _MODEL_FIELDS = frozenset(
     (
-        "node_feature",
-        "node_threshold",
-        "node_left",
-        "node_right",
-        "node_leaf",
-        "roots",
+        *NODE_ARRAY_NAMES,
         "leaf_actions",
         "leaf_gamma",
         "feature_dim",

@@ -615,7 +615,7 @@ def test_the_precluded_refit_keeps_the_trees_and_relearns_the_leaves(trained) ->
     model, X, Y = trained
     Y2 = Y + np.array([0.02, -0.01, 0.0, 0.01, 0.0, -0.02])  # the experts moved
     re = refit_leaves(model, X, Y2, params=ForestTrainParams(n_trees=6, seed=2))
-    for k in ("node_feature", "node_threshold", "node_left", "node_right", "node_leaf", "roots"):
+    for k in NODE_ARRAYS:
         np.testing.assert_array_equal(getattr(re, k), getattr(model, k))
     assert re.leaf_actions.shape == model.leaf_actions.shape
     before = np.abs(model.predict_batch(X) - Y2).mean()
