@@ -1059,7 +1059,9 @@ class FOGPRController(Controller):
         self._lag_h = np.zeros(K)
         self._lag_gg = np.zeros((K, K))
         self._lag_hh = np.zeros(K)
-        self._lag_L = np.zeros((K, K))  # Cholesky scratch
+        self._lag_L = np.zeros((K, K), order="F")  # dposv's matrix and right side, in place
+        self._lag_b = np.zeros((K, 1), order="F")
+        self._lag_L_diag = self._lag_L.reshape(-1, order="F")[:: K + 1]  # a view
         self._lag_a = np.zeros(K)  # the weights a_k
         self._lag_a[0] = 1.0
         self._ys = np.zeros(feature_dim)
@@ -1249,7 +1251,7 @@ class FOGPRController(Controller):
     def _lag_filter(self, ds: np.ndarray, dr: np.ndarray) -> np.ndarray:
         """Push ``dr``, refit the weights on the pair and return ``δr̄ = Σ a_k δr_{t−k}``.
 
-        Allocation-free (K ≤ 30: the K × K solve is a Python Cholesky on preallocated
+        Allocation-free (the K × K solve is LAPACK's ``dposv`` on preallocated Fortran
         arrays). Runs in :meth:`_learn` before the GP's update (so with Ĵ before this pair).
         """
         K = self.lag_ticks
@@ -1283,23 +1285,15 @@ class FOGPRController(Controller):
         h += self._lag_hh
         ridge = LAG_RIDGE * float(np.trace(G)) / K
         if ridge > 0.0:
-            # (G + ridge·I) a = h + ridge·e₀ by Cholesky, in place
-            L = self._lag_L
+            # (G + ridge·I) a = h + ridge·e₀, LAPACK's Cholesky solve in place (as Broyden's)
+            L, b = self._lag_L, self._lag_b
             L[...] = G
-            for i in range(K):
-                L[i, i] += ridge
-            for j in range(K):
-                v = float(L[j, j]) - sum(float(L[j, m]) ** 2 for m in range(j))
-                L[j, j] = v = math.sqrt(v)
-                for i in range(j + 1, K):
-                    L[i, j] = (float(L[i, j]) - sum(float(L[i, m] * L[j, m]) for m in range(j))) / v
-            for i in range(K):
-                b = float(h[i]) + (ridge if i == 0 else 0.0)
-                a[i] = (b - sum(float(L[i, m] * a[m]) for m in range(i))) / float(L[i, i])
-            for i in range(K - 1, -1, -1):
-                a[i] = (float(a[i]) - sum(float(L[m, i] * a[m]) for m in range(i + 1, K))) / float(
-                    L[i, i]
-                )
+            self._lag_L_diag[:] += ridge
+            b[:, 0] = h
+            b[0, 0] += ridge
+            _, _, info = lapack.dposv(L, b, lower=0, overwrite_a=1, overwrite_b=1)
+            if info == 0:
+                a[:] = b[:, 0]
             np.maximum(a, 0.0, out=a)
             total = float(a.sum())
             if total > 0.0:

@@ -103,13 +103,12 @@ def goal_state(
     ``blocks`` of one render; ``goal_range`` defaults to the task's. Offsets shorter than
     ``2·tolerance_m`` (6-D) are redrawn."""
     from rtdom.runtime.lockstep import make_lockstep
-    from rtdom.tasks.shapes import move_by_offsets
+    from rtdom.tasks.shapes import gripper_positions, move_by_offsets
 
     gr = get_task(task).goal_range if goal_range is None else goal_range
     cfg = feature_config(task, blocks)
     with make_lockstep(cfg, seed=seed) as run:
-        kin, world = run.loop.kin, run.world
-        home = np.stack([kin.fk(a, world.joint_state(a)[0])[:3, 3] for a in ("left", "right")])
+        world, home = run.world, gripper_positions(run)
         offsets = gr.offsets(seed, home)
         for redraw in range(1, MAX_GOAL_DRAWS):
             if float(np.linalg.norm(offsets)) >= 2.0 * tolerance_m:

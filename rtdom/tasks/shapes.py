@@ -43,6 +43,13 @@ def goal_from_offsets(
         return move_by_offsets(run, offsets_m, ramp_ticks=ramp_ticks, settle_ticks=settle_ticks)
 
 
+def gripper_positions(run: LockstepRun) -> np.ndarray:
+    """The two TCP positions of lockstep ``run``'s robot now, by FK of the measured joints
+    (2, 3) [m], left then right: where :meth:`GoalRange.offsets` moves them from."""
+    kin, world = run.loop.kin, run.world
+    return np.stack([kin.fk(a, world.joint_state(a)[0])[:3, 3] for a in ("left", "right")])
+
+
 def move_by_offsets(
     run: LockstepRun, offsets_m: np.ndarray, *, ramp_ticks: int = 45, settle_ticks: int = 45
 ) -> np.ndarray:

@@ -394,7 +394,7 @@ def run_episode(spec: EpisodeSpec, trace: Path | str | None = None) -> EpisodeRe
     from rtdom.motion.envelope import EnvelopeFlag
     from rtdom.runtime.goals import Goal, GoalStatus
     from rtdom.runtime.lockstep import SimTime, make_lockstep
-    from rtdom.tasks.shapes import goal_from_offsets
+    from rtdom.tasks.shapes import goal_from_offsets, gripper_positions
     from rtdom.vocabulary import GoalMode
 
     overrides = merge_overrides({"controller": {"fogpr": {"seed": spec.seed}}}, spec.overrides)
@@ -423,9 +423,7 @@ def run_episode(spec: EpisodeSpec, trace: Path | str | None = None) -> EpisodeRe
         raise
     with run:
         loop = run.loop
-        home = np.stack(
-            [loop.kin.fk(a, run.world.joint_state(a)[0])[:3, 3] for a in ("left", "right")]
-        )
+        home = gripper_positions(run)
         s_home = run.features.latest().values.copy()
         if spec.goal_targets:
             targets = np.array(spec.goal_targets, dtype=float)

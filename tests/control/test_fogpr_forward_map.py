@@ -11,11 +11,10 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from linear_plant import ETA, J_TRUE, MAX_STEP_M, D, P
+from linear_plant import ETA, J_TRUE, MAX_STEP_M, D, P, noisy_progress, wandering_pairs
 
 from rtdom.control.config import ControllerConfig
 from rtdom.control.fogpr import FOGPR, FOGPRController
-from rtdom.control.registry import make_controller
 from rtdom.schema import ConfigError, build
 
 
@@ -27,35 +26,17 @@ def plant(r_m: np.ndarray) -> np.ndarray:
 
 
 def random_pairs(n: int, seed: int) -> tuple[np.ndarray, np.ndarray]:
-    """``n`` pairs (δs, δr) of the plant around a wandering configuration, δr of a few mm."""
-    rng = np.random.default_rng(seed)
-    r = np.zeros(P)
-    S, R = [], []
-    for _ in range(n):
-        dr = rng.normal(0.0, 0.002, P)
-        S.append(plant(r + dr) - plant(r))
-        R.append(dr)
-        r = r + dr
-    return np.array(S), np.array(R)
+    """``n`` pairs (δs, δr) of this file's plant (:func:`linear_plant.wandering_pairs`)."""
+    return wandering_pairs(plant, n, seed)
 
 
 def _progress_ratio(residual_map: str, seed: int) -> float:
     """Jacobian-predicted progress of the command over the mean's, after noisy-δs pairs."""
     S, R = random_pairs(80, seed=seed)
-    noise = np.random.default_rng(seed + 2).normal(0.0, 2.0 * S.std(axis=0), S.shape)
-    s, goal = np.zeros(D), 0.01 * S.std(axis=0) / 0.1 * np.array([1.0, -1.0, 0.5, 1.0])
     table = {"fogpr": {"residual_map": residual_map, "min_progress": 0.0}}
-    c = make_controller(build(ControllerConfig, table), D, P)
-    assert isinstance(c, FOGPRController) and c.residual_map == residual_map
-    c.exploration_scale_m = 0.0
-    for ds, dr in zip(S + noise, R, strict=True):
-        c.learn(ds, dr)
-    dr = c.act(s, goal).dr
-    q = c.eta * (goal - s)
-    J, scale = c.gp.jacobian, c.gp.input_scale
-    assert J is not None
-    g = (J / scale[:, None] ** 2).T @ q  # progress in the GP's scaled units
-    return float(g @ dr) / float(g @ (c.gp.weights @ q))
+    c, got, want = noisy_progress(table, S, R, noise_seed=seed + 2)
+    assert c.residual_map == residual_map
+    return got / want
 
 
 def test_the_forward_residual_does_not_shrink_the_command() -> None:

@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from linear_plant import ETA, J_TRUE, MAX_STEP_M, D, P
+from linear_plant import ETA, J_TRUE, MAX_STEP_M, D, P, noisy_progress, wandering_pairs
 from scipy.spatial.distance import cdist
 
 from rtdom.control.config import ControllerConfig
@@ -32,16 +32,8 @@ def plant(r_m: np.ndarray, units: np.ndarray | None = None) -> np.ndarray:
 
 
 def random_pairs(n: int, seed: int) -> tuple[np.ndarray, np.ndarray]:
-    """``n`` pairs (δs, δr) of the plant around a wandering configuration, δr of a few mm."""
-    rng = np.random.default_rng(seed)
-    r = np.zeros(P)
-    S, R = [], []
-    for _ in range(n):
-        dr = rng.normal(0.0, 0.002, P)
-        S.append(plant(r + dr) - plant(r))
-        R.append(dr)
-        r = r + dr
-    return np.array(S), np.array(R)
+    """``n`` pairs (δs, δr) of this file's plant (:func:`linear_plant.wandering_pairs`)."""
+    return wandering_pairs(plant, n, seed)
 
 
 def closed_loop(c, ticks: int, goal_r_m: np.ndarray, units=None) -> list[np.ndarray]:  # type: ignore[no-untyped-def]
@@ -355,22 +347,12 @@ def test_the_neutral_controller_commands_the_means_progress() -> None:
     is attenuated and its residual cuts the command; the 'neutral' command has the Jacobian
     mean's predicted progress exactly, the shipped 'limit' (min_progress = 0.5) less."""
     S, R = random_pairs(80, seed=3)
-    noise = np.random.default_rng(5).normal(0.0, 2.0 * S.std(axis=0), S.shape)
-    s, goal = np.zeros(D), 0.01 * S.std(axis=0) / 0.1 * np.array([1.0, -1.0, 0.5, 1.0])
     made = {}
     for mode in ("neutral", "limit"):
         table = {} if mode == "limit" else {"fogpr": {"residual_progress": mode}}
-        c = make_controller(build(ControllerConfig, table), D, P)
-        assert isinstance(c, FOGPRController) and c.residual_progress == mode
-        c.exploration_scale_m = 0.0
-        for ds, dr in zip(S + noise, R, strict=True):
-            c.learn(ds, dr)
-        dr = c.act(s, goal).dr
-        q = c.eta * (goal - s)
-        J, scale = c.gp.jacobian, c.gp.input_scale
-        assert J is not None
-        g = (J / scale[:, None] ** 2).T @ q  # progress in the GP's scaled units
-        made[mode] = (float(g @ dr), float(g @ (c.gp.weights @ q)))
+        c, got, want = noisy_progress(table, S, R, noise_seed=5)
+        assert c.residual_progress == mode
+        made[mode] = (got, want)
     got, want = made["neutral"]
     assert want > 0.0 and got == pytest.approx(want, rel=1e-6)
     got, want = made["limit"]
