@@ -12,6 +12,7 @@ import importlib
 import sys
 from collections.abc import Sequence
 from pathlib import Path
+from typing import NoReturn
 
 from rtdom.config import Config, ConfigError, load
 
@@ -624,5 +625,17 @@ def main(argv: Sequence[str] | None = None) -> int:
     return rc
 
 
+def entry(argv: Sequence[str] | None = None) -> NoReturn:
+    """The process entry point (the ``rtdom`` console script, ``python -m rtdom.cli``): runs
+    :func:`main` and exits with its status, the heap frozen first so that the interpreter's
+    last collection does not delay the exit (:func:`rtdom.runtime.rt.freeze_for_exit`).
+    """
+    from rtdom.runtime.rt import freeze_for_exit
+
+    rc = main(argv)
+    freeze_for_exit()
+    raise SystemExit(rc)
+
+
 if __name__ == "__main__":  # pragma: no cover
-    raise SystemExit(main())
+    entry()

@@ -51,7 +51,7 @@ from dataclasses import dataclass
 
 from rtdom.runtime.config import RealtimeConfig
 
-__all__ = ["RealtimeState", "apply_realtime", "collect_in_slack", "restore_gc"]
+__all__ = ["RealtimeState", "apply_realtime", "collect_in_slack", "freeze_for_exit", "restore_gc"]
 
 _log = logging.getLogger(__name__)
 
@@ -247,3 +247,23 @@ def restore_gc() -> None:
     """Undo the GC part of :func:`apply_realtime` (shutdown, tests): unfreeze and enable."""
     gc.unfreeze()
     gc.enable()
+
+
+def freeze_for_exit() -> None:
+    """Keep every live object out of the interpreter's last collection (process exit only).
+
+    At exit CPython runs one full collection over every tracked object. After
+    :func:`restore_gc` unfroze the start-up heap (numpy, scikit-learn, pinocchio, Zenoh:
+    hundreds of thousands of objects) that pass scanned it all, which delayed a stopped
+    daemon's exit: measured on the 2-core machine, loaded (load average 6.6), from the
+    daemon's "stopped after" line to its exit (``rtdom run --seconds 4``, four alternated
+    pairs): 0.43, 0.44, 0.45, 0.37 s through :func:`rtdom.cli.main`
+    alone, 0.14, 0.16, 0.17, 0.09 s through :func:`rtdom.cli.entry`; ~1.6 s was seen in the
+    forest demo on a busy machine, against the supervisor's 3 s stop grace and systemd's
+    ``TimeoutStopSec=3s``. Frozen objects are still freed by reference counting; only
+    unreachable cycles, which the exiting process gives back to the OS anyway, are left.
+    Called by :func:`rtdom.cli.entry` after the command returned; never in a process that
+    goes on (a test calling :func:`rtdom.cli.main` in process), where frozen objects would
+    never be collected.
+    """
+    gc.freeze()

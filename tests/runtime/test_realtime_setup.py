@@ -180,3 +180,32 @@ def test_gc_freeze_then_collect_only_in_the_slack() -> None:
 
     rt.restore_gc()
     assert gc.isenabled() and gc.get_freeze_count() == 0
+
+
+def test_the_process_entry_exits_with_the_heap_frozen_and_main_alone_does_not() -> None:
+    # The interpreter's last collection skips frozen objects, so a stopped daemon exits
+    # without scanning its whole heap; an in-process caller of main() must keep its GC.
+    import subprocess
+
+    probe = (
+        "import atexit, gc, sys\n"
+        "atexit.register(lambda: print('frozen', gc.get_freeze_count()))\n"
+        "from rtdom import cli\n"
+        "{call}\n"
+    )
+    out = {}
+    for name, call in (
+        ("entry", "cli.entry(['config', 'show'])"),
+        ("main", "sys.exit(cli.main(['config', 'show']))"),
+    ):
+        done = subprocess.run(
+            [sys.executable, "-c", probe.format(call=call)],
+            capture_output=True,
+            text=True,
+            timeout=120,
+            check=False,
+        )
+        assert done.returncode == 0, done.stderr
+        out[name] = int(done.stdout.rsplit("frozen", 1)[1])
+    assert out["entry"] > 1000
+    assert out["main"] == 0
