@@ -40,6 +40,12 @@ deployment's perception user) at ``HZ / 10``, and the run reports ``tick_jitter`
 quiet half and the flooded half separately (``tick_jitter_quiet``, ``tick_jitter_flood``) and
 their p99 ratio: a daemon that worked in its Zenoh callbacks, or queued every goal, would
 show it there (tests/integration/test_daemon_processes.py checks the behaviour).
+
+What the host did (:mod:`rtdom.benchmarks.host`): ``host_steal`` (the VM's CPU steal over
+the run), ``ticks_in_steal`` and ``misses_in_steal`` (ticks, and miss ticks, in a 50 ms
+sample interval in which steal grew) and ``psi_per_tick`` / ``psi_per_miss`` (the CPU
+pressure of those intervals): misses that the hypervisor caused fall in steal intervals far
+more often than ticks in general.
 """
 
 from __future__ import annotations
@@ -53,6 +59,7 @@ from pathlib import Path
 import numpy as np
 
 from rtdom.benchmarks.common import parser
+from rtdom.benchmarks.host import HostSampler, attribute
 from rtdom.config import Config
 from rtdom.config import load as load_config
 from rtdom.runtime.recording import read_run
@@ -234,6 +241,7 @@ def main(argv: list[str] | None = None) -> int:
                 "cpus": ",".join(str(c) for c in sorted(cpus)),
             },
         )
+        host = HostSampler().start()
         with Deployment(cfg, out) as dep:
             dep.start()
             why = dep.wait_ready(timeout_s=90.0)
@@ -270,6 +278,7 @@ def main(argv: list[str] | None = None) -> int:
                     print(f"  bench loop: {left:5.0f} s left", flush=True)
             t_stop = time.monotonic_ns()  # the ticks after this bring the arms to rest
             codes = dep.stop()
+        host_samples = host.stop()
         _, rows = read_run(out / "daemon")
         start = rows["start_ns"]
         measured = rows[(start >= t_goal + round(args.warmup * 1e9)) & (start < t_stop)]
@@ -309,6 +318,12 @@ def main(argv: list[str] | None = None) -> int:
             float(dt.mean()) if dt.size else float("nan"),
             f"ms (nominal {period_ms:.3f})",
         )
+        hs = attribute(host_samples, measured["start_ns"], measured["miss_mask"] != 0)
+        report.value("host_steal", hs["steal_ms"], "ms (CPU steal of the VM, whole run)")
+        report.value("ticks_in_steal", hs["ticks_in_steal"], f"count of {int(hs['ticks'])}")
+        report.value("misses_in_steal", hs["misses_in_steal"], f"count of {int(hs['misses'])}")
+        report.value("psi_per_tick", hs["psi_ms_ticks"], "ms (CPU pressure, mean over ticks)")
+        report.value("psi_per_miss", hs["psi_ms_misses"], "ms (mean over miss ticks)")
         report.value("goal_accepted", int(accepted), "bool")
         report.value("processes_exit_nonzero", sum(1 for c in codes.values() if c != 0), "count")
     return report.finish(args.json)
