@@ -52,3 +52,40 @@ def test_every_plotted_path_names_a_field_of_its_topics_schema() -> None:
             schema = props[name]
     assert set(_strings(doc, "imageTopic")) == {camera_topic(cfg.robot)}
     assert set(_strings(doc, "topicPath")) <= set(by_topic)
+
+
+def _leaves(node: Any) -> Iterator[str]:
+    if isinstance(node, str):
+        yield node
+    else:
+        assert set(node) == {"direction", "first", "second", "splitPercentage"}, node
+        assert node["direction"] in ("row", "column")
+        assert 0 < node["splitPercentage"] < 100
+        yield from _leaves(node["first"])
+        yield from _leaves(node["second"])
+
+
+def test_the_file_is_in_the_apps_import_format() -> None:
+    """What the app's *Import layout* (and Lichtblick's) checks, and what makes panels draw:
+    ``configById``, ``globalVariables`` and ``playbackConfig.speed`` present, the mosaic tree
+    names each configured panel once, every plot series enabled."""
+    doc = json.loads(gen_foxglove_layout.LAYOUT_PATH.read_text(encoding="utf-8"))
+    assert isinstance(doc["configById"], dict) and isinstance(doc["globalVariables"], dict)
+    assert isinstance(doc["playbackConfig"]["speed"], (int, float))
+    leaves = list(_leaves(doc["layout"]))
+    assert sorted(leaves) == sorted(doc["configById"])
+    kinds = sorted(pid.split("!")[0] for pid in leaves)
+    assert kinds == ["Image", "Plot", "Plot", "Plot", "Plot", "RawMessages", "StateTransitions"]
+    for pid, cfg in doc["configById"].items():
+        assert cfg["foxglovePanelTitle"] == cfg["lichtblickPanelTitle"] != ""
+        if pid.startswith("Plot!"):
+            assert all(p["enabled"] is True for p in cfg["paths"]), pid
+
+
+def test_splits_keep_the_sdk_layouts_proportions() -> None:
+    """Three equal columns become 33.3 % then 50 % of the rest."""
+    doc = json.loads(gen_foxglove_layout.LAYOUT_PATH.read_text(encoding="utf-8"))
+    root = doc["layout"]
+    assert root["direction"] == "row" and root["splitPercentage"] == 33.333
+    assert root["second"]["direction"] == "row" and root["second"]["splitPercentage"] == 50.0
+    assert root["first"]["first"].startswith("Image!")

@@ -8,14 +8,25 @@ feature (``yumi``, ``shape``), over the topics of :func:`rtdom.runtime.record_js
 a renamed topic or field fails ``tests/test_foxglove_layout.py`` instead of leaving an empty
 panel. Panels: the camera, the feature error, the joint targets of each arm, the mode (state
 transitions), deadline misses and overruns, and the events.
+
+The file is written in the layout format that the app's *Import layout* reads and its
+*Export layout* writes (``configById``, ``layout`` as a react-mosaic tree,
+``globalVariables``, ``userNodes``, ``playbackConfig``), which Lichtblick (the open-source
+fork of Foxglove Studio) reads too, not in foxglove-sdk's own ``Layout.to_json`` format: that
+one is for the SDK's notebook viewer, and Lichtblick rejects it ("missing or invalid fields:
+configById, globalVariables, playbackConfig"). :func:`app_layout` converts: plot series get
+``enabled`` and ``timestampMethod`` (a series without ``enabled`` is not drawn), a split of n
+items becomes nested binary splits, and titles go under both apps' title keys.
 """
 
 from __future__ import annotations
 
 import argparse
+import hashlib
 import json
 import sys
 from pathlib import Path
+from typing import Any
 
 import foxglove.layouts as fl
 
@@ -33,7 +44,10 @@ def build(robot: str, feature: str) -> fl.Layout:
 
     def plot(title: str, series: list[tuple[str, str]]) -> fl.PlotPanel:
         paths = [fl.PlotSeries(value=v, label=label) for v, label in series]
-        return fl.PlotPanel(title=title, config=fl.PlotConfig(paths=paths, show_legend=True))
+        config = fl.PlotConfig(
+            paths=paths, show_legend=True, legend_display="left", sidebar_dimension=150
+        )
+        return fl.PlotPanel(title=title, config=config)
 
     joints = [
         plot(
@@ -91,9 +105,65 @@ def build(robot: str, feature: str) -> fl.Layout:
     )
 
 
+#: The config keys under which Foxglove and Lichtblick keep a panel's own title.
+TITLE_KEYS = ("foxglovePanelTitle", "lichtblickPanelTitle")
+
+
+def app_layout(sdk: dict[str, Any]) -> dict[str, Any]:
+    """The app's import/export layout for a foxglove-sdk layout document (``Layout.to_json``)."""
+    config_by_id: dict[str, Any] = {}
+
+    def panel(node: dict[str, Any]) -> str:
+        kind, cfg = node["panelType"], dict(node.get("config", {}))
+        if kind in ("Plot", "StateTransitions"):
+            cfg["paths"] = [
+                {**p, "enabled": True, "timestampMethod": "receiveTime"}
+                if kind == "Plot"
+                else {**p, "timestampMethod": "receiveTime"}
+                for p in cfg["paths"]
+            ]
+        if "title" in node:
+            cfg.update({k: node["title"] for k in TITLE_KEYS})
+        # stable ids: the same layout writes the same file
+        digest = hashlib.sha1(f"{len(config_by_id)}:{kind}".encode()).hexdigest()[:7]
+        pid = f"{kind}!{digest}"
+        config_by_id[pid] = cfg
+        return pid
+
+    def tree(node: dict[str, Any]) -> Any:
+        if node["type"] == "panel":
+            return panel(node)
+        if node["type"] != "split":
+            raise ValueError(f"unsupported layout node {node['type']!r}")
+        items = node["items"]
+        subtrees = [tree(item["content"]) for item in items]
+        weights = [float(item.get("proportion", 1)) for item in items]
+
+        def split(k: int) -> Any:  # items k.. as a right-leaning binary tree
+            if k == len(subtrees) - 1:
+                return subtrees[k]
+            return {
+                "direction": node["direction"],
+                "first": subtrees[k],
+                "second": split(k + 1),
+                "splitPercentage": round(100 * weights[k] / sum(weights[k:]), 3),
+            }
+
+        return split(0)
+
+    layout = tree(sdk["content"])
+    return {
+        "configById": config_by_id,
+        "globalVariables": sdk.get("variables", {}),
+        "userNodes": {},
+        "playbackConfig": {"speed": 1},
+        "layout": layout,
+    }
+
+
 def render() -> str:
     cfg = Config()
-    doc = json.loads(build(cfg.robot, cfg.perception.name).to_json())
+    doc = app_layout(json.loads(build(cfg.robot, cfg.perception.name).to_json()))
     return json.dumps(doc, indent=2, ensure_ascii=False) + "\n"
 
 
