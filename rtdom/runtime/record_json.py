@@ -5,12 +5,31 @@ Recordings (:mod:`rtdom.runtime.recording`, MCAP) and the live view
 (``json`` message encoding) with a JSON Schema (``jsonschema``), so Foxglove shows every
 topic without a plugin and one layout (``configs/foxglove/rtdom.json``) fits both.
 
-Payloads: a message dataclass becomes an object of its fields; arrays become lists of
-numbers (the joint targets ``left_q_target_rad[0]`` … are plottable); enums become their
-value; a number that is not finite becomes ``null`` (JSON has no NaN, and Foxglove's
-parser refuses it). The tick row (:data:`TICK_DTYPE`) becomes an object of its columns, the
-per-stage durations keyed by stage name. Everything here allocates: it runs on the recorder's
-writer thread and the viewer's thread, never in the loop.
+Payloads (:func:`topic_dict`, :func:`tick_dict`): a message dataclass becomes an object of
+its fields; arrays become lists of numbers (the joint targets ``left_q_target_rad[0]`` … are
+plottable); enums become their value. The tick row (:data:`TICK_DTYPE`) becomes an object of
+its columns, the per-stage durations keyed by stage name. Everything here allocates: it runs
+on the recorder's writer thread and the viewer's thread, never in the loop.
+
+The schemas are the subset that Foxglove Studio's JSON Schema parser, which Lichtblick keeps
+(``packages/mcap-support/src/parseJsonSchema.ts``), accepts: one ``type`` per field and per
+array item, arrays of numbers or of objects, never of arrays. With a type list such as
+``["number", "null"]`` it refuses the whole topic (Lichtblick 1.28.1: "Unsupported type
+["number","null"] for feature_error", and every plot of the tick, state, features and goal
+topics stayed empty). So:
+
+- a number field that is not finite is *left out* of the payload (JSON has no NaN; the
+  field's schema is a plain ``number``, and no field is ``required``); readers take a
+  missing field as NaN (:func:`tick_row`) or None (:func:`rtdom.tasks.study.read_trace`);
+- an array *element* that is not finite is ``null``: the one place where a payload leaves
+  its schema (``items: number``), because leaving the element out would shift the others
+  and leaving the array out would lose it; the viewers do not check values against the
+  schema and show a gap;
+- a 2-D array (a goal's ``targets``, K rows of D; an episode's gripper offsets) is sent as
+  rows, ``[{"values": [...]}, ...]``, so that ``targets[0].values[1]`` is a plottable path.
+
+:func:`message_dict` is the plain form, with ``None`` for a missing number and lists of lists
+for 2-D arrays, for metadata that is read back as JSON (an episode's spec).
 """
 
 from __future__ import annotations
@@ -146,6 +165,48 @@ def message_dict(msg: Any) -> dict[str, Any]:
     return {f.name: _value(getattr(msg, f.name)) for f in dataclasses.fields(msg)}
 
 
+#: Array fields (numpy arrays, whose type hint does not say their rank) that are 2-D: their
+#: schema is rows, ``[{"values": [...]}, ...]`` (module docstring).
+ROW_FIELDS: dict[type, tuple[str, ...]] = {GoalRequest: ("targets",)}
+
+
+def _payload(d: dict[str, Any]) -> dict[str, Any]:
+    """``d`` without its None values (nested objects likewise), lists of lists as rows."""
+    out: dict[str, Any] = {}
+    for k, v in d.items():
+        if v is None:
+            continue
+        if isinstance(v, dict):
+            v = _payload(v)
+        elif isinstance(v, list) and v and all(isinstance(r, list) for r in v):
+            v = [{"values": r} for r in v]
+        out[k] = v
+    return out
+
+
+def from_payload(d: dict[str, Any]) -> dict[str, Any]:
+    """A payload of :func:`topic_dict` with its rows as lists of lists again (left-out
+    numbers stay out: the reader knows its fields)."""
+    out: dict[str, Any] = {}
+    for k, v in d.items():
+        if isinstance(v, dict):
+            v = from_payload(v)
+        elif (
+            isinstance(v, list)
+            and v
+            and all(isinstance(r, dict) and r.keys() == {"values"} for r in v)
+        ):
+            v = [r["values"] for r in v]
+        out[k] = v
+    return out
+
+
+def topic_dict(msg: Any) -> dict[str, Any]:
+    """A message dataclass as the payload of its recorded or served topic: numbers that are
+    not finite left out, 2-D arrays as rows (module docstring)."""
+    return _payload(message_dict(msg))
+
+
 def encode(obj: dict[str, Any]) -> bytes:
     """Compact JSON bytes (no NaN: callers pass finite numbers or None)."""
     return json.dumps(obj, separators=(",", ":"), allow_nan=False).encode("utf-8")
@@ -165,11 +226,12 @@ def tick_dict(row: np.void) -> dict[str, Any]:
     for i, arm in enumerate(_ARMS):
         d[f"{arm}_q_target_rad"] = _floats(row["q_target_rad"][i])
         d[f"{arm}_tcp_cmd_m"] = _floats(row["tcp_cmd_m"][i])
-    return d
+    return _payload(d)
 
 
 def tick_row(d: Mapping[str, Any], row: np.void) -> None:
-    """Fill ``row`` from a dict made by :func:`tick_dict` (the reader's inverse)."""
+    """Fill ``row`` from a dict made by :func:`tick_dict` (the reader's inverse); a missing
+    number or array (not finite when recorded) becomes NaN."""
     for name in TICK_DTYPE.names or ():
         if name in ("stage_ns", "q_target_rad", "tcp_cmd_m", "mode"):
             continue
@@ -190,9 +252,13 @@ def tick_row(d: Mapping[str, Any], row: np.void) -> None:
 
 # -- JSON Schemas --------------------------------------------------------------------------
 
-_NUMBER: dict[str, Any] = {"type": ["number", "null"]}
-# Items are numbers, or rows of numbers for a 2-D array (a goal's targets).
-_ARRAY: dict[str, Any] = {"type": "array", "items": {"type": ["number", "null", "array"]}}
+_NUMBER: dict[str, Any] = {"type": "number"}  # absent when not finite (module docstring)
+_ARRAY: dict[str, Any] = {"type": "array", "items": {"type": "number"}}
+_ITEM_TYPES = ("number", "integer", "string", "boolean")
+_ROWS: dict[str, Any] = {
+    "type": "array",
+    "items": {"type": "object", "properties": {"values": _ARRAY}},
+}
 
 
 def _schema_of(tp: Any) -> dict[str, Any]:
@@ -205,7 +271,11 @@ def _schema_of(tp: Any) -> dict[str, Any]:
     if origin is not None and isinstance(origin, type) and issubclass(origin, Mapping):
         return {"type": "object"}
     if origin in (tuple, list):
-        return {"type": "array"}
+        args = {a for a in typing.get_args(tp) if a is not Ellipsis}  # tuple[X, ...], list[X]
+        item = _schema_of(args.pop()) if len(args) == 1 else {}
+        if item.get("type") == "array":
+            return dict(_ROWS)
+        return {"type": "array", "items": item} if item.get("type") in _ITEM_TYPES else {}
     if tp is bool:
         return {"type": "boolean"}
     if tp is int:
@@ -227,6 +297,11 @@ def dataclass_schema(cls: type) -> dict[str, Any]:
     """The JSON Schema of :func:`message_dict` for a message dataclass, from its type hints."""
     hints = typing.get_type_hints(cls)
     props = {f.name: _schema_of(hints[f.name]) for f in dataclasses.fields(cls)}
+    for name in ROW_FIELDS.get(cls, ()):
+        props[name] = dict(_ROWS)
+    # A field without a single type would make the viewers refuse the whole topic (module
+    # docstring): such fields stay in the payload but out of the schema.
+    props = {name: schema for name, schema in props.items() if schema}
     return {"type": "object", "title": cls.__name__, "properties": props}
 
 
@@ -256,16 +331,19 @@ def schema_of_topic(kind: str) -> tuple[str, dict[str, Any]]:
 
 
 __all__ = [
+    "ROW_FIELDS",
     "STAGE_NAMES",
     "TICK_DTYPE",
     "TOPIC_TYPES",
     "camera_topic",
     "dataclass_schema",
     "encode",
+    "from_payload",
     "message_dict",
     "schema_of_topic",
     "tick_dict",
     "tick_row",
     "tick_schema",
+    "topic_dict",
     "topics",
 ]

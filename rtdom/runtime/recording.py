@@ -60,10 +60,10 @@ from rtdom.runtime.record_json import (
     TICK_DTYPE,
     dataclass_schema,
     encode,
-    message_dict,
     schema_of_topic,
     tick_dict,
     tick_row,
+    topic_dict,
     topics,
 )
 
@@ -291,7 +291,7 @@ class RunRecorder:
             t += self._epoch_offset_ns
             self._in_slack()
             try:
-                data = encode(message_dict(msg))
+                data = encode(topic_dict(msg))
             except (TypeError, ValueError) as exc:  # a bug in a converter: count, log once
                 self.encode_errors += 1
                 if self.encode_errors == 1:

@@ -44,8 +44,8 @@ from rtdom.runtime.record_json import (
     TOPIC_TYPES,
     camera_topic,
     encode,
-    message_dict,
     schema_of_topic,
+    topic_dict,
     topics,
 )
 from rtdom.transport import keys
@@ -152,7 +152,7 @@ class Viewer:
                 payload, t_ns = feed.queue.popleft()
                 try:
                     msg = cls.decode(payload)  # type: ignore[attr-defined]
-                    data = encode(message_dict(msg))
+                    data = encode(topic_dict(msg))
                 except (MessageError, TypeError, ValueError) as exc:
                     self.decode_errors += 1
                     if self.decode_errors == 1:

@@ -542,10 +542,13 @@ def _trace_recorder(path: Path | str, cfg: Config, spec: EpisodeSpec) -> Any:
 def read_trace(path: Path | str) -> tuple[dict[str, Any], np.ndarray, dict[str, Any] | None]:
     """An episode trace written by :func:`run_episode`: its metadata (``spec`` among it), its
     tick rows (:data:`~rtdom.runtime.record_json.TICK_DTYPE`, in tick order) and the
-    :class:`EpisodeResult` as a dict (None if the file was cut short before the end).
+    :class:`EpisodeResult` as a dict (None if the file was cut short before the end), a
+    field the payload left out (a number that was not finite, or None) as None.
     Raises ValueError naming the file when it is not an episode trace."""
+    import dataclasses
     import json
 
+    from rtdom.runtime.record_json import from_payload
     from rtdom.runtime.recording import read_messages, read_metadata, read_run
 
     meta = read_metadata(path)
@@ -555,7 +558,8 @@ def read_trace(path: Path | str) -> tuple[dict[str, Any], np.ndarray, dict[str, 
     result = None
     for _, ch, m in read_messages(path):
         if ch.topic == EPISODE_TOPIC:
-            result = json.loads(m.data)
+            result = dict.fromkeys(f.name for f in dataclasses.fields(EpisodeResult))
+            result.update(from_payload(json.loads(m.data)))
     return meta, rows, result
 
 
