@@ -103,6 +103,7 @@ from rtdom.transport.messages import (
     GoalReply,
     GoalRequest,
 )
+from rtdom.transport.put_worker import PutWorker
 from rtdom.transport.session import LatestValue, MsgPublisher, RequestServer
 from rtdom.vocabulary import DaemonMode, EventKind
 
@@ -178,8 +179,12 @@ class Daemon:
         self.cmd_server: RequestServer[CmdRequest, CmdReply] = RequestServer(
             self.session, keys.cmd(robot), CmdRequest, CmdReply
         )
-        self.state_pub = MsgPublisher(self.session, keys.state(robot))
-        self.events_pub = MsgPublisher(self.session, keys.events(robot))
+        #: The state and events are put from this thread, not the loop's (put_worker's
+        #: docstring: a put to another process is network I/O and a GIL handover; fewer
+        #: publish-stage misses without real-time priority, no change with it).
+        self.put_worker = PutWorker("rtdom-daemon-put")
+        self.state_pub = MsgPublisher(self.session, keys.state(robot), worker=self.put_worker)
+        self.events_pub = MsgPublisher(self.session, keys.events(robot), worker=self.put_worker)
         self.link = ShmServoLink(robot)
         #: The run's MCAP recording (:mod:`rtdom.runtime.recording`); None without a run folder.
         self.recorder = (
@@ -495,6 +500,7 @@ class Daemon:
             self.recorder.close()
             if self.recorder.dropped:
                 log.warning("recording: %d records dropped (queue full)", self.recorder.dropped)
+        self.put_worker.close()  # the last state and events out before the keys go
         for closer in (
             self.feature_sub,
             self.goal_server,

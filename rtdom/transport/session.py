@@ -46,6 +46,7 @@ from rtdom.transport.messages import (
     GoalRequest,
     RgbdFrameMsg,
 )
+from rtdom.transport.put_worker import PutWorker
 
 try:  # the PyPI wheel has it; source builds without the shared-memory feature do not
     import zenoh.shm as _zshm
@@ -319,13 +320,23 @@ class MsgPublisher:
     False, is counted in ``errors`` and described in ``last_error``, so a control loop can
     count it as telemetry instead of unwinding. Express mode sends each message at once
     instead of batching (lower latency at 30 Hz); congestion drops rather than blocks.
+    With a :class:`~rtdom.transport.put_worker.PutWorker` the put itself runs on the
+    worker's thread (the daemon's state and events: no network I/O on the loop thread).
     """
 
-    def __init__(self, session: zenoh.Session, key: str, *, express: bool = True) -> None:
+    def __init__(
+        self,
+        session: zenoh.Session,
+        key: str,
+        *,
+        express: bool = True,
+        worker: PutWorker | None = None,
+    ) -> None:
         self.key = key
         self._pub = session.declare_publisher(
             key, express=express, congestion_control=zenoh.CongestionControl.DROP
         )
+        self._worker = worker
         self.puts = 0
         self.errors = 0
         self.last_error = ""
@@ -338,10 +349,21 @@ class MsgPublisher:
     def put(self, msg: Message, *, attachment: bytes | None = None) -> bool:
         """Encode ``msg`` and publish it. Caller's thread; returns False on failure.
 
+        With a ``worker`` the caller only encodes, and the put runs on the worker's thread:
+        True then means handed over (a failed put is counted by the worker), False that
+        the message could not be encoded or the worker's queue was full.
         ``attachment``: optional bytes carried beside the payload (tracing, benchmarks).
         """
         try:
-            self._pub.put(msg.encode(), attachment=attachment)
+            data = msg.encode()
+            if self._worker is None:
+                self._pub.put(data, attachment=attachment)
+            elif not self._worker.submit(self._pub, data, attachment):
+                self.errors += 1
+                self.last_error = (
+                    f"{self.key}: the put worker is closed or its queue is full; message dropped"
+                )
+                return False
         except (MessageError, zenoh.ZError) as exc:
             self.errors += 1
             self.last_error = str(exc)
