@@ -32,8 +32,25 @@ pairs of the first task's object (:mod:`rtdom.tasks.gp_analysis`: update time of
 against standard GPR; one-step prediction error under selective forgetting, no forgetting and
 FIFO forgetting).
 
+Exploration draws (``--draws K``, default 1). Given its goal an FO-GPR episode is still random
+(its action is sampled around the GP's mean from a generator seeded with
+``controller.fogpr.seed``, which is the episode's seed), so one 20-seed run is one draw of
+that noise. With ``--draws K`` each (task, controller, seed) of a controller that is random
+given the goal (:func:`~rtdom.tasks.study.random_given_goal`: ``fogpr``, ``gpr``,
+``offline``) runs K times, draw ``k`` with the generator seed
+:func:`~rtdom.tasks.study.explore_seed` ``(seed, k)`` (``seed`` itself for draw 0, so draw 0
+is the episode without ``--draws``; ``seed + k·2³²``, SeedSequence entropy ``[seed, k]``,
+after it: never another seed's draw 0). The goal, the exploration phase's walk, the world's
+randomness stay the seed's. ``jacobian`` and ``linear`` are deterministic given the goal and
+run once (the table's ``draws`` column says 1). The summary is over all seeds × draws
+(success = reached / runs, t50 / t90 over the reached runs), with the spread over draws
+beside it: the per-draw success counts and per-draw t50s, min–max. Whenever both ``fogpr``
+and ``jacobian`` run, a paired line per task compares them seed by seed (:func:`paired`:
+FO-GPR's median time over its draws against the Jacobian's, on the seeds both reached).
+
 Traces (``--traces DIR``): every episode as an MCAP file of its own,
-``DIR/<task>/<controller>/seed-<seed>.mcap`` (:func:`trace_name`; written by
+``DIR/<task>/<controller>/seed-<seed>.mcap`` (``seed-<seed>-draw-<k>.mcap`` for a draw
+``k`` > 0; :func:`trace_name`; written by
 :func:`rtdom.tasks.study.run_episode`, read by :func:`rtdom.tasks.study.read_trace`): the
 loop's tick row of every tick (feature error, joint targets, commanded TCPs, mode, envelope
 flags) as in a daemon run's ``recording.mcap``, the episode's result as one message at the
@@ -66,14 +83,24 @@ import numpy as np
 
 from rtdom.tasks.catalogue import HELD_OUT_FIRST_SEED, NOT_BUILT, TASKS, Task, get_task
 from rtdom.tasks.pool import WorkerPool, check_ray, check_workers
-from rtdom.tasks.study import EpisodeResult, EpisodeSpec, merge_overrides, summarise
+from rtdom.tasks.study import (
+    SEED_LIMIT,
+    EpisodeResult,
+    EpisodeSpec,
+    merge_overrides,
+    random_given_goal,
+    study_config,
+    summarise,
+)
 
 __all__ = [
     "CONTROLLERS",
     "ControllerVariant",
     "UnknownController",
     "episode_specs",
+    "explores",
     "main",
+    "paired",
     "run_specs",
     "summary_table",
     "trace_name",
@@ -144,6 +171,14 @@ def resolve_controllers(text: str) -> list[ControllerVariant]:
     return out
 
 
+def explores(task: Task, ctl: ControllerVariant, seed: int = HELD_OUT_FIRST_SEED) -> bool:
+    """Whether ``ctl``'s episodes of ``task`` are random given the goal, so that
+    ``--draws`` runs them more than once (:func:`~rtdom.tasks.study.random_given_goal` of
+    the episode's config)."""
+    overrides = merge_overrides(task.episode_overrides(int(seed)), ctl.overrides)
+    return random_given_goal(study_config(task.obj, overrides))
+
+
 def episode_specs(
     tasks: Sequence[Task],
     controllers: Sequence[ControllerVariant],
@@ -151,9 +186,14 @@ def episode_specs(
     *,
     time_limit_s: float | None = None,
     explore_ticks: int | None = None,
+    draws: int = 1,
 ) -> list[EpisodeSpec]:
     """One spec per (task, controller, seed), in that nesting order (the table's order).
-    ``time_limit_s`` / ``explore_ticks`` replace the tasks' own (smoke sizes)."""
+    ``time_limit_s`` / ``explore_ticks`` replace the tasks' own (smoke sizes). ``draws`` > 1:
+    a controller that :func:`explores` gets that many specs per seed (draws 0..K−1, after
+    each other); the others one (draw 0)."""
+    if draws < 1:
+        raise ValueError(f"draws: must be >= 1 (got {draws})")
     specs = []
     for task in tasks:
         limit = task.time_limit_s if time_limit_s is None else time_limit_s
@@ -167,7 +207,8 @@ def episode_specs(
             if ctl.unbounded:
                 size = max_ticks + ctl_explore + 1
                 overrides = {"controller": {**overrides["controller"], "fogpr": {"max_size": size}}}
-            for seed in seeds:
+            k = draws if draws > 1 and explores(task, ctl, int(seeds[0])) else 1
+            for seed, draw in ((s, d) for s in seeds for d in range(k)):
                 specs.append(
                     EpisodeSpec(
                         task.obj,
@@ -182,6 +223,7 @@ def episode_specs(
                         min_start_error=task.min_start_error,
                         tracked=task.tracked,
                         goal_targets=task.goal_targets(int(seed)),
+                        draw=draw,
                     )
                 )
     return specs
@@ -204,8 +246,10 @@ def _run_traced(spec: EpisodeSpec) -> tuple[EpisodeResult, bytes]:
 
 
 def trace_name(spec: EpisodeSpec) -> str:
-    """The trace of ``spec`` under ``--traces DIR``: ``<task>/<controller>/seed-<seed>.mcap``."""
-    return f"{spec.variant}/seed-{spec.seed}.mcap"
+    """The trace of ``spec`` under ``--traces DIR``: ``<task>/<controller>/seed-<seed>.mcap``,
+    ``seed-<seed>-draw-<k>.mcap`` for an exploration draw ``k`` > 0."""
+    draw = f"-draw-{spec.draw}" if spec.draw else ""
+    return f"{spec.variant}/seed-{spec.seed}{draw}.mcap"
 
 
 def run_specs(
@@ -249,8 +293,12 @@ def summary_table(
     tasks: Sequence[Task],
     controllers: Sequence[ControllerVariant],
 ) -> dict[str, dict[str, Any]]:
-    """Per ``task/controller``: :func:`~rtdom.tasks.study.summarise`, with ``success`` and
-    ``reached`` by the task's own criterion."""
+    """Per ``task/controller``: :func:`~rtdom.tasks.study.summarise` over all its runs (seeds
+    × draws), with ``success`` and ``reached`` by the task's own criterion (``failed_seeds``:
+    the seed of every failed run, a seed once per failed draw); and the spread over the
+    exploration draws: ``draws`` (how many ran per seed), ``draw_reached`` (successes per
+    draw), ``draw_time_p50_s`` (t50 of each draw's reached runs), ``failed_runs`` ([seed,
+    draw] of each failed run)."""
     out: dict[str, dict[str, Any]] = {}
     for task in tasks:
         for ctl in controllers:
@@ -261,8 +309,61 @@ def summary_table(
             s["reached"] = sum(ok)
             s["success"] = sum(ok) / len(rs) if rs else math.nan
             s["failed_seeds"] = [r.seed for r, k in zip(rs, ok, strict=True) if not k]
+            s["failed_runs"] = [[r.seed, r.draw] for r, k in zip(rs, ok, strict=True) if not k]
+            draws = sorted({r.draw for r in rs})
+            s["draws"] = len(draws)
+            s["draw_reached"] = [
+                sum(k for r, k in zip(rs, ok, strict=True) if r.draw == d) for d in draws
+            ]
+            s["draw_time_p50_s"] = [
+                summarise([r for r in rs if r.draw == d])["time_p50_s"] for d in draws
+            ]
             out[key] = s
     return out
+
+
+def paired(
+    results: Sequence[EpisodeResult], task: Task, a: str = "fogpr", b: str = "jacobian"
+) -> dict[str, Any]:
+    """Controller ``a`` against ``b`` on ``task``, seed by seed: each one's time on a seed is
+    its median time to converge over its draws, a failed draw counting as slower than any
+    time (so a seed counts as reached when more than half its draws reached); on the seeds
+    both reached, how often ``a`` was faster / slower / equal and the median of ``a``'s time
+    minus ``b``'s [s] (NaN when no seed was reached by both)."""
+
+    def times(name: str) -> dict[int, float]:
+        by_seed: dict[int, list[float]] = {}
+        for r in results:
+            if r.variant == f"{task.name}/{name}":
+                t = r.time_s if task.succeeded(r) and r.time_s is not None else math.inf
+                by_seed.setdefault(r.seed, []).append(t)
+        return {seed: float(np.median(ts)) for seed, ts in by_seed.items()}
+
+    ta, tb = times(a), times(b)
+    both = sorted(s for s in ta.keys() & tb.keys() if math.isfinite(ta[s] + tb[s]))
+    diff = [ta[s] - tb[s] for s in both]
+    return {
+        "a": a,
+        "b": b,
+        "seeds": len(ta.keys() & tb.keys()),
+        "both_reached": len(both),
+        "faster": sum(d < 0 for d in diff),
+        "slower": sum(d > 0 for d in diff),
+        "equal": sum(d == 0 for d in diff),
+        "median_diff_s": float(np.median(diff)) if diff else math.nan,
+        "diff_s": {str(s): round(d, 4) for s, d in zip(both, diff, strict=True)},
+    }
+
+
+def format_paired(task: str, p: dict[str, Any], draws: int) -> str:
+    """One printed line of :func:`paired`."""
+    over = f"{p['a']} median over {draws} draws" if draws > 1 else "one run each"
+    diff = "-" if math.isnan(p["median_diff_s"]) else f"{p['median_diff_s']:+.2f} s"
+    return (
+        f"{task} paired {p['a']} - {p['b']} per seed ({over}): both reached "
+        f"{p['both_reached']}/{p['seeds']} seeds; {p['a']} faster on {p['faster']}, slower on "
+        f"{p['slower']}, equal on {p['equal']}; median paired difference {diff}"
+    )
 
 
 def format_table(summaries: dict[str, dict[str, Any]]) -> str:
@@ -271,20 +372,41 @@ def format_table(summaries: dict[str, dict[str, Any]]) -> str:
     def f(x: float) -> str:
         return "-" if math.isnan(x) else f"{x:.2f}"
 
+    def spread(xs: Sequence[Any], fmt: Callable[[Any], str]) -> str:
+        real = [x for x in xs if not (isinstance(x, float) and math.isnan(x))]
+        if not real:
+            return "-"
+        lo, hi = fmt(min(real)), fmt(max(real))
+        return lo if lo == hi else f"{lo}-{hi}"
+
     names = [key.split("/") for key in summaries]
     tw = max([len("task"), *(len(t) for t, _ in names)])  # the longest name sets the column
     cw = max([len("controller"), *(len(c) for _, c in names)])
+    # The spread over exploration draws: only when some row ran more than one (else the
+    # table is the one without --draws).
+    drawn = any(s.get("draws", 1) > 1 for s in summaries.values())
+    extra = f" {'draws':>5} {'succ/draw':>9} {'t50/draw':>11}" if drawn else ""
     lines = [
         f"{'task':{tw}} {'controller':{cw}} {'success':>12} {'t50 [s]':>8} {'t90 [s]':>8} "
-        f"{'final50':>8} {'ik':>4} {'clamps':>6}  failed seeds"
+        f"{'final50':>8} {'ik':>4} {'clamps':>6}{extra}  failed seeds"
     ]
     for key, s in summaries.items():
         task, ctl = key.split("/")
         rate = f"{s['reached']}/{s['episodes']} {100 * s['success']:3.0f}%"
+        failed = f"{s['failed_seeds']}"
+        if drawn:
+            per_seed = s["episodes"] // max(s["draws"], 1)
+            succ = spread(s["draw_reached"], str) + f"/{per_seed}"
+            extra = f" {s['draws']:>5} {succ:>9} {spread(s['draw_time_p50_s'], f):>11}"
+            if s["draws"] > 1:  # each failed seed once, with how many of its draws failed
+                seeds = sorted(set(s["failed_seeds"]))
+                failed = ", ".join(
+                    f"{x} ({s['failed_seeds'].count(x)}/{s['draws']})" for x in seeds
+                )
         lines.append(
             f"{task:{tw}} {ctl:{cw}} {rate:>12} {f(s['time_p50_s']):>8} {f(s['time_p90_s']):>8} "
-            f"{s['final_error_p50']:8.4f} {s['ik_failures']:>4} {s['envelope_clamps']:>6}  "
-            f"{s['failed_seeds']}"
+            f"{s['final_error_p50']:8.4f} {s['ik_failures']:>4} {s['envelope_clamps']:>6}"
+            f"{extra}  {failed}"
         )
     return "\n".join(lines)
 
@@ -335,9 +457,10 @@ def _progress(k: int, n: int, r: EpisodeResult, t0: float) -> None:
     width = 24
     done = round(width * k / n)
     outcome = f"reached in {r.time_s:.2f} s" if r.time_s is not None else "failed"
+    draw = f" draw {r.draw}" if r.draw else ""
     print(
         f"\r[{'#' * done}{'.' * (width - done)}] {k}/{n} {time.perf_counter() - t0:6.0f} s  "
-        f"{r.variant} seed {r.seed}: {outcome}".ljust(100),
+        f"{r.variant} seed {r.seed}{draw}: {outcome}".ljust(100),
         end="" if k < n else "\n",
         file=sys.stderr,
         flush=True,
@@ -365,7 +488,16 @@ def parser() -> argparse.ArgumentParser:
         "--traces",
         default=None,
         metavar="DIR",
-        help="write each episode's MCAP trace to DIR/<task>/<controller>/seed-<seed>.mcap",
+        help="write each episode's MCAP trace to DIR/<task>/<controller>/seed-<seed>.mcap "
+        "(seed-<seed>-draw-<k>.mcap for a draw k > 0)",
+    )
+    p.add_argument(
+        "--draws",
+        type=int,
+        default=1,
+        metavar="K",
+        help="exploration draws per seed for the controllers that are random given the goal "
+        "(fogpr, gpr, offline); jacobian and linear run once (default 1)",
     )
     p.add_argument("--workers", type=int, default=2, help="local worker processes (1: in process)")
     p.add_argument("--ray", default=None, metavar="ADDRESS", help="run on this Ray cluster")
@@ -399,6 +531,12 @@ def main(argv: list[str] | None = None, *, progress: Callable[..., None] | None 
     if a.seeds < 1:
         print("rtdom eval control: --seeds must be >= 1", file=sys.stderr)
         return 2
+    if a.draws < 1:
+        print(f"rtdom eval control: --draws must be >= 1 (got {a.draws})", file=sys.stderr)
+        return 2
+    if a.draws > 1 and not (a.seed >= 0 and a.seed + a.seeds <= SEED_LIMIT):
+        print("rtdom eval control: --draws > 1 needs seeds in [0, 2**32)", file=sys.stderr)
+        return 2
     try:
         check_workers(a.workers)
         check_ray(a.ray)
@@ -407,7 +545,12 @@ def main(argv: list[str] | None = None, *, progress: Callable[..., None] | None 
         return 2
     seeds = list(range(a.seed, a.seed + a.seeds))
     specs = episode_specs(
-        tasks, controllers, seeds, time_limit_s=a.time_limit, explore_ticks=a.explore_ticks
+        tasks,
+        controllers,
+        seeds,
+        time_limit_s=a.time_limit,
+        explore_ticks=a.explore_ticks,
+        draws=a.draws,
     )
     t0 = time.perf_counter()
     results: list[EpisodeResult] = []
@@ -425,7 +568,21 @@ def main(argv: list[str] | None = None, *, progress: Callable[..., None] | None 
     print(
         f"seeds {seeds[0]}..{seeds[-1]} ({len(seeds)} per task); {len(specs)} runs in {wall_s:.0f} s"
     )
+    if a.draws > 1:
+        many = sorted({k.split("/")[1] for k, s in summaries.items() if s["draws"] > 1})
+        once = sorted({k.split("/")[1] for k, s in summaries.items() if s["draws"] == 1})
+        print(
+            f"{a.draws} exploration draws per seed for {', '.join(many) or '-'}; "
+            f"once for {', '.join(once) or '-'} (deterministic given the goal)"
+        )
     print(format_table(summaries))
+    names = {c.name for c in controllers}
+    pairs: dict[str, dict[str, Any]] = {}
+    if {"fogpr", "jacobian"} <= names:
+        for task in tasks:
+            pairs[task.name] = paired(results, task)
+            k = summaries[f"{task.name}/fogpr"]["draws"]
+            print(format_paired(task.name, pairs[task.name], k))
     if NOT_BUILT and a.task == "all":
         print("not built: " + "; ".join(NOT_BUILT.values()))
     if a.traces:
@@ -447,9 +604,15 @@ def main(argv: list[str] | None = None, *, progress: Callable[..., None] | None 
             "machine": {"node": platform.node(), "python": platform.python_version()},
             "args": vars(a),
             "seeds": seeds,
+            "draws": a.draws,
             "tasks": {t.name: {"paper": t.paper, "features": t.features} for t in tasks},
             "controllers": {c.name: c.description for c in controllers},
+            # Which controllers --draws runs more than once (random given the goal).
+            "random_given_goal": {
+                f"{t.name}/{c.name}": explores(t, c, seeds[0]) for t in tasks for c in controllers
+            },
             "summaries": summaries,
+            "paired": pairs,
             "episodes": [r.to_dict() for r in results],
         }
         if analysis is not None:

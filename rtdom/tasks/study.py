@@ -26,6 +26,19 @@ capture time, as the perception process stamps them) and carry Gaussian noise of
 how the real-time HIL deployment's old frames and noisy features are reproduced in lockstep
 without touching the loop.
 
+Exploration draws. Given its goal, an FO-GPR episode is still random: the controller samples
+its action around the GP's mean from a generator seeded with ``controller.fogpr.seed``
+(``exploration_scale_m`` > 0), and by default that seed is the episode's seed, so one seed
+names one goal *and* one exploration draw. :attr:`EpisodeSpec.draw` ``k`` runs the same goal
+with another draw: its generator seed is :func:`explore_seed` ``(seed, k)`` = ``seed`` for
+``k = 0`` (the episode as before) and ``seed + k·2³²`` for ``k > 0``, the integer whose
+:class:`numpy.random.SeedSequence` entropy words are ``[seed, k]``: at least 2³² and so never a
+draw-0 seed (seeds are below 2³²), and distinct for distinct ``(seed, k)``. Only the
+controller's generator changes with the draw: the goal, the exploration phase's random walk
+(:func:`explore_pairs`, part of the task's setup), the emulated feature noise and the world's
+own randomness stay the seed's. :func:`random_given_goal` says which configs a draw changes
+(the adaptive Jacobian and the linear servo are deterministic given the goal).
+
 Runs in the study tool's process or its worker processes (one episode per call, no shared
 state), so the same seeds give the same results whatever the pool.
 
@@ -62,8 +75,10 @@ __all__ = [
     "HOME_SEPARATION_M",
     "OBJECTS",
     "explore_pairs",
+    "explore_seed",
     "merge_overrides",
     "parse_overrides",
+    "random_given_goal",
     "read_trace",
     "run_episode",
     "study_config",
@@ -116,6 +131,30 @@ MAX_GOAL_DRAWS = 10
 
 #: The grippers' separation at home [m] (the objects are 0.30 m between the grasps).
 HOME_SEPARATION_M = 0.30
+
+#: Episode seeds are below this (the draws' generator seeds start at it: :func:`explore_seed`).
+SEED_LIMIT = 2**32
+
+
+def explore_seed(seed: int, draw: int = 0) -> int:
+    """The exploration generator's seed (``controller.fogpr.seed``) of ``seed``'s draw ``draw``:
+    ``seed`` for draw 0, ``seed + draw·2³²`` (SeedSequence entropy ``[seed, draw]``) after it
+    (module docstring). Raises ValueError for a negative draw or a seed outside [0, 2³²)."""
+    if draw < 0:
+        raise ValueError(f"draw: must be >= 0 (got {draw})")
+    if draw == 0:
+        return int(seed)
+    if not 0 <= seed < SEED_LIMIT:
+        raise ValueError(f"seed: must be in [0, 2**32) for draw > 0 (got {seed})")
+    return int(seed) + int(draw) * SEED_LIMIT
+
+
+def random_given_goal(cfg: Config) -> bool:
+    """Whether an episode of ``cfg`` is random given its goal, i.e. whether its exploration
+    draw (:func:`explore_seed`) changes it: FO-GPR with ``exploration_scale_m`` > 0 (also the
+    standard and the offline GP of the suite, which are FO-GPR configs). The other
+    controllers use no generator."""
+    return cfg.controller.name == "fogpr" and cfg.controller.fogpr.exploration_scale_m > 0.0
 
 
 @dataclass(frozen=True)
@@ -223,8 +262,8 @@ def study_config(obj: str, overrides: dict[str, Any] | None = None) -> Config:
 class EpisodeSpec:
     """One episode: object, controller variant (label + config overrides), seed, and setup.
 
-    ``seed`` picks the goal (:meth:`GoalRange.offsets`), the FO-GPR exploration generator
-    (unless the overrides set it), the emulated feature noise and the world's own randomness
+    ``seed`` picks the goal (:meth:`GoalRange.offsets`), with ``draw`` the FO-GPR exploration
+    generator (:func:`explore_seed`, unless the overrides set it), the emulated feature noise and the world's own randomness
     (the occluder's path). ``explore_ticks`` > 0 runs
     an open-loop exploration phase (:func:`explore_pairs`) on a separate world first and
     hands its pairs to the controller's ``learn`` before the goal is set (the offline GP's
@@ -256,6 +295,15 @@ class EpisodeSpec:
     #: Explicit feature targets (K rows of D), replacing the goal drawn from ``goal_range``:
     #: one row is a single goal, several a sequence taken in row order (costs 0, 1, …).
     goal_targets: tuple[tuple[float, ...], ...] = ()
+    #: The exploration draw (module docstring): the FO-GPR generator's seed is
+    #: :func:`explore_seed` ``(seed, draw)`` unless ``overrides`` set ``controller.fogpr.seed``;
+    #: 0 is the seed's own draw (the episode without draws).
+    draw: int = 0
+
+    @property
+    def explore_seed(self) -> int:
+        """``controller.fogpr.seed`` of this episode when the overrides do not set it."""
+        return explore_seed(self.seed, self.draw)
 
 
 @dataclass
@@ -283,6 +331,11 @@ class EpisodeResult:
     model_pairs: int = -1
     #: The feature vector at the episode's last tick (a task's own success test reads it).
     final_features: list[float] = field(default_factory=list)
+    #: The exploration draw of the spec (0: the seed's own) and the FO-GPR generator seed the
+    #: episode's config had (``controller.fogpr.seed``; unused by a controller that does not
+    #: explore, :func:`random_given_goal`).
+    draw: int = 0
+    explore_seed: int = 0
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)
@@ -397,7 +450,9 @@ def run_episode(spec: EpisodeSpec, trace: Path | str | None = None) -> EpisodeRe
     from rtdom.tasks.shapes import goal_from_offsets, gripper_positions
     from rtdom.vocabulary import GoalMode
 
-    overrides = merge_overrides({"controller": {"fogpr": {"seed": spec.seed}}}, spec.overrides)
+    overrides = merge_overrides(
+        {"controller": {"fogpr": {"seed": spec.explore_seed}}}, spec.overrides
+    )
     cfg = study_config(spec.obj, overrides)
     clamp_mask = int(
         EnvelopeFlag.BOX_LEFT
@@ -495,6 +550,8 @@ def run_episode(spec: EpisodeSpec, trace: Path | str | None = None) -> EpisodeRe
             errors=[round(e, 6) for e in errors],
             model_pairs=int(getattr(loop.controller, "pairs", -1)),
             final_features=[round(float(v), 6) for v in run.features.latest().values],
+            draw=spec.draw,
+            explore_seed=cfg.controller.fogpr.seed,
         )
         if recorder is not None:
             recorder.put("episode", result, SimTime(run.world).now_ns())
@@ -526,6 +583,7 @@ def _trace_recorder(path: Path | str, cfg: Config, spec: EpisodeSpec) -> Any:
         "variant": spec.variant,
         "object": spec.obj,
         "seed": spec.seed,
+        "draw": spec.draw,
         "spec": message_dict(spec),
     }
     return RunRecorder(
