@@ -14,7 +14,6 @@ whose r* crosses the arms). ``--task`` sets both the expert and the controller's
 from __future__ import annotations
 
 import argparse
-import dataclasses
 from pathlib import Path
 
 import numpy as np
@@ -25,7 +24,7 @@ CONFIG = Path(__file__).resolve().parents[1] / "configs" / "forest_bent.toml"
 def main(argv: list[str] | None = None) -> int:
     from rtdom.config import load
     from rtdom.stats import Report
-    from rtdom.tasks.tracking import track_expert
+    from rtdom.tasks.tracking import forest_config, track_expert
 
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0] if __doc__ else None)
     p.add_argument("model", help="forest model file (rtdom train forest)")
@@ -42,8 +41,7 @@ def main(argv: list[str] | None = None) -> int:
     task = a.task or cfg.controller.forest.task
     # The controller runs the same task the expert is scored on (a single-task straight or
     # twisted model has no "bent", the shipped config's task).
-    forest = dataclasses.replace(cfg.controller.forest, model_path=a.model, task=task)
-    cfg = dataclasses.replace(cfg, controller=dataclasses.replace(cfg.controller, forest=forest))
+    cfg = forest_config(cfg, a.model, task)
     rep = Report(
         f"forest tracking ({task})",
         {"model": a.model, "ticks": a.ticks, "seed": a.seed, "transit": a.transit},

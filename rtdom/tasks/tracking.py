@@ -13,10 +13,22 @@ This is the closed-loop figure of the issue's "the closed loop keeps the cloth's
 the human moves"; ``tools/forest_tracking.py`` prints it for a trained model. Unlike
 ``rtdom eval forest`` (one action per 0.33 s DAgger sample, executed directly), it measures
 what the robot does under the daemon's 30 Hz loop, gain and motion limits.
+
+:func:`track_problems` runs the same measurement on several *problems* at once on the worker
+pool of the offline experiments (:class:`~rtdom.tasks.pool.WorkerPool`), one job per problem:
+problem ``k`` of seed ``S`` is the world seed :func:`problem_world_seed` draws, from the
+evaluation's key of :mod:`rtdom.tasks.dagger`, the stream ``rtdom eval forest --seed S``
+draws its held-out problems from, disjoint from every training episode's. The world seed is
+the human's only source of randomness (:class:`~rtdom.world.human.ScriptedHuman`: targets
+uniform in a ball around the rest pose, speeds and dwells drawn per move), so the problems
+are randomised human motions, the same for every model run on them.
+``tools/plot_forest_robustness.py`` plots them for several models.
 """
 
 from __future__ import annotations
 
+import dataclasses
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -25,8 +37,16 @@ from rtdom.config import Config
 from rtdom.runtime.lockstep import make_lockstep
 from rtdom.runtime.modes import HoldReason
 from rtdom.tasks.cloth_tasks import ClothTask, expert_action, get_task
+from rtdom.tasks.dagger import _EVAL_KEY, _world_seed
+from rtdom.tasks.pool import WorkerPool
 
-__all__ = ["Tracking", "track_expert"]
+__all__ = [
+    "Tracking",
+    "forest_config",
+    "problem_world_seed",
+    "track_expert",
+    "track_problems",
+]
 
 
 @dataclass
@@ -72,3 +92,61 @@ def track_expert(
             act_errors=run.loop.act_errors,
             ik_failures=run.loop.ik_failures,
         )
+
+
+def forest_config(cfg: Config, model_path: str, task: str) -> Config:
+    """``cfg`` with the forest controller's ``model_path`` and ``task`` replaced: the
+    controller runs the task the expert is scored on."""
+    forest = dataclasses.replace(cfg.controller.forest, model_path=model_path, task=task)
+    return dataclasses.replace(cfg, controller=dataclasses.replace(cfg.controller, forest=forest))
+
+
+def problem_world_seed(seed: int, problem: int) -> int:
+    """World seed of held-out problem ``problem`` of seed ``seed``: the evaluation's stream
+    (``rtdom eval forest --seed seed``), disjoint from DAgger's training episodes (another
+    :class:`numpy.random.SeedSequence` key)."""
+    if isinstance(seed, bool) or not isinstance(seed, int) or seed < 0:
+        raise ValueError(f"seed: must be an integer >= 0 (got {seed!r})")
+    if isinstance(problem, bool) or not isinstance(problem, int) or problem < 0:
+        raise ValueError(f"problem: must be an integer >= 0 (got {problem!r})")
+    return _world_seed(seed, _EVAL_KEY, problem, 0)
+
+
+@dataclass(frozen=True)
+class _TrackJob:
+    """One problem of :func:`track_problems` (a pool job)."""
+
+    cfg: Config
+    task: str
+    ticks: int
+    world_seed: int
+    start: bool
+
+
+def _run_track_job(job: _TrackJob) -> Tracking:
+    return track_expert(job.cfg, job.task, job.ticks, job.world_seed, start=job.start)
+
+
+def track_problems(
+    cfg: Config,
+    task: ClothTask | str,
+    ticks: int,
+    world_seeds: Sequence[int],
+    *,
+    start: bool = True,
+    workers: int = 1,
+    ray_address: str | None = None,
+) -> list[Tracking]:
+    """:func:`track_expert` on each world seed (one problem each), on ``workers`` local
+    processes or a Ray cluster (:class:`~rtdom.tasks.pool.WorkerPool`); results in the
+    order of ``world_seeds``, the same whatever the backend (each run depends on its seed
+    alone: the lockstep loop times its stages on the simulation clock)."""
+    if ticks < 1:
+        raise ValueError(f"ticks: must be >= 1 (got {ticks})")
+    if not world_seeds:
+        raise ValueError("world_seeds: at least one problem")
+    name = task if isinstance(task, str) else task.name
+    get_task(name)  # an unknown task fails here, not in a worker
+    jobs = [_TrackJob(cfg, name, ticks, int(s), start) for s in world_seeds]
+    with WorkerPool(workers, ray_address) as pool:
+        return list(pool.map(_run_track_job, jobs))

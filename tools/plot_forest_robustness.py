@@ -1,0 +1,207 @@
+"""Forest controllers under randomised human motion: closed-loop error over time, as a PNG.
+
+    .venv/bin/python tools/plot_forest_robustness.py bent1.rtdom bent20.rtdom --task bent \\
+        --problems 10 --seed 0 -o forest_robustness.png
+
+The paper's figure "Robustness of the imitation learning algorithm": the controller trained
+with one DAgger iteration against one trained with 20, in real-time interaction with a human
+moving at random. Each model runs in the daemon's loop in lockstep with the simulated world
+(:func:`rtdom.tasks.tracking.track_problems`: the shipped ``configs/forest_bent.toml`` or
+``--config``, ``model_path`` and the task replaced), the policy started after one tick, for
+``--ticks`` control periods on each of ``--problems`` held-out problems. Problem ``k`` of
+``--seed S`` is the world seed :func:`rtdom.tasks.tracking.problem_world_seed` draws from the
+evaluation's stream (``rtdom eval forest --seed S``), which no training episode uses; the
+world seed alone draws the human's motion (targets uniform in a ball around the rest pose,
+speed and dwell per move, within the paper's limits), so every model meets the same random
+motions. Recorded per tick: ``‖r_TCP − r*‖`` [mm], the measured TCPs against the expert's
+configuration for the human's hands (6-D, robot base frame).
+
+Prints per model: the mean and p95 over all problems' ticks after the first ``--transit``
+ticks (the move from the home pose), the mean over all ticks, the worst problem's mean after
+the transit, IK failures and controller exceptions, ticks the policy ran; then each problem's
+mean after the transit per model. Plots the median over the problems and the interquartile
+band against time, one colour per model. ``--json`` writes every per-tick series.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+from typing import Any, NoReturn
+
+import numpy as np
+
+CONFIG = Path(__file__).resolve().parents[1] / "configs" / "forest_bent.toml"
+PROG = "plot_forest_robustness"
+
+
+class _Parser(argparse.ArgumentParser):
+    """Bad arguments: one line on stderr, exit 2."""
+
+    def error(self, message: str) -> NoReturn:
+        self.exit(2, f"{self.prog}: {message}\n")
+
+
+def _label(path: Path, meta: dict[str, Any], policy: str) -> tuple[str, int | None]:
+    rows = meta.get("dagger_iterations")
+    n = len(rows) if isinstance(rows, list) and rows else None
+    its = "? iterations" if n is None else f"{n} iteration{'s' if n != 1 else ''}"
+    return f"{path.stem} ({its}, {policy})", n
+
+
+def summary(errors_mm: np.ndarray, transit: int) -> dict[str, float]:
+    """Figures of one model's (problems, ticks) error array [mm]."""
+    after = errors_mm[:, transit:]
+    return {
+        "mean_after_transit_mm": float(after.mean()),
+        "p95_after_transit_mm": float(np.percentile(after, 95)),
+        "mean_all_ticks_mm": float(errors_mm.mean()),
+        "worst_problem_mean_after_transit_mm": float(after.mean(axis=1).max()),
+    }
+
+
+def main(argv: list[str] | None = None) -> int:
+    from rtdom.config import load
+    from rtdom.control.forest import ForestModel
+    from rtdom.tasks.cloth_tasks import get_task
+    from rtdom.tasks.pool import check_ray, check_workers
+    from rtdom.tasks.tracking import forest_config, problem_world_seed, track_problems
+
+    p = _Parser(prog=PROG, description=__doc__.splitlines()[0] if __doc__ else None)
+    p.add_argument("models", nargs="+", type=Path, help="forest model files (rtdom train forest)")
+    p.add_argument("--task", default=None, help="task (default: the config's forest task)")
+    p.add_argument("--problems", type=int, default=10, help="held-out problems (default 10)")
+    p.add_argument("--seed", type=int, default=0, help="evaluation seed of the problems (0)")
+    p.add_argument("--ticks", type=int, default=300, help="control ticks (default 300: 10 s)")
+    p.add_argument("--transit", type=int, default=100, help="ticks left out of 'after transit'")
+    p.add_argument("--config", default=str(CONFIG), help="config (default: forest_bent.toml)")
+    p.add_argument("--workers", type=int, default=2, help="local worker processes (default 2)")
+    p.add_argument("--ray", default=None, metavar="ADDRESS", help="run on this Ray cluster")
+    p.add_argument("-o", "--output", type=Path, default=None, help="write the figure (PNG)")
+    p.add_argument("--json", type=Path, default=None, help="write every per-tick series")
+    a = p.parse_args(argv)
+    if a.problems < 1:
+        p.error(f"--problems: must be >= 1 (got {a.problems})")
+    if a.seed < 0:
+        p.error(f"--seed: must be >= 0 (got {a.seed})")
+    if a.ticks < 1 or not 0 <= a.transit < a.ticks:
+        p.error(f"--ticks >= 1 and 0 <= --transit < --ticks (got {a.ticks}, {a.transit})")
+    if a.output is not None and a.output.suffix.lower() != ".png":
+        p.error(f"--output: a .png file (got {str(a.output)!r})")
+    try:
+        check_workers(a.workers)
+        check_ray(a.ray)
+        cfg = load(a.config)
+        task = get_task(a.task or cfg.controller.forest.task).name
+        models = []
+        for path in a.models:
+            m = ForestModel.load(path)
+            if task not in m.tasks:
+                raise ValueError(f"{path}: the model has no task {task!r} (it has {m.tasks})")
+            models.append((path, *_label(path, m.meta, m.policy)))
+    except ValueError as exc:  # ModelFileError is a ValueError
+        text = str(exc)
+        p.error("--" + text if text.startswith(("workers:", "ray:")) else text)
+    period_s = cfg.world.control_period_s
+    seeds = [problem_world_seed(a.seed, k) for k in range(a.problems)]
+    results: list[dict[str, Any]] = []
+    for path, label, iterations in models:
+        runs = track_problems(
+            forest_config(cfg, str(path), task),
+            task,
+            a.ticks,
+            seeds,
+            workers=a.workers,
+            ray_address=a.ray,
+        )
+        e = 1e3 * np.stack([r.errors_m for r in runs])  # (problems, ticks) [mm]
+        results.append(
+            {
+                "model": str(path),
+                "label": label,
+                "iterations": iterations,
+                "errors_mm": e,
+                "ik_failures": sum(r.ik_failures for r in runs),
+                "act_errors": sum(r.act_errors for r in runs),
+                "unheld_ticks": sum(r.unheld_ticks for r in runs),
+                **summary(e, a.transit),
+            }
+        )
+
+    print(
+        f"{task}: {a.problems} problems (evaluation seed {a.seed}), {a.ticks} ticks "
+        f"({a.ticks * period_s:.1f} s), after transit = ticks {a.transit}..{a.ticks - 1}"
+    )
+    w = max(len(r["label"]) for r in results)
+    print(
+        f"{'model':<{w}} {'mean after':>10} {'p95 after':>10} {'mean all':>9} "
+        f"{'worst pb':>9} {'IK fail':>7} {'act err':>7} {'policy ticks':>12}"
+    )
+    for r in results:
+        print(
+            f"{r['label']:<{w}} {r['mean_after_transit_mm']:>7.1f} mm "
+            f"{r['p95_after_transit_mm']:>7.1f} mm {r['mean_all_ticks_mm']:>6.1f} mm "
+            f"{r['worst_problem_mean_after_transit_mm']:>6.1f} mm {r['ik_failures']:>7} "
+            f"{r['act_errors']:>7} {r['unheld_ticks']:>5}/{a.problems * a.ticks}"
+        )
+    print("mean after transit per problem [mm]: " + " | ".join(r["label"] for r in results))
+    for k in range(a.problems):
+        cells = " ".join(f"{r['errors_mm'][k, a.transit :].mean():8.1f}" for r in results)
+        print(f"problem {k} (world seed {seeds[k]}): {cells}")
+
+    if a.json is not None:
+        doc = {
+            "task": task,
+            "problems": a.problems,
+            "seed": a.seed,
+            "ticks": a.ticks,
+            "transit": a.transit,
+            "control_period_s": period_s,
+            "world_seeds": seeds,
+            "models": [{**r, "errors_mm": r["errors_mm"].tolist()} for r in results],
+        }
+        a.json.write_text(json.dumps(doc, indent=1))
+    if a.output is not None:
+        plot(results, task, a.problems, a.seed, a.transit, period_s, a.output)
+        print(f"wrote {a.output}")
+    return 0
+
+
+def plot(
+    results: list[dict[str, Any]],
+    task: str,
+    problems: int,
+    seed: int,
+    transit: int,
+    period_s: float,
+    out: Path,
+) -> None:
+    """Median and interquartile band over the problems against time, per model."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(6.4, 4.0))
+    for k, r in enumerate(results):
+        e = r["errors_mm"]
+        t = period_s * np.arange(1, e.shape[1] + 1)
+        q25, q50, q75 = np.percentile(e, [25, 50, 75], axis=0)
+        ax.fill_between(t, q25, q75, color=f"C{k}", alpha=0.25, linewidth=0)
+        ax.plot(t, q50, color=f"C{k}", label=f"{r['label']}: median, IQR band")
+    ax.axvline(period_s * transit, color="0.4", linestyle=":", label="end of the transit")
+    ax.set_xlabel("time since the policy started [s]")
+    ax.set_ylabel("‖r_TCP − r*‖ [mm]")
+    ax.set_title(f"{task}: {problems} problems, random human motion (seed {seed})", fontsize=9)
+    ax.set_ylim(bottom=0.0)
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(out, dpi=110)
+    plt.close(fig)
+
+
+if __name__ == "__main__":
+    sys.exit(main())
