@@ -28,6 +28,7 @@ from __future__ import annotations
 import argparse
 import json
 import sys
+import time
 from pathlib import Path
 from typing import Any, NoReturn
 
@@ -104,6 +105,7 @@ def main(argv: list[str] | None = None) -> int:
     except ValueError as exc:  # ModelFileError is a ValueError
         text = str(exc)
         p.error("--" + text if text.startswith(("workers:", "ray:")) else text)
+    t0 = time.perf_counter()
     period_s = cfg.world.control_period_s
     seeds = [problem_world_seed(a.seed, k) for k in range(a.problems)]
     results: list[dict[str, Any]] = []
@@ -166,6 +168,7 @@ def main(argv: list[str] | None = None) -> int:
     if a.output is not None:
         plot(results, task, a.problems, a.seed, a.transit, period_s, a.output)
         print(f"wrote {a.output}")
+    print(f"wall time {time.perf_counter() - t0:.1f} s")
     return 0
 
 
@@ -185,17 +188,25 @@ def plot(
     import matplotlib.pyplot as plt
 
     fig, ax = plt.subplots(figsize=(6.4, 4.0))
+    top, start = 0.0, 0.0
     for k, r in enumerate(results):
         e = r["errors_mm"]
         t = period_s * np.arange(1, e.shape[1] + 1)
         q25, q50, q75 = np.percentile(e, [25, 50, 75], axis=0)
         ax.fill_between(t, q25, q75, color=f"C{k}", alpha=0.25, linewidth=0)
         ax.plot(t, q50, color=f"C{k}", label=f"{r['label']}: median, IQR band")
+        top = max(top, float(q75[transit:].max()))
+        start = max(start, float(q50[0]))
     ax.axvline(period_s * transit, color="0.4", linestyle=":", label="end of the transit")
     ax.set_xlabel("time since the policy started [s]")
     ax.set_ylabel("‖r_TCP − r*‖ [mm]")
-    ax.set_title(f"{task}: {problems} problems, random human motion (seed {seed})", fontsize=9)
-    ax.set_ylim(bottom=0.0)
+    title = f"{task}: {problems} problems, random human motion (seed {seed})"
+    # Scaled to the part after the transit; the move from the home pose starts off scale.
+    ylim = 1.7 * top
+    if start > ylim:
+        title += f"\nthe transit from the home pose starts at {start:.0f} mm (off scale)"
+    ax.set_title(title, fontsize=9)
+    ax.set_ylim(0.0, ylim)
     ax.grid(alpha=0.3)
     ax.legend(fontsize=7)
     fig.tight_layout()
