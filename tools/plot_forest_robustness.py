@@ -20,7 +20,10 @@ Prints per model: the mean and p95 over all problems' ticks after the first ``--
 ticks (the move from the home pose), the mean over all ticks, the worst problem's mean after
 the transit, IK failures and controller exceptions, ticks the policy ran; then each problem's
 mean after the transit per model. Plots the median over the problems and the interquartile
-band against time, one colour per model. ``--json`` writes every per-tick series.
+band against time, one colour per model. ``--json`` writes every per-tick series;
+``--from-json A.json B.json`` runs nothing and shows the series saved by earlier runs together
+(same task, problems, seed, ticks and transit), so a model added later need not rerun the
+others.
 """
 
 from __future__ import annotations
@@ -71,7 +74,16 @@ def main(argv: list[str] | None = None) -> int:
     from rtdom.tasks.tracking import forest_config, problem_world_seed, track_problems
 
     p = _Parser(prog=PROG, description=__doc__.splitlines()[0] if __doc__ else None)
-    p.add_argument("models", nargs="+", type=Path, help="forest model files (rtdom train forest)")
+    p.add_argument("models", nargs="*", type=Path, help="forest model files (rtdom train forest)")
+    p.add_argument(
+        "--from-json",
+        nargs="+",
+        type=Path,
+        default=None,
+        metavar="JSON",
+        help="run nothing: table and figure of the series saved by earlier --json runs (their "
+        "models in order; the files must share task, problems, seed, ticks and transit)",
+    )
     p.add_argument("--task", default=None, help="task (default: the config's forest task)")
     p.add_argument("--problems", type=int, default=10, help="held-out problems (default 10)")
     p.add_argument("--seed", type=int, default=0, help="evaluation seed of the problems (0)")
@@ -91,6 +103,15 @@ def main(argv: list[str] | None = None) -> int:
         p.error(f"--ticks >= 1 and 0 <= --transit < --ticks (got {a.ticks}, {a.transit})")
     if a.output is not None and a.output.suffix.lower() != ".png":
         p.error(f"--output: a .png file (got {str(a.output)!r})")
+    if bool(a.models) == bool(a.from_json):
+        p.error("give either model files or --from-json files")
+    t0 = time.perf_counter()
+    if a.from_json:
+        try:
+            head, results = _load_series(a.from_json)
+        except ValueError as exc:
+            p.error(str(exc))
+        return _report(head, results, a.json, a.output, t0)
     try:
         check_workers(a.workers)
         check_ray(a.ray)
@@ -105,7 +126,6 @@ def main(argv: list[str] | None = None) -> int:
     except ValueError as exc:  # ModelFileError is a ValueError
         text = str(exc)
         p.error("--" + text if text.startswith(("workers:", "ray:")) else text)
-    t0 = time.perf_counter()
     period_s = cfg.world.control_period_s
     seeds = [problem_world_seed(a.seed, k) for k in range(a.problems)]
     results: list[dict[str, Any]] = []
@@ -132,9 +152,57 @@ def main(argv: list[str] | None = None) -> int:
             }
         )
 
+    head = {
+        "task": task,
+        "problems": a.problems,
+        "seed": a.seed,
+        "ticks": a.ticks,
+        "transit": a.transit,
+        "control_period_s": period_s,
+        "world_seeds": seeds,
+    }
+    return _report(head, results, a.json, a.output, t0)
+
+
+#: The keys the series of several --json files must share to be shown together.
+_SHARED = ("task", "problems", "seed", "ticks", "transit", "control_period_s", "world_seeds")
+
+
+def _load_series(paths: list[Path]) -> tuple[dict[str, Any], list[dict[str, Any]]]:
+    head: dict[str, Any] | None = None
+    results: list[dict[str, Any]] = []
+    for path in paths:
+        try:
+            doc = json.loads(path.read_text())
+            this = {k: doc[k] for k in _SHARED}
+            models = doc["models"]
+        except (OSError, json.JSONDecodeError, KeyError, TypeError) as exc:
+            raise ValueError(f"{path}: not a --json file of this tool ({exc})") from None
+        if head is None:
+            head = this
+        elif this != head:
+            diff = [k for k in _SHARED if this[k] != head[k]]
+            raise ValueError(f"{path}: other problems than {paths[0]} ({', '.join(diff)} differ)")
+        for m in models:
+            e = np.asarray(m["errors_mm"], dtype=float)
+            results.append({**m, "errors_mm": e, **summary(e, int(head["transit"]))})
+    assert head is not None  # at least one path (argparse nargs="+")
+    return head, results
+
+
+def _report(
+    head: dict[str, Any],
+    results: list[dict[str, Any]],
+    json_out: Path | None,
+    png: Path | None,
+    t0: float,
+) -> int:
+    """Print the table and the per-problem means; write the JSON and the figure."""
+    task, problems, seed = head["task"], head["problems"], head["seed"]
+    ticks, transit, seeds = head["ticks"], head["transit"], head["world_seeds"]
     print(
-        f"{task}: {a.problems} problems (evaluation seed {a.seed}), {a.ticks} ticks "
-        f"({a.ticks * period_s:.1f} s), after transit = ticks {a.transit}..{a.ticks - 1}"
+        f"{task}: {problems} problems (evaluation seed {seed}), {ticks} ticks "
+        f"({ticks * head['control_period_s']:.1f} s), after transit = ticks {transit}..{ticks - 1}"
     )
     w = max(len(r["label"]) for r in results)
     print(
@@ -146,28 +214,18 @@ def main(argv: list[str] | None = None) -> int:
             f"{r['label']:<{w}} {r['mean_after_transit_mm']:>7.1f} mm "
             f"{r['p95_after_transit_mm']:>7.1f} mm {r['mean_all_ticks_mm']:>6.1f} mm "
             f"{r['worst_problem_mean_after_transit_mm']:>6.1f} mm {r['ik_failures']:>7} "
-            f"{r['act_errors']:>7} {r['unheld_ticks']:>5}/{a.problems * a.ticks}"
+            f"{r['act_errors']:>7} {r['unheld_ticks']:>5}/{problems * ticks}"
         )
     print("mean after transit per problem [mm]: " + " | ".join(r["label"] for r in results))
-    for k in range(a.problems):
-        cells = " ".join(f"{r['errors_mm'][k, a.transit :].mean():8.1f}" for r in results)
+    for k in range(problems):
+        cells = " ".join(f"{r['errors_mm'][k, transit:].mean():8.1f}" for r in results)
         print(f"problem {k} (world seed {seeds[k]}): {cells}")
-
-    if a.json is not None:
-        doc = {
-            "task": task,
-            "problems": a.problems,
-            "seed": a.seed,
-            "ticks": a.ticks,
-            "transit": a.transit,
-            "control_period_s": period_s,
-            "world_seeds": seeds,
-            "models": [{**r, "errors_mm": r["errors_mm"].tolist()} for r in results],
-        }
-        a.json.write_text(json.dumps(doc, indent=1))
-    if a.output is not None:
-        plot(results, task, a.problems, a.seed, a.transit, period_s, a.output)
-        print(f"wrote {a.output}")
+    if json_out is not None:
+        doc = {**head, "models": [{**r, "errors_mm": r["errors_mm"].tolist()} for r in results]}
+        json_out.write_text(json.dumps(doc, indent=1))
+    if png is not None:
+        plot(results, task, problems, seed, transit, head["control_period_s"], png)
+        print(f"wrote {png}")
     print(f"wall time {time.perf_counter() - t0:.1f} s")
     return 0
 

@@ -76,6 +76,21 @@ def test_the_figure_and_series_of_each_model(
     np.testing.assert_array_equal(
         np.array(json.loads(again.read_text())["models"][0]["errors_mm"]), first[1]
     )
+    # Saved series shown together without running anything; other problems are refused.
+    png2 = tmp_path / "both.png"
+    capsys.readouterr()
+    assert tool.main(["--from-json", str(out), str(again), "-o", str(png2)]) == 0
+    text = capsys.readouterr().out
+    assert text.count("it2 (2 iterations, forest)") == 4  # 2 table rows, 2 in the per-problem head
+    assert png2.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    other = json.loads(again.read_text())
+    other["seed"] = 4
+    (tmp_path / "other.json").write_text(json.dumps(other))
+    with pytest.raises(SystemExit) as info:
+        tool.main(["--from-json", str(out), str(tmp_path / "other.json")])
+    assert info.value.code == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "other problems" in err and "seed" in err
 
 
 @pytest.mark.parametrize(
@@ -102,6 +117,17 @@ def test_bad_arguments_are_refused_with_one_line(
     assert info.value.code == 2
     err = capsys.readouterr().err
     assert err.count("\n") == 1 and message in err
+
+
+def test_models_and_saved_series_are_exclusive(
+    tmp_path: Path, load_tool: Callable[[str], ModuleType], capsys: pytest.CaptureFixture[str]
+) -> None:
+    tool = load_tool("plot_forest_robustness")
+    for argv in ([], [str(tmp_path / "m.rtdom"), "--from-json", str(tmp_path / "s.json")]):
+        with pytest.raises(SystemExit) as info:
+            tool.main(argv)
+        assert info.value.code == 2
+        assert "either model files or --from-json" in capsys.readouterr().err
 
 
 def test_a_missing_model_file_is_refused(
