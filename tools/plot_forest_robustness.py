@@ -17,7 +17,8 @@ motions. Recorded per tick: ``‖r_TCP − r*‖`` [mm], the measured TCPs again
 configuration for the human's hands (6-D, robot base frame).
 
 Prints per model: the mean and p95 over all problems' ticks after the first ``--transit``
-ticks (the move from the home pose), the mean over all ticks, the worst problem's mean after
+ticks (the move from the home pose), the mean over each half of that window, the mean over
+all ticks, the worst problem's mean after
 the transit, IK failures and controller exceptions, ticks the policy ran; then each problem's
 mean after the transit per model. Plots the median over the problems and the interquartile
 band against time, one colour per model. ``--json`` writes every per-tick series;
@@ -58,8 +59,12 @@ def _label(path: Path, meta: dict[str, Any], policy: str) -> tuple[str, int | No
 def summary(errors_mm: np.ndarray, transit: int) -> dict[str, float]:
     """Figures of one model's (problems, ticks) error array [mm]."""
     after = errors_mm[:, transit:]
+    half = after.shape[1] // 2
     return {
         "mean_after_transit_mm": float(after.mean()),
+        # The window after the transit in two halves: does the error grow as the motion goes on?
+        "mean_first_half_after_transit_mm": float(after[:, :half].mean()) if half else float("nan"),
+        "mean_second_half_after_transit_mm": float(after[:, half:].mean()),
         "p95_after_transit_mm": float(np.percentile(after, 95)),
         "mean_all_ticks_mm": float(errors_mm.mean()),
         "worst_problem_mean_after_transit_mm": float(after.mean(axis=1).max()),
@@ -206,12 +211,14 @@ def _report(
     )
     w = max(len(r["label"]) for r in results)
     print(
-        f"{'model':<{w}} {'mean after':>10} {'p95 after':>10} {'mean all':>9} "
-        f"{'worst pb':>9} {'IK fail':>7} {'act err':>7} {'policy ticks':>12}"
+        f"{'model':<{w}} {'mean after':>10} {'1st half':>8} {'2nd half':>8} {'p95 after':>10} "
+        f"{'mean all':>9} {'worst pb':>9} {'IK fail':>7} {'act err':>7} {'policy ticks':>12}"
     )
     for r in results:
         print(
             f"{r['label']:<{w}} {r['mean_after_transit_mm']:>7.1f} mm "
+            f"{r['mean_first_half_after_transit_mm']:>5.1f} mm "
+            f"{r['mean_second_half_after_transit_mm']:>5.1f} mm "
             f"{r['p95_after_transit_mm']:>7.1f} mm {r['mean_all_ticks_mm']:>6.1f} mm "
             f"{r['worst_problem_mean_after_transit_mm']:>6.1f} mm {r['ik_failures']:>7} "
             f"{r['act_errors']:>7} {r['unheld_ticks']:>5}/{problems * ticks}"
