@@ -31,14 +31,20 @@ PROC_STAT = Path("/proc/stat")
 PSI_CPU = Path("/proc/pressure/cpu")
 
 
+def _text(path: Path, text: str | None) -> str | None:
+    """``text``, or the file's text (None when it cannot be read)."""
+    if text is not None:
+        return text
+    try:
+        return path.read_text()
+    except OSError:
+        return None
+
+
 def read_steal_ticks(text: str | None = None) -> float:
     """Steal time of all CPUs [USER_HZ ticks] from ``/proc/stat`` (or ``text``); NaN if the
     line or field is missing."""
-    try:
-        raw = PROC_STAT.read_text() if text is None else text
-    except OSError:
-        return math.nan
-    for line in raw.splitlines():
+    for line in (_text(PROC_STAT, text) or "").splitlines():
         parts = line.split()
         if parts and parts[0] == "cpu":
             return float(parts[8]) if len(parts) > 8 else math.nan
@@ -48,11 +54,7 @@ def read_steal_ticks(text: str | None = None) -> float:
 def read_psi_some_us(text: str | None = None) -> float:
     """CPU pressure ``some`` total [µs] from ``/proc/pressure/cpu`` (or ``text``); NaN if
     the kernel has no PSI."""
-    try:
-        raw = PSI_CPU.read_text() if text is None else text
-    except OSError:
-        return math.nan
-    for line in raw.splitlines():
+    for line in (_text(PSI_CPU, text) or "").splitlines():
         if line.startswith("some "):
             for field in line.split()[1:]:
                 key, _, value = field.partition("=")

@@ -165,6 +165,7 @@ __all__ = [
     "ExecInfo",
     "PerceptionRefused",
     "action_errors",
+    "problem_world_seed",
     "check_cloth_config",
     "close_worker_sampler",
     "default_config",
@@ -227,6 +228,17 @@ def default_config() -> Config:
 def _world_seed(seed: int, key: int, a: int, b: int) -> int:
     """A world seed from (run seed, purpose key, index, index); disjoint streams per key."""
     return int(np.random.SeedSequence([seed, key, a, b]).generate_state(1)[0])
+
+
+def problem_world_seed(seed: int, problem: int) -> int:
+    """World seed of held-out problem ``problem`` of seed ``seed``: the evaluation's stream
+    (``rtdom eval forest --seed seed``), disjoint from DAgger's training episodes (another
+    :class:`numpy.random.SeedSequence` key)."""
+    if isinstance(seed, bool) or not isinstance(seed, int) or seed < 0:
+        raise ValueError(f"seed: must be an integer >= 0 (got {seed!r})")
+    if isinstance(problem, bool) or not isinstance(problem, int) or problem < 0:
+        raise ValueError(f"problem: must be an integer >= 0 (got {problem!r})")
+    return _world_seed(seed, _EVAL_KEY, problem, 0)
 
 
 class PerceptionRefused(RuntimeError):
@@ -792,7 +804,7 @@ def _run_problem(job: _ProblemJob) -> _ProblemRun:
             f"model: feature_dim {job.model.feature_dim} != this world's HOW dim "
             f"{sampler.features.dim} (trained at another resolution?)"
         )
-    sampler.reset(_world_seed(job.seed, _EVAL_KEY, job.problem, 0))
+    sampler.reset(problem_world_seed(job.seed, job.problem))
     human = sampler.world.human
     assert human is not None
     run = _ProblemRun([], [], [], [], [], 0, 0, 0)

@@ -37,7 +37,7 @@ from rtdom.config import Config
 from rtdom.runtime.lockstep import make_lockstep
 from rtdom.runtime.modes import HoldReason
 from rtdom.tasks.cloth_tasks import ClothTask, expert_action, get_task
-from rtdom.tasks.dagger import _EVAL_KEY, _world_seed
+from rtdom.tasks.dagger import problem_world_seed
 from rtdom.tasks.pool import WorkerPool
 
 __all__ = [
@@ -99,17 +99,6 @@ def forest_config(cfg: Config, model_path: str, task: str) -> Config:
     controller runs the task the expert is scored on."""
     forest = dataclasses.replace(cfg.controller.forest, model_path=model_path, task=task)
     return dataclasses.replace(cfg, controller=dataclasses.replace(cfg.controller, forest=forest))
-
-
-def problem_world_seed(seed: int, problem: int) -> int:
-    """World seed of held-out problem ``problem`` of seed ``seed``: the evaluation's stream
-    (``rtdom eval forest --seed seed``), disjoint from DAgger's training episodes (another
-    :class:`numpy.random.SeedSequence` key)."""
-    if isinstance(seed, bool) or not isinstance(seed, int) or seed < 0:
-        raise ValueError(f"seed: must be an integer >= 0 (got {seed!r})")
-    if isinstance(problem, bool) or not isinstance(problem, int) or problem < 0:
-        raise ValueError(f"problem: must be an integer >= 0 (got {problem!r})")
-    return _world_seed(seed, _EVAL_KEY, problem, 0)
 
 
 @dataclass(frozen=True)
