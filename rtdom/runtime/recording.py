@@ -13,7 +13,11 @@ reference to the message object the daemon built or received anyway (:meth:`RunR
 The writer thread wakes every ``flush_s``, turns what was handed over into JSON and MCAP
 records and flushes the file, but only in the loop's slack: the loop marks its tick's work
 (:meth:`RunRecorder.busy` at the tick's start, :meth:`RunRecorder.idle` when its work is
-done) and the writer waits before each record while the loop is busy. Why: the writer's
+done) and the writer waits before each record while the loop is busy. The mark is a plain
+flag and the writer's wake-up a :class:`~rtdom.transport.wakeup.Wakeup`, not a
+``threading.Event``: an Event's lock would be shared with the writer, a normal-priority
+thread, and the loop thread would wait in :meth:`~RunRecorder.busy` whenever the writer
+held it and the scheduler ran something else on its core (a priority inversion). Why: the writer's
 JSON encoding is Python, so it takes the GIL, and with the loop's short switch interval
 (``gil_switch_ms``) the two threads would interleave every 0.1 ms through the whole tick.
 Measured on the 2-core machine (``tools/bench_loop.py --seconds 40 --rt-priority 50
@@ -66,6 +70,7 @@ from rtdom.runtime.record_json import (
     topic_dict,
     topics,
 )
+from rtdom.transport.wakeup import Wakeup
 
 log = logging.getLogger("rtdom.recording")
 
@@ -178,8 +183,10 @@ class RunRecorder:
         self.failed = ""
         self._stop = threading.Event()
         self._wake = threading.Event()  # set: drain now (a blocked offline writer, close)
-        self._slack = threading.Event()  # set: the loop is not in a tick's work (module doc)
-        self._slack.set()
+        # The loop's work mark (module doc): a flag the loop writes, and a wake-up it signals
+        # when the work ends; no lock shared with the writer.
+        self._in_work = False
+        self._slack = Wakeup()
         self.gate_timeout_s = 0.1
         self._closed = False
         self._thread = threading.Thread(target=self._run, name="rtdom-recorder", daemon=True)
@@ -188,17 +195,22 @@ class RunRecorder:
     # -- loop thread -----------------------------------------------------------------------
 
     def busy(self) -> None:
-        """The loop starts a tick's work: the writer holds off (loop thread)."""
-        self._slack.clear()
+        """The loop starts a tick's work: the writer holds off (loop thread; no lock, no
+        system call)."""
+        self._in_work = True
 
     def idle(self) -> None:
         """The loop's tick work is done: the writer may run until the next :meth:`busy`."""
-        self._slack.set()
+        self._in_work = False
+        self._slack.signal()
 
     def _in_slack(self) -> None:
-        """Writer thread: wait (bounded) while the loop is in a tick's work."""
-        if not self._slack.is_set():
-            self._slack.wait(self.gate_timeout_s)
+        """Writer thread: wait (bounded) while the loop is in a tick's work. Clear, check,
+        wait: an :meth:`idle` between the check and the wait ends the wait at once."""
+        if self._in_work:
+            self._slack.clear()
+            if self._in_work:
+                self._slack.wait(self.gate_timeout_s)
 
     def row(self) -> np.void:
         """The next tick row to fill (a preallocated slot; loop thread). Reset to "nothing
@@ -307,7 +319,8 @@ class RunRecorder:
         if self._closed:
             return
         self._closed = True
-        self._slack.set()
+        self._in_work = False  # the close drain runs on this thread, in no tick
+        self._slack.signal()
         self._stop.set()
         self._wake.set()
         self._thread.join()
@@ -317,6 +330,7 @@ class RunRecorder:
                 self._writer.finish()
         except OSError as exc:
             self._fail(exc)
+        self._slack.close()
         try:
             self._file.close()  # flushes: fails again on a full disk, already reported
         except OSError as exc:

@@ -19,8 +19,10 @@ stage. Measured on the 2-core machine (session 7, 2026-12-25):
   five; the misses that remain are the loop thread preempted (no SCHED_FIFO), which hits
   the publish stage most because its budget leaves it the least room.
 
-:class:`PutWorker` takes the encoded bytes from the caller (a deque append and an event:
-no I/O; the woken worker holds the GIL for a few µs before its put releases it) and puts
+:class:`PutWorker` takes the encoded bytes from the caller (a deque append and a
+:class:`~rtdom.transport.wakeup.Wakeup` signal: no I/O, and no lock the worker may hold, so
+the loop thread never waits for the normal-priority worker to be scheduled; the woken
+worker holds the GIL for a few µs before its put releases it) and puts
 them on its own thread, in the order handed over. A full
 queue drops the new message and counts it, so a stalled link never blocks or grows the
 caller. :meth:`PutWorker.close` puts what is still queued before it returns (bounded by
@@ -33,6 +35,8 @@ from __future__ import annotations
 import collections
 import threading
 from typing import Any
+
+from rtdom.transport.wakeup import Wakeup
 
 __all__ = ["PutWorker"]
 
@@ -50,7 +54,7 @@ class PutWorker:
             raise ValueError(f"capacity: must be >= 1 (got {capacity})")
         self.capacity = capacity
         self._queue: collections.deque[tuple[Any, bytes, bytes | None]] = collections.deque()
-        self._wake = threading.Event()
+        self._wake = Wakeup()
         self._stop = False
         self.submitted = 0
         self.put_count = 0
@@ -68,7 +72,7 @@ class PutWorker:
             return False
         self._queue.append((publisher, payload, attachment))
         self.submitted += 1
-        self._wake.set()
+        self._wake.signal()
         return True
 
     @property
@@ -78,7 +82,7 @@ class PutWorker:
 
     def _run(self) -> None:
         while True:
-            self._wake.wait()
+            self._wake.wait(None)
             self._wake.clear()  # before draining: a submit after this wakes the next wait
             self._drain()
             if self._stop:
@@ -100,8 +104,10 @@ class PutWorker:
         """Put what is queued (waiting up to ``drain_s`` [s]), then stop the thread
         (idempotent). Call it after the last :meth:`submit`; later submits are dropped."""
         self._stop = True
-        self._wake.set()
+        self._wake.signal()
         self._thread.join(timeout=drain_s)
+        if not self._thread.is_alive():
+            self._wake.close()
 
     def __enter__(self) -> PutWorker:
         return self

@@ -47,6 +47,7 @@ from rtdom.transport.messages import (
     RgbdFrameMsg,
 )
 from rtdom.transport.put_worker import PutWorker
+from rtdom.transport.wakeup import Wakeup
 
 try:  # the PyPI wheel has it; source builds without the shared-memory feature do not
     import zenoh.shm as _zshm
@@ -211,17 +212,25 @@ class LatestValue(Generic[M]):
     in ``decode_errors`` (reason in ``last_error``) and reported as no value, unless the
     caller asks for the exception.
 
-    Wake-up: the callback also notifies a condition (on the same lock), so a consumer that
-    has nothing to do until the next payload blocks in :meth:`wait` and wakes when it is
+    Wake-up: the callback also sets a :class:`~rtdom.transport.wakeup.Wakeup`, so a consumer
+    that has nothing to do until the next payload blocks in :meth:`wait` and wakes when it is
     stored, not at the next poll (the daemon waiting for a due frame, the perception process
-    waiting for a camera frame). Notifying is a constant-time signal, not work.
+    waiting for a camera frame). Signalling is one ``write``, not work.
+
+    The consumer takes no lock the callback holds: the slot is one tuple, stored and read by
+    a single reference assignment (atomic in CPython), and the wake-up is the kernel's. With
+    a lock shared between the two, the daemon's SCHED_FIFO loop thread waited in :meth:`take`
+    for the normal-priority callback thread that held it, milliseconds while the scheduler
+    ran other work on that core (a traced deadline miss, :mod:`rtdom.transport.wakeup`).
+    Callbacks (if Zenoh ran several at once) serialise on a lock of their own. One consumer
+    thread per instance.
     """
 
     def __init__(self, session: zenoh.Session, key: str, msg_type: type[M]) -> None:
         self.key = key
         self.msg_type = msg_type
-        self._lock = threading.Lock()
-        self._arrived = threading.Condition(self._lock)
+        self._store_lock = threading.Lock()  # between callbacks only, never the consumer
+        self._arrived = Wakeup()
         self._slot: tuple[zenoh.ZBytes, int, int] | None = None
         self._arrivals = 0
         self._taken = 0
@@ -233,10 +242,10 @@ class LatestValue(Generic[M]):
     def _on_sample(self, sample: zenoh.Sample) -> None:
         """Zenoh thread: keep a reference to the payload (no copy, no decode), wake a waiter."""
         stamp = time.monotonic_ns()
-        with self._arrived:
+        with self._store_lock:
             self._arrivals += 1
-            self._slot = (sample.payload, stamp, self._arrivals)
-            self._arrived.notify_all()
+            self._slot = (sample.payload, stamp, self._arrivals)  # one atomic store
+        self._arrived.signal()
 
     @property
     def arrivals(self) -> int:
@@ -249,8 +258,7 @@ class LatestValue(Generic[M]):
         Consumer thread. Decodes at most one payload. With ``raise_errors`` a malformed
         payload raises :class:`MessageError` instead of returning None (it is still counted).
         """
-        with self._lock:
-            slot = self._slot
+        slot = self._slot
         if slot is None or slot[2] == self._taken:
             return None
         self._taken = slot[2]
@@ -258,8 +266,7 @@ class LatestValue(Generic[M]):
 
     def peek(self, *, raise_errors: bool = False) -> Received[M] | None:
         """The newest message whether taken or not (None before the first valid one)."""
-        with self._lock:
-            slot = self._slot
+        slot = self._slot
         if slot is None:
             return None
         return self._decode(slot, raise_errors)
@@ -269,15 +276,21 @@ class LatestValue(Generic[M]):
         if there is one (then :meth:`take` returns it, or None if it does not decode).
 
         Consumer thread. Woken by the callback (class docstring), so it returns as soon as
-        the payload is stored, without polling. A wait that blocks costs one waiter lock
-        (``threading.Condition``), the price of not polling; one that finds a payload
-        returns without blocking.
+        the payload is stored, without polling; one that finds a payload returns without
+        blocking. Clear, check, wait (:mod:`rtdom.transport.wakeup`): a payload stored
+        between the check and the wait ends the wait at once.
         """
-        with self._arrived:
-            return self._arrived.wait_for(self._untaken, max(timeout_s, 0.0))
+        deadline = time.monotonic() + max(timeout_s, 0.0)
+        while True:
+            self._arrived.clear()
+            if self._untaken():
+                return True
+            left = deadline - time.monotonic()
+            if left <= 0.0 or not self._arrived.wait(left):
+                return self._untaken()
 
     def _untaken(self) -> bool:
-        """Whether a payload not yet taken is stored (called with the lock held)."""
+        """Whether a payload not yet taken is stored."""
         slot = self._slot
         return slot is not None and slot[2] != self._taken
 
@@ -305,6 +318,7 @@ class LatestValue(Generic[M]):
     def close(self) -> None:
         """Undeclare the subscriber (idempotent)."""
         self._sub.undeclare()
+        self._arrived.close()
 
     def __enter__(self) -> LatestValue[M]:
         return self
@@ -511,7 +525,11 @@ class RequestServer(Generic[Req, Rep]):
         self.request_type: type[Req] = request_type
         self.reply_type: type[Rep] = reply_type
         self.capacity = capacity
-        self._cond = threading.Condition(threading.Lock())
+        # The owner thread (the daemon's loop) takes no lock a callback holds: the queue is a
+        # deque (append / popleft atomic in CPython) and the wake-up the kernel's
+        # (rtdom.transport.wakeup); callbacks serialise on their own lock for the capacity.
+        self._store_lock = threading.Lock()
+        self._arrived = Wakeup()
         self._queue: collections.deque[tuple[zenoh.Query, int]] = collections.deque()
         self._busy = reply_type.rejected(
             f"busy: {capacity} requests already queued on {key}; retry later"
@@ -524,13 +542,16 @@ class RequestServer(Generic[Req, Rep]):
 
     def _on_query(self, query: zenoh.Query) -> None:
         """Zenoh thread: queue the query, or answer "busy" with precomputed bytes."""
-        with self._cond:
+        with self._store_lock:
             self.received += 1
-            if len(self._queue) < self.capacity:
+            queued = len(self._queue) < self.capacity
+            if queued:
                 self._queue.append((query, time.monotonic_ns()))
-                self._cond.notify()
-                return
-            self.busy_replies += 1
+            else:
+                self.busy_replies += 1
+        if queued:
+            self._arrived.signal()
+            return
         try:
             query.reply(self.key, self._busy)
         except zenoh.ZError:
@@ -541,8 +562,7 @@ class RequestServer(Generic[Req, Rep]):
     @property
     def pending(self) -> int:
         """Queries waiting for :meth:`poll`."""
-        with self._cond:
-            return len(self._queue)
+        return len(self._queue)
 
     def poll(
         self,
@@ -560,14 +580,15 @@ class RequestServer(Generic[Req, Rep]):
         not go unnoticed, nor leave a client waiting).
         """
         handled = 0
-        with self._cond:
-            if not self._queue and timeout_s > 0.0:
-                self._cond.wait(timeout_s)
+        if timeout_s > 0.0:
+            self._arrived.clear()
+            if not self._queue:
+                self._arrived.wait(timeout_s)
         while max_requests is None or handled < max_requests:
-            with self._cond:
-                if not self._queue:
-                    break
+            try:
                 query, _ = self._queue.popleft()
+            except IndexError:
+                break
             handled += 1
             try:
                 self._answer(query, handler)
@@ -610,9 +631,10 @@ class RequestServer(Generic[Req, Rep]):
     def close(self) -> None:
         """Undeclare the queryable and reject what is still queued (idempotent)."""
         self._queryable.undeclare()
-        with self._cond:
+        with self._store_lock:
             queued = list(self._queue)
             self._queue.clear()
+        self._arrived.close()
         closing = self.reply_type.rejected("shutting down")
         for query, _ in queued:
             try:

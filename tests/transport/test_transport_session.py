@@ -34,6 +34,7 @@ from rtdom.transport.session import (
     FramePublisher,
     LatestValue,
     MsgPublisher,
+    Received,
     RequestServer,
     free_tcp_port,
     open_session,
@@ -467,3 +468,56 @@ def test_wait_is_woken_by_the_callback_not_by_polling(monkeypatch: pytest.Monkey
         assert got is not None and got.msg.seq == 3
         assert sub.wait(0.0) is False  # taken: nothing new
         assert sleeps.calls == 0, "wait polled with sleeps instead of blocking on a wake-up"
+
+
+class _StalledSample:
+    """A Zenoh sample whose payload read blocks until released: the stand-in for a callback
+    thread that the scheduler stopped in the middle of storing a payload (a normal-priority
+    thread losing its core to other work while the loop thread, at SCHED_FIFO, wants the
+    newest value)."""
+
+    def __init__(self, payload: zenoh.ZBytes) -> None:
+        self._payload = payload
+        self.entered = threading.Event()
+        self.release = threading.Event()
+
+    @property
+    def payload(self) -> zenoh.ZBytes:
+        self.entered.set()
+        self.release.wait(TIMEOUT_S)
+        return self._payload
+
+
+def test_the_consumer_never_waits_for_a_callback_stalled_mid_store() -> None:
+    # The daemon's loop thread reads the newest feature every tick; with a lock shared with the
+    # callback it waited as long as the stalled callback held it (a traced deadline miss).
+    with loopback_sessions(1) as (hub,), LatestValue(hub, keys.features("c"), FeatureMsg) as sub:
+        sub._on_sample(_StalledSample(zenoh.ZBytes(_feature(1).encode())))  # type: ignore[arg-type]
+        first = sub.take()
+        assert first is not None and first.msg.seq == 1
+        stalled = _StalledSample(zenoh.ZBytes(_feature(2).encode()))
+        storing = threading.Thread(target=sub._on_sample, args=(stalled,))  # type: ignore[arg-type]
+        stalled.release.clear()
+        storing.start()
+        try:
+            assert stalled.entered.wait(TIMEOUT_S)
+            done: list[object] = []
+
+            def consume() -> None:
+                done.append(sub.take())
+                done.append(sub.peek())
+                done.append(sub.wait(0.01))
+
+            consumer = threading.Thread(target=consume)
+            consumer.start()
+            consumer.join(2.0)
+            # The consumer returned while the callback is still stalled: nothing new yet.
+            assert not consumer.is_alive(), "the consumer waited for the stalled callback"
+            assert done[0] is None and done[2] is False
+            assert isinstance(done[1], Received) and done[1].msg.seq == 1
+        finally:
+            stalled.release.set()
+            storing.join(TIMEOUT_S)
+        assert sub.wait(TIMEOUT_S)  # the store, once done, wakes the consumer
+        got = sub.take()
+        assert got is not None and got.msg.seq == 2
