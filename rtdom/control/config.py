@@ -154,8 +154,17 @@ class FOGPRConfig:
     #: below the step at which the loop learns, so for good). κ = 0.5 took the sheet's
     #: tuning seeds from 7/8 to 8/8 and changed neither the towel nor the cloth (0.25 and
     #: 0.8 measured the same).
+    #: Issue 12, round 7 (session 8): 1, the residual may redirect the step and add progress
+    #: but never take any of the Jacobian-predicted progress away. Round 3's cause (the
+    #: inverse fit is attenuated by regression dilution, so its residual learns that less
+    #: motion is needed than the unattenuated forward Ĵ predicts) says the cut is the bias,
+    #: not information. On new tuning seeds 300–339, 3 exploration draws each, against 0.5:
+    #: sheet 117/120, t50 2.07 s against 113/120, 2.37 s; towel 120/120 both, 1.13–1.25
+    #: against 1.12–1.23 s; cloth 112/120 against 116/120, t50 6.00 / 4.47 s against 6.27 /
+    #: 4.57 s (two 20-seed halves), paired with the Jacobian +0.03 / 0.00 s against +0.20 (sheet)
+    #: and +0.10 s (cloth, 320–339) (README, round 7).
     min_progress: float = param(
-        0.5,
+        1.0,
         "'jacobian' mean: the GP's residual may not cut the Jacobian-predicted progress toward "
         "the goal below this fraction of the mean's own (0 = off, 1 = never against it)",
         ge=0.0,

@@ -345,18 +345,25 @@ def test_the_neutral_controller_commands_the_means_progress() -> None:
     """FO-GPR from the config (input scaling on) with residual_progress = 'neutral': learning
     pairs whose δs carries a response the tick's δr does not explain (noise), the inverse GP
     is attenuated and its residual cuts the command; the 'neutral' command has the Jacobian
-    mean's predicted progress exactly, the shipped 'limit' (min_progress = 0.5) less."""
+    mean's predicted progress exactly, 'limit' with min_progress = 0.5 less, and the shipped
+    'limit' (min_progress = 1, issue 12 round 7) at least the mean's."""
     S, R = random_pairs(80, seed=3)
     made = {}
-    for mode in ("neutral", "limit"):
-        table = {} if mode == "limit" else {"fogpr": {"residual_progress": mode}}
+    tables = {
+        "neutral": {"fogpr": {"residual_progress": "neutral"}},
+        "half": {"fogpr": {"min_progress": 0.5}},
+        "shipped": {},
+    }
+    for name, table in tables.items():
         c, got, want = noisy_progress(table, S, R, noise_seed=5)
-        assert c.residual_progress == mode
-        made[mode] = (got, want)
+        assert c.residual_progress == ("neutral" if name == "neutral" else "limit")
+        made[name] = (got, want)
     got, want = made["neutral"]
     assert want > 0.0 and got == pytest.approx(want, rel=1e-6)
-    got, want = made["limit"]
+    got, want = made["half"]
     assert got < 0.9 * want  # the attenuated residual cut the progress there
+    got, want = made["shipped"]
+    assert got >= want * (1.0 - 1e-9)  # the guard at 1: no cut at all
     with pytest.raises(ValueError, match="residual_progress"):
         FOGPRController(D, P, eta=ETA, max_step_m=MAX_STEP_M, residual_progress="half")  # type: ignore[arg-type]
     with pytest.raises(ConfigError, match=r"controller\.fogpr\.residual_progress"):

@@ -172,7 +172,7 @@ def test_shipped_fogpr_defaults() -> None:
         0.0,
         0,
     )
-    assert (f.signal_std_m, f.mean, f.min_progress) == (0.001, "jacobian", 0.5)
+    assert (f.signal_std_m, f.mean, f.min_progress) == (0.001, "jacobian", 1.0)  # issue 12, round 7
     assert f.residual_progress == "limit"  # issue 12, round 3: 'neutral' did not hold out
     assert (f.max_size, f.sigma_n, f.zero_anchor) == (300, 0.001, True)
 
