@@ -70,6 +70,7 @@ from rtdom.runtime.record_json import (
     topic_dict,
     topics,
 )
+from rtdom.transport.threads import adopt_helper_priority, name_this_thread
 from rtdom.transport.wakeup import Wakeup
 
 log = logging.getLogger("rtdom.recording")
@@ -268,8 +269,10 @@ class RunRecorder:
     # -- writer thread ---------------------------------------------------------------------
 
     def _run(self) -> None:
+        name_this_thread("rtdom-recorder")
         try:
             while True:
+                adopt_helper_priority()
                 self._wake.wait(self._flush_s)
                 self._wake.clear()
                 if self._stop.is_set():

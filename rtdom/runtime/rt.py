@@ -25,6 +25,13 @@ callback threads SCHED_FIFO as well changed nothing. With one BLAS thread the ca
 the loop thread at its priority. ``threadpoolctl`` (scikit-learn's dependency) sets the
 limit at run time, so it holds however the process was started.
 
+Helper threads: with SCHED_FIFO the threads that share the loop's GIL (the Zenoh callback
+threads, the put worker, the recorder's writer) get the priority below the loop's
+(:func:`rtdom.transport.threads.set_helper_priority`; each applies it when it next runs),
+so the world and perception processes can no longer take the core of a helper that holds
+the GIL while the loop thread waits for it (module docstring there, and the measurement in
+the README's loop benchmark).
+
 GIL switch interval (``gil_switch_ms``, default 0.1 ms): SCHED_FIFO does not reach the GIL.
 When another thread of the process holds it (the recorder's writer encoding a batch, a Zenoh
 callback), the loop thread asks for it and waits until the holder gives it up, which Python
@@ -50,6 +57,7 @@ from collections.abc import Callable
 from dataclasses import dataclass
 
 from rtdom.runtime.config import RealtimeConfig
+from rtdom.transport.threads import set_helper_priority
 
 __all__ = ["RealtimeState", "apply_realtime", "collect_in_slack", "freeze_for_exit", "restore_gc"]
 
@@ -158,7 +166,12 @@ def _apply_fifo(priority: int, state: RealtimeState) -> tuple[str, int]:
             logging.WARNING,
         )
     state.sched_fifo_priority = priority
-    return f"SCHED_FIFO priority {priority} set", logging.INFO
+    helpers = max(priority - 1, lo)
+    set_helper_priority(helpers)
+    return (
+        f"SCHED_FIFO priority {priority} set (helper threads: {helpers} as each next runs)",
+        logging.INFO,
+    )
 
 
 def _apply_blas_threads(n: int, state: RealtimeState) -> tuple[str, int]:

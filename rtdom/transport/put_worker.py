@@ -36,6 +36,7 @@ import collections
 import threading
 from typing import Any
 
+from rtdom.transport.threads import adopt_helper_priority, name_this_thread
 from rtdom.transport.wakeup import Wakeup
 
 __all__ = ["PutWorker"]
@@ -81,7 +82,9 @@ class PutWorker:
         return len(self._queue)
 
     def _run(self) -> None:
+        name_this_thread(self._thread.name)
         while True:
+            adopt_helper_priority()
             self._wake.wait(None)
             self._wake.clear()  # before draining: a submit after this wakes the next wait
             self._drain()

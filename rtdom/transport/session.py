@@ -47,6 +47,7 @@ from rtdom.transport.messages import (
     RgbdFrameMsg,
 )
 from rtdom.transport.put_worker import PutWorker
+from rtdom.transport.threads import adopt_helper_priority, name_this_thread
 from rtdom.transport.wakeup import Wakeup
 
 try:  # the PyPI wheel has it; source builds without the shared-memory feature do not
@@ -242,6 +243,9 @@ class LatestValue(Generic[M]):
     def _on_sample(self, sample: zenoh.Sample) -> None:
         """Zenoh thread: keep a reference to the payload (no copy, no decode), wake a waiter."""
         stamp = time.monotonic_ns()
+        adopt_helper_priority()
+        if not self._arrivals:
+            name_this_thread(f"rtdom-cb-{self.key.rsplit('/', 1)[-1]}")
         with self._store_lock:
             self._arrivals += 1
             self._slot = (sample.payload, stamp, self._arrivals)  # one atomic store
@@ -542,6 +546,9 @@ class RequestServer(Generic[Req, Rep]):
 
     def _on_query(self, query: zenoh.Query) -> None:
         """Zenoh thread: queue the query, or answer "busy" with precomputed bytes."""
+        adopt_helper_priority()
+        if not self.received:
+            name_this_thread(f"rtdom-q-{self.key.rsplit('/', 1)[-1]}")
         with self._store_lock:
             self.received += 1
             queued = len(self._queue) < self.capacity

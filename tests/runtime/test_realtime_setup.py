@@ -7,6 +7,7 @@ import gc
 import logging
 import os
 import sys
+import threading
 import weakref
 from collections.abc import Iterator
 
@@ -16,6 +17,7 @@ from threadpoolctl import ThreadpoolController, threadpool_info
 
 from rtdom.runtime import rt
 from rtdom.runtime.config import RealtimeConfig
+from rtdom.transport import threads
 
 
 @pytest.fixture(autouse=True)
@@ -23,7 +25,9 @@ def _keep_gc_and_affinity() -> Iterator[None]:
     cpus = os.sched_getaffinity(0)
     blas = ThreadpoolController().info()
     switch_s = sys.getswitchinterval()
+    helpers = threads.helper_priority()
     yield
+    threads.set_helper_priority(helpers)  # no later test's threads may ask for SCHED_FIFO
     sys.setswitchinterval(switch_s)
     rt.restore_gc()
     os.sched_setaffinity(0, cpus)
@@ -126,8 +130,21 @@ def test_sched_fifo_success_asks_for_fifo_on_the_calling_thread(
     state = rt.RealtimeState()
     lines = rt.apply_realtime(RealtimeConfig(sched_fifo_priority=80, gc_freeze=False), state=state)
     assert calls == [(0, os.SCHED_FIFO, 80)]
-    assert lines[2] == "SCHED_FIFO priority 80 set"
+    assert lines[2] == "SCHED_FIFO priority 80 set (helper threads: 79 as each next runs)"
     assert state.sched_fifo_priority == 80
+    # A helper thread takes the priority below the loop's on its next run, once.
+    helper: list[tuple[int, int, int]] = []
+
+    def run_helper() -> None:
+        start = len(calls)
+        threads.adopt_helper_priority()
+        threads.adopt_helper_priority()
+        helper.extend(calls[start:])
+
+    t = threading.Thread(target=run_helper)
+    t.start()
+    t.join()
+    assert helper == [(0, os.SCHED_FIFO, 79)]
 
 
 def test_mlock_refusal_names_the_limit_to_raise(monkeypatch: pytest.MonkeyPatch) -> None:
