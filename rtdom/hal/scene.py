@@ -46,7 +46,7 @@ Physics (why these settings)
   about three times longer. MuJoCo 4.0 integrates flex elasticity only under ``discrete`` (it
   refuses ``young`` under implicit/implicitfast), and edge constraints make elasticity
   unnecessary for cloth.
-- fabric, ``fabric_material`` "unstretchable" / "stretchable" (the peg-in-hole tasks): an
+- fabric, ``fabric_material`` "unstretchable" / "stretchable" / "drape" (the peg-in-hole tasks): an
   elastic shell with stretching and bending (:data:`FABRIC_MATERIALS`), ``integrator=
   "discrete"``, clamped corners. The limp fabric hangs 105 mm below the grasp line; edge
   equality constraints yield to the arms (17–18 mm of a 20 mm pull), so neither fabric uses
@@ -346,6 +346,8 @@ class FabricMaterial:
 FABRIC_MATERIALS: dict[str, FabricMaterial] = {
     "unstretchable": FabricMaterial(3.5e7, 0.3, 0.00285, 0.002),
     "stretchable": FabricMaterial(3.0e4, 0.3, 0.03, 0.002),
+    # Unstretchable (E·t 1e5 N/m) with 8× less bending (8.3e-3 N·m): the fabric drapes.
+    "drape": FabricMaterial(1.0e8, 0.3, 0.001, 0.002),
 }
 
 

@@ -244,6 +244,14 @@ TASKS: dict[str, Task] = {
             features=_PEG_FEATURES,
             success=_PEG,
         ),
+        # (d) with a draping fabric: the same stretch, 8x less bending (peg_in_hole docstring).
+        PegInHoleTask(
+            name="peg_in_hole_drape",
+            paper="(d) peg-in-hole, unstretchable fabric that drapes (hole sag 70 mm)",
+            obj="fabric_drape",
+            features=_PEG_FEATURES,
+            success=_PEG,
+        ),
     )
 }
 

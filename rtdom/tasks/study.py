@@ -124,6 +124,11 @@ OBJECTS: dict[str, tuple[str, dict[str, Any]]] = {
         "fabric.toml",
         {"world": {"fabric_material": "stretchable"}, "perception": {"features": ["midpoints"]}},
     ),
+    # The draping fabric of peg_in_hole_drape (rtdom.tasks.catalogue).
+    "fabric_drape": (
+        "fabric.toml",
+        {"world": {"fabric_material": "drape"}, "perception": {"features": ["midpoints"]}},
+    ),
 }
 
 #: Draws of one seed's goal before :func:`run_episode` gives up on ``min_start_error``.

@@ -16,7 +16,7 @@ from rtdom.schema import param
 
 ObjectName = Literal["cloth", "towel", "sheet", "fabric"]
 #: The fabric's material (the scene's physics for each: :mod:`rtdom.hal.scene`).
-FabricMaterial = Literal["limp", "unstretchable", "stretchable"]
+FabricMaterial = Literal["limp", "unstretchable", "stretchable", "drape"]
 
 
 @dataclass(frozen=True)
@@ -129,7 +129,8 @@ class WorldConfig:
         "limp",
         "the fabric's material: limp (inextensible edges, no bending: hangs from its grasps), "
         "unstretchable (stiff elastic shell, E·t 1e5 N/m: peg-in-hole (d)), stretchable "
-        "(soft elastic shell, E·t 900 N/m: peg-in-hole (e)); both shells bend alike",
+        "(soft elastic shell, E·t 900 N/m: peg-in-hole (e)); both shells bend alike; drape "
+        "(E·t 1e5 N/m as unstretchable, 8× less bending: hangs 70 mm, peg_in_hole_drape)",
     )
     peg_offset: tuple[float, float, float] = param(
         (0.0, 0.0, 0.0),

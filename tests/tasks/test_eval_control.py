@@ -41,8 +41,8 @@ def test_bad_task_and_controller_names_are_refused_with_the_valid_ones(
 ) -> None:
     with pytest.raises(
         UnknownTask,
-        match="valid tasks: cloth_corners, peg_in_hole, peg_in_hole_stretch, sheet_bend, "
-        "sheet_occluded, towel_bend, towel_fold",
+        match="valid tasks: cloth_corners, peg_in_hole, peg_in_hole_drape, peg_in_hole_stretch, "
+        "sheet_bend, sheet_occluded, towel_bend, towel_fold",
     ):
         get_task("towl_bend")
     # Every paper task is built now; a named gap would be refused with its reason.

@@ -1,4 +1,4 @@
-"""The peg-in-hole tasks (d, e): their success test, goals, and the fabrics they use.
+"""The peg-in-hole tasks (d, e, and (d)'s draping fabric): their success test, goals, and the fabrics they use.
 
 The criterion runs on constructed feature vectors (no simulation); the fabrics run a few
 simulated seconds of the real MuJoCo world at home.
@@ -19,9 +19,14 @@ from rtdom.tasks.eval_control import episode_specs, resolve_controllers
 from rtdom.tasks.study import EpisodeResult
 from rtdom.world.objects import grid_index, peg_positions_world
 
-#: Hole centres' sag below the grippers at home, bounds for a fabric carried out level [m]
-#: (measured 23 mm unstretchable, 27 mm stretchable; the limp fabric's is 105 mm).
-SAG_BOUNDS_M = (0.010, 0.045)
+#: Hole centres' sag below the grippers at home, bounds per task [m]: (d, e) carried out level
+#: (measured 23 mm unstretchable, 27 mm stretchable), the drape hanging between the level
+#: fabric and the limp one (measured 70 mm; the limp fabric's is 105 mm).
+SAG_BOUNDS_M = {
+    "peg_in_hole": (0.010, 0.045),
+    "peg_in_hole_stretch": (0.010, 0.045),
+    "peg_in_hole_drape": (0.050, 0.090),
+}
 #: Hole centres' distance at rest [m] (0.125 m flat) and how far it may drift at home.
 HOLE_DISTANCE_M, HOLE_DISTANCE_ATOL_M = 0.125, 0.002
 #: Seed of these tests (neither a tuning seed nor a held-out one).
@@ -49,7 +54,7 @@ def _result(task: PegInHoleTask, s: np.ndarray, ticks: int = 100) -> EpisodeResu
     )
 
 
-@pytest.mark.parametrize("name", ["peg_in_hole", "peg_in_hole_stretch"])
+@pytest.mark.parametrize("name", list(SAG_BOUNDS_M))
 def test_success_is_both_holes_on_their_pegs(name: str) -> None:
     task = TASKS[name]
     assert isinstance(task, PegInHoleTask)
@@ -91,9 +96,9 @@ def test_each_seed_places_the_pegs_and_the_goal_goes_over_then_down() -> None:
     assert np.linalg.norm(tops[0, :2] - tops[1, :2]) == pytest.approx(HOLE_DISTANCE_M)
 
 
-@pytest.mark.parametrize("name", ["peg_in_hole", "peg_in_hole_stretch"])
-def test_the_fabric_builds_and_holds_level_and_finite_at_home(name: str) -> None:
-    """3 s at home: no NaN, grasps held, the holes a bounded sag below the grippers."""
+@pytest.mark.parametrize("name", list(SAG_BOUNDS_M))
+def test_the_fabric_builds_and_holds_its_sag_finite_at_home(name: str) -> None:
+    """3 s at home: no NaN, grasps held, the holes the task's sag below the grippers."""
     task = TASKS[name]
     cfg = task.config(SEED)
     with World(cfg.world) as world:
@@ -118,7 +123,8 @@ def test_the_fabric_builds_and_holds_level_and_finite_at_home(name: str) -> None
             ]
         )
         sag = z_grip - centres[:, 2]
-        assert np.all((sag > SAG_BOUNDS_M[0]) & (sag < SAG_BOUNDS_M[1])), sag
+        low, high = SAG_BOUNDS_M[name]
+        assert np.all((sag > low) & (sag < high)), sag
         assert np.linalg.norm(centres[0] - centres[1]) == pytest.approx(
             HOLE_DISTANCE_M, abs=HOLE_DISTANCE_ATOL_M
         )
