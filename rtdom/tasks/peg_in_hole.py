@@ -69,6 +69,40 @@ run read the separation wrongly.) What this says:
   edge strain 0.5 %), the stretchable one (e) E·t = 900 N/m (15.1 of 20 mm; 6.1 %).
   These are the closest stable settings found to the paper's two fabrics; the paper gives
   no numbers for its materials.
+
+How nonlinear the tasks are, and the draping fabric (``peg_in_hole_drape``)
+---------------------------------------------------------------------------
+On (d, e) the fixed linear servo (``G = −I``: each hole follows its own gripper) reached every
+held-out goal fastest. ``tools/peg_nonlinearity.py`` measures, per fabric variant over the
+goal motions of tuning seeds 500–502 (pegs moved away: the fabric's own response), the start
+Jacobian's error predicting the rigid goal motion's response (``lin_err``), the change of
+∂s/∂r from start to goal (``dJ``, relative), the holes' miss after that rigid motion, and the
+smallest real part of an eigenvalue of ∂s/∂r (the identity-gain servo converges while > 0):
+
+==============================  =======  ===========  ===========  ===========  ============
+variant                         sag mm   lin_err      dJ           miss mm      eig min
+                                         p50/max      p50/max      p50/max      J0/Jg
+==============================  =======  ===========  ===========  ===========  ============
+(d) unstretchable               22.8     0.326/0.333  0.538/0.553  3.6/11.9     0.050/0.044
+(e) stretchable                 26.9     0.130/0.150  0.221/0.231  4.8/5.0      0.031/0.032
+(d), holes in the far row (7)   30.0     0.313/0.357  0.826/0.843  4.0/15.4     0.037/0.042
+(d), peg yaw ±30°               22.8     0.267/0.273  0.855/0.877  4.9/23.5     0.050/0.027
+drape: E 1e8 Pa, t 1 mm         69.9     0.264/0.343  1.212/1.240  18.4/25.0    0.008/0.059
+drape, holes in the far row     97.8     0.527/0.882  1.538/1.575  24.7/50.2    0.026/−0.087
+drape, far holes, yaw ±30°      97.8     0.994/1.131  0.921/1.009  121.6/138.9  0.026/−0.560
+==============================  =======  ===========  ===========  ===========  ============
+
+The drape keeps (d)'s stretch (E·t 1e5 N/m) with 8× less bending: its holes hang 70 mm below
+the grasps and ∂s/∂r changes by more than its own size between start and goal. On tuning
+seeds 500–507 and 300–311 (fogpr, jacobian, linear; FO-GPR as shipped) FO-GPR reached 20/20
+goals (median 6.33 s), the adaptive Jacobian 17/20 (5.97 s), the linear servo 20/20 (3.08 s).
+So it is built as its own task, beside (d) rather than instead of it (the README's held-out
+table of (d) stays reproducible). On held-out seeds 1000–1019 (the README) FO-GPR and the
+Jacobian both reached 18/20, FO-GPR faster on 11 of the 16 seeds both reached, the linear
+servo 20/20 and fastest: the paper's "strictly better" is not reproduced here either. Tried
+on tuning seeds 500–507 and not built: the drape with the holes in the far row (FO-GPR 5/8,
+Jacobian 5/8, linear 7/8) and with peg yaw ±30° as well (FO-GPR 2/8, Jacobian 0 of the 5 runs
+that finished); (d) with yaw ±30° (8/8 each; the Jacobian fastest).
 """
 
 from __future__ import annotations
