@@ -94,9 +94,10 @@ drape, far holes, yaw ±30°      97.8     0.994/1.131  0.921/1.009  121.6/138.9
 
 The drape keeps (d)'s stretch (E·t 1e5 N/m) with 8× less bending: its holes hang 70 mm below
 the grasps and ∂s/∂r changes by more than its own size between start and goal. On tuning
-seeds 500–507 and 300–311 (fogpr, jacobian, linear; FO-GPR as shipped) FO-GPR reached 20/20
-goals (median 6.33 s), the adaptive Jacobian 17/20 (5.97 s), the linear servo 20/20 (3.08 s).
-So it is built as its own task, beside (d) rather than instead of it (the README's held-out
+seeds (``rtdom eval control --task peg_in_hole_drape --controller fogpr,jacobian,linear``,
+FO-GPR as shipped) FO-GPR reached 8/8 goals of seeds 500–507 (t50 9.78 s) and 12/12 of
+300–311 (5.50 s), the adaptive Jacobian 6/8 (6.95 s) and 11/12 (5.83 s), the linear servo
+8/8 (3.05 s) and 12/12 (3.33 s). So it is built as its own task, beside (d) rather than instead of it (the README's held-out
 table of (d) stays reproducible). On held-out seeds 1000–1019 (the README) FO-GPR and the
 Jacobian both reached 18/20, FO-GPR faster on 11 of the 16 seeds both reached, the linear
 servo 20/20 and fastest: the paper's "strictly better" is not reproduced here either. Tried
