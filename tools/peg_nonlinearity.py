@@ -54,7 +54,20 @@ def _parse_variant(text: str) -> tuple[str, str, int, float]:
     parts = rest.split("/")
     if not name or len(parts) != 3:
         raise ValueError(f"variant {text!r}: expected name=material/hole_row/yaw_scale")
-    row = int(parts[1])
+    material = parts[0]
+    try:
+        if ":" in material:
+            young, thick = (float(v) for v in material.split(":"))
+            if not (young > 0 and thick > 0):
+                raise ValueError
+        elif material not in ("unstretchable", "stretchable"):
+            raise ValueError
+        row, _ = int(parts[1]), float(parts[2])
+    except ValueError:
+        raise ValueError(
+            f"variant {text!r}: material is unstretchable, stretchable or E:T (> 0), "
+            "hole_row an integer, yaw_scale a number"
+        ) from None
     if not 0 <= row <= 7:
         raise ValueError(f"variant {text!r}: hole_row must be 0..7 (got {row})")
     return name, parts[0], row, float(parts[2])
