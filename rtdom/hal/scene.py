@@ -63,7 +63,9 @@ Physics (why these settings)
 - Solver: ``CG``, at most 50 iterations with tolerance 1e-6 (warm-started, it usually stops
   after a few); timestep exactly ``1 / cfg.physics_rate_hz`` (480 Hz default; 300 and 960 Hz
   were checked stable with the grasps within 2 mm).
-- Contacts: the object's flex collides with the table and the pegs (no self-collision); robot,
+- Contacts: the object's flex collides with the table and the pegs (no self-collision, but
+  the table start's cloth collides with itself, and that world is solved by ``Newton``:
+  see below); robot,
   markers and hands are visual only (``contype = conaffinity = 0``).
 - Rendering: shadows off (``<quality shadowsize="0"/>``; with shadows a frame costs ~115 ms)
   and no multisampling (``offsamples="0"``): the resolved depth of a multisampled buffer is
@@ -71,6 +73,15 @@ Physics (why these settings)
   depth is exact at the pixel centre, and a 640×480 RGB-D frame drops from ≈ 12 ms to ≈ 4 ms.
   ``statistic extent = 1`` so ``znear`` (0.02) and ``zfar`` (20) are metres. Markers use an
   emissive material so their pixels keep their exact colour under any lighting.
+
+The table start (``cfg.object_start = "table"``, the cloth only; the paper's benchmarks 4-6,
+:mod:`rtdom.tasks.table_tasks`): the arms reset to :data:`HOME_Q_TABLE_RAD`, TCPs at
+:data:`TABLE_TCP_POS_BASE_M` (5 mm above the table top, x = 0.30 m), and the cloth lies flat
+on the table (x ∈ [0.30, 0.65]) with only its near corners v0, v1 in the grippers (no human).
+Its ~1000 table contacts make the physics ≈ 26 ms of CPU per control period (the in-air cloth
+≈ 4-5 ms); ``CG`` leaves the lying cloth jittering at ≈ 4 mm/s where ``Newton`` settles it to
+< 0.1 mm/s; flex self-collision (``selfcollide="auto"``) keeps a folded-over layer on top.
+Measured by ``tools/table_cloth_probe.py``.
 
 The scripted human's two mocap bodies ``human/hand_v2`` and ``human/hand_v3`` exist for the
 cloth only; the other objects are held by the robot alone.
@@ -91,6 +102,7 @@ The occluder (``cfg.occluder.enabled``, off by default) is one mocap body
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import os
 import re
@@ -121,7 +133,9 @@ __all__ = [
     "FABRIC_MATERIALS",
     "FabricMaterial",
     "HOME_Q_RAD",
+    "HOME_Q_TABLE_RAD",
     "HOME_TCP_POS_BASE_M",
+    "TABLE_TCP_POS_BASE_M",
     "HOME_TCP_RPY_BASE_RAD",
     "HUMAN_MOCAP_BODIES",
     "OCCLUDER_BODY",
@@ -130,6 +144,7 @@ __all__ = [
     "GraspPoint",
     "SceneLayout",
     "build_scene_xml",
+    "home_q_rad",
     "scene_layout",
     "vertex_body_name",
 ]
@@ -170,6 +185,46 @@ HOME_Q_RAD: dict[str, tuple[float, ...]] = {
         -0.2365148373,
     ),
 }
+
+#: The table start (``WorldConfig.object_start = "table"``): TCPs 5 mm above the table top,
+#: 0.30 m apart, 0.10 m nearer the robot than at home (the YuMi reaches the table with the
+#: tool pointing down up to x ≈ 0.62 m, so the cloth's 0.35 m must start near:
+#: ``tools/table_cloth_probe.py``), tool z down as at home.
+TABLE_TCP_POS_BASE_M: dict[str, tuple[float, float, float]] = {
+    "left": (0.30, 0.15, 0.005),
+    "right": (0.30, -0.15, 0.005),
+}
+#: Joint configuration per arm (ABB order [rad]) with the TCP at TABLE_TCP_POS_BASE_M and
+#: HOME_TCP_RPY_BASE_RAD: the project's IK from 60 seeds around HOME_Q_RAD, polished by least
+#: squares (FK residual < 1e-9 m), the one with the largest smallest joint-limit margin
+#: (0.23 rad). ``tests/hal/test_table_world.py`` checks them against the FK.
+HOME_Q_TABLE_RAD: dict[str, tuple[float, ...]] = {
+    "left": (
+        0.5104050004,
+        0.5283644764,
+        0.3879961644,
+        -3.0475170502,
+        0.3935899987,
+        0.1127902376,
+        0.3876285188,
+    ),
+    "right": (
+        -0.5080649258,
+        0.5296605654,
+        0.3879224969,
+        3.0426202389,
+        0.3937259010,
+        -0.1049414121,
+        -0.3950543915,
+    ),
+}
+
+
+def home_q_rad(cfg: WorldConfig) -> dict[str, tuple[float, ...]]:
+    """The joint configuration a reset puts the arms in: :data:`HOME_Q_RAD`, or
+    :data:`HOME_Q_TABLE_RAD` for ``cfg.object_start == "table"``."""
+    return HOME_Q_TABLE_RAD if cfg.object_start == "table" else HOME_Q_RAD
+
 
 CAMERA_NAME = "camera"
 #: Holder name (world.objects) → mocap body of the scripted human.
@@ -261,16 +316,18 @@ def vertex_body_name(object_name: str, vertex: int) -> str:
     return f"{object_name}_{vertex}"
 
 
-def _home_tcp_base(arm: str) -> np.ndarray:
-    return compose_flange_pose(arm, np.asarray(HOME_Q_RAD[arm])) @ flange_to_tcp()
+def _home_tcp_base(arm: str, q: dict[str, tuple[float, ...]] = HOME_Q_RAD) -> np.ndarray:
+    return compose_flange_pose(arm, np.asarray(q[arm])) @ flange_to_tcp()
 
 
 def scene_layout(cfg: WorldConfig) -> SceneLayout:
     """The scene's layout for ``cfg`` (pure numpy; see the module docstring for the frames)."""
     obj = object_spec(cfg.object, cfg.cloth_grid)
+    if cfg.object_start == "table":  # the grippers hold the near corners; no human
+        obj = dataclasses.replace(obj, grasps=tuple(g for g in obj.grasps if g.holder in ARMS))
     T_world_base = np.eye(4)
     T_world_base[:3, 3] = cfg.robot_base_pos_m
-    T_tcp = {arm: T_world_base @ _home_tcp_base(arm) for arm in ARMS}
+    T_tcp = {arm: T_world_base @ _home_tcp_base(arm, home_q_rad(cfg)) for arm in ARMS}
     p_left, p_right = T_tcp["left"][:3, 3], T_tcp["right"][:3, 3]
     x = p_right - p_left
     x[2] = 0.0  # the home TCPs are level; keep the object frame exactly horizontal
@@ -310,7 +367,9 @@ def scene_layout(cfg: WorldConfig) -> SceneLayout:
         grasps=tuple(grasps),
         has_human=has_human,
         integrator=integrator,
-        solver="CG",
+        # On the table 195 vertices make ~1000 contacts; CG leaves them jittering at ~4 mm/s,
+        # Newton settles them (0.02 mm/s) and is no slower (tools/table_cloth_probe.py).
+        solver="Newton" if cfg.object_start == "table" else "CG",
     )
 
 
@@ -381,7 +440,10 @@ def _object_xml(layout: SceneLayout, cfg: WorldConfig) -> str:
         f'<flexcomp name="{obj.name}" type="direct" dim="{obj.dim}" point="{points}" '
         f'element="{elements}" radius="{obj.radius_m}" mass="{obj.mass_kg}" rgba="{rgba}">'
     )
-    contact = '<contact selfcollide="none" condim="3" friction="0.6"/>'
+    # The cloth on the table folds onto itself: without self-collision a laid-over layer sinks
+    # through the one below to the table (tools/table_cloth_probe.py).
+    selfcollide = "auto" if cfg.object_start == "table" else "none"
+    contact = f'<contact selfcollide="{selfcollide}" condim="3" friction="0.6"/>'
     if obj.name == "fabric" and cfg.fabric_material != "limp":
         m = FABRIC_MATERIALS[cfg.fabric_material]
         body = (

@@ -46,13 +46,13 @@ import numpy as np
 
 from rtdom.hal.scene import (
     CAMERA_NAME,
-    HOME_Q_RAD,
     HUMAN_MOCAP_BODIES,
     OCCLUDER_BODY,
     BoardMount,
     GraspPoint,
     SceneLayout,
     build_scene_xml,
+    home_q_rad,
     scene_layout,
     vertex_body_name,
 )
@@ -178,7 +178,7 @@ class World:
         m, d = self.model, self.data
         mujoco.mj_resetData(m, d)
         for arm in ARMS:
-            home = np.asarray(HOME_Q_RAD[arm])
+            home = np.asarray(home_q_rad(self.cfg)[arm])
             d.qpos[self._qadr[arm]] = home
             d.ctrl[self._act[arm]] = home
         if self._human is not None:
@@ -324,9 +324,10 @@ class World:
         ).ravel()
 
     def home_q(self, arm: str) -> np.ndarray:
-        """The home configuration of ``arm``, ABB order [rad]: TCPs on the object's grasp points."""
+        """The home configuration of ``arm``, ABB order [rad]: TCPs on the object's grasp points
+        (:func:`~rtdom.hal.scene.home_q_rad`: the table start has its own)."""
         self._check_arm(arm)
-        return np.array(HOME_Q_RAD[arm])
+        return np.array(home_q_rad(self.cfg)[arm])
 
     @property
     def T_world_base(self) -> np.ndarray:

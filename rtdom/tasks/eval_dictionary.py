@@ -94,6 +94,7 @@ __all__ = [
     "moves_toward",
     "record",
     "sparsity_sweep",
+    "task_object",
 ]
 
 _J = TypeVar("_J")
@@ -147,11 +148,26 @@ class Recording:
         return int(self.R.shape[0])
 
 
+def task_object(task: str) -> str:
+    """The study object of ``task``: a catalogue task (:data:`~rtdom.tasks.catalogue.TASKS`)
+    or a table task (:data:`~rtdom.tasks.table_tasks.TABLE_TASKS`, the paper's benchmarks
+    5-6, which only the dictionary commands run). ValueError listing both otherwise."""
+    from rtdom.tasks.table_tasks import TABLE_TASKS
+
+    if task in TABLE_TASKS:
+        return TABLE_TASKS[task].obj
+    if task in TASKS:
+        return get_task(task).obj
+    raise ValueError(
+        f"unknown task {task!r}; valid tasks: {', '.join(sorted(TASKS))}; "
+        f"table tasks: {', '.join(sorted(TABLE_TASKS))}"
+    )
+
+
 def _record_config(task: str) -> Any:
     from rtdom.tasks.study import study_config
 
-    t = get_task(task)
-    return study_config(t.obj, {"perception": {"features": list(BLOCKS)}})
+    return study_config(task_object(task), {"perception": {"features": list(BLOCKS)}})
 
 
 def record(task: str, seed: int, frames: int, *, step_m: float = 0.003) -> Recording:
@@ -163,14 +179,19 @@ def record(task: str, seed: int, frames: int, *, step_m: float = 0.003) -> Recor
 
     if frames < 2:
         raise ValueError(f"frames: must be >= 2 (got {frames})")
+    from rtdom.tasks.table_tasks import start_script
+
     cfg = _record_config(task)
     fs = build_feature_set(cfg.perception, n_points=None)
-    ctrl = random_motion_controller(cfg, fs.dim, step_m=step_m, seed=seed)
+    script = start_script(task, seed)
+    ctrl = random_motion_controller(cfg, fs.dim, step_m=step_m, seed=seed, script=script)
     S: list[np.ndarray] = []
     R: list[np.ndarray] = []
     tally = FrameTally()
     with make_lockstep(cfg, controller=ctrl, seed=seed) as run:
         run.loop.start_command()
+        for _ in range(0 if script is None else len(script)):  # the scripted start: not kept
+            run.step()
         for sample in valid_frames(run, frames, tally):
             S.append(sample.values.copy())
             R.append(run.world.tcp_positions_base().reshape(6))
@@ -501,7 +522,11 @@ def parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
         prog="rtdom eval dictionary", description=__doc__.splitlines()[0] if __doc__ else None
     )
-    p.add_argument("--task", default="towel_bend", help=f"comma-separated: {', '.join(TASKS)}")
+    p.add_argument(
+        "--task",
+        default="towel_bend",
+        help=f"comma-separated: {', '.join(TASKS)}, or the table tasks cloth_flatten, cloth_place, cloth_fold",
+    )
     p.add_argument(
         "--features", default="all", help=f"'all' or comma-separated: {', '.join(FEATURE_SETS)}"
     )
@@ -562,8 +587,10 @@ def _fail(msg: str) -> int:
 def main(argv: list[str] | None = None) -> int:
     """Run the table (or the figure); module docstring. Exit 2 with one line on bad input."""
     a = parser().parse_args(argv)
+    tasks = [n.strip() for n in a.task.split(",") if n.strip()]
     try:
-        tasks = [get_task(n.strip()).name for n in a.task.split(",") if n.strip()]
+        for n in tasks:
+            task_object(n)
     except ValueError as exc:
         return _fail(str(exc))
     feats = (
@@ -584,6 +611,14 @@ def main(argv: list[str] | None = None) -> int:
         return _fail("--tolerance-mm: must be a positive, finite length")
     if a.episodes and a.sparsity_figure:
         return _fail("--episodes and --sparsity-figure are separate runs: give one")
+    from rtdom.tasks.table_tasks import TABLE_TASKS
+
+    on_table = [n for n in tasks if n in TABLE_TASKS]
+    if a.episodes and on_table:
+        return _fail(
+            f"--episodes: the closed loop is not built for the table tasks ({', '.join(on_table)}); "
+            "run their per-frame table without --episodes"
+        )
     train_seeds = [TRAIN_SEEDS[0] + k for k in range(a.train_seeds)]
     test_seeds = list(range(a.seed, a.seed + (a.episodes or a.seeds)))
     if set(train_seeds) & set(test_seeds):

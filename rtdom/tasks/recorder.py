@@ -98,6 +98,9 @@ class RandomMotionController(Controller):
         step_m: largest command step per tick (norm over both TCPs) [m].
         seed: seed of the target draws.
         separation_m: ``(min, max)`` distance between the two target TCPs [m].
+        script: optional ``(K, 6)`` TCP targets [m] followed one per tick before the first
+            random target (a scripted start, e.g. the table tasks' crumpling motion); the
+            command is still saturated to ``step_m``.
     """
 
     name = "random_motion"
@@ -112,8 +115,13 @@ class RandomMotionController(Controller):
         step_m: float,
         seed: int,
         separation_m: tuple[float, float] = (0.0, math.inf),
+        script: np.ndarray | None = None,
     ) -> None:
         super().__init__(feature_dim, 6, max_step_m=step_m)
+        self._script = np.zeros((0, 6)) if script is None else np.asarray(script, dtype=float)
+        if self._script.ndim != 2 or self._script.shape[1] != 6:
+            raise ValueError(f"script: expected (K, 6) TCP targets, got {self._script.shape}")
+        self._script_tick = 0
         if not 0.0 <= separation_m[0] < separation_m[1]:
             raise ValueError(f"separation_m: need 0 <= min < max (got {separation_m})")
         self._sep = (float(separation_m[0]), float(separation_m[1]))
@@ -149,6 +157,10 @@ class RandomMotionController(Controller):
         if not self._has_state:
             out[:] = 0.0
             return 0.0, ActionSource.HOLD
+        if self._script_tick < len(self._script):
+            np.subtract(self._script[self._script_tick], self._state, out=out)
+            self._script_tick += 1
+            return 0.0, ActionSource.MEAN
         np.subtract(self._target, self._state, out=out)
         dist = float(np.linalg.norm(out))
         if dist < self._best - _PROGRESS_M:
@@ -291,14 +303,16 @@ def _target_boxes(cfg: Config) -> tuple[np.ndarray, np.ndarray]:
 
 
 def random_motion_controller(
-    cfg: Config, dim: int, *, step_m: float, seed: int
+    cfg: Config, dim: int, *, step_m: float, seed: int, script: np.ndarray | None = None
 ) -> RandomMotionController:
     """The recorder's random-target controller for ``cfg``'s envelope: targets in the boxes
-    and the separation band, each shrunk by :data:`BOX_MARGIN_M`."""
+    and the separation band, each shrunk by :data:`BOX_MARGIN_M` (after ``script``, if any)."""
     lo, hi = _target_boxes(cfg)
     env = cfg.envelope
     band = (env.min_separation_m + BOX_MARGIN_M, env.max_separation_m - BOX_MARGIN_M)
-    return RandomMotionController(dim, lo, hi, step_m=step_m, seed=seed, separation_m=band)
+    return RandomMotionController(
+        dim, lo, hi, step_m=step_m, seed=seed, separation_m=band, script=script
+    )
 
 
 @dataclass

@@ -88,6 +88,24 @@ __all__ = [
 #: The repository's ``configs/`` directory (the study's worlds).
 CONFIG_DIR = Path(__file__).resolve().parents[2] / "configs"
 
+
+def _table_overrides(
+    x_m: tuple[float, float], y_in_m: float, z_m: tuple[float, float]
+) -> dict[str, Any]:
+    """Overrides of the table start: envelope boxes ``x_m`` × (``y_in_m`` .. 0.27 m from the
+    middle, per arm) × ``z_m`` [m], base frame."""
+    lo, hi = (x_m[0], y_in_m, z_m[0]), (x_m[1], 0.27, z_m[1])
+    return {
+        "world": {"object_start": "table", "human": {"enabled": False}},
+        "envelope": {
+            "left_box_min_m": list(lo),
+            "left_box_max_m": list(hi),
+            "right_box_min_m": [lo[0], -hi[1], lo[2]],
+            "right_box_max_m": [hi[0], -lo[1], hi[2]],
+        },
+    }
+
+
 #: Study objects → (config file, overrides that make the task). "cloth" is the 4-corner
 #: cloth: the scripted human holds v2, v3 still (enabled = false), so the cloth is held at
 #: all four corners and the robot bends it with v0, v1.
@@ -124,6 +142,12 @@ OBJECTS: dict[str, tuple[str, dict[str, Any]]] = {
         "fabric.toml",
         {"world": {"fabric_material": "stretchable"}, "perception": {"features": ["midpoints"]}},
     ),
+    # The paper's benchmarks 6, 4 and 5 (rtdom.tasks.table_tasks, dictionary commands only): the
+    # cloth lying on the table, near corners in the grippers; the envelope lets the TCPs down
+    # to the table top and bounds them where the arms reach with the tool down.
+    "cloth_table_fold": ("cloth.toml", _table_overrides((0.25, 0.52), 0.03, (0.0, 0.12))),
+    "cloth_table_flatten": ("cloth.toml", _table_overrides((0.25, 0.52), 0.03, (0.0, 0.12))),
+    "cloth_table_place": ("cloth.toml", _table_overrides((0.22, 0.38), 0.0, (0.0, 0.05))),
 }
 
 #: Draws of one seed's goal before :func:`run_episode` gives up on ``min_start_error``.

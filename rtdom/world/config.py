@@ -17,6 +17,9 @@ from rtdom.schema import param
 ObjectName = Literal["cloth", "towel", "sheet", "fabric"]
 #: The fabric's material (the scene's physics for each: :mod:`rtdom.hal.scene`).
 FabricMaterial = Literal["limp", "unstretchable", "stretchable"]
+#: Where the object starts (:mod:`rtdom.hal.scene`): held between the grippers at 0.20 m, or
+#: lying flat on the table with the grippers lowered onto its near corners.
+ObjectStart = Literal["held", "table"]
 
 
 @dataclass(frozen=True)
@@ -139,6 +142,12 @@ class WorldConfig:
         ge=-45.0,
         le=45.0,
     )
+    object_start: ObjectStart = param(
+        "held",
+        "held: the object rests between the grippers at TCP height 0.20 m; table (cloth "
+        "only): the cloth lies flat on the table, its near corners v0, v1 in the grippers, "
+        "which reach down to it (the table tasks of rtdom.tasks.table_tasks)",
+    )
     joint_kp: float = param(400.0, "position actuator gain of every arm joint [N·m/rad]", gt=0.0)
     robot_base_pos_m: tuple[float, float, float] = param(
         (0.0, 0.0, 0.0),
@@ -171,6 +180,10 @@ class WorldConfig:
         return round(self.physics_rate_hz / self.control_rate_hz)
 
     def validate(self) -> None:
+        if self.object_start == "table" and self.object != "cloth":
+            raise ValueError(
+                f"object_start: 'table' is built for the cloth only (object is {self.object!r})"
+            )
         ratio = self.physics_rate_hz / self.control_rate_hz
         if abs(ratio - round(ratio)) > 1e-9 * ratio or round(ratio) < 1:
             raise ValueError(
