@@ -18,7 +18,11 @@ table, near corners v0, v1 in the grippers 5 mm above the table top, no human) a
    constraint and table contact forces;
 4. a scripted fold (both grippers lift the near edge 8 cm, carry it over to x = 0.50 m and
    lower it to 1 cm in 4 s, then hold 2 s), with and without self-collision: how much of the
-   cloth ends up folded (vertices above 1 cm), the lowest vertex and whether it stays finite.
+   cloth ends up folded (vertices above 1 cm), the lowest vertex and whether it stays finite;
+5. flattening by the held corners: the fold of 4 carried back to the table home (lift,
+   carry back, lower; 4 s, hold 2 s): the RMS vertex distance to the flat start as it is and
+   after the best planar rigid fit (:func:`rtdom.tasks.table_tasks.planar_fit_rms`), and the
+   highest vertex.
 
     .venv/bin/python tools/table_cloth_probe.py
 """
@@ -253,6 +257,34 @@ def fold(selfcollide: bool) -> None:
     )
 
 
+def unfold() -> None:
+    from rtdom.tasks.table_tasks import planar_fit_rms
+
+    w, _ = make_world()
+    flat = w.vertex_positions()
+    drv = Driver(w)
+    p0 = drv.p.copy()
+    over = p0.copy()
+    over[:, 0] = FOLD_X_M
+    over[:, 2] = 0.08
+    down = over.copy()
+    down[:, 2] = 0.01
+    for target, ticks in ((p0 + [0, 0, 0.08], 30), (over, 45), (down, 45)):
+        drv.move(target, ticks)
+    drv.hold(30)
+    folded = w.vertex_positions()
+    for target, ticks in ((over, 30), (p0 + [0, 0, 0.08], 45), (p0, 45)):
+        drv.move(target, ticks)
+    drv.hold(60)
+    v = w.vertex_positions()
+    for name, x in (("folded", folded), ("carried back", v)):
+        rms = float(np.sqrt(np.mean(np.sum((x - flat) ** 2, axis=1))))
+        print(
+            f"   {name:12}: RMS to the flat start {rms * 1e3:5.1f} mm, after the planar fit "
+            f"{planar_fit_rms(x, flat) * 1e3:5.1f} mm, z max {x[:, 2].max() * 1e3:5.1f} mm"
+        )
+
+
 def main(argv: list[str] | None = None) -> int:
     argparse.ArgumentParser(description=__doc__.splitlines()[0]).parse_args(argv)
     w, _ = make_world()
@@ -270,6 +302,8 @@ def main(argv: list[str] | None = None) -> int:
     print(f"4. scripted fold: lift 8 cm, carry to x = {FOLD_X_M} m, lower to 1 cm (4 s), hold 2 s")
     fold(True)
     fold(False)
+    print("5. the fold carried back to the table home (flattening with the corners held)")
+    unfold()
     return 0
 
 

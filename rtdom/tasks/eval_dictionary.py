@@ -18,6 +18,12 @@ norm of its feature change over the training pairs (without it the larger block 
 decide the sparse fit; for a single block the scale changes nothing, the coder's λ being
 relative to the query).
 
+Tasks. ``--task`` takes the catalogue's tasks (their objects' worlds) and the table tasks of
+:mod:`rtdom.tasks.table_tasks` (the paper's benchmarks 4-6 on the cloth lying on the table:
+``cloth_flatten``, ``cloth_place``, ``cloth_fold``; each records in its own envelope, and a
+flattening recording first runs the seed's crumpling script, frames not kept). The closed
+loop (``--episodes``) is built for the catalogue's tasks only.
+
 Seeds. The dictionary is built from recordings on :data:`TRAIN_SEEDS`; α and ``N_dic`` were
 chosen on recordings of :data:`TUNING_SEEDS` (``--seed 400``, and the sparsity figure by
 default); the table is measured on recordings of held-out seeds from

@@ -7,14 +7,15 @@ every grasp of the world: no grasp is made or released), the far corners free, f
 self-collision on. ``tools/table_cloth_probe.py`` measured what this world can and cannot do:
 the cloth settles (< 0.1 mm/s, 0.1 mm into the table), the arms reach the table with the tool
 pointing down only to x ≈ 0.50 m (so a fold lays the near edge at most there, about a third
-of the cloth's 0.35 m), and a grasp switched at run time (``MjData.eq_active``) snaps the
-corner to the gripper (a jump of the whole TCP-corner distance in one period).
+of the cloth's 0.35 m), and without flex self-collision a layer laid over sinks through the
+one below.
 
-What the world cannot do, and so what these tasks avoid: a grasp switched at run time
-(``MjData.eq_active``) snaps the corner to the gripper over the whole TCP-corner distance in
-one period (the probe measured a 49 mm jump at 1.5 m/s from 5 cm), and the robot is visual
-only (it never touches the cloth), so no task releases or makes a grasp, and none pushes the
-cloth with a free gripper. A crumpled start is made with the corners held.
+Grasps. Switching a grasp at run time (``MjData.eq_active``) works when the TCP is on the
+corner (the probe: released, lifted, lowered back to 3 mm and grasped again, a 2.9 mm jump at
+0.09 m/s, 0.03 N) but snaps the corner across the whole distance otherwise (49 mm at 1.5 m/s
+from 5 cm above). None of the three tasks needs a grasp change when the near corners stay
+held (the crumpled start is made with them held), so no task releases or makes a grasp; the
+robot is visual only, so nothing pushes the cloth with a free gripper either.
 
 Tasks (:data:`TABLE_TASKS`; the dictionary commands accept them, ``rtdom eval dictionary
 --task cloth_fold``; they are not in :data:`rtdom.tasks.catalogue.TASKS`, so ``rtdom eval
@@ -41,11 +42,12 @@ paper gives none):
 
 - flatten: after the best planar rigid fit (rotation about z, translation in x, y) of the
   vertices onto the flat goal's, the RMS distance is at most :data:`FLAT_TOLERANCE_M`
-  (:func:`flatten_success`): a flat cloth that lies shifted or turned is flat; the probe
-  measured a fold undone by moving the grippers back leaving the cloth flat but 46 mm away;
+  (:func:`flatten_success`): a flat cloth that lies shifted or turned is flat. The probe's
+  section 5 undid a fold by carrying the grippers back home: the cloth ended 46 mm (RMS) from
+  where it started, 12.3 mm after the fit, rippled up to 10.6 mm: by this test not yet flat;
 - fold: the RMS distance between the cloth's vertices and the goal state's is at most
-  :data:`FOLD_TOLERANCE_M` (:func:`fold_success`): 10 mm, a third of the 30 mm spacing of the
-  grid, far below the 50-100 mm the folded strip moves;
+  :data:`FOLD_TOLERANCE_M` (:func:`fold_success`): 10 mm, under half the grid's 25 mm
+  spacing, far below the 70-90 mm RMS between a fold goal and the flat cloth;
 - place: every vertex lies inside the region and the vertex centroid is within
   :data:`PLACE_TOLERANCE_M` of the goal state's (:func:`place_success`).
 
@@ -83,6 +85,7 @@ __all__ = [
     "place_goal",
     "place_region",
     "place_success",
+    "planar_fit_rms",
     "scripted_goal",
     "start_script",
 ]
@@ -272,7 +275,7 @@ def flat_goal(seed: int = 0) -> ClothGoal:
     return scripted_goal("cloth_flatten", seed, [], 0)
 
 
-def _planar_fit_rms(v: np.ndarray, ref: np.ndarray) -> float:
+def planar_fit_rms(v: np.ndarray, ref: np.ndarray) -> float:
     """RMS distance [m] between ``v`` and ``ref`` (N, 3) after the best rotation about z and
     translation in x, y of ``v`` (2-D Kabsch)."""
     a, b = v[:, :2] - v[:, :2].mean(axis=0), ref[:, :2] - ref[:, :2].mean(axis=0)
@@ -286,7 +289,7 @@ def _planar_fit_rms(v: np.ndarray, ref: np.ndarray) -> float:
 
 def flatten_success(vertices_m: np.ndarray, goal: ClothGoal) -> bool:
     """Flattening success: RMS after the planar rigid fit <= :data:`FLAT_TOLERANCE_M`."""
-    return _planar_fit_rms(np.asarray(vertices_m), goal.vertices_m) <= FLAT_TOLERANCE_M
+    return planar_fit_rms(np.asarray(vertices_m), goal.vertices_m) <= FLAT_TOLERANCE_M
 
 
 def fold_success(vertices_m: np.ndarray, goal: ClothGoal) -> bool:
