@@ -21,7 +21,8 @@ Frames and layout (all [m], [rad])
 - **Object frame** (:mod:`rtdom.world.objects`): origin at the left TCP's home position, x
   toward the right TCP (world −y), z up, y = z × x away from the robot (world +x). Every object
   rests flat (or straight) at the TCP height, 0.20 m above the table: the cloth spans world
-  x ∈ [0.40, 0.75], y ∈ [−0.15, 0.15]; the human's hands hold v2, v3 at x = 0.75.
+  x ∈ [0.40, 0.75], y ∈ [−0.15, 0.15]; the human's hands hold v2, v3 at x = 0.75. The table
+  start is the exception (below): the cloth lies on the table at the lowered TCPs' height.
 - **Camera** ``camera``: fixed at ``cfg.camera.pos_m`` looking at ``cfg.camera.lookat_m`` with
   the image's "up" toward world +z, vertical field of view ``cfg.camera.fovy_deg``. MuJoCo's
   camera frame is x right, y up, z backward; the world's ``T_world_camera`` converts to OpenCV.
@@ -78,8 +79,8 @@ The table start (``cfg.object_start = "table"``, the cloth only; the paper's ben
 :mod:`rtdom.tasks.table_tasks`): the arms reset to :data:`HOME_Q_TABLE_RAD`, TCPs at
 :data:`TABLE_TCP_POS_BASE_M` (5 mm above the table top, x = 0.30 m), and the cloth lies flat
 on the table (x ∈ [0.30, 0.65]) with only its near corners v0, v1 in the grippers (no human).
-Its ~1000 table contacts make the physics ≈ 26 ms of CPU per control period (the in-air cloth
-≈ 4-5 ms); ``CG`` leaves the lying cloth jittering at ≈ 4 mm/s where ``Newton`` settles it to
+Its ~1000 table contacts make the physics ≈ 26-37 ms of CPU per control period on the loaded
+2-core machine (the in-air cloth ≈ 4-7 ms); ``CG`` leaves the lying cloth jittering at ≈ 4 mm/s where ``Newton`` settles it to
 < 0.1 mm/s; flex self-collision (``selfcollide="auto"``) keeps a folded-over layer on top.
 Measured by ``tools/table_cloth_probe.py``.
 

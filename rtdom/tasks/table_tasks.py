@@ -6,8 +6,8 @@ in the grippers 5 mm above the table top from the start (welded for the whole ep
 every grasp of the world: no grasp is made or released), the far corners free, flex
 self-collision on. ``tools/table_cloth_probe.py`` measured what this world can and cannot do:
 the cloth settles (< 0.1 mm/s, 0.1 mm into the table), the arms reach the table with the tool
-pointing down only to x ≈ 0.50 m (so a fold lays the near edge at most there, about a third
-of the cloth's 0.35 m), and without flex self-collision a layer laid over sinks through the
+pointing down only to x ≈ 0.50 m (so a fold lays the near edge at most there: a fifth to a
+quarter of the cloth is folded over), and without flex self-collision a layer laid over sinks through the
 one below.
 
 Grasps. Switching a grasp at run time (``MjData.eq_active``) works when the TCP is on the
