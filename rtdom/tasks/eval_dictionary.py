@@ -22,7 +22,8 @@ Tasks. ``--task`` takes the catalogue's tasks (their objects' worlds) and the ta
 :mod:`rtdom.tasks.table_tasks` (the paper's benchmarks 4-6 on the cloth lying on the table:
 ``cloth_flatten``, ``cloth_place``, ``cloth_fold``; each records in its own envelope, and a
 flattening recording first runs the seed's crumpling script, frames not kept). The closed
-loop (``--episodes``) is built for the catalogue's tasks only.
+loop (``--episodes``) takes the catalogue's tasks and folding and placement (it also reports
+the table task's own success test on the cloth at each episode's end), not flattening.
 
 Seeds. The dictionary is built from recordings on :data:`TRAIN_SEEDS`; α and ``N_dic`` were
 chosen on recordings of :data:`TUNING_SEEDS` (``--seed 400``, and the sparsity figure by
@@ -619,11 +620,11 @@ def main(argv: list[str] | None = None) -> int:
         return _fail("--episodes and --sparsity-figure are separate runs: give one")
     from rtdom.tasks.table_tasks import TABLE_TASKS
 
-    on_table = [n for n in tasks if n in TABLE_TASKS]
-    if a.episodes and on_table:
+    no_loop = [n for n in tasks if n in TABLE_TASKS and n == "cloth_flatten"]
+    if a.episodes and no_loop:
         return _fail(
-            f"--episodes: the closed loop is not built for the table tasks ({', '.join(on_table)}); "
-            "run their per-frame table without --episodes"
+            f"--episodes: the closed loop is not built for {', '.join(no_loop)} (its crumpled "
+            "start is not made through the loop); run its per-frame table without --episodes"
         )
     train_seeds = [TRAIN_SEEDS[0] + k for k in range(a.train_seeds)]
     test_seeds = list(range(a.seed, a.seed + (a.episodes or a.seeds)))
@@ -680,6 +681,11 @@ def main(argv: list[str] | None = None) -> int:
                     f"{100 * row['success']:5.1f}% {row['time_p50_s']:12.2f} "
                     f"{row['final_config_error_p50_mm']:18.2f} "
                     f"{row['start_config_error_p50_mm']:14.2f} {row['final_feature_error_p50']:12.3f}"
+                    + (
+                        f"   task's own test {row['task_successes']}/{row['episodes']}"
+                        if task in TABLE_TASKS
+                        else ""
+                    )
                 )
             doc["tasks"][task] = {
                 "closed_loop": cl_table,

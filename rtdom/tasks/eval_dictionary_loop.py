@@ -25,6 +25,13 @@ manager never declares it reached: image features at the goal shape do not come 
 ``s*`` exactly, and the command shrinks with the feature error by itself (the sparse code is
 homogeneous), so the loop keeps servoing and the success test is on the configuration.
 
+Table tasks (:mod:`rtdom.tasks.table_tasks`, folding and placement): the goal is the
+task's scripted goal motion on a fresh world (:func:`~rtdom.tasks.table_tasks.goal_plan`),
+whose settled state gives ``s*``, ``r*`` and the cloth's vertices; the episode starts from the
+flat cloth of the reset, and besides the configuration test below each episode reports the
+task's own success test on the cloth at its end (``task_success``). Flattening has no closed
+loop (its crumpled start would have to be made through the loop first).
+
 Success (:func:`converged_tick`): the measured configuration is within ``tolerance_m`` of
 ``r*`` (6-D Euclidean, both TCPs) on :data:`HOLD_TICKS` consecutive ticks within the time limit
 (the episode then stops); the time to converge is the first of those ticks. The final
@@ -85,11 +92,40 @@ class GoalState:
     blocks: dict[str, np.ndarray]
     r_m: np.ndarray
     offsets_m: np.ndarray
+    #: The cloth's vertices at the goal [m] (world frame): table tasks only (their success
+    #: test, :func:`rtdom.tasks.table_tasks.success`).
+    vertices_m: np.ndarray | None = None
+
+
+def _task_obj(task: str) -> str:
+    from rtdom.tasks.table_tasks import TABLE_TASKS
+
+    return TABLE_TASKS[task].obj if task in TABLE_TASKS else get_task(task).obj
 
 
 def feature_config(task: str, blocks: Sequence[str]) -> Config:
     """The config of ``task``'s world with the image features ``blocks`` (in this order)."""
-    return study_config(get_task(task).obj, {"perception": {"features": list(blocks)}})
+    return study_config(_task_obj(task), {"perception": {"features": list(blocks)}})
+
+
+def _table_goal_state(task: str, seed: int, blocks: Sequence[str]) -> GoalState:
+    """A table task's goal (:func:`rtdom.tasks.table_tasks.goal_plan`, the scripted motion on
+    a fresh world reset with ``seed``) with the features ``blocks`` of one render."""
+    from rtdom.runtime.lockstep import make_lockstep
+    from rtdom.tasks.table_tasks import drive, goal_plan
+
+    waypoints, hold = goal_plan(task, seed)
+    with make_lockstep(feature_config(task, blocks), seed=seed) as run:
+        r0 = run.world.tcp_positions_base().reshape(6)
+        drive(run.world, run.loop.kin, waypoints, hold)
+        sample = run.features.capture()
+        if not sample.valid:
+            raise RuntimeError(f"{task} seed {seed}: goal has no valid features: {sample.reason}")
+        r = run.world.tcp_positions_base().reshape(6)
+        slices = run.features.features.slices
+        values = {b: sample.values[slices[b]].copy() for b in blocks}
+        vertices = run.world.vertex_positions()
+    return GoalState(task, seed, values, r, (r - r0).reshape(2, 3), vertices)
 
 
 def goal_state(
@@ -104,7 +140,10 @@ def goal_state(
     ``2·tolerance_m`` (6-D) are redrawn."""
     from rtdom.runtime.lockstep import make_lockstep
     from rtdom.tasks.shapes import gripper_positions, move_by_offsets
+    from rtdom.tasks.table_tasks import TABLE_TASKS
 
+    if task in TABLE_TASKS:
+        return _table_goal_state(task, seed, blocks)
     gr = get_task(task).goal_range if goal_range is None else goal_range
     cfg = feature_config(task, blocks)
     with make_lockstep(cfg, seed=seed) as run:
@@ -215,6 +254,15 @@ def run_dictionary_episode(
                 at = len(errors) - hold_ticks  # the first tick of the run that held
                 break
         ik_failures = loop.ik_failures
+        task_success = None
+        if goal.vertices_m is not None:  # a table task: its own test on the cloth at the end
+            from rtdom.tasks.table_tasks import ClothGoal, success
+
+            cloth_goal = ClothGoal(task, goal.seed, goal.vertices_m, goal.r_m, [])
+            task_success = success(task, run.world.vertex_positions(), cloth_goal)
+            vertex_rms = float(
+                np.sqrt(np.mean(np.sum((run.world.vertex_positions() - goal.vertices_m) ** 2, 1)))
+            )
     return {
         "task": task,
         "feature": feature,
@@ -228,6 +276,8 @@ def run_dictionary_episode(
         "start_feature_error": start_feature_error,
         "final_feature_error": feat_err,
         "ik_failures": ik_failures,
+        "task_success": task_success,
+        "final_vertex_rms_mm": vertex_rms * 1e3 if task_success is not None else None,
         "offsets_m": np.round(goal.offsets_m, 5).tolist(),
         "config_errors_mm": [round(e * 1e3, 2) for e in errors],
     }
@@ -257,4 +307,6 @@ def summarise_episodes(episodes: Sequence[dict[str, Any]]) -> dict[str, Any]:
         else math.nan,
         "ik_failures": sum(e["ik_failures"] for e in episodes),
         "failed_seeds": [e["seed"] for e in episodes if not e["converged"]],
+        # Table tasks: episodes whose cloth passed the task's own success test at the end.
+        "task_successes": sum(bool(e.get("task_success")) for e in episodes),
     }

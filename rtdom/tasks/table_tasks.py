@@ -76,18 +76,21 @@ __all__ = [
     "ClothGoal",
     "TableTask",
     "crumple_script",
+    "drive",
     "flat_goal",
     "flatten_start",
     "flatten_success",
     "fold_goal",
     "fold_success",
     "get_table_task",
+    "goal_plan",
     "place_goal",
     "place_region",
     "place_success",
     "planar_fit_rms",
     "scripted_goal",
     "start_script",
+    "success",
 ]
 
 ARMS = ("left", "right")
@@ -163,12 +166,36 @@ class ClothGoal:
     waypoints_m: list[list[list[float]]]
 
 
+def drive(world: Any, kin: Any, waypoints: list[tuple[np.ndarray, int]], hold_ticks: int) -> None:
+    """Move ``world``'s grippers through ``waypoints`` ((2, 3) TCP targets [m], base frame;
+    each reached linearly in its ticks; per tick IK with ``kin``, orientation held), then
+    hold ``hold_ticks``. RuntimeError if the physics diverges."""
+    q = {a: world.joint_state(a)[0] for a in ARMS}
+    R = {a: kin.fk(a, q[a])[:3, :3] for a in ARMS}
+    p = np.stack([kin.fk(a, q[a])[:3, 3] for a in ARMS])
+
+    def tick(target: np.ndarray) -> None:
+        for i, a in enumerate(ARMS):
+            res = kin.ik(a, target[i], world.joint_state(a)[0], R_target=R[a])
+            world.set_joint_targets(a, res.q_rad)
+        world.step()
+
+    for target, ticks in waypoints:
+        start = p.copy()
+        for k in range(ticks):
+            p = start + (k + 1) / ticks * (np.asarray(target) - start)
+            tick(p)
+    for _ in range(hold_ticks):
+        tick(p)
+    if not world.is_finite():
+        raise RuntimeError("the scripted gripper motion diverged")
+
+
 def scripted_goal(
     task: str, seed: int, waypoints: list[tuple[np.ndarray, int]], hold_ticks: int
 ) -> ClothGoal:
     """Move the grippers of a fresh world of ``task`` (reset with ``seed``) through
-    ``waypoints`` ((2, 3) TCP targets [m], base frame; each reached linearly in its ticks;
-    per tick IK, orientation held), hold ``hold_ticks`` and return the settled state."""
+    ``waypoints`` (:func:`drive`), hold ``hold_ticks`` and return the settled state."""
     from rtdom.hal.world import World
     from rtdom.motion.kinematics import YumiKinematics
     from rtdom.tasks.study import study_config
@@ -177,25 +204,7 @@ def scripted_goal(
     kin = YumiKinematics(cfg.ik)
     with World(cfg.world) as w:
         w.reset(seed)
-        q = {a: w.joint_state(a)[0] for a in ARMS}
-        R = {a: kin.fk(a, q[a])[:3, :3] for a in ARMS}
-        p = np.stack([kin.fk(a, q[a])[:3, 3] for a in ARMS])
-
-        def tick(target: np.ndarray) -> None:
-            for i, a in enumerate(ARMS):
-                res = kin.ik(a, target[i], w.joint_state(a)[0], R_target=R[a])
-                w.set_joint_targets(a, res.q_rad)
-            w.step()
-
-        for target, ticks in waypoints:
-            start = p.copy()
-            for k in range(ticks):
-                p = start + (k + 1) / ticks * (np.asarray(target) - start)
-                tick(p)
-        for _ in range(hold_ticks):
-            tick(p)
-        if not w.is_finite():
-            raise RuntimeError(f"{task} seed {seed}: the scripted goal motion diverged")
+        drive(w, kin, waypoints, hold_ticks)
         return ClothGoal(
             task,
             seed,
@@ -211,29 +220,51 @@ def _home(task: str) -> np.ndarray:
     return np.array([TABLE_TCP_POS_BASE_M[a] for a in ARMS])
 
 
+def goal_plan(task: str, seed: int) -> tuple[list[tuple[np.ndarray, int]], int]:
+    """The scripted goal motion of ``task`` and ``seed``: (waypoints, hold ticks) for
+    :func:`drive` (module docstring); ValueError for a task without one (flattening's goal
+    is the flat reset)."""
+    home = _home(task)
+    if task == "cloth_fold":
+        rng = np.random.default_rng([61, int(seed)])
+        x_star, dy = float(rng.uniform(0.44, 0.50)), float(rng.uniform(-0.02, 0.02))
+        lifted = home + [0.0, 0.0, 0.08]
+        over = lifted.copy()
+        over[:, 0] = x_star
+        over[:, 1] += dy
+        down = over.copy()
+        down[:, 2] = 0.01
+        return [(lifted, 30), (over, 45), (down, 45)], 60
+    if task == "cloth_place":
+        rng = np.random.default_rng([62, int(seed)])
+        dx, dy = float(rng.uniform(-0.06, -0.02)), float(rng.uniform(-0.06, 0.06))
+        lifted = home + [0.0, 0.0, 0.02]
+        moved = lifted + [dx, dy, 0.0]
+        down = moved - [0.0, 0.0, 0.02]
+        return [(lifted, 15), (moved, 60), (down, 15)], 45
+    raise ValueError(f"task {task!r} has no scripted goal motion (cloth_fold, cloth_place)")
+
+
 def fold_goal(seed: int) -> ClothGoal:
     """Benchmark 6's goal of ``seed`` (module docstring)."""
-    rng = np.random.default_rng([61, int(seed)])
-    x_star, dy = float(rng.uniform(0.44, 0.50)), float(rng.uniform(-0.02, 0.02))
-    home = _home("cloth_fold")
-    lifted = home + [0.0, 0.0, 0.08]
-    over = lifted.copy()
-    over[:, 0] = x_star
-    over[:, 1] += dy
-    down = over.copy()
-    down[:, 2] = 0.01
-    return scripted_goal("cloth_fold", seed, [(lifted, 30), (over, 45), (down, 45)], 60)
+    return scripted_goal("cloth_fold", seed, *goal_plan("cloth_fold", seed))
 
 
 def place_goal(seed: int) -> ClothGoal:
     """Benchmark 5's goal of ``seed`` (module docstring)."""
-    rng = np.random.default_rng([62, int(seed)])
-    dx, dy = float(rng.uniform(-0.06, -0.02)), float(rng.uniform(-0.06, 0.06))
-    home = _home("cloth_place")
-    lifted = home + [0.0, 0.0, 0.02]
-    moved = lifted + [dx, dy, 0.0]
-    down = moved - [0.0, 0.0, 0.02]
-    return scripted_goal("cloth_place", seed, [(lifted, 15), (moved, 60), (down, 15)], 45)
+    return scripted_goal("cloth_place", seed, *goal_plan("cloth_place", seed))
+
+
+def success(task: str, vertices_m: np.ndarray, goal: ClothGoal) -> bool:
+    """The success test of ``task`` (:func:`flatten_success`, :func:`place_success`,
+    :func:`fold_success`) on the cloth's vertices against ``goal``."""
+    tests = {
+        "cloth_flatten": flatten_success,
+        "cloth_place": place_success,
+        "cloth_fold": fold_success,
+    }
+    get_table_task(task)
+    return tests[task](vertices_m, goal)
 
 
 def crumple_script(seed: int) -> np.ndarray:

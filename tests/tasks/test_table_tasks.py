@@ -140,7 +140,7 @@ def test_table_tasks_are_dictionary_tasks_not_catalogue_tasks(
     assert "unknown task 'cloth_crumple'" in err
     assert "cloth_flatten, cloth_fold, cloth_place" in err and "towel_bend" in err
     assert len(err.strip().splitlines()) == 1
-    assert eval_dictionary_main(["--task", "cloth_fold", "--episodes", "2"]) == 2
-    assert "closed loop is not built for the table tasks" in capsys.readouterr().err
+    assert eval_dictionary_main(["--task", "cloth_flatten", "--episodes", "2"]) == 2
+    assert "closed loop is not built for cloth_flatten" in capsys.readouterr().err
     with pytest.raises(ValueError, match="valid: cloth_flatten, cloth_fold, cloth_place"):
         tt.get_table_task("nope")
