@@ -144,3 +144,38 @@ def test_table_tasks_are_dictionary_tasks_not_catalogue_tasks(
     assert "closed loop is not built for cloth_flatten" in capsys.readouterr().err
     with pytest.raises(ValueError, match="valid: cloth_flatten, cloth_fold, cloth_place"):
         tt.get_table_task("nope")
+
+
+def test_closed_loop_reports_the_table_tasks_own_success_test() -> None:
+    """Real world, real HOG, the daemon's loop on the folding task: a dictionary that
+    commands nothing (zero Δr) keeps the cloth where it lies; against a goal at the start
+    state the task's own test passes, against the same goal with the cloth 3 cm higher (RMS
+    30 mm) it fails; both converge in configuration (the grippers do not move)."""
+    from rtdom.runtime.lockstep import make_lockstep
+    from rtdom.tasks.eval_dictionary_loop import (
+        GoalState,
+        feature_config,
+        goal_state,
+        run_dictionary_episode,
+        summarise_episodes,
+    )
+
+    with make_lockstep(feature_config("cloth_fold", ("hog",)), seed=3) as run:
+        sample = run.features.latest()
+        blocks = {"hog": sample.values.copy()}
+        r0 = run.world.tcp_positions_base().reshape(6)
+        v0 = run.world.vertex_positions()
+    rng = np.random.default_rng(0)
+    Ds, Dr = rng.normal(size=(8, blocks["hog"].size)), np.zeros((8, 6))
+    zero = np.zeros((2, 3))
+    here = GoalState("cloth_fold", 3, blocks, r0, zero, v0)
+    lifted = GoalState("cloth_fold", 3, blocks, r0, zero, v0 + [0.0, 0.0, 0.03])
+    kw = {"alpha": 0.005, "time_limit_s": 0.5, "tolerance_m": 0.01, "hold_ticks": 5}
+    ok = run_dictionary_episode("cloth_fold", "hog", ("hog",), here, Ds, Dr, {"hog": 1.0}, **kw)
+    bad = run_dictionary_episode("cloth_fold", "hog", ("hog",), lifted, Ds, Dr, {"hog": 1.0}, **kw)
+    assert ok["converged"] and bad["converged"]
+    assert ok["task_success"] is True and ok["final_vertex_rms_mm"] < 1.0
+    assert bad["task_success"] is False and bad["final_vertex_rms_mm"] > 29.0
+    assert summarise_episodes([ok, bad])["task_successes"] == 1
+    with pytest.raises(ValueError, match="no scripted goal motion"):
+        goal_state("cloth_flatten", 3, 0.01, ("hog",))
