@@ -80,7 +80,8 @@ from typing import Any, TypeVar
 
 import numpy as np
 
-from rtdom.tasks.catalogue import HELD_OUT_FIRST_SEED, TASKS, get_task
+from rtdom.tasks.catalogue import HELD_OUT_FIRST_SEED, TASKS
+from rtdom.tasks.eval_dictionary_loop import feature_config, task_object
 
 __all__ = [
     "ALPHAS",
@@ -155,26 +156,8 @@ class Recording:
         return int(self.R.shape[0])
 
 
-def task_object(task: str) -> str:
-    """The study object of ``task``: a catalogue task (:data:`~rtdom.tasks.catalogue.TASKS`)
-    or a table task (:data:`~rtdom.tasks.table_tasks.TABLE_TASKS`, the paper's benchmarks
-    5-6, which only the dictionary commands run). ValueError listing both otherwise."""
-    from rtdom.tasks.table_tasks import TABLE_TASKS
-
-    if task in TABLE_TASKS:
-        return TABLE_TASKS[task].obj
-    if task in TASKS:
-        return get_task(task).obj
-    raise ValueError(
-        f"unknown task {task!r}; valid tasks: {', '.join(sorted(TASKS))}; "
-        f"table tasks: {', '.join(sorted(TABLE_TASKS))}"
-    )
-
-
 def _record_config(task: str) -> Any:
-    from rtdom.tasks.study import study_config
-
-    return study_config(task_object(task), {"perception": {"features": list(BLOCKS)}})
+    return feature_config(task, BLOCKS)
 
 
 def record(task: str, seed: int, frames: int, *, step_m: float = 0.003) -> Recording:
@@ -618,9 +601,9 @@ def main(argv: list[str] | None = None) -> int:
         return _fail("--tolerance-mm: must be a positive, finite length")
     if a.episodes and a.sparsity_figure:
         return _fail("--episodes and --sparsity-figure are separate runs: give one")
-    from rtdom.tasks.table_tasks import TABLE_TASKS
+    from rtdom.tasks.table_tasks import TABLE_TASKS, start_script
 
-    no_loop = [n for n in tasks if n in TABLE_TASKS and n == "cloth_flatten"]
+    no_loop = [n for n in tasks if start_script(n, 0) is not None]
     if a.episodes and no_loop:
         return _fail(
             f"--episodes: the closed loop is not built for {', '.join(no_loop)} (its crumpled "

@@ -54,7 +54,7 @@ from typing import Any
 import numpy as np
 
 from rtdom.config import Config
-from rtdom.tasks.catalogue import get_task
+from rtdom.tasks.catalogue import TASKS, get_task
 from rtdom.tasks.study import MAX_GOAL_DRAWS, GoalRange, study_config
 
 __all__ = [
@@ -97,15 +97,25 @@ class GoalState:
     vertices_m: np.ndarray | None = None
 
 
-def _task_obj(task: str) -> str:
+def task_object(task: str) -> str:
+    """The study object of ``task``: a catalogue task (:data:`~rtdom.tasks.catalogue.TASKS`)
+    or a table task (:data:`~rtdom.tasks.table_tasks.TABLE_TASKS`, the paper's benchmarks
+    4-6, which only the dictionary commands run). ValueError listing both otherwise."""
     from rtdom.tasks.table_tasks import TABLE_TASKS
 
-    return TABLE_TASKS[task].obj if task in TABLE_TASKS else get_task(task).obj
+    if task in TABLE_TASKS:
+        return TABLE_TASKS[task].obj
+    if task in TASKS:
+        return get_task(task).obj
+    raise ValueError(
+        f"unknown task {task!r}; valid tasks: {', '.join(sorted(TASKS))}; "
+        f"table tasks: {', '.join(sorted(TABLE_TASKS))}"
+    )
 
 
 def feature_config(task: str, blocks: Sequence[str]) -> Config:
     """The config of ``task``'s world with the image features ``blocks`` (in this order)."""
-    return study_config(_task_obj(task), {"perception": {"features": list(blocks)}})
+    return study_config(task_object(task), {"perception": {"features": list(blocks)}})
 
 
 def _table_goal_state(task: str, seed: int, blocks: Sequence[str]) -> GoalState:

@@ -22,7 +22,7 @@ from rtdom.schema import ConfigError
 from rtdom.tasks import table_tasks as tt
 from rtdom.tasks.catalogue import TASKS
 from rtdom.tasks.eval_dictionary import main as eval_dictionary_main
-from rtdom.tasks.eval_dictionary import task_object
+from rtdom.tasks.eval_dictionary_loop import task_object
 from rtdom.tasks.recorder import RandomMotionController
 from rtdom.tasks.study import study_config
 

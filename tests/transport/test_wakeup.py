@@ -38,9 +38,7 @@ def test_clear_check_wait_loses_no_hand_over() -> None:
         assert not box  # the check: nothing yet
         box.append(1)  # ... a producer stores and signals right here ...
         w.signal()
-        t0 = time.monotonic()
-        assert w.wait(5.0)
-        assert time.monotonic() - t0 < 2.0
+        assert w.wait(0.0)  # already set: the wait ends without blocking
     finally:
         w.close()
 
