@@ -135,6 +135,8 @@ __all__ = [
     "PAPER_MIN_IMPURITY_DECREASE",
     "PAPER_THETA",
     "POLICY_FORMS",
+    "MULTITASK_ROWS",
+    "MultitaskRows",
     "PolicyForm",
     "RidgeMap",
     "TargetKind",
@@ -151,8 +153,11 @@ __all__ = [
 TargetKind = Literal["absolute", "displacement"]
 MaxFeatures = Literal["sqrt", "log2", "all"]
 PolicyForm = Literal["forest", "ridge+forest", "ridge"]
+MultitaskRows = Literal["own", "all"]
 #: The valid :attr:`ForestTrainParams.policy` values, in the order the docs list them.
 POLICY_FORMS: tuple[str, ...] = ("forest", "ridge+forest", "ridge")
+#: Values of :attr:`ForestTrainParams.multitask_rows`.
+MULTITASK_ROWS: tuple[str, ...] = ("own", "all")
 
 #: Paper, Table "Meta-parameters used for training": stop splitting below this impurity decrease.
 PAPER_MIN_IMPURITY_DECREASE = 1e-4
@@ -270,7 +275,25 @@ class ForestTrainParams:
         "or 'ridge' (the ridge map alone)",
     )
 
+    #: Not in the paper (issue 13). Which rows fit a multi-task model's ridge map for task
+    #: k: "all" labels every DAgger sample with task k's expert, including the states the
+    #: *other* tasks' policies led the cloth into; "own" uses only the samples of task k's
+    #: own episodes, the distribution task k's policy visits (DAgger's on-policy data). A
+    #: linear map fitted on all three tasks' states must compromise between them (measured:
+    #: the 3-task map's error on straight was 1.89x the single-task map's with "all").
+    #: Ignored for one task and for the trees (leaves stay shared, as in the paper).
+    multitask_rows: MultitaskRows = param(
+        "all",
+        "rows that fit task k's ridge map in a multi-task model: 'own' (the samples of task "
+        "k's episodes) or 'all' (every sample, labelled by task k's expert)",
+    )
+
     def __post_init__(self) -> None:
+        if self.multitask_rows not in MULTITASK_ROWS:
+            raise ValueError(
+                f"multitask_rows: must be one of {', '.join(repr(x) for x in MULTITASK_ROWS)} "
+                f"(got {self.multitask_rows!r})"
+            )
         if self.policy not in POLICY_FORMS:
             raise ValueError(
                 f"policy: must be one of {', '.join(repr(x) for x in POLICY_FORMS)} "
@@ -426,6 +449,41 @@ def fit_ridge_map(X: np.ndarray, Y: np.ndarray, *, folds: int = RIDGE_CV_FOLDS) 
         lam=lam,
         lam_relative=float(RIDGE_LAMBDA_GRID[best]),
         cv_rms=tuple(float(np.sqrt(x / Y.size)) for x in sse),
+    )
+
+
+def _own_row_mask(
+    shape: tuple[int, ...], rows: str, row_task: np.ndarray | None
+) -> np.ndarray | None:
+    """``(N, T)``: True where row i is one of task k's own rows (a task with fewer than two
+    own rows owns them all); None when every row fits every task (``rows == "all"``, one
+    task, or no ``row_task``)."""
+    T, N, _ = shape
+    if rows != "own" or T == 1 or row_task is None:
+        return None
+    k_of = np.asarray(row_task)
+    if k_of.shape != (N,) or not np.all((k_of >= 0) & (k_of < T)):
+        raise ValueError(f"row_task: expected ({N},) task indices in [0, {T}), got {k_of.shape}")
+    own = k_of[:, None] == np.arange(T)[None, :]
+    own[:, own.sum(axis=0) < 2] = True
+    return own
+
+
+def _fit_task_ridge(X: np.ndarray, Yt: np.ndarray, own: np.ndarray | None) -> RidgeMap:
+    """The ridge map of :func:`train_forest` for ``Yt`` ``(T, N, A)``, tasks side by side in
+    its columns: one fit on every row (``own`` None), or one fit per task on its own rows
+    (``own`` from :func:`_own_row_mask`). The per-task fits' ``lam``/``lam_relative`` are
+    their geometric means, ``cv_rms`` the root of the mean of their squares."""
+    if own is None:
+        return fit_ridge_map(X, np.concatenate(list(Yt), axis=1))
+    fits = [fit_ridge_map(X[own[:, k]], Yt[k][own[:, k]]) for k in range(Yt.shape[0])]
+    cv = np.array([f.cv_rms for f in fits])
+    return RidgeMap(
+        weight=np.concatenate([f.weight for f in fits], axis=1),
+        bias=np.concatenate([f.bias for f in fits]),
+        lam=float(np.exp(np.mean([np.log(f.lam) for f in fits]))),
+        lam_relative=float(np.exp(np.mean([np.log(f.lam_relative) for f in fits]))),
+        cv_rms=tuple(float(x) for x in np.sqrt(np.mean(cv**2, axis=0))),
     )
 
 
@@ -995,6 +1053,7 @@ def train_forest(
     features: str = "how",
     meta: Mapping[str, Any] | None = None,
     n_jobs: int = 1,
+    row_task: np.ndarray | None = None,
 ) -> ForestModel:
     """Train the random-forest policy on features ``S`` and expert actions ``targets``.
 
@@ -1011,6 +1070,10 @@ def train_forest(
             not a model parameter: each tree's random state is drawn from ``params.seed``
             before the trees are spread over the cores, so the model is the same for any
             ``n_jobs``, and it is not stored.
+        row_task: ``(N,)`` index of the task whose episode produced each sample (DAgger's
+            rollouts). With ``params.multitask_rows == "own"`` and ``T > 1``, task k's ridge
+            map is fitted on the rows of task k only (a task with fewer than two such rows
+            falls back to all rows). None: every row fits every task.
 
     Returns the model; ``model.meta["metrics"]`` holds the training figures: leaf count,
     label count, the paper's mean action error ``err`` (mean over samples and action
@@ -1039,8 +1102,9 @@ def train_forest(
     Y = np.concatenate(list(Yt), axis=1)  # (N, T·A): tasks side by side
     ridge: RidgeMap | None = None
     base = np.zeros_like(Y)
+    own = _own_row_mask(Yt.shape, p.multitask_rows, row_task)
     if p.policy != "forest":
-        ridge = fit_ridge_map(X, Y)
+        ridge = _fit_task_ridge(X, Yt, own)
         base = ridge.predict(X)
     R = Y - base  # what the trees learn: r* itself, or the ridge map's residual
     if p.policy == "ridge":
@@ -1057,7 +1121,10 @@ def train_forest(
         J = np.zeros((N, 1), dtype=np.int64)
         n_leaves = 1
         labels = np.zeros(N, dtype=np.int64)
-        fit = optimise_leaves(J, R, 1, theta=p.theta, max_iter=0)
+        # With own rows, task k's residual counts on its own rows only: elsewhere it is the
+        # map's extrapolation, which the leaf must not shift the map by.
+        R_own = R if own is None else np.where(np.repeat(own, A, axis=1), R, 0.0)
+        fit = optimise_leaves(J, R_own, 1, theta=p.theta, max_iter=0)
     else:
         nodes_arrays, J, n_leaves, labels, fit = _grow_forest(X, R, p, n_jobs)
 

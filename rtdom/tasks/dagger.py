@@ -134,6 +134,7 @@ import numpy as np
 from rtdom.config import Config
 from rtdom.config import load as load_config
 from rtdom.control.forest import (
+    MULTITASK_ROWS,
     POLICY_FORMS,
     ForestModel,
     ForestTrainParams,
@@ -209,6 +210,9 @@ _EVAL_MAX_SAMPLES = 600
 #: Per-iteration figures that are wall times: printed and returned, not stored in the model
 #: (a model file depends only on its seed and parameters).
 _TIMING_KEYS = ("sample_ms_p50", "train_s")
+#: Samples per DAgger episode (:attr:`DaggerParams.episode_samples`).
+DAGGER_EPISODE_SAMPLES = 50
+
 #: SeedSequence keys separating training episodes from evaluation problems.
 _TRAIN_KEY = 0
 _EVAL_KEY = 1
@@ -257,7 +261,14 @@ class DaggerParams:
     )
     ticks_per_sample: int = param(10, "control periods stepped per sample (30 Hz)", ge=1)
     move_ticks: int = param(6, "periods over which the joint targets are interpolated", ge=1)
-    episode_samples: int = param(100, "samples per episode (world reset, new seed)", ge=1)
+    #: 50, not 100 (issue 13, session 9): an iteration of the paper's 500 samples is then 10
+    #: episodes, which two workers share 5 + 5 (with 100 they ran 3 + 2, at most 1.67x). On
+    #: bent (5 iterations, evaluation seed 7, a tuning seed) the two lengths scored 2.28 /
+    #: 2.09 % (training seed 0), 2.15 / 2.13 % (seed 1) and, at 10 iterations, 1.99 / 1.96 %:
+    #: within the spread between training seeds.
+    episode_samples: int = param(
+        DAGGER_EPISODE_SAMPLES, "samples per episode (world reset, new seed)", ge=1
+    )
     seed: int = param(0, "run seed: episodes, mixing draws and the forest", ge=0)
     precluded: bool = param(
         False,
@@ -461,6 +472,7 @@ class _Batch:
     Y: list[np.ndarray] = field(default_factory=list)  # (T, 6): every task's r*
     P: list[np.ndarray] = field(default_factory=list)  # π̂(s) for the episode's task
     Y_exec: list[np.ndarray] = field(default_factory=list)  # r* of the episode's task, with P
+    K: list[int] = field(default_factory=list)  # the episode's task index, per sample
     expert_steps: int = 0
     clamped: int = 0
     crossed: int = 0
@@ -472,7 +484,7 @@ class _Batch:
 
     def extend(self, other: _Batch) -> None:
         """Append ``other``'s samples and add its counts (batches merge in episode order)."""
-        for name in ("S", "Y", "P", "Y_exec", "speeds", "sample_s"):
+        for name in ("S", "Y", "P", "Y_exec", "K", "speeds", "sample_s"):
             getattr(self, name).extend(getattr(other, name))
         for name in ("expert_steps", "clamped", "crossed", "ik_failed", "invalid", "resets"):
             setattr(self, name, getattr(self, name) + getattr(other, name))
@@ -574,6 +586,7 @@ def _run_episode(job: _EpisodeJob) -> _Batch:
         info = sampler.execute(action)
         b.S.append(s.copy())
         b.Y.append(labels)
+        b.K.append(job.task_index)
         if pred is not None:
             b.P.append(pred.copy())
             b.Y_exec.append(r_star)
@@ -658,6 +671,7 @@ def run_dagger(
     check_cloth_config(cfg)
     S_all: list[np.ndarray] = []
     Y_all: list[np.ndarray] = []
+    K_all: list[int] = []
     history: list[dict[str, Any]] = []
     model: ForestModel | None = None
     cam = cfg.world.camera
@@ -688,6 +702,7 @@ def run_dagger(
                     row.update({f"on_policy_{k}": v for k, v in on.items()})
                 S_all.extend(b.S)
                 Y_all.extend(b.Y)
+                K_all.extend(b.K)
                 S_arr, Y_arr = np.array(S_all), np.array(Y_all)
                 t0 = time.perf_counter()
                 fp = replace(params.forest, seed=params.forest.seed + params.seed)
@@ -702,6 +717,7 @@ def run_dagger(
                         target="absolute",
                         features="how",
                         n_jobs=pool.workers if pool.backend == "local" else 1,
+                        row_task=np.array(K_all),
                     )
                 row["train_s"] = time.perf_counter() - t0
                 fits = [
@@ -993,6 +1009,13 @@ def main_train(argv: list[str]) -> int:
     p.add_argument(
         "--samples", type=int, default=PAPER_SAMPLES_PER_ITERATION, help="samples per iteration"
     )
+    p.add_argument(
+        "--episode-samples",
+        type=int,
+        default=DaggerParams().episode_samples,
+        help="samples per episode; an iteration is ceil(samples / this) episodes, the unit "
+        f"the workers share (default {DaggerParams().episode_samples})",
+    )
     p.add_argument("--trees", type=int, default=None, help="trees in the forest (default 10)")
     p.add_argument(
         "--bandwidth",
@@ -1007,6 +1030,14 @@ def main_train(argv: list[str]) -> int:
         help="form of the policy: 'forest' (the paper's), 'ridge+forest' (a ridge map HOW → "
         "r* plus a forest on its residual) or 'ridge' (the map alone); default "
         f"{DaggerParams().forest.policy!r}",
+    )
+    p.add_argument(
+        "--multitask-rows",
+        choices=MULTITASK_ROWS,
+        default=None,
+        help="with several tasks: fit task k's ridge map on the samples of task k's own "
+        "episodes ('own') or on every sample ('all'); default "
+        f"{DaggerParams().forest.multitask_rows!r}",
     )
     p.add_argument(
         "--precluded",
@@ -1026,9 +1057,12 @@ def main_train(argv: list[str]) -> int:
             forest = replace(forest, n_trees=a.trees)
         if a.policy is not None:
             forest = replace(forest, policy=a.policy)
+        if a.multitask_rows is not None:
+            forest = replace(forest, multitask_rows=a.multitask_rows)
         params = DaggerParams(
             iterations=a.iterations,
             samples=a.samples,
+            episode_samples=a.episode_samples,
             seed=a.seed,
             forest=forest,
             precluded=a.precluded,

@@ -536,6 +536,42 @@ def test_the_ridge_only_policy_is_one_single_leaf_tree_on_the_map() -> None:
     np.testing.assert_allclose(m.predict_batch(X), ridge.predict(X), atol=1e-6)
 
 
+def test_own_rows_fit_each_tasks_map_on_its_own_episodes_only() -> None:
+    # Two tasks. On task 0's rows both experts follow linear maps; on task 1's rows (another
+    # part of feature space) task 0's expert is a different map, as a task's expert is
+    # outside the states its own policy visits. "own" recovers each task's map on its rows;
+    # "all" must compromise, and misses task 0 on its own rows.
+    rng = np.random.default_rng(11)
+    n, dim = 200, 12
+    X0 = rng.normal(size=(n, dim)) + 3.0
+    X1 = rng.normal(size=(n, dim)) - 3.0
+    W0, W0_far, W1 = (rng.normal(size=(dim, A)) * 0.01 for _ in range(3))
+    X = np.vstack([X0, X1])
+    Y = np.stack([np.vstack([X0 @ W0, X1 @ W0_far]), X @ W1])  # (T, N, A)
+    rows = np.r_[np.zeros(n, dtype=int), np.ones(n, dtype=int)]
+    err = {}
+    for how in ("own", "all"):
+        p = ForestTrainParams(policy="ridge", multitask_rows=how)
+        m = train_forest(X, Y, params=p, tasks=("a", "b"), row_task=rows)
+        err[how] = float(np.abs(m.predict_batch(X0, task=0) - X0 @ W0).max())
+        if how == "own":  # task 1's own map, with its own penalty
+            np.testing.assert_allclose(m.predict_batch(X1, task=1), X1 @ W1, atol=1e-3)
+    assert err["own"] < 1e-3 < err["all"]
+    # Without the rows (or for one task) every row fits every task, as "all".
+    m = train_forest(X, Y, params=ForestTrainParams(policy="ridge"), tasks=("a", "b"))
+    assert float(np.abs(m.predict_batch(X0, task=0) - X0 @ W0).max()) == pytest.approx(err["all"])
+    with pytest.raises(ValueError, match="multitask_rows: must be one of"):
+        ForestTrainParams(multitask_rows="mine")  # type: ignore[arg-type]
+    with pytest.raises(ValueError, match="row_task: expected"):
+        train_forest(
+            X,
+            Y,
+            params=ForestTrainParams(policy="ridge", multitask_rows="own"),
+            tasks=("a", "b"),
+            row_task=rows[:10],
+        )
+
+
 def test_a_base_map_model_round_trips_and_predicts_without_allocating(tmp_path: Path) -> None:
     X, Y = linear_plus_step(80, seed=5, dim=D)
     p = ForestTrainParams(n_trees=2, bandwidth=0.01, max_iter=10, policy="ridge+forest")

@@ -23,6 +23,9 @@ from rtdom.tasks.dagger import (
     ClothSampler,
     DaggerParams,
     DaggerResult,
+    _episode_jobs,
+    _run_episode,
+    close_worker_sampler,
     default_config,
     evaluate,
     main_eval,
@@ -315,8 +318,26 @@ def test_multi_task_dagger_trains_one_forest_with_an_action_per_task() -> None:
 def test_train_cli_accepts_all_tasks(tmp_path: Path) -> None:
     out = tmp_path / "all.rtdom"
     argv = ["--task", "all", "--seed", "2", "-o", str(out), "--iterations", "1", "--workers", "1"]
-    assert main_train([*argv, "--samples", "9", "--trees", "2"]) == 0
-    assert ForestModel.load(out).tasks == ("straight", "bent", "twisted")
+    extra = ["--samples", "9", "--episode-samples", "3", "--trees", "2", "--policy", "ridge"]
+    assert main_train([*argv, *extra, "--multitask-rows", "own"]) == 0
+    m = ForestModel.load(out)
+    assert m.tasks == ("straight", "bent", "twisted")
+    assert m.meta["params"]["multitask_rows"] == "own"
+    assert m.meta["dagger"]["episode_samples"] == 3
+
+
+def test_each_sample_carries_its_episodes_task() -> None:
+    """The rows a task's own map is fitted on (``multitask_rows = "own"``) are the samples of
+    the episodes that ran that task: episode e of iteration i runs task (e + i·E) mod T."""
+    params = DaggerParams(iterations=2, samples=6, episode_samples=2, seed=3)
+    ts = [get_task(n) for n in ("straight", "bent", "twisted")]
+    jobs = _episode_jobs(default_config(), ts, params, 1, None)
+    assert [j.task_index for j in jobs] == [0, 1, 2]  # E = 3: iteration 1 starts at 3 mod 3
+    try:
+        b = _run_episode(jobs[2])
+    finally:
+        close_worker_sampler()
+    assert b.K == [2, 2] and len(b.S) == 2
 
 
 def test_expert_lag_is_a_property_of_the_problems_not_of_the_model(
