@@ -23,7 +23,11 @@ Tasks. ``--task`` takes the catalogue's tasks (their objects' worlds) and the ta
 ``cloth_flatten``, ``cloth_place``, ``cloth_fold``; each records in its own envelope, and a
 flattening recording first runs the seed's crumpling script, frames not kept). The closed
 loop (``--episodes``) takes the catalogue's tasks and folding and placement (it also reports
-the table task's own success test on the cloth at each episode's end), not flattening.
+the table task's own success test on the cloth at each episode's end), not flattening. The
+human tasks of :mod:`rtdom.tasks.human_tasks` (benchmarks 1-3 with the scripted human moving:
+``human_fold``, ``human_multi_fold``, ``human_follow``) record in their own envelope with the
+human walking; their closed loop tests the TCPs' configuration relative to the human's hands
+and, for multi-goal folding, takes the goals in turn.
 
 Seeds. The dictionary is built from recordings on :data:`TRAIN_SEEDS`; α and ``N_dic`` were
 chosen on recordings of :data:`TUNING_SEEDS` (``--seed 400``, and the sparsity figure by
@@ -515,7 +519,8 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--task",
         default="towel_bend",
-        help=f"comma-separated: {', '.join(TASKS)}, or the table tasks cloth_flatten, cloth_place, cloth_fold",
+        help=f"comma-separated: {', '.join(TASKS)}, the table tasks cloth_flatten, cloth_place, "
+        "cloth_fold, or the human tasks human_fold, human_multi_fold, human_follow",
     )
     p.add_argument(
         "--features", default="all", help=f"'all' or comma-separated: {', '.join(FEATURE_SETS)}"
@@ -601,6 +606,7 @@ def main(argv: list[str] | None = None) -> int:
         return _fail("--tolerance-mm: must be a positive, finite length")
     if a.episodes and a.sparsity_figure:
         return _fail("--episodes and --sparsity-figure are separate runs: give one")
+    from rtdom.tasks.human_tasks import HUMAN_TASKS
     from rtdom.tasks.table_tasks import TABLE_TASKS, start_script
 
     no_loop = [n for n in tasks if start_script(n, 0) is not None]
@@ -651,7 +657,8 @@ def main(argv: list[str] | None = None) -> int:
             )
             print(
                 f"closed loop: {a.episodes} episodes per feature, seeds {test_seeds[0]}.."
-                f"{test_seeds[-1]}, success = within {tol_m * 1e3:g} mm of r* for "
+                f"{test_seeds[-1]}, success = within {tol_m * 1e3:g} mm of "
+                f"{'the hand-relative goal (each in turn)' if task in HUMAN_TASKS else 'r*'} for "
                 f"{cl.HOLD_TICKS} ticks within {time_limit_s:g} s"
             )
             print(
@@ -667,6 +674,11 @@ def main(argv: list[str] | None = None) -> int:
                     + (
                         f"   task's own test {row['task_successes']}/{row['episodes']}"
                         if task in TABLE_TASKS
+                        else ""
+                    )
+                    + (
+                        f"   goals met {row['stages_met']}/{row['stages']}"
+                        if task in HUMAN_TASKS
                         else ""
                     )
                 )

@@ -61,6 +61,7 @@ __all__ = [
     "DEFAULT_TIME_LIMIT_S",
     "DEFAULT_TOLERANCE_M",
     "HOLD_TICKS",
+    "GoalStage",
     "GoalState",
     "ScaledFeatures",
     "converged_tick",
@@ -95,21 +96,40 @@ class GoalState:
     #: The cloth's vertices at the goal [m] (world frame): table tasks only (their success
     #: test, :func:`rtdom.tasks.table_tasks.success`).
     vertices_m: np.ndarray | None = None
+    #: Human tasks only: the goals to reach in turn (``blocks``, ``r_m`` above are the first's).
+    stages: tuple[GoalStage, ...] = ()
+
+
+@dataclass(frozen=True)
+class GoalStage:
+    """One goal of a human task (:mod:`rtdom.tasks.human_tasks`): ``blocks`` the raw features
+    of one render at the goal state, ``r_m`` (6,) the TCPs there and ``hands_m`` (2, 3) the
+    human's hands [m] (base frame), ``rel_m`` (2, 3) the TCP − hand offset its test is on."""
+
+    blocks: dict[str, np.ndarray]
+    r_m: np.ndarray
+    hands_m: np.ndarray
+    rel_m: np.ndarray
 
 
 def task_object(task: str) -> str:
-    """The study object of ``task``: a catalogue task (:data:`~rtdom.tasks.catalogue.TASKS`)
-    or a table task (:data:`~rtdom.tasks.table_tasks.TABLE_TASKS`, the paper's benchmarks
-    4-6, which only the dictionary commands run). ValueError listing both otherwise."""
+    """The study object of ``task``: a catalogue task (:data:`~rtdom.tasks.catalogue.TASKS`),
+    a table task (:data:`~rtdom.tasks.table_tasks.TABLE_TASKS`, the paper's benchmarks 4-6) or
+    a human task (:data:`~rtdom.tasks.human_tasks.HUMAN_TASKS`, benchmarks 1-3); only the
+    dictionary commands run the last two. ValueError listing all three otherwise."""
+    from rtdom.tasks.human_tasks import HUMAN_TASKS
     from rtdom.tasks.table_tasks import TABLE_TASKS
 
     if task in TABLE_TASKS:
         return TABLE_TASKS[task].obj
+    if task in HUMAN_TASKS:
+        return HUMAN_TASKS[task].obj
     if task in TASKS:
         return get_task(task).obj
     raise ValueError(
         f"unknown task {task!r}; valid tasks: {', '.join(sorted(TASKS))}; "
-        f"table tasks: {', '.join(sorted(TABLE_TASKS))}"
+        f"table tasks: {', '.join(sorted(TABLE_TASKS))}; "
+        f"human tasks: {', '.join(sorted(HUMAN_TASKS))}"
     )
 
 
@@ -138,6 +158,36 @@ def _table_goal_state(task: str, seed: int, blocks: Sequence[str]) -> GoalState:
     return GoalState(task, seed, values, r, (r - r0).reshape(2, 3), vertices)
 
 
+def _human_goal_state(task: str, seed: int, blocks: Sequence[str]) -> GoalState:
+    """A human task's goals on a fresh world reset with ``seed``: the grippers track each
+    goal's hand-relative target for :data:`~rtdom.tasks.human_tasks.GOAL_TICKS` ticks in
+    turn (:func:`~rtdom.tasks.human_tasks.track`, clipped to the envelope box), one render
+    at the end of each giving its features ``blocks``."""
+    from rtdom.runtime.lockstep import make_lockstep
+    from rtdom.tasks import human_tasks as ht
+
+    cfg = feature_config(task, blocks)
+    box = ht.envelope_box(cfg)
+    stages = []
+    with make_lockstep(cfg, seed=seed) as run:
+        r0 = run.world.tcp_positions_base().reshape(6)
+        slices = run.features.features.slices
+        for rel in ht.stage_offsets(task, seed):
+            ht.track(run.world, run.loop.kin, rel, ht.GOAL_TICKS, box=box)
+            sample = run.features.capture()
+            if not sample.valid:
+                raise RuntimeError(
+                    f"{task} seed {seed}: goal has no valid features: {sample.reason}"
+                )
+            values = {b: sample.values[slices[b]].copy() for b in blocks}
+            r = run.world.tcp_positions_base().reshape(6)
+            stages.append(GoalStage(values, r, ht.hands_base(run.world), rel))
+    first = stages[0]
+    return GoalState(
+        task, seed, first.blocks, first.r_m, (first.r_m - r0).reshape(2, 3), stages=tuple(stages)
+    )
+
+
 def goal_state(
     task: str,
     seed: int,
@@ -149,11 +199,14 @@ def goal_state(
     ``blocks`` of one render; ``goal_range`` defaults to the task's. Offsets shorter than
     ``2·tolerance_m`` (6-D) are redrawn."""
     from rtdom.runtime.lockstep import make_lockstep
+    from rtdom.tasks.human_tasks import HUMAN_TASKS
     from rtdom.tasks.shapes import gripper_positions, move_by_offsets
     from rtdom.tasks.table_tasks import TABLE_TASKS
 
     if task in TABLE_TASKS:
         return _table_goal_state(task, seed, blocks)
+    if task in HUMAN_TASKS:
+        return _human_goal_state(task, seed, blocks)
     gr = get_task(task).goal_range if goal_range is None else goal_range
     cfg = feature_config(task, blocks)
     with make_lockstep(cfg, seed=seed) as run:
@@ -237,19 +290,35 @@ def run_dictionary_episode(
         max_step_m=cfg.controller.max_step_m,
         sparsity=alpha,
     )
-    s_goal = np.concatenate([goal.blocks[b] / scales[b] for b in blocks])
+    from rtdom.tasks.human_tasks import StageTracker, hands_base, relative_error
+
+    def scaled(b_values: dict[str, np.ndarray]) -> np.ndarray:
+        return np.concatenate([b_values[b] / scales[b] for b in blocks])
+
+    stages = goal.stages
+    s_goals = [scaled(st.blocks) for st in stages] if stages else [scaled(goal.blocks)]
+    tracker = StageTracker(len(stages), tolerance_m, hold_ticks) if stages else None
     period_s = cfg.world.control_period_s
-    max_ticks = round(time_limit_s / period_s)
+    max_ticks = round(time_limit_s / period_s) * max(1, len(stages))
     with make_lockstep(cfg, controller=ctrl, seed=goal.seed) as run:
-        loop = run.loop
+        loop, world = run.loop, run.world
+
+        def config_error() -> float:
+            """The configuration error: to ``r*``, or (a human task) to the current goal's
+            TCP − hand offset, the hands where they are now."""
+            if tracker is None:
+                return float(np.linalg.norm(world.tcp_positions_base() - goal.r_m))
+            st = stages[min(tracker.current, len(stages) - 1)]
+            return relative_error(world.tcp_positions_base(), hands_base(world), st.rel_m)
+
         scale = np.empty(run.features.features.dim)
         for b in blocks:
             scale[run.features.features.slices[b]] = scales[b]
         loop.features = ScaledFeatures(run.features, scale)
-        r0 = run.world.tcp_positions_base().reshape(6)
+        start_config_error = config_error()
         s0 = loop.features.latest()
-        start_feature_error = float(np.linalg.norm(s0.values - s_goal))
-        reason = loop.set_goal(Goal.single(s_goal, NEVER_REACHED, timeout_s=math.inf))
+        start_feature_error = float(np.linalg.norm(s0.values - s_goals[0]))
+        reason = loop.set_goal(Goal.single(s_goals[0], NEVER_REACHED, timeout_s=math.inf))
         if reason is not None:
             raise RuntimeError(f"goal refused: {reason}")
         errors: list[float] = []
@@ -257,14 +326,25 @@ def run_dictionary_episode(
         at = None
         for _ in range(max_ticks):
             run.step()
-            errors.append(float(np.linalg.norm(run.world.tcp_positions_base() - goal.r_m)))
+            errors.append(config_error())
             feat_err = float(loop.out.feature_error)
+            if tracker is not None:  # a goal sequence: the next goal once this one held
+                if tracker.update(errors[-1]):
+                    if tracker.done:
+                        at = tracker.met_at[-1]
+                        break
+                    g = Goal.single(s_goals[tracker.current], NEVER_REACHED, timeout_s=math.inf)
+                    reason = loop.set_goal(g)
+                    if reason is not None:
+                        raise RuntimeError(f"goal refused: {reason}")
+                continue
             last = errors[-hold_ticks:]
             if len(last) == hold_ticks and converged_tick(last, tolerance_m, hold_ticks) == 0:
                 at = len(errors) - hold_ticks  # the first tick of the run that held
                 break
         ik_failures = loop.ik_failures
-        task_success = None
+        task_success = None if tracker is None else tracker.done
+        vertex_rms = math.nan
         if goal.vertices_m is not None:  # a table task: its own test on the cloth at the end
             from rtdom.tasks.table_tasks import ClothGoal, success
 
@@ -280,14 +360,18 @@ def run_dictionary_episode(
         "converged": at is not None,
         "time_s": (at + 1) * period_s if at is not None else None,
         "ticks": len(errors),
-        "start_config_error_mm": float(np.linalg.norm(r0 - goal.r_m) * 1e3),
+        "start_config_error_mm": start_config_error * 1e3,
         "final_config_error_mm": errors[-1] * 1e3 if errors else math.nan,
         "min_config_error_mm": min(errors) * 1e3 if errors else math.nan,
         "start_feature_error": start_feature_error,
         "final_feature_error": feat_err,
         "ik_failures": ik_failures,
         "task_success": task_success,
-        "final_vertex_rms_mm": vertex_rms * 1e3 if task_success is not None else None,
+        "final_vertex_rms_mm": vertex_rms * 1e3 if goal.vertices_m is not None else None,
+        # Human tasks: goals of the sequence met, and when each hold began [s].
+        "stages": len(stages),
+        "stages_met": tracker.met if tracker is not None else None,
+        "stage_met_at_s": [(k + 1) * period_s for k in tracker.met_at] if tracker else None,
         "offsets_m": np.round(goal.offsets_m, 5).tolist(),
         "config_errors_mm": [round(e * 1e3, 2) for e in errors],
     }
@@ -317,6 +401,10 @@ def summarise_episodes(episodes: Sequence[dict[str, Any]]) -> dict[str, Any]:
         else math.nan,
         "ik_failures": sum(e["ik_failures"] for e in episodes),
         "failed_seeds": [e["seed"] for e in episodes if not e["converged"]],
-        # Table tasks: episodes whose cloth passed the task's own success test at the end.
+        # Table tasks: episodes whose cloth passed the task's own success test at the end;
+        # human tasks: episodes that met every goal of the sequence (= converged).
         "task_successes": sum(bool(e.get("task_success")) for e in episodes),
+        # Human tasks: goals met over all episodes (a sequence's partial progress).
+        "stages_met": sum(e.get("stages_met") or 0 for e in episodes),
+        "stages": sum(e.get("stages") or 0 for e in episodes),
     }

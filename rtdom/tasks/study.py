@@ -106,6 +106,25 @@ def _table_overrides(
     }
 
 
+def _human_overrides(radius_m: float, dwell_s: float) -> dict[str, Any]:
+    """Overrides of the human tasks' in-air cloth (:mod:`rtdom.tasks.human_tasks`): the human
+    enabled and walking within ``radius_m`` of rest, dwelling ``dwell_s`` [s], hands 0.10-0.30 m
+    apart, < 0.08 m/s; the envelope boxes' x from home (0.40 m), so the robot never pulls the
+    cloth tighter than the home pose."""
+    human = {
+        "enabled": True,
+        "target_radius_m": radius_m,
+        "dwell_s": dwell_s,
+        "min_separation_m": 0.10,
+        "max_separation_m": 0.30,
+        "max_speed_m_s": 0.08,
+    }
+    return {
+        "world": {"human": human},
+        "envelope": {"left_box_min_m": [0.40, 0.03, 0.08], "right_box_min_m": [0.40, -0.27, 0.08]},
+    }
+
+
 #: Study objects → (config file, overrides that make the task). "cloth" is the 4-corner
 #: cloth: the scripted human holds v2, v3 still (enabled = false), so the cloth is held at
 #: all four corners and the robot bends it with v0, v1.
@@ -153,6 +172,11 @@ OBJECTS: dict[str, tuple[str, dict[str, Any]]] = {
     "cloth_table_fold": ("cloth.toml", _table_overrides((0.25, 0.52), 0.03, (0.0, 0.12))),
     "cloth_table_flatten": ("cloth.toml", _table_overrides((0.25, 0.52), 0.03, (0.0, 0.12))),
     "cloth_table_place": ("cloth.toml", _table_overrides((0.22, 0.38), 0.0, (0.0, 0.05))),
+    # The paper's benchmarks 1-3 (rtdom.tasks.human_tasks, dictionary commands only): the cloth
+    # in the air, the scripted human holding v2, v3 and moving.
+    "cloth_human_fold": ("cloth.toml", _human_overrides(0.08, 1.0)),
+    "cloth_human_multi": ("cloth.toml", _human_overrides(0.04, 2.0)),
+    "cloth_human_follow": ("cloth.toml", _human_overrides(0.05, 0.5)),
 }
 
 #: Draws of one seed's goal before :func:`run_episode` gives up on ``min_start_error``.
