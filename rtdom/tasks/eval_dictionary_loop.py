@@ -32,6 +32,19 @@ flat cloth of the reset, and besides the configuration test below each episode r
 task's own success test on the cloth at its end (``task_success``). Flattening has no closed
 loop (its crumpled start would have to be made through the loop first).
 
+Human tasks (:mod:`rtdom.tasks.human_tasks`, benchmarks 1-3, the scripted human moving):
+the goals are made on a fresh world of the episode's seed by the scripted tracker, which
+follows each goal's target relative to the human's hands for
+:data:`~rtdom.tasks.human_tasks.GOAL_TICKS` ticks; one render at the end of each gives its
+``s*`` (:class:`GoalStage`). The human's path is the seed's, so the episode sees the same
+human at the same times. The configuration error is to the current goal's TCP − hand offset
+with the hands where they are at that tick (not to a fixed ``r*``), and a goal sequence
+(multi-goal folding) is taken in turn: the loop's goal switches to the next ``s*`` only when
+the current goal's test has held :data:`HOLD_TICKS` ticks
+(:class:`~rtdom.tasks.human_tasks.StageTracker`); the time limit is per goal (the episode
+runs at most ``len(stages) × time_limit_s``), success is the last goal met, and
+``stages_met`` counts the goals met.
+
 Success (:func:`converged_tick`): the measured configuration is within ``tolerance_m`` of
 ``r*`` (6-D Euclidean, both TCPs) on :data:`HOLD_TICKS` consecutive ticks within the time limit
 (the episode then stops); the time to converge is the first of those ticks. The final
