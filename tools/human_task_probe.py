@@ -7,6 +7,9 @@ target clipped to the envelope box, at most 4 mm per arm per tick) for
 :data:`~rtdom.tasks.human_tasks.GOAL_TICKS` ticks per goal, as a goal state is made. Printed
 per goal: the relative error at its start, its median and largest over the goal's last 60
 ticks (2 s, the human still walking), and how far from their rest pose the hands ended.
+Then the reach behind the partial fold: IK (cold, from the in-air home, tool down, as every
+task holds it) to the hands' side at x 0.50-0.75 m and z 0.20 / 0.26 m, the position error
+[mm] and whether it converged: a fold edge onto edge needs the TCPs at the hands (x ≥ 0.67 m).
 This is what a controller that knows where the hands are achieves; the dictionary controller
 sees only the camera. Seeds default to tuning seeds (never report a choice made on held-out
 seeds)::
@@ -45,6 +48,31 @@ def measure(task: str, seed: int) -> tuple[list[tuple[float, float, float]], flo
     return goals, moved
 
 
+def reach() -> None:
+    """IK reach from the in-air home (module docstring), printed."""
+    from rtdom.config import Config
+    from rtdom.hal.scene import HOME_Q_RAD
+    from rtdom.motion.kinematics import YumiKinematics
+
+    cfg = Config()
+    kin = YumiKinematics(cfg.ik)
+    zs = (0.20, 0.26)
+    print("reach: IK from the in-air home, tool down, position error [mm], 'ok' = converged")
+    print("   arm    x [m]  " + "  ".join(f"z={z:4.2f}  " for z in zs))
+    for arm, y in (("left", 0.15), ("right", -0.15)):
+        q0 = np.asarray(HOME_Q_RAD[arm])
+        R = kin.fk(arm, q0)[:3, :3]
+        for x in (0.50, 0.55, 0.60, 0.65, 0.67, 0.70, 0.75):
+            cells = []
+            for z in zs:
+                res = kin.ik(arm, np.array([x, y, z]), q0, R_target=R)
+                e = np.linalg.norm(kin.fk(arm, res.q_rad)[:3, 3] - [x, y, z])
+                cells.append(f"{'ok' if res.converged else '--'} {e * 1e3:5.1f}")
+            print(f"   {arm:6} {x:5.2f}  " + "  ".join(cells))
+    env = cfg.envelope
+    print(f"   envelope box x: {env.left_box_min_m[0]:g}..{env.left_box_max_m[0]:g} m (default)")
+
+
 def main(argv: list[str] | None = None) -> int:
     from rtdom.tasks.human_tasks import HUMAN_TASKS
 
@@ -72,6 +100,7 @@ def main(argv: list[str] | None = None) -> int:
                 flush=True,
             )
         print(f"{task}: worst hold error over the seeds {max(worst) * 1e3:.1f} mm")
+    reach()
     print(f"done in {time.perf_counter() - t0:.0f} s")
     return 0
 
