@@ -30,8 +30,10 @@ four points, so the holders' relative configuration is the shape (up to its swin
   brings its edge toward the human's: rel = (−gap, 0, +lift) per arm, gap uniform in
   [0.20, 0.25] m and lift in [0, 0.06] m per seed (:func:`stage_offsets`); the 0.35 m cloth then
   hangs folded in a loop between the edges. There is no towel in the air distinct from this
-  cloth (the rolled "towel" is a line of points) and a fold edge onto edge would need the
-  TCPs at the hands (x ≥ 0.67 m), beyond the envelope box (0.56 m): the fold is partial.
+  cloth (the rolled "towel" is a line of points), and a fold edge onto edge would need the
+  TCPs at the hands (x ≥ 0.67 m), beyond the envelope box (0.56 m) and the arms' reach with
+  the tool down (``tools/human_task_probe.py``: the IK converges to x = 0.60 m at z 0.20-0.26 m
+  and misses x = 0.67 m by 23-30 mm): the fold is partial.
   Human: target radius 0.08 m, dwell 1 s (the configs' default walk).
 - ``human_multi_fold`` (benchmark 2, shirt "shape set by human" → several goal shapes):
   there is no shirt in the world, so the cloth is used with a sequence of three goal shapes
