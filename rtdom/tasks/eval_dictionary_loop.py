@@ -295,6 +295,7 @@ def run_dictionary_episode(
     from rtdom.control.dictionary import DictionaryController, VisualFeedbackDictionary
     from rtdom.runtime.goals import Goal
     from rtdom.runtime.lockstep import make_lockstep
+    from rtdom.tasks.human_tasks import StageTracker, hands_base, relative_error
 
     cfg = feature_config(task, blocks)
     ctrl = DictionaryController(
@@ -303,8 +304,6 @@ def run_dictionary_episode(
         max_step_m=cfg.controller.max_step_m,
         sparsity=alpha,
     )
-    from rtdom.tasks.human_tasks import StageTracker, hands_base, relative_error
-
     def scaled(b_values: dict[str, np.ndarray]) -> np.ndarray:
         return np.concatenate([b_values[b] / scales[b] for b in blocks])
 
