@@ -304,6 +304,7 @@ def run_dictionary_episode(
         max_step_m=cfg.controller.max_step_m,
         sparsity=alpha,
     )
+
     def scaled(b_values: dict[str, np.ndarray]) -> np.ndarray:
         return np.concatenate([b_values[b] / scales[b] for b in blocks])
 
