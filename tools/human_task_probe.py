@@ -50,6 +50,8 @@ def measure(task: str, seed: int) -> tuple[list[tuple[float, float, float]], flo
 
 def reach() -> None:
     """IK reach from the in-air home (module docstring), printed."""
+    from table_cloth_probe import print_reach_grid  # tools/ is on sys.path when run
+
     from rtdom.config import Config
     from rtdom.hal.scene import HOME_Q_RAD
     from rtdom.motion.kinematics import YumiKinematics
@@ -58,17 +60,7 @@ def reach() -> None:
     kin = YumiKinematics(cfg.ik)
     zs = (0.20, 0.26)
     print("reach: IK from the in-air home, tool down, position error [mm], 'ok' = converged")
-    print("   arm    x [m]  " + "  ".join(f"z={z:4.2f}  " for z in zs))
-    for arm, y in (("left", 0.15), ("right", -0.15)):
-        q0 = np.asarray(HOME_Q_RAD[arm])
-        R = kin.fk(arm, q0)[:3, :3]
-        for x in (0.50, 0.55, 0.60, 0.65, 0.67, 0.70, 0.75):
-            cells = []
-            for z in zs:
-                res = kin.ik(arm, np.array([x, y, z]), q0, R_target=R)
-                e = np.linalg.norm(kin.fk(arm, res.q_rad)[:3, 3] - [x, y, z])
-                cells.append(f"{'ok' if res.converged else '--'} {e * 1e3:5.1f}")
-            print(f"   {arm:6} {x:5.2f}  " + "  ".join(cells))
+    print_reach_grid(kin, HOME_Q_RAD, (0.50, 0.55, 0.60, 0.65, 0.67, 0.70, 0.75), zs)
     env = cfg.envelope
     print(f"   envelope box x: {env.left_box_min_m[0]:g}..{env.left_box_max_m[0]:g} m (default)")
 

@@ -88,6 +88,23 @@ def rest(w: Any, label: str) -> None:
         )
 
 
+def print_reach_grid(kin: Any, home_q: Any, xs: tuple[float, ...], zs: tuple[float, ...]) -> None:
+    """Print, per arm (y ±0.15 m) and x in ``xs``, z in ``zs``: whether IK from ``home_q``
+    [arm] with the home's tool orientation held converged ('ok' / '--') and the position
+    error [mm]. Also used by ``tools/human_task_probe.py``."""
+    print("   arm    x [m]  " + "  ".join(f"z={z:5.3f}" for z in zs))
+    for arm, y in (("left", 0.15), ("right", -0.15)):
+        q0 = np.asarray(home_q[arm])
+        R = kin.fk(arm, q0)[:3, :3]
+        for x in xs:
+            cells = []
+            for z in zs:
+                res = kin.ik(arm, np.array([x, y, z]), q0, R_target=R)
+                e = np.linalg.norm(kin.fk(arm, res.q_rad)[:3, 3] - [x, y, z])
+                cells.append(f"{'ok' if res.converged else '--'} {e * 1e3:5.1f}")
+            print(f"   {arm:6} {x:5.2f}  " + "  ".join(cells))
+
+
 def reach() -> None:
     from rtdom.config import Config
     from rtdom.hal.scene import HOME_Q_TABLE_RAD, HOME_TCP_RPY_BASE_RAD
@@ -101,17 +118,9 @@ def reach() -> None:
         f"{tuple(round(v, 3) for v in HOME_TCP_RPY_BASE_RAD)}), position error [mm], "
         "'ok' = converged"
     )
-    print("   arm    x [m]  " + "  ".join(f"z={z:5.3f}" for z in zs))
-    for arm, y in (("left", 0.15), ("right", -0.15)):
-        q0 = np.asarray(HOME_Q_TABLE_RAD[arm])
-        R = kin.fk(arm, q0)[:3, :3]
-        for x in (0.25, 0.30, 0.40, 0.50, 0.55, 0.60, 0.62, 0.65, 0.70):
-            cells = []
-            for z in zs:
-                res = kin.ik(arm, np.array([x, y, z]), q0, R_target=R)
-                e = np.linalg.norm(kin.fk(arm, res.q_rad)[:3, 3] - [x, y, z])
-                cells.append(f"{'ok' if res.converged else '--'} {e * 1e3:5.1f}")
-            print(f"   {arm:6} {x:5.2f}  " + "  ".join(cells))
+    print_reach_grid(
+        kin, HOME_Q_TABLE_RAD, (0.25, 0.30, 0.40, 0.50, 0.55, 0.60, 0.62, 0.65, 0.70), zs
+    )
     env = cfg.envelope
     print(
         f"   default envelope z floor: left {env.left_box_min_m[2]:g} m, right "
