@@ -147,6 +147,7 @@ __all__ = [
     "leaf_objective",
     "mean_shift_labels",
     "optimise_leaves",
+    "own_row_mask",
     "train_forest",
 ]
 
@@ -452,7 +453,7 @@ def fit_ridge_map(X: np.ndarray, Y: np.ndarray, *, folds: int = RIDGE_CV_FOLDS) 
     )
 
 
-def _own_row_mask(
+def own_row_mask(
     shape: tuple[int, ...], rows: str, row_task: np.ndarray | None
 ) -> np.ndarray | None:
     """``(N, T)``: True where row i is one of task k's own rows (a task with fewer than two
@@ -472,7 +473,7 @@ def _own_row_mask(
 def _fit_task_ridge(X: np.ndarray, Yt: np.ndarray, own: np.ndarray | None) -> RidgeMap:
     """The ridge map of :func:`train_forest` for ``Yt`` ``(T, N, A)``, tasks side by side in
     its columns: one fit on every row (``own`` None), or one fit per task on its own rows
-    (``own`` from :func:`_own_row_mask`). The per-task fits' ``lam``/``lam_relative`` are
+    (``own`` from :func:`own_row_mask`). The per-task fits' ``lam``/``lam_relative`` are
     their geometric means, ``cv_rms`` the root of the mean of their squares."""
     if own is None:
         return fit_ridge_map(X, np.concatenate(list(Yt), axis=1))
@@ -1102,7 +1103,7 @@ def train_forest(
     Y = np.concatenate(list(Yt), axis=1)  # (N, T·A): tasks side by side
     ridge: RidgeMap | None = None
     base = np.zeros_like(Y)
-    own = _own_row_mask(Yt.shape, p.multitask_rows, row_task)
+    own = own_row_mask(Yt.shape, p.multitask_rows, row_task)
     if p.policy != "forest":
         ridge = _fit_task_ridge(X, Yt, own)
         base = ridge.predict(X)

@@ -139,6 +139,7 @@ from rtdom.control.forest import (
     ForestModel,
     ForestTrainParams,
     PolicyForm,
+    own_row_mask,
     refit_leaves,
     train_forest,
 )
@@ -720,11 +721,19 @@ def run_dagger(
                         row_task=np.array(K_all),
                     )
                 row["train_s"] = time.perf_counter() - t0
+                # Each task's training error on the rows its map was fitted on: every row, or
+                # (multitask_rows "own", several tasks) the samples of its own episodes.
+                own = own_row_mask(
+                    (len(ts), len(S_all), 6), params.forest.multitask_rows, np.array(K_all)
+                )
+                rows = [slice(None) if own is None else own[:, k] for k in range(len(ts))]
                 fits = [
-                    action_errors(model.predict_batch(S_arr, task=k), Y_arr[:, k])
+                    action_errors(model.predict_batch(S_arr[rows[k]], task=k), Y_arr[rows[k], k])
                     for k in range(len(ts))
                 ]
-                row.update({f"train_{k}": float(np.mean([f[k] for f in fits])) for k in fits[0]})
+                for key in fits[0]:  # None where undefined (a task's r* constant on its rows)
+                    v = float(np.mean([f[key] for f in fits]))
+                    row[f"train_{key}"] = v if math.isfinite(v) else None
                 row["n_leaves"] = model.n_leaves
                 row["n_labels"] = int(model.meta["metrics"]["n_labels"])  # mean-shift classes
                 row["dataset"] = len(S_all)
