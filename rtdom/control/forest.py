@@ -283,8 +283,10 @@ class ForestTrainParams:
     #: linear map fitted on all three tasks' states must compromise between them (measured:
     #: the 3-task map's error on straight was 1.89x the single-task map's with "all").
     #: Ignored for one task and for the trees (leaves stay shared, as in the paper).
+    #: Default "own", chosen on tuning evaluation seed 7 (3-task ridge, 5 iterations, 50-sample
+    #: episodes): straight 2.04 % against 4.46 % with "all", bent 2.29 % against 2.45 %.
     multitask_rows: MultitaskRows = param(
-        "all",
+        "own",
         "rows that fit task k's ridge map in a multi-task model: 'own' (the samples of task "
         "k's episodes) or 'all' (every sample, labelled by task k's expert)",
     )

@@ -315,14 +315,17 @@ def test_multi_task_dagger_trains_one_forest_with_an_action_per_task() -> None:
     assert res.iterations[0]["train_relative_action_error"] < 5.0
 
 
-def test_train_cli_accepts_all_tasks(tmp_path: Path) -> None:
+@pytest.mark.parametrize("rows", [None, "all"])
+def test_train_cli_accepts_all_tasks(tmp_path: Path, rows: str | None) -> None:
+    """``--task all`` trains one 3-task model; its ridge maps fit on each task's own rows
+    unless ``--multitask-rows all`` says otherwise (and the model file records which)."""
     out = tmp_path / "all.rtdom"
     argv = ["--task", "all", "--seed", "2", "-o", str(out), "--iterations", "1", "--workers", "1"]
     extra = ["--samples", "9", "--episode-samples", "3", "--trees", "2", "--policy", "ridge"]
-    assert main_train([*argv, *extra, "--multitask-rows", "own"]) == 0
+    assert main_train([*argv, *extra, *(["--multitask-rows", rows] if rows else [])]) == 0
     m = ForestModel.load(out)
     assert m.tasks == ("straight", "bent", "twisted")
-    assert m.meta["params"]["multitask_rows"] == "own"
+    assert m.meta["params"]["multitask_rows"] == (rows or "own")
     assert m.meta["dagger"]["episode_samples"] == 3
 
 
