@@ -704,28 +704,27 @@ def run_dagger(
                 S_all.extend(b.S)
                 Y_all.extend(b.Y)
                 K_all.extend(b.K)
-                S_arr, Y_arr = np.array(S_all), np.array(Y_all)
+                S_arr, Y_arr, K_arr = np.array(S_all), np.array(Y_all), np.array(K_all)
+                Yt = Y_arr.transpose(1, 0, 2)  # (T, N, 6)
                 t0 = time.perf_counter()
                 fp = replace(params.forest, seed=params.forest.seed + params.seed)
                 if params.precluded and model is not None:
-                    model = refit_leaves(model, S_arr, Y_arr.transpose(1, 0, 2), params=fp)
+                    model = refit_leaves(model, S_arr, Yt, params=fp)
                 else:
                     model = train_forest(
                         S_arr,
-                        Y_arr.transpose(1, 0, 2),  # (T, N, 6)
+                        Yt,
                         params=fp,
                         tasks=tuple(x.name for x in ts),
                         target="absolute",
                         features="how",
                         n_jobs=pool.workers if pool.backend == "local" else 1,
-                        row_task=np.array(K_all),
+                        row_task=K_arr,
                     )
                 row["train_s"] = time.perf_counter() - t0
                 # Each task's training error on the rows its map was fitted on: every row, or
                 # (multitask_rows "own", several tasks) the samples of its own episodes.
-                own = own_row_mask(
-                    (len(ts), len(S_all), 6), params.forest.multitask_rows, np.array(K_all)
-                )
+                own = own_row_mask(Yt.shape, params.forest.multitask_rows, K_arr)
                 rows = [slice(None) if own is None else own[:, k] for k in range(len(ts))]
                 fits = [
                     action_errors(model.predict_batch(S_arr[rows[k]], task=k), Y_arr[rows[k], k])

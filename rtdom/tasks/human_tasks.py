@@ -64,7 +64,6 @@ of the same recording.
 
 from __future__ import annotations
 
-from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any
 
@@ -287,15 +286,3 @@ def envelope_box(cfg: Any) -> tuple[np.ndarray, np.ndarray]:
     lo = np.array([env.left_box_min_m, env.right_box_min_m], dtype=np.float64)
     hi = np.array([env.left_box_max_m, env.right_box_max_m], dtype=np.float64)
     return lo, hi
-
-
-def describe() -> list[dict[str, Any]]:
-    """The human tasks as plain rows (for listings)."""
-    return [dict(t.__dict__) for t in HUMAN_TASKS.values()]
-
-
-def stage_names(task: str) -> Sequence[str]:
-    """Short names of ``task``'s goals, in order."""
-    if task == "human_multi_fold":
-        return ("slack hold", "fold", "diagonal fold")
-    return ("fold",) if task == "human_fold" else ("follow",)
