@@ -7,8 +7,12 @@ Runs the shipped ``configs/forest_bent.toml`` (or ``--config``) with ``model_pat
 by MODEL, twice on the same world seed: policy started, then never started. Prints the mean
 and p95 of ``‖r_TCP − r*‖`` [mm] over all ticks and after the first ``--transit`` ticks (the
 robot's first move from its home pose to the task's configuration), and the part of it no
-policy can remove: the mean distance from r* to the envelope's boxes (nonzero for twisted,
-whose r* crosses the arms). ``--task`` sets both the expert and the controller's task.
+policy can remove: the mean distance from r* to the nearest TCP pair the envelope allows
+(boxes and separation band, :func:`rtdom.tasks.tracking.nearest_allowed`; nonzero for twisted,
+whose r* crosses the arms). Beside each error, ``reachable_*``: the same figures of
+``‖r_TCP − r*_allowed‖`` with r*_allowed that nearest allowed pair, the reading a controller
+can meet (the same as the plain one wherever r* is allowed). ``--task`` sets both the expert
+and the controller's task.
 """
 
 from __future__ import annotations
@@ -24,7 +28,7 @@ CONFIG = Path(__file__).resolve().parents[1] / "configs" / "forest_bent.toml"
 def main(argv: list[str] | None = None) -> int:
     from rtdom.config import load
     from rtdom.stats import Report
-    from rtdom.tasks.tracking import forest_config, track_expert
+    from rtdom.tasks.tracking import forest_config, nearest_allowed, track_expert
 
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0] if __doc__ else None)
     p.add_argument("model", help="forest model file (rtdom train forest)")
@@ -46,20 +50,26 @@ def main(argv: list[str] | None = None) -> int:
         f"forest tracking ({task})",
         {"model": a.model, "ticks": a.ticks, "seed": a.seed, "transit": a.transit},
     )
+    allowed = None
+    after = slice(a.transit, None)
     for name, start in (("forest", True), ("hold", False)):
         res = track_expert(cfg, task, a.ticks, a.seed, start=start)
-        e = 1e3 * res.errors_m
-        rep.value(f"{name}_mean_error", float(e.mean()), "mm")
-        rep.value(f"{name}_mean_error_after_transit", float(e[a.transit :].mean()), "mm")
-        rep.value(f"{name}_p95_error_after_transit", float(np.percentile(e[a.transit :], 95)), "mm")
+        if allowed is None:  # the same seed, the same r* in both runs
+            allowed = nearest_allowed(cfg.envelope, res.r_star_m)
+        for prefix, e in (
+            ("", 1e3 * res.errors_m),
+            ("reachable_", 1e3 * np.linalg.norm(res.tcp_m - allowed, axis=1)),
+        ):
+            rep.value(f"{prefix}{name}_mean_error", float(e.mean()), "mm")
+            rep.value(f"{prefix}{name}_mean_error_after_transit", float(e[after].mean()), "mm")
+            rep.value(
+                f"{prefix}{name}_p95_error_after_transit", float(np.percentile(e[after], 95)), "mm"
+            )
         if start:
-            # The part of the error no policy can remove: r* outside the envelope's boxes
+            # The part of the error no policy can remove: r* outside what the envelope allows
             # (twisted crosses the arms) is at least this far from any reachable TCP pair.
-            env = cfg.envelope
-            lo = np.r_[env.left_box_min_m, env.right_box_min_m]
-            hi = np.r_[env.left_box_max_m, env.right_box_max_m]
-            out = 1e3 * np.linalg.norm(res.r_star_m - np.clip(res.r_star_m, lo, hi), axis=1)
-            rep.value("unreachable_mean_error_after_transit", float(out[a.transit :].mean()), "mm")
+            out = 1e3 * np.linalg.norm(res.r_star_m - allowed, axis=1)
+            rep.value("unreachable_mean_error_after_transit", float(out[after].mean()), "mm")
             rep.value("forest_unheld_ticks", res.unheld_ticks, "count")
             rep.value("forest_ik_failures", res.ik_failures, "count")
             rep.value("forest_act_errors", res.act_errors, "count")

@@ -23,6 +23,13 @@ the human's only source of randomness (:class:`~rtdom.world.human.ScriptedHuman`
 uniform in a ball around the rest pose, speeds and dwells drawn per move), so the problems
 are randomised human motions, the same for every model run on them.
 ``tools/plot_forest_robustness.py`` plots them for several models.
+
+:func:`nearest_allowed` is the TCP pair the envelope allows that lies nearest a target pair:
+both workspace boxes and the separation band. For the twisted task, whose r* crosses the arms
+(a real YuMi's arms would collide, so the envelope forbids it), ``‖r* − nearest_allowed(r*)‖``
+is the part of the error no policy can remove and ``‖r_TCP − nearest_allowed(r*)‖`` is the
+reading of the tracking target that a controller can meet; for the other tasks r* is allowed
+and the two readings are the same.
 """
 
 from __future__ import annotations
@@ -32,8 +39,10 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
+from scipy.optimize import minimize
 
 from rtdom.config import Config
+from rtdom.motion.config import EnvelopeConfig
 from rtdom.runtime.lockstep import make_lockstep
 from rtdom.runtime.modes import HoldReason
 from rtdom.tasks.cloth_tasks import ClothTask, expert_action, get_task
@@ -43,6 +52,7 @@ from rtdom.tasks.pool import WorkerPool
 __all__ = [
     "Tracking",
     "forest_config",
+    "nearest_allowed",
     "problem_world_seed",
     "track_expert",
     "track_problems",
@@ -55,6 +65,7 @@ class Tracking:
 
     errors_m: np.ndarray  #: (ticks,) ‖r_TCP − r*‖ [m]
     r_star_m: np.ndarray  #: (ticks, 6) the expert's configuration, base frame [m]
+    tcp_m: np.ndarray  #: (ticks, 6) the measured TCPs, left xyz then right xyz, base frame [m]
     unheld_ticks: int  #: ticks the loop ran the controller (no hold reason)
     act_errors: int  #: controller exceptions the loop caught
     ik_failures: int  #: ticks whose IK failed
@@ -70,6 +81,7 @@ def track_expert(
     t = get_task(task) if isinstance(task, str) else task
     errors = np.empty(ticks)
     stars = np.empty((ticks, 6))
+    tcps = np.empty((ticks, 6))
     unheld = 0
     with make_lockstep(cfg, seed=seed) as run:
         if run.world.human_positions() is None:
@@ -83,11 +95,13 @@ def track_expert(
             assert hp is not None  # checked before the first tick
             hands = run.world.to_base(hp)
             stars[k] = expert_action(t, hands[0], hands[1])
-            errors[k] = float(np.linalg.norm(run.world.tcp_positions_base() - stars[k]))
+            tcps[k] = run.world.tcp_positions_base().reshape(6)
+            errors[k] = float(np.linalg.norm(tcps[k] - stars[k]))
             unheld += int(run.loop.out.hold is HoldReason.NONE)
         return Tracking(
             errors_m=errors,
             r_star_m=stars,
+            tcp_m=tcps,
             unheld_ticks=unheld,
             act_errors=run.loop.act_errors,
             ik_failures=run.loop.ik_failures,
@@ -139,3 +153,82 @@ def track_problems(
     jobs = [_TrackJob(cfg, name, ticks, int(s), start) for s in world_seeds]
     with WorkerPool(workers, ray_address) as pool:
         return list(pool.map(_run_track_job, jobs))
+
+
+def nearest_allowed(env: EnvelopeConfig, r_m: np.ndarray) -> np.ndarray:
+    """The TCP pair nearest ``r_m`` (6-D, or (n, 6) row by row, [m]) that the envelope
+    allows: each TCP in its workspace box and their distance in ``[min_separation_m,
+    max_separation_m]`` (:mod:`rtdom.motion.envelope`; the step limit is not a place).
+
+    A pair already allowed is returned as it is. Otherwise the nearest allowed pair is
+    found by SLSQP from three starts, the box clip moved apart (or together) along the
+    pair's difference and along the base y axis, and the boxes' centres (the minimum
+    separation makes the allowed set non-convex, so one start can end in the worse of two
+    local minima, or fail), keeping the nearest allowed result. Offline analysis only (scipy, tens of ms a row), not for the loop.
+    """
+    r = np.asarray(r_m, dtype=np.float64)
+    if r.shape[-1] != 6 or r.ndim not in (1, 2):
+        raise ValueError(f"r_m: expected shape (6,) or (n, 6) (got {r.shape})")
+    rows = np.atleast_2d(r)
+    lo = np.r_[env.left_box_min_m, env.right_box_min_m].astype(np.float64)
+    hi = np.r_[env.left_box_max_m, env.right_box_max_m].astype(np.float64)
+    out = np.empty_like(rows)
+    for k, row in enumerate(rows):
+        out[k] = _nearest_allowed_row(env, lo, hi, row)
+    return out.reshape(r.shape)
+
+
+def _allowed(env: EnvelopeConfig, lo: np.ndarray, hi: np.ndarray, x: np.ndarray) -> bool:
+    sep = float(np.linalg.norm(x[:3] - x[3:]))
+    tol = 1e-9
+    return bool(
+        np.all(x >= lo - tol)
+        and np.all(x <= hi + tol)
+        and env.min_separation_m - tol <= sep <= env.max_separation_m + tol
+    )
+
+
+def _nearest_allowed_row(
+    env: EnvelopeConfig, lo: np.ndarray, hi: np.ndarray, r: np.ndarray
+) -> np.ndarray:
+    if _allowed(env, lo, hi, r):
+        return r.copy()
+    clip = np.clip(r, lo, hi)
+    mid = 0.5 * (clip[:3] + clip[3:])
+    d = clip[:3] - clip[3:]
+    target_sep = float(np.clip(np.linalg.norm(d), env.min_separation_m, env.max_separation_m))
+    starts = []
+    for direction in (d, np.array([0.0, 1.0, 0.0])):
+        n = float(np.linalg.norm(direction))
+        u = direction / n if n > 1e-12 else np.array([0.0, 1.0, 0.0])
+        half = 0.5 * target_sep * u
+        starts.append(np.clip(np.r_[mid + half, mid - half], lo, hi))
+    starts.append(0.5 * (lo + hi))  # the boxes' centres: allowed for any sane envelope
+
+    def sep2(x: np.ndarray) -> float:
+        return float(np.sum((x[:3] - x[3:]) ** 2))
+
+    cons = (
+        {"type": "ineq", "fun": lambda x: sep2(x) - env.min_separation_m**2},
+        {"type": "ineq", "fun": lambda x: env.max_separation_m**2 - sep2(x)},
+    )
+    best, best_d = clip, np.inf
+    for x0 in starts:
+        if _allowed(env, lo, hi, x0) and float(np.linalg.norm(x0 - r)) < best_d:
+            best, best_d = x0, float(np.linalg.norm(x0 - r))
+        res = minimize(
+            lambda x: float(np.sum((x - r) ** 2)),
+            x0,
+            jac=lambda x: 2.0 * (x - r),
+            bounds=list(zip(lo, hi, strict=True)),
+            constraints=cons,
+            method="SLSQP",
+            options={"ftol": 1e-12, "maxiter": 200},
+        )
+        x = np.clip(res.x, lo, hi)
+        dist = float(np.linalg.norm(x - r))
+        if _allowed(env, lo, hi, x) and dist < best_d:
+            best, best_d = x, dist
+    if not np.isfinite(best_d):
+        raise RuntimeError(f"nearest_allowed: no allowed pair found near {r.tolist()}")
+    return best

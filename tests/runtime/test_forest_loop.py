@@ -399,6 +399,10 @@ def test_forest_tracking_tool_reports_the_policy_against_holding(
     for who in ("forest", "hold"):
         assert m[f"{who}_mean_error"]["unit"] == "mm"
         assert 0.0 < m[f"{who}_mean_error_after_transit"]["value"] < 500.0
+        # Bent's r* is inside the envelope: the reachable reading is the plain one.
+        for fig in ("mean_error", "mean_error_after_transit", "p95_error_after_transit"):
+            assert m[f"reachable_{who}_{fig}"]["value"] == pytest.approx(m[f"{who}_{fig}"]["value"])
+    assert m["unreachable_mean_error_after_transit"]["value"] == 0.0
 
 
 def test_policy_demo_starts_the_forest_in_the_real_deployment(
