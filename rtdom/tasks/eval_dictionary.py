@@ -22,8 +22,9 @@ Tasks. ``--task`` takes the catalogue's tasks (their objects' worlds) and the ta
 :mod:`rtdom.tasks.table_tasks` (the paper's benchmarks 4-6 on the cloth lying on the table:
 ``cloth_flatten``, ``cloth_place``, ``cloth_fold``; each records in its own envelope, and a
 flattening recording first runs the seed's crumpling script, frames not kept). The closed
-loop (``--episodes``) takes the catalogue's tasks and folding and placement (it also reports
-the table task's own success test on the cloth at each episode's end), not flattening. The
+loop (``--episodes``) takes the catalogue's tasks and the table tasks (it also reports the
+table task's own success test on the cloth at each episode's end; a flattening episode starts
+from its seed's crumpled cloth, made through the loop first). The
 human tasks of :mod:`rtdom.tasks.human_tasks` (benchmarks 1-3 with the scripted human moving:
 ``human_fold``, ``human_multi_fold``, ``human_follow``) record in their own envelope with the
 human walking; their closed loop tests the TCPs' configuration relative to the human's hands
@@ -607,14 +608,8 @@ def main(argv: list[str] | None = None) -> int:
     if a.episodes and a.sparsity_figure:
         return _fail("--episodes and --sparsity-figure are separate runs: give one")
     from rtdom.tasks.human_tasks import HUMAN_TASKS
-    from rtdom.tasks.table_tasks import TABLE_TASKS, start_script
+    from rtdom.tasks.table_tasks import TABLE_TASKS
 
-    no_loop = [n for n in tasks if start_script(n, 0) is not None]
-    if a.episodes and no_loop:
-        return _fail(
-            f"--episodes: the closed loop is not built for {', '.join(no_loop)} (its crumpled "
-            "start is not made through the loop); run its per-frame table without --episodes"
-        )
     train_seeds = [TRAIN_SEEDS[0] + k for k in range(a.train_seeds)]
     test_seeds = list(range(a.seed, a.seed + (a.episodes or a.seeds)))
     if set(train_seeds) & set(test_seeds):

@@ -25,12 +25,18 @@ manager never declares it reached: image features at the goal shape do not come 
 ``s*`` exactly, and the command shrinks with the feature error by itself (the sparse code is
 homogeneous), so the loop keeps servoing and the success test is on the configuration.
 
-Table tasks (:mod:`rtdom.tasks.table_tasks`, folding and placement): the goal is the
-task's scripted goal motion on a fresh world (:func:`~rtdom.tasks.table_tasks.goal_plan`),
-whose settled state gives ``s*``, ``r*`` and the cloth's vertices; the episode starts from the
-flat cloth of the reset, and besides the configuration test below each episode reports the
-task's own success test on the cloth at its end (``task_success``). Flattening has no closed
-loop (its crumpled start would have to be made through the loop first).
+Table tasks (:mod:`rtdom.tasks.table_tasks`): the goal is the task's scripted goal motion
+on a fresh world (:func:`~rtdom.tasks.table_tasks.goal_plan`), whose settled state gives
+``s*``, ``r*`` and the cloth's vertices; besides the configuration test below each episode
+reports the task's own success test on the cloth at its end (``task_success``). Folding and
+placement start from the flat cloth of the reset. Flattening's goal is that flat cloth itself
+(no motion: ``r*`` the table home), and its episode starts from the seed's crumpled cloth,
+made through the loop as its recordings make it: the seed's crumpling script
+(:func:`~rtdom.tasks.table_tasks.start_script`) is followed one TCP target per tick at the
+recordings' step (:data:`SCRIPT_STEP_M`) by :class:`ScriptedStart` in front of the dictionary
+controller, with the loop's goal s* shifted by one unit meanwhile (the start is the flat goal
+itself, which the goal manager would find reached on the first tick); then the goal is s*, and
+the episode's ticks, time limit and start errors count from there.
 
 Human tasks (:mod:`rtdom.tasks.human_tasks`, benchmarks 1-3, the scripted human moving):
 the goals are made on a fresh world of the episode's seed by the scripted tracker, which
@@ -67,6 +73,7 @@ from typing import Any
 import numpy as np
 
 from rtdom.config import Config
+from rtdom.control.base import Action, ActionSource, Controller, check_vector, saturate
 from rtdom.tasks.catalogue import TASKS, get_task
 from rtdom.tasks.study import MAX_GOAL_DRAWS, GoalRange, study_config
 
@@ -76,7 +83,9 @@ __all__ = [
     "HOLD_TICKS",
     "GoalStage",
     "GoalState",
+    "SCRIPT_STEP_M",
     "ScaledFeatures",
+    "ScriptedStart",
     "converged_tick",
     "feature_config",
     "goal_state",
@@ -93,6 +102,9 @@ DEFAULT_TIME_LIMIT_S = 10.0
 HOLD_TICKS = 15
 #: The goal manager's feature tolerance: never met (module docstring) [scaled units].
 NEVER_REACHED = 1e-12
+#: Step per tick (norm over both TCPs) of a scripted start, the recordings' default
+#: (``rtdom eval dictionary --step-mm 3``), so an episode starts where its recordings do [m].
+SCRIPT_STEP_M = 0.003
 
 
 @dataclass(frozen=True)
@@ -264,6 +276,67 @@ class ScaledFeatures:
         return self.latest()
 
 
+class ScriptedStart(Controller):
+    """``inner`` after a scripted start: for the first ``len(script)`` acting ticks the
+    command is ``script[k] − r`` (``r`` the commanded TCPs the loop hands
+    :meth:`set_state`, saturated to ``max_step_m``), whatever the goal; then every call is
+    ``inner``'s. Goal-driven like ``inner`` (the loop's goal is set before the script runs).
+    A tick without a state holds and does not advance the script."""
+
+    name = "scripted_start"
+
+    def __init__(self, inner: Controller, script: np.ndarray, *, max_step_m: float) -> None:
+        super().__init__(inner.feature_dim, inner.action_dim, max_step_m=max_step_m)
+        sc = np.asarray(script, dtype=np.float64)
+        if sc.ndim != 2 or sc.shape[1] != inner.action_dim or not np.all(np.isfinite(sc)):
+            raise ValueError(
+                f"script: expected finite (K, {inner.action_dim}) targets, got {sc.shape}"
+            )
+        self.inner = inner
+        self.script = sc
+        self.script_ticks = 0  #: script ticks done
+        self._state = np.zeros(inner.action_dim)
+        self._has_state = False
+
+    @property
+    def scripting(self) -> bool:
+        """Whether the script still runs (the next acting tick is a script tick)."""
+        return self.script_ticks < len(self.script)
+
+    def reset(self, goal: np.ndarray | None) -> None:
+        super().reset(goal)
+        self.inner.reset(goal)
+
+    def set_state(self, r: np.ndarray | None) -> None:
+        self.inner.set_state(r)
+        if r is None:
+            self._has_state = False
+            return
+        np.copyto(self._state, check_vector("r", r, self.action_dim))
+        self._has_state = True
+
+    def act(self, s: np.ndarray, s_goal: np.ndarray | None = None) -> Action:
+        if not self.scripting:
+            return self.inner.act(s, s_goal)
+        check_vector("s", s, self.feature_dim)
+        if not self._has_state:
+            return Action(np.zeros(self.action_dim), 0.0, ActionSource.HOLD)
+        dr = self.script[self.script_ticks] - self._state
+        self.script_ticks += 1
+        source = ActionSource.SATURATED if saturate(dr, self.max_step_m) else ActionSource.MEAN
+        return Action(dr, 0.0, source)
+
+    def _act(self, s: np.ndarray, goal: np.ndarray, out: np.ndarray) -> tuple[float, ActionSource]:
+        # Not reached (act is overridden); the inner law, for completeness of the interface.
+        return self.inner._act(s, goal, out)
+
+    def clear(self) -> None:
+        self.inner.clear()
+
+    def _learn(self, ds: np.ndarray, dr: np.ndarray) -> None:
+        self.inner.learn(ds, dr)
+
+
 def converged_tick(errors_m: Sequence[float], tolerance_m: float, hold: int) -> int | None:
     """The index of the first tick of the first ``hold`` consecutive errors at or below
     ``tolerance_m`` (the success test), or None."""
@@ -296,14 +369,18 @@ def run_dictionary_episode(
     from rtdom.runtime.goals import Goal
     from rtdom.runtime.lockstep import make_lockstep
     from rtdom.tasks.human_tasks import StageTracker, hands_base, relative_error
+    from rtdom.tasks.table_tasks import start_script
 
     cfg = feature_config(task, blocks)
-    ctrl = DictionaryController(
+    ctrl: Controller = DictionaryController(
         VisualFeedbackDictionary(Ds, Dr),
         eta=cfg.controller.eta,
         max_step_m=cfg.controller.max_step_m,
         sparsity=alpha,
     )
+    script = start_script(task, goal.seed)
+    if script is not None:  # flattening: the crumpled start, made through the loop
+        ctrl = ScriptedStart(ctrl, script, max_step_m=SCRIPT_STEP_M)
 
     def scaled(b_values: dict[str, np.ndarray]) -> np.ndarray:
         return np.concatenate([b_values[b] / scales[b] for b in blocks])
@@ -328,12 +405,26 @@ def run_dictionary_episode(
         for b in blocks:
             scale[run.features.features.slices[b]] = scales[b]
         loop.features = ScaledFeatures(run.features, scale)
-        start_config_error = config_error()
-        s0 = loop.features.latest()
-        start_feature_error = float(np.linalg.norm(s0.values - s_goals[0]))
+        if isinstance(ctrl, ScriptedStart):
+            # The script ignores the goal, but the loop acts only toward one; flattening's
+            # s* is the reset's own flat cloth, which the goal manager would find reached on
+            # the first tick, so the script runs toward s* shifted by one unit.
+            reason = loop.set_goal(Goal.single(s_goals[0] + 1.0, NEVER_REACHED, math.inf))
+            if reason is not None:
+                raise RuntimeError(f"goal refused: {reason}")
+            for _ in range(len(ctrl.script)):
+                run.step()
+            if ctrl.scripting:
+                raise RuntimeError(
+                    f"{task} seed {goal.seed}: the scripted start did not run "
+                    f"({ctrl.script_ticks} of {len(ctrl.script)} ticks)"
+                )
         reason = loop.set_goal(Goal.single(s_goals[0], NEVER_REACHED, timeout_s=math.inf))
         if reason is not None:
             raise RuntimeError(f"goal refused: {reason}")
+        start_config_error = config_error()
+        s0 = loop.features.latest()
+        start_feature_error = float(np.linalg.norm(s0.values - s_goals[0]))
         errors: list[float] = []
         feat_err = math.nan
         at = None

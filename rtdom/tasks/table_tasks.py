@@ -222,8 +222,10 @@ def _home(task: str) -> np.ndarray:
 
 def goal_plan(task: str, seed: int) -> tuple[list[tuple[np.ndarray, int]], int]:
     """The scripted goal motion of ``task`` and ``seed``: (waypoints, hold ticks) for
-    :func:`drive` (module docstring); ValueError for a task without one (flattening's goal
-    is the flat reset)."""
+    :func:`drive` (module docstring); for flattening none, ``([], 0)``: its goal is the flat
+    cloth of the reset (:func:`flat_goal`). ValueError for a task that is not a table task."""
+    if task == "cloth_flatten":
+        return [], 0
     home = _home(task)
     if task == "cloth_fold":
         rng = np.random.default_rng([61, int(seed)])
@@ -242,7 +244,9 @@ def goal_plan(task: str, seed: int) -> tuple[list[tuple[np.ndarray, int]], int]:
         moved = lifted + [dx, dy, 0.0]
         down = moved - [0.0, 0.0, 0.02]
         return [(lifted, 15), (moved, 60), (down, 15)], 45
-    raise ValueError(f"task {task!r} has no scripted goal motion (cloth_fold, cloth_place)")
+    raise ValueError(
+        f"task {task!r} has no scripted goal motion (cloth_flatten, cloth_fold, cloth_place)"
+    )
 
 
 def fold_goal(seed: int) -> ClothGoal:

@@ -15,6 +15,8 @@ import numpy as np
 import pytest
 
 from rtdom.cli import main as cli_main
+from rtdom.control.base import ActionSource
+from rtdom.control.dictionary import DictionaryController, VisualFeedbackDictionary
 from rtdom.tasks.eval_dictionary import (
     GOAL_LAG_TICKS,
     MIN_GOAL_DISTANCE_M,
@@ -29,6 +31,7 @@ from rtdom.tasks.eval_dictionary import (
 )
 from rtdom.tasks.eval_dictionary_loop import (
     GoalState,
+    ScriptedStart,
     converged_tick,
     run_dictionary_episode,
     summarise_episodes,
@@ -110,6 +113,32 @@ def test_converged_tick_needs_the_tolerance_held() -> None:
     assert converged_tick([0.05, 0.009, 0.02, 0.009, 0.009], tol, 3) is None  # a pass through
     assert converged_tick([0.01, 0.01], tol, 2) == 0  # at the tolerance counts
     assert converged_tick([], tol, 1) is None
+
+
+def test_scripted_start_follows_its_targets_then_hands_over() -> None:
+    """The scripted start commands ``script[k] − r`` (saturated), holds without a state
+    (the script does not advance), then every call is the inner controller's."""
+    Ds = np.eye(4)
+    Dr = np.array([[0.001 * (k + 1)] * 6 for k in range(4)])
+    inner = DictionaryController(VisualFeedbackDictionary(Ds, Dr), eta=1.0, max_step_m=0.01)
+    script = np.array([[0.3, 0.15, 0.01, 0.3, -0.15, 0.01], [0.3, 0.15, 0.02, 0.3, -0.15, 0.02]])
+    c = ScriptedStart(inner, script, max_step_m=0.003)
+    goal = np.array([1.0, 0.0, 0.0, 0.0])
+    c.reset(goal)
+    assert inner.goal is not None and np.array_equal(inner.goal, goal)
+    assert c.act(np.zeros(4)).source is ActionSource.HOLD and c.script_ticks == 0
+    r = np.array([0.3, 0.15, 0.0, 0.3, -0.15, 0.0])
+    c.set_state(r)
+    a = c.act(np.zeros(4))  # 1 cm up per arm, saturated to 3 mm over both
+    assert a.source is ActionSource.SATURATED
+    np.testing.assert_allclose(a.dr, 0.003 * (script[0] - r) / np.linalg.norm(script[0] - r))
+    c.set_state(script[1] - [0, 0, 0.001, 0, 0, 0.001])
+    np.testing.assert_allclose(c.act(np.zeros(4)).dr, [0, 0, 0.001, 0, 0, 0.001], atol=1e-12)
+    assert not c.scripting
+    np.testing.assert_allclose(c.act(np.zeros(4)).dr, inner.act(np.zeros(4)).dr)
+    assert np.linalg.norm(c.act(np.zeros(4)).dr) > 0.0  # the dictionary's own step
+    with pytest.raises(ValueError, match="script"):
+        ScriptedStart(inner, np.zeros((2, 5)), max_step_m=0.003)
 
 
 def test_closed_loop_counts_a_constructed_success_and_failure() -> None:

@@ -140,8 +140,6 @@ def test_table_tasks_are_dictionary_tasks_not_catalogue_tasks(
     assert "unknown task 'cloth_crumple'" in err
     assert "cloth_flatten, cloth_fold, cloth_place" in err and "towel_bend" in err
     assert len(err.strip().splitlines()) == 1
-    assert eval_dictionary_main(["--task", "cloth_flatten", "--episodes", "2"]) == 2
-    assert "closed loop is not built for cloth_flatten" in capsys.readouterr().err
     with pytest.raises(ValueError, match="valid: cloth_flatten, cloth_fold, cloth_place"):
         tt.get_table_task("nope")
 
@@ -155,7 +153,6 @@ def test_closed_loop_reports_the_table_tasks_own_success_test() -> None:
     from rtdom.tasks.eval_dictionary_loop import (
         GoalState,
         feature_config,
-        goal_state,
         run_dictionary_episode,
         summarise_episodes,
     )
@@ -178,4 +175,33 @@ def test_closed_loop_reports_the_table_tasks_own_success_test() -> None:
     assert bad["task_success"] is False and bad["final_vertex_rms_mm"] > 29.0
     assert summarise_episodes([ok, bad])["task_successes"] == 1
     with pytest.raises(ValueError, match="no scripted goal motion"):
-        goal_state("cloth_flatten", 3, 0.01, ("hog",))
+        tt.goal_plan("towel_bend", 3)
+
+
+def test_flattening_episode_starts_from_its_crumpling_made_through_the_loop(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    """Flattening's goal is the flat cloth of the reset at the table home; its episode first
+    follows the seed's scripted start through the loop (here a short stand-in: the near edge
+    lifted 2 cm, so the test stays cheap), then the dictionary: the start errors are at the
+    end of the script, and a dictionary that commands nothing leaves the edge lifted."""
+    from rtdom.tasks.eval_dictionary_loop import goal_state, run_dictionary_episode
+
+    goal = goal_state("cloth_flatten", 3, 0.01, ("hog",))
+    home = np.array([TABLE_TCP_POS_BASE_M[a] for a in ("left", "right")]).reshape(6)
+    np.testing.assert_allclose(goal.r_m, home, atol=1e-4)
+    np.testing.assert_array_equal(goal.vertices_m, tt.flat_goal(3).vertices_m)
+    lift = home + np.tile([0.0, 0.0, 0.02], 2)
+    script = np.array([home + (k + 1) / 10 * (lift - home) for k in range(10)] + [lift] * 5)
+    monkeypatch.setattr(tt, "start_script", lambda task, seed: script)
+    rng = np.random.default_rng(0)
+    Ds, Dr = rng.normal(size=(8, goal.blocks["hog"].size)), np.zeros((8, 6))
+    kw = {"alpha": 0.005, "time_limit_s": 0.2, "tolerance_m": 0.01, "hold_ticks": 3}
+    ep = run_dictionary_episode("cloth_flatten", "hog", ("hog",), goal, Ds, Dr, {"hog": 1.0}, **kw)
+    # Both TCPs 2 cm up: 28 mm (6-D) from r*, the servo a few ticks behind the script.
+    assert 20.0 < ep["start_config_error_mm"] < 30.0
+    assert ep["start_feature_error"] > 0.0  # the goal is not the start any more
+    assert ep["ticks"] == 6 and not ep["converged"]
+    # The lifted edge is still flat by the task's test (a planar fit, RMS over all vertices),
+    # but the cloth is not where the reset laid it.
+    assert ep["task_success"] is True and ep["final_vertex_rms_mm"] > 2.0
