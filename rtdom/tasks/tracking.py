@@ -164,7 +164,8 @@ def nearest_allowed(env: EnvelopeConfig, r_m: np.ndarray) -> np.ndarray:
     found by SLSQP from three starts, the box clip moved apart (or together) along the
     pair's difference and along the base y axis, and the boxes' centres (the minimum
     separation makes the allowed set non-convex, so one start can end in the worse of two
-    local minima, or fail), keeping the nearest allowed result. Offline analysis only (scipy, tens of ms a row), not for the loop.
+    local minima, or fail), keeping the nearest allowed result. Offline analysis only
+    (scipy, tens of ms a row), not for the loop.
     """
     r = np.asarray(r_m, dtype=np.float64)
     if r.shape[-1] != 6 or r.ndim not in (1, 2):
