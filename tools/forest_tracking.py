@@ -12,7 +12,10 @@ policy can remove: the mean distance from r* to the nearest TCP pair the envelop
 whose r* crosses the arms). Beside each error, ``reachable_*``: the same figures of
 ``‖r_TCP − r*_allowed‖`` with r*_allowed that nearest allowed pair, the reading a controller
 can meet (the same as the plain one wherever r* is allowed). ``--task`` sets both the expert
-and the controller's task.
+and the controller's task. ``--expert`` also runs the expert itself as the policy
+(:class:`rtdom.tasks.tracking.ExpertPolicy`: the hands' r* through the same gain, envelope,
+IK and servo) and prints its figures as ``expert_*``: what the loop leaves of a perfect
+policy's error, the yardstick for the model's.
 """
 
 from __future__ import annotations
@@ -38,6 +41,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--transit", type=int, default=100, help="ticks left out of 'after transit'")
     p.add_argument("--seed", type=int, default=12345, help="world seed (the human's motion)")
     p.add_argument("--json", default=None, help="write the figures as JSON")
+    p.add_argument("--expert", action="store_true", help="also run the expert itself as the policy")
     a = p.parse_args(argv)
     if a.ticks < 1 or not 0 <= a.transit < a.ticks:
         p.error("--ticks >= 1 and 0 <= --transit < --ticks")
@@ -52,8 +56,11 @@ def main(argv: list[str] | None = None) -> int:
     )
     allowed = None
     after = slice(a.transit, None)
-    for name, start in (("forest", True), ("hold", False)):
-        res = track_expert(cfg, task, a.ticks, a.seed, start=start)
+    runs = [("forest", True, "model"), ("hold", False, "model")]
+    if a.expert:
+        runs.append(("expert", True, "expert"))
+    for name, start, policy in runs:
+        res = track_expert(cfg, task, a.ticks, a.seed, start=start, policy=policy)
         if allowed is None:  # the same seed, the same r* in both runs
             allowed = nearest_allowed(cfg.envelope, res.r_star_m)
         for prefix, e in (
@@ -65,7 +72,7 @@ def main(argv: list[str] | None = None) -> int:
             rep.value(
                 f"{prefix}{name}_p95_error_after_transit", float(np.percentile(e[after], 95)), "mm"
             )
-        if start:
+        if name == "forest":
             # The part of the error no policy can remove: r* outside what the envelope allows
             # (twisted crosses the arms) is at least this far from any reachable TCP pair.
             out = 1e3 * np.linalg.norm(res.r_star_m - allowed, axis=1)

@@ -10,7 +10,11 @@ human's hands, in the robot base frame. The same seed gives the same human motio
 without the policy, so the two runs compare like for like.
 
 This is the closed-loop figure of the issue's "the closed loop keeps the cloth's shape while
-the human moves"; ``tools/forest_tracking.py`` prints it for a trained model. Unlike
+the human moves"; ``tools/forest_tracking.py`` prints it for a trained model. With
+``policy="expert"`` the loop runs :class:`ExpertPolicy` instead of the model: the expert's own
+r* of the hands as they are at that tick, through the same gain, envelope, IK and servo. Its
+error is the part the loop itself leaves (the lag of the first-order command filter and of
+the servo behind a moving human, the step limit), the yardstick for a learned policy's. Unlike
 ``rtdom eval forest`` (one action per 0.33 s DAgger sample, executed directly), it measures
 what the robot does under the daemon's 30 Hz loop, gain and motion limits.
 
@@ -42,6 +46,8 @@ import numpy as np
 from scipy.optimize import minimize
 
 from rtdom.config import Config
+from rtdom.control.base import ActionSource, Controller, check_positive, check_vector
+from rtdom.hal.world import World
 from rtdom.motion.config import EnvelopeConfig
 from rtdom.runtime.lockstep import make_lockstep
 from rtdom.runtime.modes import HoldReason
@@ -50,6 +56,7 @@ from rtdom.tasks.dagger import problem_world_seed
 from rtdom.tasks.pool import WorkerPool
 
 __all__ = [
+    "ExpertPolicy",
     "Tracking",
     "forest_config",
     "nearest_allowed",
@@ -71,19 +78,86 @@ class Tracking:
     ik_failures: int  #: ticks whose IK failed
 
 
+class ExpertPolicy(Controller):
+    """The expert as a goal-free policy in the loop: ``δr = gain·(r*(hands) − r)``, with r*
+    the task's expert configuration (:func:`~rtdom.tasks.cloth_tasks.expert_action`) for the
+    human's hands read from ``world`` at the tick, and ``r`` the commanded TCPs, as the
+    forest's absolute-target law (:class:`~rtdom.control.forest.ForestController`). A
+    yardstick in simulation only: it reads the world's ground truth, not the features.
+    Holds until ``world`` is set and the loop hands it a state."""
+
+    name = "expert"
+    goal_free = True
+
+    def __init__(
+        self, task: ClothTask | str, feature_dim: int, *, max_step_m: float, gain: float
+    ) -> None:
+        super().__init__(feature_dim, 6, max_step_m=max_step_m)
+        check_positive("gain", gain)
+        self.task = get_task(task) if isinstance(task, str) else task
+        self.gain = float(gain)
+        self.world: World | None = None  #: the lockstep world (set after it is built)
+        self._state = np.zeros(6)
+        self._has_state = False
+
+    def set_state(self, r: np.ndarray | None) -> None:
+        if r is None:
+            self._has_state = False
+            return
+        np.copyto(self._state, check_vector("r", r, 6))
+        self._has_state = True
+
+    def _act(self, s: np.ndarray, goal: np.ndarray, out: np.ndarray) -> tuple[float, ActionSource]:
+        world = self.world
+        hp = None if world is None else world.human_positions()
+        if world is None or hp is None or not self._has_state:
+            out[:] = 0.0
+            return 0.0, ActionSource.HOLD
+        hands = world.to_base(hp)
+        np.subtract(expert_action(self.task, hands[0], hands[1]), self._state, out=out)
+        out *= self.gain
+        return 0.0, ActionSource.MEAN
+
+    def clear(self) -> None:
+        """Nothing learned."""
+
+    def _learn(self, ds: np.ndarray, dr: np.ndarray) -> None:
+        """Nothing to learn."""
+
+
 def track_expert(
-    cfg: Config, task: ClothTask | str, ticks: int, seed: int, *, start: bool = True
+    cfg: Config,
+    task: ClothTask | str,
+    ticks: int,
+    seed: int,
+    *,
+    start: bool = True,
+    policy: str = "model",
 ) -> Tracking:
     """Run ``ticks`` control ticks on world seed ``seed`` (module docstring); ``start``
-    false leaves the policy unstarted (the robot holds its pose)."""
+    false leaves the policy unstarted (the robot holds its pose). ``policy`` is
+    ``"model"`` (the configured controller, the forest of the model file) or ``"expert"``
+    (:class:`ExpertPolicy` with the forest section's gain)."""
     if ticks < 1:
         raise ValueError(f"ticks: must be >= 1 (got {ticks})")
+    if policy not in ("model", "expert"):
+        raise ValueError(f"policy: must be 'model' or 'expert' (got {policy!r})")
     t = get_task(task) if isinstance(task, str) else task
     errors = np.empty(ticks)
     stars = np.empty((ticks, 6))
     tcps = np.empty((ticks, 6))
     unheld = 0
-    with make_lockstep(cfg, seed=seed) as run:
+    expert = None
+    if policy == "expert":
+        from rtdom.perception.spec import build_feature_set
+
+        dim = build_feature_set(cfg.perception, n_points=None).dim
+        expert = ExpertPolicy(
+            t, dim, max_step_m=cfg.controller.max_step_m, gain=cfg.controller.forest.gain
+        )
+    with make_lockstep(cfg, controller=expert, seed=seed) as run:
+        if expert is not None:
+            expert.world = run.world
         if run.world.human_positions() is None:
             raise ValueError("cfg: the cloth tasks need world.human.enabled")
         run.step()

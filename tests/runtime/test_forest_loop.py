@@ -392,17 +392,54 @@ def test_forest_tracking_tool_reports_the_policy_against_holding(
     tool = load_tool("forest_tracking")
     out = tmp_path / "tracking.json"
     model = bent_config.controller.forest.model_path
-    argv = [model, "--ticks", "30", "--transit", "5", "--json", str(out)]
+    argv = [model, "--ticks", "30", "--transit", "5", "--expert", "--json", str(out)]
     assert tool.main(argv) == 0
     m = json.loads(out.read_text())["metrics"]
+    # The expert itself as the policy (the loop's own yardstick) moves toward r* where
+    # holding still does not (30 ticks are still the transit: both policies step at the limit).
+    expert = m["expert_mean_error_after_transit"]["value"]
+    assert expert < m["hold_mean_error_after_transit"]["value"] - 30.0
     assert m["forest_unheld_ticks"]["value"] == 30 and m["forest_ik_failures"]["value"] == 0
-    for who in ("forest", "hold"):
+    for who in ("forest", "hold", "expert"):
         assert m[f"{who}_mean_error"]["unit"] == "mm"
         assert 0.0 < m[f"{who}_mean_error_after_transit"]["value"] < 500.0
         # Bent's r* is inside the envelope: the reachable reading is the plain one.
         for fig in ("mean_error", "mean_error_after_transit", "p95_error_after_transit"):
             assert m[f"reachable_{who}_{fig}"]["value"] == pytest.approx(m[f"{who}_{fig}"]["value"])
     assert m["unreachable_mean_error_after_transit"]["value"] == 0.0
+
+
+def test_expert_policy_is_the_forest_law_on_the_hands_r_star() -> None:
+    """``δr = gain·(r*(hands) − r)`` with the hands read from the world at the tick; it holds
+    with no world, no human or no state. The world here is a stand-in for the MuJoCo world's
+    two calls (the tool test above runs it in the real loop)."""
+    from rtdom.control.base import ActionSource
+    from rtdom.tasks.cloth_tasks import expert_action
+    from rtdom.tasks.tracking import ExpertPolicy
+
+    hands = np.array([[0.45, 0.12, 0.30], [0.45, -0.12, 0.30]])
+
+    class _World:  # the two World calls ExpertPolicy makes
+        def __init__(self, hp: np.ndarray | None) -> None:
+            self.hp = hp
+
+        def human_positions(self) -> np.ndarray | None:
+            return self.hp
+
+        def to_base(self, p: np.ndarray) -> np.ndarray:
+            return p - [0.0, 0.0, 0.1]
+
+    pol = ExpertPolicy("bent", 4, max_step_m=1.0, gain=0.3)
+    r = np.array([0.40, 0.10, 0.20, 0.40, -0.10, 0.20])
+    assert pol.act(np.zeros(4)).source is ActionSource.HOLD  # no world yet
+    pol.world = _World(hands)
+    assert pol.act(np.zeros(4)).source is ActionSource.HOLD  # no state yet
+    pol.set_state(r)
+    base = hands - [0.0, 0.0, 0.1]
+    want = 0.3 * (expert_action("bent", base[0], base[1]) - r)
+    np.testing.assert_allclose(pol.act(np.zeros(4)).dr, want)
+    pol.world = _World(None)  # the human gone
+    assert pol.act(np.zeros(4)).source is ActionSource.HOLD
 
 
 def test_policy_demo_starts_the_forest_in_the_real_deployment(
