@@ -48,6 +48,7 @@ __all__ = [
     "Controller",
     "ControllerInputError",
     "MAX_ABS_INPUT",
+    "StateCopy",
     "check_vector",
     "saturate",
 ]
@@ -123,6 +124,26 @@ def check_vector(name: str, x: object, dim: int) -> np.ndarray:
             raise ControllerInputError(f"{name}: magnitude above {MAX_ABS_INPUT:g}")
         raise ControllerInputError(f"{name}: must be finite (contains NaN or inf)")
     return a
+
+
+class StateCopy:
+    """The configuration ``r`` a controller was last handed by :meth:`Controller.set_state`,
+    copied into a preallocated array, for the laws that use it (absolute-target policies,
+    scripted motions); ``known`` is False before the first state and after ``None``.
+    ``set`` validates ``r`` (:func:`check_vector`) and allocates nothing."""
+
+    __slots__ = ("known", "r")
+
+    def __init__(self, dim: int) -> None:
+        self.r = np.zeros(dim)
+        self.known = False
+
+    def set(self, r: np.ndarray | None) -> None:
+        if r is None:
+            self.known = False
+            return
+        np.copyto(self.r, check_vector("r", r, self.r.shape[0]))
+        self.known = True
 
 
 def saturate(dr: np.ndarray, max_norm: float) -> bool:

@@ -113,7 +113,12 @@ import scipy.sparse
 from scipy.optimize import Bounds, minimize
 from scipy.sparse.linalg import lsqr
 
-from rtdom.control.base import ActionSource, Controller, check_positive, check_vector
+from rtdom.control.base import (
+    ActionSource,
+    Controller,
+    StateCopy,
+    check_positive,
+)
 from rtdom.control.modelfile import (
     ModelFileError,
     ShapeSpec,
@@ -1306,8 +1311,7 @@ class ForestController(Controller):
         self.gain = float(gain)
         self._absolute = model.target == "absolute"  # δr = gain·(π(s) − r)
         self._task = model.task_index(task)
-        self._state: np.ndarray = np.zeros(model.action_dim)
-        self._has_state = False
+        self._r = StateCopy(model.action_dim)
 
     @property
     def task(self) -> str:
@@ -1326,20 +1330,15 @@ class ForestController(Controller):
         with the commanded TCP positions ``[left xyz; right xyz]``, robot base frame (see
         :mod:`rtdom.runtime.loop` for why commanded rather than measured). Copies ``r``.
         """
-        if r is None:
-            self._has_state = False
-            return
-        a = check_vector("r", r, self.action_dim)
-        np.copyto(self._state, a)
-        self._has_state = True
+        self._r.set(r)
 
     def _act(self, s: np.ndarray, goal: np.ndarray, out: np.ndarray) -> tuple[float, ActionSource]:
-        if self._absolute and not self._has_state:
+        if self._absolute and not self._r.known:
             out[:] = 0.0
             return 0.0, ActionSource.HOLD
         self.model.predict(s, self._task, out=out)
         if self._absolute:
-            out -= self._state
+            out -= self._r.r
         out *= self.gain
         return 0.0, ActionSource.MEAN
 

@@ -73,7 +73,14 @@ from typing import Any
 import numpy as np
 
 from rtdom.config import Config
-from rtdom.control.base import Action, ActionSource, Controller, check_vector, saturate
+from rtdom.control.base import (
+    Action,
+    ActionSource,
+    Controller,
+    StateCopy,
+    check_vector,
+    saturate,
+)
 from rtdom.tasks.catalogue import TASKS, get_task
 from rtdom.tasks.study import MAX_GOAL_DRAWS, GoalRange, study_config
 
@@ -295,8 +302,7 @@ class ScriptedStart(Controller):
         self.inner = inner
         self.script = sc
         self.script_ticks = 0  #: script ticks done
-        self._state = np.zeros(inner.action_dim)
-        self._has_state = False
+        self._r = StateCopy(inner.action_dim)
 
     @property
     def scripting(self) -> bool:
@@ -309,19 +315,15 @@ class ScriptedStart(Controller):
 
     def set_state(self, r: np.ndarray | None) -> None:
         self.inner.set_state(r)
-        if r is None:
-            self._has_state = False
-            return
-        np.copyto(self._state, check_vector("r", r, self.action_dim))
-        self._has_state = True
+        self._r.set(r)
 
     def act(self, s: np.ndarray, s_goal: np.ndarray | None = None) -> Action:
         if not self.scripting:
             return self.inner.act(s, s_goal)
         check_vector("s", s, self.feature_dim)
-        if not self._has_state:
+        if not self._r.known:
             return Action(np.zeros(self.action_dim), 0.0, ActionSource.HOLD)
-        dr = self.script[self.script_ticks] - self._state
+        dr = self.script[self.script_ticks] - self._r.r
         self.script_ticks += 1
         source = ActionSource.SATURATED if saturate(dr, self.max_step_m) else ActionSource.MEAN
         return Action(dr, 0.0, source)

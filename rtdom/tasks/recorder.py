@@ -55,7 +55,7 @@ import numpy as np
 
 from rtdom.config import Config
 from rtdom.config import load as load_config
-from rtdom.control.base import ActionSource, Controller, check_vector
+from rtdom.control.base import ActionSource, Controller, StateCopy
 from rtdom.control.modelfile import ModelFileError
 from rtdom.runtime.recording import RunRecorder, read_messages, read_metadata
 
@@ -131,8 +131,7 @@ class RandomMotionController(Controller):
             raise ValueError(f"box_lo, box_hi: need lo < hi on every axis (got {lo}, {hi})")
         self._lo, self._hi = lo, hi
         self._rng = np.random.default_rng(seed)
-        self._state = np.zeros(6)
-        self._has_state = False
+        self._r = StateCopy(6)
         self._target = self._draw()
         self._best = math.inf
         self._still = 0
@@ -147,21 +146,17 @@ class RandomMotionController(Controller):
         raise ValueError("box_lo, box_hi, separation_m: no target pair fits the band")
 
     def set_state(self, r: np.ndarray | None) -> None:
-        if r is None:
-            self._has_state = False
-            return
-        np.copyto(self._state, check_vector("r", r, 6))
-        self._has_state = True
+        self._r.set(r)
 
     def _act(self, s: np.ndarray, goal: np.ndarray, out: np.ndarray) -> tuple[float, ActionSource]:
-        if not self._has_state:
+        if not self._r.known:
             out[:] = 0.0
             return 0.0, ActionSource.HOLD
         if self._script_tick < len(self._script):
-            np.subtract(self._script[self._script_tick], self._state, out=out)
+            np.subtract(self._script[self._script_tick], self._r.r, out=out)
             self._script_tick += 1
             return 0.0, ActionSource.MEAN
-        np.subtract(self._target, self._state, out=out)
+        np.subtract(self._target, self._r.r, out=out)
         dist = float(np.linalg.norm(out))
         if dist < self._best - _PROGRESS_M:
             self._best, self._still = dist, 0
@@ -171,7 +166,7 @@ class RandomMotionController(Controller):
             self._target = self._draw()
             self.targets_drawn += 1
             self._best, self._still = math.inf, 0
-            np.subtract(self._target, self._state, out=out)
+            np.subtract(self._target, self._r.r, out=out)
         return 0.0, ActionSource.MEAN  # the base class saturates to step_m
 
     def clear(self) -> None:

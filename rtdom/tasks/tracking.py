@@ -46,7 +46,7 @@ import numpy as np
 from scipy.optimize import minimize
 
 from rtdom.config import Config
-from rtdom.control.base import ActionSource, Controller, check_positive, check_vector
+from rtdom.control.base import ActionSource, Controller, StateCopy, check_positive
 from rtdom.hal.world import World
 from rtdom.motion.config import EnvelopeConfig
 from rtdom.runtime.lockstep import make_lockstep
@@ -97,24 +97,19 @@ class ExpertPolicy(Controller):
         self.task = get_task(task) if isinstance(task, str) else task
         self.gain = float(gain)
         self.world: World | None = None  #: the lockstep world (set after it is built)
-        self._state = np.zeros(6)
-        self._has_state = False
+        self._r = StateCopy(6)
 
     def set_state(self, r: np.ndarray | None) -> None:
-        if r is None:
-            self._has_state = False
-            return
-        np.copyto(self._state, check_vector("r", r, 6))
-        self._has_state = True
+        self._r.set(r)
 
     def _act(self, s: np.ndarray, goal: np.ndarray, out: np.ndarray) -> tuple[float, ActionSource]:
         world = self.world
         hp = None if world is None else world.human_positions()
-        if world is None or hp is None or not self._has_state:
+        if world is None or hp is None or not self._r.known:
             out[:] = 0.0
             return 0.0, ActionSource.HOLD
         hands = world.to_base(hp)
-        np.subtract(expert_action(self.task, hands[0], hands[1]), self._state, out=out)
+        np.subtract(expert_action(self.task, hands[0], hands[1]), self._r.r, out=out)
         out *= self.gain
         return 0.0, ActionSource.MEAN
 
