@@ -113,12 +113,7 @@ import scipy.sparse
 from scipy.optimize import Bounds, minimize
 from scipy.sparse.linalg import lsqr
 
-from rtdom.control.base import (
-    ActionSource,
-    Controller,
-    StateCopy,
-    check_positive,
-)
+from rtdom.control.base import ActionSource, Controller, StateCopy, check_positive
 from rtdom.control.modelfile import (
     ModelFileError,
     ShapeSpec,

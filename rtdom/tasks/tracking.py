@@ -70,12 +70,16 @@ __all__ = [
 class Tracking:
     """Per-tick results of :func:`track_expert`."""
 
-    errors_m: np.ndarray  #: (ticks,) ‖r_TCP − r*‖ [m]
     r_star_m: np.ndarray  #: (ticks, 6) the expert's configuration, base frame [m]
     tcp_m: np.ndarray  #: (ticks, 6) the measured TCPs, left xyz then right xyz, base frame [m]
     unheld_ticks: int  #: ticks the loop ran the controller (no hold reason)
     act_errors: int  #: controller exceptions the loop caught
     ik_failures: int  #: ticks whose IK failed
+
+    @property
+    def errors_m(self) -> np.ndarray:
+        """(ticks,) ``‖r_TCP − r*‖`` [m]."""
+        return np.linalg.norm(self.tcp_m - self.r_star_m, axis=1)
 
 
 class ExpertPolicy(Controller):
@@ -138,7 +142,6 @@ def track_expert(
     if policy not in ("model", "expert"):
         raise ValueError(f"policy: must be 'model' or 'expert' (got {policy!r})")
     t = get_task(task) if isinstance(task, str) else task
-    errors = np.empty(ticks)
     stars = np.empty((ticks, 6))
     tcps = np.empty((ticks, 6))
     unheld = 0
@@ -165,10 +168,8 @@ def track_expert(
             hands = run.world.to_base(hp)
             stars[k] = expert_action(t, hands[0], hands[1])
             tcps[k] = run.world.tcp_positions_base().reshape(6)
-            errors[k] = float(np.linalg.norm(tcps[k] - stars[k]))
             unheld += int(run.loop.out.hold is HoldReason.NONE)
         return Tracking(
-            errors_m=errors,
             r_star_m=stars,
             tcp_m=tcps,
             unheld_ticks=unheld,
